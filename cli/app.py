@@ -1,0 +1,72 @@
+"""The `smv2d` application: subcommands, `--version`, and errors as one red line on stderr."""
+
+from __future__ import annotations
+
+import sys
+from typing import Optional, Sequence
+
+import typer
+
+import smv2d
+from smv2d.cli import config as config_cmd
+from smv2d.cli import data as data_cmd
+from smv2d.cli import engine
+from smv2d.cli.common import err_console
+from smv2d.errors import SMV2DError
+
+app = typer.Typer(
+    name="smv2d",
+    help="Reproduce, ablate and measure StereoMV2D (multi-view 3D detection with sparse temporal stereo).",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+app.add_typer(data_cmd.app, name="data")
+app.command("train")(engine.train)
+app.command("eval")(engine.evaluate)
+app.command("ablate")(engine.ablate)
+app.command("bench")(engine.bench)
+app.command("viz")(engine.viz)
+app.add_typer(config_cmd.app, name="config")
+
+
+class _State:
+    debug = False
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"smv2d {smv2d.__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def root(
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                 help="Print the version and exit."),
+    debug: bool = typer.Option(False, "--debug", help="Show the full traceback of an error."),
+) -> None:
+    _State.debug = debug
+
+
+def main(argv: Optional[Sequence[str]] = None) -> None:
+    """Console-script entry point. Exit status: 0 ok, 1 error, 2 usage error."""
+    _State.debug = False
+    command = typer.main.get_command(app)
+    try:
+        command.main(args=list(argv) if argv is not None else None, prog_name="smv2d")
+    except SystemExit:
+        raise
+    except Exception as e:  # noqa: BLE001 - every error becomes one line unless --debug
+        if _State.debug:
+            raise
+        if isinstance(e, SMV2DError):
+            message = str(e)
+        else:
+            message = f"{type(e).__name__}: {e} (unexpected; rerun with --debug for the traceback)"
+        err_console.print(f"error: {message}", style="bold red", markup=False, highlight=False)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,29 @@
+"""Helpers shared by the command modules: the console, config resolution and not-yet-built commands."""
+
+from __future__ import annotations
+
+from typing import List, Optional
+
+import typer
+from rich.console import Console
+
+from smv2d.config import apply_overrides, resolve
+from smv2d.config.schema import ExperimentConfig
+from smv2d.errors import NotBuiltError
+
+console = Console()
+err_console = Console(stderr=True, soft_wrap=True)
+
+SetOption = typer.Option(
+    None, "--set", "-s", metavar="SECTION.FIELD=VALUE",
+    help="Override one config field, e.g. --set model.fusion=avg (repeatable; applied in order).",
+)
+
+
+def resolve_config(preset_or_file: str, overrides: Optional[List[str]]) -> ExperimentConfig:
+    """A preset name or TOML file, with the --set overrides applied."""
+    return apply_overrides(resolve(preset_or_file), overrides or [])
+
+
+def not_built(command: str, issue: int, what: str) -> None:
+    raise NotBuiltError(f"`smv2d {command}` is not built yet: {what} arrives with issue #{issue}")

@@ -1,0 +1,112 @@
+"""Named experiment presets, each a few-line diff of a base (detectron2 LazyConfig style).
+
+The base, ``ExperimentConfig()``, is the paper's StereoMV2D-S with ResNet-50 at 1408x512 on
+nuScenes. VoVNetV2 (the paper's strongest backbone and its AV2 backbone) is not in torchvision,
+so the AV2 preset uses ResNet-50; say so when comparing with the paper's Table III.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from smv2d.config.io import set_fields
+from smv2d.config.schema import ExperimentConfig
+from smv2d.errors import ConfigError
+
+PAPER_S_R50 = ExperimentConfig(name="stereomv2d-s-r50")
+
+
+def _derive(base: ExperimentConfig, name: str, diff: dict[str, Any]) -> ExperimentConfig:
+    return set_fields(base, {"name": name, **diff})
+
+
+_T_CONFIG = {"model.decoder_frames": "T", "data.image_size": (1600, 640)}
+
+# The released code's behaviours (REFERENCE.md, "What the released StereoMV2D code does differently").
+RELEASED_CODE = {
+    "model.matching": "appearance",        # 1. motion-aware LN switched off
+    "model.detach_matching": True,          # 2. similarity / Sinkhorn / gate statistics detached
+    "model.sinkhorn_mode": "released",      # 3. softmax-with-temperature Sinkhorn
+    "model.stereo_regularizer": "mlp",      # 5. RoI-averaged cost, MLP D -> 64 -> D
+    "model.stereo_depth_readout": "expectation",
+    "model.stereo_prior": "topk",           # 6. top-k matches covering 90 % of the mass
+    "model.gate_clamp": True,               # 7. gate clamped to [1e-3, 1 - 1e-3]
+}
+
+# A small CPU configuration for the synthetic world: ResNet-18, 352x128, a light Faster R-CNN
+# (DESIGN.md's measured costs: 300 RPN proposals, 64 sampled RoIs, a 256-d box head) and a
+# narrow 3D stage. Training length is sized by the train/eval issue's benchmark.
+_SYNTH_CPU = {
+    "data.dataset": "synth",
+    "data.version": "v1.0-synth",
+    "data.train_split": "synth_train",
+    "data.val_split": "synth_val",
+    "data.image_size": (352, 128),
+    "data.num_workers": 0,
+    "model.backbone": "resnet18",
+    "model.frozen_stages": 0,
+    "model.frozen_bn": False,
+    "model.fpn_channels": 128,
+    "model.embed_dims": 128,
+    "model.num_heads": 4,
+    "model.ffn_dims": 512,
+    "model.decoder_layers": 3,
+    "model.pe_depth_bins": 32,
+    "model.max_proposals_per_view": 30,
+    "model.rpn_post_nms_top_n": 300,
+    "model.box_batch_size_per_image": 64,
+    "model.box_head_dims": 256,
+    "train.epochs": 12,
+    "train.lr": 5e-4,
+    "train.backbone_lr_mult": 1.0,
+    "train.warmup_iters": 50,
+    "train.amp": False,
+    "train.checkpoint_interval": 200,
+}
+
+PRESETS: dict[str, ExperimentConfig] = {
+    p.name: p
+    for p in [
+        PAPER_S_R50,
+        _derive(PAPER_S_R50, "stereomv2d-t-r50", _T_CONFIG),
+        _derive(PAPER_S_R50, "stereomv2d-s-r101", {"model.backbone": "resnet101", "data.image_size": (1600, 640)}),
+        _derive(PAPER_S_R50, "stereomv2d-t-r101", {"model.backbone": "resnet101", **_T_CONFIG}),
+        _derive(PAPER_S_R50, "stereomv2d-s-r50-released", RELEASED_CODE),
+        _derive(PAPER_S_R50, "stereomv2d-t-r50-av2", {
+            "data.dataset": "av2", "data.version": "", "data.image_size": (960, 640),
+            "model.decoder_frames": "T", "train.epochs": 6,
+        }),
+        _derive(PAPER_S_R50, "synth-cpu", _SYNTH_CPU),
+        _derive(PAPER_S_R50, "synth-av2-cpu", {**_SYNTH_CPU, "data.dataset": "av2", "data.version": "",
+                                               "data.train_split": "train", "data.val_split": "val"}),
+    ]
+}
+
+PRESET_SUMMARIES = {
+    "stereomv2d-s-r50": "paper Table I; the ablation base",
+    "stereomv2d-t-r50": "paper Table I",
+    "stereomv2d-s-r101": "paper Table I",
+    "stereomv2d-t-r101": "paper Table I",
+    "stereomv2d-s-r50-released": "S-R50 with the released code's behaviours",
+    "stereomv2d-t-r50-av2": "paper Table III (R50: no VoVNetV2 in torchvision)",
+    "synth-cpu": "CPU, synthetic world (nuScenes format)",
+    "synth-av2-cpu": "CPU, synthetic world (AV2 format)",
+}
+
+
+def get_preset(name: str) -> ExperimentConfig:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ConfigError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}") from None
+
+
+def resolve(preset_or_file: str) -> ExperimentConfig:
+    """A preset name, or the path of a TOML config file (keys left out take the defaults)."""
+    if preset_or_file in PRESETS:
+        return PRESETS[preset_or_file]
+    if preset_or_file.endswith(".toml"):
+        from smv2d.config.io import load
+
+        return load(preset_or_file)
+    raise ConfigError(f"{preset_or_file!r} is neither a preset ({', '.join(PRESETS)}) nor a .toml config file")

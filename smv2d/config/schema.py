@@ -1,0 +1,294 @@
+"""Typed experiment config: frozen dataclasses for data, model, train and eval.
+
+The defaults are the paper's StereoMV2D-S with ResNet-50 at 1408x512 on nuScenes (Sec. IV-B);
+presets (``presets.py``) and ablation rows are small diffs of it. Every ablation axis of
+DESIGN.md is a field; the released code's differences from the paper (REFERENCE.md, last
+section) are named switches whose defaults follow the paper.
+
+Each field carries a docstring (the string literal below it); ``field_docs`` reads them so
+that ``smv2d config show`` can print them as TOML comments.
+"""
+
+from __future__ import annotations
+
+import ast
+import functools
+import inspect
+import textwrap
+from dataclasses import dataclass, field
+from typing import Literal
+
+from smv2d.errors import ConfigError
+
+DatasetName = Literal["synth", "nuscenes", "av2"]
+BackboneName = Literal["resnet18", "resnet34", "resnet50", "resnet101"]
+DetectorName = Literal["faster_rcnn", "yolox", "oracle"]
+QueryStrategy = Literal["fixed", "mono", "stereo", "mixed"]
+FusionName = Literal["statistic", "avg", "attn"]
+MatchingName = Literal["appearance", "motion2d", "motion3d"]
+StereoRegion = Literal["roi", "center"]
+DecoderFrames = Literal["S", "T"]
+
+
+def _require(ok: bool, where: str, message: str) -> None:
+    if not ok:
+        raise ConfigError(f"{where}: {message}")
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Which dataset is read and how its images are prepared."""
+
+    dataset: DatasetName = "nuscenes"
+    """Dataset format: `synth` (the generated world, nuScenes format), `nuscenes` or `av2`."""
+    dataroot: str = ""
+    """Dataset root folder; empty means the embedded default synthetic world (its cache directory)."""
+    version: str = "v1.0-trainval"
+    """nuScenes version folder under the dataroot (e.g. v1.0-trainval, v1.0-mini, v1.0-synth); unused for AV2."""
+    train_split: str = "train"
+    """Split trained on: a nuScenes split name, a key of `<version>/splits.json`, or an AV2 split folder."""
+    val_split: str = "val"
+    """Split evaluated on (same naming as train_split)."""
+    image_size: tuple[int, int] = (1408, 512)
+    """Network input size (width, height) after resize and crop; intrinsics are updated to match."""
+    crop_bottom: bool = True
+    """Keep the bottom of the resized image when cropping to the input aspect (the road), as PETR/MV2D do."""
+    num_workers: int = 4
+    """DataLoader worker processes (0 loads in the main process)."""
+    point_cloud_range: tuple[float, float, float, float, float, float] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
+    """Ego-frame box (x_min, y_min, z_min, x_max, y_max, z_max) in metres used to normalise reference points."""
+
+    def __post_init__(self):
+        w, h = self.image_size
+        _require(w > 0 and h > 0 and w % 32 == 0 and h % 32 == 0, "data.image_size",
+                 f"{w}x{h} is not valid: width and height must be positive multiples of 32 (e.g. 704x256)")
+        _require(self.num_workers >= 0, "data.num_workers", f"{self.num_workers} must be >= 0")
+        lo, hi = self.point_cloud_range[:3], self.point_cloud_range[3:]
+        _require(all(a < b for a, b in zip(lo, hi)), "data.point_cloud_range",
+                 f"{list(self.point_cloud_range)}: each minimum must be below its maximum")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The StereoMV2D network (Fig. 2) and every ablation switch of Tables IV-VIII."""
+
+    backbone: BackboneName = "resnet50"
+    """torchvision ResNet depth of the image backbone."""
+    pretrained: str = ""
+    """Path to backbone (or full 2D detector) weights; empty trains from scratch. Never downloaded."""
+    frozen_stages: int = 1
+    """Backbone stages whose weights are frozen (0 = none; 1 = stem + stage 1, as the released config)."""
+    frozen_bn: bool = True
+    """Freeze BatchNorm statistics and affine parameters in the backbone."""
+    fpn_channels: int = 256
+    """Channels of every FPN level."""
+    feature_stride: int = 16
+    """FPN level (image stride) read by the 3D stage: RoIAlign, RTSM and the decoder."""
+    embed_dims: int = 256
+    """Query / token width of the 3D stage (C in the paper)."""
+
+    detector: DetectorName = "faster_rcnn"
+    """2D detector sharing the backbone (Table VIII); `oracle` = projected GT boxes, for 3D-only studies."""
+    oracle_jitter: float = 0.05
+    """Oracle detector: box jitter as a fraction of the box size (standard deviation)."""
+    oracle_drop: float = 0.05
+    """Oracle detector: probability of dropping each GT box."""
+    proposal_score_thr: float = 0.05
+    """Minimum 2D detection score kept as a proposal."""
+    max_proposals_per_view: int = 75
+    """At most this many proposals per camera (75 x 6 views = 450 queries)."""
+    proposal_nms_iou: float = 0.6
+    """IoU threshold of the class-agnostic NMS over a view's proposals."""
+    min_proposal_size: float = 8.0
+    """Proposals with a side shorter than this (input pixels) are dropped."""
+    gt_complement_iou: float = 0.4
+    """Training: a GT 2D box whose best IoU with any detection is below this is added as a proposal."""
+    rpn_post_nms_top_n: int = 1000
+    """Faster R-CNN: RPN proposals kept per image after NMS (training and test)."""
+    box_batch_size_per_image: int = 512
+    """Faster R-CNN: RoIs sampled per image for the box head loss."""
+    box_head_dims: int = 1024
+    """Faster R-CNN: width of the two-layer box head."""
+
+    roi_size: int = 7
+    """RoIAlign output size H_roi = W_roi (Sec. IV-B)."""
+    query: QueryStrategy = "mixed"
+    """Query generation (Table IV): `fixed` learnable points, `mono` (MV2D), `stereo` only, `mixed` (gated, the paper)."""
+    num_fixed_queries: int = 900
+    """Number of learnable reference points when query = fixed (Table IV: 300 / 900 / 1500)."""
+    fusion: FusionName = "statistic"
+    """Mono/stereo fusion (Table V): `statistic` gating (eq. 16-20), plain `avg`, or `attn` over the matched history."""
+    attn_top_k: int = 4
+    """fusion = attn: number of top-matched previous RoIs attended to."""
+    matching: MatchingName = "motion3d"
+    """MASM matching cue (Table VI): `appearance` only, `motion2d` (RoI image coords as motion), `motion3d` (eq. 2-6)."""
+    sinkhorn_iters: int = 20
+    """Log-domain Sinkhorn iterations (eq. 8)."""
+    stereo_region: StereoRegion = "roi"
+    """RTSM execution region (Table VII): every RoI pixel (`roi`) or only the RoI centre (`center`)."""
+    stereo_depths: int = 8
+    """D, depth hypotheses per RoI (eq. 13)."""
+    stereo_alpha: float = 1.2
+    """alpha, the depth interval [d/alpha, alpha*d] around the prior depth (eq. 13)."""
+    gate_hidden_dims: int = 32
+    """Hidden width of the two-layer gating MLP f_theta (eq. 20)."""
+    eps: float = 1e-6
+    """epsilon of eq. 18 and eq. 20 (Sec. IV-B)."""
+
+    decoder_frames: DecoderFrames = "S"
+    """Decoder cross-attention: `S` current-frame RoIs only, `T` also the previous frame's RoIs."""
+    decoder_layers: int = 6
+    """Number of sparse decoder layers (l = 6)."""
+    num_heads: int = 8
+    """Attention heads in the decoder."""
+    ffn_dims: int = 2048
+    """Hidden width of the decoder feed-forward network."""
+    dropout: float = 0.1
+    """Dropout in the decoder."""
+    pe_depth_bins: int = 64
+    """Depth bins of the PETR-style 3D position embedding RoI-aligned with the features."""
+    pe_depth_range: tuple[float, float] = (1.0, 61.2)
+    """Depth range (m) of the 3D position embedding bins."""
+    max_boxes_per_sample: int = 300
+    """Post-processing keeps at most this many boxes per sample."""
+    loss_cls3d_weight: float = 0.2
+    """lambda_1 of eq. 21 (3D focal classification loss)."""
+    loss_reg3d_weight: float = 0.025
+    """lambda_2 of eq. 21 (3D L1 box regression loss)."""
+    code_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.5, 1.5, 2.0, 2.0)
+    """Per-dimension weights of the box code (cx, cy, log w, log l, cz, log h, sin, cos, vx, vy) in the L1 loss."""
+
+    # The released code's behaviours (REFERENCE.md, differences 2-7); defaults follow the paper.
+    detach_matching: bool = False
+    """Released code: detach the similarity, Sinkhorn output and gate statistics (matching never trained)."""
+    sinkhorn_mode: Literal["entropic", "released"] = "entropic"
+    """`entropic` log-domain Sinkhorn with a dummy column (paper) or the released softmax-with-temperature variant."""
+    stereo_regularizer: Literal["cnn3d", "mlp"] = "cnn3d"
+    """Cost-volume regulariser: a 3D CNN (paper) or the released RoI-averaged MLP (D -> 64 -> D)."""
+    stereo_depth_readout: Literal["argmax", "expectation"] = "argmax"
+    """Per-pixel argmax averaged over the RoI (paper) or the released softmax expected depth."""
+    stereo_prior: Literal["weighted", "topk"] = "weighted"
+    """Prior centre: all-row weighted sum (eq. 9) or the released top-k matches covering 90 % of the mass."""
+    gate_clamp: bool = False
+    """Released code: clamp the gate to [1e-3, 1 - 1e-3]."""
+
+    def __post_init__(self):
+        positive = ("fpn_channels", "embed_dims", "max_proposals_per_view", "rpn_post_nms_top_n",
+                    "box_batch_size_per_image", "box_head_dims", "roi_size", "num_fixed_queries",
+                    "attn_top_k", "sinkhorn_iters", "gate_hidden_dims", "decoder_layers", "num_heads",
+                    "ffn_dims", "pe_depth_bins", "max_boxes_per_sample")
+        for name in positive:
+            _require(getattr(self, name) > 0, f"model.{name}", f"{getattr(self, name)} must be > 0")
+        _require(self.feature_stride in (4, 8, 16, 32), "model.feature_stride",
+                 f"{self.feature_stride} is not an FPN stride; valid: 4, 8, 16, 32")
+        _require(0 <= self.frozen_stages <= 4, "model.frozen_stages", f"{self.frozen_stages} must be in 0..4")
+        _require(self.stereo_depths >= 2, "model.stereo_depths", f"{self.stereo_depths} must be >= 2 (eq. 13 divides by D-1)")
+        _require(self.stereo_alpha > 1.0, "model.stereo_alpha", f"{self.stereo_alpha} must be > 1 so that d/alpha < alpha*d")
+        _require(self.embed_dims % self.num_heads == 0, "model.num_heads",
+                 f"embed_dims {self.embed_dims} is not divisible by num_heads {self.num_heads}")
+        for name in ("oracle_jitter", "oracle_drop", "proposal_score_thr", "proposal_nms_iou", "gt_complement_iou", "dropout"):
+            _require(0.0 <= getattr(self, name) <= 1.0, f"model.{name}", f"{getattr(self, name)} must be in [0, 1]")
+        _require(0.0 < self.eps < 1.0, "model.eps", f"{self.eps} must be in (0, 1)")
+        _require(0.0 < self.pe_depth_range[0] < self.pe_depth_range[1], "model.pe_depth_range",
+                 f"{list(self.pe_depth_range)} must be increasing and positive")
+        _require(len(self.code_weights) == 10, "model.code_weights",
+                 f"has {len(self.code_weights)} values; the box code has 10 (cx, cy, log w, log l, cz, log h, sin, cos, vx, vy)")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation schedule and bookkeeping of `smv2d train`."""
+
+    epochs: int = 72
+    """Training epochs (paper: 72 for the main tables, 24 for the ablations, 6 on AV2)."""
+    max_iters: int = 0
+    """Stop after this many iterations if > 0 (overrides epochs; for smoke runs and benchmarks)."""
+    batch_size: int = 1
+    """Samples per GPU (the released code streams scenes with batch 1 per GPU)."""
+    mode: Literal["stream", "pair"] = "stream"
+    """`stream`: scenes in order with the previous-frame memory; `pair`: shuffled samples, previous frame under no_grad."""
+    lr: float = 2e-4
+    """AdamW learning rate."""
+    weight_decay: float = 0.01
+    """AdamW weight decay."""
+    backbone_lr_mult: float = 0.25
+    """Learning-rate multiplier of the image backbone."""
+    warmup_iters: int = 500
+    """Linear warm-up iterations."""
+    warmup_ratio: float = 0.3333333333333333
+    """Warm-up starts at this fraction of lr."""
+    min_lr_ratio: float = 1e-3
+    """Cosine schedule ends at this fraction of lr."""
+    grad_clip: float = 20.0
+    """Gradient-norm clipping threshold (0 disables)."""
+    amp: bool = True
+    """Mixed precision on CUDA (ignored on CPU)."""
+    seed: int = 0
+    """Base random seed (each rank adds its rank)."""
+    checkpoint_interval: int = 1000
+    """Write a numbered checkpoint every this many iterations (latest.pth is always kept current)."""
+    log_interval: int = 10
+    """Write a metrics line to the JSONL log every this many iterations."""
+
+    def __post_init__(self):
+        _require(self.epochs > 0 or self.max_iters > 0, "train.epochs", "set epochs > 0 or train.max_iters > 0")
+        for name in ("batch_size", "checkpoint_interval", "log_interval"):
+            _require(getattr(self, name) > 0, f"train.{name}", f"{getattr(self, name)} must be > 0")
+        for name in ("epochs", "max_iters", "warmup_iters", "lr", "weight_decay", "backbone_lr_mult", "grad_clip"):
+            _require(getattr(self, name) >= 0, f"train.{name}", f"{getattr(self, name)} must be >= 0")
+        for name in ("warmup_ratio", "min_lr_ratio"):
+            _require(0.0 <= getattr(self, name) <= 1.0, f"train.{name}", f"{getattr(self, name)} must be in [0, 1]")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Inference and the official evaluators of `smv2d eval`."""
+
+    score_threshold: float = 0.0
+    """Detections below this score are not written to the results file."""
+    nuscenes_eval_config: str = "detection_cvpr_2019"
+    """nuScenes detection config name passed to the devkit's config_factory."""
+    av2_max_range: float = 150.0
+    """AV2 evaluation range in metres (paper: 150 m)."""
+    av2_n_jobs: int = 1
+    """Processes of av2's evaluate (1 is fastest for small evals)."""
+
+    def __post_init__(self):
+        _require(self.av2_max_range > 0, "eval.av2_max_range", f"{self.av2_max_range} must be > 0")
+        _require(self.av2_n_jobs >= 1, "eval.av2_n_jobs", f"{self.av2_n_jobs} must be >= 1")
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """One experiment: data + model + train + eval."""
+
+    name: str = "stereomv2d-s-r50"
+    """Experiment name; the default work dir is work_dirs/<name>/."""
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def __post_init__(self):
+        _require(bool(self.name) and all(c.isalnum() or c in "-_." for c in self.name), "name",
+                 f"{self.name!r} must be non-empty and use only letters, digits, '-', '_' and '.' (it names the work dir)")
+
+
+SECTIONS: dict[str, type] = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig, "eval": EvalConfig}
+
+
+@functools.cache
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring under each field of a config dataclass (empty when the source is unavailable)."""
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    except (OSError, TypeError):
+        return {}
+    body = tree.body[0].body
+    docs = {}
+    for node, nxt in zip(body, body[1:]):
+        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+                and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
+                and isinstance(nxt.value.value, str)):
+            docs[node.target.id] = " ".join(nxt.value.value.split())
+    return docs
