@@ -1,0 +1,52 @@
+"""The embedded default: a synthetic world generated once into a cache directory and reused.
+
+Location: ``$SMV2D_CACHE/worlds/<format>-g<generator version>-<config hash>/`` (default cache
+``~/.cache/smv2d``). It is regenerated when the generator's version (or the default world config)
+changes; concurrent callers wait on a lock file instead of generating twice.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fcntl
+import hashlib
+import json
+import os
+from pathlib import Path
+
+from smv2d.data.synth.generate import FORMATS, generate, read_manifest
+from smv2d.data.synth.world import GENERATOR_VERSION, WorldConfig
+from smv2d.errors import DataError
+
+CACHE_ENV = "SMV2D_CACHE"
+DEFAULT_WORLD = WorldConfig(scenes=12, frames=20)
+"""The default world: 12 scenes (9 train, 3 val) of 20 keyframes, 800x450 images, seed 0."""
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "smv2d")
+
+
+def default_world_path(fmt: str = "nuscenes", cfg: WorldConfig = DEFAULT_WORLD) -> Path:
+    if fmt not in FORMATS:
+        raise DataError(f"unknown dataset format {fmt!r}; valid formats: {', '.join(FORMATS)}")
+    digest = hashlib.sha1(json.dumps(dataclasses.asdict(cfg), sort_keys=True).encode()).hexdigest()[:10]
+    return cache_dir() / "worlds" / f"{fmt}-g{GENERATOR_VERSION}-{digest}"
+
+
+def is_current(root: Path) -> bool:
+    manifest = read_manifest(root)
+    return bool(manifest) and manifest.get("generator_version") == GENERATOR_VERSION
+
+
+def default_world(fmt: str = "nuscenes", cfg: WorldConfig = DEFAULT_WORLD, progress: bool = True) -> Path:
+    """Path of the default world in ``fmt``, generating it first if it is missing or stale."""
+    root = default_world_path(fmt, cfg)
+    if is_current(root):
+        return root
+    root.parent.mkdir(parents=True, exist_ok=True)
+    with open(root.parent / f".{root.name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not is_current(root):
+            generate(fmt, root, cfg, overwrite=True, progress=progress)
+    return root

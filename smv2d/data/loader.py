@@ -1,0 +1,195 @@
+"""torch side of the data: a Dataset that loads and resizes/crops images to the configured input size
+(updating the intrinsics and 2D boxes), a collate function, and the two sampling modes: scene-ordered
+streaming for the temporal model (memory reset at a scene start; scenes sharded across ranks) and
+shuffled samples."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+import torch
+from PIL import Image, UnidentifiedImageError
+
+from smv2d.data.base import SceneDataset
+from smv2d.data.sample import CameraView, Frame, Sample
+from smv2d.errors import DataError
+
+
+@dataclass(frozen=True)
+class ResizeCrop:
+    """Resize by ``scale`` (so the image covers the target), then crop ``(x0, y0)`` to the target size."""
+
+    scale: float
+    x0: int
+    y0: int
+    size: tuple[int, int]  # target (width, height)
+
+    @staticmethod
+    def fit(src_wh: tuple[int, int], dst_wh: tuple[int, int], crop_bottom: bool = True) -> "ResizeCrop":
+        (sw, sh), (dw, dh) = src_wh, dst_wh
+        scale = max(dw / sw, dh / sh)
+        rw, rh = int(round(sw * scale)), int(round(sh * scale))
+        x0 = (rw - dw) // 2
+        y0 = rh - dh if crop_bottom else (rh - dh) // 2
+        return ResizeCrop(scale, x0, y0, (dw, dh))
+
+    def matrix(self) -> np.ndarray:
+        """The 3x3 pixel transform: new pixel = M @ old pixel (homogeneous)."""
+        return np.array([[self.scale, 0.0, -self.x0], [0.0, self.scale, -self.y0], [0.0, 0.0, 1.0]])
+
+    def intrinsics(self, K: np.ndarray) -> np.ndarray:
+        return self.matrix() @ K
+
+    def boxes(self, boxes: np.ndarray, min_side: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """Transform and clip (K, 4) boxes; returns the boxes kept and their indices."""
+        b = boxes * self.scale - np.array([self.x0, self.y0, self.x0, self.y0])
+        w, h = self.size
+        b = np.clip(b, 0, [w, h, w, h])
+        keep = np.nonzero((b[:, 2] - b[:, 0] >= min_side) & (b[:, 3] - b[:, 1] >= min_side))[0]
+        return b[keep], keep
+
+    def image(self, image: Image.Image) -> Image.Image:
+        w, h = image.size
+        rw, rh = int(round(w * self.scale)), int(round(h * self.scale))
+        if (rw, rh) != (w, h):
+            image = image.resize((rw, rh), Image.BILINEAR)
+        return image.crop((self.x0, self.y0, self.x0 + self.size[0], self.y0 + self.size[1]))
+
+
+def load_image(path: str) -> Image.Image:
+    try:
+        with Image.open(path) as im:
+            return im.convert("RGB")
+    except FileNotFoundError:
+        raise DataError(f"{path}: image missing") from None
+    except (UnidentifiedImageError, OSError) as e:
+        raise DataError(f"{path}: image unreadable: {e}") from None
+
+
+def frame_tensors(frame: Frame, size: tuple[int, int], crop_bottom: bool, with_images: bool = True) -> dict[str, Any]:
+    """Images (N, 3, H, W) uint8, intrinsics (N, 3, 3), camera->ego (N, 4, 4) and the frame's pose and time."""
+    images, Ks, transforms = [], [], []
+    for cam in frame.cameras:
+        rc = ResizeCrop.fit(cam.image_size, size, crop_bottom)
+        Ks.append(rc.intrinsics(cam.K))
+        transforms.append(rc)
+        if with_images:
+            im = rc.image(load_image(cam.image_path))
+            images.append(torch.from_numpy(np.asarray(im)).permute(2, 0, 1))
+    out = {
+        "token": frame.token, "scene": frame.scene, "timestamp": frame.timestamp,
+        "ego_to_global": torch.from_numpy(frame.ego_to_global).float(),
+        "intrinsics": torch.from_numpy(np.stack(Ks)).float(),
+        "cam_to_ego": torch.from_numpy(np.stack([c.cam_to_ego for c in frame.cameras])).float(),
+        "camera_names": [c.name for c in frame.cameras],
+    }
+    if with_images:
+        out["images"] = torch.stack(images)
+    out["_transforms"] = transforms
+    return out
+
+
+class TorchDataset(torch.utils.data.Dataset):
+    """Wraps a SceneDataset; item ``i`` is a dict of tensors (see ``frame_tensors``) plus the GT.
+
+    ``previous_images``: also load the previous frame's images (pair mode); its poses and
+    calibration are always included (streaming mode only needs those)."""
+
+    def __init__(self, source: SceneDataset, image_size: tuple[int, int], crop_bottom: bool = True,
+                 previous_images: bool = False):
+        self.source = source
+        self.image_size = tuple(image_size)
+        self.crop_bottom = crop_bottom
+        self.previous_images = previous_images
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        sample: Sample = self.source[i]
+        cur = frame_tensors(sample.current, self.image_size, self.crop_bottom)
+        boxes2d, labels2d, index2d = [], [], []
+        for rc, boxes, index in zip(cur.pop("_transforms"), sample.gt.boxes2d, sample.gt.boxes2d_index):
+            b, keep = rc.boxes(boxes)
+            boxes2d.append(torch.from_numpy(b).float())
+            index2d.append(torch.from_numpy(index[keep]))
+            labels2d.append(torch.from_numpy(sample.gt.labels[index[keep]]))
+        prev = None
+        if sample.previous is not None:
+            prev = frame_tensors(sample.previous, self.image_size, self.crop_bottom, self.previous_images)
+            prev.pop("_transforms")
+        g = sample.gt
+        return {
+            "index": i, "index_in_scene": sample.index_in_scene, "scene_start": sample.is_scene_start,
+            "current": cur, "previous": prev,
+            "gt": {"centers": torch.from_numpy(g.centers).float(), "sizes": torch.from_numpy(g.sizes).float(),
+                   "yaws": torch.from_numpy(g.yaws).float(), "velocities": torch.from_numpy(g.velocities).float(),
+                   "labels": torch.from_numpy(g.labels), "valid": torch.from_numpy(g.valid)},
+            "boxes2d": boxes2d, "labels2d": labels2d, "boxes2d_index": index2d,
+        }
+
+
+def collate(items: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Stack what has a common shape (images, calibration); keep per-sample lists for the rest."""
+    def stack_frames(frames):
+        out = {k: [f[k] for f in frames] for k in frames[0]}
+        for k in ("images", "intrinsics", "cam_to_ego", "ego_to_global"):
+            if k in out:
+                out[k] = torch.stack(out[k])
+        return out
+
+    batch = {
+        "index": [it["index"] for it in items], "index_in_scene": [it["index_in_scene"] for it in items],
+        "scene_start": torch.tensor([it["scene_start"] for it in items]),
+        "current": stack_frames([it["current"] for it in items]),
+        "previous": [it["previous"] for it in items],
+        "gt": [it["gt"] for it in items], "boxes2d": [it["boxes2d"] for it in items],
+        "labels2d": [it["labels2d"] for it in items], "boxes2d_index": [it["boxes2d_index"] for it in items],
+    }
+    return batch
+
+
+class SceneOrderedSampler(torch.utils.data.Sampler[int]):
+    """Streaming order: whole scenes, frames in time order; scene order reshuffled each epoch (seeded);
+    scenes sharded across ``world_size`` ranks so each rank streams complete scenes."""
+
+    def __init__(self, scene_indices: dict[str, list[int]], shuffle: bool = True, seed: int = 0,
+                 rank: int = 0, world_size: int = 1):
+        if world_size > len(scene_indices):
+            raise DataError(f"{len(scene_indices)} scenes cannot be sharded across {world_size} ranks")
+        self.scene_indices = scene_indices
+        self.shuffle, self.seed, self.rank, self.world_size = shuffle, seed, rank, world_size
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def _scenes(self) -> list[str]:
+        scenes = list(self.scene_indices)
+        if self.shuffle:
+            g = np.random.default_rng([self.seed, self.epoch])
+            scenes = [scenes[i] for i in g.permutation(len(scenes))]
+        return scenes[self.rank::self.world_size]
+
+    def __iter__(self) -> Iterator[int]:
+        for scene in self._scenes():
+            yield from self.scene_indices[scene]
+
+    def __len__(self) -> int:
+        return sum(len(self.scene_indices[s]) for s in self._scenes())
+
+
+def make_sampler(source: SceneDataset, mode: str, seed: int = 0, rank: int = 0, world_size: int = 1,
+                 shuffle: bool = True) -> torch.utils.data.Sampler[int]:
+    """``stream``: SceneOrderedSampler; ``pair``: shuffled samples (DistributedSampler across ranks)."""
+    if mode == "stream":
+        return SceneOrderedSampler(source.scene_indices(), shuffle, seed, rank, world_size)
+    if mode == "pair":
+        return torch.utils.data.DistributedSampler(source, num_replicas=world_size, rank=rank, shuffle=shuffle,
+                                                   seed=seed, drop_last=False)
+    raise DataError(f"unknown sampling mode {mode!r}; valid: stream, pair")
+
+
+__all__ = ["CameraView", "ResizeCrop", "TorchDataset", "collate", "SceneOrderedSampler", "make_sampler"]

@@ -1,0 +1,181 @@
+"""nuScenes-format data (real nuScenes or the synthetic world) through ``nuscenes.nuscenes.NuScenes``;
+results back out as the official results JSON, scored by the devkit's ``DetectionEval``."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from smv2d.data.base import DEFAULT_RANGE, SceneDataset
+from smv2d.data.classes import CLASS_INDEX, CLASS_NAMES, attribute_for
+from smv2d.data.sample import CameraView, Detections, Frame, GroundTruth
+from smv2d.errors import DataError
+from smv2d.geometry import invert_se3, matrix_to_quat_wxyz, rot_z, se3_from_quat, yaw_of
+
+TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
+          "scene", "sample", "sample_data", "sample_annotation", "map")
+CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT")
+MAX_BOXES_PER_SAMPLE = 500  # the devkit's limit
+
+
+def open_nuscenes(dataroot: str | Path, version: str):
+    """``NuScenes(version, dataroot)`` with the checks the devkit would only fail on with an AssertionError."""
+    root = Path(dataroot)
+    if not root.is_dir():
+        raise DataError(f"{root}: nuScenes dataroot does not exist")
+    folder = root / version
+    if not folder.is_dir():
+        found = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("v1.0"))
+        raise DataError(f"{folder}: version folder not found (versions here: {', '.join(found) or 'none'})")
+    for table in TABLES:
+        if not (folder / f"{table}.json").is_file():
+            raise DataError(f"{folder / (table + '.json')}: nuScenes table missing")
+    from nuscenes.nuscenes import NuScenes
+
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            return NuScenes(version=version, dataroot=str(root), verbose=False)
+    except (AssertionError, KeyError, ValueError) as e:
+        raise DataError(f"{folder}: the devkit cannot load this version: {type(e).__name__}: {e}") from None
+
+
+def split_scenes(nusc, split: str) -> list[str]:
+    """Scene names of a split: a key of ``<version>/splits.json`` or one of the devkit's official splits."""
+    custom = Path(nusc.dataroot) / nusc.version / "splits.json"
+    names: dict[str, list[str]] = {}
+    if custom.is_file():
+        try:
+            names.update(json.loads(custom.read_text()))
+        except ValueError as e:
+            raise DataError(f"{custom}: not valid JSON: {e}") from None
+    from nuscenes.utils.splits import create_splits_scenes
+
+    official = create_splits_scenes(verbose=False)
+    if split in names:
+        return list(names[split])
+    if split in official:
+        return list(official[split])
+    raise DataError(f"unknown split {split!r} for {nusc.dataroot}/{nusc.version}; valid: "
+                    f"{', '.join([*names, *official])}")
+
+
+class NuScenesDataset(SceneDataset):
+    """Samples of a nuScenes split in scene order; the ego frame is the LIDAR_TOP ego pose (as mmdet3d)."""
+
+    def __init__(self, dataroot: str | Path, version: str, split: str,
+                 point_cloud_range: Sequence[float] = DEFAULT_RANGE, nusc=None):
+        self.nusc = nusc or open_nuscenes(dataroot, version)
+        self.version, self.split = version, split
+        wanted = set(split_scenes(self.nusc, split))
+        entries = []
+        for scene in self.nusc.scene:
+            if scene["name"] not in wanted:
+                continue
+            tok = scene["first_sample_token"]
+            while tok:
+                entries.append((scene["name"], tok))
+                tok = self.nusc.get("sample", tok)["next"]
+        if not entries:
+            raise DataError(f"{Path(dataroot) / version}: split {split!r} has no samples in this version")
+        super().__init__(dataroot, entries, point_cloud_range)
+
+    def _pose(self, sd: dict) -> np.ndarray:
+        pose = self.nusc.get("ego_pose", sd["ego_pose_token"])
+        return se3_from_quat(pose["rotation"], pose["translation"])
+
+    def frame(self, key: str) -> Frame:
+        sample = self.nusc.get("sample", key)
+        lidar_sd = self.nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+        ego_to_global = self._pose(lidar_sd)
+        global_to_ego = invert_se3(ego_to_global)
+        cameras = []
+        for channel in CAMERAS:
+            if channel not in sample["data"]:
+                continue
+            sd = self.nusc.get("sample_data", sample["data"][channel])
+            calib = self.nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+            cam_to_own_ego = se3_from_quat(calib["rotation"], calib["translation"])
+            # the camera's own ego pose can differ from the lidar's by a few ms: express it in the lidar ego frame
+            cam_to_ego = global_to_ego @ self._pose(sd) @ cam_to_own_ego
+            path = self.dataroot / sd["filename"]
+            if not path.is_file():
+                raise DataError(f"{path}: image missing (sample {key}, {channel})")
+            cameras.append(CameraView(channel, str(path), np.asarray(calib["camera_intrinsic"], dtype=np.float64),
+                                      cam_to_ego, (int(sd["width"]), int(sd["height"]))))
+        scene = self.nusc.get("scene", sample["scene_token"])["name"]
+        return Frame(key, scene, sample["timestamp"] / 1e6, ego_to_global, cameras)
+
+    def ground_truth(self, key: str, frame: Frame) -> GroundTruth:
+        from nuscenes.eval.detection.utils import category_to_detection_name
+
+        sample = self.nusc.get("sample", key)
+        global_to_ego = invert_se3(frame.ego_to_global)
+        R_inv = global_to_ego[:3, :3]
+        rows = []
+        for ann_token in sample["anns"]:
+            ann = self.nusc.get("sample_annotation", ann_token)
+            name = category_to_detection_name(ann["category_name"])
+            if name is None:
+                continue
+            box_to_global = se3_from_quat(ann["rotation"], ann["translation"])
+            box_to_ego = global_to_ego @ box_to_global
+            velocity = self.nusc.box_velocity(ann_token)[:2]
+            velocity = np.nan_to_num(velocity, nan=0.0)
+            v_ego = (R_inv[:2, :2] @ velocity)
+            rows.append((box_to_ego[:3, 3], ann["size"], yaw_of(box_to_ego[:3, :3]), v_ego, CLASS_INDEX[name],
+                         ann["num_lidar_pts"] + ann["num_radar_pts"] > 0, ann["instance_token"]))
+        if not rows:
+            return GroundTruth.empty()
+        centers, sizes, yaws, vels, labels, valid, ids = zip(*rows)
+        return GroundTruth(np.array(centers), np.array(sizes, dtype=np.float64), np.array(yaws), np.array(vels),
+                           np.array(labels, dtype=np.int64), np.array(valid, dtype=bool), list(ids))
+
+
+def detections_to_nuscenes(items: Sequence[tuple[Frame, Detections]], meta: dict[str, Any] | None = None) -> dict:
+    """The official results dict: global frame, sizes (w, l, h), wxyz quaternions, <= 500 boxes per sample."""
+    results: dict[str, list[dict]] = {}
+    for frame, det in items:
+        T = frame.ego_to_global
+        boxes = []
+        for i in np.argsort(-det.scores, kind="stable")[:MAX_BOXES_PER_SAMPLE]:
+            center = T[:3, :3] @ det.centers[i] + T[:3, 3]
+            R = T[:3, :3] @ rot_z(det.yaws[i])
+            v = T[:2, :2] @ det.velocities[i]
+            name = CLASS_NAMES[int(det.labels[i])]
+            boxes.append({
+                "sample_token": frame.token, "translation": center.tolist(), "size": det.sizes[i].tolist(),
+                "rotation": matrix_to_quat_wxyz(R).tolist(), "velocity": v.tolist(), "detection_name": name,
+                "detection_score": float(det.scores[i]), "attribute_name": attribute_for(name, float(np.hypot(*v)))})
+        results[frame.token] = boxes
+    meta = {"use_camera": True, "use_lidar": False, "use_radar": False, "use_map": False, "use_external": False,
+            **(meta or {})}
+    return {"meta": meta, "results": results}
+
+
+def write_nuscenes_results(path: str | Path, results: dict) -> Path:
+    from smv2d.utils.io import atomic_write_text
+
+    return atomic_write_text(Path(path), json.dumps(results))
+
+
+def evaluate_nuscenes(results_path: str | Path, nusc, eval_set: str, output_dir: str | Path,
+                      config_name: str = "detection_cvpr_2019") -> dict:
+    """Run the devkit's DetectionEval (no example plots, no curves); returns metrics_summary.json's dict."""
+    from nuscenes.eval.common.config import config_factory
+    from nuscenes.eval.detection.evaluate import DetectionEval
+
+    output_dir = Path(output_dir)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        config = config_factory(config_name)
+    except Exception as e:  # the devkit raises a bare AssertionError for an unknown name
+        raise DataError(f"unknown nuScenes detection config {config_name!r}: {e}") from None
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        evaluator = DetectionEval(nusc, config=config, result_path=str(results_path), eval_set=eval_set,
+                                  output_dir=str(output_dir), verbose=False)
+        return evaluator.main(plot_examples=0, render_curves=False)
