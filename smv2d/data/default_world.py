@@ -27,7 +27,8 @@ def cache_dir() -> Path:
     return Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "smv2d")
 
 
-def default_world_path(fmt: str = "nuscenes", cfg: WorldConfig = DEFAULT_WORLD) -> Path:
+def default_world_path(fmt: str = "nuscenes", cfg: WorldConfig | None = None) -> Path:
+    cfg = cfg or DEFAULT_WORLD
     if fmt not in FORMATS:
         raise DataError(f"unknown dataset format {fmt!r}; valid formats: {', '.join(FORMATS)}")
     digest = hashlib.sha1(json.dumps(dataclasses.asdict(cfg), sort_keys=True).encode()).hexdigest()[:10]
@@ -39,8 +40,9 @@ def is_current(root: Path) -> bool:
     return bool(manifest) and manifest.get("generator_version") == GENERATOR_VERSION
 
 
-def default_world(fmt: str = "nuscenes", cfg: WorldConfig = DEFAULT_WORLD, progress: bool = True) -> Path:
+def default_world(fmt: str = "nuscenes", cfg: WorldConfig | None = None, progress: bool = True) -> Path:
     """Path of the default world in ``fmt``, generating it first if it is missing or stale."""
+    cfg = cfg or DEFAULT_WORLD
     root = default_world_path(fmt, cfg)
     if is_current(root):
         return root

@@ -77,7 +77,7 @@ def frame_tensors(frame: Frame, size: tuple[int, int], crop_bottom: bool, with_i
         transforms.append(rc)
         if with_images:
             im = rc.image(load_image(cam.image_path))
-            images.append(torch.from_numpy(np.asarray(im)).permute(2, 0, 1))
+            images.append(torch.from_numpy(np.array(im)).permute(2, 0, 1))
     out = {
         "token": frame.token, "scene": frame.scene, "timestamp": frame.timestamp,
         "ego_to_global": torch.from_numpy(frame.ego_to_global).float(),

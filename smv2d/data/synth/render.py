@@ -8,6 +8,7 @@ something to match.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -112,6 +113,17 @@ def _ground_color(xy: np.ndarray, seed: int) -> np.ndarray:
     return np.stack([g, g * 0.98, g * 0.95], axis=1)
 
 
+@functools.lru_cache(maxsize=32)
+def _camera_rays(K_bytes: bytes, W: int, H: int) -> np.ndarray:
+    """Per-pixel ray directions in the camera frame (z = 1), shared by every frame of a camera."""
+    K = np.frombuffer(K_bytes, dtype=np.float64).reshape(3, 3)
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    pix = np.stack([u.ravel(), v.ravel(), np.ones(W * H)], axis=1)
+    rays = pix @ np.linalg.inv(K).T
+    rays.setflags(write=False)
+    return rays
+
+
 @dataclass
 class CameraRender:
     image: np.ndarray  # (H, W, 3) uint8
@@ -122,11 +134,8 @@ class CameraRender:
 def render_camera(scene: SceneSim, frame: int, solids: list[_Solid], K: np.ndarray, cam_to_world: np.ndarray,
                   size: tuple[int, int]) -> CameraRender:
     W, H = size
-    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
-    pix = np.stack([u.ravel(), v.ravel(), np.ones(W * H)], axis=1)
-    d_cam = pix @ np.linalg.inv(K).T  # z = 1: t along a ray is the camera depth
     R, origin = cam_to_world[:3, :3], cam_to_world[:3, 3]
-    dirs = d_cam @ R.T
+    dirs = _camera_rays(K.tobytes(), W, H) @ R.T  # z = 1 in the camera: t along a ray is the camera depth
 
     # ground plane z = a x + b y + c, and the sky
     normal = np.array([-scene.ground[0], -scene.ground[1], 1.0])
@@ -136,9 +145,9 @@ def render_camera(scene: SceneSim, frame: int, solids: list[_Solid], K: np.ndarr
     ground_ok = (denom < -1e-9) & (t_ground > 0) & (t_ground < MAX_RANGE)
     zbuf = np.where(ground_ok, t_ground, np.inf)
     color = np.empty((W * H, 3))
-    elev = dirs[:, 2] / np.linalg.norm(dirs, axis=1)
-    sky = np.stack([0.55 + 0.25 * elev, 0.7 + 0.2 * elev, 0.9 + 0.1 * elev], axis=1)
-    color[:] = np.clip(sky, 0, 1)
+    sky_dirs = dirs[~ground_ok]
+    elev = sky_dirs[:, 2] / np.sqrt((sky_dirs * sky_dirs).sum(axis=1))
+    color[~ground_ok] = np.clip(np.stack([0.55 + 0.25 * elev, 0.7 + 0.2 * elev, 0.9 + 0.1 * elev], axis=1), 0, 1)
     hits = origin + t_ground[ground_ok, None] * dirs[ground_ok]
     color[ground_ok] = _ground_color(hits[:, :2], scene.index * 7919 + 1)
     ids = np.full(W * H, -1, dtype=np.int64)
