@@ -15,8 +15,7 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 demo: setup
-	$(BIN)/smv2d config list
-	$(BIN)/smv2d config show synth-cpu
+	$(BIN)/smv2d data check synth-cpu
 
 test: setup
 	$(BIN)/python -m pytest -q

@@ -4,27 +4,15 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 
-from smv2d.cli.common import console
+from smv2d.cli.common import SetOption, console, resolve_config
 from smv2d.errors import ConfigError
 
 app = typer.Typer(help="Generate the synthetic world (nuScenes / AV2 format) and locate the embedded default.",
                   no_args_is_help=True)
-
-_W = None  # WorldConfig defaults, read lazily so `smv2d --help` stays fast
-
-
-def _defaults():
-    global _W
-    if _W is None:
-        from smv2d.data.synth.world import WorldConfig
-
-        _W = WorldConfig()
-    return _W
-
 
 def parse_size(text: str) -> tuple[int, int]:
     try:
@@ -76,3 +64,34 @@ def default(fmt: str = typer.Option("nuscenes", "--format", "-f", help="nuscenes
 
     root = default_world(fmt)
     console.print(f"{root}  (cache root from ${CACHE_ENV}, default ~/.cache/smv2d)")
+
+
+@app.command("check")
+def check(
+    preset: str = typer.Argument("synth-cpu", help="Preset or .toml whose [data] section names the dataset."),
+    overrides: Optional[List[str]] = SetOption,
+    split: str = typer.Option("", help="Split to read (default: the config's val_split)."),
+    out: Path = typer.Option(Path("work_dirs/data_check"), help="Where the GT results and the evaluator's output go."),
+) -> None:
+    """Read a split through its adapter, count boxes per class and score the GT with the official evaluator."""
+    from rich.table import Table
+
+    from smv2d.data.check import evaluate_items, read_split
+    from smv2d.data.factory import build_dataset, resolve_dataroot
+
+    cfg = resolve_config(preset, overrides)
+    fmt, root, version = resolve_dataroot(cfg.data)
+    split = split or cfg.data.val_split
+    ds = build_dataset(cfg.data, split)
+    console.print(f"[bold]{fmt}[/] {root} {version} split {split}: {len(ds.scenes)} scenes, {len(ds)} samples")
+    counts, items = read_split(ds)
+    table = Table(title="ground truth per class")
+    for column in counts.columns:
+        table.add_column(column, justify="left" if column == "class" else "right")
+    for row in counts.itertuples(index=False):
+        table.add_row(*map(str, row))
+    console.print(table)
+    metrics = evaluate_items(fmt, ds, items, out / split)
+    console.print("official evaluator on the ground truth itself: "
+                  + ", ".join(f"{k} {v:.4f}" for k, v in metrics.items() if isinstance(v, float)))
+    console.print(f"evaluator output in {out / split}")

@@ -64,6 +64,12 @@ _SYNTH_CPU = {
     "train.checkpoint_interval": 200,
 }
 
+# Argoverse 2: 150 m evaluation range (paper Sec. IV-A), so the reference-point range covers it.
+_AV2 = {
+    "data.dataset": "av2", "data.version": "", "data.train_split": "train", "data.val_split": "val",
+    "data.point_cloud_range": (-152.4, -152.4, -5.0, 152.4, 152.4, 3.0),
+}
+
 PRESETS: dict[str, ExperimentConfig] = {
     p.name: p
     for p in [
@@ -72,13 +78,10 @@ PRESETS: dict[str, ExperimentConfig] = {
         _derive(PAPER_S_R50, "stereomv2d-s-r101", {"model.backbone": "resnet101", "data.image_size": (1600, 640)}),
         _derive(PAPER_S_R50, "stereomv2d-t-r101", {"model.backbone": "resnet101", **_T_CONFIG}),
         _derive(PAPER_S_R50, "stereomv2d-s-r50-released", RELEASED_CODE),
-        _derive(PAPER_S_R50, "stereomv2d-t-r50-av2", {
-            "data.dataset": "av2", "data.version": "", "data.image_size": (960, 640),
-            "model.decoder_frames": "T", "train.epochs": 6,
-        }),
+        _derive(PAPER_S_R50, "stereomv2d-t-r50-av2", {**_AV2, "data.image_size": (960, 640),
+                                                      "model.decoder_frames": "T", "train.epochs": 6}),
         _derive(PAPER_S_R50, "synth-cpu", _SYNTH_CPU),
-        _derive(PAPER_S_R50, "synth-av2-cpu", {**_SYNTH_CPU, "data.dataset": "av2", "data.version": "",
-                                               "data.train_split": "train", "data.val_split": "val"}),
+        _derive(PAPER_S_R50, "synth-av2-cpu", {**_SYNTH_CPU, **_AV2}),
     ]
 }
 

@@ -62,7 +62,8 @@ def track_velocities(annotations: pd.DataFrame, poses: dict[int, np.ndarray]) ->
     T = np.stack([poses[int(t)] for t in ts]) if len(ts) else np.zeros((0, 4, 4))
     xyz = annotations[["tx_m", "ty_m", "tz_m"]].to_numpy(np.float64)
     city = np.einsum("nij,nj->ni", T[:, :3, :3], xyz) + T[:, :3, 3]
-    track = pd.DataFrame({"track": annotations["track_uuid"].to_numpy(), "t": (ts - ts.min(initial=0)) * 1e-9,
+    t = (ts - ts.min()) * 1e-9 if len(ts) else np.zeros(0)  # seconds since the log's start: exact in float64
+    track = pd.DataFrame({"track": annotations["track_uuid"].to_numpy(), "t": t,
                           "x": city[:, 0], "y": city[:, 1], "z": city[:, 2]}).sort_values(["track", "t"])
     cols = ["t", "x", "y", "z"]
     grouped = track.groupby("track", sort=False)[cols]
@@ -160,7 +161,7 @@ class AV2Dataset(SceneDataset):
 
         log_id, ts = key
         rows = self._logs[log_id].annotations.iloc[self._logs[log_id].rows[ts]]
-        rows = rows[rows["category"].isin(AV2_CATEGORY_TO_CLASS.keys())]
+        rows = rows[rows["category"].isin(list(AV2_CATEGORY_TO_CLASS))]
         if rows.empty:
             return GroundTruth.empty()
         R = quat_to_mat(rows[["qw", "qx", "qy", "qz"]].to_numpy(np.float64))

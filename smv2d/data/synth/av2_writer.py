@@ -30,7 +30,9 @@ JPEG_QUALITY = 92
 LIDARS = ("up_lidar", "down_lidar")  # av2's Sweep reads both poses; the synthetic rig has one lidar
 
 POSE_COLUMNS = ["qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m"]
-CUBOID_FLOAT_COLUMNS = ["length_m", "width_m", "height_m", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m"]
+ANNOTATION_DTYPES = {"timestamp_ns": np.int64, "track_uuid": str, "category": str,
+                     **{c: np.float32 for c in ("length_m", "width_m", "height_m", *POSE_COLUMNS)},
+                     "num_interior_pts": np.int64}
 
 
 def av2_uuid(seed: int, *parts) -> str:
@@ -121,13 +123,10 @@ class AV2Writer:
                 "category": CLASSES[obj.class_index].av2_category, "length_m": l, "width_m": w, "height_m": h,
                 "qw": qw, "qx": qx, "qy": qy, "qz": qz, "tx_m": tx, "ty_m": ty, "tz_m": tz,
                 "num_interior_pts": int(lidar.object_points.get(obj.index, 0))})
-            self.map_points.append(box_corners(obj.centers[f], obj.size_wlh, obj.yaws[f])[:4, :2])
+            self.map_points.append(box_corners(obj.centers[f], obj.size_wlh, obj.yaws[f])[:, :2])
 
     def _end_scene(self, scene: SceneSim) -> None:
-        annotations = pd.DataFrame(self.annotations, columns=[
-            "timestamp_ns", "track_uuid", "category", *CUBOID_FLOAT_COLUMNS[:3], *POSE_COLUMNS, "num_interior_pts"])
-        annotations = annotations.astype({c: np.float32 for c in CUBOID_FLOAT_COLUMNS} |
-                                         {"timestamp_ns": np.int64, "num_interior_pts": np.int64})
+        annotations = pd.DataFrame(self.annotations, columns=list(ANNOTATION_DTYPES)).astype(ANNOTATION_DTYPES)
         write_feather(annotations, self.log_dir / "annotations.feather")
         poses = pd.DataFrame(self.poses, columns=["timestamp_ns", *POSE_COLUMNS])
         write_feather(poses, self.log_dir / "city_SE3_egovehicle.feather")

@@ -1,0 +1,50 @@
+"""`smv2d data check`: read a split through its adapter, count what is there, and score the ground
+truth itself with the official evaluator (a perfect score says loading, frames and writers agree)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from rich.progress import track
+
+from smv2d.data.base import SceneDataset
+from smv2d.data.classes import CLASS_NAMES
+from smv2d.data.sample import Detections, Frame
+
+TP_ERRORS = {"trans_err": "mATE", "scale_err": "mASE", "orient_err": "mAOE", "vel_err": "mAVE", "attr_err": "mAAE"}
+
+
+def read_split(ds: SceneDataset, progress: bool = True) -> tuple[pd.DataFrame, list[tuple[Frame, Detections]]]:
+    """Per-class counts (boxes, observed boxes, 2D boxes) and the GT as perfect detections."""
+    boxes = np.zeros(len(CLASS_NAMES), dtype=int)
+    valid = np.zeros(len(CLASS_NAMES), dtype=int)
+    boxes2d = np.zeros(len(CLASS_NAMES), dtype=int)
+    items = []
+    for i in track(range(len(ds)), description="reading samples", disable=not progress, transient=True):
+        sample = ds[i]
+        gt = sample.gt
+        np.add.at(boxes, gt.labels, 1)
+        np.add.at(valid, gt.labels[gt.valid], 1)
+        for index in gt.boxes2d_index:
+            np.add.at(boxes2d, gt.labels[index], 1)
+        items.append((sample.current, Detections.from_ground_truth(gt)))
+    table = pd.DataFrame({"class": CLASS_NAMES, "boxes": boxes, "observed": valid, "2D boxes": boxes2d})
+    return table, items
+
+
+def evaluate_items(fmt: str, ds: SceneDataset, items, out_dir: Path) -> dict:
+    """Score detections with the official evaluator of the dataset's format; returns a flat summary."""
+    if fmt == "nuscenes":
+        from smv2d.data.nuscenes_dataset import detections_to_nuscenes, evaluate_nuscenes, write_nuscenes_results
+
+        path = write_nuscenes_results(out_dir / "results_nusc.json", detections_to_nuscenes(items))
+        m = evaluate_nuscenes(path, ds.nusc, ds.split, out_dir)
+        return {"mAP": m["mean_ap"], "NDS": m["nd_score"], **{name: m["tp_errors"][key] for key, name in TP_ERRORS.items()}}
+    from smv2d.data.av2 import detections_to_av2_dataframe, evaluate_av2, write_av2_detections
+
+    df = detections_to_av2_dataframe(items)
+    write_av2_detections(out_dir / "detections.feather", df)
+    _, summary = evaluate_av2(df, ds.dataroot, ds.split, sweeps=[key for _, key in ds.entries])
+    return summary
