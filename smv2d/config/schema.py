@@ -137,6 +137,8 @@ class ModelConfig:
 
     decoder_frames: DecoderFrames = "S"
     """Decoder cross-attention: `S` current-frame RoIs only, `T` also the previous frame's RoIs."""
+    decoder_prev_rois: int = 4
+    """T-config: each query also attends to this many of its top matched previous-frame RoIs."""
     decoder_layers: int = 6
     """Number of sparse decoder layers (l = 6)."""
     num_heads: int = 8
@@ -175,7 +177,7 @@ class ModelConfig:
     def __post_init__(self):
         positive = ("fpn_channels", "embed_dims", "max_proposals_per_view", "rpn_post_nms_top_n",
                     "box_batch_size_per_image", "box_head_dims", "roi_size", "num_fixed_queries",
-                    "attn_top_k", "sinkhorn_iters", "gate_hidden_dims", "decoder_layers", "num_heads",
+                    "attn_top_k", "sinkhorn_iters", "decoder_prev_rois", "gate_hidden_dims", "decoder_layers", "num_heads",
                     "ffn_dims", "pe_depth_bins", "max_boxes_per_sample")
         for name in positive:
             _require(getattr(self, name) > 0, f"model.{name}", f"{getattr(self, name)} must be > 0")
@@ -184,6 +186,8 @@ class ModelConfig:
         _require(0 <= self.frozen_stages <= 4, "model.frozen_stages", f"{self.frozen_stages} must be in 0..4")
         _require(self.stereo_depths >= 2, "model.stereo_depths", f"{self.stereo_depths} must be >= 2 (eq. 13 divides by D-1)")
         _require(self.stereo_alpha > 1.0, "model.stereo_alpha", f"{self.stereo_alpha} must be > 1 so that d/alpha < alpha*d")
+        _require(self.embed_dims == self.fpn_channels, "model.embed_dims",
+                 f"{self.embed_dims} must equal model.fpn_channels ({self.fpn_channels}): RoI tokens feed the decoder directly")
         _require(self.embed_dims % self.num_heads == 0, "model.num_heads",
                  f"embed_dims {self.embed_dims} is not divisible by num_heads {self.num_heads}")
         for name in ("oracle_jitter", "oracle_drop", "proposal_score_thr", "proposal_nms_iou", "gt_complement_iou", "dropout"):

@@ -1,0 +1,142 @@
+"""Image backbone: a torchvision ResNet trunk + a torchvision FPN, shared by the 2D detector and the
+3D stage (paper Fig. 2, first box).
+
+Feature levels are named after the FPN paper's convention, ``p<l>`` has stride ``2**l``:
+``p2`` (4), ``p3`` (8), ``p4`` (16), ``p5`` (32); ``feature_name(stride)`` maps one to the other.
+There is no extra stride-64 ``pool`` level: the Faster R-CNN and YOLOX heads here use strides 8-32
+and the images are small, so it would only cost time.
+
+Weights never come from a hub: ``pretrained`` is a local file (torchvision / mmdet ResNet state
+dict, or a state dict of this whole module), see ``ImageBackbone.load_pretrained``.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from pathlib import Path
+from typing import Sequence
+
+import torch
+import torchvision
+from torch import nn
+from torchvision.models._utils import IntermediateLayerGetter
+from torchvision.ops import FeaturePyramidNetwork
+from torchvision.ops.misc import FrozenBatchNorm2d
+
+from smv2d.errors import CheckpointError, ConfigError
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+_RESNETS = ("resnet18", "resnet34", "resnet50", "resnet101")
+_STAGE_STRIDES = {"layer1": 4, "layer2": 8, "layer3": 16, "layer4": 32}
+
+
+def feature_name(stride: int) -> str:
+    """Name of the FPN level at an image stride (4 -> 'p2', 16 -> 'p4')."""
+    if stride not in _STAGE_STRIDES.values():
+        raise ConfigError(f"stride {stride} is not an FPN level; valid: 4, 8, 16, 32")
+    return f"p{stride.bit_length() - 1}"
+
+
+def normalize_images(images: torch.Tensor) -> torch.Tensor:
+    """uint8 RGB images (..., 3, H, W) -> float, ImageNet mean/std normalised (torchvision weights' convention)."""
+    mean = images.new_tensor(IMAGENET_MEAN, dtype=torch.float32).view(3, 1, 1)
+    std = images.new_tensor(IMAGENET_STD, dtype=torch.float32).view(3, 1, 1)
+    return (images.float() / 255.0 - mean) / std
+
+
+class ImageBackbone(nn.Module):
+    """ResNet + FPN: float images (N, 3, H, W) -> OrderedDict name -> (N, out_channels, H/s, W/s).
+
+    ``frozen_stages``: 0 freezes nothing, k freezes the stem and ``layer1..layerk`` (their weights get
+    ``requires_grad=False`` and their BatchNorms stay in eval mode). ``frozen_bn``: every BatchNorm of the
+    trunk is a ``FrozenBatchNorm2d`` (fixed statistics and affine). The FPN is never frozen.
+    """
+
+    def __init__(self, depth: str = "resnet50", out_channels: int = 256, strides: Sequence[int] = (4, 8, 16, 32),
+                 frozen_stages: int = 1, frozen_bn: bool = True, pretrained: str = ""):
+        super().__init__()
+        if depth not in _RESNETS:
+            raise ConfigError(f"backbone {depth!r} is not supported; valid: {', '.join(_RESNETS)}")
+        if not 0 <= frozen_stages <= 4:
+            raise ConfigError(f"frozen_stages {frozen_stages} must be in 0..4")
+        strides = sorted(set(strides))
+        stages = [k for k, s in _STAGE_STRIDES.items() if s in strides]
+        if len(stages) != len(strides):
+            raise ConfigError(f"strides {list(strides)} must be a subset of 4, 8, 16, 32")
+        norm = FrozenBatchNorm2d if frozen_bn else nn.BatchNorm2d
+        resnet = getattr(torchvision.models, depth)(weights=None, norm_layer=norm)
+        self.strides: OrderedDict[str, int] = OrderedDict((feature_name(_STAGE_STRIDES[k]), _STAGE_STRIDES[k])
+                                                          for k in stages)
+        self.out_channels = out_channels
+        # IntermediateLayerGetter keeps the trunk up to the last returned stage (drops avgpool / fc), so its
+        # parameter names are the ResNet's own ('conv1.weight', 'layer1.0.bn1.weight', ...).
+        self.body = IntermediateLayerGetter(resnet, {k: feature_name(_STAGE_STRIDES[k]) for k in stages})
+        widths = {k: getattr(resnet, k)[-1].conv1.in_channels for k in stages}  # stage outputs (64..2048)
+        self.fpn = FeaturePyramidNetwork([widths[k] for k in stages], out_channels)
+        self.frozen_stages = frozen_stages
+        frozen_names = ["conv1", "bn1"] + [f"layer{i}" for i in range(1, frozen_stages + 1)] if frozen_stages else []
+        self._frozen = [m for name, m in self.body.named_children() if name in frozen_names]
+        for module in self._frozen:
+            module.requires_grad_(False)
+        if pretrained:
+            self.load_pretrained(pretrained)
+
+    def channels(self) -> dict[str, int]:
+        """Channels of every output level (all equal to ``out_channels``)."""
+        return {name: self.out_channels for name in self.strides}
+
+    def train(self, mode: bool = True) -> "ImageBackbone":
+        super().train(mode)
+        for module in self._frozen:  # frozen stages keep their BN statistics (mmdet's behaviour)
+            module.eval()
+        return self
+
+    def forward(self, images: torch.Tensor) -> OrderedDict[str, torch.Tensor]:
+        return self.fpn(self.body(images))
+
+    def load_pretrained(self, path: str | Path) -> None:
+        """Load a ResNet state dict (torchvision, or mmdet with a 'state_dict' / 'backbone.' wrapper) into
+        the trunk, or a state dict of this whole module (keys 'body.*' / 'fpn.*').
+
+        Strict: missing or unexpected keys and shape mismatches raise ``CheckpointError``; only a ResNet's
+        classifier ('fc.*'), BN 'num_batches_tracked' counters and trunk stages this backbone does not
+        build (e.g. layer4 when stride 32 is not an output) are tolerated."""
+        path = Path(path)
+        if not path.is_file():
+            raise CheckpointError(f"{path}: backbone weights not found (model.pretrained)")
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as e:  # pickle / zip errors, truncated files, non-tensor payloads
+            raise CheckpointError(f"{path}: cannot read backbone weights: {e}") from None
+        for key in ("state_dict", "model"):
+            if isinstance(state, dict) and isinstance(state.get(key), dict):
+                state = state[key]
+        if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+            raise CheckpointError(f"{path}: not a state dict of tensors")
+        state = {k.removeprefix("module."): v for k, v in state.items()}
+        if any(k.startswith("backbone.") for k in state):
+            state = {k[len("backbone."):]: v for k, v in state.items() if k.startswith("backbone.")}
+        whole = any(k.startswith(("body.", "fpn.")) for k in state)
+        target = self if whole else self.body
+        own = target.state_dict()
+        ignorable = ("fc.",) + tuple(f"layer{i}." for i in range(1, 5) if f"layer{i}" not in dict(self.body.named_children()))
+        if whole:
+            ignorable = tuple("body." + p for p in ignorable)
+        state = {k: v for k, v in state.items() if not k.startswith(ignorable) and not k.endswith("num_batches_tracked")}
+        own_keys = {k for k in own if not k.endswith("num_batches_tracked")}
+        missing, unexpected = sorted(own_keys - set(state)), sorted(set(state) - own_keys)
+        wrong = [f"{k}: file {tuple(v.shape)} vs model {tuple(own[k].shape)}"
+                 for k, v in state.items() if k in own and v.shape != own[k].shape]
+        problems = ([f"missing {len(missing)} keys, e.g. {missing[:3]}"] if missing else []) + \
+                   ([f"unexpected {len(unexpected)} keys, e.g. {unexpected[:3]}"] if unexpected else []) + \
+                   ([f"{len(wrong)} shape mismatches, e.g. {wrong[:2]}"] if wrong else [])
+        if problems:
+            raise CheckpointError(f"{path}: weights do not match {type(self).__name__} "
+                                  f"({'whole backbone' if whole else 'ResNet trunk'}): " + "; ".join(problems))
+        target.load_state_dict(state, strict=False)  # num_batches_tracked may be absent either way
+
+
+def build_backbone(cfg, strides: Sequence[int] = (4, 8, 16, 32)) -> ImageBackbone:
+    """ImageBackbone from a ``ModelConfig`` (backbone, fpn_channels, frozen_stages, frozen_bn, pretrained)."""
+    return ImageBackbone(cfg.backbone, cfg.fpn_channels, strides, cfg.frozen_stages, cfg.frozen_bn, cfg.pretrained)

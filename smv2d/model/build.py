@@ -1,0 +1,38 @@
+"""Build StereoMV2D from an ExperimentConfig: the config stays outside the model."""
+
+from __future__ import annotations
+
+from smv2d.config.schema import ExperimentConfig
+from smv2d.data.classes import CLASS_NAMES
+from smv2d.model.backbone import build_backbone
+from smv2d.model.decoder import SparseDecoder
+from smv2d.model.detector2d import build_detector2d
+from smv2d.model.gating import ConfidenceGate
+from smv2d.model.head import DetectionHead, DetectionLoss
+from smv2d.model.masm import MotionAwareSoftMatching
+from smv2d.model.mono_query import MonoQueryGenerator
+from smv2d.model.roi_features import RoIFeatures, RoIPositionEmbedding
+from smv2d.model.rtsm import RoITemporalStereo
+from smv2d.model.stereomv2d import StereoMV2D
+
+
+def build_model(cfg: ExperimentConfig, num_classes: int = len(CLASS_NAMES)) -> StereoMV2D:
+    m, pcr = cfg.model, cfg.data.point_cloud_range
+    C, D = m.fpn_channels, m.embed_dims
+    return StereoMV2D(
+        backbone=build_backbone(m),
+        detector2d=build_detector2d(m, num_classes, cfg.data.image_size),
+        roi_features=RoIFeatures(m.roi_size, m.feature_stride,
+                                 RoIPositionEmbedding(C, m.pe_depth_bins, m.pe_depth_range, pcr, m.roi_size)),
+        mono_generator=MonoQueryGenerator(C, m.roi_size, hidden_dims=4 * D, embed_dims=D),
+        masm=MotionAwareSoftMatching(C, D, m.matching, m.sinkhorn_iters, m.sinkhorn_mode, m.detach_matching, pcr),
+        rtsm=RoITemporalStereo(m.roi_size, m.stereo_depths, m.stereo_alpha, m.stereo_region, m.stereo_regularizer,
+                               m.stereo_depth_readout, m.stereo_prior, m.eps),
+        gate=ConfidenceGate(C, D, m.fusion, m.gate_hidden_dims, m.attn_top_k, m.eps, m.gate_clamp, m.detach_matching),
+        decoder=SparseDecoder(D, m.decoder_layers, m.num_heads, m.ffn_dims, m.dropout),
+        head=DetectionHead(D, num_classes, m.decoder_layers, pcr),
+        loss=DetectionLoss(num_classes, m.code_weights, m.loss_cls3d_weight, m.loss_reg3d_weight, pcr),
+        proposal_cfg=m, query=m.query, num_fixed_queries=m.num_fixed_queries, decoder_frames=m.decoder_frames,
+        decoder_prev_rois=m.decoder_prev_rois, feature_stride=m.feature_stride, max_boxes=m.max_boxes_per_sample,
+        point_cloud_range=pcr,
+    )

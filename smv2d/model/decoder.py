@@ -1,0 +1,95 @@
+"""The sparse decoder (Sec. III-D, MV2D): self-attention across all queries; cross-attention restricted
+to each query's own RoI and its correlated RoIs (S: the top-1 RoI hit by its epipolar samples in every
+other view; T: also its top matched RoIs of the previous frame). Every layer adds the same initial
+reference-point embedding (no iterative refinement). Order: self-attn, norm, cross-attn, norm, FFN, norm.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from smv2d.model.geometry import pos2embed, project, unproject
+
+
+class SparseDecoderLayer(nn.Module):
+    def __init__(self, dims: int, heads: int, ffn_dims: int, dropout: float):
+        super().__init__()
+        self.self_attn = nn.MultiheadAttention(dims, heads, dropout=dropout, batch_first=True)
+        self.cross_attn = nn.MultiheadAttention(dims, heads, dropout=dropout, batch_first=True)
+        self.ffn = nn.Sequential(nn.Linear(dims, ffn_dims), nn.ReLU(inplace=True), nn.Dropout(dropout),
+                                 nn.Linear(ffn_dims, dims))
+        self.norms = nn.ModuleList([nn.LayerNorm(dims) for _ in range(3)])
+        self.dropout = nn.Dropout(dropout)
+
+    def forward(self, query, query_pos, keys, key_pos, key_mask):
+        """query, query_pos (Q, C); keys, key_pos (Q, T, C) per query (or (1, T, C) shared); key_mask (Q|1, T) True = ignore."""
+        q = query + query_pos
+        x = self.self_attn(q[None], q[None], query[None], need_weights=False)[0][0]
+        query = self.norms[0](query + self.dropout(x))
+        q = (query + query_pos)
+        if keys.shape[0] == 1 and query.shape[0] != 1:  # shared key set (fixed queries)
+            x = self.cross_attn(q[None], keys + key_pos, keys, key_padding_mask=key_mask, need_weights=False)[0][0]
+        else:
+            x = self.cross_attn(q[:, None], keys + key_pos, keys, key_padding_mask=key_mask, need_weights=False)[0][:, 0]
+        query = self.norms[1](query + self.dropout(x))
+        return self.norms[2](query + self.dropout(self.ffn(query)))
+
+
+class SparseDecoder(nn.Module):
+    def __init__(self, dims: int, layers: int, heads: int, ffn_dims: int, dropout: float):
+        super().__init__()
+        self.layers = nn.ModuleList([SparseDecoderLayer(dims, heads, ffn_dims, dropout) for _ in range(layers)])
+        self.query_pos = nn.Sequential(nn.Linear(3 * (dims // 2), dims), nn.ReLU(inplace=True), nn.Linear(dims, dims))
+        self.dims = dims
+
+    def position(self, reference: torch.Tensor) -> torch.Tensor:
+        """Embedding of normalised reference points (Q, 3), PETR's pos2posemb3d + MLP."""
+        return self.query_pos(pos2embed(reference, self.dims // 2))
+
+    def forward(self, query, reference, keys, key_pos, key_mask) -> torch.Tensor:
+        """-> (L, Q, C): the output of every layer (each supervised)."""
+        pos = self.position(reference)
+        outs = []
+        for layer in self.layers:
+            query = layer(query, pos, keys, key_pos, key_mask)
+            outs.append(query)
+        return torch.stack(outs)
+
+
+def correlated_rois(boxes: torch.Tensor, views: torch.Tensor, Keq: torch.Tensor, cam_to_ego: torch.Tensor,
+                    K: torch.Tensor, all_cam_to_ego: torch.Tensor, image_size: tuple[int, int],
+                    roi_size: int, grid: int = 4, depths: tuple[float, float, int] = (0.5, 70.0, 8)) -> torch.Tensor:
+    """MV2D's correlated RoIs: for each RoI, 16 points of its box x 8 depths in [0.5, 70] m are projected
+    into every other view; the RoI there containing most of them is its correlate. -> (M, N_views) index
+    of the correlated RoI per view (-1 for none and for the RoI's own view)."""
+    M, N = boxes.shape[0], K.shape[0]
+    out = torch.full((M, N), -1, dtype=torch.long, device=boxes.device)
+    if M == 0:
+        return out
+    c = (torch.arange(grid, device=boxes.device, dtype=boxes.dtype) + 0.5) * roi_size / grid
+    v, u = torch.meshgrid(c, c, indexing="ij")
+    uv = torch.stack([u.flatten(), v.flatten()], -1)
+    d = torch.linspace(depths[0], depths[1], depths[2], device=boxes.device, dtype=boxes.dtype)
+    uv_d = uv[:, None].expand(-1, len(d), 2).reshape(-1, 2)
+    dd = d[None].expand(len(uv), -1).reshape(-1)
+    P_inv = cam_to_ego @ torch.linalg.inv(Keq)
+    points = unproject(P_inv, uv_d[None].expand(M, -1, -1), dd[None].expand(M, -1))  # (M, S, 3)
+    from smv2d.model.geometry import pad_intrinsics
+
+    P_views = pad_intrinsics(K) @ torch.linalg.inv(all_cam_to_ego)  # (N, 4, 4)
+    W, H = image_size
+    for j in range(N):
+        others = (views == j).nonzero(as_tuple=True)[0]
+        if len(others) == 0:
+            continue
+        pix, depth = project(P_views[j], points)  # (M, S, 2)
+        ok = (depth > 0.1) & (pix[..., 0] >= 0) & (pix[..., 0] < W) & (pix[..., 1] >= 0) & (pix[..., 1] < H)
+        b = boxes[others]  # (R, 4)
+        inside = ((pix[:, :, None, 0] >= b[:, 0]) & (pix[:, :, None, 0] <= b[:, 2]) &
+                  (pix[:, :, None, 1] >= b[:, 1]) & (pix[:, :, None, 1] <= b[:, 3]) & ok[:, :, None])
+        counts = inside.sum(dim=1)  # (M, R)
+        best, arg = counts.max(dim=1)
+        hit = (best > 0) & (views != j)
+        out[hit, j] = others[arg[hit]]
+    return out

@@ -1,0 +1,92 @@
+"""Dynamic confidence gating (Sec. III-C, eq. 16-20) and the Table V alternatives.
+
+``statistic`` (the paper): the 5-d descriptor of the association row and the appearance consistency,
+a two-layer MLP and a sigmoid, forced to 0 (the monocular prior) when the row has no real mass.
+``avg``: a fixed 0.5. ``attn``: a single-head attention of the current RoI embedding over its top-K
+matched previous embeddings (biased by log A), whose output predicts the confidence. The
+rho_real <= eps fallback to mono applies to all three: without history there is no stereo prior.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def association_statistics(A: torch.Tensor, eps: float) -> dict[str, torch.Tensor]:
+    """Eq. 17-18 and the peak / gap statistics of each row of A_t (M, M'+1)."""
+    real = A[:, :-1]
+    rho_real = real.sum(dim=1)  # eq. 17
+    rho_dum = A[:, -1]
+    if real.shape[1] >= 2:
+        top = real.topk(2, dim=1).values
+        rho_max, gap = top[:, 0], top[:, 0] - top[:, 1]
+    elif real.shape[1] == 1:
+        rho_max = gap = real[:, 0]
+    else:
+        rho_max = gap = torch.zeros_like(rho_dum)
+    entropy = -(real * torch.log(real + eps)).sum(dim=1)  # eq. 18
+    return {"rho_real": rho_real, "rho_dum": rho_dum, "rho_max": rho_max, "gap": gap, "entropy": entropy}
+
+
+class ConfidenceGate(nn.Module):
+    def __init__(self, channels: int, embed_dims: int, fusion: str = "statistic", hidden: int = 32,
+                 top_k: int = 4, eps: float = 1e-6, clamp: bool = False, detach: bool = False):
+        super().__init__()
+        self.fusion, self.eps, self.clamp, self.detach, self.top_k = fusion, eps, clamp, detach, top_k
+        if fusion == "statistic":
+            # psi: global average pooling, a linear projection and layer normalisation (eq. 19)
+            self.psi = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(channels, embed_dims),
+                                     nn.LayerNorm(embed_dims))
+            self.mlp = nn.Sequential(nn.Linear(5, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 1))  # f_theta
+        elif fusion == "attn":
+            self.q = nn.Linear(embed_dims, embed_dims)
+            self.k = nn.Linear(embed_dims, embed_dims)
+            self.v = nn.Linear(embed_dims, embed_dims)
+            self.mlp = nn.Sequential(nn.Linear(2 * embed_dims, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 1))
+
+    def forward(self, A: torch.Tensor, roi_features: torch.Tensor, previous_features: torch.Tensor,
+                embeddings: torch.Tensor, previous_embeddings: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Returns the confidence c (M,) of the stereo prior and the statistics behind it."""
+        stats = association_statistics(A.detach() if self.detach else A, self.eps)
+        has_history = stats["rho_real"] > self.eps
+        if self.fusion == "avg":
+            c = torch.full_like(stats["rho_real"], 0.5)
+        elif self.fusion == "attn":
+            c = self._attention(A, embeddings, previous_embeddings)
+        else:
+            n_star = A[:, :-1].argmax(dim=1) if A.shape[1] > 1 else torch.zeros_like(has_history, dtype=torch.long)
+            if previous_features.shape[0]:
+                phi = F.cosine_similarity(self.psi(roi_features), self.psi(previous_features)[n_star], dim=1)  # eq. 19
+            else:
+                phi = torch.zeros_like(stats["rho_real"])
+            z = torch.stack([1 - stats["rho_dum"], stats["rho_max"], stats["gap"], -stats["entropy"], phi], dim=1)
+            if self.detach:
+                z = z.detach()
+            stats["phi"] = phi
+            c = torch.sigmoid(self.mlp(z)).squeeze(1)  # eq. 20, first case
+            if self.clamp:
+                c = c.clamp(1e-3, 1 - 1e-3)
+        c = torch.where(has_history, c, torch.zeros_like(c))  # eq. 20, second case
+        return {"confidence": c, **stats}
+
+    def _attention(self, A: torch.Tensor, embeddings: torch.Tensor, previous: torch.Tensor) -> torch.Tensor:
+        real = A[:, :-1]
+        k = min(self.top_k, real.shape[1])
+        if k == 0:
+            return torch.zeros(A.shape[0], device=A.device)
+        weight, idx = real.topk(k, dim=1)
+        keys, values = self.k(previous)[idx], self.v(previous)[idx]  # (M, k, C)
+        q = self.q(embeddings)[:, None]  # (M, 1, C)
+        logits = (q * keys).sum(-1) / math.sqrt(q.shape[-1]) + torch.log(weight + self.eps)
+        pooled = (logits.softmax(dim=1)[..., None] * values).sum(dim=1)
+        return torch.sigmoid(self.mlp(torch.cat([embeddings, pooled], dim=1))).squeeze(1)
+
+
+def fuse(p_stereo: torch.Tensor, p_mono: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:
+    """Eq. 16."""
+    c = confidence[:, None]
+    return c * p_stereo + (1 - c) * p_mono

@@ -1,0 +1,44 @@
+"""The previous-frame memory carried across the frames of a scene (reset at a scene start)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass
+class FrameMemory:
+    """What frame t-1 leaves for frame t (all detached). Points and velocities are in the t-1 ego frame."""
+
+    centers: torch.Tensor  # (M', 3) decoded object centres of the RoI queries
+    velocities: torch.Tensor  # (M', 2) decoded velocities
+    embeddings: torch.Tensor  # (M', C) MASM appearance embeddings O_{t-1}
+    features: torch.Tensor  # (M', C, r, r) RoI features
+    Keq: torch.Tensor  # (M', 4, 4) equivalent intrinsics
+    cam_to_ego: torch.Tensor  # (M', 4, 4) camera -> ego of each RoI's view
+    boxes: torch.Tensor  # (M', 4) 2D boxes (input pixels)
+    views: torch.Tensor  # (M',) camera index
+    image_size: tuple[int, int]
+    ego_to_global: torch.Tensor  # (4, 4)
+    timestamp: float
+    scene: str
+
+    def __len__(self) -> int:
+        return self.centers.shape[0]
+
+    def ego_motion(self, ego_to_global_t: torch.Tensor) -> torch.Tensor:
+        """Eq. 2: E_{t-1}^t = E_t^-1 E_{t-1}, mapping t-1 ego coordinates to t ego coordinates."""
+        return torch.linalg.inv(ego_to_global_t.double()).float() @ self.ego_to_global.to(ego_to_global_t)
+
+    def to(self, device) -> "FrameMemory":
+        moved = {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in self.__dict__.items()}
+        return FrameMemory(**moved)
+
+
+def empty_memory_like(embed_dims: int, roi_size: int, device, ego_to_global: torch.Tensor, timestamp: float,
+                      scene: str, image_size: tuple[int, int]) -> FrameMemory:
+    z = lambda *s: torch.zeros(*s, device=device)  # noqa: E731
+    return FrameMemory(z(0, 3), z(0, 2), z(0, embed_dims), z(0, embed_dims, roi_size, roi_size), z(0, 4, 4),
+                       z(0, 4, 4), z(0, 4), torch.zeros(0, dtype=torch.long, device=device), image_size,
+                       ego_to_global, timestamp, scene)

@@ -1,0 +1,174 @@
+"""StereoMV2D (Fig. 2), composed from the sub-modules passed to its constructor.
+
+    images -> backbone + FPN -> 2D detector -> proposals -> RoIAlign (+ K_eq, PE)
+      -> mono query generator -> p_mono
+      -> MASM (A_t) -> RTSM (p_stereo) -> gating (c) -> p_ref            (query = mixed)
+      -> sparse decoder -> heads -> boxes;  losses: eq. 21
+
+Query strategies (Table IV): ``fixed`` (learnable reference points, PETR style, attending to every
+RoI), ``mono`` (p_mono), ``stereo`` (p_stereo where the RoI has history, else p_mono; no gating),
+``mixed`` (the gated fusion, eq. 16). The 3D stage runs per sample (the released code trains with
+batch 1 per GPU); the image stage runs on all views of the batch at once.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+
+from smv2d.model.backbone import feature_name, normalize_images
+from smv2d.model.decoder import correlated_rois
+from smv2d.model.detector2d import select_proposals
+from smv2d.model.gating import fuse
+from smv2d.model.head import BoxCoder, postprocess
+from smv2d.model.memory import FrameMemory
+
+
+class StereoMV2D(nn.Module):
+    def __init__(self, backbone, detector2d, roi_features, mono_generator, masm, rtsm, gate, decoder, head, loss,
+                 *, proposal_cfg, query: str = "mixed", num_fixed_queries: int = 900, decoder_frames: str = "S",
+                 decoder_prev_rois: int = 4, feature_stride: int = 16, max_boxes: int = 300,
+                 point_cloud_range=(-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)):
+        super().__init__()
+        self.backbone, self.detector2d, self.roi_features = backbone, detector2d, roi_features
+        self.mono_generator, self.masm, self.rtsm, self.gate = mono_generator, masm, rtsm, gate
+        self.decoder, self.head, self.loss = decoder, head, loss
+        self.proposal_cfg, self.query, self.decoder_frames = proposal_cfg, query, decoder_frames
+        self.decoder_prev_rois, self.max_boxes = decoder_prev_rois, max_boxes
+        self.level = feature_name(feature_stride)
+        self.coder = BoxCoder(point_cloud_range)
+        dims = decoder.dims
+        self.query_content = nn.Linear(dims, dims)
+        if query == "fixed":
+            self.fixed_reference = nn.Parameter(torch.rand(num_fixed_queries, 3))
+            self.fixed_content = nn.Parameter(torch.zeros(num_fixed_queries, dims))
+            nn.init.normal_(self.fixed_content, std=0.02)
+        self.uses_history = query in ("stereo", "mixed") or decoder_frames == "T"
+
+    # -- the whole batch ------------------------------------------------------------------
+    def forward(self, batch: dict[str, Any], memory: list[FrameMemory | None] | None = None,
+                compute_loss: bool | None = None) -> dict[str, Any]:
+        """batch: ``smv2d.data.loader.collate`` output; memory: per sample the previous frame's memory
+        (None at a scene start). Returns losses (when training), detections, the new memory and per-RoI
+        diagnostics (p_mono, p_stereo, confidence)."""
+        compute_loss = self.training if compute_loss is None else compute_loss
+        cur = batch["current"]
+        B, N = cur["images"].shape[:2]
+        H, W = cur["images"].shape[-2:]
+        features = self.backbone(normalize_images(cur["images"].flatten(0, 1)))
+        oracle = type(self.detector2d).__name__ == "OracleDetector"
+        targets = [{"boxes": batch["boxes2d"][b][v], "labels": batch["labels2d"][b][v]} for b in range(B) for v in range(N)]
+        detections, losses = self.detector2d(features, (W, H), targets if (compute_loss or oracle) else None)
+        if not compute_loss:
+            losses = {}
+        proposals = select_proposals(detections, targets if compute_loss else None, self.proposal_cfg)
+        memory = memory or [None] * B
+        outputs = {"detections": [], "memory": [], "aux": []}
+        loss_3d = []
+        for b in range(B):
+            sample = self._sample(b, N, (W, H), features[self.level][b * N:(b + 1) * N], proposals[b * N:(b + 1) * N],
+                                  cur, memory[b], batch["gt"][b] if compute_loss else None, batch["current"]["scene"][b])
+            outputs["detections"].append(sample["detections"])
+            outputs["memory"].append(sample["memory"])
+            outputs["aux"].append(sample["aux"])
+            if compute_loss:
+                loss_3d.append(sample["losses"])
+        if compute_loss:
+            for key in loss_3d[0]:
+                losses[key] = torch.stack([l[key] for l in loss_3d]).mean()
+            losses["loss"] = sum(v for k, v in losses.items() if k.endswith("2d")) + losses["loss_3d"]  # eq. 21
+        outputs["losses"] = losses
+        return outputs
+
+    # -- one sample's 3D stage --------------------------------------------------------------
+    def _sample(self, b, N, image_size, feats, proposals, cur, memory, gt, scene) -> dict[str, Any]:
+        boxes = torch.cat([p["boxes"] for p in proposals])
+        views = torch.cat([torch.full((len(p["boxes"]),), v, dtype=torch.long, device=boxes.device)
+                           for v, p in enumerate(proposals)])
+        K, c2e = cur["intrinsics"][b], cur["cam_to_ego"][b]
+        ego, timestamp = cur["ego_to_global"][b], float(cur["timestamp"][b])
+        rois = self.roi_features(feats, boxes, views, K, c2e)  # eq. 1, 10-11
+        M = boxes.shape[0]
+        embeddings = self.masm.embed(rois["features"])  # O_t
+        mono = self.mono_generator(rois["features"], rois["Keq"], rois["cam_to_ego"], boxes)
+        p_mono = mono["p_mono"]
+        has_memory = memory is not None and len(memory) > 0 and memory.scene == scene
+        aux: dict[str, torch.Tensor] = {"boxes": boxes, "views": views, "p_mono": p_mono.detach()}
+        p_stereo, confidence, A, E = p_mono, torch.zeros(M, device=boxes.device), None, None
+        if has_memory and self.uses_history and M > 0:
+            E = memory.ego_motion(ego)
+            match = self.masm(embeddings, memory, E, timestamp - memory.timestamp)  # eq. 2-8
+            A = match["A"]
+            stereo = self.rtsm(A, match["aligned"], rois, memory.features, memory.Keq, memory.cam_to_ego, E)  # eq. 9-15
+            gate = self.gate(A, rois["features"], memory.features, embeddings, memory.embeddings)  # eq. 17-20
+            has_history = gate["rho_real"] > self.gate.eps
+            p_stereo = torch.where(has_history[:, None], stereo["p_stereo"], p_mono)
+            confidence = gate["confidence"]
+            aux.update(p_stereo=p_stereo.detach(), confidence=confidence.detach(), stereo_depth=stereo["depth"].detach(),
+                       matched=stereo["matched"], A=A.detach())
+
+        if self.query == "fixed":
+            reference = self.fixed_reference.sigmoid()
+            content = self.fixed_content
+            pooled = rois["features"].mean(dim=(2, 3))
+            keys = pooled[None] if M else pooled.new_zeros(1, 1, pooled.shape[1])
+            key_pos = rois["pos"].mean(dim=(2, 3))[None] if M else keys.clone()
+            key_mask = None
+        else:
+            if self.query == "mono":
+                p_ref = p_mono
+            elif self.query == "stereo":
+                p_ref = p_stereo
+            else:
+                p_ref = fuse(p_stereo, p_mono, confidence)  # eq. 16
+            reference = self.coder.normalize_points(p_ref).clamp(0.0, 1.0)
+            content = self.query_content(embeddings)
+            keys, key_pos, key_mask = self._keys(rois, K, c2e, image_size, memory if has_memory else None, A, E)
+        aux["reference"] = reference.detach()
+
+        if reference.shape[0] == 0:
+            layers = torch.zeros(self.decoder_layers, 0, self.decoder.dims, device=boxes.device)
+        else:
+            layers = self.decoder(content, reference, keys, key_pos, key_mask)
+        out = self.head(layers, reference)
+        result: dict[str, Any] = {"aux": aux}
+        if gt is not None:
+            result["losses"] = self.loss(out.cls_logits, out.boxes, gt)
+        final = out.boxes[-1].detach()
+        result["detections"] = postprocess(out.cls_logits[-1].detach(), final, self.max_boxes)
+        decoded = BoxCoder.to_boxes(final)
+        centres = decoded["centers"] if self.query != "fixed" else p_mono.detach()
+        velocities = decoded["velocities"] if self.query != "fixed" else p_mono.new_zeros(M, 2)
+        result["memory"] = FrameMemory(centres, velocities, embeddings.detach(), rois["features"].detach(),
+                                       rois["Keq"].detach(), rois["cam_to_ego"].detach(), boxes.detach(), views,
+                                       image_size, ego.detach(), timestamp, scene)
+        return result
+
+    @property
+    def decoder_layers(self) -> int:
+        return len(self.decoder.layers)
+
+    def _keys(self, rois, K, c2e, image_size, memory, A, E):
+        """Per query: its own RoI's tokens and those of its correlated RoIs (one per other view);
+        T-config: also its top matched previous RoIs (their PE recomputed in the current ego frame)."""
+        feats, pos = rois["features"], rois["pos"]
+        M, C, r, _ = feats.shape
+        corr = correlated_rois(rois["boxes"], rois["views"], rois["Keq"], rois["cam_to_ego"], K, c2e, image_size, r)
+        corr[torch.arange(M), rois["views"]] = torch.arange(M, device=corr.device)  # own RoI in its own view
+        tok = feats.flatten(2).transpose(1, 2)  # (M, r*r, C)
+        tok_pos = pos.flatten(2).transpose(1, 2)
+        index = corr.clamp(min=0)
+        keys = tok[index].flatten(1, 2)  # (M, N*r*r, C)
+        key_pos = tok_pos[index].flatten(1, 2)
+        mask = (corr < 0)[:, :, None].expand(-1, -1, r * r).flatten(1)
+        if self.decoder_frames == "T" and memory is not None and A is not None:
+            k = min(self.decoder_prev_rois, len(memory))
+            weight, idx = A[:, :-1].topk(k, dim=1)
+            prev_tok = memory.features.flatten(2).transpose(1, 2)
+            prev_pos = self.roi_features.position_embedding(memory.Keq, E @ memory.cam_to_ego).flatten(2).transpose(1, 2)
+            keys = torch.cat([keys, prev_tok[idx].flatten(1, 2)], dim=1)
+            key_pos = torch.cat([key_pos, prev_pos[idx].flatten(1, 2)], dim=1)
+            mask = torch.cat([mask, (weight < 1e-3)[:, :, None].expand(-1, -1, r * r).flatten(1)], dim=1)
+        return keys, key_pos, mask
