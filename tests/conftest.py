@@ -4,7 +4,7 @@ from smv2d.data.synth.generate import generate
 from smv2d.data.synth.world import WorldConfig
 
 # A tiny world in which every class is observed in the validation split (checked in the tests).
-TINY_WORLD = WorldConfig(scenes=3, frames=4, image_size=(160, 96), objects_per_scene=16, val_fraction=0.5, seed=0)
+TINY_WORLD = WorldConfig(scenes=3, frames=4, image_size=(192, 96), objects_per_scene=16, val_fraction=0.5, seed=0)
 
 
 @pytest.fixture(scope="session")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from dataclasses import replace
 
 import pytest
@@ -23,6 +22,16 @@ CFG = ModelConfig(backbone="resnet18", fpn_channels=32, embed_dims=32, frozen_st
 @pytest.fixture(autouse=True)
 def _seed():
     torch.manual_seed(0)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One intra-op thread: on a 2-core machine shared with another busy process, OpenMP's spinning
+    threads made this file 4-25x slower (47 s instead of 8 s); with one thread it stays ~10 s."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 def make_targets(n=N, k=3, seed=0):
@@ -199,7 +208,6 @@ def test_select_proposals_rules():
 # ---------------------------------------------------------------- overfitting
 
 def test_faster_rcnn_overfits_one_image():
-    start = time.perf_counter()
     cfg = replace(CFG, detector="faster_rcnn", frozen_stages=0)
     bb, det = build_backbone(cfg, strides=(8, 16, 32)), build_detector2d(cfg, 10, (W, H))
     img = torch.full((1, 3, H, W), 40, dtype=torch.uint8)
@@ -218,6 +226,4 @@ def test_faster_rcnn_overfits_one_image():
         loss.backward()
         opt.step()
         history.append(loss.item())
-        if time.perf_counter() - start > 20:
-            pytest.skip("overfitting Faster R-CNN takes over 20 s on this machine")
     assert sum(history[-5:]) / 5 < 0.5 * sum(history[:3]) / 3, history

@@ -119,7 +119,14 @@ class TorchDataset(torch.utils.data.Dataset):
         prev = None
         if sample.previous is not None:
             prev = frame_tensors(sample.previous, self.image_size, self.crop_bottom, self.previous_images)
-            prev.pop("_transforms")
+            transforms = prev.pop("_transforms")
+            if self.previous_images:  # pair mode: the previous frame is run too (its 2D boxes feed an oracle)
+                prev_gt = self.source[i - 1].gt
+                prev["boxes2d"], prev["labels2d"] = [], []
+                for rc, boxes, index in zip(transforms, prev_gt.boxes2d, prev_gt.boxes2d_index):
+                    b, keep = rc.boxes(boxes)
+                    prev["boxes2d"].append(torch.from_numpy(b).float())
+                    prev["labels2d"].append(torch.from_numpy(prev_gt.labels[index[keep]]))
         g = sample.gt
         return {
             "index": i, "index_in_scene": sample.index_in_scene, "scene_start": sample.is_scene_start,

@@ -120,10 +120,12 @@ class ImageBackbone(nn.Module):
         whole = any(k.startswith(("body.", "fpn.")) for k in state)
         target = self if whole else self.body
         own = target.state_dict()
-        ignorable = ("fc.",) + tuple(f"layer{i}." for i in range(1, 5) if f"layer{i}" not in dict(self.body.named_children()))
+        built = dict(self.body.named_children())
+        ignorable = ("fc.",) + tuple(f"layer{i}." for i in range(1, 5) if f"layer{i}" not in built)
         if whole:
             ignorable = tuple("body." + p for p in ignorable)
-        state = {k: v for k, v in state.items() if not k.startswith(ignorable) and not k.endswith("num_batches_tracked")}
+        state = {k: v for k, v in state.items()
+                 if not k.startswith(ignorable) and not k.endswith("num_batches_tracked")}
         own_keys = {k for k in own if not k.endswith("num_batches_tracked")}
         missing, unexpected = sorted(own_keys - set(state)), sorted(set(state) - own_keys)
         wrong = [f"{k}: file {tuple(v.shape)} vs model {tuple(own[k].shape)}"

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 from smv2d.config.schema import ExperimentConfig
 from smv2d.data.classes import CLASS_NAMES
 from smv2d.model.backbone import build_backbone
@@ -18,9 +20,13 @@ from smv2d.model.stereomv2d import StereoMV2D
 
 def build_model(cfg: ExperimentConfig, num_classes: int = len(CLASS_NAMES)) -> StereoMV2D:
     m, pcr = cfg.model, cfg.data.point_cloud_range
+    if m.frozen_bn and not m.pretrained:
+        warnings.warn("model.frozen_bn = true without model.pretrained: frozen BatchNorm with default statistics is "
+                      "an identity, so the backbone trains without normalisation; set model.frozen_bn = false "
+                      "to train from scratch", stacklevel=2)
     C, D = m.fpn_channels, m.embed_dims
     return StereoMV2D(
-        backbone=build_backbone(m),
+        backbone=build_backbone(m, strides=(8, 16, 32)),  # p3-p5: what the 2D detectors and the 3D stage read
         detector2d=build_detector2d(m, num_classes, cfg.data.image_size),
         roi_features=RoIFeatures(m.roi_size, m.feature_stride,
                                  RoIPositionEmbedding(C, m.pe_depth_bins, m.pe_depth_range, pcr, m.roi_size)),

@@ -131,7 +131,8 @@ class YOLOXDetector(nn.Module):
         for k, (name, stride) in enumerate(zip(self.featmap_names, self.strides)):
             x = hd.stems[k](features[name])
             reg_feat = hd.reg_convs[k](x)
-            raw = torch.cat([hd.reg_preds[k](reg_feat), hd.obj_preds[k](reg_feat), hd.cls_preds[k](hd.cls_convs[k](x))], 1)
+            cls = hd.cls_preds[k](hd.cls_convs[k](x))
+            raw = torch.cat([hd.reg_preds[k](reg_feat), hd.obj_preds[k](reg_feat), cls], 1)
             out, grid = hd.get_output_and_grid(raw, k, stride, raw.type())  # (N, h*w, 5 + C): cxcywh px, logits
             outputs.append(out)
             x_shifts.append(grid[:, :, 0])
@@ -142,8 +143,9 @@ class YOLOXDetector(nn.Module):
         if targets is not None:
             with warnings.catch_warnings():  # the head's assignment calls the deprecated torch.cuda.amp.autocast
                 warnings.filterwarnings("ignore", message=".*torch.cuda.amp.autocast", category=FutureWarning)
-                _, iou, obj, cls, _, _ = hd.get_losses(None, x_shifts, y_shifts, strides, self._labels(targets, outputs),
-                                                       outputs, [], dtype=outputs.dtype)
+                labels = self._labels(targets, outputs)
+                _, iou, obj, cls, _, _ = hd.get_losses(None, x_shifts, y_shifts, strides, labels, outputs, [],
+                                                       dtype=outputs.dtype)
             losses = {"loss_cls2d": cls, "loss_reg2d": iou, "loss_obj2d": obj}
         return self._postprocess(outputs.detach(), image_size), losses
 
@@ -153,7 +155,8 @@ class YOLOXDetector(nn.Module):
         labels = outputs.new_zeros(len(targets), max([1] + [len(t["boxes"]) for t in targets]), 5)
         for i, t in enumerate(targets):
             b = t["boxes"]
-            labels[i, :len(b)] = torch.cat([t["labels"][:, None].to(b), (b[:, :2] + b[:, 2:]) / 2, b[:, 2:] - b[:, :2]], 1)
+            cxcywh = torch.cat([(b[:, :2] + b[:, 2:]) / 2, b[:, 2:] - b[:, :2]], 1)
+            labels[i, :len(b)] = torch.cat([t["labels"][:, None].to(b), cxcywh], 1)
         return labels
 
     def _postprocess(self, outputs: Tensor, image_size: tuple[int, int]) -> Detections:

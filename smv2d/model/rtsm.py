@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from smv2d.model.geometry import apply_transform, project, unproject
+from smv2d.model.geometry import project, unproject
 from smv2d.model.roi_features import roi_grid
 
 
@@ -27,6 +27,20 @@ def sid_depths(prior: torch.Tensor, alpha: float, num: int) -> torch.Tensor:
     d_min, d_max = prior / alpha, prior * alpha
     k = torch.arange(num, device=prior.device, dtype=prior.dtype) / (num - 1)
     return d_min[:, None] * (d_max / d_min)[:, None] ** k[None, :]
+
+
+def warp_to_source(uv: torch.Tensor, depth: torch.Tensor, Keq: torch.Tensor, cam_to_ego: torch.Tensor,
+                   Keq_src: torch.Tensor, cam_to_ego_src: torch.Tensor, E: torch.Tensor):
+    """Eq. 14: reference-RoI pixels uv (M, P, 2) at depths (M, P) -> source-RoI pixels (M, P, 2) and depths.
+
+    p_src = K_src M_ref2src K_ref^-1 [u d, v d, d, 1], with M_ref2src = T_src E^-1 T_ref^-1 (camera t ->
+    ego t -> ego t-1 -> camera t-1); the source camera may differ from the reference camera."""
+    M_ref2src = torch.linalg.inv(cam_to_ego_src) @ torch.linalg.inv(E) @ cam_to_ego
+    P = Keq_src @ M_ref2src @ torch.linalg.inv(Keq)  # (M, 4, 4)
+    h = torch.cat([uv * depth[..., None], depth[..., None], torch.ones_like(depth)[..., None]], dim=-1)
+    out = h @ P.transpose(-1, -2)
+    d_src = out[..., 2]
+    return out[..., :2] / d_src.clamp(min=1e-5)[..., None], d_src
 
 
 class CostRegularizer3D(nn.Module):
@@ -97,12 +111,9 @@ class RoITemporalStereo(nn.Module):
         P = uv.shape[0]
         uv_d = uv[None, :, None, :].expand(M, P, self.depths, 2).reshape(M, P * self.depths, 2)
         d = depths[:, None, :].expand(M, P, self.depths).reshape(M, P * self.depths)
-        points = unproject(torch.linalg.inv(P_ref), uv_d, d)  # RoI pixels at each depth, ego t frame
 
         n_star = A[:, :-1].argmax(dim=1)
-        to_prev = torch.linalg.inv(E)
-        P_src = previous_Keq[n_star] @ torch.linalg.inv(previous_cam_to_ego[n_star]) @ to_prev  # eq. 14
-        uv_src, depth_src = project(P_src, points)
+        uv_src, depth_src = warp_to_source(uv_d, d, Keq, c2e, previous_Keq[n_star], previous_cam_to_ego[n_star], E)
         grid = (uv_src / r) * 2 - 1  # RoI pixel -> [-1, 1] (align_corners=False)
         grid = torch.where((depth_src > 1e-3)[..., None], grid, grid.new_full((), 2.0))  # behind: outside
         src = F.grid_sample(previous_features[n_star], grid.view(M, P, self.depths, 2), align_corners=False)

@@ -60,8 +60,12 @@ class StereoMV2D(nn.Module):
         features = self.backbone(normalize_images(cur["images"].flatten(0, 1)))
         oracle = type(self.detector2d).__name__ == "OracleDetector"
         targets = [{"boxes": batch["boxes2d"][b][v], "labels": batch["labels2d"][b][v]} for b in range(B) for v in range(N)]
-        detections, losses = self.detector2d(features, (W, H), targets if (compute_loss or oracle) else None)
-        if not compute_loss:
+        if compute_loss or not self.detector2d.training:
+            detections, losses = self.detector2d(features, (W, H), targets if (compute_loss or oracle) else None)
+        else:  # e.g. the previous frame of pair mode: the detector's inference path, no loss
+            self.detector2d.eval()
+            detections, _ = self.detector2d(features, (W, H), targets if oracle else None)
+            self.detector2d.train()
             losses = {}
         proposals = select_proposals(detections, targets if compute_loss else None, self.proposal_cfg)
         memory = memory or [None] * B
@@ -81,6 +85,25 @@ class StereoMV2D(nn.Module):
             losses["loss"] = sum(v for k, v in losses.items() if k.endswith("2d")) + losses["loss_3d"]  # eq. 21
         outputs["losses"] = losses
         return outputs
+
+    @torch.no_grad()
+    def memory_from_previous(self, batch: dict[str, Any]) -> list[FrameMemory | None]:
+        """Pair mode: run each sample's previous frame (loaded with ``previous_images=True``) without
+        gradients and return its memory (None where the sample starts a scene)."""
+        memory: list[FrameMemory | None] = [None] * len(batch["previous"])
+        present = [b for b, p in enumerate(batch["previous"]) if p is not None]
+        if not present:
+            return memory
+        frames = [batch["previous"][b] for b in present]
+        sub = {"current": {k: ([f[k] for f in frames] if not torch.is_tensor(frames[0][k]) else torch.stack([f[k] for f in frames]))
+                           for k in frames[0] if k not in ("boxes2d", "labels2d")},
+               "boxes2d": [f["boxes2d"] for f in frames], "labels2d": [f["labels2d"] for f in frames],
+               "gt": [None] * len(frames)}
+        sub["current"]["timestamp"] = [f["timestamp"] for f in frames]
+        out = self(sub, None, compute_loss=False)
+        for b, m in zip(present, out["memory"]):
+            memory[b] = m
+        return memory
 
     # -- one sample's 3D stage --------------------------------------------------------------
     def _sample(self, b, N, image_size, feats, proposals, cur, memory, gt, scene) -> dict[str, Any]:

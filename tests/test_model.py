@@ -1,0 +1,165 @@
+"""The assembled model: one forward + backward for every value of every ablation axis (tiny, CPU),
+gradients where the paper's design says they flow, and a tiny model overfitting synthetic samples."""
+
+import functools
+import math
+
+import pytest
+import torch
+
+from smv2d.config import PRESETS, apply_overrides, set_fields
+from smv2d.data.loader import TorchDataset, collate
+from smv2d.data.nuscenes_dataset import NuScenesDataset
+from smv2d.data.synth.nuscenes_writer import VERSION
+from smv2d.model.build import build_model
+
+TINY = ["model.detector=oracle", "model.fpn_channels=32", "model.embed_dims=32", "model.num_heads=2",
+        "model.ffn_dims=64", "model.decoder_layers=1", "model.pe_depth_bins=8", "data.image_size=128x64",
+        "model.max_proposals_per_view=10", "model.num_fixed_queries=30"]
+
+AXES = [
+    *[("model.query", v) for v in ("fixed", "mono", "stereo", "mixed")],
+    *[("model.num_fixed_queries", v) for v in (300, 900, 1500)],
+    *[("model.fusion", v) for v in ("avg", "attn", "statistic")],
+    *[("model.matching", v) for v in ("appearance", "motion2d", "motion3d")],
+    *[("model.stereo_region", v) for v in ("center", "roi")],
+    *[("model.detector", v) for v in ("faster_rcnn", "yolox", "oracle")],
+    *[("data.image_size", v) for v in ((704, 256), (1600, 640))],
+    *[("model.decoder_frames", v) for v in ("S", "T")],
+    *[("model.backbone", v) for v in ("resnet18", "resnet34", "resnet50", "resnet101")],
+    *[("model.stereo_depths", v) for v in (4, 16)],
+    *[("model.stereo_alpha", v) for v in (1.1, 1.5)],
+    *[("model.sinkhorn_iters", v) for v in (5, 100)],
+    *[("model.stereo_regularizer", v) for v in ("cnn3d", "mlp")],
+    *[("model.detach_matching", v) for v in (False, True)],
+    *[("model.sinkhorn_mode", v) for v in ("entropic", "released")],
+    *[("model.stereo_depth_readout", v) for v in ("argmax", "expectation")],
+    *[("model.stereo_prior", v) for v in ("weighted", "topk")],
+    *[("model.gate_clamp", v) for v in (False, True)],
+]
+
+
+def tiny_config(**overrides):
+    cfg = apply_overrides(PRESETS["synth-cpu"], TINY)
+    return set_fields(cfg, overrides) if overrides else cfg
+
+
+@pytest.fixture(scope="module")
+def source(nuscenes_world):
+    return NuScenesDataset(nuscenes_world, VERSION, "synth_train")
+
+
+@functools.lru_cache(maxsize=4)
+def _batches(root, size):
+    ds = TorchDataset(NuScenesDataset(root, VERSION, "synth_train"), size)
+    return collate([ds[0]]), collate([ds[1]])
+
+
+def grad_norm(module):
+    return sum(float(p.grad.abs().sum()) for p in module.parameters() if p.grad is not None)
+
+
+def two_frames(model, batches):
+    """Frame 0 fills the memory (no grad, as pair mode); frame 1 trains with it."""
+    with torch.no_grad():
+        memory = model(batches[0], None, compute_loss=False)["memory"]
+    out = model(batches[1], memory)
+    out["losses"]["loss"].backward()
+    return out
+
+
+@pytest.mark.parametrize("key, value", AXES, ids=[f"{k}={v}" for k, v in AXES])
+def test_every_axis_value_trains_one_step(key, value, source):
+    torch.manual_seed(0)
+    cfg = tiny_config(**{key: value})
+    if key == "model.detector" and value != "oracle":
+        cfg = set_fields(cfg, {"model.proposal_score_thr": 0.0})  # untrained detectors score low
+    model = build_model(cfg).train()
+    out = two_frames(model, _batches(str(source.dataroot), cfg.data.image_size))
+    loss = out["losses"]["loss"]
+    assert math.isfinite(loss.item()) and loss.item() > 0
+    m = cfg.model
+    assert grad_norm(model.decoder) > 0 and grad_norm(model.head) > 0
+    if m.query in ("stereo", "mixed"):
+        assert "A" in out["aux"][0], "frame 1 must see the memory of frame 0"
+        assert grad_norm(model.rtsm) > 0
+        matching = grad_norm(model.masm.proj_history) + grad_norm(model.masm.proj_current)
+        if m.detach_matching:
+            assert matching == 0, "the released switch detaches the matching: its projections get no gradient"
+        else:
+            assert matching > 0
+    if m.query == "mixed" and m.fusion != "avg":
+        assert grad_norm(model.gate) > 0
+    if m.query == "mono":
+        assert grad_norm(model.rtsm) == 0
+    if m.detector != "oracle":
+        aux = out["aux"][0]
+        assert len(aux["boxes"]) > 0
+        assert any(k.endswith("2d") for k in out["losses"]) and grad_norm(model.detector2d) > 0
+
+
+@pytest.mark.parametrize("detector", ["faster_rcnn", "yolox"])
+def test_real_detectors_feed_their_own_proposals_to_the_3d_stage(detector, source):
+    torch.manual_seed(0)
+    cfg = tiny_config(**{"model.detector": detector, "model.proposal_score_thr": 0.0})
+    model = build_model(cfg).eval()
+    with torch.no_grad():
+        out = model(_batches(str(source.dataroot), cfg.data.image_size)[0], None)
+    assert len(out["aux"][0]["boxes"]) > 0  # no GT complement at inference: these are the detector's
+    assert len(out["detections"][0]) > 0
+
+
+def test_inference_returns_at_most_max_boxes_and_a_memory(source):
+    torch.manual_seed(0)
+    cfg = tiny_config(**{"model.max_boxes_per_sample": 25})
+    model = build_model(cfg).eval()
+    b0, b1 = _batches(str(source.dataroot), cfg.data.image_size)
+    with torch.no_grad():
+        out0 = model(b0, None)
+        out1 = model(b1, out0["memory"])
+    det = out1["detections"][0]
+    assert 0 < len(det) <= 25 and (det.scores[:-1] >= det.scores[1:]).all()
+    assert len(out0["memory"][0]) == len(out0["aux"][0]["boxes"])
+    assert out1["losses"] == {}
+    # a new scene resets the memory: frame 1 of another scene does not use it
+    other = dict(out0["memory"][0].__dict__, scene="another-scene")
+    out2 = model(b1, [type(out0["memory"][0])(**other)])
+    assert "A" not in out2["aux"][0]
+
+
+def test_pair_mode_runs_the_previous_frame_without_gradients(source):
+    torch.manual_seed(0)
+    cfg = tiny_config()
+    model = build_model(cfg).train()
+    ds = TorchDataset(source, cfg.data.image_size, previous_images=True)
+    batch = collate([ds[1], ds[0]])  # sample 0 starts its scene: no previous frame
+    memory = model.memory_from_previous(batch)
+    assert memory[1] is None and len(memory[0]) > 0 and not memory[0].features.requires_grad
+    out = model(batch, memory)
+    out["losses"]["loss"].backward()
+    assert "A" in out["aux"][0] and "A" not in out["aux"][1]
+    assert grad_norm(model.rtsm) > 0
+
+
+def test_a_tiny_model_overfits_synthetic_samples(source):
+    """Frame 0 gives the memory, frame 1 is trained with it (the stereo branch active): the total loss
+    (2 decoder layers, oracle proposals, frozen random trunk) falls at least 10x."""
+    torch.manual_seed(0)
+    steps = 500
+    cfg = tiny_config(**{"model.decoder_layers": 2, "model.oracle_jitter": 0.0, "model.oracle_drop": 0.0,
+                         "model.dropout": 0.0, "model.frozen_stages": 4, "model.frozen_bn": True})
+    model = build_model(cfg).train()
+    b0, b1 = _batches(str(source.dataroot), cfg.data.image_size)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=3e-3, weight_decay=0.0)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    losses = []
+    for _ in range(steps):
+        with torch.no_grad():
+            memory = model(b0, None, compute_loss=False)["memory"]
+        loss = model(b1, memory)["losses"]["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        schedule.step()
+        losses.append(loss.item())
+    assert losses[-1] <= losses[0] / 10, (losses[0], losses[-1])
