@@ -2,17 +2,72 @@
 
 from __future__ import annotations
 
-from smv2d.cli.common import not_built
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from smv2d.cli.common import SetOption, console, not_built, resolve_config
+
+DatasetOption = typer.Option(None, "--dataset", help="synth (the embedded world), nuscenes or av2 (sets data.dataset).")
+DatarootOption = typer.Option(None, "--dataroot", help="Dataset root folder (sets data.dataroot).")
+VersionOption = typer.Option(None, "--version", help="nuScenes version folder, e.g. v1.0-trainval (sets data.version).")
 
 
-def train() -> None:
-    """Train a preset or config file (AdamW, warm-up + cosine, checkpoints, resume, torchrun)."""
-    not_built("train", 5, "training")
+def _data_overrides(dataset: Optional[str], dataroot: Optional[Path], version: Optional[str]) -> list[str]:
+    out = []
+    if dataset:
+        out.append(f"data.dataset={dataset}")
+        if dataset == "av2" and not version:
+            out.append("data.version=")
+    if dataroot:
+        out.append(f"data.dataroot={dataroot}")
+    if version:
+        out.append(f"data.version={version}")
+    return out
 
 
-def evaluate() -> None:
+def train(
+    preset: str = typer.Argument(..., help="Preset name (smv2d config list) or a .toml config file."),
+    overrides: Optional[List[str]] = SetOption,
+    dataset: Optional[str] = DatasetOption,
+    dataroot: Optional[Path] = DatarootOption,
+    version: Optional[str] = VersionOption,
+    work_dir: Optional[Path] = typer.Option(None, "--work-dir", help="Where checkpoints and logs go (default work_dirs/<name>/)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from <work-dir>/latest.pth (exactly)."),
+    pretrained: Optional[Path] = typer.Option(None, "--pretrained", help="Backbone weights (a local file; never downloaded)."),
+    device: str = typer.Option("auto", help="auto (CUDA if available), cuda or cpu."),
+) -> None:
+    """Train a preset or config file (AdamW, warm-up + cosine, checkpoints, exact resume, torchrun)."""
+    from smv2d.engine.train import train as run
+
+    extra = _data_overrides(dataset, dataroot, version) + ([f"model.pretrained={pretrained}"] if pretrained else [])
+    cfg = resolve_config(preset, [*extra, *(overrides or [])])
+    result = run(cfg, work_dir, resume, device)
+    console.print(f"trained {result.iterations} iterations in {result.seconds / 60:.1f} min; checkpoint {result.checkpoint}")
+
+
+def evaluate(
+    checkpoint: Path = typer.Option(..., "--checkpoint", "-c", help="A checkpoint written by smv2d train (e.g. work_dirs/NAME/latest.pth)."),
+    dataset: Optional[str] = DatasetOption,
+    dataroot: Optional[Path] = DatarootOption,
+    version: Optional[str] = VersionOption,
+    split: Optional[str] = typer.Option(None, help="Split to evaluate (default: the config's val_split)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default <checkpoint dir>/eval_<split>/)."),
+    report: bool = typer.Option(False, "--report", help="Also write our row into the paper's Table I (nuScenes) / III (AV2)."),
+    device: str = typer.Option("cpu", help="cpu or cuda."),
+) -> None:
     """Evaluate a checkpoint with the official nuScenes / AV2 evaluators."""
-    not_built("eval", 5, "evaluation")
+    from smv2d.config import apply_overrides
+    from smv2d.engine.evaluate import evaluate as run, load_checkpoint
+    from smv2d.config import from_dict
+    from smv2d.report.metrics import print_metrics
+
+    cfg = from_dict(load_checkpoint(checkpoint)["config"])
+    data = apply_overrides(cfg, _data_overrides(dataset, dataroot, version)).data
+    result = run(checkpoint, data, split, out, device=device, report=report)
+    print_metrics(result["row"], result["per_class"], console)
+    console.print(f"results, metrics_summary.json, metrics.md and metrics.csv in {result['out_dir']}")
 
 
 def ablate() -> None:

@@ -184,15 +184,16 @@ class OracleDetector(nn.Module):
     def __init__(self, num_classes: int, jitter: float = 0.05, drop: float = 0.05, seed: int = 0):
         super().__init__()
         self.num_classes, self.jitter, self.drop, self.seed = num_classes, jitter, drop, seed
-        self._calls = 0
+        # a buffer, so that the jitter stream is saved in checkpoints and resumes exactly
+        self.register_buffer("calls", torch.zeros((), dtype=torch.long))
 
     def forward(self, features, image_size: tuple[int, int], targets: list[dict[str, Tensor]] | None = None,
                 seed: int | None = None):
         if targets is None:
             raise DataError("the oracle 2D detector (model.detector = oracle) needs the GT 2D boxes of every view, "
                             "also at inference; pass them as targets")
-        g = torch.Generator().manual_seed(self.seed + self._calls if seed is None else seed)
-        self._calls += 1
+        g = torch.Generator().manual_seed(self.seed + int(self.calls) if seed is None else seed)
+        self.calls += 1
         w, h = image_size
         detections = []
         for t in _clean_targets(targets):

@@ -1,0 +1,157 @@
+"""`smv2d eval`: stream each scene of a split in order (the previous-frame memory reset at every scene
+start), write the official results (nuScenes results JSON / AV2 detections feather), run the official
+evaluator and write metrics_summary.json, metrics.md and metrics.csv (plus the depth error of the
+monocular, stereo and fused priors, and FPS)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from rich.progress import track
+from torchvision.ops import box_iou
+
+from smv2d.config import ExperimentConfig, from_dict, to_dict
+from smv2d.config.schema import DataConfig
+from smv2d.data.factory import build_dataset, resolve_dataroot
+from smv2d.data.loader import SceneOrderedSampler, TorchDataset, collate
+from smv2d.engine.checkpoint import git_commit, load_checkpoint
+from smv2d.errors import CheckpointError
+from smv2d.geometry import invert_se3
+from smv2d.model.build import build_model
+from smv2d.utils.io import atomic_write_text
+
+
+def load_model(checkpoint: str | Path, requested: ExperimentConfig | None = None, device: str = "cpu"):
+    """The model of a checkpoint (its own config); ``requested`` must describe the same model."""
+    ckpt = load_checkpoint(checkpoint)
+    try:
+        cfg = from_dict(ckpt["config"])
+    except Exception as e:
+        raise CheckpointError(f"{checkpoint}: its config does not load with this version of smv2d: {e}") from None
+    if requested is not None:
+        a, b = to_dict(cfg)["model"], to_dict(requested)["model"]
+        diff = [f"model.{k} (checkpoint {a[k]!r}, requested {b[k]!r})" for k in a if k != "pretrained" and a[k] != b[k]]
+        if diff:
+            raise CheckpointError(f"{checkpoint}: the checkpoint's model differs from the requested one in " + "; ".join(diff[:5]))
+    model = build_model(cfg)
+    missing, unexpected = model.load_state_dict(ckpt["model"], strict=False)
+    if missing or unexpected:
+        raise CheckpointError(f"{checkpoint}: weights do not match the model of its config "
+                              f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
+    return model.to(device).eval(), cfg, ckpt
+
+
+def prior_depth_errors(aux: dict, item: dict, cam_to_ego: torch.Tensor) -> dict[str, list[float]]:
+    """Camera-depth error (m) of each RoI's monocular and stereo priors against the GT box its 2D box
+    overlaps most (IoU >= 0.5, same view); the stereo prior only where the RoI has history."""
+    out: dict[str, list[float]] = {"mono": [], "stereo": []}
+    boxes, views = aux["boxes"], aux["views"]
+    centers = item["gt"]["centers"].numpy()
+    for v, (gt_boxes, gt_index) in enumerate(zip(item["boxes2d"], item["boxes2d_index"])):
+        sel = (views == v).nonzero(as_tuple=True)[0]
+        if len(sel) == 0 or len(gt_boxes) == 0:
+            continue
+        iou = box_iou(boxes[sel].cpu(), gt_boxes)
+        best, arg = iou.max(dim=1)
+        ok = best >= 0.5
+        if not ok.any():
+            continue
+        c2e = cam_to_ego[v].double().numpy()
+        T = invert_se3(c2e)
+        depth = lambda p: (p @ T[:3, :3].T + T[:3, 3])[:, 2]  # noqa: E731
+        gt_depth = depth(centers[gt_index[arg[ok]].numpy()])
+        rois = sel[ok]
+        out["mono"] += np.abs(depth(aux["p_mono"][rois].double().numpy()) - gt_depth).tolist()
+        if "p_stereo" in aux:
+            has = (aux["A"][rois][:, :-1].sum(1) > 1e-6).numpy()
+            out["stereo"] += np.abs(depth(aux["p_stereo"][rois].double().numpy()) - gt_depth)[has].tolist()
+    return out
+
+
+def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str | None = None,
+             out_dir: str | Path | None = None, requested: ExperimentConfig | None = None, device: str = "cpu",
+             progress: bool = True, report: bool = False) -> dict[str, Any]:
+    model, cfg, ckpt = load_model(checkpoint, requested, device)
+    data = data or cfg.data
+    if data.image_size != cfg.data.image_size:
+        data = dataclasses.replace(data, image_size=cfg.data.image_size)
+    split = split or data.val_split
+    fmt, root, version = resolve_dataroot(data, progress)
+    source = build_dataset(data, split, progress)
+    out_dir = Path(out_dir or Path(checkpoint).parent / f"eval_{split}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    dataset = TorchDataset(source, cfg.data.image_size, data.crop_bottom)
+    order = list(SceneOrderedSampler(source.scene_indices(), shuffle=False))
+    items, memory, seconds = [], [None], 0.0
+    errors: dict[str, list[float]] = {"mono": [], "stereo": []}
+    for i in track(order, description=f"eval {split}", disable=not progress, transient=True):
+        item = dataset[i]
+        batch = collate([item])
+        if item["scene_start"]:
+            memory = [None]
+        start = time.perf_counter()
+        with torch.no_grad():
+            out = model(_to(batch, device), memory, compute_loss=False)
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        seconds += time.perf_counter() - start
+        memory = out["memory"]
+        det = out["detections"][0]
+        keep = det.scores >= cfg.eval.score_threshold
+        det = dataclasses.replace(det, **{f.name: getattr(det, f.name)[keep] for f in dataclasses.fields(det)})
+        items.append((source.frame(source.entries[i][1]), det))
+        aux = {k: (v.cpu() if torch.is_tensor(v) else v) for k, v in out["aux"][0].items()}
+        for k, v in prior_depth_errors(aux, item, item["current"]["cam_to_ego"]).items():
+            errors[k] += v
+    fps = len(order) / seconds if seconds > 0 else float("nan")
+
+    if fmt == "nuscenes":
+        from smv2d.data.nuscenes_dataset import detections_to_nuscenes, evaluate_nuscenes, write_nuscenes_results
+        from smv2d.report.metrics import nuscenes_summary_row
+
+        path = write_nuscenes_results(out_dir / "results_nusc.json", detections_to_nuscenes(items))
+        summary = evaluate_nuscenes(path, source.nusc, split, out_dir, cfg.eval.nuscenes_eval_config)
+        row = nuscenes_summary_row(summary)
+    else:
+        from smv2d.data.av2 import detections_to_av2_dataframe, evaluate_av2, write_av2_detections
+        from smv2d.report.metrics import av2_summary_row
+
+        df = detections_to_av2_dataframe(items)
+        write_av2_detections(out_dir / "detections.feather", df)
+        _, summary = evaluate_av2(df, source.dataroot, split, max_range=cfg.eval.av2_max_range,
+                                  n_jobs=cfg.eval.av2_n_jobs, sweeps=[key for _, key in source.entries])
+        atomic_write_text(out_dir / "metrics_summary.json", json.dumps(summary, indent=2))
+        row = av2_summary_row(summary)
+    row["FPS"] = fps
+    for k, v in errors.items():
+        row[f"depth_err_{k}"] = float(np.mean(v)) if v else float("nan")
+    provenance = {
+        "dataset": f"{data.dataset} ({root})", "split": split, "preset": cfg.name, "detector": cfg.model.detector,
+        "checkpoint": str(checkpoint), "iteration": int(ckpt.get("iteration", 0)),
+        "commit": git_commit(), "trained_at_commit": ckpt.get("commit", "unknown"),
+        "device": device if device != "cpu" else f"cpu ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)",
+        "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "samples": len(order),
+    }
+    from smv2d.report.metrics import write_metrics
+
+    per_class = {k[3:]: v for k, v in row.items() if k.startswith("AP/")}
+    write_metrics(out_dir, row, provenance, per_class)
+    if report:
+        from smv2d.report.metrics import write_main_table_report
+
+        write_main_table_report(out_dir, fmt, row, provenance)
+    return {"row": row, "per_class": per_class, "provenance": provenance, "out_dir": out_dir, "summary": summary}
+
+
+def _to(batch, device):
+    from smv2d.engine.train import _to_device
+
+    return _to_device(batch, torch.device(device))

@@ -1,0 +1,259 @@
+"""`smv2d train`: AdamW (backbone lr multiplier), linear warm-up + cosine, grad-norm clipping, AMP on
+CUDA, atomic checkpoints with exact resume, JSONL metrics, a rich progress bar, DDP under torchrun.
+
+The loop, whole:
+    for each batch (scene-ordered in stream mode, shuffled in pair mode):
+        memory = previous iteration's (stream) | the previous frame run without grad (pair)
+        loss = model(batch, memory)["losses"]["loss"]          # eq. 21
+        backward, clip, step, schedule;  log;  checkpoint
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import torch
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from smv2d.config import ExperimentConfig, dump, to_dict
+from smv2d.data.factory import build_dataset
+from smv2d.data.loader import TorchDataset, collate, make_sampler
+from smv2d.engine.checkpoint import (
+    git_commit, load_checkpoint, memory_from_state, memory_to_state, rng_state, save_checkpoint, set_rng_state,
+)
+from smv2d.engine.dist import DistInfo, all_reduce_mean, barrier, init_distributed, shutdown
+from smv2d.errors import CheckpointError, ConfigError, SMV2DError
+from smv2d.model.build import build_model
+
+
+class TrainingError(SMV2DError):
+    """Training cannot go on (e.g. a non-finite loss)."""
+
+
+@dataclass
+class TrainResult:
+    work_dir: Path
+    iterations: int
+    checkpoint: Path
+    seconds: float
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def param_groups(model: torch.nn.Module, cfg) -> list[dict[str, Any]]:
+    backbone = [p for p in model.backbone.parameters() if p.requires_grad]
+    ids = {id(p) for p in backbone}
+    rest = [p for p in model.parameters() if p.requires_grad and id(p) not in ids]
+    return [{"params": backbone, "lr": cfg.lr * cfg.backbone_lr_mult, "name": "backbone"},
+            {"params": rest, "lr": cfg.lr, "name": "rest"}]
+
+
+def lr_factor(it: int, total: int, warmup: int, warmup_ratio: float, min_ratio: float) -> float:
+    """Linear warm-up from warmup_ratio to 1, then cosine from 1 to min_ratio."""
+    if warmup > 0 and it < warmup:
+        return warmup_ratio + (1 - warmup_ratio) * it / warmup
+    progress = (it - warmup) / max(1, total - warmup)
+    return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+class _Skip(torch.utils.data.Sampler[int]):
+    """The epoch's order without its first ``n`` indices (resuming mid-epoch)."""
+
+    def __init__(self, sampler, n: int):
+        self.sampler, self.n = sampler, n
+
+    def __iter__(self) -> Iterator[int]:
+        for k, i in enumerate(self.sampler):
+            if k >= self.n:
+                yield i
+
+    def __len__(self) -> int:
+        return max(0, len(self.sampler) - self.n)
+
+
+def _same_experiment(a: dict, b: dict) -> list[str]:
+    """Fields that differ between two config dicts, except bookkeeping that may change on resume."""
+    free = {("train", "log_interval"), ("train", "checkpoint_interval"), ("data", "num_workers")}
+    return [f"{s}.{k}" for s in ("data", "model", "train") for k in a[s] if (s, k) not in free and a[s][k] != b[s].get(k)]
+
+
+class Trainer:
+    def __init__(self, cfg: ExperimentConfig, work_dir: str | Path | None = None, resume: bool = False,
+                 device: str = "auto", progress: bool = True):
+        self.cfg, self.resume, self.show_progress = cfg, resume, progress
+        self.work_dir = Path(work_dir or Path("work_dirs") / cfg.name)
+        self.info: DistInfo = init_distributed(device)
+        t = cfg.train
+        if t.mode == "stream" and t.batch_size != 1:
+            raise ConfigError(f"train.batch_size = {t.batch_size}: the streaming mode carries one scene per process; "
+                              "use batch_size = 1 (the released code's setting) or train.mode = pair")
+        seed_everything(t.seed + self.info.rank)
+        self.source = build_dataset(cfg.data, cfg.data.train_split, progress=self.info.is_main and progress)
+        if self.info.world_size > len(self.source.scenes) and t.mode == "stream":
+            raise ConfigError(f"{len(self.source.scenes)} training scenes cannot be streamed by {self.info.world_size} ranks")
+        self.dataset = TorchDataset(self.source, cfg.data.image_size, cfg.data.crop_bottom, previous_images=t.mode == "pair")
+        self.sampler = make_sampler(self.source, t.mode, t.seed, self.info.rank, self.info.world_size)
+        self.model = build_model(cfg).to(self.info.device)
+        if cfg.model.pretrained:
+            self.model.backbone.load_pretrained(cfg.model.pretrained)
+        self.net = self.model
+        if self.info.enabled:
+            self.net = torch.nn.parallel.DistributedDataParallel(
+                self.model, device_ids=[self.info.local_rank] if self.info.device.type == "cuda" else None,
+                find_unused_parameters=True)
+        self.optimizer = torch.optim.AdamW(param_groups(self.model, t), lr=t.lr, weight_decay=t.weight_decay)
+        self.iters_per_epoch = math.ceil(len(self.sampler) / t.batch_size)
+        self.total = t.max_iters or t.epochs * self.iters_per_epoch
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lambda it: lr_factor(it, self.total, t.warmup_iters, t.warmup_ratio, t.min_lr_ratio))
+        self.amp = t.amp and self.info.device.type == "cuda"
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp)
+        self.iteration = 0
+        self.memory: list = [None]
+        self.commit = git_commit()
+
+    # -- checkpoints ----------------------------------------------------------------------
+    def state(self) -> dict[str, Any]:
+        return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict(), "scaler": self.scaler.state_dict(),
+                "rng": rng_state(), "iteration": self.iteration, "memory": memory_to_state(self.memory),
+                "config": to_dict(self.cfg), "commit": self.commit, "world_size": self.info.world_size}
+
+    def save(self, periodic: bool) -> Path:
+        latest = self.work_dir / "latest.pth"
+        if self.info.is_main:
+            state = self.state()
+            save_checkpoint(latest, state)
+            if periodic:
+                save_checkpoint(self.work_dir / f"iter_{self.iteration:07d}.pth", state)
+        return latest
+
+    def load(self, path: Path) -> None:
+        ckpt = load_checkpoint(path)
+        diff = _same_experiment(ckpt["config"], to_dict(self.cfg))
+        if diff:
+            raise CheckpointError(f"{path}: cannot resume, the config differs in {', '.join(diff[:8])}"
+                                  f"{' ...' if len(diff) > 8 else ''} (use another --work-dir for a new run)")
+        if ckpt.get("world_size", 1) != self.info.world_size:
+            raise CheckpointError(f"{path}: written by {ckpt.get('world_size')} processes, resumed by {self.info.world_size}")
+        self.model.load_state_dict(ckpt["model"])
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.scheduler.load_state_dict(ckpt["scheduler"])
+        self.scaler.load_state_dict(ckpt["scaler"])
+        set_rng_state(ckpt["rng"])
+        self.iteration = int(ckpt["iteration"])
+        self.memory = [m.to(self.info.device) if m is not None else None for m in memory_from_state(ckpt["memory"])]
+
+    # -- the loop -------------------------------------------------------------------------
+    def batches(self) -> Iterator[dict[str, Any]]:
+        """Batches from the current iteration on, epoch after epoch (the same order after a resume)."""
+        t = self.cfg.train
+        while True:
+            epoch, offset = divmod(self.iteration, self.iters_per_epoch)
+            self.sampler.set_epoch(epoch)
+            loader = torch.utils.data.DataLoader(
+                self.dataset, batch_size=t.batch_size, sampler=_Skip(self.sampler, offset * t.batch_size),
+                collate_fn=collate, num_workers=self.cfg.data.num_workers,
+                generator=torch.Generator().manual_seed(t.seed + epoch))  # keeps the global RNG untouched
+            yield from loader
+
+    def _memory_for(self, batch) -> list:
+        if self.cfg.train.mode == "pair":
+            return self.model.memory_from_previous(_to_device(batch, self.info.device))
+        return [None if start else m for start, m in zip(batch["scene_start"].tolist(), self.memory)]
+
+    def run(self, stop_after: int | None = None) -> TrainResult:
+        t = self.cfg.train
+        latest = self.work_dir / "latest.pth"
+        if self.resume and latest.exists():
+            self.load(latest)
+        elif not self.resume and latest.exists():
+            raise CheckpointError(f"{latest} exists: pass --resume to continue that run, or choose another --work-dir")
+        if self.info.is_main:
+            self.work_dir.mkdir(parents=True, exist_ok=True)
+            dump(self.cfg, self.work_dir / "config.toml")
+        log_path = self.work_dir / "metrics.jsonl"
+        start, window = time.perf_counter(), time.perf_counter()
+        columns = [TextColumn("[bold]train {task.fields[name]}"), BarColumn(), MofNCompleteColumn(),
+                   TextColumn("loss {task.fields[loss]:.4f} lr {task.fields[lr]:.2e} {task.fields[speed]:.2f} it/s"),
+                   TimeElapsedColumn(), TimeRemainingColumn()]
+        self.net.train()
+        with Progress(*columns, disable=not (self.show_progress and self.info.is_main)) as bar:
+            task = bar.add_task("train", total=self.total, completed=self.iteration, name=self.cfg.name, loss=0.0,
+                                lr=self.optimizer.param_groups[-1]["lr"], speed=0.0)
+            for batch in self.batches():
+                if self.iteration >= self.total:
+                    break
+                self.model.masm.set_progress(self.iteration / self.total)
+                batch = _to_device(batch, self.info.device)
+                memory = self._memory_for(batch)
+                with torch.autocast("cuda", enabled=self.amp):
+                    out = self.net(batch, memory)
+                losses = out["losses"]
+                loss = losses["loss"]
+                if not torch.isfinite(loss):
+                    raise TrainingError(f"non-finite loss ({loss.item()}) at iteration {self.iteration + 1}; stopped. "
+                                        f"The last good checkpoint stays at {latest}"
+                                        f"{'' if latest.exists() else ' (none was written yet)'}")
+                self.optimizer.zero_grad(set_to_none=True)
+                self.scaler.scale(loss).backward()
+                self.scaler.unscale_(self.optimizer)
+                grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.grad_clip) if t.grad_clip > 0 else None
+                self.scaler.step(self.optimizer)
+                self.scaler.update()
+                self.scheduler.step()
+                self.memory = out["memory"]
+                self.iteration += 1
+                if self.iteration % t.log_interval == 0 or self.iteration == self.total:
+                    speed = t.log_interval / max(1e-9, time.perf_counter() - window)
+                    window = time.perf_counter()
+                    record = {"iteration": self.iteration, "epoch": (self.iteration - 1) // self.iters_per_epoch,
+                              "lr": self.optimizer.param_groups[-1]["lr"], "it_per_s": round(speed, 4),
+                              "grad_norm": None if grad_norm is None else float(grad_norm)}
+                    record.update({k: float(all_reduce_mean(v.detach(), self.info)) for k, v in losses.items()})
+                    if self.info.is_main:
+                        with open(log_path, "a") as f:
+                            f.write(json.dumps(record) + "\n")
+                    bar.update(task, loss=record["loss"], lr=record["lr"], speed=speed)
+                bar.update(task, completed=self.iteration)
+                if self.iteration % t.checkpoint_interval == 0 or self.iteration == self.total:
+                    self.save(periodic=self.iteration % t.checkpoint_interval == 0)
+                    barrier(self.info)
+                if stop_after is not None and self.iteration >= stop_after:
+                    break
+        return TrainResult(self.work_dir, self.iteration, latest, time.perf_counter() - start)
+
+    def close(self) -> None:
+        shutdown(self.info)
+
+
+def _to_device(batch: Any, device: torch.device) -> Any:
+    if device.type == "cpu":
+        return batch
+    if torch.is_tensor(batch):
+        return batch.to(device, non_blocking=True)
+    if isinstance(batch, dict):
+        return {k: _to_device(v, device) for k, v in batch.items()}
+    if isinstance(batch, list):
+        return [_to_device(v, device) for v in batch]
+    return batch
+
+
+def train(cfg: ExperimentConfig, work_dir: str | Path | None = None, resume: bool = False, device: str = "auto",
+          progress: bool = True) -> TrainResult:
+    trainer = Trainer(cfg, work_dir, resume, device, progress)
+    try:
+        return trainer.run()
+    finally:
+        trainer.close()
