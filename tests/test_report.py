@@ -56,8 +56,8 @@ def test_paper_tables_match_the_tex(number):
         if number <= 3:  # the paper's own method is the gray row
             assert row.ours == gray, (table.title, row.label)
     if number > 3:  # ablations: the full model (39.5 mAP / 42.9 NDS) is the one row marked ours
-        assert [r.cells[-2:] if number != 7 and number != 8 else r.cells[-3:-1] for r in table.rows if r.ours] \
-            in ([(39.5, 42.9)],)
+        ours = [dict(zip(table.columns, r.cells)) for r in table.rows if r.ours]
+        assert [(r["mAP"], r["NDS"]) for r in ours] == [(39.5, 42.9)]
 
 
 NUS_SUMMARY = {
@@ -97,8 +97,8 @@ def test_write_metrics_nuscenes(tmp_path):
     assert rec["mAAE"] == "" and rec["fps"] == ""  # missing: empty, not 0
     assert {k: rec[k] for k in ("dataset", "split", "preset", "detector", "commit")} == {
         "dataset": "synth", "split": "synth_val", "preset": "synth-cpu", "detector": "oracle", "commit": "abc1234"}
-    header, _, values = [line for line in text.splitlines() if line.startswith("| mAP")][0], None, \
-        [line for line in text.splitlines() if line.startswith("| 0.4172")][0]
+    header = next(line for line in text.splitlines() if line.startswith("| mAP"))
+    values = next(line for line in text.splitlines() if line.startswith("| 0.4172"))
     cells = dict(zip([c.strip() for c in header.split("|")[1:-1]], [c.strip() for c in values.split("|")[1:-1]]))
     assert cells == {"mAP": "0.4172", "NDS": "0.46", "mATE": "0.64", "mASE": "0.268", "mAOE": "0.463",
                      "mAVE": "0.742", "mAAE": ""}
@@ -125,6 +125,7 @@ def test_main_table_report_nuscenes(tmp_path):
     assert recs[5]["Method"] == "StereoMV2D-S*" and recs[5]["FPS"] == "3.9/19.4" and recs[5]["Ours (paper)"] == "yes"
     graph = next(r for r in recs if r["Method"] == "GraphDETR4D†")
     assert graph["mATE"] == "" and graph["NDS"] == "0.577"
+    assert next(r for r in recs if r["Method"] == "PETRv2")["mATE"] == "0.690"  # as printed in the paper
     ours = recs[-1]
     assert ours["Source"] == f"measured: synth, synth-cpu, {ORACLE_WORDING}, commit abc1234"
     assert (ours["mAP"], ours["mAAE"], ours["FPS"], ours["Img Size"]) == ("0.4172", "", "", "352x128")

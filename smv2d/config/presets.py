@@ -33,9 +33,11 @@ RELEASED_CODE = {
     "model.gate_clamp": True,               # 7. gate clamped to [1e-3, 1 - 1e-3]
 }
 
-# A small CPU configuration for the synthetic world: ResNet-18, 352x128, a light Faster R-CNN
-# (DESIGN.md's measured costs: 300 RPN proposals, 64 sampled RoIs, a 256-d box head) and a
-# narrow 3D stage. Training length is sized by the train/eval issue's benchmark.
+# A small CPU configuration for the synthetic world: ResNet-18 trained from scratch, 352x128, a narrow
+# 3D stage, and the oracle 2D detector (projected GT boxes, 5 % jitter, 5 % drops): on 2 CPU cores a
+# 3D-only run of 10 epochs takes about 13 minutes (README, benchmark), where a Faster R-CNN trained from
+# scratch would not yet give usable proposals. The Faster R-CNN settings are DESIGN.md's light CPU
+# ones (300 RPN proposals, 64 sampled RoIs, a 256-d box head) for `--set model.detector=faster_rcnn`.
 _SYNTH_CPU = {
     "data.dataset": "synth",
     "data.version": "v1.0-synth",
@@ -56,12 +58,14 @@ _SYNTH_CPU = {
     "model.rpn_post_nms_top_n": 300,
     "model.box_batch_size_per_image": 64,
     "model.box_head_dims": 256,
-    "train.epochs": 12,
+    "model.detector": "oracle",
+    "train.epochs": 10,
     "train.lr": 5e-4,
     "train.backbone_lr_mult": 1.0,
-    "train.warmup_iters": 50,
+    "train.warmup_iters": 100,
     "train.amp": False,
-    "train.checkpoint_interval": 200,
+    "train.checkpoint_interval": 500,
+    "train.log_interval": 20,
 }
 
 # Argoverse 2: 150 m evaluation range (paper Sec. IV-A), so the reference-point range covers it.

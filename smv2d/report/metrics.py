@@ -128,8 +128,11 @@ def write_main_table_report(out_dir: str | Path, dataset: Literal["nuscenes", "a
     stem = "table1_main" if dataset == "nuscenes" else "table3_av2"
     columns = [c for c in table.columns if c != "FPS"] + ["FPS"]
     source = f"paper ({table.title})"
-    records = [{"Source": source, **{c: rec.get(c) for c in columns}, "Ours (paper)": "yes" if rec["ours"] else ""}
-               for rec in table.records()]
+    def printed(v):  # the paper prints Tables I-III's metrics with 3 decimals (0.830, not 0.83)
+        return f"{v:.3f}" if isinstance(v, float) else v
+
+    records = [{"Source": source, **{c: printed(rec.get(c)) for c in columns},
+                "Ours (paper)": "yes" if rec["ours"] else ""} for rec in table.records()]
     ours = {"Method": provenance.get("method", "StereoMV2D (this reproduction)"),
             "Img Size": provenance.get("img_size"), "Backbone": provenance.get("backbone"),
             "Frames": provenance.get("frames"), "FPS": _prov(provenance, "fps")}
