@@ -15,7 +15,8 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 demo: setup
-	$(BIN)/smv2d data check synth-cpu
+	$(BIN)/smv2d train synth-cpu --resume
+	$(BIN)/smv2d eval --checkpoint work_dirs/synth-cpu/latest.pth --report
 
 test: setup
 	$(BIN)/python -m pytest -q

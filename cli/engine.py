@@ -55,17 +55,19 @@ def evaluate(
     split: Optional[str] = typer.Option(None, help="Split to evaluate (default: the config's val_split)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default <checkpoint dir>/eval_<split>/)."),
     report: bool = typer.Option(False, "--report", help="Also write our row into the paper's Table I (nuScenes) / III (AV2)."),
+    config: Optional[str] = typer.Option(None, "--config", help="Preset or .toml the checkpoint's model must match."),
+    overrides: Optional[List[str]] = SetOption,
     device: str = typer.Option("cpu", help="cpu or cuda."),
 ) -> None:
     """Evaluate a checkpoint with the official nuScenes / AV2 evaluators."""
-    from smv2d.config import apply_overrides
+    from smv2d.config import apply_overrides, from_dict
     from smv2d.engine.evaluate import evaluate as run, load_checkpoint
-    from smv2d.config import from_dict
     from smv2d.report.metrics import print_metrics
 
     cfg = from_dict(load_checkpoint(checkpoint)["config"])
     data = apply_overrides(cfg, _data_overrides(dataset, dataroot, version)).data
-    result = run(checkpoint, data, split, out, device=device, report=report)
+    requested = resolve_config(config, overrides) if config else None
+    result = run(checkpoint, data, split, out, requested=requested, device=device, report=report)
     print_metrics(result["row"], result["per_class"], console)
     console.print(f"results, metrics_summary.json, metrics.md and metrics.csv in {result['out_dir']}")
 

@@ -17,3 +17,9 @@ def nuscenes_world(tmp_path_factory):
 def _isolated_cache(tmp_path, monkeypatch):
     """No test reads or writes the user's cache of default worlds."""
     monkeypatch.setenv("SMV2D_CACHE", str(tmp_path / "cache"))
+
+
+@pytest.fixture(scope="session")
+def av2_world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("worlds") / "av2"
+    return generate("av2", root, TINY_WORLD, progress=False)

@@ -131,9 +131,9 @@ class TorchDataset(torch.utils.data.Dataset):
         return {
             "index": i, "index_in_scene": sample.index_in_scene, "scene_start": sample.is_scene_start,
             "current": cur, "previous": prev,
-            "gt": {"centers": torch.from_numpy(g.centers).float(), "sizes": torch.from_numpy(g.sizes).float(),
-                   "yaws": torch.from_numpy(g.yaws).float(), "velocities": torch.from_numpy(g.velocities).float(),
-                   "labels": torch.from_numpy(g.labels), "valid": torch.from_numpy(g.valid)},
+            "gt": {"centers": torch.tensor(g.centers, dtype=torch.float32), "sizes": torch.tensor(g.sizes, dtype=torch.float32),
+                   "yaws": torch.tensor(g.yaws, dtype=torch.float32), "velocities": torch.tensor(g.velocities, dtype=torch.float32),
+                   "labels": torch.tensor(g.labels, dtype=torch.int64), "valid": torch.tensor(g.valid, dtype=torch.bool)},
             "boxes2d": boxes2d, "labels2d": labels2d, "boxes2d_index": index2d,
         }
 

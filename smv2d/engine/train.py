@@ -114,6 +114,10 @@ class Trainer:
                 find_unused_parameters=True)
         self.optimizer = torch.optim.AdamW(param_groups(self.model, t), lr=t.lr, weight_decay=t.weight_decay)
         self.iters_per_epoch = math.ceil(len(self.sampler) / t.batch_size)
+        if self.info.enabled:  # ranks stream shards of unequal length: all stop at the shortest (no hang)
+            n = torch.tensor([self.iters_per_epoch], device=self.info.device)
+            torch.distributed.all_reduce(n, op=torch.distributed.ReduceOp.MIN)
+            self.iters_per_epoch = int(n)
         self.total = t.max_iters or t.epochs * self.iters_per_epoch
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, lambda it: lr_factor(it, self.total, t.warmup_iters, t.warmup_ratio, t.min_lr_ratio))
@@ -166,7 +170,10 @@ class Trainer:
                 self.dataset, batch_size=t.batch_size, sampler=_Skip(self.sampler, offset * t.batch_size),
                 collate_fn=collate, num_workers=self.cfg.data.num_workers,
                 generator=torch.Generator().manual_seed(t.seed + epoch))  # keeps the global RNG untouched
-            yield from loader
+            for k, batch in enumerate(loader):
+                if offset + k >= self.iters_per_epoch:
+                    break
+                yield batch
 
     def _memory_for(self, batch) -> list:
         if self.cfg.train.mode == "pair":

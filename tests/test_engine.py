@@ -1,0 +1,182 @@
+"""`smv2d train` / `smv2d eval`: smoke runs through the official evaluators on nuScenes- and AV2-format
+worlds, exact resume after a kill, torchrun with 2 CPU processes, and the bad-input errors."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from smv2d.cli.app import main
+from smv2d.config import PRESETS, apply_overrides, dump
+from smv2d.engine.checkpoint import load_checkpoint
+from smv2d.engine.evaluate import evaluate, load_model
+from smv2d.engine.train import Trainer, TrainingError
+from smv2d.errors import CheckpointError, DataError
+
+TINY = ["model.fpn_channels=32", "model.embed_dims=32", "model.num_heads=2", "model.ffn_dims=64",
+        "model.decoder_layers=1", "model.pe_depth_bins=8", "data.image_size=128x64", "model.max_proposals_per_view=10",
+        "train.log_interval=1", "train.warmup_iters=2", "model.oracle_drop=0.0"]
+SMV2D = [str(Path(sys.executable).parent / "smv2d")]
+
+
+def tiny(world, fmt="nuscenes", *extra):
+    data = (["data.dataset=nuscenes", "data.version=v1.0-synth"] if fmt == "nuscenes"
+            else ["data.dataset=av2", "data.version=", "data.train_split=train", "data.val_split=val",
+                  "data.point_cloud_range=[-152.4, -152.4, -5.0, 152.4, 152.4, 3.0]"])
+    return apply_overrides(PRESETS["synth-cpu"], [*TINY, *data, f"data.dataroot={world}", *extra])
+
+
+def run_cli(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    out, err = capsys.readouterr()
+    return e.value.code or 0, out, err
+
+
+@pytest.mark.parametrize("fmt", ["nuscenes", "av2"])
+def test_smoke_train_and_eval_through_the_official_evaluator(fmt, nuscenes_world, av2_world, tmp_path, capsys):
+    world = nuscenes_world if fmt == "nuscenes" else av2_world
+    cfg_path = dump(tiny(world, fmt, "train.max_iters=4", "train.checkpoint_interval=2"), tmp_path / "cfg.toml")
+    work = tmp_path / "work"
+    code, out, err = run_cli(["train", str(cfg_path), "--work-dir", str(work)], capsys)
+    assert code == 0, err
+    assert {"latest.pth", "iter_0000002.pth", "iter_0000004.pth", "config.toml", "metrics.jsonl"} <= {p.name for p in work.iterdir()}
+    lines = [json.loads(l) for l in (work / "metrics.jsonl").read_text().splitlines()]
+    assert [l["iteration"] for l in lines] == [1, 2, 3, 4] and all(l["loss"] > 0 for l in lines)
+    code, out, err = run_cli(["eval", "--checkpoint", str(work / "latest.pth"), "--report"], capsys)
+    assert code == 0, err
+    split = "synth_val" if fmt == "nuscenes" else "val"
+    ev = work / f"eval_{split}"
+    summary = json.loads((ev / "metrics_summary.json").read_text())
+    assert (ev / ("results_nusc.json" if fmt == "nuscenes" else "detections.feather")).is_file()
+    md, csv = (ev / "metrics.md").read_text(), (ev / "metrics.csv").read_text()
+    assert "oracle" in md and "mAP" in csv
+    if fmt == "nuscenes":
+        assert 0.0 <= summary["mean_ap"] <= 1.0 and 0.0 <= summary["nd_score"] <= 1.0
+        assert (ev / "table1_main.md").is_file() and "paper (Table I)" in (ev / "table1_main.md").read_text()
+    else:
+        assert 0.0 <= summary["mAP"] <= 1.0 and 0.0 <= summary["CDS"] <= 1.0
+        assert (ev / "table3_av2.md").is_file()
+    assert "mAP" in out
+
+
+def _weights(path):
+    return load_checkpoint(path)["model"]
+
+
+def test_killed_training_resumes_to_the_same_weights(nuscenes_world, tmp_path):
+    cfg = tiny(nuscenes_world, "nuscenes", "train.max_iters=24", "train.checkpoint_interval=4")
+    cfg_path = dump(cfg, tmp_path / "cfg.toml")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    base = [*SMV2D, "train", str(cfg_path)]
+    subprocess.run([*base, "--work-dir", str(tmp_path / "straight")], check=True, env=env, capture_output=True)
+
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([*base, "--work-dir", str(killed)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (killed / "iter_0000004.pth").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    at_kill = int(load_checkpoint(killed / "latest.pth")["iteration"])
+    assert 4 <= at_kill < 24, "the run must be killed part-way"
+    assert not [p for p in killed.iterdir() if p.name.endswith(".tmp")]
+    subprocess.run([*base, "--work-dir", str(killed), "--resume"], check=True, env=env, capture_output=True)
+
+    a, b = _weights(tmp_path / "straight" / "latest.pth"), _weights(killed / "latest.pth")
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=1e-6, rtol=1e-5, msg=k)
+    log = [json.loads(l)["iteration"] for l in (killed / "metrics.jsonl").read_text().splitlines()]
+    assert log[-1] == 24
+
+
+def test_torchrun_two_cpu_processes(nuscenes_world, tmp_path):
+    cfg = tiny(nuscenes_world, "nuscenes", "train.max_iters=3", "train.checkpoint_interval=3", "train.mode=pair")
+    cfg_path = dump(cfg, tmp_path / "cfg.toml")
+    work = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                           "-m", "smv2d.cli.app", "train", str(cfg_path), "--work-dir", str(work)],
+                          env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    ckpt = load_checkpoint(work / "latest.pth")
+    assert ckpt["world_size"] == 2 and ckpt["iteration"] == 3
+    assert sorted(p.name for p in work.glob("*.pth")) == ["iter_0000003.pth", "latest.pth"]
+    lines = (work / "metrics.jsonl").read_text().splitlines()
+    assert len(lines) == 3  # rank 0 only
+
+
+def test_nan_loss_stops_with_a_clear_error_and_keeps_the_last_good_checkpoint(nuscenes_world, tmp_path, monkeypatch):
+    cfg = tiny(nuscenes_world, "nuscenes", "train.max_iters=6", "train.checkpoint_interval=2")
+    trainer = Trainer(cfg, tmp_path / "w", progress=False)
+    forward = trainer.model.forward
+    calls = {"n": 0}
+
+    def poisoned(*args, **kwargs):
+        out = forward(*args, **kwargs)
+        calls["n"] += 1
+        if calls["n"] == 3:
+            out["losses"]["loss"] = out["losses"]["loss"] * float("nan")
+        return out
+
+    monkeypatch.setattr(trainer.model, "forward", poisoned)
+    with pytest.raises(TrainingError, match="non-finite loss .* at iteration 3.*last good checkpoint stays"):
+        trainer.run()
+    assert int(load_checkpoint(tmp_path / "w" / "latest.pth")["iteration"]) == 2
+    assert not (tmp_path / "w" / "iter_0000004.pth").exists()
+
+
+def test_bad_checkpoints(nuscenes_world, tmp_path, capsys):
+    code, _, err = run_cli(["eval", "--checkpoint", str(tmp_path / "missing.pth")], capsys)
+    assert code == 1 and "checkpoint not found" in err
+    bad = tmp_path / "bad.pth"
+    bad.write_bytes(b"definitely not a checkpoint")
+    code, _, err = run_cli(["eval", "--checkpoint", str(bad)], capsys)
+    assert code == 1 and "not a readable smv2d checkpoint" in err and len(err.strip().splitlines()) == 1
+    torch.save({"weights": torch.zeros(2)}, tmp_path / "other.pth")
+    with pytest.raises(CheckpointError, match="not an smv2d checkpoint"):
+        load_checkpoint(tmp_path / "other.pth")
+
+    cfg = tiny(nuscenes_world, "nuscenes", "train.max_iters=1")
+    Trainer(cfg, tmp_path / "w", progress=False).run()
+    ckpt = tmp_path / "w" / "latest.pth"
+    with pytest.raises(CheckpointError, match=r"differs from the requested one in model.fusion \(checkpoint 'statistic', requested 'avg'\)"):
+        load_model(ckpt, apply_overrides(cfg, ["model.fusion=avg"]))
+    code, _, err = run_cli(["eval", "--checkpoint", str(ckpt), "--config", "synth-cpu"], capsys)
+    assert code == 1 and "differs from the requested one" in err
+    # resuming with another experiment, or starting over an existing run, is refused
+    with pytest.raises(CheckpointError, match="cannot resume, the config differs in model.stereo_depths"):
+        Trainer(apply_overrides(cfg, ["model.stereo_depths=4"]), tmp_path / "w", resume=True, progress=False).run()
+    with pytest.raises(CheckpointError, match="exists: pass --resume"):
+        Trainer(cfg, tmp_path / "w", progress=False).run()
+
+
+def test_bad_datasets(nuscenes_world, tmp_path, capsys):
+    code, _, err = run_cli(["train", "synth-cpu", "--dataset", "kitti"], capsys)
+    assert code == 1 and 'data.dataset: expected one of "synth", "nuscenes", "av2"' in err
+    code, _, err = run_cli(["train", "synth-cpu", "--dataset", "nuscenes", "--dataroot", str(tmp_path / "none")], capsys)
+    assert code == 1 and "nuScenes dataroot does not exist" in err
+    world = tmp_path / "world"
+    shutil.copytree(nuscenes_world, world)
+    splits = json.loads((world / "v1.0-synth" / "splits.json").read_text())
+    (world / "v1.0-synth" / "splits.json").write_text(json.dumps({**splits, "synth_empty": []}))
+    with pytest.raises(DataError, match="split 'synth_empty' has no samples"):
+        Trainer(tiny(world, "nuscenes", "data.train_split=synth_empty"), tmp_path / "w", progress=False)
+    assert not (tmp_path / "w").exists(), "nothing is written for a run that cannot start"
+
+
+def test_eval_streams_scenes_and_reports_prior_depth_errors(nuscenes_world, tmp_path):
+    cfg = tiny(nuscenes_world, "nuscenes", "train.max_iters=2")
+    Trainer(cfg, tmp_path / "w", progress=False).run()
+    result = evaluate(tmp_path / "w" / "latest.pth", progress=False)
+    row = result["row"]
+    assert row["FPS"] > 0 and row["depth_err_mono"] >= 0 and row["depth_err_stereo"] >= 0
+    assert result["provenance"]["samples"] == 8 and result["provenance"]["detector"] == "oracle"
