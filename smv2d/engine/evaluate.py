@@ -138,7 +138,10 @@ def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str 
         "checkpoint": str(checkpoint), "iteration": int(ckpt.get("iteration", 0)),
         "commit": git_commit(), "trained_at_commit": ckpt.get("commit", "unknown"),
         "device": device if device != "cpu" else f"cpu ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)",
-        "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "samples": len(order),
+        "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "samples": len(order), "fps": round(fps, 2),
+        "method": f"StereoMV2D-{cfg.model.decoder_frames} ({cfg.model.query} queries)",
+        "img_size": "x".join(map(str, cfg.data.image_size)), "backbone": cfg.model.backbone,
+        "frames": "1" if cfg.model.query in ("fixed", "mono") and cfg.model.decoder_frames == "S" else "2",
     }
     from smv2d.report.metrics import write_metrics
 
