@@ -82,6 +82,16 @@ def bench() -> None:
     not_built("bench", 7, "benchmarking")
 
 
-def viz() -> None:
-    """Render camera views, BEV, query locations and training curves for a checkpoint."""
-    not_built("viz", 8, "visualisation")
+def viz(
+    checkpoint: Path = typer.Option(..., "--checkpoint", "-c", help="A checkpoint written by smv2d train."),
+    sample: Optional[List[int]] = typer.Option(None, "--sample", help="Sample index in the split (repeatable)."),
+    first: int = typer.Option(1, "--first", help="Render the first N samples when --sample is not given."),
+    split: Optional[str] = typer.Option(None, help="Split (default: the config's val_split)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Folder for the PNGs (default <checkpoint dir>/figures/)."),
+) -> None:
+    """Render camera views with 3D boxes, the BEV, query locations, training curves and per-class AP."""
+    from smv2d.viz.render import render
+
+    paths = render(checkpoint, out, sample or list(range(first)), split)
+    for p in paths:
+        console.print(str(p))

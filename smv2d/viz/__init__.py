@@ -1,0 +1,1 @@
+"""Figures: camera views, BEV, query locations, training curves, per-class AP."""
