@@ -88,3 +88,11 @@ def test_pair_mode_is_shuffled(train):
     assert sorted(sampler) == list(range(len(train)))
     with pytest.raises(Exception, match="unknown sampling mode"):
         make_sampler(train, "random")
+
+
+def test_a_portrait_camera_keeps_its_horizon_in_the_crop():
+    landscape = ResizeCrop.fit((1600, 900), (704, 256), True, principal_y=450.0)
+    assert landscape == ResizeCrop.fit((1600, 900), (704, 256), True)  # nuScenes: the bottom crop
+    portrait = ResizeCrop.fit((1550, 2048), (960, 640), True, principal_y=1024.0)
+    y = 1024.0 * portrait.scale - portrait.y0
+    assert abs(y - 320) <= 1  # the principal point row is centred instead of cropped away

@@ -27,12 +27,18 @@ class ResizeCrop:
     size: tuple[int, int]  # target (width, height)
 
     @staticmethod
-    def fit(src_wh: tuple[int, int], dst_wh: tuple[int, int], crop_bottom: bool = True) -> "ResizeCrop":
+    def fit(src_wh: tuple[int, int], dst_wh: tuple[int, int], crop_bottom: bool = True,
+            principal_y: float | None = None) -> "ResizeCrop":
+        """``crop_bottom`` keeps the bottom rows (the road), unless that would leave the principal point
+        (about the horizon) in the top eighth of the crop or above it, as for AV2's portrait front camera:
+        then the crop is centred on it."""
         (sw, sh), (dw, dh) = src_wh, dst_wh
         scale = max(dw / sw, dh / sh)
         rw, rh = int(round(sw * scale)), int(round(sh * scale))
         x0 = (rw - dw) // 2
         y0 = rh - dh if crop_bottom else (rh - dh) // 2
+        if crop_bottom and principal_y is not None and principal_y * scale - y0 < dh / 8:
+            y0 = int(min(max(principal_y * scale - dh / 2, 0), rh - dh))
         return ResizeCrop(scale, x0, y0, (dw, dh))
 
     def matrix(self) -> np.ndarray:
@@ -72,7 +78,7 @@ def frame_tensors(frame: Frame, size: tuple[int, int], crop_bottom: bool, with_i
     """Images (N, 3, H, W) uint8, intrinsics (N, 3, 3), camera->ego (N, 4, 4) and the frame's pose and time."""
     images, Ks, transforms = [], [], []
     for cam in frame.cameras:
-        rc = ResizeCrop.fit(cam.image_size, size, crop_bottom)
+        rc = ResizeCrop.fit(cam.image_size, size, crop_bottom, float(cam.K[1, 2]))
         Ks.append(rc.intrinsics(cam.K))
         transforms.append(rc)
         if with_images:
