@@ -93,5 +93,5 @@ def check(
     console.print(table)
     metrics = evaluate_items(fmt, ds, items, out / split)
     console.print("official evaluator on the ground truth itself: "
-                  + ", ".join(f"{k} {v:.4f}" for k, v in metrics.items() if isinstance(v, float)))
+                  + ", ".join(f"{k} {v:.4f}" for k, v in metrics.items() if isinstance(v, float) and "/" not in k))
     console.print(f"evaluator output in {out / split}")

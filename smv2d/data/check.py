@@ -13,9 +13,6 @@ from smv2d.data.base import SceneDataset
 from smv2d.data.classes import CLASS_NAMES
 from smv2d.data.sample import Detections, Frame
 
-TP_ERRORS = {"trans_err": "mATE", "scale_err": "mASE", "orient_err": "mAOE", "vel_err": "mAVE", "attr_err": "mAAE"}
-
-
 def read_split(ds: SceneDataset, progress: bool = True) -> tuple[pd.DataFrame, list[tuple[Frame, Detections]]]:
     """Per-class counts (boxes, observed boxes, 2D boxes) and the GT as perfect detections."""
     boxes = np.zeros(len(CLASS_NAMES), dtype=int)
@@ -35,16 +32,8 @@ def read_split(ds: SceneDataset, progress: bool = True) -> tuple[pd.DataFrame, l
 
 
 def evaluate_items(fmt: str, ds: SceneDataset, items, out_dir: Path) -> dict:
-    """Score detections with the official evaluator of the dataset's format; returns a flat summary."""
-    if fmt == "nuscenes":
-        from smv2d.data.nuscenes_dataset import detections_to_nuscenes, evaluate_nuscenes, write_nuscenes_results
+    """Score detections with the official evaluator of the dataset's format; returns a flat metrics row."""
+    from smv2d.engine.evaluate import official_scores
 
-        path = write_nuscenes_results(out_dir / "results_nusc.json", detections_to_nuscenes(items))
-        m = evaluate_nuscenes(path, ds.nusc, ds.split, out_dir)
-        return {"mAP": m["mean_ap"], "NDS": m["nd_score"], **{name: m["tp_errors"][key] for key, name in TP_ERRORS.items()}}
-    from smv2d.data.av2 import detections_to_av2_dataframe, evaluate_av2, write_av2_detections
-
-    df = detections_to_av2_dataframe(items)
-    write_av2_detections(out_dir / "detections.feather", df)
-    _, summary = evaluate_av2(df, ds.dataroot, ds.split, sweeps=[key for _, key in ds.entries])
-    return summary
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return official_scores(fmt, ds, items, out_dir)[1]

@@ -97,6 +97,17 @@ def frame_tensors(frame: Frame, size: tuple[int, int], crop_bottom: bool, with_i
     return out
 
 
+def _boxes2d(transforms: list[ResizeCrop], gt) -> tuple[list, list, list]:
+    """Per camera: the GT 2D boxes in the network input (resized, cropped, clipped), their labels and 3D indices."""
+    boxes2d, labels2d, index2d = [], [], []
+    for rc, boxes, index in zip(transforms, gt.boxes2d, gt.boxes2d_index):
+        b, keep = rc.boxes(boxes)
+        boxes2d.append(torch.from_numpy(b).float())
+        index2d.append(torch.from_numpy(index[keep]))
+        labels2d.append(torch.from_numpy(gt.labels[index[keep]]))
+    return boxes2d, labels2d, index2d
+
+
 class TorchDataset(torch.utils.data.Dataset):
     """Wraps a SceneDataset; item ``i`` is a dict of tensors (see ``frame_tensors``) plus the GT.
 
@@ -116,23 +127,13 @@ class TorchDataset(torch.utils.data.Dataset):
     def __getitem__(self, i: int) -> dict[str, Any]:
         sample: Sample = self.source[i]
         cur = frame_tensors(sample.current, self.image_size, self.crop_bottom)
-        boxes2d, labels2d, index2d = [], [], []
-        for rc, boxes, index in zip(cur.pop("_transforms"), sample.gt.boxes2d, sample.gt.boxes2d_index):
-            b, keep = rc.boxes(boxes)
-            boxes2d.append(torch.from_numpy(b).float())
-            index2d.append(torch.from_numpy(index[keep]))
-            labels2d.append(torch.from_numpy(sample.gt.labels[index[keep]]))
+        boxes2d, labels2d, index2d = _boxes2d(cur.pop("_transforms"), sample.gt)
         prev = None
         if sample.previous is not None:
             prev = frame_tensors(sample.previous, self.image_size, self.crop_bottom, self.previous_images)
             transforms = prev.pop("_transforms")
             if self.previous_images:  # pair mode: the previous frame is run too (its 2D boxes feed an oracle)
-                prev_gt = self.source[i - 1].gt
-                prev["boxes2d"], prev["labels2d"] = [], []
-                for rc, boxes, index in zip(transforms, prev_gt.boxes2d, prev_gt.boxes2d_index):
-                    b, keep = rc.boxes(boxes)
-                    prev["boxes2d"].append(torch.from_numpy(b).float())
-                    prev["labels2d"].append(torch.from_numpy(prev_gt.labels[index[keep]]))
+                prev["boxes2d"], prev["labels2d"], _ = _boxes2d(transforms, self.source[i - 1].gt)
         g = sample.gt
         return {
             "index": i, "index_in_scene": sample.index_in_scene, "scene_start": sample.is_scene_start,

@@ -76,6 +76,31 @@ def prior_depth_errors(aux: dict, item: dict, cam_to_ego: torch.Tensor) -> dict[
     return out
 
 
+def official_scores(fmt: str, source, items, out_dir: Path, eval_cfg=None) -> tuple[dict, dict]:
+    """Write the official results of ``items`` [(Frame, Detections)] and score them with the official
+    evaluator of the format; returns (the evaluator's summary, a flat metrics row). Both formats leave a
+    metrics_summary.json in ``out_dir``."""
+    from smv2d.config.schema import EvalConfig
+
+    eval_cfg = eval_cfg or EvalConfig()
+    if fmt == "nuscenes":
+        from smv2d.data.nuscenes_dataset import detections_to_nuscenes, evaluate_nuscenes, write_nuscenes_results
+        from smv2d.report.metrics import nuscenes_summary_row
+
+        path = write_nuscenes_results(out_dir / "results_nusc.json", detections_to_nuscenes(items))
+        summary = evaluate_nuscenes(path, source.nusc, source.split, out_dir, eval_cfg.nuscenes_eval_config)
+        return summary, nuscenes_summary_row(summary)
+    from smv2d.data.av2 import detections_to_av2_dataframe, evaluate_av2, write_av2_detections
+    from smv2d.report.metrics import av2_summary_row
+
+    df = detections_to_av2_dataframe(items)
+    write_av2_detections(out_dir / "detections.feather", df)
+    _, summary = evaluate_av2(df, source.dataroot, source.split, max_range=eval_cfg.av2_max_range,
+                              n_jobs=eval_cfg.av2_n_jobs, sweeps=[key for _, key in source.entries])
+    atomic_write_text(out_dir / "metrics_summary.json", json.dumps(summary, indent=2))
+    return summary, av2_summary_row(summary)
+
+
 def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str | None = None,
              out_dir: str | Path | None = None, requested: ExperimentConfig | None = None, device: str = "cpu",
              progress: bool = True, report: bool = False) -> dict[str, Any]:
@@ -113,23 +138,7 @@ def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str 
             errors[k] += v
     fps = len(order) / seconds if seconds > 0 else float("nan")
 
-    if fmt == "nuscenes":
-        from smv2d.data.nuscenes_dataset import detections_to_nuscenes, evaluate_nuscenes, write_nuscenes_results
-        from smv2d.report.metrics import nuscenes_summary_row
-
-        path = write_nuscenes_results(out_dir / "results_nusc.json", detections_to_nuscenes(items))
-        summary = evaluate_nuscenes(path, source.nusc, split, out_dir, cfg.eval.nuscenes_eval_config)
-        row = nuscenes_summary_row(summary)
-    else:
-        from smv2d.data.av2 import detections_to_av2_dataframe, evaluate_av2, write_av2_detections
-        from smv2d.report.metrics import av2_summary_row
-
-        df = detections_to_av2_dataframe(items)
-        write_av2_detections(out_dir / "detections.feather", df)
-        _, summary = evaluate_av2(df, source.dataroot, split, max_range=cfg.eval.av2_max_range,
-                                  n_jobs=cfg.eval.av2_n_jobs, sweeps=[key for _, key in source.entries])
-        atomic_write_text(out_dir / "metrics_summary.json", json.dumps(summary, indent=2))
-        row = av2_summary_row(summary)
+    summary, row = official_scores(fmt, source, items, out_dir, cfg.eval)
     row["FPS"] = fps
     for k, v in errors.items():
         row[f"depth_err_{k}"] = float(np.mean(v)) if v else float("nan")
