@@ -35,7 +35,7 @@ RELEASED_CODE = {
 
 # A small CPU configuration for the synthetic world: ResNet-18 trained from scratch, 352x128, a narrow
 # 3D stage, and the oracle 2D detector (projected GT boxes, 5 % jitter, 5 % drops): on 2 CPU cores a
-# 3D-only run of 10 epochs takes about 13 minutes (README, benchmark), where a Faster R-CNN trained from
+# 3D-only run of 10 epochs takes about 15 minutes (README, benchmark), where a Faster R-CNN trained from
 # scratch would not yet give usable proposals. The Faster R-CNN settings are DESIGN.md's light CPU
 # ones (300 RPN proposals, 64 sampled RoIs, a 256-d box head) for `--set model.detector=faster_rcnn`.
 _SYNTH_CPU = {
