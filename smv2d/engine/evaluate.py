@@ -26,6 +26,7 @@ from smv2d.engine.checkpoint import git_commit, load_checkpoint
 from smv2d.errors import CheckpointError
 from smv2d.geometry import invert_se3
 from smv2d.model.build import build_model
+from smv2d.utils.tensors import to_device
 from smv2d.utils.io import atomic_write_text
 
 
@@ -124,7 +125,7 @@ def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str 
             memory = [None]
         start = time.perf_counter()
         with torch.no_grad():
-            out = model(_to(batch, device), memory, compute_loss=False)
+            out = model(to_device(batch, torch.device(device)), memory, compute_loss=False)
         if device.startswith("cuda"):
             torch.cuda.synchronize()
         seconds += time.perf_counter() - start
@@ -162,8 +163,3 @@ def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str 
         write_main_table_report(out_dir, fmt, row, provenance)
     return {"row": row, "per_class": per_class, "provenance": provenance, "out_dir": out_dir, "summary": summary}
 
-
-def _to(batch, device):
-    from smv2d.engine.train import _to_device
-
-    return _to_device(batch, torch.device(device))

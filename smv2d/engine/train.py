@@ -31,6 +31,7 @@ from smv2d.engine.checkpoint import (
 from smv2d.engine.dist import DistInfo, all_reduce_mean, barrier, init_distributed, shutdown
 from smv2d.errors import CheckpointError, ConfigError, SMV2DError
 from smv2d.model.build import build_model
+from smv2d.utils.tensors import to_device
 
 
 class TrainingError(SMV2DError):
@@ -177,7 +178,7 @@ class Trainer:
 
     def _memory_for(self, batch) -> list:
         if self.cfg.train.mode == "pair":
-            return self.model.memory_from_previous(_to_device(batch, self.info.device))
+            return self.model.memory_from_previous(to_device(batch, self.info.device))
         return [None if start else m for start, m in zip(batch["scene_start"].tolist(), self.memory)]
 
     def run(self, stop_after: int | None = None) -> TrainResult:
@@ -203,7 +204,7 @@ class Trainer:
                 if self.iteration >= self.total:
                     break
                 self.model.masm.set_progress(self.iteration / self.total)
-                batch = _to_device(batch, self.info.device)
+                batch = to_device(batch, self.info.device)
                 memory = self._memory_for(batch)
                 with torch.autocast("cuda", enabled=self.amp):
                     out = self.net(batch, memory)
@@ -243,18 +244,6 @@ class Trainer:
 
     def close(self) -> None:
         shutdown(self.info)
-
-
-def _to_device(batch: Any, device: torch.device) -> Any:
-    if device.type == "cpu":
-        return batch
-    if torch.is_tensor(batch):
-        return batch.to(device, non_blocking=True)
-    if isinstance(batch, dict):
-        return {k: _to_device(v, device) for k, v in batch.items()}
-    if isinstance(batch, list):
-        return [_to_device(v, device) for v in batch]
-    return batch
 
 
 def train(cfg: ExperimentConfig, work_dir: str | Path | None = None, resume: bool = False, device: str = "auto",

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from smv2d.model.geometry import pos2embed, project, unproject
+from smv2d.model.geometry import pad_intrinsics, pos2embed, project, unproject
 
 
 class SparseDecoderLayer(nn.Module):
@@ -75,8 +75,6 @@ def correlated_rois(boxes: torch.Tensor, views: torch.Tensor, Keq: torch.Tensor,
     dd = d[None].expand(len(uv), -1).reshape(-1)
     P_inv = cam_to_ego @ torch.linalg.inv(Keq)
     points = unproject(P_inv, uv_d[None].expand(M, -1, -1), dd[None].expand(M, -1))  # (M, S, 3)
-    from smv2d.model.geometry import pad_intrinsics
-
     P_views = pad_intrinsics(K) @ torch.linalg.inv(all_cam_to_ego)  # (N, 4, 4)
     W, H = image_size
     for j in range(N):

@@ -35,10 +35,3 @@ class FrameMemory:
         moved = {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in self.__dict__.items()}
         return FrameMemory(**moved)
 
-
-def empty_memory_like(embed_dims: int, roi_size: int, device, ego_to_global: torch.Tensor, timestamp: float,
-                      scene: str, image_size: tuple[int, int]) -> FrameMemory:
-    z = lambda *s: torch.zeros(*s, device=device)  # noqa: E731
-    return FrameMemory(z(0, 3), z(0, 2), z(0, embed_dims), z(0, embed_dims, roi_size, roi_size), z(0, 4, 4),
-                       z(0, 4, 4), z(0, 4), torch.zeros(0, dtype=torch.long, device=device), image_size,
-                       ego_to_global, timestamp, scene)

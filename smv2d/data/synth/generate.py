@@ -37,20 +37,25 @@ class FormatWriter(Protocol):
     def finish(self) -> None: ...
 
 
-def make_writer(fmt: str, root: Path, cfg: WorldConfig) -> FormatWriter:
+def writer_class(fmt: str) -> type:
     if fmt == "nuscenes":
         from smv2d.data.synth.nuscenes_writer import NuScenesWriter
 
-        return NuScenesWriter(root, cfg)
+        return NuScenesWriter
     if fmt == "av2":
         from smv2d.data.synth.av2_writer import AV2Writer
 
-        return AV2Writer(root, cfg)
+        return AV2Writer
     raise DataError(f"unknown dataset format {fmt!r}; valid formats: {', '.join(FORMATS)}")
 
 
+def make_writer(fmt: str, root: Path, cfg: WorldConfig) -> FormatWriter:
+    return writer_class(fmt)(root, cfg)
+
+
 def frame_interval(fmt: str) -> float:
-    return {"nuscenes": 0.5, "av2": 0.1}[fmt]
+    """Seconds between annotated frames of a format (its writer's: 0.5 nuScenes keyframes, 0.1 AV2 sweeps)."""
+    return writer_class(fmt).frame_interval
 
 
 def scene_splits(cfg: WorldConfig) -> list[str]:
