@@ -180,3 +180,22 @@ def test_eval_streams_scenes_and_reports_prior_depth_errors(nuscenes_world, tmp_
     row = result["row"]
     assert row["FPS"] > 0 and row["depth_err_mono"] >= 0 and row["depth_err_stereo"] >= 0
     assert result["provenance"]["samples"] == 8 and result["provenance"]["detector"] == "oracle"
+
+
+def test_checkpoints_are_written_once_pruned_and_a_full_disk_is_a_clear_error(nuscenes_world, tmp_path, monkeypatch):
+    cfg = tiny(nuscenes_world, "nuscenes", "train.max_iters=5", "train.checkpoint_interval=1", "train.keep_checkpoints=2")
+    work = tmp_path / "w"
+    trainer = Trainer(cfg, work, progress=False)
+    trainer.run()
+    assert sorted(p.name for p in work.glob("*.pth")) == ["iter_0000004.pth", "iter_0000005.pth", "latest.pth"]
+    assert os.path.samefile(work / "latest.pth", work / "iter_0000005.pth")  # one copy on disk, not two
+    assert int(load_checkpoint(work / "latest.pth")["iteration"]) == 5
+
+    def disk_full(*args, **kwargs):
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 77109952 vs 77109844")
+
+    monkeypatch.setattr(torch, "save", disk_full)
+    with pytest.raises(CheckpointError, match=r"latest\.pth: could not write the checkpoint .* MiB free .* untouched"):
+        trainer.save(periodic=False)
+    assert int(load_checkpoint(work / "latest.pth")["iteration"]) == 5
+    assert not list(work.glob(".*.tmp"))

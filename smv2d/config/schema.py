@@ -231,6 +231,8 @@ class TrainConfig:
     """Base random seed (each rank adds its rank)."""
     checkpoint_interval: int = 1000
     """Write a numbered checkpoint every this many iterations (latest.pth is always kept current)."""
+    keep_checkpoints: int = 3
+    """Keep only the newest this many numbered checkpoints (mmdet's max_keep_ckpts); 0 keeps all."""
     log_interval: int = 10
     """Write a metrics line to the JSONL log every this many iterations."""
 
@@ -238,7 +240,7 @@ class TrainConfig:
         _require(self.epochs > 0 or self.max_iters > 0, "train.epochs", "set epochs > 0 or train.max_iters > 0")
         for name in ("batch_size", "checkpoint_interval", "log_interval"):
             _require(getattr(self, name) > 0, f"train.{name}", f"{getattr(self, name)} must be > 0")
-        for name in ("epochs", "max_iters", "warmup_iters", "lr", "weight_decay", "backbone_lr_mult", "grad_clip"):
+        for name in ("keep_checkpoints", "epochs", "max_iters", "warmup_iters", "lr", "weight_decay", "backbone_lr_mult", "grad_clip"):
             _require(getattr(self, name) >= 0, f"train.{name}", f"{getattr(self, name)} must be >= 0")
         for name in ("warmup_ratio", "min_lr_ratio"):
             _require(0.0 <= getattr(self, name) <= 1.0, f"train.{name}", f"{getattr(self, name)} must be in [0, 1]")

@@ -3,7 +3,9 @@ checkpoint can never execute code), written atomically (temp file + rename)."""
 
 from __future__ import annotations
 
+import os
 import random
+import shutil
 import subprocess
 from pathlib import Path
 from typing import Any
@@ -68,9 +70,35 @@ def memory_from_state(state: list[dict[str, Any] | None]) -> list[FrameMemory | 
 
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
     path = Path(path)
-    with atomic_path(path) as tmp:
-        torch.save({"format": FORMAT, **payload}, tmp)
+    try:
+        with atomic_path(path) as tmp:
+            torch.save({"format": FORMAT, **payload}, tmp)
+    except (OSError, RuntimeError) as e:  # torch reports a full disk as a RuntimeError from its zip writer
+        free = shutil.disk_usage(path.parent).free / 2**20 if path.parent.exists() else float("nan")
+        raise CheckpointError(f"{path}: could not write the checkpoint ({type(e).__name__}: {str(e)[:160]}); "
+                              f"{free:.0f} MiB free on that disk. The previous checkpoint is untouched.") from None
     return path
+
+
+def link_checkpoint(source: Path, alias: Path) -> Path:
+    """Point ``alias`` (latest.pth) at ``source`` atomically: a hard link where the file system allows one (no
+    second copy on disk), else a copy."""
+    with atomic_path(alias) as tmp:
+        tmp.unlink()
+        try:
+            os.link(source, tmp)
+        except OSError:
+            shutil.copyfile(source, tmp)
+    return alias
+
+
+def prune_checkpoints(work_dir: Path, keep: int) -> list[Path]:
+    """Delete all but the newest ``keep`` numbered checkpoints (iter_XXXXXXX.pth); 0 keeps them all."""
+    numbered = sorted(work_dir.glob("iter_*.pth"))
+    doomed = numbered[:-keep] if keep > 0 else []
+    for path in doomed:
+        path.unlink(missing_ok=True)
+    return doomed
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:

@@ -26,7 +26,8 @@ from smv2d.config import ExperimentConfig, dump, to_dict
 from smv2d.data.factory import build_dataset
 from smv2d.data.loader import TorchDataset, collate, make_sampler
 from smv2d.engine.checkpoint import (
-    git_commit, load_checkpoint, memory_from_state, memory_to_state, rng_state, save_checkpoint, set_rng_state,
+    git_commit, link_checkpoint, load_checkpoint, memory_from_state, memory_to_state, prune_checkpoints, rng_state,
+    save_checkpoint, set_rng_state,
 )
 from smv2d.engine.dist import DistInfo, all_reduce_mean, barrier, init_distributed, shutdown
 from smv2d.errors import CheckpointError, ConfigError, SMV2DError
@@ -85,7 +86,8 @@ class _Skip(torch.utils.data.Sampler[int]):
 
 def _same_experiment(a: dict, b: dict) -> list[str]:
     """Fields that differ between two config dicts, except bookkeeping that may change on resume."""
-    free = {("train", "log_interval"), ("train", "checkpoint_interval"), ("data", "num_workers")}
+    free = {("train", "log_interval"), ("train", "checkpoint_interval"), ("train", "keep_checkpoints"),
+            ("data", "num_workers")}
     return [f"{s}.{k}" for s in ("data", "model", "train") for k in a[s] if (s, k) not in free and a[s][k] != b[s].get(k)]
 
 
@@ -136,12 +138,15 @@ class Trainer:
                 "config": to_dict(self.cfg), "commit": self.commit, "world_size": self.info.world_size}
 
     def save(self, periodic: bool) -> Path:
+        """Write the state once: as iter_XXXXXXX.pth (periodic) with latest.pth linked to it, else as latest.pth."""
         latest = self.work_dir / "latest.pth"
         if self.info.is_main:
-            state = self.state()
-            save_checkpoint(latest, state)
             if periodic:
-                save_checkpoint(self.work_dir / f"iter_{self.iteration:07d}.pth", state)
+                numbered = save_checkpoint(self.work_dir / f"iter_{self.iteration:07d}.pth", self.state())
+                link_checkpoint(numbered, latest)
+                prune_checkpoints(self.work_dir, self.cfg.train.keep_checkpoints)
+            else:
+                save_checkpoint(latest, self.state())
         return latest
 
     def load(self, path: Path) -> None:
