@@ -72,9 +72,26 @@ def evaluate(
     console.print(f"results, metrics_summary.json, metrics.md and metrics.csv in {result['out_dir']}")
 
 
-def ablate() -> None:
-    """Run an ablation spec (paper Tables IV-VIII) and write its report."""
-    not_built("ablate", 6, "the ablation runner")
+def ablate(
+    name: str = typer.Argument(..., help="An ablation under ablations/ (query, fusion, matching, region, detector), all, or a spec .toml."),
+    profile: str = typer.Option("synthetic", "--profile", "-p", help="paper (nuScenes, 24 epochs; GPUs), synthetic (CPU, minutes per row) or smoke (CI, seconds per row)."),
+    overrides: Optional[List[str]] = SetOption,
+    dataset: Optional[str] = DatasetOption,
+    dataroot: Optional[Path] = DatarootOption,
+    version: Optional[str] = VersionOption,
+    jobs: int = typer.Option(1, "--jobs", "-j", min=1, help="Rows run in parallel (the CPU threads are shared out between them)."),
+    work_dir: Optional[Path] = typer.Option(None, "--work-dir", help="Where the rows' runs go (default work_dirs/ablate/<profile>/)."),
+    report_dir: Path = typer.Option(Path("reports"), "--report-dir", help="Where <name>.md / .csv and the plot are written."),
+    device: str = typer.Option("auto", help="Training device: auto, cuda or cpu."),
+    dry_run: bool = typer.Option(False, "--dry-run", help="Print each row's resolved config diff and iteration count; run nothing."),
+    print_commands: bool = typer.Option(False, "--print-commands", help="Print one self-contained train && eval command line per row (for a cluster); run nothing."),
+    collect: bool = typer.Option(False, "--collect", help="Only build the report from the finished work dirs."),
+) -> None:
+    """Run an ablation (paper Tables IV-VIII): train + evaluate each row (cached), write reports/<name>.md/.csv."""
+    from smv2d.ablation.ablate import ablate as run
+
+    run(name, profile, [*_data_overrides(dataset, dataroot, version), *(overrides or [])], work_dir, report_dir, jobs,
+        device, dry_run, print_commands, collect, console)
 
 
 def bench() -> None:

@@ -164,6 +164,11 @@ def test_ground_truth_scores_perfectly_and_a_shift_shows_in_mate(world, samples,
     assert abs(summary["mATE"] - 0.5) <= 0.05 and summary["mAP"] < 1.0
 
 
+def test_no_detections_at_all_score_zero(world, samples):
+    _, summary = evaluate_av2(detections_to_av2_dataframe([]), world, "val", n_jobs=1)
+    assert summary["mAP"] == 0.0 and summary["CDS"] == 0.0
+
+
 def test_detections_dataframe_has_av2s_schema(samples):
     from av2.evaluation.detection.eval import DTS_COLUMNS
 

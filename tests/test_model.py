@@ -109,6 +109,20 @@ def test_real_detectors_feed_their_own_proposals_to_the_3d_stage(detector, sourc
     assert len(out["detections"][0]) > 0
 
 
+@pytest.mark.parametrize("query", ["mono", "mixed"])
+def test_a_frame_without_any_proposal_gives_no_detections(query, source):
+    """An untrained detector may find nothing: the 3D stage must pass an empty frame through, memory included."""
+    torch.manual_seed(0)
+    cfg = tiny_config(**{"model.detector": "yolox", "model.proposal_score_thr": 1.0, "model.query": query})
+    model = build_model(cfg).eval()
+    b0, b1 = _batches(str(source.dataroot), cfg.data.image_size)
+    with torch.no_grad():
+        out0 = model(b0, None)
+        out1 = model(b1, out0["memory"])
+    assert len(out0["aux"][0]["boxes"]) == 0 and len(out1["detections"][0]) == 0
+    assert len(out1["memory"][0]) == 0
+
+
 def test_inference_returns_at_most_max_boxes_and_a_memory(source):
     torch.manual_seed(0)
     cfg = tiny_config(**{"model.max_boxes_per_sample": 25})

@@ -86,6 +86,16 @@ def test_ground_truth_scores_perfectly_and_a_shift_shows_in_mate(val, tmp_path):
     assert abs(metrics["tp_errors"]["trans_err"] - 0.5) <= 0.05
 
 
+def test_no_detections_at_all_score_zero_instead_of_crashing_the_devkit(val, tmp_path):
+    empty = Detections.from_ground_truth(val[0].gt)
+    empty = dataclasses.replace(empty, **{f.name: getattr(empty, f.name)[:0] for f in dataclasses.fields(empty)})
+    metrics = _evaluate(val, [(val[i].current, empty) for i in range(len(val))], tmp_path)
+    assert metrics["mean_ap"] == 0.0 and metrics["nd_score"] == 0.0
+    assert set(metrics["tp_errors"].values()) == {1.0}
+    assert not any(json.loads((tmp_path / "results_nusc.json").read_text())["results"].values())
+    assert sorted(p.name for p in (tmp_path / "eval").iterdir() if p.name.startswith(".")) == []
+
+
 def test_results_file_follows_the_devkit_format(val):
     items = [(val[i].current, Detections.from_ground_truth(val[i].gt)) for i in range(len(val))]
     results = detections_to_nuscenes(items)

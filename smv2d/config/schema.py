@@ -43,6 +43,9 @@ class DataConfig:
     """Dataset format: `synth` (the generated world, nuScenes format), `nuscenes` or `av2`."""
     dataroot: str = ""
     """Dataset root folder; empty means the embedded default synthetic world (its cache directory)."""
+    synth_world: Literal["default", "small"] = "default"
+    """Which embedded world an empty dataroot opens: default (12 scenes x 20 frames, 800x450) or small
+    (4 scenes x 6 frames, 400x225; for smoke runs)."""
     version: str = "v1.0-trainval"
     """nuScenes version folder under the dataroot (e.g. v1.0-trainval, v1.0-mini, v1.0-synth); unused for AV2."""
     train_split: str = "train"

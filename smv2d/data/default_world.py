@@ -21,6 +21,10 @@ from smv2d.errors import DataError
 CACHE_ENV = "SMV2D_CACHE"
 DEFAULT_WORLD = WorldConfig(scenes=12, frames=20)
 """The default world: 12 scenes (9 train, 3 val) of 20 keyframes, 800x450 images, seed 0."""
+SMALL_WORLD = WorldConfig(scenes=4, frames=6, image_size=(400, 225), objects_per_scene=24)
+"""A small world for smoke runs (CI): 4 scenes (3 train, 1 val) of 6 keyframes, 400x225 images."""
+WORLDS = {"default": DEFAULT_WORLD, "small": SMALL_WORLD}
+"""The embedded worlds by the name `data.synth_world` takes."""
 
 
 def cache_dir() -> Path:

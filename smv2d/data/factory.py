@@ -13,10 +13,10 @@ def resolve_dataroot(data: DataConfig, progress: bool = True) -> tuple[str, Path
     """(format, dataroot, version). dataset = synth, or an empty dataroot, means the embedded default world."""
     fmt = "nuscenes" if data.dataset == "synth" else data.dataset
     if data.dataset == "synth" or not data.dataroot:
-        from smv2d.data.default_world import default_world
+        from smv2d.data.default_world import WORLDS, default_world
         from smv2d.data.synth.nuscenes_writer import VERSION
 
-        return fmt, default_world(fmt, progress=progress), VERSION if fmt == "nuscenes" else ""
+        return fmt, default_world(fmt, WORLDS[data.synth_world], progress), VERSION if fmt == "nuscenes" else ""
     return fmt, Path(data.dataroot).expanduser(), data.version
 
 

@@ -175,7 +175,24 @@ def evaluate_nuscenes(results_path: str | Path, nusc, eval_set: str, output_dir:
         config = config_factory(config_name)
     except Exception as e:  # the devkit raises a bare AssertionError for an unknown name
         raise DataError(f"unknown nuScenes detection config {config_name!r}: {e}") from None
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        evaluator = DetectionEval(nusc, config=config, result_path=str(results_path), eval_set=eval_set,
-                                  output_dir=str(output_dir), verbose=False)
-        return evaluator.main(plot_examples=0, render_curves=False)
+    results = json.loads(Path(results_path).read_text())
+    placeholder = None
+    if results.get("results") and not any(results["results"].values()):
+        # The devkit cannot read a results file without a single box ("Invalid box type: None"). Give it one
+        # placeholder box 100 km away: its class-range filter drops it, so the scores are the devkit's own for
+        # an empty submission (mAP 0, every TP error 1). The user's results file is left as written.
+        token = next(iter(results["results"]))
+        ego = nusc.get("ego_pose", nusc.get("sample_data", nusc.get("sample", token)["data"]["LIDAR_TOP"])["ego_pose_token"])
+        box = {"sample_token": token, "translation": [ego["translation"][0] + 1e5, ego["translation"][1], 0.0],
+               "size": [1.0, 1.0, 1.0], "rotation": [1.0, 0.0, 0.0, 0.0], "velocity": [0.0, 0.0],
+               "detection_name": "car", "detection_score": 0.0, "attribute_name": "vehicle.parked"}
+        placeholder = output_dir / ".results_nusc.placeholder.json"
+        placeholder.write_text(json.dumps({**results, "results": {**results["results"], token: [box]}}))
+    try:
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            evaluator = DetectionEval(nusc, config=config, result_path=str(placeholder or results_path),
+                                      eval_set=eval_set, output_dir=str(output_dir), verbose=False)
+            return evaluator.main(plot_examples=0, render_curves=False)
+    finally:
+        if placeholder is not None:
+            placeholder.unlink(missing_ok=True)

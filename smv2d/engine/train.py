@@ -29,6 +29,7 @@ from smv2d.engine.checkpoint import (
     git_commit, link_checkpoint, load_checkpoint, memory_from_state, memory_to_state, prune_checkpoints, rng_state,
     save_checkpoint, set_rng_state,
 )
+from smv2d.utils.memory import peak_memory_mb
 from smv2d.engine.dist import DistInfo, all_reduce_mean, barrier, init_distributed, shutdown
 from smv2d.errors import CheckpointError, ConfigError, SMV2DError
 from smv2d.model.build import build_model
@@ -233,7 +234,8 @@ class Trainer:
                     window = time.perf_counter()
                     record = {"iteration": self.iteration, "epoch": (self.iteration - 1) // self.iters_per_epoch,
                               "lr": self.optimizer.param_groups[-1]["lr"], "it_per_s": round(speed, 4),
-                              "grad_norm": None if grad_norm is None else float(grad_norm)}
+                              "grad_norm": None if grad_norm is None else float(grad_norm),
+                              "memory_mb": round(peak_memory_mb(self.info.device), 1)}
                     record.update({k: float(all_reduce_mean(v.detach(), self.info)) for k, v in losses.items()})
                     if self.info.is_main:
                         with open(log_path, "a") as f:

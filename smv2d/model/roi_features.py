@@ -76,9 +76,9 @@ class RoIPositionEmbedding(nn.Module):
         ego = apply_transform(cam_to_ego, cam)  # (M, P*D, 3)
         norm = ((ego - self.pc_min) / self.pc_size).clamp(1e-5, 1 - 1e-5)
         logits = torch.log(norm / (1 - norm))  # inverse sigmoid, as PETR
-        x = logits.reshape(M, len(uv), -1)  # (M, P, D*3)
+        x = logits.reshape(M, len(uv), 3 * len(d))  # (M, P, D*3); explicit sizes: M may be 0 (no proposals)
         emb = self.encoder(x)  # (M, P, C)
-        return emb.transpose(1, 2).reshape(M, -1, self.roi_size, self.roi_size)
+        return emb.transpose(1, 2).reshape(M, emb.shape[-1], self.roi_size, self.roi_size)
 
 
 class RoIFeatures(nn.Module):

@@ -1,0 +1,1 @@
+"""Ablations: specs (ablations/*.toml), profiles, the row runner and its cache."""

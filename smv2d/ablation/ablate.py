@@ -1,0 +1,94 @@
+"""The `smv2d ablate` job: plan -> (dry run | print commands | run | collect) -> reports."""
+
+from __future__ import annotations
+
+import shlex
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from smv2d.ablation.profiles import get_profile
+from smv2d.ablation.runner import AblationError, dry_run_lines, plan, read_result, run, write_row_configs
+from smv2d.ablation.spec import load_specs
+from smv2d.engine.checkpoint import git_commit
+from smv2d.report.ablation import table_frame, update_index, write_report
+from smv2d.report.metrics import _fmt
+
+
+def ablate(name: str, profile_name: str = "synthetic", overrides: list[str] | None = None,
+           work_dir: Path | None = None, report_dir: Path = Path("reports"), jobs: int = 1, device: str = "auto",
+           dry_run: bool = False, print_commands: bool = False, collect: bool = False,
+           console: Console | None = None, progress: bool = True) -> dict[str, Any]:
+    console = console or Console()
+    profile = get_profile(profile_name)
+    specs = load_specs(name)
+    work_root = Path(work_dir or Path("work_dirs") / "ablate" / profile.name)
+    plans = plan(specs, profile, list(overrides or []), work_root)
+    if dry_run:
+        for line in dry_run_lines(plans, profile):
+            console.print(line, highlight=False, markup=False, soft_wrap=True)
+        return {"plans": plans}
+    if print_commands:
+        seen = set()
+        for rows in plans.values():
+            for r in rows:
+                if r.key not in seen:
+                    seen.add(r.key)
+                    console.print(r.shell(device), highlight=False, markup=False, soft_wrap=True)
+        return {"plans": plans}
+
+    start = time.perf_counter()
+    failures: list[AblationError] = []
+    if not collect:
+        write_row_configs(plans)
+        unique = {r.key: r for rows in plans.values() for r in rows}
+        columns = [TextColumn("[bold]ablate {task.fields[what]}"), BarColumn(), MofNCompleteColumn(),
+                   TimeElapsedColumn(), TextColumn("{task.fields[status]}")]
+        with Progress(*columns, console=console, disable=not progress) as bar:
+            task = bar.add_task("rows", total=len(unique), what=f"{name} ({profile.name})", status="")
+
+            def on_update(event: str, row, detail: str) -> None:
+                label = f"{row.spec}: {row.row.label}" + (f" seed {row.seed}" if row.is_noise else "")
+                if event in ("cached", "done", "failed"):
+                    bar.advance(task)
+                bar.update(task, status=f"{event} {label} {detail}"[:90])
+                if event != "start":
+                    bar.console.print(f"{event:>6}  {label}  {detail}", highlight=False, markup=False)
+
+            failures = run(plans, jobs, device, on_update)
+
+    results = {r.key: read_result(r) for rows in plans.values() for r in rows}
+    command = "smv2d " + shlex.join(sys.argv[1:]) if Path(sys.argv[0]).name == "smv2d" else f"smv2d ablate {name} --profile {profile.name}"
+    provenance = {"commit": git_commit(), "command": command, "profile": f"{profile.name}: {profile.description}",
+                  "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+                  "wall time of this invocation (min)": round((time.perf_counter() - start) / 60, 2),
+                  "work dir": str(work_root)}
+    written = []
+    for spec in specs:
+        rows = plans[spec.name]
+        paths = write_report(spec, rows, results, provenance, report_dir)
+        written.append((spec, profile.name))
+        _print_table(console, spec, table_frame(spec, rows, results))
+        console.print(f"wrote {paths[0]}, {paths[1]}, {paths[2]}", highlight=False)
+    update_index(report_dir, written)
+    missing = [f"{r.spec}: {r.row.label}" for rows in plans.values() for r in rows if results[r.key] is None]
+    if failures or missing:
+        detail = "; ".join(str(f) for f in failures) or f"not finished: {', '.join(missing)}"
+        raise AblationError(f"{len(missing)} row(s) have no results ({detail}); the report shows them as nan. "
+                            "Run the same command again to retry them (finished rows are cached).")
+    return {"plans": plans, "results": results}
+
+
+def _print_table(console: Console, spec, frame) -> None:
+    table = Table(title=f"{spec.paper_table.title}: {spec.title}")
+    for c in frame.columns:
+        table.add_column(c, justify="left" if c in spec.label_columns else "right")
+    for _, rec in frame.iterrows():
+        table.add_row(*(_fmt(v) for v in rec.tolist()))
+    console.print(table)

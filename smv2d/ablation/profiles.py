@@ -1,0 +1,58 @@
+"""Profiles scale a whole ablation without touching its rows: config = profile preset (or the spec's base)
++ profile overrides + row overrides, with the rows' image sizes scaled by the profile."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from smv2d.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Profile:
+    name: str
+    description: str
+    preset: str | None
+    """Preset that replaces the spec's base (None keeps the spec's base: the paper's S-R50)."""
+    overrides: tuple[str, ...]
+    """Applied after the preset, before the row's overrides."""
+    image_scale: float = 1.0
+    """Factor on every image size a row sets (rounded to multiples of 32), e.g. Table VIII's 704x256."""
+    noise_seeds: tuple[int, ...] = ()
+    """Seeds the base row is trained with to measure seed noise (empty: noise not measured)."""
+
+
+# The small network of the smoke profile (seconds per row); the same sizes as the engine's tests.
+_TINY = ("model.fpn_channels=32", "model.embed_dims=32", "model.num_heads=2", "model.ffn_dims=64",
+         "model.decoder_layers=1", "model.pe_depth_bins=8", "model.max_proposals_per_view=10",
+         "model.rpn_post_nms_top_n=50", "model.box_batch_size_per_image=32", "model.box_head_dims=64")
+
+PROFILES: dict[str, Profile] = {p.name: p for p in (
+    Profile("paper", "the paper's ablation protocol: nuScenes, R50, 1408x512, S-config, 24 epochs (GPUs)",
+            None, ("train.epochs=24",)),
+    Profile("synthetic", "CPU: the default synthetic world, the synth-cpu network at 1/4 of the paper's sizes, "
+                         "a fixed schedule; two seeds of the base row measure the noise",
+            "synth-cpu", ("data.dataset=synth", "train.max_iters=400", "train.warmup_iters=50",
+                          "train.log_interval=20", "train.checkpoint_interval=200", "train.keep_checkpoints=1"),
+            image_scale=0.25, noise_seeds=(0, 1)),
+    Profile("smoke", "CI: the small synthetic world, a tiny network, a few iterations per row (numbers mean nothing)",
+            "synth-cpu", ("data.dataset=synth", "data.synth_world=small", *_TINY, "train.max_iters=4",
+                          "train.warmup_iters=2", "train.log_interval=1", "train.checkpoint_interval=4",
+                          "train.keep_checkpoints=1", "data.num_workers=0"),
+            image_scale=0.25),
+)}
+
+
+def get_profile(name: str) -> Profile:
+    try:
+        return PROFILES[name]
+    except KeyError:
+        raise ConfigError(f"unknown profile {name!r}; valid profiles: {', '.join(PROFILES)}") from None
+
+
+def scale_image_size(value: str, scale: float) -> str:
+    """``"704x256"`` scaled and rounded (half up) to positive multiples of 32, the network's largest stride:
+    at 1/4, 704x256 -> 192x64 and 1600x640 -> 416x160."""
+    w, h = (int(v) for v in value.lower().split("x"))
+    return "x".join(str(max(32, math.floor(v * scale / 32 + 0.5) * 32)) for v in (w, h))

@@ -1,0 +1,234 @@
+"""`smv2d ablate`: resolve every row of a spec (profile preset + profile + user overrides + row), train and
+evaluate each through `smv2d train` / `smv2d eval` in its own process, cache finished rows by the hash of
+their resolved config, and collect the results for the report.
+
+A row's work dir is ``<work-dir>/<hash>/`` (shared across tables: the paper's default row of Tables IV-VII is
+one run). A row is finished when ``<hash>/eval/metrics.csv`` exists; an interrupted row resumes from its
+``latest.pth``. The runner executes exactly the command lines ``--print-commands`` prints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import pandas as pd
+
+from smv2d.ablation.profiles import Profile, scale_image_size
+from smv2d.ablation.spec import AblationSpec, SpecRow
+from smv2d.config import ExperimentConfig, apply_overrides, get_preset, to_dict, to_toml
+from smv2d.config.io import _toml_value
+from smv2d.errors import SMV2DError
+from smv2d.utils.io import atomic_write_text
+
+BOOKKEEPING = {("train", "log_interval"), ("train", "checkpoint_interval"), ("train", "keep_checkpoints"),
+               ("data", "num_workers")}
+"""Fields that do not change what is trained: left out of a row's hash."""
+
+KNOWN_TRAIN_SAMPLES = {("nuscenes", "v1.0-trainval", "train"): 28130, ("nuscenes", "v1.0-mini", "mini_train"): 323}
+"""Keyframes of the official training splits (nuScenes devkit), to count the iterations of epoch-based rows."""
+
+
+class AblationError(SMV2DError):
+    """A row of an ablation failed; the message names the row and its log."""
+
+
+@dataclass(frozen=True)
+class PlannedRow:
+    spec: str
+    row: SpecRow
+    seed: int
+    cfg: ExperimentConfig
+    preset: str
+    """The preset its command starts from (the profile's, or the spec's base)."""
+    overrides: tuple[str, ...]
+    """The resolved config as ``--set`` strings relative to ``preset`` (a self-contained command line)."""
+    key: str
+    work_dir: Path
+    row_diff: tuple[str, ...] = ()
+    """What this row changes from the profile's starting config (the ablation itself)."""
+
+    @property
+    def is_noise(self) -> bool:
+        """An extra seed of the base row, run only to measure seed noise."""
+        return self.seed != to_dict(get_preset(self.preset))["train"]["seed"] and self.row.is_base
+
+    def train_command(self, device: str = "auto") -> list[str]:
+        return ["smv2d", "train", self.preset, *sum((["--set", o] for o in self.overrides), []),
+                "--work-dir", str(self.work_dir), "--resume", "--device", device]
+
+    def eval_command(self, device: str = "cpu") -> list[str]:
+        return ["smv2d", "eval", "--checkpoint", str(self.work_dir / "latest.pth"),
+                "--out", str(self.work_dir / "eval"), "--device", device]
+
+    def shell(self, train_device: str = "auto", eval_device: str = "cpu") -> str:
+        return f"{shlex.join(self.train_command(train_device))} && {shlex.join(self.eval_command(eval_device))}"
+
+
+def config_key(cfg: ExperimentConfig) -> str:
+    """Hash of everything that changes what is trained and measured (not the name or the bookkeeping)."""
+    d = to_dict(cfg)
+    d["name"] = ""
+    for section, name in BOOKKEEPING:
+        d[section].pop(name, None)
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def config_diff(base: ExperimentConfig, cfg: ExperimentConfig) -> list[str]:
+    """``section.field=value`` strings that turn ``base`` into ``cfg`` (parsed back by ``apply_overrides``)."""
+    a, b = to_dict(base), to_dict(cfg)
+    out = [f"name={b['name']}"] if a["name"] != b["name"] else []
+    for section in ("data", "model", "train", "eval"):
+        for k, v in b[section].items():
+            if a[section][k] != v:
+                if isinstance(v, str):
+                    value = v
+                elif isinstance(v, list) and len(v) == 2 and k == "image_size":
+                    value = f"{v[0]}x{v[1]}"
+                else:
+                    value = _toml_value(v)
+                out.append(f"{section}.{k}={value}")
+    return out
+
+
+def _scaled(overrides: Iterable[str], scale: float) -> list[str]:
+    out = []
+    for o in overrides:
+        key, _, value = o.partition("=")
+        out.append(f"{key}={scale_image_size(value, scale)}" if key.strip() == "data.image_size" and scale != 1 else o)
+    return out
+
+
+def plan(specs: list[AblationSpec], profile: Profile, overrides: list[str], work_root: Path) -> dict[str, list[PlannedRow]]:
+    """Every spec's rows resolved (plus the base row's noise seeds), by spec name."""
+    out: dict[str, list[PlannedRow]] = {}
+    for spec in specs:
+        preset = profile.preset or spec.base
+        start = apply_overrides(get_preset(preset), [*profile.overrides, *overrides])
+        rows = []
+        for row in spec.rows:
+            cfg = apply_overrides(start, _scaled(row.overrides, profile.image_scale))
+            seeds = [cfg.train.seed] + ([s for s in profile.noise_seeds if s != cfg.train.seed] if row.is_base else [])
+            for seed in seeds:
+                seeded = apply_overrides(cfg, [f"train.seed={seed}"])
+                key = config_key(seeded)
+                seeded = dataclasses.replace(seeded, name=f"ablate-{profile.name}-{key}")
+                row_diff = tuple(o for o in config_diff(start, seeded) if not o.startswith("name="))
+                rows.append(PlannedRow(spec.name, row, seed, seeded, preset,
+                                       tuple(config_diff(get_preset(preset), seeded)), key, work_root / key, row_diff))
+        out[spec.name] = rows
+    return out
+
+
+def iterations(cfg: ExperimentConfig) -> str:
+    """The row's training length as the trainer will count it (without opening the dataset)."""
+    t = cfg.train
+    if t.max_iters:
+        return str(t.max_iters)
+    n = KNOWN_TRAIN_SAMPLES.get((cfg.data.dataset, cfg.data.version, cfg.data.train_split))
+    if n is None:
+        return f"{t.epochs} epochs x (training samples / {t.batch_size} per GPU / GPUs)"
+    return f"{t.epochs} epochs x {n} samples / {t.batch_size} = {t.epochs * -(-n // t.batch_size)} on one GPU (/ GPUs under torchrun)"
+
+
+def dry_run_lines(plans: dict[str, list[PlannedRow]], profile: Profile) -> list[str]:
+    lines = []
+    for spec, rows in plans.items():
+        shared = [o for o in rows[0].overrides if o not in rows[0].row_diff and not o.startswith("name=")]
+        lines.append(f"# {spec}: {len(rows)} runs, profile {profile.name} = {rows[0].preset} + "
+                     + (" ".join(shared) or "(no change)"))
+        for r in rows:
+            noise = f", seed {r.seed} (noise)" if r.is_noise else ""
+            lines.append(f"- {r.row.label}{noise}  [{r.key}]  iterations: {iterations(r.cfg)}")
+            lines.append("    row: " + (" ".join(r.row_diff) or "(the profile's config itself)"))
+    return lines
+
+
+def is_finished(row: PlannedRow) -> bool:
+    return (row.work_dir / "eval" / "metrics.csv").is_file()
+
+
+def read_result(row: PlannedRow) -> dict[str, Any] | None:
+    """The measured values of a finished row: the eval's metrics row, peak training memory and timing."""
+    if not is_finished(row):
+        return None
+    measured = pd.read_csv(row.work_dir / "eval" / "metrics.csv").iloc[0].to_dict()
+    log = row.work_dir / "metrics.jsonl"
+    if log.is_file():
+        records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+        peaks = [r["memory_mb"] for r in records if r.get("memory_mb") is not None]
+        measured["Memory"] = max(peaks) if peaks else float("nan")
+    timing = row.work_dir / "ablate_row.json"
+    if timing.is_file():
+        measured.update(json.loads(timing.read_text()))
+    return measured
+
+
+def _run_row(row: PlannedRow, device: str, threads: int) -> float:
+    """Train + evaluate one row in child processes (the same command lines as --print-commands); returns seconds."""
+    row.work_dir.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+    log = row.work_dir / "ablate.log"
+    start = time.perf_counter()
+    exe = [sys.executable, "-m", "smv2d.cli.app"]
+    with open(log, "a") as f:
+        for cmd in (row.train_command(device), row.eval_command("cuda" if device == "cuda" else "cpu")):
+            f.write(f"$ {shlex.join(cmd)}\n")
+            f.flush()
+            rc = subprocess.call(exe + cmd[1:], stdout=f, stderr=subprocess.STDOUT, env=env)
+            if rc != 0:
+                tail = log.read_text().strip().splitlines()[-1:] or [""]
+                raise AblationError(f"row {row.row.label!r} of {row.spec} failed ({cmd[1]} exited {rc}): "
+                                    f"{tail[0][:200]} (full log: {log})")
+    seconds = time.perf_counter() - start
+    atomic_write_text(row.work_dir / "ablate_row.json", json.dumps({"wall_s": round(seconds, 1), "threads": threads}))
+    return seconds
+
+
+def run(plans: dict[str, list[PlannedRow]], jobs: int = 1, device: str = "auto",
+        on_update: Callable[[str, PlannedRow, str], None] | None = None) -> list[AblationError]:
+    """Run every unfinished row once (rows shared between specs run once), ``jobs`` at a time; returns the
+    failures (the other rows still run)."""
+    unique: dict[str, PlannedRow] = {}
+    for rows in plans.values():
+        for r in rows:
+            unique.setdefault(r.key, r)
+    todo = [r for r in unique.values() if not is_finished(r)]
+    notify = on_update or (lambda *a: None)
+    for r in unique.values():
+        if is_finished(r):
+            notify("cached", r, "")
+    threads = max(1, (os.cpu_count() or 1) // max(1, jobs))
+    failures: list[AblationError] = []
+
+    def work(r: PlannedRow) -> None:
+        notify("start", r, "")
+        try:
+            seconds = _run_row(r, device, threads)
+            notify("done", r, f"{seconds / 60:.1f} min")
+        except AblationError as e:
+            failures.append(e)
+            notify("failed", r, str(e))
+
+    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+        list(pool.map(work, todo))
+    return failures
+
+
+def write_row_configs(plans: dict[str, list[PlannedRow]]) -> None:
+    """Each row's resolved config beside its runs (for people reading a work dir)."""
+    for rows in plans.values():
+        for r in rows:
+            if not (r.work_dir / "row.toml").exists():
+                r.work_dir.mkdir(parents=True, exist_ok=True)
+                atomic_write_text(r.work_dir / "row.toml", to_toml(r.cfg))

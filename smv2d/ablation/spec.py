@@ -1,0 +1,146 @@
+"""Ablation specs: one TOML file per paper table under ``ablations/`` (a new ablation is a new file).
+
+A spec names its paper table, a title, the metric columns, the base preset and its rows; a row has a
+label, its ``set`` overrides (the same strings as ``--set``) and the paper's cells for that row::
+
+    table = 5
+    title = "Fusion of the monocular and stereo queries"
+    base = "stereomv2d-s-r50"
+    metrics = ["mAP", "NDS"]
+
+    [[rows]]
+    label = "avg-fusion"
+    set = ["model.fusion=avg"]
+    paper = { "Fusion Methods" = "avg-fusion", mAP = 38.2, NDS = 41.1 }
+
+``base = true`` on a row marks the paper's default configuration (it may resolve to the base preset);
+every other row must change the config, and no two rows may resolve to the same config.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from smv2d.config import apply_overrides, get_preset
+from smv2d.errors import ConfigError
+from smv2d.report.paper import TABLES
+
+METRICS = ("mAP", "NDS", "Memory", "FPS")
+"""Metric columns a spec may ask for: mAP / NDS from the official evaluator, Memory = peak training memory
+(MiB: CUDA max allocated, or the training process's peak RSS on a CPU), FPS = evaluation frames per second."""
+
+SPEC_KEYS = {"table", "title", "base", "metrics", "rows", "description"}
+ROW_KEYS = {"label", "set", "paper", "base"}
+
+
+def ablations_dir() -> Path:
+    """The specs shipped with the project (``ablations/`` at the repository root)."""
+    return Path(__file__).resolve().parents[2] / "ablations"
+
+
+def available() -> list[str]:
+    return sorted(p.stem for p in ablations_dir().glob("*.toml"))
+
+
+@dataclass(frozen=True)
+class SpecRow:
+    label: str
+    overrides: tuple[str, ...]
+    """``section.field=value`` strings applied after the base preset and the profile."""
+    paper: dict[str, Any] = field(default_factory=dict)
+    """The paper's cells for this row (label columns and metrics), as printed in its table."""
+    is_base: bool = False
+    """The paper's default configuration (the gray / "ours" row)."""
+
+
+@dataclass(frozen=True)
+class AblationSpec:
+    name: str
+    path: Path
+    table: int
+    title: str
+    base: str
+    metrics: tuple[str, ...]
+    rows: tuple[SpecRow, ...]
+    description: str = ""
+
+    @property
+    def paper_table(self):
+        return TABLES[self.table]
+
+    @property
+    def label_columns(self) -> tuple[str, ...]:
+        """The paper table's columns that describe a row (everything that is not a metric)."""
+        return tuple(c for c in self.paper_table.columns if c not in METRICS)
+
+
+def _fail(path: Path, where: str, message: str) -> None:
+    raise ConfigError(f"{path}: {where}: {message}")
+
+
+def load_spec(name_or_path: str | Path) -> AblationSpec:
+    """A spec by name (``ablations/<name>.toml``) or by path; every field is checked, errors name the file and row."""
+    text = str(name_or_path)
+    path = Path(text) if text.endswith(".toml") else ablations_dir() / f"{text}.toml"
+    if not path.is_file():
+        valid = ", ".join(available()) or "(none found)"
+        raise ConfigError(f"unknown ablation {text!r} (no file {path}); valid ablations: {valid}, all, or a .toml spec path")
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    unknown = set(raw) - SPEC_KEYS
+    if unknown:
+        _fail(path, "top level", f"unknown key(s) {sorted(unknown)}; valid keys: {sorted(SPEC_KEYS)}")
+    for key in ("table", "title", "base", "metrics", "rows"):
+        if key not in raw:
+            _fail(path, "top level", f"missing key {key!r}")
+    if raw["table"] not in TABLES:
+        _fail(path, "table", f"{raw['table']!r} is not a table of the paper; valid: {sorted(TABLES)}")
+    bad = [m for m in raw["metrics"] if m not in METRICS]
+    if bad or not raw["metrics"]:
+        _fail(path, "metrics", f"{bad or 'empty'}: valid metrics are {list(METRICS)}")
+    try:
+        base_cfg = get_preset(raw["base"])
+    except ConfigError as e:
+        _fail(path, "base", str(e))
+    paper_columns = set(TABLES[raw["table"]].columns)
+    rows: list[SpecRow] = []
+    resolved: dict[Any, str] = {}
+    for i, r in enumerate(raw["rows"], 1):
+        where = f"row {i} ({r.get('label', '?')!r})"
+        unknown = set(r) - ROW_KEYS
+        if unknown:
+            _fail(path, where, f"unknown key(s) {sorted(unknown)}; valid keys: {sorted(ROW_KEYS)}")
+        if "label" not in r or "set" not in r:
+            _fail(path, where, "a row needs a label and a set list (the overrides)")
+        paper = dict(r.get("paper", {}))
+        if set(paper) - paper_columns:
+            _fail(path, where, f"paper cell(s) {sorted(set(paper) - paper_columns)} are not columns of "
+                               f"Table {TABLES[raw['table']].roman}: {list(TABLES[raw['table']].columns)}")
+        try:
+            cfg = apply_overrides(base_cfg, r["set"])
+        except ConfigError as e:
+            _fail(path, where, str(e))
+        row = SpecRow(r["label"], tuple(r["set"]), paper, bool(r.get("base", False)))
+        if cfg == base_cfg and not row.is_base:
+            _fail(path, where, f"{list(row.overrides)} changes nothing from the base preset {raw['base']!r} "
+                               "(mark the paper's default row with base = true)")
+        if cfg in resolved:
+            _fail(path, where, f"resolves to the same config as row {resolved[cfg]!r}")
+        resolved[cfg] = row.label
+        rows.append(row)
+    if not rows:
+        _fail(path, "rows", "a spec needs at least one row")
+    return AblationSpec(path.stem, path, raw["table"], raw["title"], raw["base"], tuple(raw["metrics"]), tuple(rows),
+                        raw.get("description", ""))
+
+
+def load_specs(name: str) -> list[AblationSpec]:
+    """``all`` = every spec under ``ablations/`` in table order; otherwise the one named."""
+    if name == "all":
+        return sorted((load_spec(n) for n in available()), key=lambda s: s.table)
+    return [load_spec(name)]

@@ -1,0 +1,164 @@
+"""Ablation reports: ``reports/<name>.md`` laid out like the paper's table (the paper's values and ours side by
+side), ``reports/<name>.csv`` (one row per run, every metric, the seed), a bar plot per table, and the index in
+``reports/README.md``."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Mapping
+
+import pandas as pd
+
+from smv2d.ablation.runner import PlannedRow
+from smv2d.ablation.spec import AblationSpec
+from smv2d.report.metrics import ORACLE_WORDING, _fmt, _markdown
+from smv2d.utils.io import atomic_path, atomic_write_text
+
+PERCENT = ("mAP", "NDS")
+"""Metrics the evaluator gives as fractions and the paper's ablation tables print as percentages."""
+INDEX_BEGIN, INDEX_END = "<!-- ablations:begin -->", "<!-- ablations:end -->"
+
+
+def measured_value(result: Mapping[str, Any] | None, metric: str) -> float:
+    """A spec metric from a row's result, in the paper's unit (percent for mAP / NDS, MiB, FPS)."""
+    if result is None:
+        return float("nan")
+    key = "CDS" if metric == "NDS" and "NDS" not in result and "CDS" in result else metric
+    value = result.get(key, float("nan"))
+    value = float("nan") if value is None else float(value)
+    return 100 * value if metric in PERCENT else value
+
+
+def seed_noise(rows: list[PlannedRow], results: Mapping[str, Mapping | None], metrics) -> dict[str, float]:
+    """Half the spread (max - min) / 2 of each metric over the base row's seeds: the +- the report prints."""
+    base = [r for r in rows if r.row.is_base]
+    values = {m: [measured_value(results.get(r.key), m) for r in base] for m in metrics}
+    return {m: (max(v) - min(v)) / 2 for m, v in values.items() if len(v) > 1 and not any(math.isnan(x) for x in v)}
+
+
+def table_frame(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[str, Mapping | None]) -> pd.DataFrame:
+    """The paper's layout: its label columns, then per metric the paper's value and ours (noise runs left out)."""
+    records = []
+    for r in rows:
+        if r.is_noise:
+            continue
+        rec = {c: r.row.paper.get(c, r.row.label if c == spec.label_columns[0] else "") for c in spec.label_columns}
+        for m in spec.metrics:
+            rec[f"{m} (paper)"] = r.row.paper.get(m)
+            rec[f"{m} (ours)"] = round(measured_value(results.get(r.key), m), 2)
+        rec["default"] = "yes" if r.row.is_base else ""
+        records.append(rec)
+    return pd.DataFrame(records)
+
+
+def csv_frame(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[str, Mapping | None],
+              profile: str) -> pd.DataFrame:
+    records = []
+    for r in rows:
+        res = dict(results.get(r.key) or {})
+        rec = {"table": spec.paper_table.title, "ablation": spec.name, "row": r.row.label, "default": r.row.is_base,
+               "seed": r.seed, "noise_run": r.is_noise, "profile": profile, "key": r.key,
+               "status": "finished" if results.get(r.key) else "missing"}
+        rec.update({f"paper_{m}": r.row.paper.get(m) for m in spec.metrics})
+        rec.update({f"ours_{m}": measured_value(results.get(r.key), m) for m in spec.metrics})
+        rec.update({k: v for k, v in res.items() if k not in rec})
+        rec["overrides"] = " ".join(o for o in r.row.overrides)
+        records.append(rec)
+    return pd.DataFrame(records)
+
+
+def plot(spec: AblationSpec, frame: pd.DataFrame, path: Path, title: str) -> Path:
+    """Bars = ours, one panel per metric; the paper's values as diamonds on a second axis (other data, other scale)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = [" / ".join(str(frame.iloc[i][c]) for c in spec.label_columns if str(frame.iloc[i][c])) for i in range(len(frame))]
+    fig, axes = plt.subplots(1, len(spec.metrics), figsize=(3.2 + 1.1 * len(frame) * len(spec.metrics), 3.6), squeeze=False)
+    for ax, m in zip(axes[0], spec.metrics):
+        ours = frame[f"{m} (ours)"].astype(float).fillna(0.0)
+        ax.bar(range(len(frame)), ours, color="#4c72b0", label="ours (measured)")
+        ax.set_xticks(range(len(frame)), labels, rotation=30, ha="right", fontsize=8)
+        ax.set_ylabel(f"{m} ours" + (" (%)" if m in PERCENT else ""))
+        paper = pd.to_numeric(frame[f"{m} (paper)"], errors="coerce")
+        if paper.notna().any():
+            twin = ax.twinx()
+            twin.plot(range(len(frame)), paper, "D", color="#dd8452", label="paper (nuScenes val)")
+            twin.set_ylabel(f"{m} paper", color="#dd8452")
+        ax.set_title(m)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_report(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[str, Mapping | None],
+                 provenance: Mapping[str, Any], out_dir: Path) -> tuple[Path, Path, Path]:
+    """``<out_dir>/<name>.md``, ``.csv`` and ``figures/ablation_<name>.png``; returns their paths."""
+    out_dir = Path(out_dir)
+    table = spec.paper_table
+    frame = table_frame(spec, rows, results)
+    noise = seed_noise(rows, results, spec.metrics)
+    measured = [results.get(r.key) for r in rows if results.get(r.key)]
+    detectors = sorted({str(m.get("detector")) for m in measured if m.get("detector") is not None})
+    datasets = sorted({str(m.get("dataset")) for m in measured if m.get("dataset") is not None})
+    devices = sorted({str(m.get("device")) for m in measured if m.get("device") is not None})
+    lines = [f"# {table.title} ({spec.name}): {spec.title}", "",
+             f"Paper caption: {table.caption}", "",
+             "Columns marked **(paper)** are the paper's published numbers (nuScenes val, their hardware), transcribed "
+             "from the tex, not measured here. Columns marked **(ours)** were measured by this project in the run "
+             "described below. \"default\" marks the paper's own configuration.", "",
+             "## Provenance", ""]
+    prov = {**provenance, "dataset": ", ".join(datasets) or "-", "detector": ", ".join(detectors) or "-",
+            "device": ", ".join(devices) or "-"}
+    lines += [_markdown(pd.DataFrame({"Field": list(prov), "Value": [_fmt(v) for v in prov.values()]})), ""]
+    if "oracle" in detectors:
+        lines += [f"Rows with detector `oracle` use {ORACLE_WORDING}: 3D-only numbers.", ""]
+    if any("synth" in d.lower() for d in datasets):
+        lines += ["**Measured on the synthetic world: our numbers are not comparable with the paper's; only the "
+                  "ordering of rows can be compared, and only where it exceeds the seed noise.**", ""]
+    lines += ["## Table", "", _markdown(frame), ""]
+    if noise:
+        seeds = sorted({r.seed for r in rows if r.row.is_base})
+        lines += [f"Seed noise (the default row trained with seeds {', '.join(map(str, seeds))}; half the spread): "
+                  + ", ".join(f"{m} +-{v:.2f}" for m, v in noise.items())
+                  + ". Differences between rows smaller than about twice this are not meaningful.", ""]
+    else:
+        lines += ["Seed noise: not measured in this profile.", ""]
+    timing = [(r.row.label + (f" (seed {r.seed})" if r.is_noise else ""), (results.get(r.key) or {}).get("wall_s"))
+              for r in rows]
+    lines += ["## Wall time per row", "",
+              _markdown(pd.DataFrame({"Row": [t[0] for t in timing],
+                                      "Wall time (min)": ["-" if t[1] is None else f"{t[1] / 60:.1f}" for t in timing]})),
+              "", "Rows shared with another table (the same resolved config) ran once; their time appears in each.", ""]
+    figure = plot(spec, frame, out_dir / "figures" / f"ablation_{spec.name}.png",
+                  f"{table.title} ({spec.name}), profile {provenance.get('profile')}: bars ours, diamonds paper")
+    lines += [f"![{table.title}](figures/{figure.name})", ""]
+    md = atomic_write_text(out_dir / f"{spec.name}.md", "\n".join(lines))
+    csv = atomic_write_text(out_dir / f"{spec.name}.csv", csv_frame(spec, rows, results, str(provenance.get("profile"))).to_csv(index=False))
+    return md, csv, figure
+
+
+def update_index(out_dir: Path, entries: list[tuple[AblationSpec, str]]) -> Path:
+    """Insert / refresh the ablation lines of ``reports/README.md`` (between markers; the rest is kept)."""
+    path = Path(out_dir) / "README.md"
+    text = path.read_text() if path.exists() else "# Reports\n"
+    existing: dict[str, str] = {}
+    if INDEX_BEGIN in text and INDEX_END in text:
+        head, rest = text.split(INDEX_BEGIN, 1)
+        block, tail = rest.split(INDEX_END, 1)
+        for line in block.splitlines():
+            if line.startswith("- [Table"):
+                existing[line.split("](", 1)[1].split(".md", 1)[0]] = line
+    else:
+        head, tail = text.rstrip("\n") + "\n\n## Ablations (paper Tables IV-VIII)\n\n", "\n"
+    for spec, profile in entries:
+        existing[spec.name] = (f"- [{spec.paper_table.title}: {spec.title}]({spec.name}.md) "
+                               f"([csv]({spec.name}.csv), [plot](figures/ablation_{spec.name}.png)), profile {profile}")
+    order = sorted(existing, key=lambda n: next((s.table for s, _ in entries if s.name == n), 99))
+    block = "\n".join(existing[n] for n in order)
+    return atomic_write_text(path, f"{head}{INDEX_BEGIN}\n{block}\n{INDEX_END}{tail}")

@@ -1,0 +1,148 @@
+"""`smv2d ablate`: the specs of Tables IV-VIII against the paper, profiles, dry runs, command lines a
+cluster can run, bad specs, and the smoke profile end to end (all five tables, cached on a rerun)."""
+
+import shlex
+import shutil
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from smv2d.ablation.ablate import ablate
+from smv2d.ablation.profiles import PROFILES, scale_image_size
+from smv2d.ablation.runner import config_key, plan
+from smv2d.ablation.spec import available, load_spec
+from smv2d.cli.app import main
+from smv2d.config import apply_overrides, get_preset
+from smv2d.errors import ConfigError
+from smv2d.report.paper import TABLES
+
+SPECS = {"query": 4, "fusion": 5, "matching": 6, "region": 7, "detector": 8}
+
+
+def run_cli(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    out, err = capsys.readouterr()
+    return e.value.code or 0, out, err
+
+
+def test_one_spec_per_table():
+    assert set(available()) == set(SPECS)
+
+
+@pytest.mark.parametrize("name", SPECS)
+def test_spec_rows_carry_the_papers_values(name):
+    spec = load_spec(name)
+    assert spec.table == SPECS[name]
+    paper = TABLES[spec.table].records()
+    assert len(spec.rows) == len(paper)
+    for row, rec in zip(spec.rows, paper):
+        assert row.paper == {k: v for k, v in rec.items() if k != "ours"}, row.label
+        assert row.is_base == rec["ours"], row.label
+    assert set(spec.metrics) <= set(TABLES[spec.table].columns)
+
+
+def test_paper_dry_run_lists_table_iv_with_24_epochs(capsys):
+    code, out, _ = run_cli(["ablate", "query", "--profile", "paper", "--dry-run"], capsys)
+    assert code == 0
+    rows = [line for line in out.splitlines() if line.startswith("- ")]
+    assert [r.split("  [")[0][2:] for r in rows] == ["fixed 300", "fixed 900", "fixed 1500", "mono", "stereo", "mixed"]
+    assert all("24 epochs" in r for r in rows)
+    assert "model.query=fixed model.num_fixed_queries=300" in out and "stereomv2d-s-r50 + train.epochs=24" in out
+
+
+def test_profiles_scale_rows_and_keep_them_distinct():
+    assert scale_image_size("704x256", 0.25) == "192x64" and scale_image_size("1600x640", 0.25) == "416x160"
+    assert scale_image_size("1600x640", 1.0) == "1600x640"
+    plans = plan([load_spec("detector")], PROFILES["synthetic"], [], Path("w"))["detector"]
+    assert [r.cfg.data.image_size for r in plans] == [(192, 64), (416, 160), (416, 160), (416, 160)]
+    assert [r.seed for r in plans] == [0, 0, 0, 1] and plans[-1].is_noise
+    assert len({r.key for r in plans}) == 4
+    paper = plan([load_spec("detector")], PROFILES["paper"], [], Path("w"))["detector"]
+    assert [r.cfg.data.image_size for r in paper] == [(704, 256), (1600, 640), (1600, 640)]
+
+
+def test_the_default_row_is_shared_between_tables():
+    plans = plan([load_spec(n) for n in ("query", "fusion", "matching", "region")], PROFILES["smoke"], [], Path("w"))
+    keys = {name: {r.key for r in rows if r.row.is_base} for name, rows in plans.items()}
+    assert len(set.union(*keys.values())) == 1
+
+
+@pytest.mark.parametrize("profile", list(PROFILES))
+def test_printed_commands_rebuild_each_rows_config(profile, capsys):
+    code, out, _ = run_cli(["ablate", "all", "--profile", profile, "--print-commands"], capsys)
+    assert code == 0
+    plans = plan([load_spec(n) for n in SPECS], PROFILES[profile], [], Path("work_dirs/ablate") / profile)
+    by_key = {r.key: r for rows in plans.values() for r in rows}
+    lines = [line for line in out.splitlines() if line.strip()]
+    assert len(lines) == len(by_key)
+    for line in lines:
+        train, evaluate = line.split(" && ")
+        argv = shlex.split(train)
+        assert argv[:2] == ["smv2d", "train"] and shlex.split(evaluate)[:2] == ["smv2d", "eval"]
+        sets = [argv[i + 1] for i, a in enumerate(argv) if a == "--set"]
+        cfg = apply_overrides(get_preset(argv[2]), sets)
+        key = config_key(cfg)
+        assert key in by_key and cfg == by_key[key].cfg
+        assert argv[argv.index("--work-dir") + 1].endswith(key)
+
+
+def _spec(tmp_path, body, name="mine"):
+    path = tmp_path / f"{name}.toml"
+    path.write_text('table = 5\ntitle = "t"\nbase = "stereomv2d-s-r50"\nmetrics = ["mAP", "NDS"]\n' + body)
+    return path
+
+
+@pytest.mark.parametrize("body, message", [
+    ('[[rows]]\nlabel = "a"\nset = ["model.nope=1"]\n', r"mine\.toml: row 1 \('a'\): .*model\.nope"),
+    ('[[rows]]\nlabel = "a"\nset = ["model.fusion=best"]\n', r"row 1 \('a'\): .*model\.fusion.*avg"),
+    ('[[rows]]\nlabel = "a"\nset = ["model.fusion=statistic"]\n', r"row 1 \('a'\): .*changes nothing"),
+    ('[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n[[rows]]\nlabel = "b"\nset = ["model.fusion=avg"]\n',
+     r"row 2 \('b'\): resolves to the same config as row 'a'"),
+    ('[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\npaper = { Speed = 1 }\n', r"row 1 .*Speed.*not columns of Table V"),
+    ('[[rows]]\nlabel = "a"\nsett = ["model.fusion=avg"]\n', r"row 1 .*unknown key.*sett"),
+    ('colour = 1\n', r"top level: unknown key.*colour"),
+])
+def test_bad_specs_name_the_file_and_row(tmp_path, body, message):
+    with pytest.raises(ConfigError, match=message):
+        load_spec(_spec(tmp_path, body))
+
+
+def test_unknown_ablation_and_profile(capsys):
+    code, _, err = run_cli(["ablate", "speed", "--dry-run"], capsys)
+    assert code == 1 and "unknown ablation 'speed'" in err and "fusion" in err
+    code, _, err = run_cli(["ablate", "fusion", "--profile", "huge", "--dry-run"], capsys)
+    assert code == 1 and "unknown profile 'huge'" in err and "smoke" in err
+
+
+def test_smoke_profile_all_tables_then_cached(tmp_path, capsys):
+    """What CI regenerates: every table of the smoke profile, each row with numeric metrics."""
+    work, reports = tmp_path / "work", tmp_path / "reports"
+    ablate("all", "smoke", work_dir=work, report_dir=reports, jobs=2, progress=False)
+    out = capsys.readouterr().out
+    for name, number in SPECS.items():
+        spec = load_spec(name)
+        assert f"Table {TABLES[number].roman}: {spec.title}" in out
+        md = (reports / f"{name}.md").read_text()
+        assert "(paper)" in md and "(ours)" in md and "## Provenance" in md and "smoke" in md
+        csv = pd.read_csv(reports / f"{name}.csv")
+        assert list(csv["row"]) == [r.label for r in spec.rows]
+        for metric in spec.metrics:
+            assert pd.to_numeric(csv[f"ours_{metric}"]).notna().all(), (name, metric)
+        assert (reports / "figures" / f"ablation_{name}.png").stat().st_size > 10_000
+        assert f"({name}.md)" in (reports / "README.md").read_text()
+    assert (pd.read_csv(reports / "region.csv")["ours_Memory"] > 100).all()
+    assert (pd.read_csv(reports / "detector.csv")["ours_FPS"] > 0).all()
+
+    events = []
+    row_dir = next(p for p in work.iterdir() if p.is_dir())
+    shutil.rmtree(row_dir / "eval")  # an interrupted row: trained, not evaluated
+    from smv2d.ablation import runner
+
+    plans = plan([load_spec(n) for n in SPECS], PROFILES["smoke"], [], work)
+    runner.run(plans, 1, "cpu", lambda event, row, detail: events.append((event, row.key)))
+    assert [k for e, k in events if e == "start"] == [row_dir.name]
+    assert sum(e == "cached" for e, _ in events) == len({r.key for rows in plans.values() for r in rows}) - 1
+    log = (row_dir / "ablate.log").read_text()
+    assert log.count("$ smv2d train") == 2 and "trained 4 iterations" in log  # resumed: nothing retrained
