@@ -68,8 +68,9 @@ def csv_frame(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[str, 
     return pd.DataFrame(records)
 
 
-def plot(spec: AblationSpec, frame: pd.DataFrame, path: Path, title: str) -> Path:
-    """Bars = ours, one panel per metric; the paper's values as diamonds on a second axis (other data, other scale)."""
+def plot(spec: AblationSpec, frame: pd.DataFrame, path: Path, title: str, noise: Mapping[str, float] | None = None) -> Path:
+    """Bars = ours (with the seed noise as error bars where measured), one panel per metric; the paper's values
+    as diamonds on a second axis (other data, other scale)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -79,7 +80,8 @@ def plot(spec: AblationSpec, frame: pd.DataFrame, path: Path, title: str) -> Pat
     fig, axes = plt.subplots(1, len(spec.metrics), figsize=(3.2 + 1.1 * len(frame) * len(spec.metrics), 3.6), squeeze=False)
     for ax, m in zip(axes[0], spec.metrics):
         ours = frame[f"{m} (ours)"].astype(float).fillna(0.0)
-        ax.bar(range(len(frame)), ours, color="#4c72b0", label="ours (measured)")
+        err = (noise or {}).get(m)
+        ax.bar(range(len(frame)), ours, color="#4c72b0", yerr=err, capsize=4 if err else 0)
         ax.set_xticks(range(len(frame)), labels, rotation=30, ha="right", fontsize=8)
         ax.set_ylabel(f"{m} ours" + (" (%)" if m in PERCENT else ""))
         paper = pd.to_numeric(frame[f"{m} (paper)"], errors="coerce")
@@ -135,8 +137,10 @@ def write_report(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[st
               _markdown(pd.DataFrame({"Row": [t[0] for t in timing],
                                       "Wall time (min)": ["-" if t[1] is None else f"{t[1] / 60:.1f}" for t in timing]})),
               "", "Rows shared with another table (the same resolved config) ran once; their time appears in each.", ""]
+    profile = str(provenance.get("profile", "")).split(":")[0]
     figure = plot(spec, frame, out_dir / "figures" / f"ablation_{spec.name}.png",
-                  f"{table.title} ({spec.name}), profile {provenance.get('profile')}: bars ours, diamonds paper")
+                  f"{table.title} ({spec.name}), profile {profile}: bars = ours (seed noise as error bars), "
+                  "diamonds = paper (nuScenes val)", noise)
     lines += [f"![{table.title}](figures/{figure.name})", ""]
     md = atomic_write_text(out_dir / f"{spec.name}.md", "\n".join(lines))
     csv = atomic_write_text(out_dir / f"{spec.name}.csv", csv_frame(spec, rows, results, str(provenance.get("profile"))).to_csv(index=False))
