@@ -33,7 +33,7 @@ PROFILES: dict[str, Profile] = {p.name: p for p in (
             None, ("train.epochs=24",)),
     Profile("synthetic", "CPU: the default synthetic world, the synth-cpu network at 1/4 of the paper's sizes, "
                          "a fixed schedule; two seeds of the base row measure the noise",
-            "synth-cpu", ("data.dataset=synth", "train.max_iters=400", "train.warmup_iters=50",
+            "synth-cpu", ("data.dataset=synth", "train.max_iters=360", "train.warmup_iters=50",
                           "train.log_interval=20", "train.checkpoint_interval=200", "train.keep_checkpoints=1"),
             image_scale=0.25, noise_seeds=(0, 1)),
     Profile("smoke", "CI: the small synthetic world, a tiny network, a few iterations per row (numbers mean nothing)",
