@@ -7,7 +7,7 @@ from typing import List, Optional
 
 import typer
 
-from smv2d.cli.common import SetOption, console, not_built, resolve_config
+from smv2d.cli.common import SetOption, console, resolve_config
 
 DatasetOption = typer.Option(None, "--dataset", help="synth (the embedded world), nuscenes or av2 (sets data.dataset).")
 DatarootOption = typer.Option(None, "--dataroot", help="Dataset root folder (sets data.dataroot).")
@@ -94,9 +94,28 @@ def ablate(
         device, dry_run, print_commands, collect, console)
 
 
-def bench() -> None:
-    """Measure speed and memory, per module, and RoI-level against dense stereo."""
-    not_built("bench", 7, "benchmarking")
+def bench(
+    preset: str = typer.Argument(..., help="Preset name or .toml config whose model is measured."),
+    overrides: Optional[List[str]] = SetOption,
+    device: str = typer.Option("cpu", help="cpu or cuda."),
+    image_size: Optional[str] = typer.Option(None, "--image-size", help="Input WxH, e.g. 704x256 (sets data.image_size)."),
+    warmup: int = typer.Option(2, "--warmup", help="Frames run before timing starts."),
+    iters: int = typer.Option(20, "--iters", help="Timed frames (median and spread over these)."),
+    rois: int = typer.Option(300, "--rois", help="RoIs per frame given to the 3D stage."),
+    compare: Optional[str] = typer.Option(None, "--compare", help="Extra variants, comma-separated: preset names or overrides joined by + (model.query=mono+model.fusion=avg)."),
+    sweep: bool = typer.Option(True, "--sweep/--no-sweep", help="Also measure RoI vs dense stereo cost volumes over image sizes, strides and RoI counts."),
+    out: Path = typer.Option(Path("reports"), "--out", help="Folder for bench.md, bench.csv and the scaling plot."),
+) -> None:
+    """Measure speed and memory, per module, and RoI-level against dense stereo (writes reports/bench.md/.csv)."""
+    from smv2d.bench.run import bench as run
+
+    extra = [f"data.image_size={image_size}"] if image_size else []
+    cfg = resolve_config(preset, [*extra, *(overrides or [])])
+    result = run(cfg, device, iters, warmup, rois, (compare or "").split(","), sweep, out,
+                 log=lambda m: console.print(m, highlight=False))
+    r = result["ratios"]
+    console.print(f"FPS full {r['fps_full']:.2f}, 3D stage {r['fps_3d']:.2f}; stereo overhead (3D stage) "
+                  f"{100 * r.get('stereo_overhead_3d', float('nan')):+.1f} %; report {result['files']['md']}")
 
 
 def viz(

@@ -82,10 +82,6 @@ def test_config_diff(capsys):
     assert code == 0 and "model.decoder_frames" in out and "data.image_size" in out and "model.fusion" not in out
 
 
-@pytest.mark.parametrize("argv", [["bench"]])
-def test_unbuilt_commands_say_so_and_fail(argv, capsys):
-    code, _, err = run(argv, capsys)
-    assert code == 1 and "is not built yet" in err
 
 
 def test_usage_error_exits_2(capsys):

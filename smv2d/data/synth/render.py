@@ -75,7 +75,7 @@ def _intersect(solid: _Solid, origin: np.ndarray, dirs: np.ndarray):
     tfar = tmax.min(axis=1)
     hit = (tnear <= tfar) & (tnear > 1e-3)
     axis = tmin.argmax(axis=1)
-    p = o + tnear[:, None] * d
+    p = o + np.where(hit, tnear, 0.0)[:, None] * d  # rays that miss have an infinite tnear
     return tnear, hit, axis, p
 
 
