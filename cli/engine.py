@@ -99,7 +99,7 @@ def bench(
     overrides: Optional[List[str]] = SetOption,
     device: str = typer.Option("cpu", help="cpu or cuda."),
     image_size: Optional[str] = typer.Option(None, "--image-size", help="Input WxH, e.g. 704x256 (sets data.image_size)."),
-    warmup: int = typer.Option(2, "--warmup", help="Frames run before timing starts."),
+    warmup: int = typer.Option(1, "--warmup", help="Frames run before timing starts."),
     iters: int = typer.Option(20, "--iters", help="Timed frames (median and spread over these)."),
     rois: int = typer.Option(300, "--rois", help="RoIs per frame given to the 3D stage."),
     compare: Optional[str] = typer.Option(None, "--compare", help="Extra variants, comma-separated: preset names or overrides joined by + (model.query=mono+model.fusion=avg)."),

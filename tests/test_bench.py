@@ -82,6 +82,32 @@ def test_fixed_proposals_are_inside_the_image_and_split_over_views():
     assert (boxes[:, 2:] > boxes[:, :2]).all()
 
 
+def test_memoised_image_stage_runs_the_backbone_once_per_batch(nuscenes_world):
+    from smv2d.bench.run import memoise_image_stage
+    from smv2d.data.loader import TorchDataset, collate
+    from smv2d.data.nuscenes_dataset import NuScenesDataset
+    from smv2d.data.synth.nuscenes_writer import VERSION
+    from smv2d.model.build import build_model
+
+    cfg = apply_overrides(PRESETS["synth-cpu"], TINY)
+    model = build_model(cfg).eval()
+    ds = TorchDataset(NuScenesDataset(nuscenes_world, VERSION, "synth_train"), cfg.data.image_size)
+    b0, b1 = collate([ds[0]]), collate([ds[1]])
+    calls = []
+    body = model.backbone.body.forward
+    model.backbone.body.forward = lambda x: calls.append(1) or body(x)
+    undo = memoise_image_stage(model)
+    with torch.no_grad():
+        first = model(b0, None)["detections"][0]
+        model(b1, None), model(b0, None), model(b1, None)
+        again = model(b0, None)["detections"][0]
+    assert len(calls) == 2 and torch.equal(torch.as_tensor(first.scores), torch.as_tensor(again.scores))
+    undo()
+    with torch.no_grad():
+        model(b0, None)
+    assert len(calls) == 3
+
+
 def test_compare_accepts_presets_and_overrides_and_names_bad_ones():
     base = PRESETS["synth-cpu"]
     (n1, c1), (n2, c2) = parse_compare(base, ["model.query=mono+model.fusion=avg", "stereomv2d-t-r50"])
@@ -105,6 +131,7 @@ def test_a_tiny_bench_writes_every_section(tmp_path, capsys):
     assert mem["train_step_mb"] > mem["inference_mb"] > 0
     assert [row["rois"] for row in result["scaling_rois"]] == [50, 100, 150, 300, 450]
     assert [row["D"] for row in result["scaling_depths"]] == [4, 8, 16, 32]
+    assert math.isnan(result["memory"]["MV2D (query=mono)"]["inference_mb"])
     assert {(row["image_size"], row["stride"], row["rois"]) for row in result["sweep"]} >= {("704x256", 16, 450)}
     md = (tmp_path / "bench.md").read_text()
     for section in ("## Provenance", "## Headline", "## Per-module latency", "## Peak memory",

@@ -47,7 +47,7 @@ def test_default_world_is_generated_once_and_regenerated_on_a_version_change(tmp
 
 
 def test_synth_preset_opens_the_default_world(monkeypatch):
-    monkeypatch.setattr(dw, "DEFAULT_WORLD", TINY)
+    monkeypatch.setitem(dw.WORLDS, "default", TINY)
     cfg = PRESETS["synth-cpu"]
     ds = build_dataset(cfg.data, cfg.data.val_split, progress=False)
     assert len(ds) == 2 and ds[1].previous is not None

@@ -13,6 +13,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import queue
 import shlex
 import subprocess
 import sys
@@ -57,11 +58,8 @@ class PlannedRow:
     work_dir: Path
     row_diff: tuple[str, ...] = ()
     """What this row changes from the profile's starting config (the ablation itself)."""
-
-    @property
-    def is_noise(self) -> bool:
-        """An extra seed of the base row, run only to measure seed noise."""
-        return self.seed != to_dict(get_preset(self.preset))["train"]["seed"] and self.row.is_base
+    is_noise: bool = False
+    """An extra seed of the default row, run only to measure the seed noise."""
 
     def train_command(self, device: str = "auto") -> list[str]:
         return ["smv2d", "train", self.preset, *sum((["--set", o] for o in self.overrides), []),
@@ -119,13 +117,14 @@ def plan(specs: list[AblationSpec], profile: Profile, overrides: list[str], work
         for row in spec.rows:
             cfg = apply_overrides(start, _scaled(row.overrides, profile.image_scale))
             seeds = [cfg.train.seed] + ([s for s in profile.noise_seeds if s != cfg.train.seed] if row.is_base else [])
-            for seed in seeds:
+            for n, seed in enumerate(seeds):
                 seeded = apply_overrides(cfg, [f"train.seed={seed}"])
                 key = config_key(seeded)
                 seeded = dataclasses.replace(seeded, name=f"ablate-{profile.name}-{key}")
                 row_diff = tuple(o for o in config_diff(start, seeded) if not o.startswith("name="))
                 rows.append(PlannedRow(spec.name, row, seed, seeded, preset,
-                                       tuple(config_diff(get_preset(preset), seeded)), key, work_root / key, row_diff))
+                                       tuple(config_diff(get_preset(preset), seeded)), key, work_root / key, row_diff,
+                                       is_noise=n > 0))
         out[spec.name] = rows
     return out
 
@@ -174,10 +173,12 @@ def read_result(row: PlannedRow) -> dict[str, Any] | None:
     return measured
 
 
-def _run_row(row: PlannedRow, device: str, threads: int) -> float:
+def _run_row(row: PlannedRow, device: str, threads: int, gpu: int | None = None) -> float:
     """Train + evaluate one row in child processes (the same command lines as --print-commands); returns seconds."""
     row.work_dir.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+    if gpu is not None:
+        env["CUDA_VISIBLE_DEVICES"] = str(gpu)
     log = row.work_dir / "ablate.log"
     start = time.perf_counter()
     exe = [sys.executable, "-m", "smv2d.cli.app"]
@@ -210,19 +211,32 @@ def run(plans: dict[str, list[PlannedRow]], jobs: int = 1, device: str = "auto",
             notify("cached", r, "")
     threads = max(1, (os.cpu_count() or 1) // max(1, jobs))
     failures: list[AblationError] = []
+    gpus = _visible_gpus() if device != "cpu" else 0
+    slots: queue.Queue[int] = queue.Queue()
+    for slot in range(max(1, jobs)):
+        slots.put(slot)
 
     def work(r: PlannedRow) -> None:
+        slot = slots.get()  # with several GPUs, concurrent rows go to different ones
         notify("start", r, "")
         try:
-            seconds = _run_row(r, device, threads)
+            seconds = _run_row(r, device, threads, slot % gpus if gpus > 1 else None)
             notify("done", r, f"{seconds / 60:.1f} min")
         except AblationError as e:
             failures.append(e)
             notify("failed", r, str(e))
+        finally:
+            slots.put(slot)
 
     with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
         list(pool.map(work, todo))
     return failures
+
+
+def _visible_gpus() -> int:
+    import torch
+
+    return torch.cuda.device_count() if torch.cuda.is_available() else 0
 
 
 def write_row_configs(plans: dict[str, list[PlannedRow]]) -> None:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import platform
+import time
 import warnings
 from contextlib import ExitStack
 from datetime import datetime, timezone
@@ -49,7 +50,7 @@ MODULES = ("backbone", "FPN", "2D detector", "RoIAlign", "RoI features + PE", "m
 STEREO_MODULES = ("MASM", "RTSM", "gating")
 SCALING_ROIS = (50, 100, 150, 300, 450)
 SCALING_DEPTHS = (4, 8, 16, 32)
-SWEEP_SIZES = ((704, 256), (1408, 512), (1600, 640))
+SWEEP_SIZES = ((704, 256), (1600, 640))
 SWEEP_STRIDES = (16, 8)
 SWEEP_ROIS = (50, 150, 450)
 
@@ -101,16 +102,25 @@ def fixed_proposals(image_size: tuple[int, int], views: int, total: int, seed: i
     return select
 
 
+def _fingerprint(x: Any) -> tuple:
+    """A content key for an input batch (the model normalises its images into a new tensor on every call, so
+    identity cannot serve): shape and two sums over a strided subset."""
+    t = x if torch.is_tensor(x) else next(iter(x.values()))
+    flat = t.detach().flatten()
+    sub = flat[:: max(1, flat.numel() // 4096)].double()
+    return tuple(t.shape), float(sub.sum()), float(sub.abs().sum())
+
+
 def memoise_image_stage(model) -> Callable[[], None]:
-    """Make the backbone and the 2D detector return their first output for each input batch (keyed by the
-    image tensor), so that repeated frames time the 3D stage alone. Returns the undo."""
-    cache: dict[tuple[str, int], Any] = {}
+    """Make the backbone and the 2D detector return their first output for each input batch (keyed by its
+    content), so that repeated frames time the 3D stage alone. Returns the undo."""
+    cache: dict[tuple, Any] = {}
 
     def memo(module, name):
         forward = module.forward
 
         def call(x, *args, **kwargs):
-            key = (name, id(x) if torch.is_tensor(x) else id(next(iter(x.values()))))
+            key = (name, _fingerprint(x))
             if key not in cache:
                 cache[key] = forward(x, *args, **kwargs)
             return cache[key]
@@ -153,7 +163,7 @@ def _frames(cfg: ExperimentConfig, progress: bool) -> tuple[dict, dict]:
     return collate([ds[0]]), collate([ds[1]])
 
 
-def bench(cfg: ExperimentConfig, device: str = "cpu", iters: int = 20, warmup: int = 2, rois: int = 300,
+def bench(cfg: ExperimentConfig, device: str = "cpu", iters: int = 20, warmup: int = 1, rois: int = 300,
           compare: list[str] | None = None, sweep: bool = True, out_dir: Path | None = Path("reports"),
           progress: bool = True, log: Callable[[str], None] = print) -> dict[str, Any]:
     if iters < 1 or warmup < 0 or rois < 1:
@@ -161,6 +171,8 @@ def bench(cfg: ExperimentConfig, device: str = "cpu", iters: int = 20, warmup: i
     dev = torch.device(device)
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ConfigError("--device cuda: no CUDA device is visible; use --device cpu")
+    started = time.perf_counter()
+    clock = lambda: f"{time.perf_counter() - started:.0f} s"  # noqa: E731
     warnings.filterwarnings("ignore", message="model.frozen_bn = true without model.pretrained")  # weights are irrelevant here
     torch.manual_seed(0)
     b0, b1 = (to_device(b, dev) for b in _frames(cfg, progress))
@@ -188,7 +200,7 @@ def bench(cfg: ExperimentConfig, device: str = "cpu", iters: int = 20, warmup: i
 
         # -- latency: the main model's full pipeline and every variant's 3D stage, interleaved -------
         log(f"latency: {warmup} warm-up + {iters} frames of the full pipeline and of the 3D stage of "
-            f"{len(variants) - 1} variant(s), {rois} RoIs per frame")
+            f"{len(variants) - 1} variant(s), {rois} RoIs per frame ({clock()})")
         with ExitStack() as timing, torch.no_grad():
             for i, v in enumerate(variants):
                 if i > 0:  # the variants differ in the 3D stage only: time that, on memoised image features
@@ -211,30 +223,32 @@ def bench(cfg: ExperimentConfig, device: str = "cpu", iters: int = 20, warmup: i
             results["variants"][v.name] = {"modules": summary, "config": to_dict(v.cfg)["model"]}
 
         # -- memory: inference and one training step ------------------------------------------
-        log("memory: inference and a training step per variant")
-        for v in variants:
+        log(f"memory: inference of the main model, a training step per variant ({clock()})")
+        for i, v in enumerate(variants):
             m = v.model
-            with torch.no_grad():
-                infer = peak_allocated_mb(lambda: m(b1, memories[v.name]), dev)
+            infer = float("nan")
+            if i == 0:  # the variants' inference differs by the 3D stage's few MiB; the training step is what counts
+                with torch.no_grad():
+                    infer = peak_allocated_mb(lambda: m(b1, memories[v.name]), dev)
             m.train()
 
-            def step():
+            def step():  # from a zero-grad state: the gradient buffers are part of the peak
                 out = m(b1, memories[v.name])
                 out["losses"]["loss"].backward()
 
-            step()  # the first step allocates the .grad buffers; measure a steady one
-            m.zero_grad(set_to_none=False)
             train = peak_allocated_mb(step, dev)
             m.zero_grad(set_to_none=True)
             m.eval()
             results["memory"][v.name] = {"inference_mb": infer, "train_step_mb": train}
 
         # -- scaling of the 3D stage (backbone and detector outputs cached) -----------------------
-        log("scaling: 3D-stage latency against RoIs and D")
+        log(f"scaling: 3D-stage latency against RoIs and D ({clock()})")
         torch.manual_seed(0)
         fresh = build_model(cfg).to(dev).eval()  # not instrumented
         stack.callback(memoise_image_stage(fresh))
-        n_iters, n_warm = min(iters, 3), min(warmup, 1)
+        with torch.no_grad():
+            fresh(b0, None), fresh(b1, None)  # fill the memo with both frames' image features
+        n_iters, n_warm = min(iters, 2), 0  # computing the previous frame's memory is the warm-up
         results["scaling_rois"] = [
             {"rois": n, **_three_d_stage(fresh, b0, b1, fixed_proposals(cfg.data.image_size, views, n), dev, n_iters, n_warm)}
             for n in SCALING_ROIS]
@@ -253,9 +267,10 @@ def bench(cfg: ExperimentConfig, device: str = "cpu", iters: int = 20, warmup: i
 
     # -- RoI cost volume against the dense plane sweep --------------------------------------------
     if sweep and base_stereo:
-        log("cost volumes: RoI-level (RTSM) against a dense plane sweep")
+        log(f"cost volumes: RoI-level (RTSM) against a dense plane sweep ({clock()})")
         results["sweep"] = cost_volume_sweep(variants[0].model, b1, cfg, dev, 1 if dev.type == "cpu" else min(iters, 5))
     results["ratios"] = _ratios(results, variants)
+    log(f"measured in {clock()}")
     results["provenance"] = {
         "preset": cfg.name, "image_size": "x".join(map(str, cfg.data.image_size)), "backbone": cfg.model.backbone,
         "detector": cfg.model.detector, "stereo_depths": cfg.model.stereo_depths,

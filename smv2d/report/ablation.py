@@ -16,6 +16,12 @@ from smv2d.report.metrics import ORACLE_WORDING, _fmt, _markdown
 from smv2d.utils.io import atomic_path, atomic_write_text
 
 PERCENT = ("mAP", "NDS")
+UNITS = {"Memory": " MiB", "FPS": ""}
+MEASURED_HOW = {
+    "Memory": "Memory (ours) is the peak memory of the row's training process in MiB: CUDA max allocated on a GPU, "
+              "the process's peak RSS on a CPU (so it includes the data pipeline and the weights).",
+    "FPS": "FPS (ours) is the evaluation's frames per second of the full pipeline (batch 1, the eval device).",
+}
 """Metrics the evaluator gives as fractions and the paper's ablation tables print as percentages."""
 INDEX_BEGIN, INDEX_END = "<!-- ablations:begin -->", "<!-- ablations:end -->"
 
@@ -46,7 +52,7 @@ def table_frame(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[str
         rec = {c: r.row.paper.get(c, r.row.label if c == spec.label_columns[0] else "") for c in spec.label_columns}
         for m in spec.metrics:
             rec[f"{m} (paper)"] = r.row.paper.get(m)
-            rec[f"{m} (ours)"] = round(measured_value(results.get(r.key), m), 2)
+            rec[f"{m} (ours{', ' + UNITS[m].strip() if UNITS.get(m) else ''})"] = round(measured_value(results.get(r.key), m), 2)
         rec["default"] = "yes" if r.row.is_base else ""
         records.append(rec)
     return pd.DataFrame(records)
@@ -79,11 +85,11 @@ def plot(spec: AblationSpec, frame: pd.DataFrame, path: Path, title: str, noise:
     labels = [" / ".join(str(frame.iloc[i][c]) for c in spec.label_columns if str(frame.iloc[i][c])) for i in range(len(frame))]
     fig, axes = plt.subplots(1, len(spec.metrics), figsize=(3.2 + 1.1 * len(frame) * len(spec.metrics), 3.6), squeeze=False)
     for ax, m in zip(axes[0], spec.metrics):
-        ours = frame[f"{m} (ours)"].astype(float).fillna(0.0)
+        ours = frame[next(c for c in frame.columns if c.startswith(f"{m} (ours"))].astype(float).fillna(0.0)
         err = (noise or {}).get(m)
         ax.bar(range(len(frame)), ours, color="#4c72b0", yerr=err, capsize=4 if err else 0)
         ax.set_xticks(range(len(frame)), labels, rotation=30, ha="right", fontsize=8)
-        ax.set_ylabel(f"{m} ours" + (" (%)" if m in PERCENT else ""))
+        ax.set_ylabel(f"{m} ours" + (" (%)" if m in PERCENT else UNITS.get(m, "")))
         paper = pd.to_numeric(frame[f"{m} (paper)"], errors="coerce")
         if paper.notna().any():
             twin = ax.twinx()
@@ -124,6 +130,7 @@ def write_report(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[st
         lines += ["**Measured on the synthetic world: our numbers are not comparable with the paper's; only the "
                   "ordering of rows can be compared, and only where it exceeds the seed noise.**", ""]
     lines += ["## Table", "", _markdown(frame), ""]
+    lines += [MEASURED_HOW[m] for m in spec.metrics if m in MEASURED_HOW] + ([""] if set(spec.metrics) & set(MEASURED_HOW) else [])
     if noise:
         seeds = sorted({r.seed for r in rows if r.row.is_base})
         lines += [f"Seed noise (the default row trained with seeds {', '.join(map(str, seeds))}; half the spread): "

@@ -92,7 +92,8 @@ def write_bench_report(results: Mapping[str, Any], out_dir: Path) -> dict[str, P
               "backbone and 2D detector outputs are memoised and their 3D stage is timed, interleaved with the "
               "main model's frames.", "",
               "## Peak memory (MiB above the weights)", "",
-              _markdown(pd.DataFrame([{"variant": n, "inference": round(m["inference_mb"], 1),
+              "A training step is measured from a zero-grad state, so its peak includes the gradient buffers.", "",
+              _markdown(pd.DataFrame([{"variant": n, "inference": "-" if math.isnan(m["inference_mb"]) else round(m["inference_mb"], 1),
                                        "training step": round(m["train_step_mb"], 1)}
                                       for n, m in results["memory"].items()])), ""]
     if results["scaling_rois"]:
