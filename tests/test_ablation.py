@@ -89,6 +89,15 @@ def test_printed_commands_rebuild_each_rows_config(profile, capsys):
         assert argv[argv.index("--work-dir") + 1].endswith(key)
 
 
+def test_row_keys_ignore_the_name_the_bookkeeping_and_defaults():
+    cfg = get_preset("synth-cpu")
+    same = apply_overrides(cfg, ["name=other", "train.log_interval=3", "data.num_workers=0",
+                                 f"model.fusion={cfg.model.fusion}"])
+    assert config_key(same) == config_key(cfg)
+    assert config_key(apply_overrides(cfg, ["model.fusion=avg"])) != config_key(cfg)
+    assert config_key(apply_overrides(cfg, ["train.seed=1"])) != config_key(cfg)
+
+
 def _spec(tmp_path, body, name="mine"):
     path = tmp_path / f"{name}.toml"
     path.write_text('table = 5\ntitle = "t"\nbase = "stereomv2d-s-r50"\nmetrics = ["mAP", "NDS"]\n' + body)

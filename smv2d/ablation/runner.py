@@ -74,12 +74,12 @@ class PlannedRow:
 
 
 def config_key(cfg: ExperimentConfig) -> str:
-    """Hash of everything that changes what is trained and measured (not the name or the bookkeeping)."""
-    d = to_dict(cfg)
-    d["name"] = ""
-    for section, name in BOOKKEEPING:
-        d[section].pop(name, None)
-    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+    """Hash of what changes what is trained and measured: the fields that differ from the defaults (so that a
+    field added to smv2d later, at its default, keeps existing keys), without the name and the bookkeeping."""
+    default, d = to_dict(ExperimentConfig()), to_dict(cfg)
+    changed = {f"{section}.{k}": v for section in ("data", "model", "train", "eval") for k, v in d[section].items()
+               if (section, k) not in BOOKKEEPING and default[section][k] != v}
+    return hashlib.sha256(json.dumps(changed, sort_keys=True).encode()).hexdigest()[:12]
 
 
 def config_diff(base: ExperimentConfig, cfg: ExperimentConfig) -> list[str]:
