@@ -289,24 +289,8 @@ def bench(cfg: ExperimentConfig, device: str = "cpu", iters: int = 20, warmup: i
 
 def _route(timer: ModuleTimer, roi_align, post) -> None:
     """Point the module-level functions (RoIAlign, post-processing) at this variant's timer."""
-
-    def timed(fn, name):
-        def call(*a, **k):
-            if timer._current is None:
-                return fn(*a, **k)
-            synchronize(timer.device)
-            import time
-
-            start = time.perf_counter()
-            try:
-                return fn(*a, **k)
-            finally:
-                synchronize(timer.device)
-                timer._current[name] = timer._current.get(name, 0.0) + time.perf_counter() - start
-        return call
-
-    roi_features_module.roi_align = timed(roi_align, "RoIAlign")
-    stereomv2d_module.postprocess = timed(post, "post-processing")
+    roi_features_module.roi_align = timer.timed(roi_align, "RoIAlign")
+    stereomv2d_module.postprocess = timer.timed(post, "post-processing")
 
 
 def _three_d_stage(model, b0, b1, select, dev, iters, warmup) -> dict[str, float]:

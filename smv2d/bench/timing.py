@@ -27,22 +27,24 @@ class ModuleTimer:
         self._current: dict[str, float] | None = None
         self._undo: list[Callable[[], None]] = []
 
-    def wrap(self, owner: Any, attr: str, name: str) -> None:
-        original = getattr(owner, attr)
-        had_own = attr in vars(owner) if hasattr(owner, "__dict__") else False
-
-        def timed(*args, **kwargs):
+    def timed(self, fn: Callable, name: str) -> Callable:
+        """``fn`` with its wall time added to ``name`` while a frame is open (a pass-through otherwise)."""
+        def call(*args, **kwargs):
             if self._current is None:
-                return original(*args, **kwargs)
+                return fn(*args, **kwargs)
             synchronize(self.device)
             start = time.perf_counter()
             try:
-                return original(*args, **kwargs)
+                return fn(*args, **kwargs)
             finally:
                 synchronize(self.device)
                 self._current[name] = self._current.get(name, 0.0) + time.perf_counter() - start
+        return call
 
-        setattr(owner, attr, timed)
+    def wrap(self, owner: Any, attr: str, name: str) -> None:
+        original = getattr(owner, attr)
+        had_own = attr in vars(owner) if hasattr(owner, "__dict__") else False
+        setattr(owner, attr, self.timed(original, name))
         self._undo.append(lambda: setattr(owner, attr, original) if had_own else delattr(owner, attr))
 
     def restore(self) -> None:
