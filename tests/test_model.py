@@ -155,6 +155,17 @@ def test_pair_mode_runs_the_previous_frame_without_gradients(source):
     assert grad_norm(model.rtsm) > 0
 
 
+def test_the_backbone_builds_only_the_fpn_levels_asked_for(source):
+    """With the oracle detector the 3D stage's level suffices: (8, 16) builds no ResNet stage 4 and no p5."""
+    model = build_model(tiny_config(**{"model.fpn_strides": (8, 16)}))
+    assert not any(name.startswith("body.layer4") for name, _ in model.backbone.named_parameters())
+    b0, _ = _batches(str(source.dataroot), (128, 64))
+    out = model(b0, None)
+    assert list(model.backbone(torch.zeros(1, 3, 64, 128))) == ["p3", "p4"]
+    out["losses"]["loss"].backward()
+    assert math.isfinite(out["losses"]["loss"].item()) and grad_norm(model.backbone.body.layer3) > 0
+
+
 def test_a_tiny_model_overfits_synthetic_samples(source):
     """Frame 0 gives the memory, frame 1 is trained with it (the stereo branch active): the total loss
     (2 decoder layers, oracle proposals, frozen random trunk) falls at least 10x."""

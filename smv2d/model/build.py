@@ -26,7 +26,7 @@ def build_model(cfg: ExperimentConfig, num_classes: int = len(CLASS_NAMES)) -> S
                       "to train from scratch", stacklevel=2)
     C, D = m.fpn_channels, m.embed_dims
     return StereoMV2D(
-        backbone=build_backbone(m, strides=(8, 16, 32)),  # p3-p5: what the 2D detectors and the 3D stage read
+        backbone=build_backbone(m, strides=m.fpn_strides),
         detector2d=build_detector2d(m, num_classes, cfg.data.image_size),
         roi_features=RoIFeatures(m.roi_size, m.feature_stride,
                                  RoIPositionEmbedding(C, m.pe_depth_bins, m.pe_depth_range, pcr, m.roi_size)),
