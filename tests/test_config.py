@@ -117,7 +117,6 @@ def test_override_coercion(override, field, value):
     ("model.num_heads=3", "not divisible by num_heads"),
     ("train.epochs=0", "set epochs > 0 or train.max_iters > 0"),
     ("name=a b", "only letters, digits"),
-    ("model.fpn_strides=8,16", "the faster_rcnn detector reads strides 8, 16 and 32"),
     ("model.fpn_strides=8,32", "must contain model.feature_stride \\(16\\)"),
     ("model.fpn_strides=16,64", "must be distinct FPN strides"),
 ])

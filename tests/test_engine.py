@@ -122,9 +122,10 @@ def test_nan_loss_stops_with_a_clear_error_and_keeps_the_last_good_checkpoint(nu
 
     def poisoned(*args, **kwargs):
         out = forward(*args, **kwargs)
-        calls["n"] += 1
-        if calls["n"] == 3:
-            out["losses"]["loss"] = out["losses"]["loss"] * float("nan")
+        if kwargs.get("compute_loss") is not False:  # not pair mode's previous-frame pass
+            calls["n"] += 1
+            if calls["n"] == 3:
+                out["losses"]["loss"] = out["losses"]["loss"] * float("nan")
         return out
 
     monkeypatch.setattr(trainer.model, "forward", poisoned)
@@ -132,6 +133,20 @@ def test_nan_loss_stops_with_a_clear_error_and_keeps_the_last_good_checkpoint(nu
         trainer.run()
     assert int(load_checkpoint(tmp_path / "w" / "latest.pth")["iteration"]) == 2
     assert not (tmp_path / "w" / "iter_0000004.pth").exists()
+
+
+@pytest.mark.parametrize("query, reads_history", [("mono", False), ("mixed", True)])
+def test_pair_mode_runs_the_previous_frame_only_for_a_model_that_reads_it(query, reads_history, nuscenes_world, tmp_path,
+                                                                          monkeypatch):
+    cfg = tiny(nuscenes_world, "nuscenes", "train.mode=pair", f"model.query={query}", "train.max_iters=3")
+    trainer = Trainer(cfg, tmp_path / "w", progress=False)
+    calls = []
+    previous = trainer.model.memory_from_previous
+    monkeypatch.setattr(trainer.model, "memory_from_previous", lambda batch: calls.append(1) or previous(batch))
+    trainer.run()
+    assert trainer.needs_previous is reads_history and bool(calls) is reads_history
+    with_history = next(i for i in range(len(trainer.dataset)) if trainer.dataset[i]["previous"] is not None)
+    assert ("images" in trainer.dataset[with_history]["previous"]) is reads_history
 
 
 def test_bad_checkpoints(nuscenes_world, tmp_path, capsys):

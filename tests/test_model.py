@@ -164,6 +164,8 @@ def test_the_backbone_builds_only_the_fpn_levels_asked_for(source):
     assert list(model.backbone(torch.zeros(1, 3, 64, 128))) == ["p3", "p4"]
     out["losses"]["loss"].backward()
     assert math.isfinite(out["losses"]["loss"].item()) and grad_norm(model.backbone.body.layer3) > 0
+    frcnn = build_model(tiny_config(**{"model.fpn_strides": (8, 16), "model.detector": "faster_rcnn"}))
+    assert list(frcnn.backbone.strides.values()) == [8, 16, 32]  # the detector's own levels are always built
 
 
 def test_a_tiny_model_overfits_synthetic_samples(source):

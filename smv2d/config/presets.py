@@ -34,10 +34,19 @@ RELEASED_CODE = {
 }
 
 # A small CPU configuration for the synthetic world: ResNet-18 trained from scratch, 352x128, a narrow
-# 3D stage, and the oracle 2D detector (projected GT boxes, 5 % jitter, 5 % drops): on 2 CPU cores a
-# 3D-only run of 10 epochs takes about 15 minutes (README, benchmark), where a Faster R-CNN trained from
-# scratch would not yet give usable proposals. The Faster R-CNN settings are DESIGN.md's light CPU
-# ones (300 RPN proposals, 64 sampled RoIs, a 256-d box head) for `--set model.detector=faster_rcnn`.
+# 3D stage reading the stride-8 level (objects are a few pixels tall here; ResNet stage 4 is not built,
+# as nothing reads it with the oracle), and the oracle 2D detector (projected GT boxes, 5 % jitter, 5 %
+# drops), where a Faster R-CNN trained from scratch would not yet give usable proposals. Two choices
+# differ from the paper's protocol, both measured on this world (README, benchmark): `pair` mode
+# (shuffled samples, the previous frame run without gradients) instead of streaming, because one
+# process streams one scene at a time, 20 correlated frames in a row, where the released code streams
+# one scene per GPU across 8 GPUs (900 iterations: mAP 0.024 streamed vs 0.097 shuffled, mono queries);
+# and the released code's detached matching (REFERENCE.md, difference 2), because in 15 minutes the
+# matching gradient only disturbs the appearance embeddings that also seed the queries (mixed queries,
+# 900 iterations: mAP 0.045 trained vs 0.096 detached). 7 epochs take about 14 minutes on 2 cores. The
+# Faster R-CNN settings are DESIGN.md's light CPU ones (300 RPN proposals, 64 sampled RoIs, a 256-d box
+# head) for `--set model.detector=faster_rcnn` (which adds the
+# levels it reads, 8-32).
 _SYNTH_CPU = {
     "data.dataset": "synth",
     "data.version": "v1.0-synth",
@@ -49,6 +58,9 @@ _SYNTH_CPU = {
     "model.frozen_stages": 0,
     "model.frozen_bn": False,
     "model.fpn_channels": 128,
+    "model.feature_stride": 8,
+    "model.fpn_strides": (8, 16),
+    "model.detach_matching": True,
     "model.embed_dims": 128,
     "model.num_heads": 4,
     "model.ffn_dims": 512,
@@ -59,7 +71,8 @@ _SYNTH_CPU = {
     "model.box_batch_size_per_image": 64,
     "model.box_head_dims": 256,
     "model.detector": "oracle",
-    "train.epochs": 10,
+    "train.epochs": 7,
+    "train.mode": "pair",
     "train.lr": 5e-4,
     "train.backbone_lr_mult": 1.0,
     "train.warmup_iters": 100,

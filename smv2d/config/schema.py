@@ -88,8 +88,8 @@ class ModelConfig:
     feature_stride: int = 16
     """FPN level (image stride) read by the 3D stage: RoIAlign, RTSM and the decoder."""
     fpn_strides: tuple[int, ...] = (8, 16, 32)
-    """FPN levels (image strides) the backbone builds: the 2D detectors read 8, 16 and 32, the 3D stage
-    `feature_stride`. With the oracle detector only the latter is read, so (8, 16) drops ResNet stage 4."""
+    """FPN levels (image strides) the backbone builds for the 3D stage; those the 2D detector reads (8, 16, 32
+    for Faster R-CNN and YOLOX, none for the oracle) are always added. With the oracle, (8, 16) drops ResNet stage 4."""
     embed_dims: int = 256
     """Query / token width of the 3D stage (C in the paper)."""
 
@@ -193,8 +193,6 @@ class ModelConfig:
                  "model.fpn_strides", f"{list(self.fpn_strides)} must be distinct FPN strides out of 4, 8, 16, 32")
         _require(self.feature_stride in self.fpn_strides, "model.fpn_strides",
                  f"{list(self.fpn_strides)} must contain model.feature_stride ({self.feature_stride})")
-        _require(self.detector == "oracle" or {8, 16, 32} <= set(self.fpn_strides), "model.fpn_strides",
-                 f"{list(self.fpn_strides)}: the {self.detector} detector reads strides 8, 16 and 32")
         _require(0 <= self.frozen_stages <= 4, "model.frozen_stages", f"{self.frozen_stages} must be in 0..4")
         _require(self.stereo_depths >= 2, "model.stereo_depths", f"{self.stereo_depths} must be >= 2 (eq. 13 divides by D-1)")
         _require(self.stereo_alpha > 1.0, "model.stereo_alpha", f"{self.stereo_alpha} must be > 1 so that d/alpha < alpha*d")

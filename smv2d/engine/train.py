@@ -106,9 +106,11 @@ class Trainer:
         self.source = build_dataset(cfg.data, cfg.data.train_split, progress=self.info.is_main and progress)
         if self.info.world_size > len(self.source.scenes) and t.mode == "stream":
             raise ConfigError(f"{len(self.source.scenes)} training scenes cannot be streamed by {self.info.world_size} ranks")
-        self.dataset = TorchDataset(self.source, cfg.data.image_size, cfg.data.crop_bottom, previous_images=t.mode == "pair")
         self.sampler = make_sampler(self.source, t.mode, t.seed, self.info.rank, self.info.world_size)
         self.model = build_model(cfg).to(self.info.device)
+        # pair mode runs the previous frame only for a model that reads history (not query = mono, S-config)
+        self.needs_previous = t.mode == "pair" and self.model.uses_history
+        self.dataset = TorchDataset(self.source, cfg.data.image_size, cfg.data.crop_bottom, previous_images=self.needs_previous)
         if cfg.model.pretrained:
             self.model.backbone.load_pretrained(cfg.model.pretrained)
         self.net = self.model
@@ -184,6 +186,8 @@ class Trainer:
 
     def _memory_for(self, batch) -> list:
         if self.cfg.train.mode == "pair":
+            if not self.needs_previous:
+                return [None] * len(batch["scene_start"])
             return self.model.memory_from_previous(to_device(batch, self.info.device))
         return [None if start else m for start, m in zip(batch["scene_start"].tolist(), self.memory)]
 

@@ -8,7 +8,7 @@ from smv2d.config.schema import ExperimentConfig
 from smv2d.data.classes import CLASS_NAMES
 from smv2d.model.backbone import build_backbone
 from smv2d.model.decoder import SparseDecoder
-from smv2d.model.detector2d import build_detector2d
+from smv2d.model.detector2d import DETECTOR_STRIDES, build_detector2d
 from smv2d.model.gating import ConfidenceGate
 from smv2d.model.head import DetectionHead, DetectionLoss
 from smv2d.model.masm import MotionAwareSoftMatching
@@ -26,7 +26,7 @@ def build_model(cfg: ExperimentConfig, num_classes: int = len(CLASS_NAMES)) -> S
                       "to train from scratch", stacklevel=2)
     C, D = m.fpn_channels, m.embed_dims
     return StereoMV2D(
-        backbone=build_backbone(m, strides=m.fpn_strides),
+        backbone=build_backbone(m, strides=sorted(set(m.fpn_strides) | set(DETECTOR_STRIDES[m.detector]))),
         detector2d=build_detector2d(m, num_classes, cfg.data.image_size),
         roi_features=RoIFeatures(m.roi_size, m.feature_stride,
                                  RoIPositionEmbedding(C, m.pe_depth_bins, m.pe_depth_range, pcr, m.roi_size)),

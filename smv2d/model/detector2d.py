@@ -206,6 +206,10 @@ class OracleDetector(nn.Module):
         return detections, {}
 
 
+DETECTOR_STRIDES = {"faster_rcnn": (8, 16, 32), "yolox": (8, 16, 32), "oracle": ()}
+"""The FPN levels (image strides) each 2D detector reads."""
+
+
 def build_detector2d(cfg, num_classes: int, image_size: tuple[int, int]) -> nn.Module:
     """The 2D detector named by ``cfg.detector`` (a ``ModelConfig``), reading ``cfg.fpn_channels``-wide
     FPN levels named as ``smv2d.model.backbone`` does. ``image_size`` (W, H) is kept as ``.image_size``."""
