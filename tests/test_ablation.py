@@ -156,3 +156,15 @@ def test_smoke_profile_all_tables_then_cached(tmp_path, capsys):
     assert sum(e == "cached" for e, _ in events) == len({r.key for rows in plans.values() for r in rows}) - 1
     log = (row_dir / "ablate.log").read_text()
     assert log.count("$ smv2d train") == 2 and "trained 4 iterations" in log  # resumed: nothing retrained
+
+
+def test_the_reports_index_is_ordered_by_the_papers_table_numbers(tmp_path):
+    from smv2d.report.ablation import INDEX_BEGIN, INDEX_END, update_index
+
+    lines = [f"- [Table {n}: t]({name}.md) ([csv]({name}.csv)), profile smoke"
+             for n, name in (("VII", "region"), ("V", "fusion"), ("IV", "query"), ("VIII", "detector"), ("VI", "matching"))]
+    (tmp_path / "README.md").write_text(f"# Reports\n\ntext kept\n\n{INDEX_BEGIN}\n" + "\n".join(lines) + f"\n{INDEX_END}\ntail kept\n")
+    text = update_index(tmp_path, []).read_text()
+    names = [l.split("](", 1)[1].split(".md")[0] for l in text.splitlines() if l.startswith("- [Table")]
+    assert names == ["query", "fusion", "matching", "region", "detector"]
+    assert text.startswith("# Reports\n\ntext kept\n") and text.endswith("tail kept\n")

@@ -154,6 +154,17 @@ def write_report(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[st
     return md, csv, figure
 
 
+def _roman(numeral: str) -> int:
+    """'VIII' -> 8 (the index is ordered by the paper's table numbers); not a numeral -> a large number."""
+    values = {"I": 1, "V": 5, "X": 10, "L": 50}
+    if not numeral or any(c not in values for c in numeral):
+        return 10**6
+    total = 0
+    for c, nxt in zip(numeral, numeral[1:] + " "):
+        total += -values[c] if values.get(nxt, 0) > values[c] else values[c]
+    return total
+
+
 def update_index(out_dir: Path, entries: list[tuple[AblationSpec, str]]) -> Path:
     """Insert / refresh the ablation lines of ``reports/README.md`` (between markers; the rest is kept)."""
     path = Path(out_dir) / "README.md"
@@ -170,6 +181,6 @@ def update_index(out_dir: Path, entries: list[tuple[AblationSpec, str]]) -> Path
     for spec, profile in entries:
         existing[spec.name] = (f"- [{spec.paper_table.title}: {spec.title}]({spec.name}.md) "
                                f"([csv]({spec.name}.csv), [plot](figures/ablation_{spec.name}.png)), profile {profile}")
-    order = sorted(existing, key=lambda n: next((s.table for s, _ in entries if s.name == n), 99))
+    order = sorted(existing, key=lambda n: (_roman(existing[n].split("[Table ", 1)[-1].split(":", 1)[0]), n))
     block = "\n".join(existing[n] for n in order)
     return atomic_write_text(path, f"{head}{INDEX_BEGIN}\n{block}\n{INDEX_END}{tail}")
