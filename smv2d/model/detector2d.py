@@ -44,6 +44,10 @@ def _clean_targets(targets: list[dict[str, Tensor]]) -> list[dict[str, Tensor]]:
     return out
 
 
+DETECTOR_LEVELS = (8, 16, 32)
+"""The FPN levels (image strides) Faster R-CNN and YOLOX read."""
+
+
 class FasterRCNNDetector(nn.Module):
     """torchvision's RPN + RoI heads wired on our FPN levels (no second backbone).
 
@@ -51,7 +55,7 @@ class FasterRCNNDetector(nn.Module):
     objects with strides 8-32. ``rpn_pre_nms_top_n`` is per level (torchvision's semantics) and
     defaults to ``rpn_post_nms_top_n``, as mmdet's RPN (nms_pre = max_per_img = 1000)."""
 
-    def __init__(self, in_channels: int, num_classes: int, strides: tuple[int, ...] = (8, 16, 32),
+    def __init__(self, in_channels: int, num_classes: int, strides: tuple[int, ...] = DETECTOR_LEVELS,
                  rpn_pre_nms_top_n: int | None = None, rpn_post_nms_top_n: int = 1000,
                  box_batch_size_per_image: int = 512, box_head_dims: int = 1024, box_score_thresh: float = 0.05,
                  box_nms_thresh: float = 0.5, box_detections_per_img: int = 100, roi_output_size: int = 7):
@@ -106,7 +110,7 @@ class YOLOXDetector(nn.Module):
     its ``get_output_and_grid`` / ``get_losses`` so that training yields both. Its hidden width is the
     FPN width (``width = C / 256``). The extra L1 loss YOLOX switches on for its last 15 epochs is off."""
 
-    strides = (8, 16, 32)
+    strides = DETECTOR_LEVELS
 
     def __init__(self, in_channels: int, num_classes: int, score_thresh: float = 0.05, nms_thresh: float = 0.65,
                  detections_per_img: int = 100, pre_nms_top_n: int = 1000):
@@ -206,7 +210,7 @@ class OracleDetector(nn.Module):
         return detections, {}
 
 
-DETECTOR_STRIDES = {"faster_rcnn": (8, 16, 32), "yolox": (8, 16, 32), "oracle": ()}
+DETECTOR_STRIDES = {"faster_rcnn": DETECTOR_LEVELS, "yolox": YOLOXDetector.strides, "oracle": ()}
 """The FPN levels (image strides) each 2D detector reads."""
 
 

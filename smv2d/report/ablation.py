@@ -16,14 +16,19 @@ from smv2d.report.metrics import ORACLE_WORDING, _fmt, _markdown
 from smv2d.utils.io import atomic_path, atomic_write_text
 
 PERCENT = ("mAP", "NDS")
+"""Metrics the evaluator gives as fractions and the paper's ablation tables print as percentages."""
 UNITS = {"Memory": " MiB", "FPS": ""}
 MEASURED_HOW = {
     "Memory": "Memory (ours) is the peak memory of the row's training process in MiB: CUDA max allocated on a GPU, "
               "the process's peak RSS on a CPU (so it includes the data pipeline and the weights).",
     "FPS": "FPS (ours) is the evaluation's frames per second of the full pipeline (batch 1, the eval device).",
 }
-"""Metrics the evaluator gives as fractions and the paper's ablation tables print as percentages."""
 INDEX_BEGIN, INDEX_END = "<!-- ablations:begin -->", "<!-- ablations:end -->"
+
+
+def ours_column(metric: str) -> str:
+    """The table's column of our measured ``metric``, with its unit where it has one ('Memory (ours, MiB)')."""
+    return f"{metric} (ours{', ' + UNITS[metric].strip() if UNITS.get(metric) else ''})"
 
 
 def measured_value(result: Mapping[str, Any] | None, metric: str) -> float:
@@ -52,7 +57,7 @@ def table_frame(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[str
         rec = {c: r.row.paper.get(c, r.row.label if c == spec.label_columns[0] else "") for c in spec.label_columns}
         for m in spec.metrics:
             rec[f"{m} (paper)"] = r.row.paper.get(m)
-            rec[f"{m} (ours{', ' + UNITS[m].strip() if UNITS.get(m) else ''})"] = round(measured_value(results.get(r.key), m), 2)
+            rec[ours_column(m)] = round(measured_value(results.get(r.key), m), 2)
         rec["default"] = "yes" if r.row.is_base else ""
         records.append(rec)
     return pd.DataFrame(records)
@@ -85,7 +90,7 @@ def plot(spec: AblationSpec, frame: pd.DataFrame, path: Path, title: str, noise:
     labels = [" / ".join(str(frame.iloc[i][c]) for c in spec.label_columns if str(frame.iloc[i][c])) for i in range(len(frame))]
     fig, axes = plt.subplots(1, len(spec.metrics), figsize=(3.2 + 1.1 * len(frame) * len(spec.metrics), 3.6), squeeze=False)
     for ax, m in zip(axes[0], spec.metrics):
-        ours = frame[next(c for c in frame.columns if c.startswith(f"{m} (ours"))].astype(float).fillna(0.0)
+        ours = frame[ours_column(m)].astype(float).fillna(0.0)
         err = (noise or {}).get(m)
         ax.bar(range(len(frame)), ours, color="#4c72b0", yerr=err, capsize=4 if err else 0)
         ax.set_xticks(range(len(frame)), labels, rotation=30, ha="right", fontsize=8)
