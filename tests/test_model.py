@@ -36,6 +36,11 @@ AXES = [
     *[("model.stereo_depth_readout", v) for v in ("argmax", "expectation")],
     *[("model.stereo_prior", v) for v in ("weighted", "topk")],
     *[("model.gate_clamp", v) for v in (False, True)],
+    *[("model.prior_validity", v) for v in (False, True)],
+    # ours, beyond the paper
+    ("model.matching_loss_weight", 1.0), ("model.stereo_depth_loss_weight", 1.0),
+    ("model.motion_compensation", True), ("model.stereo_min_window", 4.0), ("model.stereo_lift", "mono"),
+    ("model.oracle_matching", True), ("model.oracle_prior_noise", 0.1),
 ]
 
 
@@ -82,13 +87,24 @@ def test_every_axis_value_trains_one_step(key, value, source):
     assert grad_norm(model.decoder) > 0 and grad_norm(model.head) > 0
     if m.query in ("stereo", "mixed"):
         assert "A" in out["aux"][0], "frame 1 must see the memory of frame 0"
-        assert grad_norm(model.rtsm) > 0
+        history = out["aux"][0]["history"]
+        if not m.prior_validity or m.oracle_matching:  # the literal eq. 20 / a perfect match: history exists
+            assert history.any()
+        if history.any():  # an untrained MASM leaves most rows on the dummy: no history, no stereo gradient
+            assert grad_norm(model.rtsm) > 0
         matching = grad_norm(model.masm.proj_history) + grad_norm(model.masm.proj_current)
-        if m.detach_matching:
-            assert matching == 0, "the released switch detaches the matching: its projections get no gradient"
-        else:
+        matching += float(model.masm.dustbin.grad.abs()) if model.masm.dustbin.grad is not None else 0.0
+        if m.oracle_matching:
+            assert matching == 0, "the oracle replaces MASM"
+        elif m.detach_matching and m.matching_loss_weight == 0:
+            assert matching == 0, "the released switch detaches the matching: no parameter of it gets a gradient"
+        elif history.any() or m.matching_loss_weight > 0:
             assert matching > 0
-    if m.query == "mixed" and m.fusion != "avg":
+    if m.matching_loss_weight > 0:
+        assert out["losses"]["loss_match"] > 0
+    if m.stereo_depth_loss_weight > 0:
+        assert "loss_stereo_depth" in out["losses"]
+    if m.query == "mixed" and m.fusion != "avg" and out["aux"][0]["history"].any():
         assert grad_norm(model.gate) > 0
     if m.query == "mono":
         assert grad_norm(model.rtsm) == 0
@@ -141,9 +157,41 @@ def test_inference_returns_at_most_max_boxes_and_a_memory(source):
     assert "A" not in out2["aux"][0]
 
 
+def test_detached_matching_trained_by_its_own_loss_only(source):
+    """detach_matching + the matching loss (ours): the matching learns from the NLL alone; the detection
+    losses reach none of its parameters."""
+    torch.manual_seed(0)
+    cfg = tiny_config(**{"model.detach_matching": True, "model.matching_loss_weight": 1.0})
+    model = build_model(cfg).train()
+    b0, b1 = _batches(str(source.dataroot), cfg.data.image_size)
+    with torch.no_grad():
+        memory = model(b0, None, compute_loss=False)["memory"]
+    out = model(b1, memory)
+    (out["losses"]["loss"] - out["losses"]["loss_match"]).backward(retain_graph=True)
+    assert grad_norm(model.masm.proj_history) + grad_norm(model.masm.proj_current) == 0
+    assert model.masm.dustbin.grad is None or float(model.masm.dustbin.grad.abs()) == 0
+    out["losses"]["loss_match"].backward()
+    assert grad_norm(model.masm.proj_history) + grad_norm(model.masm.proj_current) > 0
+
+
+def test_the_stereo_depth_loss_trains_the_cost_volume(source):
+    """With a correct history (oracle matching), the direct depth loss (ours) is positive and reaches the
+    cost-volume regulariser."""
+    torch.manual_seed(0)
+    cfg = tiny_config(**{"model.oracle_matching": True, "model.stereo_depth_loss_weight": 1.0})
+    model = build_model(cfg).train()
+    b0, b1 = _batches(str(source.dataroot), cfg.data.image_size)
+    with torch.no_grad():
+        memory = model(b0, None, compute_loss=False)["memory"]
+    out = model(b1, memory)
+    assert out["aux"][0]["history"].any() and out["losses"]["loss_stereo_depth"] > 0
+    out["losses"]["loss_stereo_depth"].backward()
+    assert grad_norm(model.rtsm.regularizer) > 0
+
+
 def test_pair_mode_runs_the_previous_frame_without_gradients(source):
     torch.manual_seed(0)
-    cfg = tiny_config()
+    cfg = tiny_config(**{"model.oracle_matching": True})  # a correct history, so the stereo branch is used
     model = build_model(cfg).train()
     ds = TorchDataset(source, cfg.data.image_size, previous_images=True)
     batch = collate([ds[1], ds[0]])  # sample 0 starts its scene: no previous frame

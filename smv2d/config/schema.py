@@ -168,7 +168,8 @@ class ModelConfig:
 
     # The released code's behaviours (REFERENCE.md, differences 2-7); defaults follow the paper.
     detach_matching: bool = False
-    """Released code: detach the similarity, Sinkhorn output and gate statistics (matching never trained)."""
+    """Released code: A_t, its similarity and the gate statistics carry no gradient: the detection losses never
+    reach the matching (with model.matching_loss_weight > 0 it is trained by that loss alone)."""
     sinkhorn_mode: Literal["entropic", "released"] = "entropic"
     """`entropic` log-domain Sinkhorn with a dummy column (paper) or the released softmax-with-temperature variant."""
     stereo_regularizer: Literal["cnn3d", "mlp"] = "cnn3d"
@@ -179,6 +180,34 @@ class ModelConfig:
     """Prior centre: all-row weighted sum (eq. 9) or the released top-k matches covering 90 % of the mass."""
     gate_clamp: bool = False
     """Released code: clamp the gate to [1e-3, 1 - 1e-3]."""
+
+    # Eq. 20 made effective (a fix, on by default): the literal rule rho_real <= eps never fires with Sinkhorn.
+    prior_validity: bool = True
+    """A RoI has history only if its row's argmax is a real column (not the dummy) and its eq. 9 prior lies in
+    front of the camera and projects near its RoI; otherwise the mono prior is used (eq. 20's intent). False:
+    the literal rule (history wherever rho_real > eps; priors behind the camera clamped to 0.5 m)."""
+
+    # Ours, beyond the paper (defaults keep the paper); measured in reports/stereo_ladder.md.
+    matching_loss_weight: float = 0.0
+    """Ours: weight of a SuperGlue-style negative log-likelihood on A_t from GT track identities (the previous
+    RoIs of the same object, or the dummy for a new object). 0 = the paper (matching learnt only from eq. 21)."""
+    stereo_depth_loss_weight: float = 0.0
+    """Ours: weight of a direct loss on the stereo depth (relative L1 to the matched GT object's camera depth).
+    0 = the paper."""
+    motion_compensation: bool = False
+    """Ours: move the previous centres by their predicted velocity x dt before eq. 3/9 and warp with the matched
+    object's motion in eq. 14. False = the paper's static-world alignment."""
+    stereo_min_window: float = 0.0
+    """Ours: minimum width (m) of the search window of eq. 13 (alpha is widened where alpha d - d / alpha is
+    smaller). 0 = the paper's [d / alpha, alpha d]."""
+    stereo_lift: Literal["center", "mono"] = "center"
+    """Eq. 15 lifts the stereo depth at the RoI centre (`center`, the paper) or at the mono branch's (u, v)
+    (`mono`, ours: truncated boxes' centres are not the object's)."""
+    oracle_matching: bool = False
+    """Upper bound (ours): A_t from GT track identities instead of MASM (needs GT 2D boxes: train and val)."""
+    oracle_prior_noise: float = -1.0
+    """Upper bound (ours): when >= 0, the eq. 12 prior depth of each GT-matched RoI is its GT camera depth times
+    (1 + noise x N(0, 1)); < 0 = off."""
 
     def __post_init__(self):
         positive = ("fpn_channels", "embed_dims", "max_proposals_per_view", "rpn_post_nms_top_n",
@@ -195,6 +224,10 @@ class ModelConfig:
                  f"{list(self.fpn_strides)} must contain model.feature_stride ({self.feature_stride})")
         _require(0 <= self.frozen_stages <= 4, "model.frozen_stages", f"{self.frozen_stages} must be in 0..4")
         _require(self.stereo_depths >= 2, "model.stereo_depths", f"{self.stereo_depths} must be >= 2 (eq. 13 divides by D-1)")
+        for name in ("matching_loss_weight", "stereo_depth_loss_weight", "stereo_min_window"):
+            _require(getattr(self, name) >= 0.0, f"model.{name}", f"{getattr(self, name)} must be >= 0")
+        _require(self.oracle_prior_noise < 0.0 or self.oracle_prior_noise <= 0.5, "model.oracle_prior_noise",
+                 f"{self.oracle_prior_noise}: use a relative noise in [0, 0.5], or < 0 to switch the oracle off")
         _require(self.stereo_alpha > 1.0, "model.stereo_alpha", f"{self.stereo_alpha} must be > 1 so that d/alpha < alpha*d")
         _require(self.embed_dims == self.fpn_channels, "model.embed_dims",
                  f"{self.embed_dims} must equal model.fpn_channels ({self.fpn_channels}): RoI tokens feed the decoder directly")

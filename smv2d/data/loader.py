@@ -108,6 +108,14 @@ def _boxes2d(transforms: list[ResizeCrop], gt) -> tuple[list, list, list]:
     return boxes2d, labels2d, index2d
 
 
+def instance_tensor(gt) -> torch.Tensor:
+    """(N,) int64 track identity per GT box (hashed instance token / track uuid; -1 where the dataset has none)."""
+    from smv2d.model.supervision import NO_IDENTITY, identity_hash
+
+    ids = list(gt.instance_ids) if len(gt.instance_ids) == len(gt) else [None] * len(gt)
+    return torch.tensor([identity_hash(t) if t else NO_IDENTITY for t in ids], dtype=torch.int64)
+
+
 class TorchDataset(torch.utils.data.Dataset):
     """Wraps a SceneDataset; item ``i`` is a dict of tensors (see ``frame_tensors``) plus the GT.
 
@@ -133,14 +141,18 @@ class TorchDataset(torch.utils.data.Dataset):
             prev = frame_tensors(sample.previous, self.image_size, self.crop_bottom, self.previous_images)
             transforms = prev.pop("_transforms")
             if self.previous_images:  # pair mode: the previous frame is run too (its 2D boxes feed an oracle)
-                prev["boxes2d"], prev["labels2d"], _ = _boxes2d(transforms, self.source[i - 1].gt)
+                prev_gt = self.source[i - 1].gt
+                prev["boxes2d"], prev["labels2d"], prev["boxes2d_index"] = _boxes2d(transforms, prev_gt)
+                prev["gt"] = {"centers": torch.tensor(prev_gt.centers, dtype=torch.float32).reshape(-1, 3),
+                              "instance": instance_tensor(prev_gt)}
         g = sample.gt
         return {
             "index": i, "index_in_scene": sample.index_in_scene, "scene_start": sample.is_scene_start,
             "current": cur, "previous": prev,
             "gt": {"centers": torch.tensor(g.centers, dtype=torch.float32), "sizes": torch.tensor(g.sizes, dtype=torch.float32),
                    "yaws": torch.tensor(g.yaws, dtype=torch.float32), "velocities": torch.tensor(g.velocities, dtype=torch.float32),
-                   "labels": torch.tensor(g.labels, dtype=torch.int64), "valid": torch.tensor(g.valid, dtype=torch.bool)},
+                   "labels": torch.tensor(g.labels, dtype=torch.int64), "valid": torch.tensor(g.valid, dtype=torch.bool),
+                   "instance": instance_tensor(g)},
             "boxes2d": boxes2d, "labels2d": labels2d, "boxes2d_index": index2d,
         }
 

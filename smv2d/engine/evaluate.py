@@ -1,7 +1,8 @@
 """`smv2d eval`: stream each scene of a split in order (the previous-frame memory reset at every scene
 start), write the official results (nuScenes results JSON / AV2 detections feather), run the official
-evaluator and write metrics_summary.json, metrics.md and metrics.csv (plus the depth error of the
-monocular, stereo and fused priors, and FPS)."""
+evaluator and write metrics_summary.json, metrics.md and metrics.csv (plus FPS and the temporal-stereo
+diagnostics of ``smv2d.engine.diagnostics``: a ``diagnostics`` section in metrics_summary.json and
+metrics.md, the per-RoI table in diagnostics.csv)."""
 
 from __future__ import annotations
 
@@ -13,18 +14,17 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+import pandas as pd
 import torch
 from rich.progress import track
-from torchvision.ops import box_iou
 
 from smv2d.config import ExperimentConfig, from_dict, to_dict
 from smv2d.config.schema import DataConfig
 from smv2d.data.factory import build_dataset, resolve_dataroot
 from smv2d.data.loader import SceneOrderedSampler, TorchDataset, collate
+from smv2d.engine import diagnostics
 from smv2d.engine.checkpoint import git_commit, load_checkpoint
 from smv2d.errors import CheckpointError
-from smv2d.geometry import invert_se3
 from smv2d.model.build import build_model
 from smv2d.utils.tensors import to_device
 from smv2d.utils.io import atomic_write_text
@@ -48,33 +48,6 @@ def load_model(checkpoint: str | Path, requested: ExperimentConfig | None = None
         raise CheckpointError(f"{checkpoint}: weights do not match the model of its config "
                               f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
     return model.to(device).eval(), cfg, ckpt
-
-
-def prior_depth_errors(aux: dict, item: dict, cam_to_ego: torch.Tensor) -> dict[str, list[float]]:
-    """Camera-depth error (m) of each RoI's monocular and stereo priors against the GT box its 2D box
-    overlaps most (IoU >= 0.5, same view); the stereo prior only where the RoI has history."""
-    out: dict[str, list[float]] = {"mono": [], "stereo": []}
-    boxes, views = aux["boxes"], aux["views"]
-    centers = item["gt"]["centers"].numpy()
-    for v, (gt_boxes, gt_index) in enumerate(zip(item["boxes2d"], item["boxes2d_index"])):
-        sel = (views == v).nonzero(as_tuple=True)[0]
-        if len(sel) == 0 or len(gt_boxes) == 0:
-            continue
-        iou = box_iou(boxes[sel].cpu(), gt_boxes)
-        best, arg = iou.max(dim=1)
-        ok = best >= 0.5
-        if not ok.any():
-            continue
-        c2e = cam_to_ego[v].double().numpy()
-        T = invert_se3(c2e)
-        depth = lambda p: (p @ T[:3, :3].T + T[:3, 3])[:, 2]  # noqa: E731
-        gt_depth = depth(centers[gt_index[arg[ok]].numpy()])
-        rois = sel[ok]
-        out["mono"] += np.abs(depth(aux["p_mono"][rois].double().numpy()) - gt_depth).tolist()
-        if "p_stereo" in aux:
-            has = (aux["A"][rois][:, :-1].sum(1) > 1e-6).numpy()
-            out["stereo"] += np.abs(depth(aux["p_stereo"][rois].double().numpy()) - gt_depth)[has].tolist()
-    return out
 
 
 def official_scores(fmt: str, source, items, out_dir: Path, eval_cfg=None) -> tuple[dict, dict]:
@@ -117,7 +90,7 @@ def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str 
     dataset = TorchDataset(source, cfg.data.image_size, data.crop_bottom)
     order = list(SceneOrderedSampler(source.scene_indices(), shuffle=False))
     items, memory, seconds = [], [None], 0.0
-    errors: dict[str, list[float]] = {"mono": [], "stereo": []}
+    records = []
     for i in track(order, description=f"eval {split}", disable=not progress, transient=True):
         item = dataset[i]
         batch = collate([item])
@@ -135,14 +108,19 @@ def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str 
         det = dataclasses.replace(det, **{f.name: getattr(det, f.name)[keep] for f in dataclasses.fields(det)})
         items.append((source.frame(source.entries[i][1]), det))
         aux = {k: (v.cpu() if torch.is_tensor(v) else v) for k, v in out["aux"][0].items()}
-        for k, v in prior_depth_errors(aux, item, item["current"]["cam_to_ego"]).items():
-            errors[k] += v
+        records.append(diagnostics.roi_records(aux, item, i))
     fps = len(order) / seconds if seconds > 0 else float("nan")
 
     summary, row = official_scores(fmt, source, items, out_dir, cfg.eval)
     row["FPS"] = fps
-    for k, v in errors.items():
-        row[f"depth_err_{k}"] = float(np.mean(v)) if v else float("nan")
+    table = pd.concat([r for r in records if not r.empty], ignore_index=True) if any(not r.empty for r in records) \
+        else pd.DataFrame()
+    diag = diagnostics.summarise(table)
+    row.update(diagnostics.headline(diag))
+    table.to_csv(out_dir / "diagnostics.csv", index=False)
+    summary_path = out_dir / "metrics_summary.json"
+    written = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    atomic_write_text(summary_path, json.dumps({**written, "diagnostics": diag}, indent=2))
     provenance = {
         "dataset": f"{data.dataset} ({root})", "split": split, "preset": cfg.name, "detector": cfg.model.detector,
         "checkpoint": str(checkpoint), "iteration": int(ckpt.get("iteration", 0)),
@@ -156,10 +134,11 @@ def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str 
     from smv2d.report.metrics import write_metrics
 
     per_class = {k[3:]: v for k, v in row.items() if k.startswith("AP/")}
-    write_metrics(out_dir, row, provenance, per_class)
+    write_metrics(out_dir, row, provenance, per_class, extra=diagnostics.markdown(diag))
     if report:
         from smv2d.report.metrics import write_main_table_report
 
         write_main_table_report(out_dir, fmt, row, provenance)
-    return {"row": row, "per_class": per_class, "provenance": provenance, "out_dir": out_dir, "summary": summary}
+    return {"row": row, "per_class": per_class, "provenance": provenance, "out_dir": out_dir, "summary": summary,
+            "diagnostics": diag}
 

@@ -49,10 +49,12 @@ class ConfidenceGate(nn.Module):
             self.mlp = nn.Sequential(nn.Linear(2 * embed_dims, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 1))
 
     def forward(self, A: torch.Tensor, roi_features: torch.Tensor, previous_features: torch.Tensor,
-                embeddings: torch.Tensor, previous_embeddings: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Returns the confidence c (M,) of the stereo prior and the statistics behind it."""
+                embeddings: torch.Tensor, previous_embeddings: torch.Tensor,
+                history: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Returns the confidence c (M,) of the stereo prior and the statistics behind it. ``history`` (M,)
+        bool: the RoIs with a usable history (RTSM's mask); default eq. 20's rho_real > eps."""
         stats = association_statistics(A.detach() if self.detach else A, self.eps)
-        has_history = stats["rho_real"] > self.eps
+        has_history = stats["rho_real"] > self.eps if history is None else history
         if self.fusion == "avg":
             c = torch.full_like(stats["rho_real"], 0.5)
         elif self.fusion == "attn":

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from smv2d.model.geometry import apply_transform, sine_encoding
@@ -73,11 +74,11 @@ def released_sinkhorn(scores: torch.Tensor, temperature: float, iters: int = 5, 
 
 class MotionAwareSoftMatching(nn.Module):
     def __init__(self, channels: int, embed_dims: int, matching: str = "motion3d", sinkhorn_iters: int = 20,
-                 sinkhorn_mode: str = "entropic", detach_matching: bool = False,
+                 sinkhorn_mode: str = "entropic", motion_compensation: bool = False,
                  point_cloud_range: tuple[float, ...] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)):
         super().__init__()
         self.matching, self.sinkhorn_iters, self.sinkhorn_mode = matching, sinkhorn_iters, sinkhorn_mode
-        self.detach_matching = detach_matching
+        self.motion_compensation = motion_compensation
         self.register_buffer("pc_min", torch.tensor(point_cloud_range[:3]), persistent=False)
         self.register_buffer("pc_size", torch.tensor(point_cloud_range[3:]) - torch.tensor(point_cloud_range[:3]),
                              persistent=False)
@@ -110,9 +111,17 @@ class MotionAwareSoftMatching(nn.Module):
     def embed(self, roi_features: torch.Tensor) -> torch.Tensor:
         return self.appearance(roi_features)
 
+    def align(self, memory: FrameMemory, E: torch.Tensor, dt: float) -> torch.Tensor:
+        """Eq. 3: the previous centres in the current ego frame (M', 3). The paper assumes a static world;
+        ``motion_compensation`` (ours) first moves each centre by its predicted velocity x dt."""
+        centres = memory.centers
+        if self.motion_compensation:
+            centres = centres + F.pad(memory.velocities * dt, (0, 1))
+        return apply_transform(E, centres)
+
     def history(self, memory: FrameMemory, E: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
         """Eq. 3-6: aligned points Q^p_t (M', 3) and the temporally aligned embeddings Q_t (M', C)."""
-        aligned = apply_transform(E, memory.centers)  # eq. 3 (static-world assumption)
+        aligned = self.align(memory, E, dt)  # eq. 3
         n = len(memory)
         if self.matching == "motion3d":
             dt_col = memory.centers.new_full((n, 1), dt)
@@ -131,14 +140,13 @@ class MotionAwareSoftMatching(nn.Module):
         return aligned, self.norm(memory.embeddings)
 
     def forward(self, embeddings: torch.Tensor, memory: FrameMemory, E: torch.Tensor, dt: float) -> dict[str, torch.Tensor]:
-        """embeddings O_t (M, C) of the current RoIs -> A_t (M, M'+1), aligned history points (M', 3)."""
+        """embeddings O_t (M, C) of the current RoIs -> A_t (M, M'+1), aligned history points (M', 3).
+        A_t keeps its gradient; the model detaches it for the rest of the network (``detach_matching``)."""
         aligned, q_hat = self.history(memory, E, dt)
         q_hat = torch.cat([q_hat, q_hat.new_zeros(1, q_hat.shape[1])], dim=0)  # the all-zero dummy
         q_proj = self.proj_history(q_hat)
         o_proj = self.proj_current(embeddings)
         S = o_proj @ q_proj.T / math.sqrt(q_proj.shape[1])  # eq. 7
-        if self.detach_matching:
-            S = S.detach()
         if self.sinkhorn_mode == "released":
             A = released_sinkhorn(S, float(self.temperature))
         else:

@@ -23,6 +23,7 @@ class FrameMemory:
     ego_to_global: torch.Tensor  # (4, 4)
     timestamp: float
     scene: str
+    identities: torch.Tensor | None = None  # (M',) GT track identity of each RoI (-1 none; ours, for supervision)
 
     def __len__(self) -> int:
         return self.centers.shape[0]

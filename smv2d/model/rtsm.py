@@ -22,7 +22,17 @@ from smv2d.model.geometry import project, unproject
 from smv2d.model.roi_features import roi_grid
 
 
-def sid_depths(prior: torch.Tensor, alpha: float, num: int) -> torch.Tensor:
+def window_alpha(prior: torch.Tensor, alpha: float, min_width: float) -> torch.Tensor:
+    """(M,) per-RoI alpha: the paper's alpha, widened (ours) where alpha d - d / alpha < ``min_width`` metres
+    (alpha' solves d (alpha' - 1 / alpha') = min_width)."""
+    a = torch.full_like(prior, alpha)
+    if min_width <= 0:
+        return a
+    w = min_width / prior
+    return torch.maximum(a, (w + torch.sqrt(w * w + 4)) / 2)
+
+
+def sid_depths(prior: torch.Tensor, alpha: float | torch.Tensor, num: int) -> torch.Tensor:
     """Eq. 13: (M,) prior depths -> (M, D) spacing-increasing depths in [d / alpha, alpha d]."""
     d_min, d_max = prior / alpha, prior * alpha
     k = torch.arange(num, device=prior.device, dtype=prior.dtype) / (num - 1)
@@ -30,12 +40,20 @@ def sid_depths(prior: torch.Tensor, alpha: float, num: int) -> torch.Tensor:
 
 
 def warp_to_source(uv: torch.Tensor, depth: torch.Tensor, Keq: torch.Tensor, cam_to_ego: torch.Tensor,
-                   Keq_src: torch.Tensor, cam_to_ego_src: torch.Tensor, E: torch.Tensor):
+                   Keq_src: torch.Tensor, cam_to_ego_src: torch.Tensor, E: torch.Tensor,
+                   object_shift: torch.Tensor | None = None):
     """Eq. 14: reference-RoI pixels uv (M, P, 2) at depths (M, P) -> source-RoI pixels (M, P, 2) and depths.
 
     p_src = K_src M_ref2src K_ref^-1 [u d, v d, d, 1], with M_ref2src = T_src E^-1 T_ref^-1 (camera t ->
-    ego t -> ego t-1 -> camera t-1); the source camera may differ from the reference camera."""
-    M_ref2src = torch.linalg.inv(cam_to_ego_src) @ torch.linalg.inv(E) @ cam_to_ego
+    ego t -> ego t-1 -> camera t-1); the source camera may differ from the reference camera.
+    ``object_shift`` (M, 3), ours: the object's own motion over the interval in the t-1 ego frame, undone
+    after E^-1 (the paper's warp is ego-only: static objects)."""
+    to_previous = torch.linalg.inv(E).expand(Keq.shape[0], 4, 4)
+    if object_shift is not None:
+        undo = torch.eye(4, dtype=Keq.dtype, device=Keq.device).repeat(Keq.shape[0], 1, 1)
+        undo[:, :3, 3] = -object_shift
+        to_previous = undo @ to_previous
+    M_ref2src = torch.linalg.inv(cam_to_ego_src) @ to_previous @ cam_to_ego
     P = Keq_src @ M_ref2src @ torch.linalg.inv(Keq)  # (M, 4, 4)
     h = torch.cat([uv * depth[..., None], depth[..., None], torch.ones_like(depth)[..., None]], dim=-1)
     out = h @ P.transpose(-1, -2)
@@ -72,10 +90,12 @@ class CostRegularizerMLP(nn.Module):
 class RoITemporalStereo(nn.Module):
     def __init__(self, roi_size: int, depths: int = 8, alpha: float = 1.2, region: str = "roi",
                  regularizer: str = "cnn3d", readout: str = "argmax", prior: str = "weighted",
-                 eps: float = 1e-6, min_depth: float = 0.5):
+                 eps: float = 1e-6, min_depth: float = 0.5, prior_validity: bool = True, min_window: float = 0.0,
+                 lift: str = "center"):
         super().__init__()
         self.roi_size, self.depths, self.alpha = roi_size, depths, alpha
         self.region, self.readout, self.prior, self.eps, self.min_depth = region, readout, prior, eps, min_depth
+        self.prior_validity, self.min_window, self.lift = prior_validity, min_window, lift
         self.regularizer = CostRegularizer3D() if regularizer == "cnn3d" else CostRegularizerMLP(depths)
 
     def prior_centres(self, A: torch.Tensor, aligned: torch.Tensor) -> torch.Tensor:
@@ -89,18 +109,40 @@ class RoITemporalStereo(nn.Module):
         weights = real / real.sum(dim=1, keepdim=True).clamp(min=self.eps)
         return weights @ aligned
 
+    def history_mask(self, A: torch.Tensor, raw_depth: torch.Tensor, prior_uv: torch.Tensor) -> torch.Tensor:
+        """Which RoIs have a usable history. The paper (eq. 20): real mass > eps. With ``prior_validity`` also
+        the row's argmax is a real column (not the dummy), the eq. 9 prior is in front of the camera and it
+        projects within one RoI size of its RoI (RoI frame: [-r, 2r]); otherwise the mono prior is used."""
+        has = A[:, :-1].sum(dim=1) > self.eps
+        if not self.prior_validity:
+            return has
+        r = self.roi_size
+        real_match = A[:, :-1].max(dim=1).values > A[:, -1]
+        near = ((prior_uv > -r) & (prior_uv < 2 * r)).all(dim=1)
+        return has & real_match & (raw_depth > self.min_depth) & near
+
     def forward(self, A: torch.Tensor, aligned: torch.Tensor, current: dict[str, torch.Tensor],
                 previous_features: torch.Tensor, previous_Keq: torch.Tensor, previous_cam_to_ego: torch.Tensor,
-                E: torch.Tensor) -> dict[str, torch.Tensor]:
+                E: torch.Tensor, object_shift: torch.Tensor | None = None, mono_uv: torch.Tensor | None = None,
+                oracle_depth: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """A (M, M'+1); aligned (M', 3) history points in the current ego frame; current: RoI dict with
-        features (M, C, r, r), Keq, cam_to_ego (M, 4, 4); previous_*: the memory's RoIs; E: t-1 -> t."""
+        features (M, C, r, r), Keq, cam_to_ego (M, 4, 4); previous_*: the memory's RoIs; E: t-1 -> t.
+        Ours: object_shift (M', 3) each previous object's motion over the interval (t-1 ego frame), mono_uv
+        (M, 2) where eq. 15 lifts (``lift = mono``), oracle_depth (M,) replacing the eq. 12 prior (NaN: keep)."""
         feats, Keq, c2e = current["features"], current["Keq"], current["cam_to_ego"]
         M, C, r = feats.shape[0], feats.shape[1], self.roi_size
         p_prior = self.prior_centres(A, aligned)
         P_ref = Keq @ torch.linalg.inv(c2e)  # K_eq^m T_i: ego -> RoI frame
-        _, d_prior = project(P_ref, p_prior[:, None])  # eq. 12
-        d_prior = d_prior[:, 0].clamp(min=self.min_depth)
-        depths = sid_depths(d_prior, self.alpha, self.depths)  # eq. 13, (M, D)
+        prior_uv, d_prior = project(P_ref, p_prior[:, None])  # eq. 12
+        raw_depth, prior_uv = d_prior[:, 0], prior_uv[:, 0]
+        history = self.history_mask(A, raw_depth, prior_uv)
+        if oracle_depth is not None:
+            known = torch.isfinite(oracle_depth)
+            raw_depth = torch.where(known, oracle_depth, raw_depth)
+            history = history | (known & (A[:, :-1].sum(dim=1) > self.eps) & (raw_depth > self.min_depth))
+        d_prior = raw_depth.clamp(min=self.min_depth)
+        alpha = window_alpha(d_prior, self.alpha, self.min_window)
+        depths = sid_depths(d_prior, alpha, self.depths)  # eq. 13, (M, D)
 
         if self.region == "center":
             uv = feats.new_tensor([[r / 2.0, r / 2.0]])
@@ -113,7 +155,8 @@ class RoITemporalStereo(nn.Module):
         d = depths[:, None, :].expand(M, P, self.depths).reshape(M, P * self.depths)
 
         n_star = A[:, :-1].argmax(dim=1)
-        uv_src, depth_src = warp_to_source(uv_d, d, Keq, c2e, previous_Keq[n_star], previous_cam_to_ego[n_star], E)
+        shift = object_shift[n_star] if object_shift is not None else None
+        uv_src, depth_src = warp_to_source(uv_d, d, Keq, c2e, previous_Keq[n_star], previous_cam_to_ego[n_star], E, shift)
         grid = (uv_src / r) * 2 - 1  # RoI pixel -> [-1, 1] (align_corners=False)
         grid = torch.where((depth_src > 1e-3)[..., None], grid, grid.new_full((), 2.0))  # behind: outside
         src = F.grid_sample(previous_features[n_star], grid.view(M, P, self.depths, 2), align_corners=False)
@@ -127,7 +170,11 @@ class RoITemporalStereo(nn.Module):
             depth = hard + soft - soft.detach()  # forward: the paper's argmax; backward: the expectation
         else:
             depth = soft
-        centre = uv.new_tensor([[r / 2.0, r / 2.0]]).expand(M, 1, 2)
+        if self.lift == "mono" and mono_uv is not None:
+            centre = mono_uv[:, None]
+        else:
+            centre = uv.new_tensor([[r / 2.0, r / 2.0]]).expand(M, 1, 2)
         p_stereo = unproject(torch.linalg.inv(P_ref), centre, depth[:, None])[:, 0]  # eq. 15
-        return {"p_stereo": p_stereo, "depth": depth, "prior_depth": d_prior, "p_prior": p_prior,
-                "matched": n_star, "depth_prob": prob}
+        return {"p_stereo": p_stereo, "depth": depth, "soft_depth": soft, "prior_depth": d_prior, "p_prior": p_prior,
+                "matched": n_star, "depth_prob": prob, "history": history,
+                "window": torch.stack([depths[:, 0], depths[:, -1]], dim=1)}

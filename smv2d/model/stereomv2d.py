@@ -16,6 +16,7 @@ from __future__ import annotations
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from smv2d.model.backbone import feature_name, normalize_images
@@ -23,15 +24,22 @@ from smv2d.model.decoder import correlated_rois
 from smv2d.model.detector2d import select_proposals
 from smv2d.model.gating import fuse
 from smv2d.model.head import BoxCoder, postprocess
+from smv2d.model.geometry import apply_transform
 from smv2d.model.memory import FrameMemory
+from smv2d.model.supervision import NO_IDENTITY, matching_nll, matching_targets, oracle_assignment, roi_identities
 
 
 class StereoMV2D(nn.Module):
     def __init__(self, backbone, detector2d, roi_features, mono_generator, masm, rtsm, gate, decoder, head, loss,
                  *, proposal_cfg, query: str = "mixed", num_fixed_queries: int = 900, decoder_frames: str = "S",
                  decoder_prev_rois: int = 4, feature_stride: int = 16, max_boxes: int = 300,
-                 point_cloud_range=(-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)):
+                 point_cloud_range=(-51.2, -51.2, -5.0, 51.2, 51.2, 3.0), detach_matching: bool = False,
+                 matching_loss_weight: float = 0.0, stereo_depth_loss_weight: float = 0.0,
+                 oracle_matching: bool = False, oracle_prior_noise: float = -1.0):
         super().__init__()
+        self.detach_matching, self.matching_loss_weight = detach_matching, matching_loss_weight
+        self.stereo_depth_loss_weight = stereo_depth_loss_weight
+        self.oracle_matching, self.oracle_prior_noise = oracle_matching, oracle_prior_noise
         self.backbone, self.detector2d, self.roi_features = backbone, detector2d, roi_features
         self.mono_generator, self.masm, self.rtsm, self.gate = mono_generator, masm, rtsm, gate
         self.decoder, self.head, self.loss = decoder, head, loss
@@ -73,7 +81,8 @@ class StereoMV2D(nn.Module):
         loss_3d = []
         for b in range(B):
             sample = self._sample(b, N, (W, H), features[self.level][b * N:(b + 1) * N], proposals[b * N:(b + 1) * N],
-                                  cur, memory[b], batch["gt"][b] if compute_loss else None, batch["current"]["scene"][b])
+                                  cur, memory[b], batch["gt"][b] if compute_loss else None, batch["current"]["scene"][b],
+                                  self._truth(batch, b))
             outputs["detections"].append(sample["detections"])
             outputs["memory"].append(sample["memory"])
             outputs["aux"].append(sample["aux"])
@@ -96,17 +105,28 @@ class StereoMV2D(nn.Module):
             return memory
         frames = [batch["previous"][b] for b in present]
         sub = {"current": {k: ([f[k] for f in frames] if not torch.is_tensor(frames[0][k]) else torch.stack([f[k] for f in frames]))
-                           for k in frames[0] if k not in ("boxes2d", "labels2d")},
+                           for k in frames[0] if k not in ("boxes2d", "labels2d", "boxes2d_index", "gt")},
                "boxes2d": [f["boxes2d"] for f in frames], "labels2d": [f["labels2d"] for f in frames],
-               "gt": [None] * len(frames)}
+               "boxes2d_index": [f.get("boxes2d_index") for f in frames], "gt": [f.get("gt") for f in frames]}
         sub["current"]["timestamp"] = [f["timestamp"] for f in frames]
         out = self(sub, None, compute_loss=False)
         for b, m in zip(present, out["memory"]):
             memory[b] = m
         return memory
 
+    @staticmethod
+    def _truth(batch: dict[str, Any], b: int) -> dict[str, Any] | None:
+        """The GT 2D boxes, their GT indices, track identities and centres of sample b, where the batch has
+        them (train and val; not at test time): the identities of the RoIs (ours: supervision, oracles,
+        diagnostics). None without them."""
+        gt = batch["gt"][b] if batch.get("gt") else None
+        index = batch.get("boxes2d_index", [None] * (b + 1))[b]
+        if gt is None or index is None or "instance" not in gt:
+            return None
+        return {"boxes2d": batch["boxes2d"][b], "index2d": index, "instance": gt["instance"], "centers": gt["centers"]}
+
     # -- one sample's 3D stage --------------------------------------------------------------
-    def _sample(self, b, N, image_size, feats, proposals, cur, memory, gt, scene) -> dict[str, Any]:
+    def _sample(self, b, N, image_size, feats, proposals, cur, memory, gt, scene, truth=None) -> dict[str, Any]:
         boxes = torch.cat([p["boxes"] for p in proposals])
         views = torch.cat([torch.full((len(p["boxes"]),), v, dtype=torch.long, device=boxes.device)
                            for v, p in enumerate(proposals)])
@@ -118,19 +138,50 @@ class StereoMV2D(nn.Module):
         mono = self.mono_generator(rois["features"], rois["Keq"], rois["cam_to_ego"], boxes)
         p_mono = mono["p_mono"]
         has_memory = memory is not None and len(memory) > 0 and memory.scene == scene
-        aux: dict[str, torch.Tensor] = {"boxes": boxes, "views": views, "p_mono": p_mono.detach()}
+        if truth is not None:
+            gt_index, identity = roi_identities(boxes, views, truth["boxes2d"], truth["index2d"], truth["instance"])
+        else:
+            gt_index = identity = torch.full((M,), NO_IDENTITY, dtype=torch.long, device=boxes.device)
+        aux: dict[str, torch.Tensor] = {"boxes": boxes, "views": views, "p_mono": p_mono.detach(),
+                                        "gt_index": gt_index, "identity": identity}
+        extra_losses: dict[str, torch.Tensor] = {}
         p_stereo, confidence, A, E = p_mono, torch.zeros(M, device=boxes.device), None, None
         if has_memory and self.uses_history and M > 0:
             E = memory.ego_motion(ego)
-            match = self.masm(embeddings, memory, E, timestamp - memory.timestamp)  # eq. 2-8
-            A = match["A"]
-            stereo = self.rtsm(A, match["aligned"], rois, memory.features, memory.Keq, memory.cam_to_ego, E)  # eq. 9-15
-            gate = self.gate(A, rois["features"], memory.features, embeddings, memory.embeddings)  # eq. 17-20
-            has_history = gate["rho_real"] > self.gate.eps
-            p_stereo = torch.where(has_history[:, None], stereo["p_stereo"], p_mono)
+            dt = timestamp - memory.timestamp
+            previous_ids = memory.identities if memory.identities is not None else \
+                torch.full((len(memory),), NO_IDENTITY, dtype=torch.long, device=boxes.device)
+            if self.oracle_matching:  # upper bound (ours): A_t from GT identities
+                A, aligned = oracle_assignment(identity, previous_ids), self.masm.align(memory, E, dt)
+            else:
+                match = self.masm(embeddings, memory, E, dt)  # eq. 2-8
+                A, aligned = match["A"], match["aligned"]
+                if self.matching_loss_weight > 0 and gt is not None:  # ours: supervised matching
+                    targets, rows = matching_targets(identity, previous_ids)
+                    extra_losses["loss_match"] = self.matching_loss_weight * matching_nll(A, targets, rows)
+                if self.detach_matching:  # released code: no detection-loss gradient reaches the matching
+                    A = A.detach()
+            gt_depth = self._gt_depth(truth, gt_index, rois)
+            oracle_depth = None
+            if self.oracle_prior_noise >= 0:  # upper bound (ours): the eq. 12 prior from GT depth
+                oracle_depth = gt_depth * (1 + self.oracle_prior_noise * torch.randn_like(gt_depth))
+            shift = F.pad(memory.velocities * dt, (0, 1)) if self.masm.motion_compensation else None
+            stereo = self.rtsm(A, aligned, rois, memory.features, memory.Keq, memory.cam_to_ego, E, shift, mono["uv"],
+                               oracle_depth)  # eq. 9-15
+            history = stereo["history"]
+            gate = self.gate(A, rois["features"], memory.features, embeddings, memory.embeddings, history)  # eq. 17-20
+            p_stereo = torch.where(history[:, None], stereo["p_stereo"], p_mono)
             confidence = gate["confidence"]
+            if self.stereo_depth_loss_weight > 0 and gt is not None:  # ours: direct depth supervision
+                right = history & (identity >= 0) & (previous_ids[stereo["matched"]] == identity) & torch.isfinite(gt_depth)
+                err = (stereo["soft_depth"] - gt_depth).abs() / gt_depth.clamp(min=1.0)
+                extra_losses["loss_stereo_depth"] = self.stereo_depth_loss_weight * (
+                    err[right].mean() if right.any() else err.sum() * 0.0)
             aux.update(p_stereo=p_stereo.detach(), confidence=confidence.detach(), stereo_depth=stereo["depth"].detach(),
-                       matched=stereo["matched"], A=A.detach())
+                       matched=stereo["matched"], A=A.detach(), history=history, prior_depth=stereo["prior_depth"].detach(),
+                       p_prior=stereo["p_prior"].detach(), window=stereo["window"].detach(),
+                       matched_identity=previous_ids[stereo["matched"]],
+                       identity_in_memory=(identity >= 0) & (identity[:, None] == previous_ids[None, :]).any(dim=1))
 
         if self.query == "fixed":
             reference = self.fixed_reference.sigmoid()
@@ -146,8 +197,11 @@ class StereoMV2D(nn.Module):
                 p_ref = p_stereo
             else:
                 p_ref = fuse(p_stereo, p_mono, confidence)  # eq. 16
+            aux["p_ref"] = p_ref.detach()
             reference = self.coder.normalize_points(p_ref).clamp(0.0, 1.0)
-            content = self.query_content(embeddings)
+            # the query content comes from the mono generator's RoI embedding, not from MASM's O_t: training
+            # the matching must not move the queries (the paper does not tie the two)
+            content = self.query_content(mono["embedding"])
             keys, key_pos, key_mask = self._keys(rois, K, c2e, image_size, memory if has_memory else None, A, E)
         aux["reference"] = reference.detach()
 
@@ -159,6 +213,11 @@ class StereoMV2D(nn.Module):
         result: dict[str, Any] = {"aux": aux}
         if gt is not None:
             result["losses"] = self.loss(out.cls_logits, out.boxes, gt)
+            for name in ("loss_match", "loss_stereo_depth"):  # ours (0 when switched off or without history)
+                if name in extra_losses or self._uses_loss(name):
+                    value = extra_losses.get(name, out.boxes.sum() * 0.0)
+                    result["losses"][name] = value
+                    result["losses"]["loss_3d"] = result["losses"]["loss_3d"] + value
         final = out.boxes[-1].detach()
         result["detections"] = postprocess(out.cls_logits[-1].detach(), final, self.max_boxes)
         decoded = BoxCoder.to_boxes(final)
@@ -166,8 +225,22 @@ class StereoMV2D(nn.Module):
         velocities = decoded["velocities"] if self.query != "fixed" else p_mono.new_zeros(M, 2)
         result["memory"] = FrameMemory(centres, velocities, embeddings.detach(), rois["features"].detach(),
                                        rois["Keq"].detach(), rois["cam_to_ego"].detach(), boxes.detach(), views,
-                                       image_size, ego.detach(), timestamp, scene)
+                                       image_size, ego.detach(), timestamp, scene, identity)
         return result
+
+    def _uses_loss(self, name: str) -> bool:
+        weight = self.matching_loss_weight if name == "loss_match" else self.stereo_depth_loss_weight
+        return weight > 0 and self.uses_history and not (name == "loss_match" and self.oracle_matching)
+
+    @staticmethod
+    def _gt_depth(truth, gt_index: torch.Tensor, rois: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(M,) camera depth of each RoI's GT object centre in its own view; NaN without a GT box."""
+        depth = torch.full(gt_index.shape, float("nan"), device=gt_index.device)
+        if truth is None or not (gt_index >= 0).any():
+            return depth
+        centres = truth["centers"].to(depth)[gt_index.clamp(min=0)]
+        cam = apply_transform(torch.linalg.inv(rois["cam_to_ego"]), centres[:, None])[:, 0]
+        return torch.where(gt_index >= 0, cam[:, 2], depth)
 
     @property
     def decoder_layers(self) -> int:

@@ -75,8 +75,9 @@ def _provenance_table(provenance: Mapping[str, Any]) -> pd.DataFrame:
 
 
 def write_metrics(out_dir: str | Path, row: Mapping[str, Any], provenance: Mapping[str, Any],
-                  per_class: Mapping[str, float] | None = None) -> tuple[Path, Path]:
-    """Write ``metrics.md`` (provenance, main metrics, per-class AP) and a one-row ``metrics.csv``."""
+                  per_class: Mapping[str, float] | None = None, extra: list[str] | None = None) -> tuple[Path, Path]:
+    """Write ``metrics.md`` (provenance, main metrics, per-class AP, then the ``extra`` markdown lines) and a
+    one-row ``metrics.csv``."""
     out_dir = Path(out_dir)
     main, per_class = _split_row(row, per_class)
     lines = ["# Metrics", ""]
@@ -88,7 +89,7 @@ def write_metrics(out_dir: str | Path, row: Mapping[str, Any], provenance: Mappi
     lines += ["## Provenance", "", _markdown(_provenance_table(provenance)), "",
               "## Main metrics", "", _markdown(_frame([main])), "",
               "## Per-class AP", "", _markdown(_frame({"Class": list(per_class), "AP": list(per_class.values())})),
-              ""]
+              ""] + list(extra or [])
     flat = {**main, **{f"AP/{c}": v for c, v in per_class.items()}}
     flat.update({f: _prov(provenance, f) for f in PROVENANCE_FIELDS})
     flat.update({k: v for k, v in provenance.items() if k not in flat and k != "profile"})

@@ -1,0 +1,161 @@
+"""Diagnostics of the temporal-stereo chain (matching -> prior -> window -> stereo depth -> gate), measured
+against ground truth on the RoIs that overlap a GT box (IoU >= 0.5, same view; identities from the GT
+track ids, see ``smv2d.model.supervision``).
+
+Per RoI (``roi_records``): its camera, the GT camera depth of its object and whether the object moves,
+whether the object was among the previous frame's RoIs, whether the top-1 match n* is the same object,
+the dummy mass, the search window, the confidence c, and the camera depth of the mono prior, the eq. 9
+prior, the stereo depth and the fused reference. ``summarise`` turns them into the numbers written to
+metrics_summary.json / metrics.md; every name says whether it is a median or a mean.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+from scipy.stats import rankdata
+
+MOVING_SPEED = 0.5
+"""m/s: a GT object faster than this counts as moving (nuScenes' attribute rule uses a similar threshold)."""
+ESTIMATES = ("mono", "prior", "stereo", "fused")
+
+
+def _camera_depth(points: torch.Tensor, cam_to_ego: torch.Tensor) -> np.ndarray:
+    """(M, 3) ego points, (M, 4, 4) camera->ego per point -> (M,) camera depth."""
+    R, t = cam_to_ego[:, :3, :3].double(), cam_to_ego[:, :3, 3].double()
+    cam = torch.einsum("mji,mj->mi", R, points.double() - t)  # R^T (p - t)
+    return cam[:, 2].numpy()
+
+
+def roi_records(aux: dict[str, Any], item: dict[str, Any], sample: int) -> pd.DataFrame:
+    """One row per RoI of a frame that overlaps a GT box (the model's ``aux`` on CPU, the loader item)."""
+    gt_index = aux["gt_index"]
+    rows = (gt_index >= 0).nonzero(as_tuple=True)[0]
+    if len(rows) == 0:
+        return pd.DataFrame()
+    c2e = item["current"]["cam_to_ego"][aux["views"][rows]]
+    g = gt_index[rows]
+    centres, velocities = item["gt"]["centers"][g], item["gt"]["velocities"][g]
+    out = {"sample": sample, "camera": aux["views"][rows].numpy(), "identity": aux["identity"][rows].numpy(),
+           "gt_depth": _camera_depth(centres, c2e),
+           "moving": (torch.nan_to_num(velocities).norm(dim=1) > MOVING_SPEED).numpy(),
+           "depth_mono": _camera_depth(aux["p_mono"][rows], c2e)}
+    if "p_ref" in aux:
+        out["depth_fused"] = _camera_depth(aux["p_ref"][rows], c2e)
+    if "A" in aux:
+        A = aux["A"][rows]
+        out.update(in_previous=aux["identity_in_memory"][rows].numpy(),
+                   correct_match=(aux["matched_identity"][rows] == aux["identity"][rows]).numpy(),
+                   dummy_mass=A[:, -1].numpy(), history=aux["history"][rows].numpy(),
+                   confidence=aux["confidence"][rows].numpy(), depth_prior=aux["prior_depth"][rows].numpy(),
+                   depth_stereo=aux["stereo_depth"][rows].numpy(),
+                   window_lo=aux["window"][rows, 0].numpy(), window_hi=aux["window"][rows, 1].numpy())
+    return pd.DataFrame(out)
+
+
+def auc(scores: np.ndarray, positive: np.ndarray) -> float | None:
+    """Area under the ROC curve (Mann-Whitney U from ranks; ties count half); None without both classes."""
+    positive = positive.astype(bool)
+    n1, n0 = int(positive.sum()), int((~positive).sum())
+    if n1 == 0 or n0 == 0:
+        return None
+    ranks = rankdata(scores)
+    return float((ranks[positive].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
+
+
+def _stat(values: pd.Series, how: str) -> float | None:
+    v = values.dropna()
+    if len(v) == 0:
+        return None
+    return float(v.median() if how == "median" else v.mean())
+
+
+def depth_error_table(df: pd.DataFrame) -> pd.DataFrame:
+    """Median and mean |depth - GT depth| (m) of each estimate on each subset of RoIs."""
+    errors = {e: (df[f"depth_{e}"] - df["gt_depth"]).abs() for e in ESTIMATES if f"depth_{e}" in df}
+    subsets = {"all RoIs": np.ones(len(df), dtype=bool)}
+    if "history" in df:
+        correct = (df["in_previous"] & df["correct_match"] & df["history"]).to_numpy(bool)
+        subsets["correct history"] = correct
+        subsets["correct history, static"] = correct & ~df["moving"].to_numpy(bool)
+        subsets["correct history, moving"] = correct & df["moving"].to_numpy(bool)
+        subsets["new objects"] = ~df["in_previous"].to_numpy(bool)
+        for cam in sorted(df["camera"].unique()):
+            subsets[f"correct history, camera {cam}"] = correct & (df["camera"] == cam).to_numpy()
+    records = []
+    for name, mask in subsets.items():
+        rec: dict[str, Any] = {"subset": name, "RoIs": int(mask.sum())}
+        for e, err in errors.items():
+            rec[f"median {e}"] = _stat(err[mask], "median")
+            rec[f"mean {e}"] = _stat(err[mask], "mean")
+        records.append(rec)
+    return pd.DataFrame(records)
+
+
+def summarise(df: pd.DataFrame) -> dict[str, Any]:
+    """The diagnostics section of metrics_summary.json."""
+    if df.empty:
+        return {"rois_with_gt": 0}
+    out: dict[str, Any] = {"rois_with_gt": int(len(df))}
+    if "history" in df:
+        present = df["in_previous"].to_numpy(bool)
+        hist = df["history"].to_numpy(bool)
+        correct = df["correct_match"].to_numpy(bool)
+        good = present & correct & hist
+        gt, lo, hi = df["gt_depth"].to_numpy(), df["window_lo"].to_numpy(), df["window_hi"].to_numpy()
+        inside = (gt >= lo) & (gt <= hi)
+        out.update({
+            "rois_with_memory": int(len(df)),
+            "objects_in_both_frames": int(present.sum()),
+            "matching_top1_accuracy": float(correct[present].mean()) if present.any() else None,
+            "new_object_dummy_auc": auc(df["dummy_mass"].to_numpy(), ~present),
+            "history_rate": float(hist.mean()),
+            "history_rate_new_objects": float(hist[~present].mean()) if (~present).any() else None,
+            "history_rate_objects_in_both_frames": float(hist[present].mean()) if present.any() else None,
+            "window_hit_rate_correct_history": float(inside[good].mean()) if good.any() else None,
+            "window_hit_rate_history": float(inside[hist].mean()) if hist.any() else None,
+        })
+        stereo_err = np.abs(df["depth_stereo"].to_numpy() - gt)
+        mono_err = np.abs(df["depth_mono"].to_numpy() - gt)
+        closer = stereo_err < mono_err
+        c = df["confidence"].to_numpy()
+        out["gate"] = {
+            "mean_c_history": float(c[hist].mean()) if hist.any() else None,
+            "mean_c_stereo_closer": float(c[hist & closer].mean()) if (hist & closer).any() else None,
+            "mean_c_mono_closer": float(c[hist & ~closer].mean()) if (hist & ~closer).any() else None,
+            "stereo_closer_rate": float(closer[hist].mean()) if hist.any() else None,
+            "auc_c_stereo_closer": auc(c[hist], closer[hist]) if hist.any() else None,
+        }
+    out["depth_errors_m"] = depth_error_table(df).to_dict(orient="records")
+    return out
+
+
+def markdown(summary: dict[str, Any]) -> list[str]:
+    """The diagnostics section of metrics.md."""
+    from smv2d.report.metrics import _markdown, _frame
+
+    lines = ["## Temporal-stereo diagnostics", "",
+             "RoIs overlapping a GT box (IoU >= 0.5, same view); identities from the GT track ids. Depths are "
+             "camera depths of the object centre; errors in metres. \"Correct history\": the object was among "
+             "the previous RoIs, the top-1 match is that object and the RoI was given history.", ""]
+    scalars = {k: v for k, v in summary.items() if not isinstance(v, (dict, list))}
+    scalars.update({f"gate.{k}": v for k, v in (summary.get("gate") or {}).items()})
+    lines += [_markdown(_frame({"Diagnostic": list(scalars), "Value": list(scalars.values())})), ""]
+    if summary.get("depth_errors_m"):
+        lines += ["### Depth errors (m)", "", _markdown(_frame(summary["depth_errors_m"])), ""]
+    return lines
+
+
+def headline(summary: dict[str, Any]) -> dict[str, Any]:
+    """The few diagnostics that go into the flat metrics row (metrics.csv, ablation tables)."""
+    table = {r["subset"]: r for r in summary.get("depth_errors_m", [])}
+    allr, good = table.get("all RoIs", {}), table.get("correct history", {})
+    return {"matching_top1": summary.get("matching_top1_accuracy"),
+            "median_depth_err_mono": allr.get("median mono"), "median_depth_err_fused": allr.get("median fused"),
+            "median_depth_err_mono_correct_history": good.get("median mono"),
+            "median_depth_err_stereo_correct_history": good.get("median stereo"),
+            "mean_depth_err_mono": allr.get("mean mono"),
+            "mean_depth_err_stereo_correct_history": good.get("mean stereo")}
