@@ -94,6 +94,27 @@ def ablate(
         device, dry_run, print_commands, collect, console)
 
 
+def ladder(
+    preset: str = typer.Option("synth-cpu", "--preset", help="Preset every rung starts from (its schedule is the ladder's)."),
+    overrides: Optional[List[str]] = SetOption,
+    seeds: str = typer.Option("0,1,2", "--seeds", help="Seeds of the rungs measured for noise (ours, mono queries); the others use the first."),
+    jobs: int = typer.Option(1, "--jobs", "-j", min=1, help="Rungs run in parallel (the CPU threads are shared out between them)."),
+    work_dir: Optional[Path] = typer.Option(None, "--work-dir", help="Where the rungs' runs go (default work_dirs/ladder/)."),
+    report_dir: Path = typer.Option(Path("reports"), "--report-dir", help="Where stereo_ladder.md / .csv and the plot are written."),
+    device: str = typer.Option("auto", help="Training device: auto, cuda or cpu."),
+    dry_run: bool = typer.Option(False, "--dry-run", help="Print each rung's overrides; run nothing."),
+    collect: bool = typer.Option(False, "--collect", help="Only build the report from the finished work dirs."),
+) -> None:
+    """The temporal-stereo oracle ladder (ours): oracles -> none -> paper / released variants, with diagnostics."""
+    from smv2d.ablation.ladder import ladder as run
+
+    try:
+        seed_list = [int(s) for s in seeds.split(",") if s.strip()]
+    except ValueError:
+        raise typer.BadParameter(f"{seeds!r}: give comma-separated integers, e.g. 0,1,2", param_hint="--seeds") from None
+    run(preset, list(overrides or []), seed_list, work_dir, report_dir, jobs, device, dry_run, collect, console)
+
+
 def bench(
     preset: str = typer.Argument(..., help="Preset name or .toml config whose model is measured."),
     overrides: Optional[List[str]] = SetOption,

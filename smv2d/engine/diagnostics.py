@@ -73,24 +73,31 @@ def _stat(values: pd.Series, how: str) -> float | None:
     return float(v.median() if how == "median" else v.mean())
 
 
+def _flag(df: pd.DataFrame, name: str) -> np.ndarray:
+    """A boolean column where NaN (a frame without memory: a scene start) reads False."""
+    return df[name].fillna(False).to_numpy(bool) if name in df else np.zeros(len(df), dtype=bool)
+
+
 def depth_error_table(df: pd.DataFrame) -> pd.DataFrame:
     """Median and mean |depth - GT depth| (m) of each estimate on each subset of RoIs."""
     errors = {e: (df[f"depth_{e}"] - df["gt_depth"]).abs() for e in ESTIMATES if f"depth_{e}" in df}
     subsets = {"all RoIs": np.ones(len(df), dtype=bool)}
     if "history" in df:
-        correct = (df["in_previous"] & df["correct_match"] & df["history"]).to_numpy(bool)
+        memory = df["dummy_mass"].notna().to_numpy()
+        subsets["RoIs with a memory"] = memory
+        correct = _flag(df, "in_previous") & _flag(df, "correct_match") & _flag(df, "history")
         subsets["correct history"] = correct
         subsets["correct history, static"] = correct & ~df["moving"].to_numpy(bool)
         subsets["correct history, moving"] = correct & df["moving"].to_numpy(bool)
-        subsets["new objects"] = ~df["in_previous"].to_numpy(bool)
+        subsets["new objects"] = memory & ~_flag(df, "in_previous")
         for cam in sorted(df["camera"].unique()):
             subsets[f"correct history, camera {cam}"] = correct & (df["camera"] == cam).to_numpy()
     records = []
     for name, mask in subsets.items():
         rec: dict[str, Any] = {"subset": name, "RoIs": int(mask.sum())}
         for e, err in errors.items():
-            rec[f"median {e}"] = _stat(err[mask], "median")
-            rec[f"mean {e}"] = _stat(err[mask], "mean")
+            rec[f"median {e}"] = _round(_stat(err[mask], "median"))
+            rec[f"mean {e}"] = _round(_stat(err[mask], "mean"))
         records.append(rec)
     return pd.DataFrame(records)
 
@@ -101,9 +108,9 @@ def summarise(df: pd.DataFrame) -> dict[str, Any]:
         return {"rois_with_gt": 0}
     out: dict[str, Any] = {"rois_with_gt": int(len(df))}
     if "history" in df:
-        present = df["in_previous"].to_numpy(bool)
-        hist = df["history"].to_numpy(bool)
-        correct = df["correct_match"].to_numpy(bool)
+        full = df
+        df = df[df["dummy_mass"].notna()]  # frames with a memory (not a scene start)
+        present, hist, correct = _flag(df, "in_previous"), _flag(df, "history"), _flag(df, "correct_match")
         good = present & correct & hist
         gt, lo, hi = df["gt_depth"].to_numpy(), df["window_lo"].to_numpy(), df["window_hi"].to_numpy()
         inside = (gt >= lo) & (gt <= hi)
@@ -129,8 +136,13 @@ def summarise(df: pd.DataFrame) -> dict[str, Any]:
             "stereo_closer_rate": float(closer[hist].mean()) if hist.any() else None,
             "auc_c_stereo_closer": auc(c[hist], closer[hist]) if hist.any() else None,
         }
+        df = full
     out["depth_errors_m"] = depth_error_table(df).to_dict(orient="records")
-    return out
+    return {k: ({kk: _round(vv) for kk, vv in v.items()} if isinstance(v, dict) else _round(v)) for k, v in out.items()}
+
+
+def _round(v: Any, digits: int = 4) -> Any:
+    return round(v, digits) if isinstance(v, float) else v
 
 
 def markdown(summary: dict[str, Any]) -> list[str]:
