@@ -104,6 +104,7 @@ def ladder(
     device: str = typer.Option("auto", help="Training device: auto, cuda or cpu."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Print each rung's overrides; run nothing."),
     collect: bool = typer.Option(False, "--collect", help="Only build the report from the finished work dirs."),
+    only: Optional[List[str]] = typer.Option(None, "--only", help="Run / report only this rung (repeatable), e.g. --only ours."),
 ) -> None:
     """The temporal-stereo oracle ladder (ours): oracles -> none -> paper / released variants, with diagnostics."""
     from smv2d.ablation.ladder import ladder as run
@@ -112,7 +113,7 @@ def ladder(
         seed_list = [int(s) for s in seeds.split(",") if s.strip()]
     except ValueError:
         raise typer.BadParameter(f"{seeds!r}: give comma-separated integers, e.g. 0,1,2", param_hint="--seeds") from None
-    run(preset, list(overrides or []), seed_list, work_dir, report_dir, jobs, device, dry_run, collect, console)
+    run(preset, list(overrides or []), seed_list, work_dir, report_dir, jobs, device, dry_run, collect, console, only)
 
 
 def bench(

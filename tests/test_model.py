@@ -40,7 +40,7 @@ AXES = [
     # ours, beyond the paper
     ("model.matching_loss_weight", 1.0), ("model.stereo_depth_loss_weight", 1.0),
     ("model.motion_compensation", True), ("model.stereo_min_window", 4.0), ("model.stereo_lift", "mono"),
-    ("model.oracle_matching", True), ("model.oracle_prior_noise", 0.1),
+    ("model.oracle_matching", True), ("model.oracle_prior_noise", 0.1), ("model.stereo_pixels", True),
 ]
 
 
@@ -201,6 +201,24 @@ def test_pair_mode_runs_the_previous_frame_without_gradients(source):
     out["losses"]["loss"].backward()
     assert "A" in out["aux"][0] and "A" not in out["aux"][1]
     assert grad_norm(model.rtsm) > 0
+
+
+def test_pair_mode_can_run_the_previous_frame_with_its_own_history(source):
+    """train.previous_history (ours): the previous frame reads the memory of the frame before it, as when
+    streaming, so the memory it leaves differs from a history-free pass."""
+    torch.manual_seed(0)
+    model = build_model(tiny_config(**{"model.oracle_matching": True, "model.dropout": 0.0, "model.oracle_jitter": 0.0,
+                                       "model.oracle_drop": 0.0})).eval()
+    size = (128, 64)
+    plain = TorchDataset(source, size, previous_images=True)
+    chained = TorchDataset(source, size, previous_images=True, previous_history=True)
+    k = next(i for i in range(len(source)) if source[i].index_in_scene >= 2)
+    assert chained[k]["previous"]["previous"] is not None and "previous" not in plain[k]["previous"]
+    with torch.no_grad():
+        m_plain = model.memory_from_previous(collate([plain[k]]))[0]
+        m_chained = model.memory_from_previous(collate([chained[k]]))[0]
+    assert len(m_plain) == len(m_chained) and not torch.allclose(m_plain.centers, m_chained.centers)
+    assert model.memory_from_previous(collate([chained[k - 1]]))[0] is not None  # index 1: no t-2, still runs
 
 
 def test_the_backbone_builds_only_the_fpn_levels_asked_for(source):

@@ -14,8 +14,8 @@ from smv2d.model.rtsm import RoITemporalStereo
 
 
 class RawCost(torch.nn.Module):
-    def forward(self, cost):
-        return cost
+    def forward(self, cost):  # (M, K, D, P): the learned-feature channel, unregularised
+        return cost[:, 0]
 
 
 def _pixels(item, v):

@@ -29,15 +29,17 @@ from smv2d.ablation.spec import SpecRow
 from smv2d.config import apply_overrides, get_preset
 from smv2d.config.presets import RELEASED_CODE
 from smv2d.engine.checkpoint import git_commit
+from smv2d.errors import ConfigError
 from smv2d.report.metrics import ORACLE_WORDING, _fmt, _markdown
 from smv2d.utils.io import atomic_path, atomic_write_text
 
 OURS = {"model.detach_matching": "true", "model.prior_validity": "true", "model.matching_loss_weight": "1.0",
         "model.stereo_depth_loss_weight": "1.0", "model.motion_compensation": "true",
-        "model.stereo_min_window": "4.0", "model.stereo_lift": "mono"}
+        "model.stereo_min_window": "4.0", "model.stereo_lift": "mono", "model.stereo_pixels": "true"}
 """Our switches as the CPU preset sets them (README, "Temporal stereo"); each rung below states all of them."""
 OFF = {"model.matching_loss_weight": "0.0", "model.stereo_depth_loss_weight": "0.0",
-       "model.motion_compensation": "false", "model.stereo_min_window": "0.0", "model.stereo_lift": "center"}
+       "model.motion_compensation": "false", "model.stereo_min_window": "0.0", "model.stereo_lift": "center",
+       "model.stereo_pixels": "false"}
 NO_ORACLE = {"model.oracle_matching": "false", "model.oracle_prior_noise": "-1.0"}
 
 
@@ -59,20 +61,22 @@ RUNGS: list[tuple[str, str, tuple[str, ...], bool]] = [
     ("oracle matching", "GT matching, our switches", _sets(OURS, NO_ORACLE, {"model.oracle_matching": "true"}), False),
     ("oracle prior", "GT-depth prior (10 % noise), learnt matching, our switches",
      _sets(OURS, NO_ORACLE, {"model.oracle_prior_noise": "0.1"}), False),
-    ("ours", "no oracle: supervised matching, depth loss, motion compensation, 4 m window, mono (u, v)",
+    ("ours", "no oracle: supervised matching, depth loss, motion compensation, 4 m window, mono (u, v), pixel cost",
      _sets(OURS, NO_ORACLE), True),
     ("ours - supervised matching", "without the matching loss", _sets(OURS, NO_ORACLE, {"model.matching_loss_weight": "0.0"}), False),
     ("ours - depth loss", "without the stereo-depth loss", _sets(OURS, NO_ORACLE, {"model.stereo_depth_loss_weight": "0.0"}), False),
     ("ours - motion compensation", "static-world prior and warp", _sets(OURS, NO_ORACLE, {"model.motion_compensation": "false"}), False),
     ("ours - min window", "the paper's [d/1.2, 1.2 d] window", _sets(OURS, NO_ORACLE, {"model.stereo_min_window": "0.0"}), False),
     ("ours - mono (u, v)", "eq. 15 at the RoI centre", _sets(OURS, NO_ORACLE, {"model.stereo_lift": "center"}), False),
+    ("ours - pixel cost", "the learned-feature cost only", _sets(OURS, NO_ORACLE, {"model.stereo_pixels": "false"}), False),
     ("paper + fixes", "the paper's method with the bug fixes (detach off, eq. 20 effective), none of our switches",
      _sets(OURS, OFF, NO_ORACLE, {"model.detach_matching": "false"}), False),
     ("paper-faithful", "the paper's method as written: trained matching, the literal eq. 20 rule",
      _sets(OURS, OFF, NO_ORACLE, {"model.detach_matching": "false", "model.prior_validity": "false"}), False),
     ("released code", "REFERENCE.md's released-code behaviours, the literal eq. 20 rule",
      _sets(OURS, OFF, NO_ORACLE, _released(), {"model.prior_validity": "false"}), False),
-    ("mono queries", "MV2D's mono prior only (the reference)", _sets(OURS, NO_ORACLE, {"model.query": "mono"}), True),
+    ("mono queries", "MV2D's mono prior only (the reference; reads no history, so the stereo switches are off)",
+     _sets(OURS, OFF, NO_ORACLE, {"model.query": "mono"}), True),
 ]
 
 COLUMNS = [("mAP", "mAP"), ("NDS", "NDS"), ("matching top-1", "matching_top1_accuracy"),
@@ -83,10 +87,17 @@ COLUMNS = [("mAP", "mAP"), ("NDS", "NDS"), ("matching top-1", "matching_top1_acc
            ("gate c: stereo closer", "mean_c_stereo_closer"), ("gate c: mono closer", "mean_c_mono_closer")]
 
 
-def plan_ladder(preset: str, overrides: list[str], seeds: list[int], work_root: Path) -> list[PlannedRow]:
+def plan_ladder(preset: str, overrides: list[str], seeds: list[int], work_root: Path,
+                only: list[str] | None = None) -> list[PlannedRow]:
     start = apply_overrides(get_preset(preset), overrides)
+    labels = [label for label, _, _, _ in RUNGS]
+    unknown = [o for o in only or [] if o not in labels]
+    if unknown:
+        raise ConfigError(f"unknown rung(s) {unknown}; valid rungs: {', '.join(labels)}")
     rows = []
     for label, what, sets, noisy in RUNGS:
+        if only and label not in only:
+            continue
         cfg = apply_overrides(start, list(sets))
         for n, seed in enumerate(seeds if noisy else seeds[:1]):
             seeded = apply_overrides(cfg, [f"train.seed={seed}"])
@@ -218,13 +229,13 @@ def write_report(rows: list[PlannedRow], provenance: dict[str, Any], out_dir: Pa
 
 def ladder(preset: str = "synth-cpu", overrides: list[str] | None = None, seeds: list[int] | None = None,
            work_dir: Path | None = None, report_dir: Path = Path("reports"), jobs: int = 1, device: str = "auto",
-           dry_run: bool = False, collect: bool = False, console=None) -> dict[str, Any]:
+           dry_run: bool = False, collect: bool = False, console=None, only: list[str] | None = None) -> dict[str, Any]:
     from rich.console import Console
 
     console = console or Console()
     seeds = list(seeds or [0, 1, 2])
     work_root = Path(work_dir or Path("work_dirs") / "ladder")
-    rows = plan_ladder(preset, list(overrides or []), seeds, work_root)
+    rows = plan_ladder(preset, list(overrides or []), seeds, work_root, only)
     if dry_run:
         for r in rows:
             console.print(f"- {r.row.label} seed {r.seed} [{r.key}]: {' '.join(r.row_diff) or '(the preset)'}",

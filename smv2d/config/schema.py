@@ -200,6 +200,10 @@ class ModelConfig:
     stereo_min_window: float = 0.0
     """Ours: minimum width (m) of the search window of eq. 13 (alpha is widened where alpha d - d / alpha is
     smaller). 0 = the paper's [d / alpha, alpha d]."""
+    stereo_pixels: bool = False
+    """Ours: a second cost-volume channel from the input pixels (RoIAlign of the image at stride 1, each RoI
+    normalised to zero mean and unit variance), beside the paper's learned-feature cost: the stride-8/16
+    features are too coarse for the few pixels of parallax of a distant object. False = the paper."""
     stereo_lift: Literal["center", "mono"] = "center"
     """Eq. 15 lifts the stereo depth at the RoI centre (`center`, the paper) or at the mono branch's (u, v)
     (`mono`, ours: truncated boxes' centres are not the object's)."""
@@ -254,6 +258,10 @@ class TrainConfig:
     """Samples per GPU (the released code streams scenes with batch 1 per GPU)."""
     mode: Literal["stream", "pair"] = "stream"
     """`stream`: scenes in order with the previous-frame memory; `pair`: shuffled samples, previous frame under no_grad."""
+    previous_history: bool = False
+    """Pair mode (ours): the previous frame is itself run with the memory of its own previous frame (t-2, run
+    without history), so the memory the trained frame reads comes from the same kind of pass as when streaming
+    at eval; costs a third no-grad frame per sample. False: the previous frame is run without history."""
     lr: float = 2e-4
     """AdamW learning rate."""
     weight_decay: float = 0.01
@@ -285,6 +293,8 @@ class TrainConfig:
             _require(getattr(self, name) > 0, f"train.{name}", f"{getattr(self, name)} must be > 0")
         for name in ("keep_checkpoints", "epochs", "max_iters", "warmup_iters", "lr", "weight_decay", "backbone_lr_mult", "grad_clip"):
             _require(getattr(self, name) >= 0, f"train.{name}", f"{getattr(self, name)} must be >= 0")
+        _require(not self.previous_history or self.mode == "pair", "train.previous_history",
+                 "only applies to train.mode = pair (streaming already carries the memory of the frame before)")
         for name in ("warmup_ratio", "min_lr_ratio"):
             _require(0.0 <= getattr(self, name) <= 1.0, f"train.{name}", f"{getattr(self, name)} must be in [0, 1]")
 

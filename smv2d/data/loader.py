@@ -123,11 +123,12 @@ class TorchDataset(torch.utils.data.Dataset):
     calibration are always included (streaming mode only needs those)."""
 
     def __init__(self, source: SceneDataset, image_size: tuple[int, int], crop_bottom: bool = True,
-                 previous_images: bool = False):
+                 previous_images: bool = False, previous_history: bool = False):
         self.source = source
         self.image_size = tuple(image_size)
         self.crop_bottom = crop_bottom
         self.previous_images = previous_images
+        self.previous_history = previous_history and previous_images
 
     def __len__(self) -> int:
         return len(self.source)
@@ -136,15 +137,9 @@ class TorchDataset(torch.utils.data.Dataset):
         sample: Sample = self.source[i]
         cur = frame_tensors(sample.current, self.image_size, self.crop_bottom)
         boxes2d, labels2d, index2d = _boxes2d(cur.pop("_transforms"), sample.gt)
-        prev = None
-        if sample.previous is not None:
-            prev = frame_tensors(sample.previous, self.image_size, self.crop_bottom, self.previous_images)
-            transforms = prev.pop("_transforms")
-            if self.previous_images:  # pair mode: the previous frame is run too (its 2D boxes feed an oracle)
-                prev_gt = self.source[i - 1].gt
-                prev["boxes2d"], prev["labels2d"], prev["boxes2d_index"] = _boxes2d(transforms, prev_gt)
-                prev["gt"] = {"centers": torch.tensor(prev_gt.centers, dtype=torch.float32).reshape(-1, 3),
-                              "instance": instance_tensor(prev_gt)}
+        prev = self._run_frame(i - 1, sample.previous, self.previous_images)
+        if prev is not None and self.previous_history:  # ours: the frame before the previous one, too
+            prev["previous"] = self._run_frame(i - 2, self.source[i - 1].previous, True)
         g = sample.gt
         return {
             "index": i, "index_in_scene": sample.index_in_scene, "scene_start": sample.is_scene_start,
@@ -155,6 +150,21 @@ class TorchDataset(torch.utils.data.Dataset):
                    "instance": instance_tensor(g)},
             "boxes2d": boxes2d, "labels2d": labels2d, "boxes2d_index": index2d,
         }
+
+
+    def _run_frame(self, i: int, frame: Frame | None, with_images: bool) -> dict[str, Any] | None:
+        """Sample ``i``'s frame as the previous frame of a later one: poses and calibration; with images (pair
+        mode: it is run too) also its GT 2D boxes (they feed an oracle detector), GT centres and identities."""
+        if frame is None:
+            return None
+        out = frame_tensors(frame, self.image_size, self.crop_bottom, with_images)
+        transforms = out.pop("_transforms")
+        if with_images:
+            gt = self.source[i].gt
+            out["boxes2d"], out["labels2d"], out["boxes2d_index"] = _boxes2d(transforms, gt)
+            out["gt"] = {"centers": torch.tensor(gt.centers, dtype=torch.float32).reshape(-1, 3),
+                         "instance": instance_tensor(gt)}
+        return out
 
 
 def collate(items: Sequence[dict[str, Any]]) -> dict[str, Any]:

@@ -110,7 +110,8 @@ class Trainer:
         self.model = build_model(cfg).to(self.info.device)
         # pair mode runs the previous frame only for a model that reads history (not query = mono, S-config)
         self.needs_previous = t.mode == "pair" and self.model.uses_history
-        self.dataset = TorchDataset(self.source, cfg.data.image_size, cfg.data.crop_bottom, previous_images=self.needs_previous)
+        self.dataset = TorchDataset(self.source, cfg.data.image_size, cfg.data.crop_bottom, previous_images=self.needs_previous,
+                                    previous_history=t.previous_history)
         if cfg.model.pretrained:
             self.model.backbone.load_pretrained(cfg.model.pretrained)
         self.net = self.model

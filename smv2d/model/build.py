@@ -34,7 +34,7 @@ def build_model(cfg: ExperimentConfig, num_classes: int = len(CLASS_NAMES)) -> S
         masm=MotionAwareSoftMatching(C, D, m.matching, m.sinkhorn_iters, m.sinkhorn_mode, m.motion_compensation, pcr),
         rtsm=RoITemporalStereo(m.roi_size, m.stereo_depths, m.stereo_alpha, m.stereo_region, m.stereo_regularizer,
                                m.stereo_depth_readout, m.stereo_prior, m.eps, prior_validity=m.prior_validity,
-                               min_window=m.stereo_min_window, lift=m.stereo_lift),
+                               min_window=m.stereo_min_window, lift=m.stereo_lift, pixels=m.stereo_pixels),
         gate=ConfidenceGate(C, D, m.fusion, m.gate_hidden_dims, m.attn_top_k, m.eps, m.gate_clamp, m.detach_matching),
         decoder=SparseDecoder(D, m.decoder_layers, m.num_heads, m.ffn_dims, m.dropout),
         head=DetectionHead(D, num_classes, m.decoder_layers, pcr),

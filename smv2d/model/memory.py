@@ -24,6 +24,7 @@ class FrameMemory:
     timestamp: float
     scene: str
     identities: torch.Tensor | None = None  # (M',) GT track identity of each RoI (-1 none; ours, for supervision)
+    pixels: torch.Tensor | None = None  # (M', 3, r, r) normalised image crops of the RoIs (ours: model.stereo_pixels)
 
     def __len__(self) -> int:
         return self.centers.shape[0]

@@ -64,39 +64,47 @@ def warp_to_source(uv: torch.Tensor, depth: torch.Tensor, Keq: torch.Tensor, cam
 class CostRegularizer3D(nn.Module):
     """The paper's 3D CNN over the (D, H_roi, W_roi) cost volume -> per-pixel depth logits."""
 
-    def __init__(self, hidden: int = 8):
+    def __init__(self, hidden: int = 8, channels: int = 1):
         super().__init__()
-        self.net = nn.Sequential(nn.Conv3d(1, hidden, 3, padding=1), nn.ReLU(inplace=True),
+        self.net = nn.Sequential(nn.Conv3d(channels, hidden, 3, padding=1), nn.ReLU(inplace=True),
                                  nn.Conv3d(hidden, hidden, 3, padding=1), nn.ReLU(inplace=True),
                                  nn.Conv3d(hidden, 1, 3, padding=1))
 
-    def forward(self, cost: torch.Tensor) -> torch.Tensor:  # (M, D, P) -> (M, D, P)
-        M, D, P = cost.shape
+    def forward(self, cost: torch.Tensor) -> torch.Tensor:  # (M, K, D, P) -> (M, D, P)
+        M, K, D, P = cost.shape
         r = int(round(P ** 0.5))
-        return self.net(cost.view(M, 1, D, r, P // r)).view(M, D, P)
+        return self.net(cost.view(M, K, D, r, P // r)).view(M, D, P)
 
 
 class CostRegularizerMLP(nn.Module):
     """The released code: the cost averaged over the RoI, then an MLP D -> 64 -> D."""
 
-    def __init__(self, depths: int, hidden: int = 64):
+    def __init__(self, depths: int, hidden: int = 64, channels: int = 1):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(depths, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, depths))
+        self.net = nn.Sequential(nn.Linear(channels * depths, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, depths))
 
-    def forward(self, cost: torch.Tensor) -> torch.Tensor:
-        return self.net(cost.mean(dim=2)).unsqueeze(2)  # (M, D, 1)
+    def forward(self, cost: torch.Tensor) -> torch.Tensor:  # (M, K, D, P) -> (M, D, 1)
+        return self.net(cost.mean(dim=3).flatten(1)).unsqueeze(2)
+
+
+def normalise_crops(crops: torch.Tensor, eps: float = 1e-5) -> torch.Tensor:
+    """(M, C, r, r) image crops -> zero mean, unit variance per RoI (a photometric cost invariant to gain / offset)."""
+    mean = crops.mean(dim=(1, 2, 3), keepdim=True)
+    std = crops.std(dim=(1, 2, 3), keepdim=True) if crops[0].numel() > 1 else torch.ones_like(mean)
+    return (crops - mean) / (std + eps)
 
 
 class RoITemporalStereo(nn.Module):
     def __init__(self, roi_size: int, depths: int = 8, alpha: float = 1.2, region: str = "roi",
                  regularizer: str = "cnn3d", readout: str = "argmax", prior: str = "weighted",
                  eps: float = 1e-6, min_depth: float = 0.5, prior_validity: bool = True, min_window: float = 0.0,
-                 lift: str = "center"):
+                 lift: str = "center", pixels: bool = False):
         super().__init__()
         self.roi_size, self.depths, self.alpha = roi_size, depths, alpha
         self.region, self.readout, self.prior, self.eps, self.min_depth = region, readout, prior, eps, min_depth
-        self.prior_validity, self.min_window, self.lift = prior_validity, min_window, lift
-        self.regularizer = CostRegularizer3D() if regularizer == "cnn3d" else CostRegularizerMLP(depths)
+        self.prior_validity, self.min_window, self.lift, self.pixels = prior_validity, min_window, lift, pixels
+        channels = 2 if pixels else 1
+        self.regularizer = CostRegularizer3D(channels=channels) if regularizer == "cnn3d" else CostRegularizerMLP(depths, channels=channels)
 
     def prior_centres(self, A: torch.Tensor, aligned: torch.Tensor) -> torch.Tensor:
         """Eq. 9: each row of A_t weights the aligned history points (normalised by the real mass)."""
@@ -124,11 +132,13 @@ class RoITemporalStereo(nn.Module):
     def forward(self, A: torch.Tensor, aligned: torch.Tensor, current: dict[str, torch.Tensor],
                 previous_features: torch.Tensor, previous_Keq: torch.Tensor, previous_cam_to_ego: torch.Tensor,
                 E: torch.Tensor, object_shift: torch.Tensor | None = None, mono_uv: torch.Tensor | None = None,
-                oracle_depth: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                oracle_depth: torch.Tensor | None = None, pixels: torch.Tensor | None = None,
+                previous_pixels: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """A (M, M'+1); aligned (M', 3) history points in the current ego frame; current: RoI dict with
         features (M, C, r, r), Keq, cam_to_ego (M, 4, 4); previous_*: the memory's RoIs; E: t-1 -> t.
         Ours: object_shift (M', 3) each previous object's motion over the interval (t-1 ego frame), mono_uv
-        (M, 2) where eq. 15 lifts (``lift = mono``), oracle_depth (M,) replacing the eq. 12 prior (NaN: keep)."""
+        (M, 2) where eq. 15 lifts (``lift = mono``), oracle_depth (M,) replacing the eq. 12 prior (NaN: keep),
+        pixels (M, 3, r, r) / previous_pixels (M', 3, r, r) normalised image crops (``pixels``)."""
         feats, Keq, c2e = current["features"], current["Keq"], current["cam_to_ego"]
         M, C, r = feats.shape[0], feats.shape[1], self.roi_size
         p_prior = self.prior_centres(A, aligned)
@@ -146,10 +156,10 @@ class RoITemporalStereo(nn.Module):
 
         if self.region == "center":
             uv = feats.new_tensor([[r / 2.0, r / 2.0]])
-            ref = F.grid_sample(feats, feats.new_zeros(M, 1, 1, 2), align_corners=False).view(M, C, 1)
+            centre_of = lambda x: F.grid_sample(x, x.new_zeros(M, 1, 1, 2), align_corners=False).flatten(2)  # noqa: E731
         else:
             uv = roi_grid(r, feats.device, feats.dtype)
-            ref = feats.flatten(2)  # (M, C, P)
+            centre_of = lambda x: x.flatten(2)  # noqa: E731  (M, C, P)
         P = uv.shape[0]
         uv_d = uv[None, :, None, :].expand(M, P, self.depths, 2).reshape(M, P * self.depths, 2)
         d = depths[:, None, :].expand(M, P, self.depths).reshape(M, P * self.depths)
@@ -159,10 +169,16 @@ class RoITemporalStereo(nn.Module):
         uv_src, depth_src = warp_to_source(uv_d, d, Keq, c2e, previous_Keq[n_star], previous_cam_to_ego[n_star], E, shift)
         grid = (uv_src / r) * 2 - 1  # RoI pixel -> [-1, 1] (align_corners=False)
         grid = torch.where((depth_src > 1e-3)[..., None], grid, grid.new_full((), 2.0))  # behind: outside
-        src = F.grid_sample(previous_features[n_star], grid.view(M, P, self.depths, 2), align_corners=False)
-        cost = (ref[:, :, :, None] * src).sum(dim=1) / C ** 0.5  # (M, P, D) inner product
-        cost = cost.transpose(1, 2)  # (M, D, P)
-        logits = self.regularizer(cost)  # (M, D, P or 1)
+        grid = grid.view(M, P, self.depths, 2)
+
+        def inner_product(ref: torch.Tensor, source: torch.Tensor) -> torch.Tensor:  # -> (M, D, P)
+            sampled = F.grid_sample(source, grid, align_corners=False)  # (M, C', P, D)
+            return ((centre_of(ref)[:, :, :, None] * sampled).sum(dim=1) / ref.shape[1] ** 0.5).transpose(1, 2)
+
+        costs = [inner_product(feats, previous_features[n_star])]
+        if self.pixels:  # ours: the photometric cost of the image crops
+            costs.append(inner_product(pixels, previous_pixels[n_star]))
+        logits = self.regularizer(torch.stack(costs, dim=1))  # (M, K, D, P) -> (M, D, P or 1)
         prob = logits.softmax(dim=1)
         soft = (prob * depths[:, :, None]).sum(dim=1).mean(dim=1)
         if self.readout == "argmax":

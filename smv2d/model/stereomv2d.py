@@ -18,6 +18,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torchvision.ops import roi_align
 
 from smv2d.model.backbone import feature_name, normalize_images
 from smv2d.model.decoder import correlated_rois
@@ -26,6 +27,7 @@ from smv2d.model.gating import fuse
 from smv2d.model.head import BoxCoder, postprocess
 from smv2d.model.geometry import apply_transform
 from smv2d.model.memory import FrameMemory
+from smv2d.model.rtsm import normalise_crops
 from smv2d.model.supervision import NO_IDENTITY, matching_nll, matching_targets, oracle_assignment, roi_identities
 
 
@@ -82,7 +84,7 @@ class StereoMV2D(nn.Module):
         for b in range(B):
             sample = self._sample(b, N, (W, H), features[self.level][b * N:(b + 1) * N], proposals[b * N:(b + 1) * N],
                                   cur, memory[b], batch["gt"][b] if compute_loss else None, batch["current"]["scene"][b],
-                                  self._truth(batch, b))
+                                  self._truth(batch, b), cur["images"][b])
             outputs["detections"].append(sample["detections"])
             outputs["memory"].append(sample["memory"])
             outputs["aux"].append(sample["aux"])
@@ -98,18 +100,25 @@ class StereoMV2D(nn.Module):
     @torch.no_grad()
     def memory_from_previous(self, batch: dict[str, Any]) -> list[FrameMemory | None]:
         """Pair mode: run each sample's previous frame (loaded with ``previous_images=True``) without
-        gradients and return its memory (None where the sample starts a scene)."""
-        memory: list[FrameMemory | None] = [None] * len(batch["previous"])
-        present = [b for b, p in enumerate(batch["previous"]) if p is not None]
+        gradients and return its memory (None where the sample starts a scene). A previous frame that carries
+        its own previous frame (``previous_history``, ours) is run with that frame's memory, as when streaming."""
+        return self._memory_of(batch["previous"])
+
+    def _memory_of(self, frames: list[dict[str, Any] | None]) -> list[FrameMemory | None]:
+        memory: list[FrameMemory | None] = [None] * len(frames)
+        present = [b for b, p in enumerate(frames) if p is not None]
         if not present:
             return memory
-        frames = [batch["previous"][b] for b in present]
+        frames = [frames[b] for b in present]
+        earlier = [f.get("previous") for f in frames]
+        earlier_memory = self._memory_of(earlier) if any(e is not None for e in earlier) else None
+        skip = ("boxes2d", "labels2d", "boxes2d_index", "gt", "previous")
         sub = {"current": {k: ([f[k] for f in frames] if not torch.is_tensor(frames[0][k]) else torch.stack([f[k] for f in frames]))
-                           for k in frames[0] if k not in ("boxes2d", "labels2d", "boxes2d_index", "gt")},
+                           for k in frames[0] if k not in skip},
                "boxes2d": [f["boxes2d"] for f in frames], "labels2d": [f["labels2d"] for f in frames],
                "boxes2d_index": [f.get("boxes2d_index") for f in frames], "gt": [f.get("gt") for f in frames]}
         sub["current"]["timestamp"] = [f["timestamp"] for f in frames]
-        out = self(sub, None, compute_loss=False)
+        out = self(sub, earlier_memory, compute_loss=False)
         for b, m in zip(present, out["memory"]):
             memory[b] = m
         return memory
@@ -126,7 +135,7 @@ class StereoMV2D(nn.Module):
         return {"boxes2d": batch["boxes2d"][b], "index2d": index, "instance": gt["instance"], "centers": gt["centers"]}
 
     # -- one sample's 3D stage --------------------------------------------------------------
-    def _sample(self, b, N, image_size, feats, proposals, cur, memory, gt, scene, truth=None) -> dict[str, Any]:
+    def _sample(self, b, N, image_size, feats, proposals, cur, memory, gt, scene, truth=None, images=None) -> dict[str, Any]:
         boxes = torch.cat([p["boxes"] for p in proposals])
         views = torch.cat([torch.full((len(p["boxes"]),), v, dtype=torch.long, device=boxes.device)
                            for v, p in enumerate(proposals)])
@@ -134,6 +143,11 @@ class StereoMV2D(nn.Module):
         ego, timestamp = cur["ego_to_global"][b], float(cur["timestamp"][b])
         rois = self.roi_features(feats, boxes, views, K, c2e)  # eq. 1, 10-11
         M = boxes.shape[0]
+        pixels = None
+        if self.rtsm.pixels:  # ours: normalised image crops of the RoIs for the photometric cost
+            crops = roi_align(images.float() / 255.0, torch.cat([views[:, None].to(boxes.dtype), boxes], dim=1),
+                              output_size=self.rtsm.roi_size, spatial_scale=1.0, sampling_ratio=2, aligned=True)
+            pixels = normalise_crops(crops) if M else crops
         embeddings = self.masm.embed(rois["features"])  # O_t
         mono = self.mono_generator(rois["features"], rois["Keq"], rois["cam_to_ego"], boxes)
         p_mono = mono["p_mono"]
@@ -167,7 +181,7 @@ class StereoMV2D(nn.Module):
                 oracle_depth = gt_depth * (1 + self.oracle_prior_noise * torch.randn_like(gt_depth))
             shift = F.pad(memory.velocities * dt, (0, 1)) if self.masm.motion_compensation else None
             stereo = self.rtsm(A, aligned, rois, memory.features, memory.Keq, memory.cam_to_ego, E, shift, mono["uv"],
-                               oracle_depth)  # eq. 9-15
+                               oracle_depth, pixels, memory.pixels)  # eq. 9-15
             history = stereo["history"]
             gate = self.gate(A, rois["features"], memory.features, embeddings, memory.embeddings, history)  # eq. 17-20
             p_stereo = torch.where(history[:, None], stereo["p_stereo"], p_mono)
@@ -225,7 +239,7 @@ class StereoMV2D(nn.Module):
         velocities = decoded["velocities"] if self.query != "fixed" else p_mono.new_zeros(M, 2)
         result["memory"] = FrameMemory(centres, velocities, embeddings.detach(), rois["features"].detach(),
                                        rois["Keq"].detach(), rois["cam_to_ego"].detach(), boxes.detach(), views,
-                                       image_size, ego.detach(), timestamp, scene, identity)
+                                       image_size, ego.detach(), timestamp, scene, identity, pixels)
         return result
 
     def _uses_loss(self, name: str) -> bool:

@@ -1,6 +1,6 @@
 """The paper's figures for any checkpoint: camera views with projected 3D boxes, a bird's-eye view
 (GT green, predictions blue, as Fig. 4), query locations of the strategies (Fig. 3), training curves
-and per-class AP bars. Every function writes one PNG of a fixed pixel size (``FIG_SIZE`` x ``DPI``)."""
+per-class AP bars and the temporal-stereo diagnostics of an eval. Every function writes one PNG of a fixed pixel size (``FIG_SIZE`` x ``DPI``)."""
 
 from __future__ import annotations
 
@@ -160,6 +160,58 @@ def per_class_ap(per_class: dict[str, float], path: str | Path, title: str = "pe
     return _save(fig, path)
 
 
+def stereo_diagnostics(table_path: str | Path, path: str | Path, title: str = "temporal-stereo diagnostics") -> Path:
+    """From an eval's diagnostics.csv (one row per GT-matched RoI): the depth-error CDFs of the mono prior, the
+    eq. 9 prior and the stereo depth on RoIs with a correct history; the gate's c against how much closer the
+    stereo depth was than the mono one; matching top-1 and window hits per camera."""
+    import pandas as pd
+
+    try:
+        df = pd.read_csv(table_path)
+    except pd.errors.EmptyDataError:  # no RoI overlapped a GT box
+        df = pd.DataFrame()
+    fig, axes = plt.subplots(1, 3, figsize=FIG_SIZE)
+    if "history" not in df or df["dummy_mass"].notna().sum() == 0:
+        for ax in axes:
+            ax.text(0.5, 0.5, "no RoI with a memory (mono queries, or no history)", ha="center", transform=ax.transAxes)
+        return _save(fig, path)
+    df = df[df["dummy_mass"].notna()]
+    good = df["in_previous"].astype(bool) & df["correct_match"].astype(bool) & df["history"].astype(bool)
+    for name, colour in (("mono", "#dd8452"), ("prior", "#8172b3"), ("stereo", "#4c72b0")):
+        err = np.sort((df.loc[good, f"depth_{name}"] - df.loc[good, "gt_depth"]).abs().to_numpy())
+        if len(err):
+            axes[0].plot(err, np.arange(1, len(err) + 1) / len(err), color=colour,
+                         label=f"{name} (median {np.median(err):.2f} m)")
+    axes[0].set_xlim(0, 15)
+    axes[0].set_xlabel("|depth - GT depth| (m)")
+    axes[0].set_ylabel("fraction of RoIs")
+    axes[0].set_title(f"depth error CDF, RoIs with a correct history ({int(good.sum())})")
+    axes[0].legend()
+    hist = df["history"].astype(bool)
+    gain = (df["depth_mono"] - df["gt_depth"]).abs() - (df["depth_stereo"] - df["gt_depth"]).abs()
+    axes[1].scatter(gain[hist], df.loc[hist, "confidence"], s=6, alpha=0.5,
+                    c=np.where(good[hist], "#4c72b0", "#c44e52"))
+    axes[1].axvline(0, color="gray", lw=0.8)
+    axes[1].set_xlabel("mono error - stereo error (m; > 0: stereo closer)")
+    axes[1].set_ylabel("gate confidence c")
+    axes[1].set_title("gate vs. which prior was closer (blue: correct history, red: wrong match)")
+    present = df["in_previous"].astype(bool)
+    inside = (df["gt_depth"] >= df["window_lo"]) & (df["gt_depth"] <= df["window_hi"])
+    cams = sorted(df["camera"].unique())
+    top1 = [df.loc[present & (df["camera"] == c), "correct_match"].astype(bool).mean() for c in cams]
+    hits = [inside[good & (df["camera"] == c)].mean() for c in cams]
+    x = np.arange(len(cams))
+    axes[2].bar(x - 0.2, top1, width=0.4, label="matching top-1 (objects in both frames)", color="#55a868")
+    axes[2].bar(x + 0.2, hits, width=0.4, label="GT depth inside the window (correct history)", color="#8172b3")
+    axes[2].set_xticks(x, [f"camera {c}" for c in cams])
+    axes[2].set_ylim(0, 1)
+    axes[2].legend(fontsize=8)
+    axes[2].set_title("per camera")
+    fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def per_class_from_summary(summary_path: str | Path) -> dict[str, float]:
     s = json.loads(Path(summary_path).read_text())
     if "mean_dist_aps" in s:  # nuScenes
@@ -168,4 +220,5 @@ def per_class_from_summary(summary_path: str | Path) -> dict[str, float]:
 
 
 __all__: Sequence[str] = ["camera_views", "bird_eye_view", "query_locations", "training_curves", "per_class_ap",
+                          "stereo_diagnostics",
                           "per_class_from_summary", "DPI", "FIG_SIZE"]

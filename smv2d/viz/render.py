@@ -68,4 +68,7 @@ def render(checkpoint: str | Path, out_dir: str | Path | None = None, samples: l
         name = summary.parent.name
         written.append(figures.per_class_ap(figures.per_class_from_summary(summary), out_dir / f"ap_{name}.png",
                                             f"per-class AP, {cfg.name}, {name}"))
+        if (summary.parent / "diagnostics.csv").is_file():
+            written.append(figures.stereo_diagnostics(summary.parent / "diagnostics.csv", out_dir / f"stereo_{name}.png",
+                                                      f"temporal-stereo diagnostics, {cfg.name}, {name}"))
     return written

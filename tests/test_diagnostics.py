@@ -1,0 +1,100 @@
+"""The temporal-stereo diagnostics of `smv2d eval` on a hand-made frame with known identities and depths."""
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from smv2d.engine.diagnostics import auc, headline, roi_records, summarise
+from smv2d.model.supervision import matching_nll, matching_targets, oracle_assignment, roi_identities
+
+
+def _frame():
+    """Camera 0 = the ego frame rotated so that the camera looks along ego x (depth = ego x). Four GT objects
+    at depths 10, 20, 30, 40 m; objects 0-2 were in the previous frame, object 3 is new; object 2 moves."""
+    c2e = torch.tensor([[0.0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]])
+    centres = torch.tensor([[10.0, 0, 0], [20, 0, 0], [30, 0, 0], [40, 0, 0]])
+    item = {"current": {"cam_to_ego": c2e[None]},
+            "gt": {"centers": centres, "velocities": torch.tensor([[0.0, 0], [0, 0], [3, 0], [0, 0]])}}
+    # RoIs: one per object plus a false positive (no GT); identities 100..103; previous RoIs: 100, 101, 102
+    A = torch.tensor([[0.9, 0.0, 0.0, 0.1],    # object 0: right match
+                      [0.0, 0.2, 0.7, 0.1],    # object 1: matched to object 2's RoI (wrong)
+                      [0.0, 0.0, 0.8, 0.2],    # object 2: right
+                      [0.1, 0.1, 0.0, 0.8],    # object 3: new, mostly dummy
+                      [0.3, 0.3, 0.3, 0.1]])   # false positive
+    previous = torch.tensor([100, 101, 102])
+    identity = torch.tensor([100, 101, 102, 103, -1])
+    gt_index = torch.tensor([0, 1, 2, 3, -1])
+    matched = A[:, :-1].argmax(1)
+    ego = lambda d: torch.stack([d, torch.zeros_like(d), torch.zeros_like(d)], 1)  # noqa: E731
+    aux = {"views": torch.zeros(5, dtype=torch.long), "identity": identity, "gt_index": gt_index,
+           "p_mono": ego(torch.tensor([12.0, 25, 27, 44, 5])), "p_ref": ego(torch.tensor([10.5, 24, 29, 44, 5])),
+           "A": A, "matched_identity": previous[matched],
+           "identity_in_memory": (identity[:, None] == previous[None]).any(1),
+           "history": torch.tensor([True, True, True, False, True]),
+           "confidence": torch.tensor([0.9, 0.6, 0.8, 0.0, 0.5]),
+           "prior_depth": torch.tensor([11.0, 30, 31, 40, 9]), "stereo_depth": torch.tensor([10.2, 29, 30.5, 40, 9]),
+           "window": torch.tensor([[9.0, 13], [25, 36], [26, 37], [33, 48], [7, 11]])}
+    return aux, item
+
+
+def test_roi_records_and_summary_on_a_hand_made_frame():
+    aux, item = _frame()
+    df = roi_records(aux, item, sample=0)
+    assert len(df) == 4  # the false positive has no GT
+    np.testing.assert_allclose(df["gt_depth"], [10, 20, 30, 40], atol=1e-6)
+    assert df["moving"].tolist() == [False, False, True, False]
+    s = summarise(df)
+    assert s["objects_in_both_frames"] == 3
+    assert s["matching_top1_accuracy"] == pytest.approx(2 / 3, abs=1e-4)
+    assert s["new_object_dummy_auc"] == 1.0  # the new object has the largest dummy mass
+    assert s["history_rate_new_objects"] == 0.0
+    # correct history: objects 0 and 2; GT depth inside the window for both
+    assert s["window_hit_rate_correct_history"] == 1.0
+    rows = {r["subset"]: r for r in s["depth_errors_m"]}
+    good = rows["correct history"]
+    assert good["RoIs"] == 2
+    assert good["median mono"] == pytest.approx(2.5)  # |12-10|, |27-30|
+    assert good["median stereo"] == pytest.approx(0.35)  # |10.2-10|, |30.5-30|
+    assert good["mean prior"] == pytest.approx(1.0)
+    assert rows["correct history, moving"]["RoIs"] == 1 and rows["correct history, static"]["RoIs"] == 1
+    assert rows["new objects"]["RoIs"] == 1
+    # the gate: stereo is closer for objects 0, 1 (|29-20| = 9 > |25-20|? no: mono closer), 2
+    assert s["gate"]["stereo_closer_rate"] == pytest.approx(2 / 3, abs=1e-4)
+    assert s["gate"]["mean_c_stereo_closer"] == pytest.approx(0.85)
+    assert s["gate"]["mean_c_mono_closer"] == pytest.approx(0.6)
+    h = headline(s)
+    assert h["median_depth_err_stereo_correct_history"] == pytest.approx(0.35)
+
+
+def test_frames_without_memory_do_not_count_in_the_matching_numbers():
+    aux, item = _frame()
+    first = {k: aux[k] for k in ("views", "identity", "gt_index", "p_mono", "p_ref")}  # a scene start
+    df = pd.concat([roi_records(first, item, 0), roi_records(aux, item, 1)], ignore_index=True)
+    s = summarise(df)
+    assert s["rois_with_gt"] == 8 and s["rois_with_memory"] == 4
+    assert s["matching_top1_accuracy"] == pytest.approx(2 / 3, abs=1e-4)
+
+
+def test_auc_counts_ties_as_half():
+    assert auc(np.array([0.1, 0.2, 0.3, 0.4]), np.array([0, 0, 1, 1])) == 1.0
+    assert auc(np.array([0.5, 0.5]), np.array([0, 1])) == 0.5
+    assert auc(np.array([0.1, 0.2]), np.array([1, 1])) is None
+
+
+def test_identities_targets_nll_and_oracle():
+    boxes = torch.tensor([[0.0, 0, 10, 10], [20, 20, 30, 30], [50, 50, 60, 60]])
+    views = torch.tensor([0, 0, 1])
+    gt_boxes = [torch.tensor([[0.5, 0, 10, 10.5], [21, 20, 30, 31]]), torch.tensor([[0.0, 0, 5, 5]])]
+    gt_index = [torch.tensor([1, 0]), torch.tensor([2])]
+    index, ident = roi_identities(boxes, views, gt_boxes, gt_index, torch.tensor([7, 8, 9]))
+    assert index.tolist() == [1, 0, -1] and ident.tolist() == [8, 7, -1]
+    targets, rows = matching_targets(torch.tensor([7, 8, -1]), torch.tensor([8, 5]))
+    assert targets.tolist() == [[False, False, True], [True, False, False], [False, False, False]]
+    assert rows.tolist() == [True, True, False]
+    A = torch.tensor([[0.1, 0.1, 0.8], [0.5, 0.25, 0.25], [0.3, 0.3, 0.4]])
+    assert matching_nll(A, targets, rows).item() == pytest.approx(-(math.log(0.8) + math.log(0.5)) / 2, rel=1e-5)
+    oracle = oracle_assignment(torch.tensor([7, 8, -1]), torch.tensor([8, 5]))
+    assert oracle.tolist() == [[0, 0, 1], [1, 0, 0], [0, 0, 1]]
