@@ -41,6 +41,7 @@ AXES = [
     ("model.matching_loss_weight", 1.0), ("model.stereo_depth_loss_weight", 1.0),
     ("model.motion_compensation", True), ("model.stereo_min_window", 4.0), ("model.stereo_lift", "mono"),
     ("model.oracle_matching", True), ("model.oracle_prior_noise", 0.1), ("model.stereo_pixels", True),
+    ("model.matching_position", True),
 ]
 
 

@@ -35,11 +35,12 @@ from smv2d.utils.io import atomic_path, atomic_write_text
 
 OURS = {"model.detach_matching": "true", "model.prior_validity": "true", "model.matching_loss_weight": "1.0",
         "model.stereo_depth_loss_weight": "1.0", "model.motion_compensation": "true",
-        "model.stereo_min_window": "4.0", "model.stereo_lift": "mono", "model.stereo_pixels": "true"}
+        "model.stereo_min_window": "4.0", "model.stereo_lift": "mono", "model.stereo_pixels": "true",
+        "model.matching_position": "true"}
 """Our switches as the CPU preset sets them (README, "Temporal stereo"); each rung below states all of them."""
 OFF = {"model.matching_loss_weight": "0.0", "model.stereo_depth_loss_weight": "0.0",
        "model.motion_compensation": "false", "model.stereo_min_window": "0.0", "model.stereo_lift": "center",
-       "model.stereo_pixels": "false"}
+       "model.stereo_pixels": "false", "model.matching_position": "false"}
 NO_ORACLE = {"model.oracle_matching": "false", "model.oracle_prior_noise": "-1.0"}
 
 
@@ -61,9 +62,12 @@ RUNGS: list[tuple[str, str, tuple[str, ...], bool]] = [
     ("oracle matching", "GT matching, our switches", _sets(OURS, NO_ORACLE, {"model.oracle_matching": "true"}), False),
     ("oracle prior", "GT-depth prior (10 % noise), learnt matching, our switches",
      _sets(OURS, NO_ORACLE, {"model.oracle_prior_noise": "0.1"}), False),
-    ("ours", "no oracle: supervised matching, depth loss, motion compensation, 4 m window, mono (u, v), pixel cost",
+    ("ours", "no oracle: supervised matching, depth loss, motion compensation, 4 m window, mono (u, v), pixel cost, "
+     "position in the matching",
      _sets(OURS, NO_ORACLE), True),
     ("ours - supervised matching", "without the matching loss", _sets(OURS, NO_ORACLE, {"model.matching_loss_weight": "0.0"}), False),
+    ("ours - matching position", "the current side of eq. 7 without the mono position",
+     _sets(OURS, NO_ORACLE, {"model.matching_position": "false"}), False),
     ("ours - depth loss", "without the stereo-depth loss", _sets(OURS, NO_ORACLE, {"model.stereo_depth_loss_weight": "0.0"}), False),
     ("ours - motion compensation", "static-world prior and warp", _sets(OURS, NO_ORACLE, {"model.motion_compensation": "false"}), False),
     ("ours - min window", "the paper's [d/1.2, 1.2 d] window", _sets(OURS, NO_ORACLE, {"model.stereo_min_window": "0.0"}), False),

@@ -191,6 +191,10 @@ class ModelConfig:
     matching_loss_weight: float = 0.0
     """Ours: weight of a SuperGlue-style negative log-likelihood on A_t from GT track identities (the previous
     RoIs of the same object, or the dummy for a new object). 0 = the paper (matching learnt only from eq. 21)."""
+    matching_position: bool = False
+    """Ours: the current RoIs' side of eq. 7 also carries a position, the positional MLP of the history side
+    applied to the (detached) mono prior, so that the similarity can compare where objects are, not only how
+    they look (matching = motion3d only). False = the paper's O_t (appearance only)."""
     stereo_depth_loss_weight: float = 0.0
     """Ours: weight of a direct loss on the stereo depth (relative L1 to the matched GT object's camera depth).
     0 = the paper."""

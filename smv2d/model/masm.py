@@ -75,10 +75,12 @@ def released_sinkhorn(scores: torch.Tensor, temperature: float, iters: int = 5, 
 class MotionAwareSoftMatching(nn.Module):
     def __init__(self, channels: int, embed_dims: int, matching: str = "motion3d", sinkhorn_iters: int = 20,
                  sinkhorn_mode: str = "entropic", motion_compensation: bool = False,
-                 point_cloud_range: tuple[float, ...] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)):
+                 point_cloud_range: tuple[float, ...] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0),
+                 current_position: bool = False):
         super().__init__()
         self.matching, self.sinkhorn_iters, self.sinkhorn_mode = matching, sinkhorn_iters, sinkhorn_mode
         self.motion_compensation = motion_compensation
+        self.current_position = current_position and matching == "motion3d"
         self.register_buffer("pc_min", torch.tensor(point_cloud_range[:3]), persistent=False)
         self.register_buffer("pc_size", torch.tensor(point_cloud_range[3:]) - torch.tensor(point_cloud_range[:3]),
                              persistent=False)
@@ -139,12 +141,15 @@ class MotionAwareSoftMatching(nn.Module):
             return aligned, self.mln(self.pos_mlp(box), code) + self.mln(memory.embeddings, code)
         return aligned, self.norm(memory.embeddings)
 
-    def forward(self, embeddings: torch.Tensor, memory: FrameMemory, E: torch.Tensor, dt: float) -> dict[str, torch.Tensor]:
+    def forward(self, embeddings: torch.Tensor, memory: FrameMemory, E: torch.Tensor, dt: float,
+                positions: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """embeddings O_t (M, C) of the current RoIs -> A_t (M, M'+1), aligned history points (M', 3).
         A_t keeps its gradient; the model detaches it for the rest of the network (``detach_matching``)."""
         aligned, q_hat = self.history(memory, E, dt)
         q_hat = torch.cat([q_hat, q_hat.new_zeros(1, q_hat.shape[1])], dim=0)  # the all-zero dummy
         q_proj = self.proj_history(q_hat)
+        if self.current_position and positions is not None:  # ours: where the current object is (mono prior)
+            embeddings = embeddings + self.pos_mlp((positions.detach() - self.pc_min) / self.pc_size)
         o_proj = self.proj_current(embeddings)
         S = o_proj @ q_proj.T / math.sqrt(q_proj.shape[1])  # eq. 7
         if self.sinkhorn_mode == "released":

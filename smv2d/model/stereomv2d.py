@@ -168,7 +168,7 @@ class StereoMV2D(nn.Module):
             if self.oracle_matching:  # upper bound (ours): A_t from GT identities
                 A, aligned = oracle_assignment(identity, previous_ids), self.masm.align(memory, E, dt)
             else:
-                match = self.masm(embeddings, memory, E, dt)  # eq. 2-8
+                match = self.masm(embeddings, memory, E, dt, p_mono)  # eq. 2-8
                 A, aligned = match["A"], match["aligned"]
                 if self.matching_loss_weight > 0 and gt is not None:  # ours: supervised matching
                     targets, rows = matching_targets(identity, previous_ids)
