@@ -193,7 +193,10 @@ def test_eval_streams_scenes_and_reports_prior_depth_errors(nuscenes_world, tmp_
     Trainer(cfg, tmp_path / "w", progress=False).run()
     result = evaluate(tmp_path / "w" / "latest.pth", progress=False)
     row = result["row"]
-    assert row["FPS"] > 0 and row["depth_err_mono"] >= 0 and row["depth_err_stereo"] >= 0
+    assert row["FPS"] > 0 and row["median_depth_err_mono"] >= 0 and row["median_depth_err_fused"] >= 0
+    assert 0 <= row["matching_top1"] <= 1
+    summary = json.loads((result["out_dir"] / "metrics_summary.json").read_text())
+    assert {"matching_top1_accuracy", "depth_errors_m", "gate"} <= set(summary["diagnostics"])
     assert result["provenance"]["samples"] == 8 and result["provenance"]["detector"] == "oracle"
 
 

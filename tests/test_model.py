@@ -41,7 +41,7 @@ AXES = [
     ("model.matching_loss_weight", 1.0), ("model.stereo_depth_loss_weight", 1.0),
     ("model.motion_compensation", True), ("model.stereo_min_window", 4.0), ("model.stereo_lift", "mono"),
     ("model.oracle_matching", True), ("model.oracle_prior_noise", 0.1), ("model.stereo_pixels", True),
-    ("model.matching_position", True),
+    ("model.matching_position", True), ("model.gate_loss_weight", 1.0), ("model.stereo_roi_pooling", True),
 ]
 
 
@@ -105,6 +105,8 @@ def test_every_axis_value_trains_one_step(key, value, source):
         assert out["losses"]["loss_match"] > 0
     if m.stereo_depth_loss_weight > 0:
         assert "loss_stereo_depth" in out["losses"]
+    if m.gate_loss_weight > 0:
+        assert "loss_gate" in out["losses"]
     if m.query == "mixed" and m.fusion != "avg" and out["aux"][0]["history"].any():
         assert grad_norm(model.gate) > 0
     if m.query == "mono":
@@ -188,6 +190,22 @@ def test_the_stereo_depth_loss_trains_the_cost_volume(source):
     assert out["aux"][0]["history"].any() and out["losses"]["loss_stereo_depth"] > 0
     out["losses"]["loss_stereo_depth"].backward()
     assert grad_norm(model.rtsm.regularizer) > 0
+
+
+def test_the_gate_loss_trains_the_gate_towards_the_closer_prior(source):
+    """gate_loss_weight (ours): with a history (oracle matching), the BCE on c is positive, reaches the gate's
+    MLP only through c, and its target is 'the stereo depth is closer to the GT depth than the mono prior's'."""
+    torch.manual_seed(0)
+    cfg = tiny_config(**{"model.oracle_matching": True, "model.gate_loss_weight": 1.0})
+    model = build_model(cfg).train()
+    b0, b1 = _batches(str(source.dataroot), cfg.data.image_size)
+    with torch.no_grad():
+        memory = model(b0, None, compute_loss=False)["memory"]
+    out = model(b1, memory)
+    loss = out["losses"]["loss_gate"]
+    assert out["aux"][0]["history"].any() and loss > 0
+    loss.backward()
+    assert grad_norm(model.gate.mlp) > 0 and grad_norm(model.decoder) == 0 and grad_norm(model.head) == 0
 
 
 def test_pair_mode_runs_the_previous_frame_without_gradients(source):

@@ -32,7 +32,7 @@ def test_every_figure_renders_as_a_png_of_the_expected_size(checkpoint, tmp_path
     assert e.value.code in (0, None)
     names = sorted(p.name for p in tmp_path.glob("*.png"))
     assert names == ["ap_eval_synth_val.png", "bev_0001.png", "cameras_0001.png", "queries_0001.png",
-                     "training_curves.png"]
+                     "stereo_eval_synth_val.png", "training_curves.png"]
     for name in names:
         path = tmp_path / name
         assert path.stat().st_size > 10_000, name

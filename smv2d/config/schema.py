@@ -198,9 +198,18 @@ class ModelConfig:
     stereo_depth_loss_weight: float = 0.0
     """Ours: weight of a direct loss on the stereo depth (relative L1 to the matched GT object's camera depth).
     0 = the paper."""
+    gate_loss_weight: float = 0.0
+    """Ours: weight of a binary cross-entropy on the gate's confidence c (eq. 20), the target being whether the
+    stereo depth is closer to the RoI's GT object depth than the mono prior's (RoIs with history and a GT box).
+    0 = the paper (the gate learns only through the detection loss)."""
     motion_compensation: bool = False
     """Ours: move the previous centres by their predicted velocity x dt before eq. 3/9 and warp with the matched
     object's motion in eq. 14. False = the paper's static-world alignment."""
+    stereo_roi_pooling: bool = False
+    """Ours: average the cost regulariser's depth logits over the RoI's pixels before the readout (one depth
+    distribution per RoI, the product of the pixels' likelihoods), so that pixels of the background, which
+    match no depth of the window, do not pull the RoI's depth to the window's centre. False = the paper's
+    per-pixel argmax averaged over the RoI (the released MLP pools the cost anyway)."""
     stereo_min_window: float = 0.0
     """Ours: minimum width (m) of the search window of eq. 13 (alpha is widened where alpha d - d / alpha is
     smaller). 0 = the paper's [d / alpha, alpha d]."""
@@ -232,7 +241,7 @@ class ModelConfig:
                  f"{list(self.fpn_strides)} must contain model.feature_stride ({self.feature_stride})")
         _require(0 <= self.frozen_stages <= 4, "model.frozen_stages", f"{self.frozen_stages} must be in 0..4")
         _require(self.stereo_depths >= 2, "model.stereo_depths", f"{self.stereo_depths} must be >= 2 (eq. 13 divides by D-1)")
-        for name in ("matching_loss_weight", "stereo_depth_loss_weight", "stereo_min_window"):
+        for name in ("matching_loss_weight", "stereo_depth_loss_weight", "gate_loss_weight", "stereo_min_window"):
             _require(getattr(self, name) >= 0.0, f"model.{name}", f"{getattr(self, name)} must be >= 0")
         _require(self.oracle_prior_noise < 0.0 or self.oracle_prior_noise <= 0.5, "model.oracle_prior_noise",
                  f"{self.oracle_prior_noise}: use a relative noise in [0, 0.5], or < 0 to switch the oracle off")

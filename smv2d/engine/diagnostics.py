@@ -18,16 +18,15 @@ import pandas as pd
 import torch
 from scipy.stats import rankdata
 
+from smv2d.model.geometry import camera_depth
+
 MOVING_SPEED = 0.5
 """m/s: a GT object faster than this counts as moving (nuScenes' attribute rule uses a similar threshold)."""
 ESTIMATES = ("mono", "prior", "stereo", "fused")
 
 
 def _camera_depth(points: torch.Tensor, cam_to_ego: torch.Tensor) -> np.ndarray:
-    """(M, 3) ego points, (M, 4, 4) camera->ego per point -> (M,) camera depth."""
-    R, t = cam_to_ego[:, :3, :3].double(), cam_to_ego[:, :3, 3].double()
-    cam = torch.einsum("mji,mj->mi", R, points.double() - t)  # R^T (p - t)
-    return cam[:, 2].numpy()
+    return camera_depth(points.double(), cam_to_ego.double()).numpy()
 
 
 def roi_records(aux: dict[str, Any], item: dict[str, Any], sample: int) -> pd.DataFrame:

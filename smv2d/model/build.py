@@ -35,7 +35,8 @@ def build_model(cfg: ExperimentConfig, num_classes: int = len(CLASS_NAMES)) -> S
                                      m.matching_position),
         rtsm=RoITemporalStereo(m.roi_size, m.stereo_depths, m.stereo_alpha, m.stereo_region, m.stereo_regularizer,
                                m.stereo_depth_readout, m.stereo_prior, m.eps, prior_validity=m.prior_validity,
-                               min_window=m.stereo_min_window, lift=m.stereo_lift, pixels=m.stereo_pixels),
+                               min_window=m.stereo_min_window, lift=m.stereo_lift, pixels=m.stereo_pixels,
+                               roi_pooling=m.stereo_roi_pooling),
         gate=ConfidenceGate(C, D, m.fusion, m.gate_hidden_dims, m.attn_top_k, m.eps, m.gate_clamp, m.detach_matching),
         decoder=SparseDecoder(D, m.decoder_layers, m.num_heads, m.ffn_dims, m.dropout),
         head=DetectionHead(D, num_classes, m.decoder_layers, pcr),
@@ -43,6 +44,6 @@ def build_model(cfg: ExperimentConfig, num_classes: int = len(CLASS_NAMES)) -> S
         proposal_cfg=m, query=m.query, num_fixed_queries=m.num_fixed_queries, decoder_frames=m.decoder_frames,
         decoder_prev_rois=m.decoder_prev_rois, feature_stride=m.feature_stride, max_boxes=m.max_boxes_per_sample,
         point_cloud_range=pcr, detach_matching=m.detach_matching, matching_loss_weight=m.matching_loss_weight,
-        stereo_depth_loss_weight=m.stereo_depth_loss_weight, oracle_matching=m.oracle_matching,
+        stereo_depth_loss_weight=m.stereo_depth_loss_weight, gate_loss_weight=m.gate_loss_weight, oracle_matching=m.oracle_matching,
         oracle_prior_noise=m.oracle_prior_noise,
     )

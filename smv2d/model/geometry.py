@@ -16,6 +16,11 @@ def apply_transform(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     return (points @ T[..., :3, :3].transpose(-1, -2)) + T[..., None, :3, 3]
 
 
+def camera_depth(points: torch.Tensor, cam_to_ego: torch.Tensor) -> torch.Tensor:
+    """(M, 3) ego points, (M, 4, 4) camera->ego per point -> (M,) depth along each camera's axis: R^T (p - t)."""
+    return torch.einsum("mj,mj->m", cam_to_ego[:, :3, 2], points - cam_to_ego[:, :3, 3])
+
+
 def pad_intrinsics(K: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) -> the 4x4 form of eq. 10."""
     out = torch.zeros(*K.shape[:-2], 4, 4, dtype=K.dtype, device=K.device)

@@ -98,11 +98,12 @@ class RoITemporalStereo(nn.Module):
     def __init__(self, roi_size: int, depths: int = 8, alpha: float = 1.2, region: str = "roi",
                  regularizer: str = "cnn3d", readout: str = "argmax", prior: str = "weighted",
                  eps: float = 1e-6, min_depth: float = 0.5, prior_validity: bool = True, min_window: float = 0.0,
-                 lift: str = "center", pixels: bool = False):
+                 lift: str = "center", pixels: bool = False, roi_pooling: bool = False):
         super().__init__()
         self.roi_size, self.depths, self.alpha = roi_size, depths, alpha
         self.region, self.readout, self.prior, self.eps, self.min_depth = region, readout, prior, eps, min_depth
         self.prior_validity, self.min_window, self.lift, self.pixels = prior_validity, min_window, lift, pixels
+        self.roi_pooling = roi_pooling
         channels = 2 if pixels else 1
         self.regularizer = CostRegularizer3D(channels=channels) if regularizer == "cnn3d" else CostRegularizerMLP(depths, channels=channels)
 
@@ -179,6 +180,8 @@ class RoITemporalStereo(nn.Module):
         if self.pixels:  # ours: the photometric cost of the image crops
             costs.append(inner_product(pixels, previous_pixels[n_star]))
         logits = self.regularizer(torch.stack(costs, dim=1))  # (M, K, D, P) -> (M, D, P or 1)
+        if self.roi_pooling:  # ours: one distribution per RoI, so that background pixels cannot average it out
+            logits = logits.mean(dim=2, keepdim=True)
         prob = logits.softmax(dim=1)
         soft = (prob * depths[:, :, None]).sum(dim=1).mean(dim=1)
         if self.readout == "argmax":

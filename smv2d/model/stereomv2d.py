@@ -25,7 +25,7 @@ from smv2d.model.decoder import correlated_rois
 from smv2d.model.detector2d import select_proposals
 from smv2d.model.gating import fuse
 from smv2d.model.head import BoxCoder, postprocess
-from smv2d.model.geometry import apply_transform
+from smv2d.model.geometry import camera_depth
 from smv2d.model.memory import FrameMemory
 from smv2d.model.rtsm import normalise_crops
 from smv2d.model.supervision import NO_IDENTITY, matching_nll, matching_targets, oracle_assignment, roi_identities
@@ -37,10 +37,10 @@ class StereoMV2D(nn.Module):
                  decoder_prev_rois: int = 4, feature_stride: int = 16, max_boxes: int = 300,
                  point_cloud_range=(-51.2, -51.2, -5.0, 51.2, 51.2, 3.0), detach_matching: bool = False,
                  matching_loss_weight: float = 0.0, stereo_depth_loss_weight: float = 0.0,
-                 oracle_matching: bool = False, oracle_prior_noise: float = -1.0):
+                 gate_loss_weight: float = 0.0, oracle_matching: bool = False, oracle_prior_noise: float = -1.0):
         super().__init__()
         self.detach_matching, self.matching_loss_weight = detach_matching, matching_loss_weight
-        self.stereo_depth_loss_weight = stereo_depth_loss_weight
+        self.stereo_depth_loss_weight, self.gate_loss_weight = stereo_depth_loss_weight, gate_loss_weight
         self.oracle_matching, self.oracle_prior_noise = oracle_matching, oracle_prior_noise
         self.backbone, self.detector2d, self.roi_features = backbone, detector2d, roi_features
         self.mono_generator, self.masm, self.rtsm, self.gate = mono_generator, masm, rtsm, gate
@@ -191,6 +191,12 @@ class StereoMV2D(nn.Module):
                 err = (stereo["soft_depth"] - gt_depth).abs() / gt_depth.clamp(min=1.0)
                 extra_losses["loss_stereo_depth"] = self.stereo_depth_loss_weight * (
                     err[right].mean() if right.any() else err.sum() * 0.0)
+            if self.gate_loss_weight > 0 and gt is not None:  # ours: c learns whether stereo beats mono
+                known = history & torch.isfinite(gt_depth)
+                mono_depth = camera_depth(p_mono.detach(), rois["cam_to_ego"])
+                closer = ((stereo["depth"] - gt_depth).abs() < (mono_depth - gt_depth).abs()).to(confidence)
+                bce = F.binary_cross_entropy(confidence.clamp(1e-4, 1 - 1e-4), torch.nan_to_num(closer), reduction="none")
+                extra_losses["loss_gate"] = self.gate_loss_weight * (bce[known].mean() if known.any() else bce.sum() * 0.0)
             aux.update(p_stereo=p_stereo.detach(), confidence=confidence.detach(), stereo_depth=stereo["depth"].detach(),
                        matched=stereo["matched"], A=A.detach(), history=history, prior_depth=stereo["prior_depth"].detach(),
                        p_prior=stereo["p_prior"].detach(), window=stereo["window"].detach(),
@@ -227,7 +233,7 @@ class StereoMV2D(nn.Module):
         result: dict[str, Any] = {"aux": aux}
         if gt is not None:
             result["losses"] = self.loss(out.cls_logits, out.boxes, gt)
-            for name in ("loss_match", "loss_stereo_depth"):  # ours (0 when switched off or without history)
+            for name in ("loss_match", "loss_stereo_depth", "loss_gate"):  # ours (0 when switched off or without history)
                 if name in extra_losses or self._uses_loss(name):
                     value = extra_losses.get(name, out.boxes.sum() * 0.0)
                     result["losses"][name] = value
@@ -243,7 +249,8 @@ class StereoMV2D(nn.Module):
         return result
 
     def _uses_loss(self, name: str) -> bool:
-        weight = self.matching_loss_weight if name == "loss_match" else self.stereo_depth_loss_weight
+        weight = {"loss_match": self.matching_loss_weight, "loss_stereo_depth": self.stereo_depth_loss_weight,
+                  "loss_gate": self.gate_loss_weight}[name]
         return weight > 0 and self.uses_history and not (name == "loss_match" and self.oracle_matching)
 
     @staticmethod
@@ -253,8 +260,7 @@ class StereoMV2D(nn.Module):
         if truth is None or not (gt_index >= 0).any():
             return depth
         centres = truth["centers"].to(depth)[gt_index.clamp(min=0)]
-        cam = apply_transform(torch.linalg.inv(rois["cam_to_ego"]), centres[:, None])[:, 0]
-        return torch.where(gt_index >= 0, cam[:, 2], depth)
+        return torch.where(gt_index >= 0, camera_depth(centres, rois["cam_to_ego"]), depth)
 
     @property
     def decoder_layers(self) -> int:

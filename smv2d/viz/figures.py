@@ -186,7 +186,8 @@ def stereo_diagnostics(table_path: str | Path, path: str | Path, title: str = "t
     axes[0].set_xlabel("|depth - GT depth| (m)")
     axes[0].set_ylabel("fraction of RoIs")
     axes[0].set_title(f"depth error CDF, RoIs with a correct history ({int(good.sum())})")
-    axes[0].legend()
+    if good.any():
+        axes[0].legend()
     hist = df["history"].astype(bool)
     gain = (df["depth_mono"] - df["gt_depth"]).abs() - (df["depth_stereo"] - df["gt_depth"]).abs()
     axes[1].scatter(gain[hist], df.loc[hist, "confidence"], s=6, alpha=0.5,
