@@ -27,20 +27,21 @@ from smv2d.ablation.runner import (
 )
 from smv2d.ablation.spec import SpecRow
 from smv2d.config import apply_overrides, get_preset
-from smv2d.config.presets import RELEASED_CODE
+from smv2d.config.presets import OUR_STEREO, RELEASED_CODE
+from smv2d.config.schema import ModelConfig
 from smv2d.engine.checkpoint import git_commit
 from smv2d.errors import ConfigError
 from smv2d.report.metrics import ORACLE_WORDING, _fmt, _markdown
 from smv2d.utils.io import atomic_path, atomic_write_text
 
-OURS = {"model.detach_matching": "true", "model.prior_validity": "true", "model.matching_loss_weight": "1.0",
-        "model.stereo_depth_loss_weight": "1.0", "model.motion_compensation": "true",
-        "model.stereo_min_window": "4.0", "model.stereo_lift": "mono", "model.stereo_pixels": "true",
-        "model.matching_position": "true"}
+def _text(v: Any) -> str:
+    return str(v).lower() if isinstance(v, bool) else str(v)
+
+
+OURS = {"model.detach_matching": "true", "model.prior_validity": "true", **{k: _text(v) for k, v in OUR_STEREO.items()}}
 """Our switches as the CPU preset sets them (README, "Temporal stereo"); each rung below states all of them."""
-OFF = {"model.matching_loss_weight": "0.0", "model.stereo_depth_loss_weight": "0.0",
-       "model.motion_compensation": "false", "model.stereo_min_window": "0.0", "model.stereo_lift": "center",
-       "model.stereo_pixels": "false", "model.matching_position": "false"}
+OFF = {k: _text(getattr(ModelConfig(), k.split(".", 1)[1])) for k in OUR_STEREO}
+"""The same switches at their defaults: the paper's behaviour."""
 NO_ORACLE = {"model.oracle_matching": "false", "model.oracle_prior_noise": "-1.0"}
 
 
@@ -52,7 +53,7 @@ def _sets(*parts: dict[str, Any]) -> tuple[str, ...]:
 
 
 def _released() -> dict[str, str]:
-    return {k: (str(v).lower() if isinstance(v, bool) else str(v)) for k, v in RELEASED_CODE.items()}
+    return {k: _text(v) for k, v in RELEASED_CODE.items()}
 
 
 RUNGS: list[tuple[str, str, tuple[str, ...], bool]] = [

@@ -33,6 +33,18 @@ RELEASED_CODE = {
     "model.gate_clamp": True,               # 7. gate clamped to [1e-3, 1 - 1e-3]
 }
 
+# Our temporal-stereo switches (beyond the paper; README, "Temporal stereo"; reports/stereo_ladder.md): the
+# CPU presets set them, the paper presets leave them at the defaults, which are the paper's behaviour.
+OUR_STEREO = {
+    "model.matching_loss_weight": 1.0,      # supervised matching (SuperGlue NLL on A_t, GT track identities)
+    "model.matching_position": True,        # the current side of eq. 7 carries the mono position
+    "model.stereo_depth_loss_weight": 1.0,  # direct loss on the stereo depth
+    "model.motion_compensation": True,      # prior and warp follow the matched object's velocity
+    "model.stereo_min_window": 4.0,         # the search window is at least 4 m deep
+    "model.stereo_lift": "mono",            # eq. 15 lifts at the mono branch's (u, v)
+    "model.stereo_pixels": True,            # a photometric cost channel beside the learned one
+}
+
 # A small CPU configuration for the synthetic world: ResNet-18 trained from scratch, 352x128, a narrow
 # 3D stage reading the stride-8 level (objects are a few pixels tall here; ResNet stage 4 is not built,
 # as nothing reads it with the oracle), and the oracle 2D detector (projected GT boxes, 5 % jitter, 5 %
@@ -43,7 +55,8 @@ RELEASED_CODE = {
 # one scene per GPU across 8 GPUs (900 iterations: mAP 0.024 streamed vs 0.097 shuffled, mono queries);
 # and the released code's detached matching (REFERENCE.md, difference 2), because in 15 minutes the
 # matching gradient only disturbs the appearance embeddings that also seed the queries (mixed queries,
-# 900 iterations: mAP 0.045 trained vs 0.096 detached). 7 epochs take about 14 minutes on 2 cores. The
+# 900 iterations: mAP 0.045 trained vs 0.096 detached; with OUR_STEREO the matching is then trained by our
+# matching loss alone). 7 epochs take about 13 minutes on 2 cores. The
 # Faster R-CNN settings are DESIGN.md's light CPU ones (300 RPN proposals, 64 sampled RoIs, a 256-d box
 # head) for `--set model.detector=faster_rcnn` (which adds the
 # levels it reads, 8-32).
@@ -81,6 +94,10 @@ _SYNTH_CPU = {
     "train.log_interval": 20,
 }
 
+# synth-cpu-paper: the same CPU schedule with the paper's temporal stereo as written (trained matching, the
+# literal eq. 20 rule, none of our switches); the ladder's "paper-faithful" rung.
+PAPER_STEREO = {"model.detach_matching": False, "model.prior_validity": False}
+
 # Argoverse 2: 150 m evaluation range (paper Sec. IV-A), so the reference-point range covers it.
 _AV2 = {
     "data.dataset": "av2", "data.version": "", "data.train_split": "train", "data.val_split": "val",
@@ -97,8 +114,9 @@ PRESETS: dict[str, ExperimentConfig] = {
         _derive(PAPER_S_R50, "stereomv2d-s-r50-released", RELEASED_CODE),
         _derive(PAPER_S_R50, "stereomv2d-t-r50-av2", {**_AV2, "data.image_size": (960, 640),
                                                       "model.decoder_frames": "T", "train.epochs": 6}),
-        _derive(PAPER_S_R50, "synth-cpu", _SYNTH_CPU),
-        _derive(PAPER_S_R50, "synth-av2-cpu", {**_SYNTH_CPU, **_AV2}),
+        _derive(PAPER_S_R50, "synth-cpu", {**_SYNTH_CPU, **OUR_STEREO}),
+        _derive(PAPER_S_R50, "synth-cpu-paper", {**_SYNTH_CPU, **PAPER_STEREO}),
+        _derive(PAPER_S_R50, "synth-av2-cpu", {**_SYNTH_CPU, **OUR_STEREO, **_AV2}),
     ]
 }
 
@@ -109,8 +127,9 @@ PRESET_SUMMARIES = {
     "stereomv2d-t-r101": "paper Table I",
     "stereomv2d-s-r50-released": "S-R50 with the released code's behaviours",
     "stereomv2d-t-r50-av2": "paper Table III (R50: no VoVNetV2 in torchvision)",
-    "synth-cpu": "CPU, synthetic world (nuScenes format)",
-    "synth-av2-cpu": "CPU, synthetic world (AV2 format)",
+    "synth-cpu": "CPU, synthetic world (nuScenes format), with our temporal-stereo switches",
+    "synth-cpu-paper": "synth-cpu with the paper's temporal stereo as written (none of our switches)",
+    "synth-av2-cpu": "CPU, synthetic world (AV2 format), with our temporal-stereo switches",
 }
 
 

@@ -1,0 +1,67 @@
+"""`smv2d ladder`: the rungs are the configs they say they are, and the report is built from finished runs."""
+
+import json
+
+import pandas as pd
+import pytest
+
+from smv2d.ablation.ladder import OFF, OURS, RUNGS, ladder, plan_ladder
+from smv2d.ablation.runner import AblationError, config_key
+from smv2d.config import get_preset
+from smv2d.config.presets import OUR_STEREO
+from smv2d.errors import ConfigError
+
+
+def test_the_rungs_are_the_presets_and_each_states_every_switch(tmp_path):
+    rows = plan_ladder("synth-cpu", [], [0, 1, 2], tmp_path)
+    by = {}
+    for r in rows:
+        by.setdefault(r.row.label, []).append(r)
+    assert list(by) == [label for label, _, _, _ in RUNGS]
+    assert [r.seed for r in by["ours"]] == [0, 1, 2] and [r.seed for r in by["mono queries"]] == [0, 1, 2]
+    assert [r.seed for r in by["paper-faithful"]] == [0]
+    # the CPU preset is "ours", synth-cpu-paper is the paper-faithful rung: the same runs, the same cache keys
+    assert by["ours"][0].key == config_key(get_preset("synth-cpu"))
+    assert by["paper-faithful"][0].key == config_key(get_preset("synth-cpu-paper"))
+    for label, _, sets, _ in RUNGS:  # every rung names every switch, so a preset change cannot move a rung
+        assert set(OUR_STEREO) <= {s.split("=")[0] for s in sets}, label
+    m = by["both oracles"][0].cfg.model
+    assert m.oracle_matching and m.oracle_prior_noise == 0.1
+    paper = by["paper-faithful"][0].cfg.model
+    assert not paper.detach_matching and not paper.prior_validity
+    assert all(str(getattr(paper, k.split(".")[1])).lower() == v for k, v in OFF.items())
+    assert all(str(getattr(by["ours"][0].cfg.model, k.split(".")[1])).lower() == v for k, v in OURS.items())
+    assert len({r.key for r in rows}) == len(rows), "two rungs would share a run"
+    with pytest.raises(ConfigError, match="unknown rung.*valid rungs: both oracles"):
+        plan_ladder("synth-cpu", [], [0], tmp_path, only=["ours - everything"])
+
+
+def _finish(row, mAP, top1):
+    """A finished run as the runner leaves it: the eval's metrics.csv and metrics_summary.json."""
+    (row.work_dir / "eval").mkdir(parents=True)
+    pd.DataFrame([{"mAP": mAP, "NDS": mAP + 0.05, "dataset": "synth (/w)", "detector": "oracle",
+                   "device": "cpu"}]).to_csv(row.work_dir / "eval" / "metrics.csv", index=False)
+    diag = {"matching_top1_accuracy": top1, "gate": {"mean_c_stereo_closer": 0.6},
+            "depth_errors_m": [{"subset": "correct history", "median mono": 2.0, "median prior": 1.5,
+                                "median stereo": 1.0}, {"subset": "all RoIs", "median fused": 1.2}]}
+    (row.work_dir / "eval" / "metrics_summary.json").write_text(json.dumps({"diagnostics": diag}))
+
+
+def test_collect_reports_the_finished_rungs_with_their_seed_spread(tmp_path):
+    work, reports = tmp_path / "w", tmp_path / "r"
+    rows = plan_ladder("synth-cpu", [], [0, 1], work, only=["ours", "mono queries"])
+    for r, mAP in zip(rows, (0.14, 0.12, 0.10, 0.11)):
+        _finish(r, mAP, 0.9 if r.row.label == "ours" else None)
+    ladder(seeds=[0, 1], work_dir=work, report_dir=reports, collect=True, only=["ours", "mono queries"])
+    text = (reports / "stereo_ladder.md").read_text()
+    line = next(ln for ln in text.splitlines() if ln.startswith("| ours "))
+    cells = [c.strip() for c in line.strip("|").split("|")]
+    assert cells[2:5] == ["0,1", "13.0", "1.0"], cells  # mean mAP 13 %, half the spread 1 point
+    assert "0.9" in cells and "synth" in text and "not comparable" in text
+    csv = pd.read_csv(reports / "stereo_ladder.csv")
+    assert len(csv) == 4 and set(csv["status"]) == {"finished"}
+    assert (reports / "figures" / "stereo_ladder.png").stat().st_size > 10_000
+    (rows[-1].work_dir / "eval" / "metrics.csv").unlink()  # an unfinished rung is named, and the report still written
+    with pytest.raises(AblationError, match="not finished: mono queries seed 1"):
+        ladder(seeds=[0, 1], work_dir=work, report_dir=reports, collect=True, only=["ours", "mono queries"])
+    assert "missing" in pd.read_csv(reports / "stereo_ladder.csv")["status"].tolist()
