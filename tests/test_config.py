@@ -148,7 +148,7 @@ AXES = {
     "model.detach_matching": [False, True],
     "model.sinkhorn_mode": ["entropic", "released"],
     "model.stereo_depth_readout": ["argmax", "expectation"],
-    "model.stereo_prior": ["weighted", "topk"],
+    "model.stereo_prior": ["weighted", "topk", "argmax"],
     "model.gate_clamp": [False, True],
 }
 

@@ -64,7 +64,8 @@ def test_smoke_train_and_eval_through_the_official_evaluator(fmt, nuscenes_world
     else:
         assert 0.0 <= summary["mAP"] <= 1.0 and 0.0 <= summary["CDS"] <= 1.0
         assert (ev / "table3_av2.md").is_file()
-    assert "mAP" in out
+    assert "mAP" in out and "Temporal-stereo diagnostics" in out and "matching_top1_accuracy" in out
+    assert "## Temporal-stereo diagnostics" in md
 
 
 def _weights(path):

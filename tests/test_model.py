@@ -34,7 +34,7 @@ AXES = [
     *[("model.detach_matching", v) for v in (False, True)],
     *[("model.sinkhorn_mode", v) for v in ("entropic", "released")],
     *[("model.stereo_depth_readout", v) for v in ("argmax", "expectation")],
-    *[("model.stereo_prior", v) for v in ("weighted", "topk")],
+    *[("model.stereo_prior", v) for v in ("weighted", "topk", "argmax")],
     *[("model.gate_clamp", v) for v in (False, True)],
     *[("model.prior_validity", v) for v in (False, True)],
     # ours, beyond the paper

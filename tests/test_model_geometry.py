@@ -8,7 +8,7 @@ from torchvision.ops import roi_align
 from smv2d.data.synth.rigs import NUSCENES_RIG
 from smv2d.geometry import rot_z, se3
 from smv2d.model.roi_features import equivalent_intrinsics, roi_grid
-from smv2d.model.rtsm import sid_depths, warp_to_source
+from smv2d.model.rtsm import RoITemporalStereo, sid_depths, warp_to_source
 
 torch.set_default_dtype(torch.float32)
 W, H = 704, 256
@@ -88,3 +88,14 @@ def test_eq14_warp_sends_a_point_to_its_true_pixel_in_the_previous_roi(ref_cam, 
     uv_src, depth_src = warp_to_source(uv_ref.view(1, 1, 2), depth.view(1, 1), Keq_ref, c2e_ref, Keq_src, c2e_src, E)
     torch.testing.assert_close(uv_src[0, 0], uv_src_true, atol=1e-3, rtol=0)
     assert float(depth_src[0, 0]) == pytest.approx(float(depth_src_true), abs=1e-6)
+
+
+def test_the_argmax_prior_is_the_matched_centre_where_eq9_mixes_the_row():
+    """stereo_prior = argmax (ours): a soft row (60 % object 0, 30 % object 1, 10 % dummy) gives eq. 9's
+    mass-normalised mixture, the released top-k keeps both, argmax gives object 0's centre exactly."""
+    A = torch.tensor([[0.6, 0.3, 0.1]])
+    aligned = torch.tensor([[10.0, 0.0, 0.0], [0.0, 10.0, 0.0]])
+    prior = {p: RoITemporalStereo(7, prior=p).prior_centres(A, aligned) for p in ("weighted", "topk", "argmax")}
+    assert torch.allclose(prior["weighted"], torch.tensor([[20 / 3, 10 / 3, 0.0]]))
+    assert torch.allclose(prior["topk"], prior["weighted"])
+    assert torch.equal(prior["argmax"], aligned[:1])

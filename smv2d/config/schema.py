@@ -176,8 +176,9 @@ class ModelConfig:
     """Cost-volume regulariser: a 3D CNN (paper) or the released RoI-averaged MLP (D -> 64 -> D)."""
     stereo_depth_readout: Literal["argmax", "expectation"] = "argmax"
     """Per-pixel argmax averaged over the RoI (paper) or the released softmax expected depth."""
-    stereo_prior: Literal["weighted", "topk"] = "weighted"
-    """Prior centre: all-row weighted sum (eq. 9) or the released top-k matches covering 90 % of the mass."""
+    stereo_prior: Literal["weighted", "topk", "argmax"] = "weighted"
+    """Prior centre: all-row weighted sum (eq. 9), the released top-k matches covering 90 % of the mass, or
+    (ours) the centre of the top-1 match n* alone, which a soft row cannot mix with its neighbours' centres."""
     gate_clamp: bool = False
     """Released code: clamp the gate to [1e-3, 1 - 1e-3]."""
 

@@ -160,6 +160,32 @@ def markdown(summary: dict[str, Any]) -> list[str]:
     return lines
 
 
+def print_summary(summary: dict[str, Any], console=None) -> None:
+    """The diagnostics as rich tables (``smv2d eval``)."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from smv2d.report.metrics import _fmt
+
+    console = console or Console()
+    scalars = {k: v for k, v in summary.items() if not isinstance(v, (dict, list))}
+    scalars.update({f"gate.{k}": v for k, v in (summary.get("gate") or {}).items()})
+    table = Table(title="Temporal-stereo diagnostics (RoIs overlapping a GT box)")
+    table.add_column("Diagnostic")
+    table.add_column("Value", justify="right")
+    for k, v in scalars.items():
+        table.add_row(k, _fmt(v))
+    console.print(table)
+    rows = summary.get("depth_errors_m") or []
+    if rows:
+        errors = Table(title="Depth errors (m; median / mean of |camera depth - GT|)")
+        for c in rows[0]:
+            errors.add_column(c, justify="left" if c == "subset" else "right")
+        for r in rows:
+            errors.add_row(*(_fmt(v) for v in r.values()))
+        console.print(errors)
+
+
 def headline(summary: dict[str, Any]) -> dict[str, Any]:
     """The few diagnostics that go into the flat metrics row (metrics.csv, ablation tables)."""
     table = {r["subset"]: r for r in summary.get("depth_errors_m", [])}

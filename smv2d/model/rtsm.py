@@ -110,6 +110,8 @@ class RoITemporalStereo(nn.Module):
     def prior_centres(self, A: torch.Tensor, aligned: torch.Tensor) -> torch.Tensor:
         """Eq. 9: each row of A_t weights the aligned history points (normalised by the real mass)."""
         real = A[:, :-1]
+        if self.prior == "argmax":  # ours: the matched object's centre only (the one RTSM warps into)
+            return aligned[real.argmax(dim=1)] if real.shape[1] else aligned.new_zeros(A.shape[0], 3)
         if self.prior == "topk":  # released: top-k matches covering 90 % of the row's mass, at most 8
             k = min(8, real.shape[1])
             vals, idx = real.topk(k, dim=1)
