@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 
+from smv2d.ablation.ladder import OFF
 from smv2d.config import PRESETS, apply_overrides, set_fields
 from smv2d.data.loader import TorchDataset, collate
 from smv2d.data.nuscenes_dataset import NuScenesDataset
@@ -15,7 +16,8 @@ from smv2d.model.build import build_model
 
 TINY = ["model.detector=oracle", "model.fpn_channels=32", "model.embed_dims=32", "model.num_heads=2",
         "model.ffn_dims=64", "model.decoder_layers=1", "model.pe_depth_bins=8", "data.image_size=128x64",
-        "model.max_proposals_per_view=10", "model.num_fixed_queries=30"]
+        "model.max_proposals_per_view=10", "model.num_fixed_queries=30",
+        *(f"{k}={v}" for k, v in OFF.items())]  # our stereo switches off: each is one axis value below
 
 AXES = [
     *[("model.query", v) for v in ("fixed", "mono", "stereo", "mixed")],
@@ -101,7 +103,7 @@ def test_every_axis_value_trains_one_step(key, value, source):
             assert matching == 0, "the released switch detaches the matching: no parameter of it gets a gradient"
         elif history.any() or m.matching_loss_weight > 0:
             assert matching > 0
-    if m.matching_loss_weight > 0:
+    if m.matching_loss_weight > 0 and m.query in ("stereo", "mixed") and not m.oracle_matching:
         assert out["losses"]["loss_match"] > 0
     if m.stereo_depth_loss_weight > 0:
         assert "loss_stereo_depth" in out["losses"]
@@ -275,3 +277,15 @@ def test_a_tiny_model_overfits_synthetic_samples(source):
         schedule.step()
         losses.append(loss.item())
     assert losses[-1] <= losses[0] / 10, (losses[0], losses[-1])
+
+
+@pytest.mark.parametrize("detector", ["faster_rcnn", "yolox"])
+def test_the_cpu_preset_with_its_stereo_switches_trains_a_real_detector(detector, source):
+    """synth-cpu as shipped (our switches on) with --set model.detector=...: one step trains the 2D and 3D stages."""
+    torch.manual_seed(0)
+    cfg = set_fields(apply_overrides(PRESETS["synth-cpu"], TINY[:-len(OFF)]),
+                     {"model.detector": detector, "model.proposal_score_thr": 0.0})
+    model = build_model(cfg).train()
+    out = two_frames(model, _batches(str(source.dataroot), cfg.data.image_size))
+    assert math.isfinite(out["losses"]["loss"].item())
+    assert grad_norm(model.decoder) > 0 and grad_norm(model.head) > 0 and grad_norm(model.detector2d) > 0

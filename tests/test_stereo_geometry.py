@@ -1,6 +1,10 @@
-"""The world and the eq. 14 warp support stereo: with the true match and the true depth as the prior (both
-oracles) and image pixels as the features, the raw cost volume (no regulariser) puts the RTSM depth near the
-true depth for static objects, far nearer than the window's spread and than a wrong source RoI does."""
+"""The world and the eq. 14 warp are consistent with stereo: with the true match and the true depth as the
+prior (both oracles) and image pixels as the features, the raw cost volume (no regulariser) keeps the RTSM
+depth near the true depth for static objects, where a wrong source RoI scatters it.
+
+What this does not show: with the prior 10 % off, the same raw 7x7 photometric cost picks the hypothesis
+nearest the truth for only about a quarter of the side-camera RoIs (measured at 192x96 and 384x192; README,
+"Temporal stereo"): at RoI resolution the hypotheses move the source samples by about one RoI cell."""
 
 import torch
 from torchvision.ops import roi_align

@@ -333,7 +333,9 @@ def cost_volume_sweep(model, batch, cfg: ExperimentConfig, dev: torch.device, it
         aligned = torch.einsum("mij,mj->mi", c2e[views], cam)[:, :3]  # the matched history points, ego frame
         A = torch.cat([torch.eye(M, device=dev), torch.zeros(M, 1, device=dev)], 1)
         prev = torch.randn(M, C, r, r, generator=g).to(dev)
-        call = lambda: rtsm(A, aligned, current, prev, Keq, c2e[views], E)  # noqa: E731
+        crops = {"pixels": torch.randn(M, 3, r, r, generator=g).to(dev),  # model.stereo_pixels (ours): image crops
+                 "previous_pixels": torch.randn(M, 3, r, r, generator=g).to(dev)} if rtsm.pixels else {}
+        call = lambda: rtsm(A, aligned, current, prev, Keq, c2e[views], E, **crops)  # noqa: E731
         with torch.no_grad():
             t = time_call(call, dev, iters, 1)
             mem = peak_allocated_mb(call, dev)

@@ -188,15 +188,17 @@ class StereoMV2D(nn.Module):
             confidence = gate["confidence"]
             if self.stereo_depth_loss_weight > 0 and gt is not None:  # ours: direct depth supervision
                 right = history & (identity >= 0) & (previous_ids[stereo["matched"]] == identity) & torch.isfinite(gt_depth)
-                err = (stereo["soft_depth"] - gt_depth).abs() / gt_depth.clamp(min=1.0)
-                extra_losses["loss_stereo_depth"] = self.stereo_depth_loss_weight * (
-                    err[right].mean() if right.any() else err.sum() * 0.0)
+                # select before the arithmetic: a NaN depth (no GT box) would give NaN gradients even masked
+                d, target = stereo["soft_depth"][right], gt_depth[right]
+                err = ((d - target).abs() / target.clamp(min=1.0)).mean() if right.any() else stereo["soft_depth"].sum() * 0.0
+                extra_losses["loss_stereo_depth"] = self.stereo_depth_loss_weight * err
             if self.gate_loss_weight > 0 and gt is not None:  # ours: c learns whether stereo beats mono
                 known = history & torch.isfinite(gt_depth)
                 mono_depth = camera_depth(p_mono.detach(), rois["cam_to_ego"])
                 closer = ((stereo["depth"] - gt_depth).abs() < (mono_depth - gt_depth).abs()).to(confidence)
-                bce = F.binary_cross_entropy(confidence.clamp(1e-4, 1 - 1e-4), torch.nan_to_num(closer), reduction="none")
-                extra_losses["loss_gate"] = self.gate_loss_weight * (bce[known].mean() if known.any() else bce.sum() * 0.0)
+                bce = F.binary_cross_entropy(confidence[known].clamp(1e-4, 1 - 1e-4), closer[known].detach()) \
+                    if known.any() else confidence.sum() * 0.0
+                extra_losses["loss_gate"] = self.gate_loss_weight * bce
             aux.update(p_stereo=p_stereo.detach(), confidence=confidence.detach(), stereo_depth=stereo["depth"].detach(),
                        matched=stereo["matched"], A=A.detach(), history=history, prior_depth=stereo["prior_depth"].detach(),
                        p_prior=stereo["p_prior"].detach(), window=stereo["window"].detach(),
