@@ -62,6 +62,7 @@ def evaluate(
     """Evaluate a checkpoint with the official nuScenes / AV2 evaluators."""
     from smv2d.config import apply_overrides, from_dict
     from smv2d.engine.evaluate import evaluate as run, load_checkpoint
+    from smv2d.engine.diagnostics import print_summary
     from smv2d.report.metrics import print_metrics
 
     cfg = from_dict(load_checkpoint(checkpoint)["config"])
@@ -69,6 +70,7 @@ def evaluate(
     requested = resolve_config(config, overrides) if config else None
     result = run(checkpoint, data, split, out, requested=requested, device=device, report=report)
     print_metrics(result["row"], result["per_class"], console)
+    print_summary(result["diagnostics"], console)
     console.print(f"results, metrics_summary.json, metrics.md and metrics.csv in {result['out_dir']}")
 
 
