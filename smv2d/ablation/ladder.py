@@ -126,7 +126,8 @@ def row_values(row: PlannedRow) -> dict[str, Any]:
     res = read_result(row)
     if res is None:
         return {}
-    out = {"mAP": res.get("mAP"), "NDS": res.get("NDS"), "wall_s": res.get("wall_s")}
+    out = {"mAP": res.get("mAP"), "NDS": res.get("NDS"), "wall_s": res.get("wall_s"),
+           "trained_at_commit": res.get("trained_at_commit")}
     summary = row.work_dir / "eval" / "metrics_summary.json"
     diag = json.loads(summary.read_text()).get("diagnostics", {}) if summary.is_file() else {}
     out.update({k: v for k, v in diag.items() if not isinstance(v, (dict, list))})
@@ -154,7 +155,8 @@ def ladder_frame(rows: list[PlannedRow]) -> tuple[pd.DataFrame, pd.DataFrame]:
         v = row_values(r)
         runs.append({"rung": r.row.label, "seed": r.seed, "noise_run": r.is_noise, "key": r.key,
                      "status": "finished" if v else "missing", **{c: v.get(k) for c, k in COLUMNS},
-                     "wall_s": v.get("wall_s"), "overrides": " ".join(r.row_diff)})
+                     "wall_s": v.get("wall_s"), "trained_at_commit": v.get("trained_at_commit"),
+                     "overrides": " ".join(r.row_diff)})
     per_run = pd.DataFrame(runs)
     table = []
     for label, what, _, _ in RUNGS:
@@ -218,7 +220,8 @@ def write_report(rows: list[PlannedRow], provenance: dict[str, Any], out_dir: Pa
              "overrides in the CSV differ. Oracles are upper bounds that read the GT at train and val time. The "
              "diagnostics are those of `smv2d eval` (README, \"Temporal-stereo diagnostics\"): RoIs overlapping a GT "
              "box; \"correct history\" = the object was among the previous RoIs, the top-1 match is it and the RoI "
-             "was given history. Depth errors are medians of |camera depth - GT|, in metres.", "",
+             "was given history. Depth errors are medians of |camera depth - GT|, in metres. The commit of this "
+             "report is below; the commit each run was trained at is the CSV's `trained_at_commit`.", "",
              "## Provenance", "", _markdown(pd.DataFrame({"Field": list(prov), "Value": [_fmt(v) for v in prov.values()]})), ""]
     if prov["detector"] == "oracle":
         lines += [f"The 2D stage is the {ORACLE_WORDING} in every rung: 3D-only numbers.", ""]
