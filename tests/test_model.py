@@ -162,16 +162,22 @@ def test_inference_returns_at_most_max_boxes_and_a_memory(source):
     assert "A" not in out2["aux"][0]
 
 
-def test_detached_matching_trained_by_its_own_loss_only(source):
-    """detach_matching + the matching loss (ours): the matching learns from the NLL alone; the detection
-    losses reach none of its parameters."""
+def _second_frame(source, **overrides):
+    """A seeded tiny model with ``overrides`` and its training forward on frame 1 with frame 0's memory
+    (no backward: each test backpropagates the loss it is about)."""
     torch.manual_seed(0)
-    cfg = tiny_config(**{"model.detach_matching": True, "model.matching_loss_weight": 1.0})
+    cfg = tiny_config(**overrides)
     model = build_model(cfg).train()
     b0, b1 = _batches(str(source.dataroot), cfg.data.image_size)
     with torch.no_grad():
         memory = model(b0, None, compute_loss=False)["memory"]
-    out = model(b1, memory)
+    return model, model(b1, memory)
+
+
+def test_detached_matching_trained_by_its_own_loss_only(source):
+    """detach_matching + the matching loss (ours): the matching learns from the NLL alone; the detection
+    losses reach none of its parameters."""
+    model, out = _second_frame(source, **{"model.detach_matching": True, "model.matching_loss_weight": 1.0})
     (out["losses"]["loss"] - out["losses"]["loss_match"]).backward(retain_graph=True)
     assert grad_norm(model.masm.proj_history) + grad_norm(model.masm.proj_current) == 0
     assert model.masm.dustbin.grad is None or float(model.masm.dustbin.grad.abs()) == 0
@@ -182,13 +188,7 @@ def test_detached_matching_trained_by_its_own_loss_only(source):
 def test_the_stereo_depth_loss_trains_the_cost_volume(source):
     """With a correct history (oracle matching), the direct depth loss (ours) is positive and reaches the
     cost-volume regulariser."""
-    torch.manual_seed(0)
-    cfg = tiny_config(**{"model.oracle_matching": True, "model.stereo_depth_loss_weight": 1.0})
-    model = build_model(cfg).train()
-    b0, b1 = _batches(str(source.dataroot), cfg.data.image_size)
-    with torch.no_grad():
-        memory = model(b0, None, compute_loss=False)["memory"]
-    out = model(b1, memory)
+    model, out = _second_frame(source, **{"model.oracle_matching": True, "model.stereo_depth_loss_weight": 1.0})
     assert out["aux"][0]["history"].any() and out["losses"]["loss_stereo_depth"] > 0
     out["losses"]["loss_stereo_depth"].backward()
     assert grad_norm(model.rtsm.regularizer) > 0
@@ -197,13 +197,7 @@ def test_the_stereo_depth_loss_trains_the_cost_volume(source):
 def test_the_gate_loss_trains_the_gate_towards_the_closer_prior(source):
     """gate_loss_weight (ours): with a history (oracle matching), the BCE on c is positive, reaches the gate's
     MLP only through c, and its target is 'the stereo depth is closer to the GT depth than the mono prior's'."""
-    torch.manual_seed(0)
-    cfg = tiny_config(**{"model.oracle_matching": True, "model.gate_loss_weight": 1.0})
-    model = build_model(cfg).train()
-    b0, b1 = _batches(str(source.dataroot), cfg.data.image_size)
-    with torch.no_grad():
-        memory = model(b0, None, compute_loss=False)["memory"]
-    out = model(b1, memory)
+    model, out = _second_frame(source, **{"model.oracle_matching": True, "model.gate_loss_weight": 1.0})
     loss = out["losses"]["loss_gate"]
     assert out["aux"][0]["history"].any() and loss > 0
     loss.backward()
