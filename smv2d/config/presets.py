@@ -43,6 +43,12 @@ OUR_STEREO = {
     "model.stereo_min_window": 4.0,         # the search window is at least 4 m deep
     "model.stereo_lift": "mono",            # eq. 15 lifts at the mono branch's (u, v)
     "model.stereo_pixels": True,            # a photometric cost channel beside the learned one
+    "model.stereo_window": "prior+mono",    # the sweep spans the temporal prior and the mono depth
+    "model.stereo_prior": "argmax",         # the prior centre of the top-1 match, not eq. 9's weighted sum
+    "model.stereo_roi_pooling": True,       # one depth distribution per RoI
+    "model.stereo_depth_readout": "expectation",  # the softmax expectation (the released code's readout)
+    "model.gate_loss_weight": 1.0,          # the gate learns whether stereo beats mono ...
+    "model.gate_stereo_confidence": True,   # ... from the sweep's distribution as well as the match
 }
 
 # A small CPU configuration for the synthetic world: ResNet-18 trained from scratch, 352x128, a narrow

@@ -218,6 +218,15 @@ class ModelConfig:
     """Ours: a second cost-volume channel from the input pixels (RoIAlign of the image at stride 1, each RoI
     normalised to zero mean and unit variance), beside the paper's learned-feature cost: the stride-8/16
     features are too coarse for the few pixels of parallax of a distant object. False = the paper."""
+    stereo_window: Literal["prior", "prior+mono"] = "prior"
+    """Ours: the eq. 13 search window spans [min(d, d_mono) / alpha, max(d, d_mono) alpha], the eq. 12 prior d
+    and the mono branch's depth d_mono, so that the sweep can refine the mono prior where the temporal prior is
+    off (a wrong match, a mispredicted previous box). `prior` = the paper's [d / alpha, alpha d]."""
+    gate_stereo_confidence: bool = False
+    """Ours (fusion = statistic): the gate MLP also reads how the stereo depth distribution looks (its peak
+    probability, normalised entropy, the window's log-width and the stereo / mono log-depth disagreement),
+    detached; the eq. 17-19 statistics describe the match only, not whether the sweep found a depth. False = the
+    paper's five inputs."""
     stereo_lift: Literal["center", "mono"] = "center"
     """Eq. 15 lifts the stereo depth at the RoI centre (`center`, the paper) or at the mono branch's (u, v)
     (`mono`, ours: truncated boxes' centres are not the object's)."""

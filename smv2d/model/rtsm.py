@@ -14,6 +14,8 @@ expectation (straight-through), so the regulariser still learns from the detecti
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -34,9 +36,21 @@ def window_alpha(prior: torch.Tensor, alpha: float, min_width: float) -> torch.T
 
 def sid_depths(prior: torch.Tensor, alpha: float | torch.Tensor, num: int) -> torch.Tensor:
     """Eq. 13: (M,) prior depths -> (M, D) spacing-increasing depths in [d / alpha, alpha d]."""
-    d_min, d_max = prior / alpha, prior * alpha
-    k = torch.arange(num, device=prior.device, dtype=prior.dtype) / (num - 1)
+    return sid_between(prior / alpha, prior * alpha, num)
+
+
+def sid_between(d_min: torch.Tensor, d_max: torch.Tensor, num: int) -> torch.Tensor:
+    """(M,) bounds -> (M, D) depths spaced geometrically from d_min to d_max (eq. 13's spacing)."""
+    k = torch.arange(num, device=d_min.device, dtype=d_min.dtype) / (num - 1)
     return d_min[:, None] * (d_max / d_min)[:, None] ** k[None, :]
+
+
+def search_window(prior: torch.Tensor, alpha: float, min_width: float, mono: torch.Tensor | None = None):
+    """(M,) lower and upper bounds of the search window: eq. 13's [d / alpha, alpha d] (widened to ``min_width``
+    metres, ours), or with ``mono`` (ours) the span of both depths, each end with its own margin."""
+    near = prior if mono is None else torch.minimum(prior, mono)
+    far = prior if mono is None else torch.maximum(prior, mono)
+    return near / window_alpha(near, alpha, min_width), far * window_alpha(far, alpha, min_width)
 
 
 def warp_to_source(uv: torch.Tensor, depth: torch.Tensor, Keq: torch.Tensor, cam_to_ego: torch.Tensor,
@@ -98,12 +112,12 @@ class RoITemporalStereo(nn.Module):
     def __init__(self, roi_size: int, depths: int = 8, alpha: float = 1.2, region: str = "roi",
                  regularizer: str = "cnn3d", readout: str = "argmax", prior: str = "weighted",
                  eps: float = 1e-6, min_depth: float = 0.5, prior_validity: bool = True, min_window: float = 0.0,
-                 lift: str = "center", pixels: bool = False, roi_pooling: bool = False):
+                 lift: str = "center", pixels: bool = False, roi_pooling: bool = False, window: str = "prior"):
         super().__init__()
         self.roi_size, self.depths, self.alpha = roi_size, depths, alpha
         self.region, self.readout, self.prior, self.eps, self.min_depth = region, readout, prior, eps, min_depth
         self.prior_validity, self.min_window, self.lift, self.pixels = prior_validity, min_window, lift, pixels
-        self.roi_pooling = roi_pooling
+        self.roi_pooling, self.window = roi_pooling, window
         channels = 2 if pixels else 1
         self.regularizer = CostRegularizer3D(channels=channels) if regularizer == "cnn3d" else CostRegularizerMLP(depths, channels=channels)
 
@@ -136,12 +150,13 @@ class RoITemporalStereo(nn.Module):
                 previous_features: torch.Tensor, previous_Keq: torch.Tensor, previous_cam_to_ego: torch.Tensor,
                 E: torch.Tensor, object_shift: torch.Tensor | None = None, mono_uv: torch.Tensor | None = None,
                 oracle_depth: torch.Tensor | None = None, pixels: torch.Tensor | None = None,
-                previous_pixels: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                previous_pixels: torch.Tensor | None = None, mono_depth: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """A (M, M'+1); aligned (M', 3) history points in the current ego frame; current: RoI dict with
         features (M, C, r, r), Keq, cam_to_ego (M, 4, 4); previous_*: the memory's RoIs; E: t-1 -> t.
         Ours: object_shift (M', 3) each previous object's motion over the interval (t-1 ego frame), mono_uv
         (M, 2) where eq. 15 lifts (``lift = mono``), oracle_depth (M,) replacing the eq. 12 prior (NaN: keep),
-        pixels (M, 3, r, r) / previous_pixels (M', 3, r, r) normalised image crops (``pixels``)."""
+        pixels (M, 3, r, r) / previous_pixels (M', 3, r, r) normalised image crops (``pixels``), mono_depth (M,)
+        the mono prior's camera depth (``window = prior+mono``, and the gate's disagreement statistic)."""
         feats, Keq, c2e = current["features"], current["Keq"], current["cam_to_ego"]
         M, C, r = feats.shape[0], feats.shape[1], self.roi_size
         p_prior = self.prior_centres(A, aligned)
@@ -154,8 +169,9 @@ class RoITemporalStereo(nn.Module):
             raw_depth = torch.where(known, oracle_depth, raw_depth)
             history = history | (known & (A[:, :-1].sum(dim=1) > self.eps) & (raw_depth > self.min_depth))
         d_prior = raw_depth.clamp(min=self.min_depth)
-        alpha = window_alpha(d_prior, self.alpha, self.min_window)
-        depths = sid_depths(d_prior, alpha, self.depths)  # eq. 13, (M, D)
+        d_mono = mono_depth.clamp(min=self.min_depth) if mono_depth is not None else None
+        near, far = search_window(d_prior, self.alpha, self.min_window, d_mono if self.window == "prior+mono" else None)
+        depths = sid_between(near, far, self.depths)  # eq. 13, (M, D)
 
         if self.region == "center":
             uv = feats.new_tensor([[r / 2.0, r / 2.0]])
@@ -196,6 +212,10 @@ class RoITemporalStereo(nn.Module):
         else:
             centre = uv.new_tensor([[r / 2.0, r / 2.0]]).expand(M, 1, 2)
         p_stereo = unproject(torch.linalg.inv(P_ref), centre, depth[:, None])[:, 0]  # eq. 15
+        pooled = prob.detach().mean(dim=2)  # (M, D): how the sweep's distribution looks (ours: gate inputs)
+        entropy = -(pooled * pooled.clamp(min=1e-9).log()).sum(dim=1) / math.log(self.depths)
+        disagreement = (depth.detach() / d_mono).log().abs() if d_mono is not None else torch.zeros_like(depth)
+        sweep = torch.stack([pooled.max(dim=1).values, entropy, (far / near).log(), disagreement], dim=1)
         return {"p_stereo": p_stereo, "depth": depth, "soft_depth": soft, "prior_depth": d_prior, "p_prior": p_prior,
                 "matched": n_star, "depth_prob": prob, "history": history,
-                "window": torch.stack([depths[:, 0], depths[:, -1]], dim=1)}
+                "window": torch.stack([depths[:, 0], depths[:, -1]], dim=1), "sweep_statistics": sweep}

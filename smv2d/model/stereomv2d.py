@@ -180,10 +180,12 @@ class StereoMV2D(nn.Module):
             if self.oracle_prior_noise >= 0:  # upper bound (ours): the eq. 12 prior from GT depth
                 oracle_depth = gt_depth * (1 + self.oracle_prior_noise * torch.randn_like(gt_depth))
             shift = F.pad(memory.velocities * dt, (0, 1)) if self.masm.motion_compensation else None
+            mono_depth = camera_depth(p_mono.detach(), rois["cam_to_ego"])
             stereo = self.rtsm(A, aligned, rois, memory.features, memory.Keq, memory.cam_to_ego, E, shift, mono["uv"],
-                               oracle_depth, pixels, memory.pixels)  # eq. 9-15
+                               oracle_depth, pixels, memory.pixels, mono_depth)  # eq. 9-15
             history = stereo["history"]
-            gate = self.gate(A, rois["features"], memory.features, embeddings, memory.embeddings, history)  # eq. 17-20
+            gate = self.gate(A, rois["features"], memory.features, embeddings, memory.embeddings, history,
+                             stereo["sweep_statistics"])  # eq. 17-20
             p_stereo = torch.where(history[:, None], stereo["p_stereo"], p_mono)
             confidence = gate["confidence"]
             if self.stereo_depth_loss_weight > 0 and gt is not None:  # ours: direct depth supervision
@@ -194,7 +196,6 @@ class StereoMV2D(nn.Module):
                 extra_losses["loss_stereo_depth"] = self.stereo_depth_loss_weight * err
             if self.gate_loss_weight > 0 and gt is not None:  # ours: c learns whether stereo beats mono
                 known = history & torch.isfinite(gt_depth)
-                mono_depth = camera_depth(p_mono.detach(), rois["cam_to_ego"])
                 closer = ((stereo["depth"] - gt_depth).abs() < (mono_depth - gt_depth).abs()).to(confidence)
                 bce = F.binary_cross_entropy(confidence[known].clamp(1e-4, 1 - 1e-4), closer[known].detach()) \
                     if known.any() else confidence.sum() * 0.0
