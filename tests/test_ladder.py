@@ -59,9 +59,17 @@ def test_collect_reports_the_finished_rungs_with_their_seed_spread(tmp_path):
     assert cells[2:5] == ["0,1", "13.0", "1.0"], cells  # mean mAP 13 %, half the spread 1 point
     assert "0.9" in cells and "synth" in text and "not comparable" in text
     csv = pd.read_csv(reports / "stereo_ladder.csv")
-    assert len(csv) == 4 and set(csv["status"]) == {"finished"}
+    finished = csv[csv["status"] == "finished"]  # --only trains some rungs, the report lists all of them
+    assert len(finished) == 4 and set(finished["rung"]) == {"ours", "mono queries"} and len(csv) > 4
     assert (reports / "figures" / "stereo_ladder.png").stat().st_size > 10_000
-    (rows[-1].work_dir / "eval" / "metrics.csv").unlink()  # an unfinished rung is named, and the report still written
+    # a fresh work dir (a new machine): the runs in the report's CSV keep their values, by configuration key
+    ladder(seeds=[0, 1], work_dir=tmp_path / "fresh", report_dir=reports, collect=True, only=["ours", "mono queries"])
+    kept = pd.read_csv(reports / "stereo_ladder.csv").query("status == 'finished'")
+    assert len(kept) == 4 and set(kept["source"]) == {"report csv"}
+    assert kept.set_index("key")["mAP"].to_dict() == finished.set_index("key")["mAP"].to_dict()
+    assert "were not in the work dir" in (reports / "stereo_ladder.md").read_text()
+    (reports / "stereo_ladder.csv").unlink()  # without that CSV, an unfinished rung is named, the report still written
+    (rows[-1].work_dir / "eval" / "metrics.csv").unlink()
     with pytest.raises(AblationError, match="not finished: mono queries seed 1"):
         ladder(seeds=[0, 1], work_dir=work, report_dir=reports, collect=True, only=["ours", "mono queries"])
     assert "missing" in pd.read_csv(reports / "stereo_ladder.csv")["status"].tolist()

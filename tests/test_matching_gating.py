@@ -52,3 +52,19 @@ def test_gate_is_exactly_zero_without_real_mass(fusion, clamp):
     assert 0.0 < c[0] < 1.0
     p_stereo, p_mono = torch.ones(3, 3), torch.zeros(3, 3)
     torch.testing.assert_close(fuse(p_stereo, p_mono, c)[1:], torch.zeros(2, 3))  # eq. 16
+
+
+def test_the_gate_reads_the_sweep_statistics_only_when_asked():
+    """gate_stereo_confidence (ours): two RoIs with the same match but a peaked / a flat depth distribution get
+    different confidences; the paper's gate cannot tell them apart."""
+    torch.manual_seed(0)
+    A = torch.tensor([[0.7, 0.2, 0.1], [0.7, 0.2, 0.1]])
+    feats, prev = torch.randn(1, 8, 7, 7).expand(2, 8, 7, 7), torch.randn(2, 8, 7, 7)
+    emb, prev_emb = torch.randn(1, 8).expand(2, 8), torch.randn(2, 8)
+    sweep = torch.tensor([[0.9, 0.1, 0.4, 0.0], [0.125, 1.0, 0.4, 0.5]])  # peak, entropy, log-width, disagreement
+    paper = ConfidenceGate(8, 8, "statistic")(A, feats, prev, emb, prev_emb, sweep=sweep)["confidence"]
+    assert paper[0] == paper[1]
+    ours = ConfidenceGate(8, 8, "statistic", sweep_statistics=True)
+    assert ours.mlp[0].in_features == 9
+    c = ours(A, feats, prev, emb, prev_emb, sweep=sweep)["confidence"]
+    assert c[0] != c[1] and bool(((c > 0) & (c < 1)).all())

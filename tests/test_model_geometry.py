@@ -8,7 +8,7 @@ from torchvision.ops import roi_align
 from smv2d.data.synth.rigs import NUSCENES_RIG
 from smv2d.geometry import rot_z, se3
 from smv2d.model.roi_features import equivalent_intrinsics, roi_grid
-from smv2d.model.rtsm import RoITemporalStereo, sid_depths, warp_to_source
+from smv2d.model.rtsm import RoITemporalStereo, search_window, sid_depths, warp_to_source
 
 torch.set_default_dtype(torch.float32)
 W, H = 704, 256
@@ -58,6 +58,17 @@ def test_sid_depths():
     torch.testing.assert_close(d[:, -1], torch.tensor([12.0, 48.0]))
     ratios = d[:, 1:] / d[:, :-1]
     torch.testing.assert_close(ratios, ratios[:, :1].expand_as(ratios))  # geometric: spacing grows with depth
+
+
+def test_the_prior_plus_mono_window_spans_both_depths_with_the_papers_margins():
+    prior, mono = torch.tensor([10.0, 30.0, 20.0]), torch.tensor([14.0, 24.0, 20.0])
+    near, far = search_window(prior, 1.2, 0.0)  # eq. 13 alone
+    torch.testing.assert_close(torch.stack([near, far]), torch.stack([prior / 1.2, prior * 1.2]))
+    near, far = search_window(prior, 1.2, 0.0, mono)  # ours: [min / alpha, max alpha]
+    torch.testing.assert_close(near, torch.tensor([10 / 1.2, 24 / 1.2, 20 / 1.2]))
+    torch.testing.assert_close(far, torch.tensor([14 * 1.2, 36.0, 24.0]))
+    near, far = search_window(torch.tensor([3.0]), 1.2, 4.0, torch.tensor([3.0]))  # the 4 m minimum still holds
+    assert float(far - near) == pytest.approx(4.0, rel=1e-5)
 
 
 @pytest.mark.parametrize("ref_cam, src_cam, X_ego_t", [

@@ -6,6 +6,8 @@ mono queries as the reference: every rung trained and evaluated with the same sc
 `smv2d train` / `smv2d eval` (the ablation runner: cached by config hash, resumable), reported with mAP /
 NDS and the eval's temporal-stereo diagnostics in ``reports/stereo_ladder.md`` / ``.csv`` and a plot.
 The rows marked for noise are trained with every seed given; the report prints half their spread.
+A run whose configuration key is already in the report's CSV (finished) is not trained again: the report
+keeps its measured row (delete the CSV row to retrain it).
 """
 
 from __future__ import annotations
@@ -63,23 +65,30 @@ RUNGS: list[tuple[str, str, tuple[str, ...], bool]] = [
     ("oracle matching", "GT matching, our switches", _sets(OURS, NO_ORACLE, {"model.oracle_matching": "true"}), False),
     ("oracle prior", "GT-depth prior (10 % noise), learnt matching, our switches",
      _sets(OURS, NO_ORACLE, {"model.oracle_prior_noise": "0.1"}), False),
-    ("ours", "no oracle: supervised matching, depth loss, motion compensation, 4 m window, mono (u, v), pixel cost, "
-     "position in the matching",
+    ("ours", "no oracle: supervised matching (+ position), depth loss, motion compensation, 4 m window spanning "
+     "prior and mono, argmax prior, mono (u, v), pixel cost, RoI pooling, expectation readout, gate loss + sweep "
+     "statistics",
      _sets(OURS, NO_ORACLE), True),
     ("ours - supervised matching", "without the matching loss", _sets(OURS, NO_ORACLE, {"model.matching_loss_weight": "0.0"}), False),
     ("ours - matching position", "the current side of eq. 7 without the mono position",
      _sets(OURS, NO_ORACLE, {"model.matching_position": "false"}), False),
     ("ours - depth loss", "without the stereo-depth loss", _sets(OURS, NO_ORACLE, {"model.stereo_depth_loss_weight": "0.0"}), False),
     ("ours - motion compensation", "static-world prior and warp", _sets(OURS, NO_ORACLE, {"model.motion_compensation": "false"}), False),
-    ("ours - min window", "the paper's [d/1.2, 1.2 d] window", _sets(OURS, NO_ORACLE, {"model.stereo_min_window": "0.0"}), False),
+    ("ours - min window", "no 4 m minimum width", _sets(OURS, NO_ORACLE, {"model.stereo_min_window": "0.0"}), False),
+    ("ours - mono in the window", "the window around the temporal prior only (eq. 13)",
+     _sets(OURS, NO_ORACLE, {"model.stereo_window": "prior"}), False),
+    ("ours - argmax prior", "eq. 9's weighted prior centre",
+     _sets(OURS, NO_ORACLE, {"model.stereo_prior": "weighted"}), False),
     ("ours - mono (u, v)", "eq. 15 at the RoI centre", _sets(OURS, NO_ORACLE, {"model.stereo_lift": "center"}), False),
     ("ours - pixel cost", "the learned-feature cost only", _sets(OURS, NO_ORACLE, {"model.stereo_pixels": "false"}), False),
-    ("ours + argmax prior", "the prior centre of the top-1 match alone, not eq. 9's weighted sum",
-     _sets(OURS, NO_ORACLE, {"model.stereo_prior": "argmax"}), False),
-    ("ours + RoI pooling", "the depth logits averaged over the RoI before the readout",
-     _sets(OURS, NO_ORACLE, {"model.stereo_roi_pooling": "true"}), False),
-    ("ours + gate loss", "the gate supervised with 'stereo closer than mono'",
-     _sets(OURS, NO_ORACLE, {"model.gate_loss_weight": "1.0"}), False),
+    ("ours - RoI pooling", "the per-pixel depth distributions, averaged after the readout",
+     _sets(OURS, NO_ORACLE, {"model.stereo_roi_pooling": "false"}), False),
+    ("ours - expectation readout", "the paper's argmax readout (straight-through gradient)",
+     _sets(OURS, NO_ORACLE, {"model.stereo_depth_readout": "argmax"}), False),
+    ("ours - gate loss", "the gate learnt from the detection loss only",
+     _sets(OURS, NO_ORACLE, {"model.gate_loss_weight": "0.0"}), False),
+    ("ours - sweep statistics", "the gate reads the paper's five match statistics only",
+     _sets(OURS, NO_ORACLE, {"model.gate_stereo_confidence": "false"}), False),
     ("paper + fixes", "the paper's method with the bug fixes (detach off, eq. 20 effective), none of our switches",
      _sets(OURS, OFF, NO_ORACLE, {"model.detach_matching": "false"}), False),
     ("paper-faithful", "the paper's method as written: trained matching, the literal eq. 20 rule",
@@ -121,13 +130,33 @@ def plan_ladder(preset: str, overrides: list[str], seeds: list[int], work_root: 
     return rows
 
 
-def row_values(row: PlannedRow) -> dict[str, Any]:
-    """mAP / NDS and the diagnostics of a finished rung (None where unfinished)."""
+def committed_runs(report_dir: Path) -> dict[str, dict[str, Any]]:
+    """The finished runs of an earlier ``stereo_ladder.csv`` by configuration key (seed included): a rung whose
+    key is unchanged is the same configuration, so a fresh work dir need not train it again. Each keeps its
+    ``trained_at_commit``; the report marks where its values came from."""
+    path = Path(report_dir) / "stereo_ladder.csv"
+    if not path.is_file():
+        return {}
+    frame = pd.read_csv(path)
+    if "key" not in frame or "status" not in frame:
+        return {}
+    done = frame[frame["status"] == "finished"].astype(object).where(frame.notna(), None)
+    return {str(r["key"]): r for r in done.to_dict("records")}
+
+
+def row_values(row: PlannedRow, committed: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
+    """mAP / NDS and the diagnostics of a finished rung (empty where unfinished): from its work dir, else from
+    the committed report's run of the same configuration key (``source`` says which)."""
     res = read_result(row)
     if res is None:
-        return {}
+        old = (committed or {}).get(row.key)
+        if old is None:
+            return {}
+        values = {k: old.get(c) for c, k in COLUMNS}
+        return {**values, "wall_s": old.get("wall_s"), "trained_at_commit": old.get("trained_at_commit"),
+                "source": "report csv"}
     out = {"mAP": res.get("mAP"), "NDS": res.get("NDS"), "wall_s": res.get("wall_s"),
-           "trained_at_commit": res.get("trained_at_commit")}
+           "trained_at_commit": res.get("trained_at_commit"), "source": "work dir"}
     summary = row.work_dir / "eval" / "metrics_summary.json"
     diag = json.loads(summary.read_text()).get("diagnostics", {}) if summary.is_file() else {}
     out.update({k: v for k, v in diag.items() if not isinstance(v, (dict, list))})
@@ -147,16 +176,17 @@ def _mean_sd(values: list[float]) -> tuple[float, float]:
     return m, (max(v) - min(v)) / 2 if len(v) > 1 else float("nan")
 
 
-def ladder_frame(rows: list[PlannedRow]) -> tuple[pd.DataFrame, pd.DataFrame]:
+def ladder_frame(rows: list[PlannedRow], committed: dict[str, dict[str, Any]] | None = None
+                 ) -> tuple[pd.DataFrame, pd.DataFrame]:
     """The report's table (one line per rung: the mean over its seeds, with half the spread of mAP) and the
     per-run CSV frame."""
     runs = []
     for r in rows:
-        v = row_values(r)
+        v = row_values(r, committed)
         runs.append({"rung": r.row.label, "seed": r.seed, "noise_run": r.is_noise, "key": r.key,
                      "status": "finished" if v else "missing", **{c: v.get(k) for c, k in COLUMNS},
                      "wall_s": v.get("wall_s"), "trained_at_commit": v.get("trained_at_commit"),
-                     "overrides": " ".join(r.row_diff)})
+                     "source": v.get("source"), "overrides": " ".join(r.row_diff)})
     per_run = pd.DataFrame(runs)
     table = []
     for label, what, _, _ in RUNGS:
@@ -210,7 +240,8 @@ def plot(frame: pd.DataFrame, path: Path, title: str) -> Path:
 
 def write_report(rows: list[PlannedRow], provenance: dict[str, Any], out_dir: Path) -> tuple[Path, Path, Path]:
     out_dir = Path(out_dir)
-    frame, per_run = ladder_frame(rows)
+    committed = committed_runs(out_dir)
+    frame, per_run = ladder_frame(rows, committed)
     finished = [r for r in rows if read_result(r)]
     first = read_result(finished[0]) if finished else {}
     prov = {**provenance, "dataset": _fmt(first.get("dataset")), "detector": _fmt(first.get("detector")),
@@ -229,6 +260,11 @@ def write_report(rows: list[PlannedRow], provenance: dict[str, Any], out_dir: Pa
         lines += ["**Measured on the synthetic world: not comparable with the paper's numbers (the paper has no "
                   "such ladder).**", ""]
     lines += ["## Ladder", "", _markdown(frame.astype(object).where(frame.notna(), None)), ""]
+    reused = per_run[per_run["source"] == "report csv"]
+    if len(reused):
+        lines += [f"{len(reused)} run(s) ({', '.join(sorted(set(reused['rung'])))}) were not in the work dir: their "
+                  "values are the earlier report's run of the same configuration key (the CSV's `source` and "
+                  "`trained_at_commit` say which).", ""]
     noisy = per_run[per_run["rung"].isin([label for label, _, _, n in RUNGS if n])]
     if len(noisy) > 2:
         lines += ["mAP of the rungs trained with several seeds is their mean; `mAP +-` is half the spread (max - min) / 2. "
@@ -250,6 +286,8 @@ def ladder(preset: str = "synth-cpu", overrides: list[str] | None = None, seeds:
     seeds = list(seeds or [0, 1, 2])
     work_root = Path(work_dir or Path("work_dirs") / "ladder")
     rows = plan_ladder(preset, list(overrides or []), seeds, work_root, only)
+    every_rung = plan_ladder(preset, list(overrides or []), seeds, work_root) if only else rows
+    committed = committed_runs(report_dir)
     if dry_run:
         for r in rows:
             console.print(f"- {r.row.label} seed {r.seed} [{r.key}]: {' '.join(r.row_diff) or '(the preset)'}",
@@ -258,7 +296,7 @@ def ladder(preset: str = "synth-cpu", overrides: list[str] | None = None, seeds:
     start = time.perf_counter()
     failures: list[AblationError] = []
     if not collect:
-        plans = {"stereo_ladder": rows}
+        plans = {"stereo_ladder": [r for r in rows if r.key not in committed or read_result(r)]}
         write_row_configs(plans)
 
         def on_update(event: str, row, detail: str) -> None:
@@ -271,9 +309,9 @@ def ladder(preset: str = "synth-cpu", overrides: list[str] | None = None, seeds:
                   "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
                   "wall time of this invocation (min)": round((time.perf_counter() - start) / 60, 2),
                   "work dir": str(work_root)}
-    paths = write_report(rows, provenance, report_dir)
+    paths = write_report(every_rung, provenance, report_dir)  # --only trains some rungs; the report keeps all
     console.print(f"wrote {paths[0]}, {paths[1]}, {paths[2]}", highlight=False)
-    missing = [f"{r.row.label} seed {r.seed}" for r in rows if read_result(r) is None]
+    missing = [f"{r.row.label} seed {r.seed}" for r in rows if read_result(r) is None and r.key not in committed]
     if failures or missing:
         detail = "; ".join(str(f) for f in failures) or f"not finished: {', '.join(missing)}"
         raise AblationError(f"{len(missing)} rung(s) have no results ({detail}); run the same command again "

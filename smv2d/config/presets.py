@@ -49,6 +49,9 @@ OUR_STEREO = {
     "model.stereo_depth_readout": "expectation",  # the softmax expectation (the released code's readout)
     "model.gate_loss_weight": 1.0,          # the gate learns whether stereo beats mono ...
     "model.gate_stereo_confidence": True,   # ... from the sweep's distribution as well as the match
+    "model.stereo_cosine_cost": True,       # the learned cost compares feature directions, not magnitudes
+    "model.stereo_zncc_logits": True,       # the photometric ZNCC reaches the depth logits directly
+    "model.matching_distance": True,        # a tracker's centre-distance term in the association score
 }
 
 # A small CPU configuration for the synthetic world: ResNet-18 trained from scratch, 352x128, a narrow

@@ -196,6 +196,11 @@ class ModelConfig:
     """Ours: the current RoIs' side of eq. 7 also carries a position, the positional MLP of the history side
     applied to the (detached) mono prior, so that the similarity can compare where objects are, not only how
     they look (matching = motion3d only). False = the paper's O_t (appearance only)."""
+    matching_distance: bool = False
+    """Ours: eq. 7's similarity minus a learnt weight times the BEV distance (m) between each current RoI's
+    (detached) mono prior and each aligned previous centre, a tracker's centre-distance association cost
+    (CenterPoint); the position embedding of `matching_position` has to learn a distance from dot products.
+    False = the paper."""
     stereo_depth_loss_weight: float = 0.0
     """Ours: weight of a direct loss on the stereo depth (relative L1 to the matched GT object's camera depth).
     0 = the paper."""
@@ -227,6 +232,16 @@ class ModelConfig:
     probability, normalised entropy, the window's log-width and the stereo / mono log-depth disagreement),
     detached; the eq. 17-19 statistics describe the match only, not whether the sweep found a depth. False = the
     paper's five inputs."""
+    stereo_cosine_cost: bool = False
+    """Ours: the learned-feature cost is the cosine similarity of the reference and the sampled source features
+    (each pixel's feature vector at unit length) instead of their inner product / sqrt(C); the inner product of
+    unnormalised features is dominated by their magnitude and by how many samples fall inside the source RoI
+    (measured: costs of ~500 that fall off monotonically across the window). False = the paper's inner product."""
+    stereo_zncc_logits: bool = False
+    """Ours (with `stereo_pixels`): add the RoI's photometric zero-mean normalised cross-correlation at each
+    hypothesis, times a learnt temperature (20 at the start), to the regulariser's depth logits: a skip
+    connection, so that the sweep's evidence reaches the readout before the 3D CNN has learnt to pass it on.
+    False = the paper (the regulariser alone)."""
     stereo_lift: Literal["center", "mono"] = "center"
     """Eq. 15 lifts the stereo depth at the RoI centre (`center`, the paper) or at the mono branch's (u, v)
     (`mono`, ours: truncated boxes' centres are not the object's)."""

@@ -76,11 +76,14 @@ class MotionAwareSoftMatching(nn.Module):
     def __init__(self, channels: int, embed_dims: int, matching: str = "motion3d", sinkhorn_iters: int = 20,
                  sinkhorn_mode: str = "entropic", motion_compensation: bool = False,
                  point_cloud_range: tuple[float, ...] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0),
-                 current_position: bool = False):
+                 current_position: bool = False, distance_cost: bool = False):
         super().__init__()
         self.matching, self.sinkhorn_iters, self.sinkhorn_mode = matching, sinkhorn_iters, sinkhorn_mode
         self.motion_compensation = motion_compensation
         self.current_position = current_position and matching == "motion3d"
+        self.distance_cost = distance_cost
+        if distance_cost:  # ours: a learnt weight per metre of BEV distance, softplus(-0.43) = 0.5 at the start
+            self.distance_weight = nn.Parameter(torch.tensor(-0.43))
         self.register_buffer("pc_min", torch.tensor(point_cloud_range[:3]), persistent=False)
         self.register_buffer("pc_size", torch.tensor(point_cloud_range[3:]) - torch.tensor(point_cloud_range[:3]),
                              persistent=False)
@@ -152,6 +155,10 @@ class MotionAwareSoftMatching(nn.Module):
             embeddings = embeddings + self.pos_mlp((positions.detach() - self.pc_min) / self.pc_size)
         o_proj = self.proj_current(embeddings)
         S = o_proj @ q_proj.T / math.sqrt(q_proj.shape[1])  # eq. 7
+        if self.distance_cost and positions is not None and len(aligned):
+            # ours: a tracker's centre-distance association cost (CenterPoint), mono prior to aligned centre
+            distance = torch.cdist(positions.detach()[:, :2], aligned[:, :2])
+            S = torch.cat([S[:, :-1] - F.softplus(self.distance_weight) * distance, S[:, -1:]], dim=1)
         if self.sinkhorn_mode == "released":
             A = released_sinkhorn(S, float(self.temperature))
         else:

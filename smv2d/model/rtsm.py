@@ -112,13 +112,17 @@ class RoITemporalStereo(nn.Module):
     def __init__(self, roi_size: int, depths: int = 8, alpha: float = 1.2, region: str = "roi",
                  regularizer: str = "cnn3d", readout: str = "argmax", prior: str = "weighted",
                  eps: float = 1e-6, min_depth: float = 0.5, prior_validity: bool = True, min_window: float = 0.0,
-                 lift: str = "center", pixels: bool = False, roi_pooling: bool = False, window: str = "prior"):
+                 lift: str = "center", pixels: bool = False, roi_pooling: bool = False, window: str = "prior",
+                 zncc_logits: bool = False, cosine_cost: bool = False):
         super().__init__()
         self.roi_size, self.depths, self.alpha = roi_size, depths, alpha
         self.region, self.readout, self.prior, self.eps, self.min_depth = region, readout, prior, eps, min_depth
         self.prior_validity, self.min_window, self.lift, self.pixels = prior_validity, min_window, lift, pixels
         self.roi_pooling, self.window = roi_pooling, window
         channels = 2 if pixels else 1
+        self.zncc_logits, self.cosine_cost = zncc_logits and pixels, cosine_cost
+        if self.zncc_logits:  # ours: a learnt temperature on the photometric ZNCC, softplus(20) = 20 at the start
+            self.zncc_temperature = nn.Parameter(torch.tensor(20.0))
         self.regularizer = CostRegularizer3D(channels=channels) if regularizer == "cnn3d" else CostRegularizerMLP(depths, channels=channels)
 
     def prior_centres(self, A: torch.Tensor, aligned: torch.Tensor) -> torch.Tensor:
@@ -145,6 +149,14 @@ class RoITemporalStereo(nn.Module):
         real_match = A[:, :-1].max(dim=1).values > A[:, -1]
         near = ((prior_uv > -r) & (prior_uv < 2 * r)).all(dim=1)
         return has & real_match & (raw_depth > self.min_depth) & near
+
+    @staticmethod
+    def zncc(pixels: torch.Tensor, source: torch.Tensor, grid: torch.Tensor, centre_of) -> torch.Tensor:
+        """(M, D) zero-mean normalised cross-correlation of each RoI's (normalised) pixels with the source pixels
+        sampled at every hypothesis (normalised per hypothesis over channels and RoI pixels)."""
+        sampled = F.grid_sample(source, grid, align_corners=False)  # (M, 3, P, D)
+        sampled = (sampled - sampled.mean(dim=(1, 2), keepdim=True)) / (sampled.std(dim=(1, 2), keepdim=True) + 1e-5)
+        return (centre_of(pixels)[:, :, :, None] * sampled).mean(dim=(1, 2))
 
     def forward(self, A: torch.Tensor, aligned: torch.Tensor, current: dict[str, torch.Tensor],
                 previous_features: torch.Tensor, previous_Keq: torch.Tensor, previous_cam_to_ego: torch.Tensor,
@@ -194,10 +206,16 @@ class RoITemporalStereo(nn.Module):
             sampled = F.grid_sample(source, grid, align_corners=False)  # (M, C', P, D)
             return ((centre_of(ref)[:, :, :, None] * sampled).sum(dim=1) / ref.shape[1] ** 0.5).transpose(1, 2)
 
-        costs = [inner_product(feats, previous_features[n_star])]
+        if self.cosine_cost:  # ours: unit-length feature vectors, so that the cost measures similarity, not magnitude
+            costs = [inner_product(F.normalize(feats, dim=1), F.normalize(previous_features[n_star], dim=1)) * C ** 0.5]
+        else:
+            costs = [inner_product(feats, previous_features[n_star])]
         if self.pixels:  # ours: the photometric cost of the image crops
             costs.append(inner_product(pixels, previous_pixels[n_star]))
         logits = self.regularizer(torch.stack(costs, dim=1))  # (M, K, D, P) -> (M, D, P or 1)
+        if self.zncc_logits:  # ours: the RoI's photometric ZNCC per hypothesis, a skip around the regulariser
+            logits = logits + F.softplus(self.zncc_temperature) * self.zncc(pixels, previous_pixels[n_star], grid,
+                                                                            centre_of)[:, :, None]
         if self.roi_pooling:  # ours: one distribution per RoI, so that background pixels cannot average it out
             logits = logits.mean(dim=2, keepdim=True)
         prob = logits.softmax(dim=1)
