@@ -2,9 +2,9 @@
 prior (both oracles) and image pixels as the features, the raw cost volume (no regulariser) keeps the RTSM
 depth near the true depth for static objects, where a wrong source RoI scatters it.
 
-What this does not show: with the prior 10 % off, the same raw 7x7 photometric cost picks the hypothesis
-nearest the truth for only about a quarter of the side-camera RoIs (measured at 192x96 and 384x192; README,
-"Temporal stereo"): at RoI resolution the hypotheses move the source samples by about one RoI cell."""
+With the prior 10 % off, the RoI's photometric ZNCC (``stereo_zncc_logits``, ours; each hypothesis's source
+samples normalised on their own) moves the depth from the prior towards the truth for static objects in the
+side cameras (lateral baseline)."""
 
 import torch
 from torchvision.ops import roi_align
@@ -14,7 +14,7 @@ from smv2d.data.nuscenes_dataset import NuScenesDataset
 from smv2d.data.synth.nuscenes_writer import VERSION
 from smv2d.model.geometry import apply_transform
 from smv2d.model.roi_features import equivalent_intrinsics
-from smv2d.model.rtsm import RoITemporalStereo
+from smv2d.model.rtsm import RoITemporalStereo, normalise_crops
 
 
 class RawCost(torch.nn.Module):
@@ -22,21 +22,30 @@ class RawCost(torch.nn.Module):
         return cost[:, 0]
 
 
+class NoCost(torch.nn.Module):
+    def forward(self, cost):  # only the ZNCC skip speaks
+        return cost.new_zeros(cost.shape[0], cost.shape[2], cost.shape[3])
+
+SIDE = (1, 2, 4, 5)  # CAM_FRONT_RIGHT, CAM_BACK_RIGHT, CAM_BACK_LEFT, CAM_FRONT_LEFT
+
+
 def _pixels(item, v):
     im = item["current"]["images"][v:v + 1].float() / 255
     return im - im.mean(dim=(2, 3), keepdim=True)
 
 
-def _relative_errors(ds, shuffle_source: bool):
-    rtsm = RoITemporalStereo(7, depths=8, alpha=1.2)
-    rtsm.regularizer = RawCost()
+def _relative_errors(ds, shuffle_source: bool, prior_error: float = 0.0, zncc: bool = False):
+    """Relative depth errors of RTSM for static objects with the true (or a shuffled) source RoI; the prior is
+    the true depth times 1 -/+ ``prior_error`` (alternating); ``zncc``: side cameras, the ZNCC skip alone."""
+    rtsm = RoITemporalStereo(7, depths=8, alpha=1.2, pixels=zncc, zncc_logits=zncc, roi_pooling=zncc)
+    rtsm.regularizer = NoCost() if zncc else RawCost()
     errors = []
     for i in range(1, len(ds)):
         prev, cur = ds[i - 1], ds[i]
         if cur["scene_start"]:
             continue
         E = torch.linalg.inv(cur["current"]["ego_to_global"].double()).float() @ prev["current"]["ego_to_global"]
-        for v in range(len(cur["boxes2d"])):
+        for v in SIDE if zncc else range(len(cur["boxes2d"])):
             gb, gi, pb, pi = cur["boxes2d"][v], cur["boxes2d_index"][v], prev["boxes2d"][v], prev["boxes2d_index"][v]
             for k in range(len(gb)):
                 same = (prev["gt"]["instance"][pi] == cur["gt"]["instance"][gi[k]]).nonzero()
@@ -51,10 +60,12 @@ def _relative_errors(ds, shuffle_source: bool):
                 rois = [roi_align(_pixels(x, v), torch.cat([torch.zeros(1, 1), b[None]], 1), 7, 1.0, 2, True)
                         for x, b in ((cur, gb[k]), (prev, pb[j]))]
                 Keq = [equivalent_intrinsics(x["current"]["intrinsics"][v:v + 1], b[None], 7) for x, b in ((cur, gb[k]), (prev, pb[j]))]
+                prior = depth * (1 + prior_error * (-1) ** len(errors))
+                crops = {"pixels": normalise_crops(rois[0]), "previous_pixels": normalise_crops(rois[1])} if zncc else {}
                 out = rtsm(torch.tensor([[1.0, 0.0]]), apply_transform(E, prev["gt"]["centers"][pi[j]][None]),
                            {"features": rois[0], "Keq": Keq[0], "cam_to_ego": c2e}, rois[1], Keq[1], c2e, E,
-                           oracle_depth=depth)
-                errors.append(float((out["depth"][0] - depth).abs() / depth))
+                           oracle_depth=prior, **crops)
+                errors.append(float((out["depth"][0].detach() - depth).abs() / depth))
     return torch.tensor(errors)
 
 
@@ -69,3 +80,17 @@ def test_the_raw_cost_volume_finds_the_true_depth_of_static_objects(nuscenes_wor
     # a random hypothesis in [d/1.2, 1.2 d] is off by ~9 % (median); the true match finds the depth
     assert right.median() < 0.05, right.median()
     assert right.median() < 0.6 * wrong.median(), (right.median(), wrong.median())
+
+
+def test_the_zncc_refines_a_prior_that_is_ten_percent_off_in_the_side_cameras(nuscenes_world):
+    errors = {}
+    for shuffle in (False, True):
+        errors[shuffle] = torch.cat([_relative_errors(TorchDataset(NuScenesDataset(nuscenes_world, VERSION, split), (192, 96)),
+                                                      shuffle, prior_error=0.1, zncc=True)
+                                     for split in ("synth_train", "synth_val")])
+    right, wrong = errors[False], errors[True]
+    assert len(right) >= 10
+    print(f"ZNCC, prior 10 % off, side cameras: median relative error {right.median():.3f} (shuffled source "
+          f"{wrong.median():.3f}, n = {len(right)})")
+    assert right.median() < 0.07, right.median()  # the prior alone is off by 10 %
+    assert right.median() < wrong.median(), (right.median(), wrong.median())

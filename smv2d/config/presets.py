@@ -50,7 +50,8 @@ OUR_STEREO = {
     "model.gate_loss_weight": 1.0,          # the gate learns whether stereo beats mono ...
     "model.gate_stereo_confidence": True,   # ... from the sweep's distribution as well as the match
     "model.stereo_cosine_cost": True,       # the learned cost compares feature directions, not magnitudes
-    "model.stereo_zncc_logits": True,       # the photometric ZNCC reaches the depth logits directly
+    "model.stereo_zncc_logits": True,       # the photometric ZNCC reaches the depth logits directly ...
+    "model.stereo_zncc_only": True,         # ... and alone: the learnt regulariser saturates (a plane sweep)
     "model.matching_distance": True,        # a tracker's centre-distance term in the association score
 }
 

@@ -242,6 +242,11 @@ class ModelConfig:
     hypothesis, times a learnt temperature (20 at the start), to the regulariser's depth logits: a skip
     connection, so that the sweep's evidence reaches the readout before the 3D CNN has learnt to pass it on.
     False = the paper (the regulariser alone)."""
+    stereo_zncc_only: bool = False
+    """Ours (with `stereo_zncc_logits`): no learnt regulariser, the depth logits are the photometric ZNCC times its
+    learnt temperature (a plane sweep). Measured: the regulariser's logits saturate early in training at one end
+    of the window (softmax one-hot, +25 against -30), where no gradient moves them again. False = the paper's
+    regulariser (`stereo_regularizer`)."""
     stereo_lift: Literal["center", "mono"] = "center"
     """Eq. 15 lifts the stereo depth at the RoI centre (`center`, the paper) or at the mono branch's (u, v)
     (`mono`, ours: truncated boxes' centres are not the object's)."""
@@ -270,6 +275,8 @@ class ModelConfig:
             _require(getattr(self, name) >= 0.0, f"model.{name}", f"{getattr(self, name)} must be >= 0")
         _require(self.oracle_prior_noise < 0.0 or self.oracle_prior_noise <= 0.5, "model.oracle_prior_noise",
                  f"{self.oracle_prior_noise}: use a relative noise in [0, 0.5], or < 0 to switch the oracle off")
+        _require(not self.stereo_zncc_only or (self.stereo_pixels and self.stereo_zncc_logits), "model.stereo_zncc_only",
+                 "true needs model.stereo_pixels = true and model.stereo_zncc_logits = true (the ZNCC is then the only cost)")
         _require(self.stereo_alpha > 1.0, "model.stereo_alpha", f"{self.stereo_alpha} must be > 1 so that d/alpha < alpha*d")
         _require(self.embed_dims == self.fpn_channels, "model.embed_dims",
                  f"{self.embed_dims} must equal model.fpn_channels ({self.fpn_channels}): RoI tokens feed the decoder directly")

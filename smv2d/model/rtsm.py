@@ -113,7 +113,7 @@ class RoITemporalStereo(nn.Module):
                  regularizer: str = "cnn3d", readout: str = "argmax", prior: str = "weighted",
                  eps: float = 1e-6, min_depth: float = 0.5, prior_validity: bool = True, min_window: float = 0.0,
                  lift: str = "center", pixels: bool = False, roi_pooling: bool = False, window: str = "prior",
-                 zncc_logits: bool = False, cosine_cost: bool = False):
+                 zncc_logits: bool = False, cosine_cost: bool = False, zncc_only: bool = False):
         super().__init__()
         self.roi_size, self.depths, self.alpha = roi_size, depths, alpha
         self.region, self.readout, self.prior, self.eps, self.min_depth = region, readout, prior, eps, min_depth
@@ -123,7 +123,12 @@ class RoITemporalStereo(nn.Module):
         self.zncc_logits, self.cosine_cost = zncc_logits and pixels, cosine_cost
         if self.zncc_logits:  # ours: a learnt temperature on the photometric ZNCC, softplus(20) = 20 at the start
             self.zncc_temperature = nn.Parameter(torch.tensor(20.0))
-        self.regularizer = CostRegularizer3D(channels=channels) if regularizer == "cnn3d" else CostRegularizerMLP(depths, channels=channels)
+        if zncc_only and zncc_logits and pixels:  # ours: no learnt regulariser, the ZNCC skip alone (a plane sweep)
+            self.regularizer = None
+        elif regularizer == "cnn3d":
+            self.regularizer = CostRegularizer3D(channels=channels)
+        else:
+            self.regularizer = CostRegularizerMLP(depths, channels=channels)
 
     def prior_centres(self, A: torch.Tensor, aligned: torch.Tensor) -> torch.Tensor:
         """Eq. 9: each row of A_t weights the aligned history points (normalised by the real mass)."""
@@ -206,13 +211,16 @@ class RoITemporalStereo(nn.Module):
             sampled = F.grid_sample(source, grid, align_corners=False)  # (M, C', P, D)
             return ((centre_of(ref)[:, :, :, None] * sampled).sum(dim=1) / ref.shape[1] ** 0.5).transpose(1, 2)
 
-        if self.cosine_cost:  # ours: unit-length feature vectors, so that the cost measures similarity, not magnitude
-            costs = [inner_product(F.normalize(feats, dim=1), F.normalize(previous_features[n_star], dim=1)) * C ** 0.5]
+        if self.regularizer is None:
+            logits = feats.new_zeros(M, self.depths, 1)
         else:
-            costs = [inner_product(feats, previous_features[n_star])]
-        if self.pixels:  # ours: the photometric cost of the image crops
-            costs.append(inner_product(pixels, previous_pixels[n_star]))
-        logits = self.regularizer(torch.stack(costs, dim=1))  # (M, K, D, P) -> (M, D, P or 1)
+            if self.cosine_cost:  # ours: unit-length feature vectors, so that the cost measures similarity, not magnitude
+                costs = [inner_product(F.normalize(feats, dim=1), F.normalize(previous_features[n_star], dim=1)) * C ** 0.5]
+            else:
+                costs = [inner_product(feats, previous_features[n_star])]
+            if self.pixels:  # ours: the photometric cost of the image crops
+                costs.append(inner_product(pixels, previous_pixels[n_star]))
+            logits = self.regularizer(torch.stack(costs, dim=1))  # (M, K, D, P) -> (M, D, P or 1)
         if self.zncc_logits:  # ours: the RoI's photometric ZNCC per hypothesis, a skip around the regulariser
             logits = logits + F.softplus(self.zncc_temperature) * self.zncc(pixels, previous_pixels[n_star], grid,
                                                                             centre_of)[:, :, None]
