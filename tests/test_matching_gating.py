@@ -68,3 +68,26 @@ def test_the_gate_reads_the_sweep_statistics_only_when_asked():
     assert ours.mlp[0].in_features == 9
     c = ours(A, feats, prev, emb, prev_emb, sweep=sweep)["confidence"]
     assert c[0] != c[1] and bool(((c > 0) & (c < 1)).all())
+
+
+def test_the_distance_term_matches_identical_looking_objects_by_where_they_are():
+    """matching_distance (ours): three previous objects with the same embedding; the current RoIs' mono priors
+    lie near one each, so with the centre-distance term every row's top-1 is its own object."""
+    from smv2d.model.masm import MotionAwareSoftMatching
+    from smv2d.model.memory import FrameMemory
+
+    torch.manual_seed(0)
+    centres = torch.tensor([[10.0, 0.0, 0.5], [14.0, 3.0, 0.5], [20.0, -4.0, 0.5]])
+    n = len(centres)
+    memory = FrameMemory(centres, torch.zeros(n, 2), torch.ones(n, 16), torch.zeros(n, 8, 7, 7),
+                         torch.eye(4).repeat(n, 1, 1), torch.eye(4).repeat(n, 1, 1), torch.zeros(n, 4),
+                         torch.zeros(n, dtype=torch.long), (64, 32), torch.eye(4), 0.0, "s")
+    current = centres[[2, 0, 1]] + torch.tensor([0.8, -0.6, 0.0])  # shuffled, each off by 1 m
+    embeddings = torch.ones(3, 16)
+    top1 = {}
+    for distance in (False, True):
+        masm = MotionAwareSoftMatching(8, 16, current_position=True, distance_cost=distance)
+        A = masm(embeddings, memory, torch.eye(4), 0.5, current)["A"]
+        top1[distance] = A[:, :-1].argmax(dim=1).tolist()
+    assert top1[True] == [2, 0, 1]
+    assert top1[False] != [2, 0, 1]  # an untrained position embedding cannot tell them apart

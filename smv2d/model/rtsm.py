@@ -8,6 +8,10 @@ reference features is the cost volume, regularised by a 3D CNN (paper) or the re
 depth read out (per-pixel argmax averaged over the RoI, paper; or the released expected depth) is
 lifted to 3D at the RoI centre (eq. 15).
 
+Ours (switches whose defaults keep the paper; README, "Temporal stereo"): a window spanning the prior and the
+mono depth, a photometric ZNCC per hypothesis added to the logits (or alone: a plane sweep without a learnt
+regulariser), a cosine feature cost, RoI-pooled logits, statistics of the sweep for the gate.
+
 The paper's argmax has no gradient; we keep its forward value and pass the gradient of the soft
 expectation (straight-through), so the regulariser still learns from the detection losses.
 """
