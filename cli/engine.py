@@ -105,8 +105,10 @@ def ladder(
     report_dir: Path = typer.Option(Path("reports"), "--report-dir", help="Where stereo_ladder.md / .csv and the plot are written."),
     device: str = typer.Option("auto", help="Training device: auto, cuda or cpu."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Print each rung's overrides; run nothing."),
-    collect: bool = typer.Option(False, "--collect", help="Only build the report from the finished work dirs."),
-    only: Optional[List[str]] = typer.Option(None, "--only", help="Run / report only this rung (repeatable), e.g. --only ours."),
+    collect: bool = typer.Option(False, "--collect", help="Only build the report from the finished work dirs "
+                                 "(and the finished runs of the report's CSV with the same config hash)."),
+    only: Optional[List[str]] = typer.Option(None, "--only", help="Train only this rung (repeatable), e.g. --only ours; "
+                                             "the report still lists every rung."),
 ) -> None:
     """The temporal-stereo oracle ladder (ours): oracles -> none -> paper / released variants, with diagnostics."""
     from smv2d.ablation.ladder import ladder as run
