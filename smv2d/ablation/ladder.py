@@ -65,9 +65,9 @@ RUNGS: list[tuple[str, str, tuple[str, ...], bool]] = [
     ("oracle matching", "GT matching, our switches", _sets(OURS, NO_ORACLE, {"model.oracle_matching": "true"}), False),
     ("oracle prior", "GT-depth prior (10 % noise), learnt matching, our switches",
      _sets(OURS, NO_ORACLE, {"model.oracle_prior_noise": "0.1"}), False),
-    ("ours", "no oracle: supervised matching (+ position), depth loss, motion compensation, 4 m window spanning "
-     "prior and mono, argmax prior, mono (u, v), pixel cost, RoI pooling, expectation readout, gate loss + sweep "
-     "statistics",
+    ("ours", "no oracle: supervised matching (+ position, centre distance), depth loss, motion compensation, "
+     "4 m window spanning prior and mono, argmax prior, ZNCC plane sweep (RoI-pooled, expectation), mono (u, v), "
+     "gate loss + sweep statistics",
      _sets(OURS, NO_ORACLE), True),
     ("ours - supervised matching", "without the matching loss", _sets(OURS, NO_ORACLE, {"model.matching_loss_weight": "0.0"}), False),
     ("ours - matching position", "the current side of eq. 7 without the mono position",
