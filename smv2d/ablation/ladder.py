@@ -242,9 +242,11 @@ def plot(frame: pd.DataFrame, path: Path, title: str) -> Path:
     return path
 
 
-def write_report(rows: list[PlannedRow], provenance: dict[str, Any], out_dir: Path) -> tuple[Path, Path, Path]:
+def write_report(rows: list[PlannedRow], provenance: dict[str, Any], out_dir: Path,
+                 committed: dict[str, dict[str, Any]] | None = None) -> tuple[Path, Path, Path]:
+    """``committed``: the finished runs of the earlier CSV (default: read from ``out_dir``)."""
     out_dir = Path(out_dir)
-    committed = committed_runs(out_dir)
+    committed = committed_runs(out_dir) if committed is None else committed
     frame, per_run = ladder_frame(rows, committed)
     finished = [r for r in rows if read_result(r)]
     first = read_result(finished[0]) if finished else {}
@@ -313,7 +315,7 @@ def ladder(preset: str = "synth-cpu", overrides: list[str] | None = None, seeds:
                   "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
                   "wall time of this invocation (min)": round((time.perf_counter() - start) / 60, 2),
                   "work dir": str(work_root)}
-    paths = write_report(every_rung, provenance, report_dir)  # --only trains some rungs; the report keeps all
+    paths = write_report(every_rung, provenance, report_dir, committed)  # --only trains some rungs; the report keeps all
     console.print(f"wrote {paths[0]}, {paths[1]}, {paths[2]}", highlight=False)
     missing = [f"{r.row.label} seed {r.seed}" for r in rows if read_result(r) is None and r.key not in committed]
     if failures or missing:

@@ -211,15 +211,16 @@ class RoITemporalStereo(nn.Module):
         grid = torch.where((depth_src > 1e-3)[..., None], grid, grid.new_full((), 2.0))  # behind: outside
         grid = grid.view(M, P, self.depths, 2)
 
-        def inner_product(ref: torch.Tensor, source: torch.Tensor) -> torch.Tensor:  # -> (M, D, P)
+        def inner_product(ref: torch.Tensor, source: torch.Tensor, scale: float | None = None) -> torch.Tensor:
             sampled = F.grid_sample(source, grid, align_corners=False)  # (M, C', P, D)
-            return ((centre_of(ref)[:, :, :, None] * sampled).sum(dim=1) / ref.shape[1] ** 0.5).transpose(1, 2)
+            scale = ref.shape[1] ** -0.5 if scale is None else scale
+            return ((centre_of(ref)[:, :, :, None] * sampled).sum(dim=1) * scale).transpose(1, 2)  # (M, D, P)
 
         if self.regularizer is None:
             logits = feats.new_zeros(M, self.depths, 1)
         else:
             if self.cosine_cost:  # ours: unit-length feature vectors, so that the cost measures similarity, not magnitude
-                costs = [inner_product(F.normalize(feats, dim=1), F.normalize(previous_features[n_star], dim=1)) * C ** 0.5]
+                costs = [inner_product(F.normalize(feats, dim=1), F.normalize(previous_features[n_star], dim=1), 1.0)]
             else:
                 costs = [inner_product(feats, previous_features[n_star])]
             if self.pixels:  # ours: the photometric cost of the image crops
