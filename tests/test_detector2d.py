@@ -227,3 +227,20 @@ def test_faster_rcnn_overfits_one_image():
         opt.step()
         history.append(loss.item())
     assert sum(history[-5:]) / 5 < 0.5 * sum(history[:3]) / 3, history
+
+
+def test_bf16_image_stage_returns_float32_close_to_float32():
+    torch.manual_seed(0)
+    fp32 = ImageBackbone("resnet18", 16, strides=(8, 16), frozen_stages=0, frozen_bn=False).eval()
+    bf16 = ImageBackbone("resnet18", 16, strides=(8, 16), frozen_stages=0, frozen_bn=False, bf16=True).eval()
+    bf16.load_state_dict(fp32.state_dict())
+    x = images(2)
+    with torch.no_grad():
+        a, b = fp32(x), bf16(x)
+    for name in a:
+        assert b[name].dtype == torch.float32 and b[name].is_contiguous()
+        rel = (a[name] - b[name]).norm() / a[name].norm()
+        assert 0 < rel < 0.05, (name, rel)  # bf16 did run (not bit-equal) and stays close
+    bf16.train()
+    sum(o.mean() for o in bf16(x).values()).backward()
+    assert all(p.grad is not None and p.grad.dtype == torch.float32 for p in bf16.parameters() if p.requires_grad)

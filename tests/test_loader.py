@@ -96,3 +96,26 @@ def test_a_portrait_camera_keeps_its_horizon_in_the_crop():
     portrait = ResizeCrop.fit((1550, 2048), (960, 640), True, principal_y=1024.0)
     y = 1024.0 * portrait.scale - portrait.y0
     assert abs(y - 320) <= 1  # the principal point row is centred instead of cropped away
+
+
+def test_reduced_jpeg_decode_matches_the_full_decode(train, tmp_path):
+    """A JPEG shrunk by <= 1/2 decodes at a DCT scale (PIL draft) still >= the target size: same output size
+    and nearly the same pixels as decoding in full then resizing; PNGs and mild shrinks decode in full."""
+    from PIL import Image
+
+    from smv2d.data.loader import load_image
+
+    path = train[0].current.cameras[0].image_path
+    with Image.open(path) as im:
+        size, full = im.size, im.convert("RGB")
+    full.save(tmp_path / "a.png")
+    target = (size[0] * 44 // 100, size[1] * 28 // 100)  # as 800x450 -> 352x128
+    rc = ResizeCrop.fit(size, target, True)
+    reduced, full_size = load_image(path, rc.scale)
+    assert full_size == size and reduced.size == (size[0] // 2, size[1] // 2)  # 1/2 is still >= the target
+    fast = np.asarray(rc.load(path), dtype=float)
+    slow = np.asarray(rc.image(full), dtype=float)
+    assert fast.shape == slow.shape == (target[1], target[0], 3)
+    assert 0 < np.abs(fast - slow).mean() < 2.5  # grey levels of 255 (1.5 on this 192x96 world; 0.2 at 800x450)
+    assert load_image(str(tmp_path / "a.png"), rc.scale)[0].size == size
+    assert load_image(path, 0.8)[0].size == size

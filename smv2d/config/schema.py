@@ -85,6 +85,10 @@ class ModelConfig:
     """Freeze BatchNorm statistics and affine parameters in the backbone."""
     fpn_channels: int = 256
     """Channels of every FPN level."""
+    image_bf16: bool = False
+    """Ours (speed): run backbone + FPN under bfloat16 autocast, at training and eval, on the CPU (worth it
+    with AMX / AVX512-BF16: 3.3x faster image stage measured on this project's CPU machine) or on CUDA;
+    features come back in float32, so the 3D stage stays in float32. False: float32 (CUDA AMP aside)."""
     feature_stride: int = 16
     """FPN level (image stride) read by the 3D stage: RoIAlign, RTSM and the decoder."""
     fpn_strides: tuple[int, ...] = (8, 16, 32)

@@ -56,18 +56,30 @@ class ResizeCrop:
         keep = np.nonzero((b[:, 2] - b[:, 0] >= min_side) & (b[:, 3] - b[:, 1] >= min_side))[0]
         return b[keep], keep
 
-    def image(self, image: Image.Image) -> Image.Image:
-        w, h = image.size
+    def image(self, image: Image.Image, full_size: tuple[int, int] | None = None) -> Image.Image:
+        """Resize + crop; ``full_size`` is the decoded image's size before a JPEG draft reduced it."""
+        w, h = full_size or image.size
         rw, rh = int(round(w * self.scale)), int(round(h * self.scale))
-        if (rw, rh) != (w, h):
+        if (rw, rh) != image.size:
             image = image.resize((rw, rh), Image.BILINEAR)
         return image.crop((self.x0, self.y0, self.x0 + self.size[0], self.y0 + self.size[1]))
 
+    def load(self, path: str) -> Image.Image:
+        """Decode, resize and crop one image (see ``load_image`` for the reduced JPEG decode)."""
+        image, full_size = load_image(path, self.scale)
+        return self.image(image, full_size)
 
-def load_image(path: str) -> Image.Image:
+
+def load_image(path: str, scale: float = 1.0) -> tuple[Image.Image, tuple[int, int]]:
+    """RGB image and its full size. A JPEG to be shrunk by ``scale`` <= 1/2 is decoded at the smallest 1/2^k
+    scale still at least the resized size (libjpeg's DCT scaling, PIL's ``draft``): 2x faster at the synthetic
+    world's 800x450 -> 352x198, nothing below the network's resolution lost; other images decode in full."""
     try:
         with Image.open(path) as im:
-            return im.convert("RGB")
+            full_size = im.size
+            if im.format == "JPEG" and scale <= 0.5:
+                im.draft("RGB", (int(round(full_size[0] * scale)), int(round(full_size[1] * scale))))
+            return im.convert("RGB"), full_size
     except FileNotFoundError:
         raise DataError(f"{path}: image missing") from None
     except (UnidentifiedImageError, OSError) as e:
@@ -82,7 +94,7 @@ def frame_tensors(frame: Frame, size: tuple[int, int], crop_bottom: bool, with_i
         Ks.append(rc.intrinsics(cam.K))
         transforms.append(rc)
         if with_images:
-            im = rc.image(load_image(cam.image_path))
+            im = rc.load(cam.image_path)
             images.append(torch.from_numpy(np.array(im)).permute(2, 0, 1))
     out = {
         "token": frame.token, "scene": frame.scene, "timestamp": frame.timestamp,

@@ -119,7 +119,8 @@ class Trainer:
             self.net = torch.nn.parallel.DistributedDataParallel(
                 self.model, device_ids=[self.info.local_rank] if self.info.device.type == "cuda" else None,
                 find_unused_parameters=True)
-        self.optimizer = torch.optim.AdamW(param_groups(self.model, t), lr=t.lr, weight_decay=t.weight_decay)
+        self.optimizer = torch.optim.AdamW(param_groups(self.model, t), lr=t.lr, weight_decay=t.weight_decay,
+                                           fused=True)
         self.iters_per_epoch = math.ceil(len(self.sampler) / t.batch_size)
         if self.info.enabled:  # ranks stream shards of unequal length: all stop at the shortest (no hang)
             n = torch.tensor([self.iters_per_epoch], device=self.info.device)

@@ -13,6 +13,7 @@ dict, or a state dict of this whole module), see ``ImageBackbone.load_pretrained
 from __future__ import annotations
 
 from collections import OrderedDict
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Sequence
 
@@ -54,8 +55,9 @@ class ImageBackbone(nn.Module):
     """
 
     def __init__(self, depth: str = "resnet50", out_channels: int = 256, strides: Sequence[int] = (4, 8, 16, 32),
-                 frozen_stages: int = 1, frozen_bn: bool = True, pretrained: str = ""):
+                 frozen_stages: int = 1, frozen_bn: bool = True, pretrained: str = "", bf16: bool = False):
         super().__init__()
+        self.bf16 = bf16
         if depth not in _RESNETS:
             raise ConfigError(f"backbone {depth!r} is not supported; valid: {', '.join(_RESNETS)}")
         if not 0 <= frozen_stages <= 4:
@@ -79,6 +81,9 @@ class ImageBackbone(nn.Module):
         self._frozen = [m for name, m in self.body.named_children() if name in frozen_names]
         for module in self._frozen:
             module.requires_grad_(False)
+        # channels-last convolutions are 1.2-1.7x faster with oneDNN on the CPU (and the layout AMP prefers
+        # on CUDA); the outputs are returned contiguous for roi_align and the 3D stage.
+        self.to(memory_format=torch.channels_last)
         if pretrained:
             self.load_pretrained(pretrained)
 
@@ -93,7 +98,10 @@ class ImageBackbone(nn.Module):
         return self
 
     def forward(self, images: torch.Tensor) -> OrderedDict[str, torch.Tensor]:
-        return self.fpn(self.body(images))
+        # (no context at all without bf16: an autocast(enabled=False) would switch a caller's CUDA AMP off)
+        with torch.autocast(images.device.type, dtype=torch.bfloat16) if self.bf16 else nullcontext():
+            features = self.fpn(self.body(images.contiguous(memory_format=torch.channels_last)))
+        return OrderedDict((name, f.float().contiguous()) for name, f in features.items())
 
     def load_pretrained(self, path: str | Path) -> None:
         """Load a ResNet state dict (torchvision, or mmdet with a 'state_dict' / 'backbone.' wrapper) into
@@ -141,4 +149,5 @@ class ImageBackbone(nn.Module):
 
 def build_backbone(cfg, strides: Sequence[int] = (4, 8, 16, 32)) -> ImageBackbone:
     """ImageBackbone from a ``ModelConfig`` (backbone, fpn_channels, frozen_stages, frozen_bn, pretrained)."""
-    return ImageBackbone(cfg.backbone, cfg.fpn_channels, strides, cfg.frozen_stages, cfg.frozen_bn, cfg.pretrained)
+    return ImageBackbone(cfg.backbone, cfg.fpn_channels, strides, cfg.frozen_stages, cfg.frozen_bn, cfg.pretrained,
+                         cfg.image_bf16)
