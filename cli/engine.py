@@ -131,17 +131,43 @@ def bench(
     compare: Optional[str] = typer.Option(None, "--compare", help="Extra variants, comma-separated: preset names or overrides joined by + (model.query=mono+model.fusion=avg)."),
     sweep: bool = typer.Option(True, "--sweep/--no-sweep", help="Also measure RoI vs dense stereo cost volumes over image sizes, strides and RoI counts."),
     out: Path = typer.Option(Path("reports"), "--out", help="Folder for bench.md, bench.csv and the scaling plot."),
+    train_step: bool = typer.Option(False, "--train-step", help="Instead: profile the preset's training iteration "
+                                    "(phases + torch.profiler operators; writes train_profile.md / .json on the CPU)."),
+    train_baseline: Optional[Path] = typer.Option(None, "--train-baseline", help="With --train-step: an earlier "
+                                                  "train_profile.json to compare against (its columns and the speed-up)."),
 ) -> None:
     """Measure speed and memory, per module, and RoI-level against dense stereo (writes reports/bench.md/.csv)."""
     from smv2d.bench.run import bench as run
 
     extra = [f"data.image_size={image_size}"] if image_size else []
     cfg = resolve_config(preset, [*extra, *(overrides or [])])
+    if train_step:
+        _train_step(cfg, iters, warmup, train_baseline, out)
+        return
     result = run(cfg, device, iters, warmup, rois, (compare or "").split(","), sweep, out,
                  log=lambda m: console.print(m, highlight=False))
     r = result["ratios"]
     console.print(f"FPS full {r['fps_full']:.2f}, 3D stage {r['fps_3d']:.2f}; stereo overhead (3D stage) "
                   f"{100 * r.get('stereo_overhead_3d', float('nan')):+.1f} %; report {result['files']['md']}")
+
+
+def _train_step(cfg, iters: int, warmup: int, baseline_path: Optional[Path], out: Path) -> None:
+    import json
+
+    from smv2d.bench.train_step import profile_train_step, write_train_profile
+    from smv2d.errors import ConfigError
+
+    baseline = None
+    if baseline_path is not None:
+        try:
+            baseline = json.loads(Path(baseline_path).read_text())
+            baseline["phases"], baseline["provenance"]  # noqa: B018  (the fields the report reads)
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise ConfigError(f"--train-baseline {baseline_path}: not a train_profile.json written by "
+                              f"`smv2d bench --train-step` ({type(e).__name__}: {e})") from None
+    result = profile_train_step(cfg, iters, max(warmup, 3), log=lambda m: console.print(m, highlight=False))
+    files = write_train_profile(result, out, baseline)
+    console.print(f"{result['it_per_s']:.2f} it/s (mean of {iters}); report {files['md']}")
 
 
 def viz(

@@ -157,3 +157,24 @@ def test_cli_bench_rejects_bad_arguments(capsys):
     with pytest.raises(SystemExit) as e:
         main(["bench", "synth-cpu", "--iters", "0"])
     assert e.value.code == 1 and "--iters must be >= 1" in capsys.readouterr().err
+
+
+def test_train_step_profile_splits_the_iteration_and_compares(nuscenes_world, tmp_path):
+    import json
+
+    from smv2d.bench.train_step import PHASES, profile_train_step, write_train_profile
+
+    cfg = apply_overrides(PRESETS["synth-cpu"], [*TINY, "data.dataset=nuscenes", "data.version=v1.0-synth",
+                                                 f"data.dataroot={nuscenes_world}", "model.max_proposals_per_view=10"])
+    result = profile_train_step(cfg, iters=2, warmup=1, profile_iters=1, top=5, log=lambda m: None)
+    phases = result["phases"]
+    assert set(phases) == {*PHASES, "iteration"} and all(phases[p]["mean_ms"] > 0 for p in PHASES)
+    assert sum(phases[p]["mean_ms"] for p in PHASES) == pytest.approx(phases["iteration"]["mean_ms"], rel=1e-6)
+    assert len(result["operators"]) == 5 and result["operators"][0]["self CPU ms / it"] > 0
+    files = write_train_profile(result, tmp_path / "a")
+    baseline = json.loads(files["json"].read_text())
+    baseline["phases"] = {p: {k: 2 * v for k, v in m.items()} for p, m in baseline["phases"].items()}
+    baseline["it_per_s"] /= 2
+    md = write_train_profile(result, tmp_path / "b", baseline)["md"].read_text()
+    assert "speed-up (mean)" in md and "Speed-up of the whole iteration: 2.00x" in md and "Top operators, baseline" in md
+    assert (tmp_path / "b" / "train_profile_phases.csv").exists()

@@ -12,6 +12,7 @@ from smv2d.config import PRESETS, apply_overrides, set_fields
 from smv2d.data.loader import TorchDataset, collate
 from smv2d.data.nuscenes_dataset import NuScenesDataset
 from smv2d.data.synth.nuscenes_writer import VERSION
+from smv2d.errors import ConfigError
 from smv2d.model.build import build_model
 
 TINY = ["model.detector=oracle", "model.fpn_channels=32", "model.embed_dims=32", "model.num_heads=2",
@@ -285,3 +286,20 @@ def test_the_cpu_preset_with_its_stereo_switches_trains_a_real_detector(detector
     out = two_frames(model, _batches(str(source.dataroot), cfg.data.image_size))
     assert math.isfinite(out["losses"]["loss"].item())
     assert grad_norm(model.decoder) > 0 and grad_norm(model.head) > 0 and grad_norm(model.detector2d) > 0
+
+
+def test_the_full_image_zncc_trains_one_step_and_keeps_the_images_in_memory(source):
+    torch.manual_seed(0)
+    cfg = tiny_config(**{"model.stereo_pixels": True, "model.stereo_zncc_logits": True, "model.stereo_zncc_only": True,
+                         "model.stereo_zncc_image": 6, "model.oracle_matching": True})
+    model = build_model(cfg).train()
+    batches = _batches(str(source.dataroot), cfg.data.image_size)
+    with torch.no_grad():
+        memory = model(batches[0], None, compute_loss=False)["memory"]
+    assert memory[0].images.dtype == torch.uint8 and memory[0].images.shape == batches[0]["current"]["images"][0].shape
+    out = model(batches[1], memory)
+    out["losses"]["loss"].backward()
+    assert out["aux"][0]["history"].any()
+    assert model.rtsm.zncc_temperature.grad is not None and float(model.rtsm.zncc_temperature.grad.abs()) > 0
+    with pytest.raises(ConfigError, match="stereo_zncc_image.*needs model.stereo_pixels"):
+        tiny_config(**{"model.stereo_zncc_image": 6})

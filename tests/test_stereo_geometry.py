@@ -34,10 +34,12 @@ def _pixels(item, v):
     return im - im.mean(dim=(2, 3), keepdim=True)
 
 
-def _relative_errors(ds, shuffle_source: bool, prior_error: float = 0.0, zncc: bool = False):
+def _relative_errors(ds, shuffle_source: bool, prior_error: float = 0.0, zncc: bool = False, zncc_image: int = 0,
+                     wrong_image: bool = False):
     """Relative depth errors of RTSM for static objects with the true (or a shuffled) source RoI; the prior is
-    the true depth times 1 -/+ ``prior_error`` (alternating); ``zncc``: side cameras, the ZNCC skip alone."""
-    rtsm = RoITemporalStereo(7, depths=8, alpha=1.2, pixels=zncc, zncc_logits=zncc, roi_pooling=zncc)
+    the true depth times 1 -/+ ``prior_error`` (alternating); ``zncc``: side cameras, the ZNCC skip alone;
+    ``zncc_image``: its full-image variant (``wrong_image``: the previous image of another frame)."""
+    rtsm = RoITemporalStereo(7, depths=8, alpha=1.2, pixels=zncc, zncc_logits=zncc, roi_pooling=zncc, zncc_image=zncc_image)
     rtsm.regularizer = NoCost() if zncc else RawCost()
     errors = []
     for i in range(1, len(ds)):
@@ -62,6 +64,11 @@ def _relative_errors(ds, shuffle_source: bool, prior_error: float = 0.0, zncc: b
                 Keq = [equivalent_intrinsics(x["current"]["intrinsics"][v:v + 1], b[None], 7) for x, b in ((cur, gb[k]), (prev, pb[j]))]
                 prior = depth * (1 + prior_error * (-1) ** len(errors))
                 crops = {"pixels": normalise_crops(rois[0]), "previous_pixels": normalise_crops(rois[1])} if zncc else {}
+                if zncc_image:
+                    source = ds[(i + len(ds) // 2) % len(ds)] if wrong_image else prev
+                    photo = [{"images": x["current"]["images"][v:v + 1].float() / 255, "views": torch.zeros(1, dtype=torch.long),
+                              "intrinsics": x["current"]["intrinsics"][v:v + 1], "cam_to_ego": c2e} for x in (cur, source)]
+                    crops.update(photo=photo[0], previous_photo=photo[1])
                 out = rtsm(torch.tensor([[1.0, 0.0]]), apply_transform(E, prev["gt"]["centers"][pi[j]][None]),
                            {"features": rois[0], "Keq": Keq[0], "cam_to_ego": c2e}, rois[1], Keq[1], c2e, E,
                            oracle_depth=prior, **crops)
@@ -93,4 +100,21 @@ def test_the_zncc_refines_a_prior_that_is_ten_percent_off_in_the_side_cameras(nu
     print(f"ZNCC, prior 10 % off, side cameras: median relative error {right.median():.3f} (shuffled source "
           f"{wrong.median():.3f}, n = {len(right)})")
     assert right.median() < 0.07, right.median()  # the prior alone is off by 10 %
+    assert right.median() < wrong.median(), (right.median(), wrong.median())
+
+
+def test_the_full_image_zncc_refines_the_prior_at_least_as_well_as_the_crops(nuscenes_world):
+    """Ours (``stereo_zncc_image``): a 14 x 14 grid sampled in the full images instead of the 7x7 crops."""
+    errors = {}
+    for wrong in (False, True):
+        errors[wrong] = torch.cat([_relative_errors(TorchDataset(NuScenesDataset(nuscenes_world, VERSION, split), (192, 96)),
+                                                    False, prior_error=0.1, zncc=True, zncc_image=14, wrong_image=wrong)
+                                   for split in ("synth_train", "synth_val")])
+    crops = torch.cat([_relative_errors(TorchDataset(NuScenesDataset(nuscenes_world, VERSION, split), (192, 96)),
+                                        False, prior_error=0.1, zncc=True) for split in ("synth_train", "synth_val")])
+    right, wrong = errors[False], errors[True]
+    print(f"full-image ZNCC, prior 10 % off, side cameras: median relative error {right.median():.3f} (crops "
+          f"{crops.median():.3f}; another frame's image {wrong.median():.3f}, n = {len(right)})")
+    assert len(right) == len(crops) >= 10
+    assert right.median() < 0.07 and right.median() <= crops.median() + 0.005, (right.median(), crops.median())
     assert right.median() < wrong.median(), (right.median(), wrong.median())

@@ -93,6 +93,8 @@ RUNGS: list[tuple[str, str, tuple[str, ...], bool]] = [
      _sets(OURS, NO_ORACLE, {"model.gate_loss_weight": "0.0"}), False),
     ("ours - sweep statistics", "the gate reads the paper's five match statistics only",
      _sets(OURS, NO_ORACLE, {"model.gate_stereo_confidence": "false"}), False),
+    ("ours + full-image ZNCC", "the ZNCC on a 14 x 14 grid sampled in the full images instead of the 7x7 RoI crops",
+     _sets(OURS, NO_ORACLE, {"model.stereo_zncc_image": "14"}), False),
     ("paper + fixes", "the paper's method with the bug fixes (detach off, eq. 20 effective), none of our switches",
      _sets(OURS, OFF, NO_ORACLE, {"model.detach_matching": "false"}), False),
     ("paper-faithful", "the paper's method as written: trained matching, the literal eq. 20 rule",

@@ -251,6 +251,11 @@ class ModelConfig:
     learnt temperature (a plane sweep). Measured: the regulariser's logits saturate early in training at one end
     of the window (softmax one-hot, +25 against -30), where no gradient moves them again. False = the paper's
     regulariser (`stereo_regularizer`)."""
+    stereo_zncc_image: int = 0
+    """Ours (with `stereo_zncc_logits`): > 0 = the ZNCC compares a g x g grid of samples of the full current and
+    previous images (each RoI's grid warped into the matched RoI's camera image per hypothesis) instead of the
+    r x r RoI crops: finer than a 7x7 crop of an object a few pixels tall, and samples that leave the previous
+    RoI read the image around it instead of zeros. 0 = the RoI crops."""
     stereo_lift: Literal["center", "mono"] = "center"
     """Eq. 15 lifts the stereo depth at the RoI centre (`center`, the paper) or at the mono branch's (u, v)
     (`mono`, ours: truncated boxes' centres are not the object's)."""
@@ -281,6 +286,10 @@ class ModelConfig:
                  f"{self.oracle_prior_noise}: use a relative noise in [0, 0.5], or < 0 to switch the oracle off")
         _require(not self.stereo_zncc_only or (self.stereo_pixels and self.stereo_zncc_logits), "model.stereo_zncc_only",
                  "true needs model.stereo_pixels = true and model.stereo_zncc_logits = true (the ZNCC is then the only cost)")
+        _require(self.stereo_zncc_image >= 0, "model.stereo_zncc_image", f"{self.stereo_zncc_image} must be >= 0 (0 = off)")
+        _require(not self.stereo_zncc_image or (self.stereo_pixels and self.stereo_zncc_logits), "model.stereo_zncc_image",
+                 f"{self.stereo_zncc_image} needs model.stereo_pixels = true and model.stereo_zncc_logits = true "
+                 "(it replaces the crops' ZNCC)")
         _require(self.stereo_alpha > 1.0, "model.stereo_alpha", f"{self.stereo_alpha} must be > 1 so that d/alpha < alpha*d")
         _require(self.embed_dims == self.fpn_channels, "model.embed_dims",
                  f"{self.embed_dims} must equal model.fpn_channels ({self.fpn_channels}): RoI tokens feed the decoder directly")

@@ -38,7 +38,7 @@ def build_model(cfg: ExperimentConfig, num_classes: int = len(CLASS_NAMES)) -> S
                                min_window=m.stereo_min_window, lift=m.stereo_lift, pixels=m.stereo_pixels,
                                roi_pooling=m.stereo_roi_pooling, window=m.stereo_window,
                                zncc_logits=m.stereo_zncc_logits, cosine_cost=m.stereo_cosine_cost,
-                               zncc_only=m.stereo_zncc_only),
+                               zncc_only=m.stereo_zncc_only, zncc_image=m.stereo_zncc_image),
         gate=ConfidenceGate(C, D, m.fusion, m.gate_hidden_dims, m.attn_top_k, m.eps, m.gate_clamp, m.detach_matching,
                             m.gate_stereo_confidence),
         decoder=SparseDecoder(D, m.decoder_layers, m.num_heads, m.ffn_dims, m.dropout),

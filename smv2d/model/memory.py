@@ -25,6 +25,8 @@ class FrameMemory:
     scene: str
     identities: torch.Tensor | None = None  # (M',) GT track identity of each RoI (-1 none; ours, for supervision)
     pixels: torch.Tensor | None = None  # (M', 3, r, r) normalised image crops of the RoIs (ours: model.stereo_pixels)
+    images: torch.Tensor | None = None  # (N, 3, H, W) uint8 network-input images (ours: model.stereo_zncc_image)
+    intrinsics: torch.Tensor | None = None  # (N, 3, 3) their camera intrinsics (ours: model.stereo_zncc_image)
 
     def __len__(self) -> int:
         return self.centers.shape[0]

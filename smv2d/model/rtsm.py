@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from smv2d.model.geometry import project, unproject
+from smv2d.model.geometry import pad_intrinsics, project, unproject
 from smv2d.model.roi_features import roi_grid
 
 
@@ -112,12 +112,25 @@ def normalise_crops(crops: torch.Tensor, eps: float = 1e-5) -> torch.Tensor:
     return (crops - mean) / (std + eps)
 
 
+def sample_views(images: torch.Tensor, views: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
+    """Bilinear samples (M, C, Q) of images (N, C, H, W) at continuous pixel coordinates (M, Q, 2) in each RoI's
+    view (M,) (pixel centres at i + 0.5, RoIAlign's aligned convention); outside the image reads zeros."""
+    H, W = images.shape[-2:]
+    out = images.new_zeros(views.shape[0], images.shape[1], pixels.shape[1])
+    grid = pixels / pixels.new_tensor([W, H]) * 2 - 1
+    for v in views.unique().tolist():
+        sel = views == v
+        out[sel] = F.grid_sample(images[v:v + 1], grid[sel].reshape(1, -1, 1, 2), align_corners=False) \
+            .view(images.shape[1], int(sel.sum()), -1).transpose(0, 1)
+    return out
+
+
 class RoITemporalStereo(nn.Module):
     def __init__(self, roi_size: int, depths: int = 8, alpha: float = 1.2, region: str = "roi",
                  regularizer: str = "cnn3d", readout: str = "argmax", prior: str = "weighted",
                  eps: float = 1e-6, min_depth: float = 0.5, prior_validity: bool = True, min_window: float = 0.0,
                  lift: str = "center", pixels: bool = False, roi_pooling: bool = False, window: str = "prior",
-                 zncc_logits: bool = False, cosine_cost: bool = False, zncc_only: bool = False):
+                 zncc_logits: bool = False, cosine_cost: bool = False, zncc_only: bool = False, zncc_image: int = 0):
         super().__init__()
         self.roi_size, self.depths, self.alpha = roi_size, depths, alpha
         self.region, self.readout, self.prior, self.eps, self.min_depth = region, readout, prior, eps, min_depth
@@ -125,6 +138,7 @@ class RoITemporalStereo(nn.Module):
         self.roi_pooling, self.window = roi_pooling, window
         channels = 2 if pixels else 1
         self.zncc_logits, self.cosine_cost = zncc_logits and pixels, cosine_cost
+        self.zncc_image = zncc_image if self.zncc_logits else 0
         if self.zncc_logits:  # ours: a learnt temperature on the photometric ZNCC, softplus(20) = 20 at the start
             self.zncc_temperature = nn.Parameter(torch.tensor(20.0))
         if zncc_only and zncc_logits and pixels:  # ours: no learnt regulariser, the ZNCC skip alone (a plane sweep)
@@ -167,17 +181,44 @@ class RoITemporalStereo(nn.Module):
         sampled = (sampled - sampled.mean(dim=(1, 2), keepdim=True)) / (sampled.std(dim=(1, 2), keepdim=True) + 1e-5)
         return (centre_of(pixels)[:, :, :, None] * sampled).mean(dim=(1, 2))
 
+    def image_zncc(self, Keq: torch.Tensor, c2e: torch.Tensor, depths: torch.Tensor, n_star: torch.Tensor,
+                   E: torch.Tensor, shift: torch.Tensor | None, photo: dict, previous_photo: dict) -> torch.Tensor:
+        """Ours (``zncc_image``): (M, D) ZNCC of a g x g grid over each RoI, sampled in the full current image, with
+        the previous image sampled where each grid point lands at each hypothesis (eq. 14 into the matched
+        RoI's camera image). photo / previous_photo: images (N, 3, H, W) in [0, 1], intrinsics (N, 3, 3) and the
+        RoIs' views (M,) / (M',)."""
+        g, M, D = self.zncc_image, Keq.shape[0], depths.shape[1]
+        uv = roi_grid(g, Keq.device, Keq.dtype) * (self.roi_size / g)  # RoI-frame coordinates, (Q, 2)
+        Q = uv.shape[0]
+        K_ref = pad_intrinsics(photo["intrinsics"])[photo["views"]]
+        ref_pix, _ = warp_to_source(uv[None].expand(M, Q, 2), torch.ones(M, Q, device=Keq.device), Keq, c2e,
+                                    K_ref, c2e, torch.eye(4, device=Keq.device))  # same camera, same time
+        src_views = previous_photo["views"][n_star]
+        K_src = pad_intrinsics(previous_photo["intrinsics"])[src_views]
+        uv_d = uv[None, :, None, :].expand(M, Q, D, 2).reshape(M, Q * D, 2)
+        d = depths[:, None, :].expand(M, Q, D).reshape(M, Q * D)
+        src_pix, src_depth = warp_to_source(uv_d, d, Keq, c2e, K_src, previous_photo["cam_to_ego"][n_star], E, shift)
+        src_pix = torch.where((src_depth > 1e-3)[..., None], src_pix, src_pix.new_full((), -1e4))  # behind: outside
+        ref = sample_views(photo["images"], photo["views"], ref_pix)  # (M, 3, Q)
+        src = sample_views(previous_photo["images"], src_views, src_pix).view(M, 3, Q, D)
+        ref = (ref - ref.mean(dim=(1, 2), keepdim=True)) / (ref.std(dim=(1, 2), keepdim=True) + 1e-5)
+        src = (src - src.mean(dim=(1, 2), keepdim=True)) / (src.std(dim=(1, 2), keepdim=True) + 1e-5)
+        return (ref[..., None] * src).mean(dim=(1, 2))
+
     def forward(self, A: torch.Tensor, aligned: torch.Tensor, current: dict[str, torch.Tensor],
                 previous_features: torch.Tensor, previous_Keq: torch.Tensor, previous_cam_to_ego: torch.Tensor,
                 E: torch.Tensor, object_shift: torch.Tensor | None = None, mono_uv: torch.Tensor | None = None,
                 oracle_depth: torch.Tensor | None = None, pixels: torch.Tensor | None = None,
-                previous_pixels: torch.Tensor | None = None, mono_depth: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                previous_pixels: torch.Tensor | None = None, mono_depth: torch.Tensor | None = None,
+                photo: dict | None = None, previous_photo: dict | None = None) -> dict[str, torch.Tensor]:
         """A (M, M'+1); aligned (M', 3) history points in the current ego frame; current: RoI dict with
         features (M, C, r, r), Keq, cam_to_ego (M, 4, 4); previous_*: the memory's RoIs; E: t-1 -> t.
         Ours: object_shift (M', 3) each previous object's motion over the interval (t-1 ego frame), mono_uv
         (M, 2) where eq. 15 lifts (``lift = mono``), oracle_depth (M,) replacing the eq. 12 prior (NaN: keep),
         pixels (M, 3, r, r) / previous_pixels (M', 3, r, r) normalised image crops (``pixels``), mono_depth (M,)
-        the mono prior's camera depth (``window = prior+mono``, and the gate's disagreement statistic)."""
+        the mono prior's camera depth (``window = prior+mono``, and the gate's disagreement statistic),
+        photo / previous_photo the full images for ``zncc_image`` (see ``image_zncc``; previous_photo also
+        carries the previous RoIs' cam_to_ego)."""
         feats, Keq, c2e = current["features"], current["Keq"], current["cam_to_ego"]
         M, C, r = feats.shape[0], feats.shape[1], self.roi_size
         p_prior = self.prior_centres(A, aligned)
@@ -227,8 +268,11 @@ class RoITemporalStereo(nn.Module):
                 costs.append(inner_product(pixels, previous_pixels[n_star]))
             logits = self.regularizer(torch.stack(costs, dim=1))  # (M, K, D, P) -> (M, D, P or 1)
         if self.zncc_logits:  # ours: the RoI's photometric ZNCC per hypothesis, a skip around the regulariser
-            logits = logits + F.softplus(self.zncc_temperature) * self.zncc(pixels, previous_pixels[n_star], grid,
-                                                                            centre_of)[:, :, None]
+            if self.zncc_image:
+                zncc = self.image_zncc(Keq, c2e, depths, n_star, E, shift, photo, previous_photo)
+            else:
+                zncc = self.zncc(pixels, previous_pixels[n_star], grid, centre_of)
+            logits = logits + F.softplus(self.zncc_temperature) * zncc[:, :, None]
         if self.roi_pooling:  # ours: one distribution per RoI, so that background pixels cannot average it out
             logits = logits.mean(dim=2, keepdim=True)
         prob = logits.softmax(dim=1)

@@ -181,8 +181,13 @@ class StereoMV2D(nn.Module):
                 oracle_depth = gt_depth * (1 + self.oracle_prior_noise * torch.randn_like(gt_depth))
             shift = F.pad(memory.velocities * dt, (0, 1)) if self.masm.motion_compensation else None
             mono_depth = camera_depth(p_mono.detach(), rois["cam_to_ego"])
+            photo = previous_photo = None
+            if self.rtsm.zncc_image:  # ours: the ZNCC samples the full images
+                photo = {"images": images.float() / 255.0, "intrinsics": K, "views": views}
+                previous_photo = {"images": memory.images.float() / 255.0, "intrinsics": memory.intrinsics,
+                                  "views": memory.views, "cam_to_ego": memory.cam_to_ego}
             stereo = self.rtsm(A, aligned, rois, memory.features, memory.Keq, memory.cam_to_ego, E, shift, mono["uv"],
-                               oracle_depth, pixels, memory.pixels, mono_depth)  # eq. 9-15
+                               oracle_depth, pixels, memory.pixels, mono_depth, photo, previous_photo)  # eq. 9-15
             history = stereo["history"]
             gate = self.gate(A, rois["features"], memory.features, embeddings, memory.embeddings, history,
                              stereo["sweep_statistics"])  # eq. 17-20
@@ -248,7 +253,8 @@ class StereoMV2D(nn.Module):
         velocities = decoded["velocities"] if self.query != "fixed" else p_mono.new_zeros(M, 2)
         result["memory"] = FrameMemory(centres, velocities, embeddings.detach(), rois["features"].detach(),
                                        rois["Keq"].detach(), rois["cam_to_ego"].detach(), boxes.detach(), views,
-                                       image_size, ego.detach(), timestamp, scene, identity, pixels)
+                                       image_size, ego.detach(), timestamp, scene, identity, pixels,
+                                       images if self.rtsm.zncc_image else None, K if self.rtsm.zncc_image else None)
         return result
 
     def _uses_loss(self, name: str) -> bool:
