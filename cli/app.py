@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import errno
+import os
 import sys
 from typing import Optional, Sequence
 
@@ -50,9 +52,27 @@ def root(
     _State.debug = debug
 
 
+def _die_with_parent() -> None:
+    """A row's train / eval child of `smv2d ablate` (SMV2D_PARENT_PID set) ends when its parent dies, even by
+    kill -9 (Linux: PR_SET_PDEATHSIG), instead of training on alone."""
+    parent = os.environ.get("SMV2D_PARENT_PID")
+    if not parent or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if str(os.getppid()) != parent:  # the parent died before the call above
+        sys.exit(1)
+
+
 def main(argv: Optional[Sequence[str]] = None) -> None:
     """Console-script entry point. Exit status: 0 ok, 1 error, 2 usage error."""
     _State.debug = False
+    _die_with_parent()
     command = typer.main.get_command(app)
     try:
         command.main(args=list(argv) if argv is not None else None, prog_name="smv2d")
@@ -63,10 +83,12 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
             raise
         if isinstance(e, SMV2DError):
             message = str(e)
+        elif isinstance(e, OSError) and e.errno in (errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT):
+            message = f"cannot write {e.filename or 'a file'}: {e.strerror}"
         else:
             message = f"{type(e).__name__}: {e} (unexpected; rerun with --debug for the traceback)"
         err_console.print(f"error: {message}", style="bold red", markup=False, highlight=False)
-        sys.exit(1)
+        sys.exit(getattr(e, "exit_code", 1))
 
 
 if __name__ == "__main__":

@@ -27,3 +27,21 @@ def resolve_config(preset_or_file: str, overrides: Optional[List[str]]) -> Exper
 
 def not_built(command: str, issue: int, what: str) -> None:
     raise NotBuiltError(f"`smv2d {command}` is not built yet: {what} arrives with issue #{issue}")
+
+
+DatasetOption = typer.Option(None, "--dataset", help="synth (the embedded world), nuscenes or av2 (sets data.dataset).")
+DatarootOption = typer.Option(None, "--dataroot", help="Dataset root folder (sets data.dataroot).")
+VersionOption = typer.Option(None, "--version", help="nuScenes version folder, e.g. v1.0-trainval (sets data.version).")
+
+
+def _data_overrides(dataset: Optional[str], dataroot: Optional[Path], version: Optional[str]) -> list[str]:
+    out = []
+    if dataset:
+        out.append(f"data.dataset={dataset}")
+        if dataset == "av2" and not version:
+            out.append("data.version=")
+    if dataroot:
+        out.append(f"data.dataroot={dataroot}")
+    if version:
+        out.append(f"data.version={version}")
+    return out

@@ -8,7 +8,7 @@ from typing import List, Optional
 
 import typer
 
-from smv2d.cli.common import SetOption, console, resolve_config
+from smv2d.cli.common import DatarootOption, DatasetOption, SetOption, VersionOption, _data_overrides, console, resolve_config
 from smv2d.errors import ConfigError
 
 app = typer.Typer(help="Generate the synthetic world (nuScenes / AV2 format) and locate the embedded default.",
@@ -70,16 +70,20 @@ def default(fmt: str = typer.Option("nuscenes", "--format", "-f", help="nuscenes
 def check(
     preset: str = typer.Argument("synth-cpu", help="Preset or .toml whose [data] section names the dataset."),
     overrides: Optional[List[str]] = SetOption,
+    dataset: Optional[str] = DatasetOption,
+    dataroot: Optional[Path] = DatarootOption,
+    version: Optional[str] = VersionOption,
     split: str = typer.Option("", help="Split to read (default: the config's val_split)."),
     out: Path = typer.Option(Path("work_dirs/data_check"), help="Where the GT results and the evaluator's output go."),
 ) -> None:
     """Read a split through its adapter, count boxes per class and score the GT with the official evaluator."""
     from rich.table import Table
 
-    from smv2d.data.check import evaluate_items, read_split
+    from smv2d.data.check import check_images, evaluate_items, read_split
+    from smv2d.errors import DataError
     from smv2d.data.factory import build_dataset, resolve_dataroot
 
-    cfg = resolve_config(preset, overrides)
+    cfg = resolve_config(preset, [*_data_overrides(dataset, dataroot, version), *(overrides or [])])
     fmt, root, version = resolve_dataroot(cfg.data)
     split = split or cfg.data.val_split
     ds = build_dataset(cfg.data, split)
@@ -91,6 +95,12 @@ def check(
     for row in counts.itertuples(index=False):
         table.add_row(*map(str, row))
     console.print(table)
+    bad = check_images([frame for frame, _ in items])
+    if bad:
+        for path, what in bad:
+            console.print(f"[red]{path}[/]: {what}", highlight=False)
+        raise DataError(f"{len(bad)} of the split's images cannot be used (listed above); first: {bad[0][0]}: {bad[0][1]}")
+    console.print(f"all {sum(len(frame.cameras) for frame, _ in items)} camera images decode at their recorded sizes")
     metrics = evaluate_items(fmt, ds, items, out / split)
     console.print("official evaluator on the ground truth itself: "
                   + ", ".join(f"{k} {v:.4f}" for k, v in metrics.items() if isinstance(v, float) and "/" not in k))

@@ -7,24 +7,18 @@ from typing import List, Optional
 
 import typer
 
-from smv2d.cli.common import SetOption, console, resolve_config
+from smv2d.cli.common import DatarootOption, DatasetOption, SetOption, VersionOption, _data_overrides, console, resolve_config
 
-DatasetOption = typer.Option(None, "--dataset", help="synth (the embedded world), nuscenes or av2 (sets data.dataset).")
-DatarootOption = typer.Option(None, "--dataroot", help="Dataset root folder (sets data.dataroot).")
-VersionOption = typer.Option(None, "--version", help="nuScenes version folder, e.g. v1.0-trainval (sets data.version).")
+def check_writable(folder: Path, option: str) -> Path:
+    from smv2d.utils.io import check_writable as check
+
+    return check(folder, option)
 
 
-def _data_overrides(dataset: Optional[str], dataroot: Optional[Path], version: Optional[str]) -> list[str]:
-    out = []
-    if dataset:
-        out.append(f"data.dataset={dataset}")
-        if dataset == "av2" and not version:
-            out.append("data.version=")
-    if dataroot:
-        out.append(f"data.dataroot={dataroot}")
-    if version:
-        out.append(f"data.version={version}")
-    return out
+def check_device(device: str, allow_auto: bool = True) -> str:
+    from smv2d.engine.dist import check_device as check
+
+    return check(device, allow_auto)
 
 
 def train(
@@ -43,6 +37,8 @@ def train(
 
     extra = _data_overrides(dataset, dataroot, version) + ([f"model.pretrained={pretrained}"] if pretrained else [])
     cfg = resolve_config(preset, [*extra, *(overrides or [])])
+    check_device(device)
+    check_writable(work_dir or Path("work_dirs") / cfg.name, "--work-dir")
     result = run(cfg, work_dir, resume, device)
     console.print(f"trained {result.iterations} iterations in {result.seconds / 60:.1f} min; checkpoint {result.checkpoint}")
 
@@ -65,6 +61,9 @@ def evaluate(
     from smv2d.engine.diagnostics import print_summary
     from smv2d.report.metrics import print_metrics
 
+    check_device(device, allow_auto=False)
+    if out is not None:
+        check_writable(out, "--out")
     cfg = from_dict(load_checkpoint(checkpoint)["config"])
     data = apply_overrides(cfg, _data_overrides(dataset, dataroot, version)).data
     requested = resolve_config(config, overrides) if config else None
@@ -92,6 +91,7 @@ def ablate(
     """Run an ablation (paper Tables IV-VIII): train + evaluate each row (cached), write reports/<name>.md/.csv."""
     from smv2d.ablation.ablate import ablate as run
 
+    check_device(device)
     run(name, profile, [*_data_overrides(dataset, dataroot, version), *(overrides or [])], work_dir, report_dir, jobs,
         device, dry_run, print_commands, collect, console)
 
@@ -113,6 +113,7 @@ def ladder(
     """The temporal-stereo oracle ladder (ours): oracles -> none -> paper / released variants, with diagnostics."""
     from smv2d.ablation.ladder import ladder as run
 
+    check_device(device)
     try:
         seed_list = [int(s) for s in seeds.split(",") if s.strip()]
     except ValueError:
@@ -139,6 +140,8 @@ def bench(
     """Measure speed and memory, per module, and RoI-level against dense stereo (writes reports/bench.md/.csv)."""
     from smv2d.bench.run import bench as run
 
+    check_device(device, allow_auto=False)
+    check_writable(out, "--out")
     extra = [f"data.image_size={image_size}"] if image_size else []
     cfg = resolve_config(preset, [*extra, *(overrides or [])])
     if train_step:
@@ -173,13 +176,15 @@ def _train_step(cfg, iters: int, warmup: int, baseline_path: Optional[Path], out
 def viz(
     checkpoint: Path = typer.Option(..., "--checkpoint", "-c", help="A checkpoint written by smv2d train."),
     sample: Optional[List[int]] = typer.Option(None, "--sample", help="Sample index in the split (repeatable)."),
-    first: int = typer.Option(1, "--first", help="Render the first N samples when --sample is not given."),
+    first: int = typer.Option(1, "--first", min=1, help="Render the first N samples when --sample is not given."),
     split: Optional[str] = typer.Option(None, help="Split (default: the config's val_split)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Folder for the PNGs (default <checkpoint dir>/figures/)."),
 ) -> None:
     """Render camera views with 3D boxes, the BEV, query locations, training curves and per-class AP."""
     from smv2d.viz.render import render
 
+    if out is not None:
+        check_writable(out, "--out")
     paths = render(checkpoint, out, sample or list(range(first)), split)
     for p in paths:
         console.print(str(p))

@@ -113,6 +113,7 @@ def _spec(tmp_path, body, name="mine"):
     ('[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\npaper = { Speed = 1 }\n', r"row 1 .*Speed.*not columns of Table V"),
     ('[[rows]]\nlabel = "a"\nsett = ["model.fusion=avg"]\n', r"row 1 .*unknown key.*sett"),
     ('colour = 1\n', r"top level: unknown key.*colour"),
+    ('[[rows]]\nlabel = "a"\nset = "model.fusion=avg"\n', r"row 1 \('a'\): set = 'model.fusion=avg': expected a list"),
 ])
 def test_bad_specs_name_the_file_and_row(tmp_path, body, message):
     with pytest.raises(ConfigError, match=message):
@@ -168,3 +169,94 @@ def test_the_reports_index_is_ordered_by_the_papers_table_numbers(tmp_path):
     names = [l.split("](", 1)[1].split(".md")[0] for l in text.splitlines() if l.startswith("- [Table")]
     assert names == ["query", "fusion", "matching", "region", "detector"]
     assert text.startswith("# Reports\n\ntext kept\n") and text.endswith("tail kept\n")
+
+
+def test_a_row_another_process_holds_is_waited_for_and_not_trained_again(tmp_path, monkeypatch):
+    """Two `smv2d ablate` on one work dir: the second waits on the row's lock, then finds it finished."""
+    import subprocess
+    import sys
+
+    from smv2d.ablation import runner
+
+    rows = plan([load_spec("query")], PROFILES["smoke"], [], tmp_path / "work")["query"][:1]
+    row = rows[0]
+    row.work_dir.mkdir(parents=True)
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import fcntl, sys, time, pathlib\n"
+        "d = pathlib.Path(sys.argv[1]); f = open(d / '.row.lock', 'w'); fcntl.flock(f, fcntl.LOCK_EX)\n"
+        "print('locked', flush=True); time.sleep(1.5)\n"
+        "(d / 'eval').mkdir(); (d / 'eval' / 'metrics.csv').write_text('mAP\\n0.5\\n')\n"), str(row.work_dir)],
+        stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "locked"
+    trained, events = [], []
+    monkeypatch.setattr(runner, "_run_row", lambda r, *a, **k: trained.append(r.key) or 0.0)
+    runner.run({"query": rows}, 1, "cpu", lambda event, r, detail: events.append((event, detail)))
+    holder.wait()
+    assert trained == [] and events == [("cached", "finished by another smv2d process")]
+    runner.run({"query": rows}, 1, "cpu", lambda *a: None)  # finished: nothing to do, no wait
+    assert trained == []
+
+
+def test_a_rows_children_end_with_their_parent_even_on_kill_9(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    parent = subprocess.Popen([sys.executable, "-c", (
+        "import os, subprocess, sys, time\n"
+        "env = {**os.environ, 'SMV2D_PARENT_PID': str(os.getpid())}\n"
+        "child = subprocess.Popen([sys.executable, '-c', 'from smv2d.cli.app import _die_with_parent; "
+        "_die_with_parent(); print(1, flush=True); import time; time.sleep(60)'], env=env, stdout=subprocess.PIPE, text=True)\n"
+        "child.stdout.readline(); print(child.pid, flush=True); time.sleep(60)\n")], stdout=subprocess.PIPE, text=True)
+    child = int(parent.stdout.readline())
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+    def alive(pid):  # a zombie (dead, not yet reaped by whoever adopted it) counts as ended
+        try:
+            return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"
+        except FileNotFoundError:
+            return False
+
+    deadline = time.time() + 10
+    while alive(child) and time.time() < deadline:
+        time.sleep(0.05)
+    if alive(child):
+        os.kill(child, signal.SIGKILL)
+        raise AssertionError("the child outlived its parent")
+
+
+def test_sigint_ends_an_ablation_with_how_to_resume(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    work = tmp_path / "work"
+    proc = subprocess.Popen([sys.executable, "-m", "smv2d.cli.app", "ablate", "query", "--profile", "smoke",
+                             "--work-dir", str(work), "--report-dir", str(tmp_path / "r")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not list(work.glob("*/ablate.log")) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)  # the parent only (a terminal's Ctrl-C would reach the children too)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, (out, err)
+    assert "interrupted:" in err and "run the same command again to resume" in err and "Traceback" not in err
+
+
+def test_unwritable_report_and_out_folders_fail_before_any_work(tmp_path, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    for argv, option in ((["ablate", "query", "--profile", "smoke", "--work-dir", str(tmp_path / "w"),
+                           "--report-dir", str(blocker / "reports")], "--report-dir"),
+                         (["ladder", "--work-dir", str(tmp_path / "w"), "--report-dir", str(blocker / "r")], "--report-dir"),
+                         (["bench", "synth-cpu", "--out", str(blocker / "bench")], "--out")):
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        err = capsys.readouterr().err
+        assert e.value.code == 1 and f"{option} {blocker}" in err and "cannot write there" in err, err
+        assert "unexpected" not in err
+    assert not (tmp_path / "w").exists(), "no row was planned into a work dir"

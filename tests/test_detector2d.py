@@ -103,8 +103,13 @@ def test_pretrained_loading(tmp_path):
     with pytest.raises(CheckpointError, match="missing.pth"):
         ImageBackbone("resnet18", 32, pretrained=str(tmp_path / "missing.pth"))
     (tmp_path / "corrupt.pth").write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError, match="corrupt.pth"):
+    with pytest.raises(CheckpointError, match="corrupt.pth: not a readable weights file") as e:
         ImageBackbone("resnet18", 32, pretrained=str(tmp_path / "corrupt.pth"))
+    assert "\n" not in str(e.value)  # one line, not torch's weights_only essay
+    torch.save({"net": torch.nn.Linear(2, 2)}, tmp_path / "pickled.pth")  # a module, not plain tensors
+    with pytest.raises(CheckpointError, match="pickled.pth: not a readable weights file") as e:
+        ImageBackbone("resnet18", 32, pretrained=str(tmp_path / "pickled.pth"))
+    assert "\n" not in str(e.value)
     torch.save(torchvision.models.resnet50(weights=None).state_dict(), tmp_path / "r50.pth")
     with pytest.raises(CheckpointError, match="shape mismatch"):
         ImageBackbone("resnet18", 32, pretrained=str(tmp_path / "r50.pth"))

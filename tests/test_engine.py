@@ -89,14 +89,87 @@ def test_killed_training_resumes_to_the_same_weights(nuscenes_world, tmp_path):
     at_kill = int(load_checkpoint(killed / "latest.pth")["iteration"])
     assert 4 <= at_kill < 24, "the run must be killed part-way"
     assert not [p for p in killed.iterdir() if p.name.endswith(".tmp")]
+    stale = killed / ".iter_0000008.pth.k1ll3d.tmp"  # what a kill during a checkpoint write leaves
+    stale.write_bytes(b"\0" * 1000)
     subprocess.run([*base, "--work-dir", str(killed), "--resume"], check=True, env=env, capture_output=True)
+    assert not stale.exists()
 
     a, b = _weights(tmp_path / "straight" / "latest.pth"), _weights(killed / "latest.pth")
     assert a.keys() == b.keys()
     for k in a:
         torch.testing.assert_close(a[k], b[k], atol=1e-6, rtol=1e-5, msg=k)
     log = [json.loads(l)["iteration"] for l in (killed / "metrics.jsonl").read_text().splitlines()]
-    assert log[-1] == 24
+    assert log == list(range(1, 25)), "each iteration is logged once across the resume"
+
+
+def test_trim_log_keeps_the_records_up_to_the_checkpoint(tmp_path):
+    from smv2d.engine.train import trim_log
+
+    log = tmp_path / "metrics.jsonl"
+    log.write_text("".join(json.dumps({"iteration": i}) + "\n" for i in (1, 2, 3, 4, 5, 6)) + '{"iterat')
+    trim_log(log, 4)
+    assert [json.loads(l)["iteration"] for l in log.read_text().splitlines()] == [1, 2, 3, 4]
+    trim_log(tmp_path / "missing.jsonl", 3)  # no log yet: nothing to do
+
+
+def test_identical_runs_write_byte_identical_checkpoints(nuscenes_world, tmp_path):
+    import hashlib
+
+    digests = []
+    for run in ("a", "b"):
+        Trainer(tiny(nuscenes_world, "nuscenes", "train.max_iters=2", "train.checkpoint_interval=2"),
+                tmp_path / run, progress=False).run()
+        digests.append(hashlib.sha256((tmp_path / run / "latest.pth").read_bytes()).hexdigest())
+    assert digests[0] == digests[1]
+
+
+def _copy_of(world):
+    return ["--dataset", "nuscenes", "--dataroot", str(world), "--version", "v1.0-synth"]
+
+
+def test_data_check_decodes_every_image_and_names_the_bad_ones(nuscenes_world, tmp_path, capsys):
+    code, out, err = run_cli(["data", "check", *_copy_of(nuscenes_world), "--out", str(tmp_path / "ok")], capsys)
+    assert code == 0 and "camera images decode at their recorded sizes" in out, err
+    world = tmp_path / "world"
+    shutil.copytree(nuscenes_world, world)
+    jpg = sorted((world / "samples" / "CAM_FRONT").glob("*.jpg"))
+    broken = [p for p in jpg if "synth-0001" in p.name or "synth-0002" in p.name][0]  # a synth_val scene
+    data = broken.read_bytes()
+    broken.write_bytes(data[: len(data) // 2])  # truncated: the header is fine, the scan ends early
+    code, out, err = run_cli(["data", "check", *_copy_of(world), "--out", str(tmp_path / "bad")], capsys)
+    assert code == 1 and str(broken) in out + err and "cannot be decoded" in out + err, (out, err)
+    assert "1 of the split's images cannot be used" in err
+
+
+def test_an_official_split_name_on_a_copy_with_its_own_scenes_is_refused_before_training(nuscenes_world, tmp_path, capsys):
+    code, _, err = run_cli(["train", "synth-cpu", *_copy_of(nuscenes_world), "--set", "data.train_split=train",
+                            "--work-dir", str(tmp_path / "w")], capsys)
+    assert code == 1 and "split 'train' is an official nuScenes split, but" in err and "not an official version" in err
+    assert "valid here: synth_train, synth_val" in err and "Traceback" not in err
+    assert not (tmp_path / "w").exists()
+    from smv2d.data.nuscenes_dataset import NuScenesDataset
+
+    with pytest.raises(DataError, match="split 'val' is an official nuScenes split, but .* not an official version"):
+        NuScenesDataset(nuscenes_world, "v1.0-synth", "val")  # what `eval --split val` builds
+    with pytest.raises(DataError, match="unknown split 'nope'.*valid: synth_train, synth_val$"):
+        NuScenesDataset(nuscenes_world, "v1.0-synth", "nope")  # the official names are not offered here
+
+
+def test_devices_are_checked_up_front(nuscenes_world, tmp_path, capsys):
+    code, _, err = run_cli(["train", "synth-cpu", *_copy_of(nuscenes_world), "--device", "tpu",
+                            "--work-dir", str(tmp_path / "w")], capsys)
+    assert code == 1 and "--device 'tpu' is not a device" in err and "valid: auto, cpu, cuda or cuda:N" in err
+    assert not (tmp_path / "w").exists()
+    if not torch.cuda.is_available():
+        code, _, err = run_cli(["train", "synth-cpu", *_copy_of(nuscenes_world), "--device", "cuda",
+                                "--work-dir", str(tmp_path / "w")], capsys)
+        assert code == 1 and "no CUDA device is available on this machine" in err
+    code, _, err = run_cli(["viz", "-c", str(tmp_path / "x.pth"), "--first", "0"], capsys)
+    assert code == 2 and "--first" in err
+    for argv in (["bench", "synth-cpu", "--device", "gpu"], ["ladder", "--device", "tpu", "--dry-run"],
+                 ["ablate", "query", "--device", "tpu", "--dry-run"]):
+        code, _, err = run_cli(argv, capsys)
+        assert code == 1 and "is not a device" in err, argv
 
 
 def test_torchrun_two_cpu_processes(nuscenes_world, tmp_path):

@@ -246,3 +246,19 @@ def test_quaternions_are_yaw_only(nuscenes_world):
     nusc = open_nuscenes(nuscenes_world, VERSION)
     q = Quaternion(nusc.sample_annotation[0]["rotation"])
     assert abs(q.x) < 1e-12 and abs(q.y) < 1e-12
+
+
+def test_a_table_of_the_wrong_structure_is_named(nuscenes_world, tmp_path):
+    import json
+
+    copy = tmp_path / "copy"
+    shutil.copytree(nuscenes_world, copy)
+    (copy / VERSION / "ego_pose.json").write_text("{}")
+    with pytest.raises(DataError, match=r"ego_pose\.json: expected a JSON list of records, found a dict"):
+        NuScenesDataset(copy, VERSION, "synth_val")
+    shutil.copy(nuscenes_world / VERSION / "ego_pose.json", copy / VERSION / "ego_pose.json")
+    records = json.loads((copy / VERSION / "sample_data.json").read_text())
+    records[3]["calibrated_sensor_token"] = "nope"
+    (copy / VERSION / "sample_data.json").write_text(json.dumps(records))
+    with pytest.raises(DataError, match=r"sample_data\.json: record .* has calibrated_sensor_token = 'nope', which is not a token of calibrated_sensor\.json"):
+        NuScenesDataset(copy, VERSION, "synth_val")

@@ -14,6 +14,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from smv2d.ablation.profiles import get_profile
+from smv2d.utils.io import check_writable
 from smv2d.ablation.runner import AblationError, dry_run_lines, plan, read_result, run, write_row_configs
 from smv2d.ablation.spec import load_specs
 from smv2d.engine.checkpoint import git_commit
@@ -43,6 +44,9 @@ def ablate(name: str, profile_name: str = "synthetic", overrides: list[str] | No
                     console.print(r.shell(device), highlight=False, markup=False, soft_wrap=True)
         return {"plans": plans}
 
+    check_writable(report_dir, "--report-dir")  # before any row trains
+    if not collect:
+        check_writable(work_root, "--work-dir")
     start = time.perf_counter()
     failures: list[AblationError] = []
     if not collect:

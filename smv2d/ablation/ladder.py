@@ -34,7 +34,7 @@ from smv2d.config.schema import ModelConfig
 from smv2d.engine.checkpoint import git_commit
 from smv2d.errors import ConfigError
 from smv2d.report.metrics import ORACLE_WORDING, _fmt, _markdown
-from smv2d.utils.io import atomic_path, atomic_write_text
+from smv2d.utils.io import atomic_path, atomic_write_text, check_writable
 
 def _text(v: Any) -> str:
     return str(v).lower() if isinstance(v, bool) else str(v)
@@ -301,6 +301,9 @@ def ladder(preset: str = "synth-cpu", overrides: list[str] | None = None, seeds:
             console.print(f"- {r.row.label} seed {r.seed} [{r.key}]: {' '.join(r.row_diff) or '(the preset)'}",
                           highlight=False, markup=False, soft_wrap=True)
         return {"rows": rows}
+    check_writable(report_dir, "--report-dir")  # before any rung trains
+    if not collect:
+        check_writable(work_root, "--work-dir")
     start = time.perf_counter()
     failures: list[AblationError] = []
     if not collect:

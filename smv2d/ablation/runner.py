@@ -9,7 +9,9 @@ one run). A row is finished when ``<hash>/eval/metrics.csv`` exists; an interrup
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import fcntl
 import hashlib
 import json
 import os
@@ -21,7 +23,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Iterable, Iterator
 
 import pandas as pd
 
@@ -42,6 +44,16 @@ KNOWN_TRAIN_SAMPLES = {("nuscenes", "v1.0-trainval", "train"): 28130, ("nuscenes
 
 class AblationError(SMV2DError):
     """A row of an ablation failed; the message names the row and its log."""
+
+
+class Interrupted(SMV2DError):
+    """Ctrl-C (SIGINT) during `smv2d ablate` / `smv2d ladder`; the message says how to resume."""
+
+    exit_code = 130
+
+
+_CHILDREN: set[subprocess.Popen] = set()
+"""The train / eval processes of the rows running now (terminated on an interrupt)."""
 
 
 @dataclass(frozen=True)
@@ -173,10 +185,30 @@ def read_result(row: PlannedRow) -> dict[str, Any] | None:
     return measured
 
 
+@contextlib.contextmanager
+def row_lock(row: PlannedRow) -> Iterator[bool]:
+    """Hold ``<row work dir>/.row.lock`` (an flock, released by the kernel if the holder dies) while the row
+    runs, so that two `smv2d ablate` invocations on one work dir train each row once: the second waits for
+    a row the first holds. Yields whether it had to wait."""
+    row.work_dir.mkdir(parents=True, exist_ok=True)
+    with open(row.work_dir / ".row.lock", "w") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            waited = False
+        except BlockingIOError:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            waited = True
+        try:
+            yield waited
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
 def _run_row(row: PlannedRow, device: str, threads: int, gpu: int | None = None) -> float:
     """Train + evaluate one row in child processes (the same command lines as --print-commands); returns seconds."""
     row.work_dir.mkdir(parents=True, exist_ok=True)
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads),
+           "SMV2D_PARENT_PID": str(os.getpid())}  # the children end with this process (smv2d.cli.app)
     if gpu is not None:
         env["CUDA_VISIBLE_DEVICES"] = str(gpu)
     log = row.work_dir / "ablate.log"
@@ -186,7 +218,12 @@ def _run_row(row: PlannedRow, device: str, threads: int, gpu: int | None = None)
         for cmd in (row.train_command(device), row.eval_command("cuda" if device == "cuda" else "cpu")):
             f.write(f"$ {shlex.join(cmd)}\n")
             f.flush()
-            rc = subprocess.call(exe + cmd[1:], stdout=f, stderr=subprocess.STDOUT, env=env)
+            proc = subprocess.Popen(exe + cmd[1:], stdout=f, stderr=subprocess.STDOUT, env=env)
+            _CHILDREN.add(proc)
+            try:
+                rc = proc.wait()
+            finally:
+                _CHILDREN.discard(proc)
             if rc != 0:
                 tail = log.read_text().strip().splitlines()[-1:] or [""]
                 raise AblationError(f"row {row.row.label!r} of {row.spec} failed ({cmd[1]} exited {rc}): "
@@ -218,18 +255,35 @@ def run(plans: dict[str, list[PlannedRow]], jobs: int = 1, device: str = "auto",
 
     def work(r: PlannedRow) -> None:
         slot = slots.get()  # with several GPUs, concurrent rows go to different ones
-        notify("start", r, "")
         try:
-            seconds = _run_row(r, device, threads, slot % gpus if gpus > 1 else None)
-            notify("done", r, f"{seconds / 60:.1f} min")
+            with row_lock(r) as waited:
+                if is_finished(r):  # another invocation trained it while this one waited
+                    notify("cached", r, "finished by another smv2d process")
+                    return
+                if waited:
+                    notify("resumed", r, "after another smv2d process released it")
+                notify("start", r, "")
+                seconds = _run_row(r, device, threads, slot % gpus if gpus > 1 else None)
+                notify("done", r, f"{seconds / 60:.1f} min")
         except AblationError as e:
             failures.append(e)
             notify("failed", r, str(e))
         finally:
             slots.put(slot)
 
-    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
-        list(pool.map(work, todo))
+    pool = ThreadPoolExecutor(max_workers=max(1, jobs))
+    try:
+        for future in [pool.submit(work, r) for r in todo]:
+            future.result()
+    except KeyboardInterrupt:
+        for proc in list(_CHILDREN):  # the rows' train / eval children stop with us (their checkpoints stay)
+            proc.terminate()
+        pool.shutdown(wait=True, cancel_futures=True)
+        done = sum(is_finished(r) for r in unique.values())
+        raise Interrupted(f"interrupted: {done} of {len(unique)} row(s) finished and kept; run the same command "
+                          "again to resume (finished rows are cached, an interrupted row resumes from its last "
+                          "checkpoint)") from None
+    pool.shutdown()
     return failures
 
 

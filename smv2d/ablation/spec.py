@@ -117,6 +117,9 @@ def load_spec(name_or_path: str | Path) -> AblationSpec:
             _fail(path, where, f"unknown key(s) {sorted(unknown)}; valid keys: {sorted(ROW_KEYS)}")
         if "label" not in r or "set" not in r:
             _fail(path, where, "a row needs a label and a set list (the overrides)")
+        if not isinstance(r["set"], list) or not all(isinstance(o, str) for o in r["set"]):
+            _fail(path, where, f"set = {r['set']!r}: expected a list of \"section.field=value\" strings, "
+                               'e.g. set = ["model.fusion=avg"] (or [] for the base row)')
         paper = dict(r.get("paper", {}))
         if set(paper) - paper_columns:
             _fail(path, where, f"paper cell(s) {sorted(set(paper) - paper_columns)} are not columns of "

@@ -31,6 +31,29 @@ def read_split(ds: SceneDataset, progress: bool = True) -> tuple[pd.DataFrame, l
     return table, items
 
 
+def check_images(frames: list[Frame], progress: bool = True) -> list[tuple[str, str]]:
+    """Decode every camera image of ``frames`` in full (as training would): [(path, what is wrong)] for the
+    missing, unreadable or truncated files and those whose size differs from their calibration record."""
+    from PIL import Image
+
+    views = {cam.image_path: cam for frame in frames for cam in frame.cameras}
+    bad = []
+    for path, cam in track(list(views.items()), description="decoding images", disable=not progress, transient=True):
+        try:
+            with Image.open(path) as im:
+                im.load()
+                size = im.size
+        except FileNotFoundError:
+            bad.append((path, "missing"))
+            continue
+        except Exception as e:  # PIL raises OSError, SyntaxError, ValueError ... for broken files
+            bad.append((path, f"cannot be decoded ({type(e).__name__}: {e})"))
+            continue
+        if tuple(size) != tuple(cam.image_size):
+            bad.append((path, f"decoded {size[0]}x{size[1]}, but its record says {cam.image_size[0]}x{cam.image_size[1]}"))
+    return bad
+
+
 def evaluate_items(fmt: str, ds: SceneDataset, items, out_dir: Path) -> dict:
     """Score detections with the official evaluator of the dataset's format; returns a flat metrics row."""
     from smv2d.engine.evaluate import official_scores

@@ -40,12 +40,50 @@ def open_nuscenes(dataroot: str | Path, version: str):
     try:
         with contextlib.redirect_stdout(io.StringIO()):
             return NuScenes(version=version, dataroot=str(root), verbose=False)
-    except (AssertionError, KeyError, ValueError) as e:
+    except (AssertionError, KeyError, ValueError, TypeError, AttributeError, IndexError) as e:
+        culprit = _malformed_table(folder)
+        if culprit:
+            raise DataError(culprit) from None
         raise DataError(f"{folder}: the devkit cannot load this version: {type(e).__name__}: {e}") from None
 
 
+def _malformed_table(folder: Path) -> str | None:
+    """After the devkit failed: the first table that is not a JSON list of records with a 'token' (and, for a
+    record that points at another table with ``<table>_token``, a token that exists there), as one line."""
+    tables: dict[str, list] = {}
+    for table in TABLES:
+        path = folder / f"{table}.json"
+        try:
+            records = json.loads(path.read_text())
+        except ValueError as e:
+            return f"{path}: not valid JSON ({e})"
+        if not isinstance(records, list):
+            return f"{path}: expected a JSON list of records, found a {type(records).__name__}"
+        bad = next((i for i, r in enumerate(records) if not isinstance(r, dict) or "token" not in r), None)
+        if bad is not None:
+            return f"{path}: record {bad} is not an object with a 'token'"
+        tables[table] = records
+    tokens = {t: {r["token"] for r in records} for t, records in tables.items()}
+    for table, records in tables.items():
+        for r in records:
+            for key, value in r.items():
+                other = key[: -len("_token")] if key.endswith("_token") else None
+                if other in tokens and value and value not in tokens[other]:
+                    return (f"{folder / (table + '.json')}: record {r['token']!r} has {key} = {value!r}, "
+                            f"which is not a token of {other}.json")
+    return None
+
+
+OFFICIAL_SPLITS_OF_VERSION = {"v1.0-trainval": ("train", "val", "train_detect", "train_track"),
+                              "v1.0-mini": ("mini_train", "mini_val"), "v1.0-test": ("test",)}
+"""The devkit's official splits that select scenes of each official version (nuscenes.utils.splits)."""
+
+
 def split_scenes(nusc, split: str) -> list[str]:
-    """Scene names of a split: a key of ``<version>/splits.json`` or one of the devkit's official splits."""
+    """Scene names of a split: a key of ``<version>/splits.json`` or one of the devkit's official splits of an
+    official version. A copy whose version is not an official one (e.g. the synthetic world) has its own
+    scenes, which may be named like official ones: an official split name would select the wrong scenes, so
+    it is refused there."""
     custom = Path(nusc.dataroot) / nusc.version / "splits.json"
     names: dict[str, list[str]] = {}
     if custom.is_file():
@@ -56,12 +94,20 @@ def split_scenes(nusc, split: str) -> list[str]:
     from nuscenes.utils.splits import create_splits_scenes
 
     official = create_splits_scenes(verbose=False)
+    usable = OFFICIAL_SPLITS_OF_VERSION.get(nusc.version, ())
     if split in names:
         return list(names[split])
-    if split in official:
+    valid = ", ".join([*names, *usable]) or "none"
+    if split in usable:
         return list(official[split])
-    raise DataError(f"unknown split {split!r} for {nusc.dataroot}/{nusc.version}; valid: "
-                    f"{', '.join([*names, *official])}")
+    where = f"{nusc.dataroot}/{nusc.version}"
+    if split in official:
+        if nusc.version in OFFICIAL_SPLITS_OF_VERSION:
+            raise DataError(f"split {split!r} is an official nuScenes split of another version than {nusc.version} "
+                            f"({where}); valid here: {valid}")
+        raise DataError(f"split {split!r} is an official nuScenes split, but {where} is not an official version "
+                        f"(its scenes are its own, even where named like official ones); valid here: {valid}")
+    raise DataError(f"unknown split {split!r} for {where}; valid: {valid}")
 
 
 class NuScenesDataset(SceneDataset):

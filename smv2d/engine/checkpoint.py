@@ -3,6 +3,7 @@ checkpoint can never execute code), written atomically (temp file + rename)."""
 
 from __future__ import annotations
 
+import io
 import os
 import random
 import shutil
@@ -15,7 +16,7 @@ import torch
 
 from smv2d.errors import CheckpointError
 from smv2d.model.memory import FrameMemory
-from smv2d.utils.io import atomic_path
+from smv2d.utils.io import atomic_path, atomic_write_bytes
 
 FORMAT = 1
 
@@ -71,8 +72,11 @@ def memory_from_state(state: list[dict[str, Any] | None]) -> list[FrameMemory | 
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
     path = Path(path)
     try:
-        with atomic_path(path) as tmp:
-            torch.save({"format": FORMAT, **payload}, tmp)
+        # serialised in memory first: torch names the zip's inner folder after the file it writes, and the
+        # temp file's name is random, so writing it directly would give two identical states different bytes
+        buffer = io.BytesIO()
+        torch.save({"format": FORMAT, **payload}, buffer)
+        atomic_write_bytes(path, buffer.getbuffer())
     except (OSError, RuntimeError) as e:  # torch reports a full disk as a RuntimeError from its zip writer
         free = shutil.disk_usage(path.parent).free / 2**20 if path.parent.exists() else float("nan")
         raise CheckpointError(f"{path}: could not write the checkpoint ({type(e).__name__}: {str(e)[:160]}); "
@@ -90,6 +94,15 @@ def link_checkpoint(source: Path, alias: Path) -> Path:
         except OSError:
             shutil.copyfile(source, tmp)
     return alias
+
+
+def remove_stale_temps(work_dir: Path) -> list[Path]:
+    """Delete the temp files a kill left behind in a work dir (``.<name>.<random>.tmp`` of the atomic writes:
+    up to a whole checkpoint each); run when a training starts or resumes there."""
+    stale = [p for p in Path(work_dir).glob(".*.tmp") if p.is_file()]
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return stale
 
 
 def prune_checkpoints(work_dir: Path, keep: int) -> list[Path]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass
 
 import torch
@@ -25,12 +26,36 @@ class DistInfo:
         return self.world_size > 1
 
 
+def check_device(device: str, allow_auto: bool = True) -> str:
+    """``device`` if it is one this machine has: auto (CUDA if available), cpu, cuda or cuda:N; else a
+    ConfigError naming what is valid here."""
+    from smv2d.errors import ConfigError
+
+    valid = ("auto, " if allow_auto else "") + "cpu, cuda or cuda:N"
+    name = str(device).strip().lower()
+    match = re.fullmatch(r"cuda(?::(\d+))?", name)
+    if name == "cpu" or (allow_auto and name == "auto"):
+        return name
+    if not match:
+        raise ConfigError(f"--device {device!r} is not a device this toolkit runs on; valid: {valid}")
+    if not torch.cuda.is_available():
+        raise ConfigError(f"--device {device}: no CUDA device is available on this machine "
+                          f"(torch {torch.__version__}, torch.cuda.is_available() is False); use --device cpu")
+    if match.group(1) is not None and int(match.group(1)) >= torch.cuda.device_count():
+        raise ConfigError(f"--device {device}: this machine has {torch.cuda.device_count()} CUDA device(s), "
+                          f"cuda:0 to cuda:{torch.cuda.device_count() - 1}")
+    return name
+
+
 def init_distributed(device: str = "auto") -> DistInfo:
     """Read torchrun's environment (RANK, WORLD_SIZE, LOCAL_RANK) and initialise the process group."""
+    device = check_device(device)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local = int(os.environ.get("LOCAL_RANK", "0"))
-    use_cuda = torch.cuda.is_available() if device == "auto" else device == "cuda"
+    use_cuda = torch.cuda.is_available() if device == "auto" else device.startswith("cuda")
+    if device.startswith("cuda:") and world == 1:
+        local = int(device.split(":")[1])
     dev = torch.device(f"cuda:{local}" if use_cuda else "cpu")
     if use_cuda:
         torch.cuda.set_device(dev)

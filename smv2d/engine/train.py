@@ -26,13 +26,15 @@ from smv2d.config import ExperimentConfig, dump, to_dict
 from smv2d.data.factory import build_dataset
 from smv2d.data.loader import TorchDataset, collate, make_sampler
 from smv2d.engine.checkpoint import (
-    git_commit, link_checkpoint, load_checkpoint, memory_from_state, memory_to_state, prune_checkpoints, rng_state,
+    git_commit, link_checkpoint, load_checkpoint, memory_from_state, memory_to_state, prune_checkpoints,
+    remove_stale_temps, rng_state,
     save_checkpoint, set_rng_state,
 )
 from smv2d.utils.memory import peak_memory_mb
 from smv2d.engine.dist import DistInfo, all_reduce_mean, barrier, init_distributed, shutdown
 from smv2d.errors import CheckpointError, ConfigError, SMV2DError
 from smv2d.model.build import build_model
+from smv2d.utils.io import atomic_write_text
 from smv2d.utils.tensors import to_device
 
 
@@ -90,6 +92,23 @@ def _same_experiment(a: dict, b: dict) -> list[str]:
     free = {("train", "log_interval"), ("train", "checkpoint_interval"), ("train", "keep_checkpoints"),
             ("data", "num_workers")}
     return [f"{s}.{k}" for s in ("data", "model", "train") for k in a[s] if (s, k) not in free and a[s][k] != b[s].get(k)]
+
+
+def trim_log(path: Path, iteration: int) -> None:
+    """Keep the records of ``metrics.jsonl`` up to ``iteration`` (the checkpoint a run resumes from): the
+    iterations logged after it are trained again and logged again, once. A torn last line is dropped too."""
+    if not path.is_file():
+        return
+    lines = path.read_text().splitlines()
+    kept = []
+    for line in lines:
+        try:
+            if int(json.loads(line)["iteration"]) <= iteration:
+                kept.append(line)
+        except (ValueError, KeyError, TypeError):
+            continue
+    if kept != lines:
+        atomic_write_text(path, "".join(f"{line}\n" for line in kept))
 
 
 class Trainer:
@@ -200,10 +219,12 @@ class Trainer:
             self.load(latest)
         elif not self.resume and latest.exists():
             raise CheckpointError(f"{latest} exists: pass --resume to continue that run, or choose another --work-dir")
+        log_path = self.work_dir / "metrics.jsonl"
         if self.info.is_main:
             self.work_dir.mkdir(parents=True, exist_ok=True)
+            remove_stale_temps(self.work_dir)
+            trim_log(log_path, self.iteration)
             dump(self.cfg, self.work_dir / "config.toml")
-        log_path = self.work_dir / "metrics.jsonl"
         start, window = time.perf_counter(), time.perf_counter()
         columns = [TextColumn("[bold]train {task.fields[name]}"), BarColumn(), MofNCompleteColumn(),
                    TextColumn("loss {task.fields[loss]:.4f} lr {task.fields[lr]:.2e} {task.fields[speed]:.2f} it/s"),

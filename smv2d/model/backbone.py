@@ -116,7 +116,9 @@ class ImageBackbone(nn.Module):
         try:
             state = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as e:  # pickle / zip errors, truncated files, non-tensor payloads
-            raise CheckpointError(f"{path}: cannot read backbone weights: {e}") from None
+            first = next((line.strip() for line in str(e).splitlines() if line.strip()), type(e).__name__)
+            raise CheckpointError(f"{path}: not a readable weights file (expected a torch state dict of tensors, "
+                                  f"e.g. torchvision's resnet50-*.pth; torch says: {first[:160]})") from None
         for key in ("state_dict", "model"):
             if isinstance(state, dict) and isinstance(state.get(key), dict):
                 state = state[key]

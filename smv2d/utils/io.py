@@ -43,3 +43,25 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
 
 def atomic_write_text(path: str | Path, text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def check_writable(folder: str | Path, option: str) -> Path:
+    """Make sure files can be written in ``folder`` (or, if it does not exist yet, that its nearest existing
+    parent lets it be created), before any long work, without creating anything; a ConfigError naming the
+    option and the reason otherwise."""
+    from smv2d.errors import ConfigError
+
+    folder = Path(folder)
+    probe_in = folder
+    while not probe_in.exists() and probe_in != probe_in.parent:
+        probe_in = probe_in.parent
+    try:
+        if not probe_in.is_dir():
+            raise NotADirectoryError(20, "not a directory", str(probe_in))
+        fd, probe = tempfile.mkstemp(prefix=".smv2d-write-check.", dir=probe_in)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        where = f": {e.filename}" if e.filename and str(e.filename) != str(folder) else ""
+        raise ConfigError(f"{option} {folder}: cannot write there ({e.strerror or type(e).__name__}{where})") from None
+    return folder
