@@ -88,11 +88,10 @@ def test_killed_training_resumes_to_the_same_weights(nuscenes_world, tmp_path):
     proc.wait()
     at_kill = int(load_checkpoint(killed / "latest.pth")["iteration"])
     assert 4 <= at_kill < 24, "the run must be killed part-way"
-    assert not [p for p in killed.iterdir() if p.name.endswith(".tmp")]
     stale = killed / ".iter_0000008.pth.k1ll3d.tmp"  # what a kill during a checkpoint write leaves
     stale.write_bytes(b"\0" * 1000)
     subprocess.run([*base, "--work-dir", str(killed), "--resume"], check=True, env=env, capture_output=True)
-    assert not stale.exists()
+    assert not [p for p in killed.iterdir() if p.name.endswith(".tmp")], "no temp file remains after the resume"
 
     a, b = _weights(tmp_path / "straight" / "latest.pth"), _weights(killed / "latest.pth")
     assert a.keys() == b.keys()
@@ -132,8 +131,10 @@ def test_data_check_decodes_every_image_and_names_the_bad_ones(nuscenes_world, t
     assert code == 0 and "camera images decode at their recorded sizes" in out, err
     world = tmp_path / "world"
     shutil.copytree(nuscenes_world, world)
-    jpg = sorted((world / "samples" / "CAM_FRONT").glob("*.jpg"))
-    broken = [p for p in jpg if "synth-0001" in p.name or "synth-0002" in p.name][0]  # a synth_val scene
+    from smv2d.data.nuscenes_dataset import NuScenesDataset
+
+    original = Path(NuScenesDataset(nuscenes_world, "v1.0-synth", "synth_val")[0].current.cameras[0].image_path)
+    broken = world / original.relative_to(nuscenes_world)
     data = broken.read_bytes()
     broken.write_bytes(data[: len(data) // 2])  # truncated: the header is fine, the scan ends early
     code, out, err = run_cli(["data", "check", *_copy_of(world), "--out", str(tmp_path / "bad")], capsys)

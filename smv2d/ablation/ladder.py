@@ -93,6 +93,8 @@ RUNGS: list[tuple[str, str, tuple[str, ...], bool]] = [
      _sets(OURS, NO_ORACLE, {"model.gate_loss_weight": "0.0"}), False),
     ("ours - sweep statistics", "the gate reads the paper's five match statistics only",
      _sets(OURS, NO_ORACLE, {"model.gate_stereo_confidence": "false"}), False),
+    ("ours, bf16 image stage", "ours with the speed switch model.image_bf16 (backbone + FPN under bfloat16 autocast)",
+     _sets(OURS, NO_ORACLE, {"model.image_bf16": "true"}), True),
     ("ours + full-image ZNCC", "the ZNCC on a 14 x 14 grid sampled in the full images instead of the 7x7 RoI crops",
      _sets(OURS, NO_ORACLE, {"model.stereo_zncc_image": "14"}), False),
     ("paper + fixes", "the paper's method with the bug fixes (detach off, eq. 20 effective), none of our switches",
@@ -103,6 +105,8 @@ RUNGS: list[tuple[str, str, tuple[str, ...], bool]] = [
      _sets(OURS, OFF, NO_ORACLE, _released(), {"model.prior_validity": "false"}), False),
     ("mono queries", "MV2D's mono prior only (the reference; reads no history, so the stereo switches are off)",
      _sets(OURS, OFF, NO_ORACLE, {"model.query": "mono"}), True),
+    ("mono queries, bf16 image stage", "mono queries with the speed switch model.image_bf16",
+     _sets(OURS, OFF, NO_ORACLE, {"model.query": "mono", "model.image_bf16": "true"}), True),
 ]
 
 COLUMNS = [("mAP", "mAP"), ("NDS", "NDS"), ("matching top-1", "matching_top1_accuracy"),

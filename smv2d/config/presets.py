@@ -78,7 +78,6 @@ _SYNTH_CPU = {
     "data.image_size": (352, 128),
     "data.num_workers": 0,
     "model.backbone": "resnet18",
-    "model.image_bf16": True,  # ours (speed): bf16 backbone + FPN, 3.3x faster on this CPU (AMX)
     "model.frozen_stages": 0,
     "model.frozen_bn": False,
     "model.fpn_channels": 128,

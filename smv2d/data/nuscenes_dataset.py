@@ -39,12 +39,19 @@ def open_nuscenes(dataroot: str | Path, version: str):
 
     try:
         with contextlib.redirect_stdout(io.StringIO()):
-            return NuScenes(version=version, dataroot=str(root), verbose=False)
+            nusc = NuScenes(version=version, dataroot=str(root), verbose=False)
     except (AssertionError, KeyError, ValueError, TypeError, AttributeError, IndexError) as e:
         culprit = _malformed_table(folder)
         if culprit:
             raise DataError(culprit) from None
         raise DataError(f"{folder}: the devkit cannot load this version: {type(e).__name__}: {e}") from None
+    for table in TABLES:  # the devkit accepts e.g. an object for a list and fails only at the first lookup
+        records = getattr(nusc, table)
+        if not isinstance(records, list):
+            raise DataError(f"{folder / (table + '.json')}: expected a JSON list of records, found a {type(records).__name__}")
+        if records and not all(isinstance(r, dict) and "token" in r for r in (records[0], records[-1])):
+            raise DataError(f"{folder / (table + '.json')}: its records are not objects with a 'token'")
+    return nusc
 
 
 def _malformed_table(folder: Path) -> str | None:
