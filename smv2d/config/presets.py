@@ -66,7 +66,7 @@ OUR_STEREO = {
 # and the released code's detached matching (REFERENCE.md, difference 2), because in 15 minutes the
 # matching gradient only disturbs the appearance embeddings that also seed the queries (mixed queries,
 # 900 iterations: mAP 0.045 trained vs 0.096 detached; with OUR_STEREO the matching is then trained by our
-# matching loss alone). 7 epochs take about 13 minutes on 2 cores. The
+# matching loss alone). 7 epochs take about 12 minutes on 2 cores (735 s at c11a868). The
 # Faster R-CNN settings are DESIGN.md's light CPU ones (300 RPN proposals, 64 sampled RoIs, a 256-d box
 # head) for `--set model.detector=faster_rcnn` (which adds the
 # levels it reads, 8-32).
