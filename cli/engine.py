@@ -37,8 +37,7 @@ def train(
 
     extra = _data_overrides(dataset, dataroot, version) + ([f"model.pretrained={pretrained}"] if pretrained else [])
     cfg = resolve_config(preset, [*extra, *(overrides or [])])
-    check_device(device)
-    check_writable(work_dir or Path("work_dirs") / cfg.name, "--work-dir")
+    check_writable(work_dir or Path("work_dirs") / cfg.name, "--work-dir")  # (the device: Trainer, first thing)
     result = run(cfg, work_dir, resume, device)
     console.print(f"trained {result.iterations} iterations in {result.seconds / 60:.1f} min; checkpoint {result.checkpoint}")
 

@@ -1,6 +1,6 @@
 """`smv2d bench PRESET --train-step`: where one training iteration's time goes (issue 15, point 3).
 
-The iteration of `smv2d train` (``Trainer.run``), split into its phases and timed after ``warmup``
+The iteration of `smv2d train` (``Trainer.step``, the same call), split into its phases and timed after ``warmup``
 iterations: data (decode, resize, GT boxes: the DataLoader), the previous frame (pair mode's no-grad pass),
 forward, backward, optimizer (clip + AdamW + schedule); then ``profile_iters`` more iterations under
 ``torch.profiler`` for the operator table (self CPU time). Nothing is saved: the run happens in a temporary
@@ -26,7 +26,6 @@ from smv2d.config import ExperimentConfig
 from smv2d.engine.checkpoint import git_commit
 from smv2d.engine.train import Trainer
 from smv2d.utils.io import atomic_write_text
-from smv2d.utils.tensors import to_device
 
 PHASES = ("data", "previous frame", "forward", "backward", "optimizer")
 
@@ -37,25 +36,14 @@ def profile_train_step(cfg: ExperimentConfig, iters: int = 30, warmup: int = 5, 
     with tempfile.TemporaryDirectory() as tmp:
         trainer = Trainer(cfg, work_dir=tmp, progress=False, device="cpu")
         batches = trainer.batches()
-        clip = cfg.train.grad_clip
 
         def step() -> dict[str, float]:
-            t = [time.perf_counter()]
-            batch = to_device(next(batches), trainer.info.device)
-            t.append(time.perf_counter())
-            memory = trainer._memory_for(batch)
-            t.append(time.perf_counter())
-            loss = trainer.net(batch, memory)["losses"]["loss"]
-            t.append(time.perf_counter())
-            trainer.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            t.append(time.perf_counter())
-            if clip > 0:
-                torch.nn.utils.clip_grad_norm_(trainer.model.parameters(), clip)
-            trainer.optimizer.step()
-            trainer.scheduler.step()
-            t.append(time.perf_counter())
-            return {p: 1000 * (b - a) for p, a, b in zip(PHASES, t, t[1:])}
+            times = {"start": time.perf_counter()}
+            batch = next(batches)
+            times["data"] = time.perf_counter()
+            trainer.step(batch, lambda phase: times.__setitem__(phase, time.perf_counter()))
+            ends = [times[p] for p in ("start", *PHASES)]
+            return {p: 1000 * (b - a) for p, a, b in zip(PHASES, ends, ends[1:])}
 
         trainer.net.train()
         log(f"train-step profile of {cfg.name}: {warmup} warm-up + {iters} timed + {profile_iters} profiled iterations")

@@ -46,12 +46,19 @@ def open_nuscenes(dataroot: str | Path, version: str):
             raise DataError(culprit) from None
         raise DataError(f"{folder}: the devkit cannot load this version: {type(e).__name__}: {e}") from None
     for table in TABLES:  # the devkit accepts e.g. an object for a list and fails only at the first lookup
-        records = getattr(nusc, table)
-        if not isinstance(records, list):
-            raise DataError(f"{folder / (table + '.json')}: expected a JSON list of records, found a {type(records).__name__}")
-        if records and not all(isinstance(r, dict) and "token" in r for r in (records[0], records[-1])):
-            raise DataError(f"{folder / (table + '.json')}: its records are not objects with a 'token'")
+        problem = _records_problem(folder / f"{table}.json", getattr(nusc, table), every=False)
+        if problem:
+            raise DataError(problem)
     return nusc
+
+
+def _records_problem(path: Path, records: Any, every: bool = True) -> str | None:
+    """Why a loaded table is not a list of records with a 'token' (all records, or the first and last)."""
+    if not isinstance(records, list):
+        return f"{path}: expected a JSON list of records, found a {type(records).__name__}"
+    checked = enumerate(records) if every else [(i, records[i]) for i in sorted({0, len(records) - 1}) if records]
+    bad = next((i for i, r in checked if not isinstance(r, dict) or "token" not in r), None)
+    return None if bad is None else f"{path}: record {bad} is not an object with a 'token'"
 
 
 def _malformed_table(folder: Path) -> str | None:
@@ -64,11 +71,9 @@ def _malformed_table(folder: Path) -> str | None:
             records = json.loads(path.read_text())
         except ValueError as e:
             return f"{path}: not valid JSON ({e})"
-        if not isinstance(records, list):
-            return f"{path}: expected a JSON list of records, found a {type(records).__name__}"
-        bad = next((i for i, r in enumerate(records) if not isinstance(r, dict) or "token" not in r), None)
-        if bad is not None:
-            return f"{path}: record {bad} is not an object with a 'token'"
+        problem = _records_problem(path, records)
+        if problem:
+            return problem
         tables[table] = records
     tokens = {t: {r["token"] for r in records} for t, records in tables.items()}
     for table, records in tables.items():

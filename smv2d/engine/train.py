@@ -16,7 +16,7 @@ import random
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import torch
@@ -212,6 +212,36 @@ class Trainer:
             return self.model.memory_from_previous(to_device(batch, self.info.device))
         return [None if start else m for start, m in zip(batch["scene_start"].tolist(), self.memory)]
 
+    def step(self, batch: dict[str, Any], mark: Callable[[str], None] = lambda phase: None):
+        """One iteration (eq. 21's loss, backward, clip, AdamW, schedule); returns the model's output and the
+        gradient norm. ``mark(phase)`` is called as each phase ends (the train-step profiler's clock)."""
+        t = self.cfg.train
+        self.model.masm.set_progress(self.iteration / self.total)
+        batch = to_device(batch, self.info.device)
+        memory = self._memory_for(batch)
+        mark("previous frame")
+        with torch.autocast("cuda", enabled=self.amp):
+            out = self.net(batch, memory)
+        loss = out["losses"]["loss"]
+        if not torch.isfinite(loss):
+            latest = self.work_dir / "latest.pth"
+            raise TrainingError(f"non-finite loss ({loss.item()}) at iteration {self.iteration + 1}; stopped. "
+                                f"The last good checkpoint stays at {latest}"
+                                f"{'' if latest.exists() else ' (none was written yet)'}")
+        mark("forward")
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        mark("backward")
+        self.scaler.unscale_(self.optimizer)
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.grad_clip) if t.grad_clip > 0 else None
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.scheduler.step()
+        mark("optimizer")
+        self.memory = out["memory"]
+        self.iteration += 1
+        return out, grad_norm
+
     def run(self, stop_after: int | None = None) -> TrainResult:
         t = self.cfg.train
         latest = self.work_dir / "latest.pth"
@@ -236,26 +266,8 @@ class Trainer:
             for batch in self.batches():
                 if self.iteration >= self.total:
                     break
-                self.model.masm.set_progress(self.iteration / self.total)
-                batch = to_device(batch, self.info.device)
-                memory = self._memory_for(batch)
-                with torch.autocast("cuda", enabled=self.amp):
-                    out = self.net(batch, memory)
+                out, grad_norm = self.step(batch)
                 losses = out["losses"]
-                loss = losses["loss"]
-                if not torch.isfinite(loss):
-                    raise TrainingError(f"non-finite loss ({loss.item()}) at iteration {self.iteration + 1}; stopped. "
-                                        f"The last good checkpoint stays at {latest}"
-                                        f"{'' if latest.exists() else ' (none was written yet)'}")
-                self.optimizer.zero_grad(set_to_none=True)
-                self.scaler.scale(loss).backward()
-                self.scaler.unscale_(self.optimizer)
-                grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.grad_clip) if t.grad_clip > 0 else None
-                self.scaler.step(self.optimizer)
-                self.scaler.update()
-                self.scheduler.step()
-                self.memory = out["memory"]
-                self.iteration += 1
                 if self.iteration % t.log_interval == 0 or self.iteration == self.total:
                     speed = t.log_interval / max(1e-9, time.perf_counter() - window)
                     window = time.perf_counter()

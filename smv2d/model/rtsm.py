@@ -112,6 +112,17 @@ def normalise_crops(crops: torch.Tensor, eps: float = 1e-5) -> torch.Tensor:
     return (crops - mean) / (std + eps)
 
 
+def standardise(x: torch.Tensor) -> torch.Tensor:
+    """Zero mean, unit variance over dims 1-2 (channels and samples) of (M, C, P[, D]) samples."""
+    return (x - x.mean(dim=(1, 2), keepdim=True)) / (x.std(dim=(1, 2), keepdim=True) + 1e-5)
+
+
+def correlate(reference: torch.Tensor, sampled: torch.Tensor) -> torch.Tensor:
+    """(M, D) ZNCC of normalised reference samples (M, C, P) with the source samples of every hypothesis
+    (M, C, P, D), each hypothesis's samples normalised on their own."""
+    return (reference[..., None] * standardise(sampled)).mean(dim=(1, 2))
+
+
 def sample_views(images: torch.Tensor, views: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
     """Bilinear samples (M, C, Q) of images (N, C, H, W) at continuous pixel coordinates (M, Q, 2) in each RoI's
     view (M,) (pixel centres at i + 0.5, RoIAlign's aligned convention); outside the image reads zeros."""
@@ -177,9 +188,7 @@ class RoITemporalStereo(nn.Module):
     def zncc(pixels: torch.Tensor, source: torch.Tensor, grid: torch.Tensor, centre_of) -> torch.Tensor:
         """(M, D) zero-mean normalised cross-correlation of each RoI's (normalised) pixels with the source pixels
         sampled at every hypothesis (normalised per hypothesis over channels and RoI pixels)."""
-        sampled = F.grid_sample(source, grid, align_corners=False)  # (M, 3, P, D)
-        sampled = (sampled - sampled.mean(dim=(1, 2), keepdim=True)) / (sampled.std(dim=(1, 2), keepdim=True) + 1e-5)
-        return (centre_of(pixels)[:, :, :, None] * sampled).mean(dim=(1, 2))
+        return correlate(centre_of(pixels), F.grid_sample(source, grid, align_corners=False))
 
     def image_zncc(self, Keq: torch.Tensor, c2e: torch.Tensor, depths: torch.Tensor, n_star: torch.Tensor,
                    E: torch.Tensor, shift: torch.Tensor | None, photo: dict, previous_photo: dict) -> torch.Tensor:
@@ -199,11 +208,8 @@ class RoITemporalStereo(nn.Module):
         d = depths[:, None, :].expand(M, Q, D).reshape(M, Q * D)
         src_pix, src_depth = warp_to_source(uv_d, d, Keq, c2e, K_src, previous_photo["cam_to_ego"][n_star], E, shift)
         src_pix = torch.where((src_depth > 1e-3)[..., None], src_pix, src_pix.new_full((), -1e4))  # behind: outside
-        ref = sample_views(photo["images"], photo["views"], ref_pix)  # (M, 3, Q)
-        src = sample_views(previous_photo["images"], src_views, src_pix).view(M, 3, Q, D)
-        ref = (ref - ref.mean(dim=(1, 2), keepdim=True)) / (ref.std(dim=(1, 2), keepdim=True) + 1e-5)
-        src = (src - src.mean(dim=(1, 2), keepdim=True)) / (src.std(dim=(1, 2), keepdim=True) + 1e-5)
-        return (ref[..., None] * src).mean(dim=(1, 2))
+        ref = standardise(sample_views(photo["images"], photo["views"], ref_pix))  # (M, 3, Q)
+        return correlate(ref, sample_views(previous_photo["images"], src_views, src_pix).view(M, 3, Q, D))
 
     def forward(self, A: torch.Tensor, aligned: torch.Tensor, current: dict[str, torch.Tensor],
                 previous_features: torch.Tensor, previous_Keq: torch.Tensor, previous_cam_to_ego: torch.Tensor,
