@@ -29,7 +29,7 @@ def not_built(command: str, issue: int, what: str) -> None:
     raise NotBuiltError(f"`smv2d {command}` is not built yet: {what} arrives with issue #{issue}")
 
 
-DatasetOption = typer.Option(None, "--dataset", help="synth (the embedded world), nuscenes or av2 (sets data.dataset).")
+DatasetOption = typer.Option(None, "--dataset", help="synth / synth-av2 (the embedded world in nuScenes / AV2 format), or nuscenes / av2 with --dataroot (sets data.dataset).")
 DatarootOption = typer.Option(None, "--dataroot", help="Dataset root folder (sets data.dataroot).")
 VersionOption = typer.Option(None, "--version", help="nuScenes version folder, e.g. v1.0-trainval (sets data.version).")
 
@@ -38,8 +38,10 @@ def _data_overrides(dataset: Optional[str], dataroot: Optional[Path], version: O
     out = []
     if dataset:
         out.append(f"data.dataset={dataset}")
-        if dataset == "av2" and not version:
+        if dataset in ("av2", "synth-av2") and not version:
             out.append("data.version=")
+        if dataset in ("synth", "synth-av2") and not dataroot:
+            out.append("data.dataroot=")
     if dataroot:
         out.append(f"data.dataroot={dataroot}")
     if version:

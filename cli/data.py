@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 from typing import List, Optional
@@ -86,7 +87,9 @@ def check(
     cfg = resolve_config(preset, [*_data_overrides(dataset, dataroot, version), *(overrides or [])])
     fmt, root, version = resolve_dataroot(cfg.data)
     split = split or cfg.data.val_split
-    ds = build_dataset(cfg.data, split)
+    # every box the evaluator scores counts, whatever the model's reference-point range
+    reach = 60.0 if fmt == "nuscenes" else cfg.eval.av2_max_range + 10.0
+    ds = build_dataset(dataclasses.replace(cfg.data, point_cloud_range=(-reach, -reach, -10.0, reach, reach, 10.0)), split)
     console.print(f"[bold]{fmt}[/] {root} {version} split {split}: {len(ds.scenes)} scenes, {len(ds)} samples")
     counts, items = read_split(ds)
     table = Table(title="ground truth per class")
@@ -95,12 +98,17 @@ def check(
     for row in counts.itertuples(index=False):
         table.add_row(*map(str, row))
     console.print(table)
-    bad = check_images([frame for frame, _ in items])
+    bad, rescaled = check_images([frame for frame, _ in items])
     if bad:
         for path, what in bad:
             console.print(f"[red]{path}[/]: {what}", highlight=False)
         raise DataError(f"{len(bad)} of the split's images cannot be used (listed above); first: {bad[0][0]}: {bad[0][1]}")
-    console.print(f"all {sum(len(frame.cameras) for frame, _ in items)} camera images decode at their recorded sizes")
+    n = sum(len(frame.cameras) for frame, _ in items)
+    if rescaled:
+        console.print(f"{len(rescaled)} of {n} camera images are uniformly rescaled copies of their recorded size "
+                      f"(e.g. {rescaled[0]}): read as such, with the recorded intrinsics")
+    else:
+        console.print(f"all {n} camera images decode at their recorded sizes")
     metrics = evaluate_items(fmt, ds, items, out / split)
     console.print("official evaluator on the ground truth itself: "
                   + ", ".join(f"{k} {v:.4f}" for k, v in metrics.items() if isinstance(v, float) and "/" not in k))

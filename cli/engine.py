@@ -43,26 +43,35 @@ def train(
 
 
 def evaluate(
-    checkpoint: Path = typer.Option(..., "--checkpoint", "-c", help="A checkpoint written by smv2d train (e.g. work_dirs/NAME/latest.pth)."),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", "-c", help="A checkpoint written by smv2d train (e.g. work_dirs/NAME/latest.pth)."),
+    results: Optional[Path] = typer.Option(None, "--results", help="Instead of a checkpoint: score this results file (nuScenes results JSON or AV2 detections feather, e.g. another model's) on the dataset of --config (default synth-cpu) and the --dataset/--dataroot/--version shortcuts."),
     dataset: Optional[str] = DatasetOption,
     dataroot: Optional[Path] = DatarootOption,
     version: Optional[str] = VersionOption,
     split: Optional[str] = typer.Option(None, help="Split to evaluate (default: the config's val_split)."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default <checkpoint dir>/eval_<split>/)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default <checkpoint or results dir>/eval_<split>/)."),
     report: bool = typer.Option(False, "--report", help="Also write our row into the paper's Table I (nuScenes) / III (AV2)."),
-    config: Optional[str] = typer.Option(None, "--config", help="Preset or .toml the checkpoint's model must match."),
+    config: Optional[str] = typer.Option(None, "--config", help="Preset or .toml the checkpoint's model must match (with --results: whose [data] and [eval] sections are used)."),
     overrides: Optional[List[str]] = SetOption,
     device: str = typer.Option("cpu", help="cpu or cuda."),
 ) -> None:
-    """Evaluate a checkpoint with the official nuScenes / AV2 evaluators."""
+    """Evaluate a checkpoint (or score a results file) with the official nuScenes / AV2 evaluators."""
     from smv2d.config import apply_overrides, from_dict
-    from smv2d.engine.evaluate import evaluate as run, load_checkpoint
+    from smv2d.engine.evaluate import evaluate as run, evaluate_results, load_checkpoint
     from smv2d.engine.diagnostics import print_summary
     from smv2d.report.metrics import print_metrics
 
-    check_device(device, allow_auto=False)
+    if (checkpoint is None) == (results is None):
+        raise typer.BadParameter("give exactly one of --checkpoint and --results")
     if out is not None:
         check_writable(out, "--out")
+    if results is not None:
+        cfg = resolve_config(config or "synth-cpu", [*(overrides or []), *_data_overrides(dataset, dataroot, version)])
+        result = evaluate_results(results, cfg, split, out, report=report)
+        print_metrics(result["row"], result["per_class"], console)
+        console.print(f"metrics_summary.json, metrics.md and metrics.csv in {result['out_dir']}")
+        return
+    check_device(device, allow_auto=False)
     cfg = from_dict(load_checkpoint(checkpoint)["config"])
     data = apply_overrides(cfg, _data_overrides(dataset, dataroot, version)).data
     requested = resolve_config(config, overrides) if config else None

@@ -11,7 +11,7 @@ import pytest
 from smv2d.data.av2 import (
     REQUIRED_LOG_FILES, RING_CAMERAS, AV2Dataset, detections_to_av2_dataframe, evaluate_av2, write_av2_detections,
 )
-from smv2d.data.classes import CLASSES
+from smv2d.data.classes import AV2_CLASS_NAMES
 from smv2d.data.sample import Detections
 from smv2d.data.synth.av2_writer import av2_uuid, log_id_for
 from smv2d.data.synth.generate import frame_interval, generate, scene_splits
@@ -113,7 +113,7 @@ def test_ground_truth_matches_av2_and_the_simulation(world, val, samples):
             assert np.allclose(gt.centers[i], c.xyz_center_m, atol=1e-6)
             assert np.allclose(gt.sizes[i], [c.width_m, c.length_m, c.height_m], atol=1e-6)
             assert gt.yaws[i] == pytest.approx(yaw_of(c.dst_SE3_object.rotation), abs=1e-6)
-            assert CLASSES[gt.labels[i]].av2_category == c.category
+            assert AV2_CLASS_NAMES[gt.labels[i]] == c.category
         # converted from the simulated world frame into the ego frame, velocities included
         world_to_ego = invert_se3(scene.ego_to_world[f])
         for i, track in enumerate(gt.instance_ids):

@@ -251,7 +251,7 @@ def test_bad_checkpoints(nuscenes_world, tmp_path, capsys):
 
 def test_bad_datasets(nuscenes_world, tmp_path, capsys):
     code, _, err = run_cli(["train", "synth-cpu", "--dataset", "kitti"], capsys)
-    assert code == 1 and 'data.dataset: expected one of "synth", "nuscenes", "av2"' in err
+    assert code == 1 and 'data.dataset: expected one of "synth", "synth-av2", "nuscenes", "av2"' in err
     code, _, err = run_cli(["train", "synth-cpu", "--dataset", "nuscenes", "--dataroot", str(tmp_path / "none")], capsys)
     assert code == 1 and "nuScenes dataroot does not exist" in err
     world = tmp_path / "world"

@@ -36,7 +36,7 @@ import smv2d.model.stereomv2d as stereomv2d_module
 from smv2d.bench.dense_stereo import DensePlaneSweep, dense_bins
 from smv2d.bench.timing import ModuleTimer, peak_allocated_mb, spread, synchronize, time_call
 from smv2d.config import ExperimentConfig, apply_overrides, get_preset, to_dict
-from smv2d.data.factory import build_dataset
+from smv2d.data.factory import build_dataset, dataset_format
 from smv2d.data.loader import TorchDataset, collate
 from smv2d.engine.checkpoint import git_commit
 from smv2d.errors import ConfigError
@@ -155,10 +155,10 @@ def _instrument(model, device: torch.device) -> ModuleTimer:
 
 def _frames(cfg: ExperimentConfig, progress: bool) -> tuple[dict, dict]:
     """Two consecutive frames of one scene of the small synthetic world, at the preset's image size."""
-    fmt = "av2" if cfg.data.dataset == "av2" else "synth"
-    data = dataclasses.replace(cfg.data, dataset=fmt, dataroot="", synth_world="small",
-                               **({"version": ""} if fmt == "av2" else {}))
-    source = build_dataset(data, "synth_train" if fmt == "synth" else "train", progress)
+    fmt = dataset_format(cfg.data.dataset)
+    data = dataclasses.replace(cfg.data, dataset="synth" if fmt == "nuscenes" else "synth-av2", dataroot="",
+                               synth_world="small")
+    source = build_dataset(data, "synth_train" if fmt == "nuscenes" else "train", progress)
     ds = TorchDataset(source, cfg.data.image_size, cfg.data.crop_bottom)
     return collate([ds[0]]), collate([ds[1]])
 

@@ -126,7 +126,7 @@ PRESETS: dict[str, ExperimentConfig] = {
                                                       "model.decoder_frames": "T", "train.epochs": 6}),
         _derive(PAPER_S_R50, "synth-cpu", {**_SYNTH_CPU, **OUR_STEREO}),
         _derive(PAPER_S_R50, "synth-cpu-paper", {**_SYNTH_CPU, **PAPER_STEREO}),
-        _derive(PAPER_S_R50, "synth-av2-cpu", {**_SYNTH_CPU, **OUR_STEREO, **_AV2}),
+        _derive(PAPER_S_R50, "synth-av2-cpu", {**_SYNTH_CPU, **OUR_STEREO, **_AV2, "data.dataset": "synth-av2"}),
     ]
 }
 

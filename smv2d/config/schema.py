@@ -20,7 +20,7 @@ from typing import Literal
 
 from smv2d.errors import ConfigError
 
-DatasetName = Literal["synth", "nuscenes", "av2"]
+DatasetName = Literal["synth", "synth-av2", "nuscenes", "av2"]
 BackboneName = Literal["resnet18", "resnet34", "resnet50", "resnet101"]
 DetectorName = Literal["faster_rcnn", "yolox", "oracle"]
 QueryStrategy = Literal["fixed", "mono", "stereo", "mixed"]
@@ -40,9 +40,10 @@ class DataConfig:
     """Which dataset is read and how its images are prepared."""
 
     dataset: DatasetName = "nuscenes"
-    """Dataset format: `synth` (the generated world, nuScenes format), `nuscenes` or `av2`."""
+    """`synth` / `synth-av2`: the embedded synthetic world in nuScenes / AV2 format (no dataroot); `nuscenes` or
+    `av2`: a copy on disk in that format at `dataroot` (real data, or a world written by `smv2d data synth`)."""
     dataroot: str = ""
-    """Dataset root folder; empty means the embedded default synthetic world (its cache directory)."""
+    """Dataset root folder of `nuscenes` / `av2` (required there); must stay empty for `synth` / `synth-av2`."""
     synth_world: Literal["default", "small"] = "default"
     """Which embedded world an empty dataroot opens: default (12 scenes x 20 frames, 800x450) or small
     (4 scenes x 6 frames, 400x225; for smoke runs)."""

@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 
 from smv2d.data.base import DEFAULT_RANGE, SceneDataset
-from smv2d.data.classes import AV2_CATEGORY_TO_CLASS, CLASSES
+from smv2d.data.classes import AV2_CLASS_INDEX, AV2_CLASS_NAMES
 from smv2d.data.sample import CameraView, Detections, Frame, GroundTruth
 from smv2d.errors import DataError
 from smv2d.geometry import invert_se3
@@ -106,7 +106,10 @@ def load_log(log_dir: Path) -> _Log:
 class AV2Dataset(SceneDataset):
     """Annotated sweeps of an AV2 split in log and time order. The ego frame of a sample is the ego pose at
     its lidar timestamp; each camera gives the image nearest that timestamp. ``frame_stride`` keeps every
-    k-th sweep of a log, so the previous frame of a sample is k sweeps (k / 10 s) back."""
+    k-th sweep of a log, so the previous frame of a sample is k sweeps (k / 10 s) back. Labels index the 26
+    evaluated AV2 categories (``AV2_CLASS_NAMES``); annotations of other categories are not read."""
+
+    format = "av2"
 
     def __init__(self, dataroot: str | Path, split: str, point_cloud_range: Sequence[float] = DEFAULT_RANGE,
                  frame_stride: int = 1):
@@ -161,7 +164,7 @@ class AV2Dataset(SceneDataset):
 
         log_id, ts = key
         rows = self._logs[log_id].annotations.iloc[self._logs[log_id].rows[ts]]
-        rows = rows[rows["category"].isin(list(AV2_CATEGORY_TO_CLASS))]
+        rows = rows[rows["category"].isin(AV2_CLASS_NAMES)]  # the 26 evaluated categories
         if rows.empty:
             return GroundTruth.empty()
         R = quat_to_mat(rows[["qw", "qx", "qy", "qz"]].to_numpy(np.float64))
@@ -170,7 +173,7 @@ class AV2Dataset(SceneDataset):
             sizes=rows[["width_m", "length_m", "height_m"]].to_numpy(np.float64),
             yaws=np.arctan2(R[:, 1, 0], R[:, 0, 0]),
             velocities=rows[["vx_ego", "vy_ego"]].to_numpy(np.float64),
-            labels=rows["category"].map(AV2_CATEGORY_TO_CLASS).to_numpy(np.int64),
+            labels=rows["category"].map(AV2_CLASS_INDEX).to_numpy(np.int64),
             valid=rows["num_interior_pts"].to_numpy() > 0,
             instance_ids=rows["track_uuid"].astype(str).tolist())
 
@@ -193,7 +196,7 @@ def detections_to_av2_dataframe(items: Sequence[tuple[Frame, Detections]]) -> pd
             "length_m": det.sizes[:, 1], "width_m": det.sizes[:, 0], "height_m": det.sizes[:, 2],
             "qw": np.cos(half_yaw), "qx": 0.0, "qy": 0.0, "qz": np.sin(half_yaw), "score": det.scores,
             "log_id": log_id, "timestamp_ns": ts,
-            "category": [CLASSES[int(label)].av2_category for label in det.labels]}, columns=list(DETECTION_DTYPES)))
+            "category": [AV2_CLASS_NAMES[int(label)] for label in det.labels]}, columns=list(DETECTION_DTYPES)))
     if not tables:
         return pd.DataFrame({c: pd.Series(dtype=t) for c, t in DETECTION_DTYPES.items()})
     return pd.concat(tables, ignore_index=True).astype(DETECTION_DTYPES)
@@ -215,7 +218,7 @@ def _evaluated_categories(gts: pd.DataFrame, max_range: float, competition: tupl
     return tuple(c for c in competition if c in present)
 
 
-def _check_maps(split_folder: Path, log_ids: Iterable[str]) -> None:
+def check_maps(split_folder: Path, log_ids: Iterable[str]) -> None:
     for log_id in log_ids:
         if not any((split_folder / log_id / "map").glob("log_map_archive_*.json")):
             raise DataError(f"{split_folder / log_id / 'map'}: no vector map (log_map_archive_*.json); "
@@ -249,7 +252,7 @@ def evaluate_av2(dts: pd.DataFrame | str | Path, dataroot: str | Path, split: st
     unknown = sorted(set(dts["log_id"]) - set(gts["log_id"]))
     if unknown:
         raise DataError(f"{folder}: detections name log(s) without annotations here: {', '.join(unknown[:3])}")
-    _check_maps(folder, gts["log_id"].unique())
+    check_maps(folder, gts["log_id"].unique())
 
     competition = DetectionCfg().categories
     if categories is None:

@@ -23,6 +23,9 @@ class SceneDataset(abc.ABC):
     the model falls back to the monocular prior (documented; tested).
     """
 
+    format: str = "nuscenes"
+    """The dataset format, whose class set (``smv2d.data.classes.class_names``) the labels index."""
+
     def __init__(self, dataroot: str | Path, entries: Sequence[tuple[str, Any]],
                  point_cloud_range: Sequence[float] = DEFAULT_RANGE):
         self.dataroot = Path(dataroot)
@@ -41,6 +44,12 @@ class SceneDataset(abc.ABC):
         """GT boxes of a frame in its ego frame, ``valid`` still to be combined with the range."""
 
     # -- shared ---------------------------------------------------------------------------
+    @property
+    def classes(self) -> tuple[str, ...]:
+        from smv2d.data.classes import class_names
+
+        return class_names(self.format)
+
     def __len__(self) -> int:
         return len(self.entries)
 

@@ -10,14 +10,14 @@ import pandas as pd
 from rich.progress import track
 
 from smv2d.data.base import SceneDataset
-from smv2d.data.classes import CLASS_NAMES
 from smv2d.data.sample import Detections, Frame
 
 def read_split(ds: SceneDataset, progress: bool = True) -> tuple[pd.DataFrame, list[tuple[Frame, Detections]]]:
-    """Per-class counts (boxes, observed boxes, 2D boxes) and the GT as perfect detections."""
-    boxes = np.zeros(len(CLASS_NAMES), dtype=int)
-    valid = np.zeros(len(CLASS_NAMES), dtype=int)
-    boxes2d = np.zeros(len(CLASS_NAMES), dtype=int)
+    """Per-class counts (boxes, observed boxes, 2D boxes; the dataset's class set) and the GT as perfect detections."""
+    names = ds.classes
+    boxes = np.zeros(len(names), dtype=int)
+    valid = np.zeros(len(names), dtype=int)
+    boxes2d = np.zeros(len(names), dtype=int)
     items = []
     for i in track(range(len(ds)), description="reading samples", disable=not progress, transient=True):
         sample = ds[i]
@@ -27,17 +27,20 @@ def read_split(ds: SceneDataset, progress: bool = True) -> tuple[pd.DataFrame, l
         for index in gt.boxes2d_index:
             np.add.at(boxes2d, gt.labels[index], 1)
         items.append((sample.current, Detections.from_ground_truth(gt)))
-    table = pd.DataFrame({"class": CLASS_NAMES, "boxes": boxes, "observed": valid, "2D boxes": boxes2d})
+    table = pd.DataFrame({"class": names, "boxes": boxes, "observed": valid, "2D boxes": boxes2d})
     return table, items
 
 
-def check_images(frames: list[Frame], progress: bool = True) -> list[tuple[str, str]]:
-    """Decode every camera image of ``frames`` in full (as training would): [(path, what is wrong)] for the
-    missing, unreadable or truncated files and those whose size differs from their calibration record."""
+def check_images(frames: list[Frame], progress: bool = True) -> tuple[list[tuple[str, str]], list[str]]:
+    """Decode every camera image of ``frames`` in full (as training would): ([(path, what is wrong)] for the
+    missing, unreadable or truncated files and those whose size is no uniform rescale of their calibration
+    record, [paths of uniformly rescaled copies, which are read as such])."""
     from PIL import Image
 
+    from smv2d.data.loader import size_mismatch
+
     views = {cam.image_path: cam for frame in frames for cam in frame.cameras}
-    bad = []
+    bad, rescaled = [], []
     for path, cam in track(list(views.items()), description="decoding images", disable=not progress, transient=True):
         try:
             with Image.open(path) as im:
@@ -50,8 +53,12 @@ def check_images(frames: list[Frame], progress: bool = True) -> list[tuple[str, 
             bad.append((path, f"cannot be decoded ({type(e).__name__}: {e})"))
             continue
         if tuple(size) != tuple(cam.image_size):
-            bad.append((path, f"decoded {size[0]}x{size[1]}, but its record says {cam.image_size[0]}x{cam.image_size[1]}"))
-    return bad
+            problem = size_mismatch(tuple(size), tuple(cam.image_size))
+            if problem:
+                bad.append((path, problem))
+            else:
+                rescaled.append(path)
+    return bad, rescaled
 
 
 def evaluate_items(fmt: str, ds: SceneDataset, items, out_dir: Path) -> dict:

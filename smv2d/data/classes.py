@@ -1,4 +1,8 @@
-"""The 10 nuScenes detection classes, their nuScenes / AV2 category names and the paper's palette."""
+"""The class set of each dataset format: nuScenes' 10 detection classes and the 26 categories of Argoverse 2's
+detection evaluation (the paper's Table III), their names in the annotations, and the paper's palette.
+
+A label (``GroundTruth.labels``, ``Detections.labels``) indexes the class set of its dataset's format; the
+synthetic world's objects are of the 10 nuScenes classes and carry the matching AV2 category in AV2 format."""
 
 from __future__ import annotations
 
@@ -37,7 +41,40 @@ CLASSES: tuple[ClassInfo, ...] = (
 CLASS_NAMES: tuple[str, ...] = tuple(c.name for c in CLASSES)
 CLASS_INDEX: dict[str, int] = {c.name: i for i, c in enumerate(CLASSES)}
 CATEGORY_TO_CLASS: dict[str, int] = {c.category: i for i, c in enumerate(CLASSES)}
-AV2_CATEGORY_TO_CLASS: dict[str, int] = {c.av2_category: i for i, c in enumerate(CLASSES)}
+
+# av2.evaluation.SensorCompetitionCategories, in av2's order (a test checks it against the installed av2).
+AV2_CLASS_NAMES: tuple[str, ...] = (
+    "ARTICULATED_BUS", "BICYCLE", "BICYCLIST", "BOLLARD", "BOX_TRUCK", "BUS", "CONSTRUCTION_BARREL",
+    "CONSTRUCTION_CONE", "DOG", "LARGE_VEHICLE", "MESSAGE_BOARD_TRAILER", "MOBILE_PEDESTRIAN_CROSSING_SIGN",
+    "MOTORCYCLE", "MOTORCYCLIST", "PEDESTRIAN", "REGULAR_VEHICLE", "SCHOOL_BUS", "SIGN", "STOP_SIGN", "STROLLER",
+    "TRUCK", "TRUCK_CAB", "VEHICULAR_TRAILER", "WHEELCHAIR", "WHEELED_DEVICE", "WHEELED_RIDER",
+)
+AV2_CLASS_INDEX: dict[str, int] = {name: i for i, name in enumerate(AV2_CLASS_NAMES)}
+FORMATS = ("nuscenes", "av2")
+
+
+def class_names(fmt: str) -> tuple[str, ...]:
+    """The class set of a dataset format: its labels' names, in label order (the head's outputs)."""
+    if fmt == "nuscenes":
+        return CLASS_NAMES
+    if fmt == "av2":
+        return AV2_CLASS_NAMES
+    raise ValueError(f"unknown dataset format {fmt!r}; valid: {', '.join(FORMATS)}")
+
+
+def palette(fmt: str) -> dict[str, tuple[float, float, float]]:
+    """RGB in 0..1 per class name: the paper's colours for the nuScenes classes and the AV2 categories that
+    match them; the other AV2 categories take matplotlib's tab20 colours in order."""
+    paper = {c.name: c.color for c in CLASSES} if fmt == "nuscenes" else {c.av2_category: c.color for c in CLASSES}
+    out = {name: tuple(v / 255 for v in rgb) for name, rgb in paper.items()}
+    others = [n for n in class_names(fmt) if n not in out]
+    if others:
+        from matplotlib import colormaps
+
+        tab20 = colormaps["tab20"]
+        out.update({name: tuple(tab20(i % 20)[:3]) for i, name in enumerate(others)})
+    return {name: out[name] for name in class_names(fmt)}
+
 
 # nuScenes attributes, and the default attribute of a detection given its speed (m/s).
 ATTRIBUTES = (

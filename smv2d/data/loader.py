@@ -5,6 +5,7 @@ shuffled samples."""
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Any, Iterator, Sequence
 
@@ -25,6 +26,7 @@ class ResizeCrop:
     x0: int
     y0: int
     size: tuple[int, int]  # target (width, height)
+    source: tuple[int, int] | None = None  # the recorded image size (width, height) that scale applies to
 
     @staticmethod
     def fit(src_wh: tuple[int, int], dst_wh: tuple[int, int], crop_bottom: bool = True,
@@ -39,7 +41,7 @@ class ResizeCrop:
         y0 = rh - dh if crop_bottom else (rh - dh) // 2
         if crop_bottom and principal_y is not None and principal_y * scale - y0 < dh / 8:
             y0 = int(min(max(principal_y * scale - dh / 2, 0), rh - dh))
-        return ResizeCrop(scale, x0, y0, (dw, dh))
+        return ResizeCrop(scale, x0, y0, (dw, dh), (sw, sh))
 
     def matrix(self) -> np.ndarray:
         """The 3x3 pixel transform: new pixel = M @ old pixel (homogeneous)."""
@@ -57,8 +59,10 @@ class ResizeCrop:
         return b[keep], keep
 
     def image(self, image: Image.Image, full_size: tuple[int, int] | None = None) -> Image.Image:
-        """Resize + crop; ``full_size`` is the decoded image's size before a JPEG draft reduced it."""
-        w, h = full_size or image.size
+        """Resize + crop; ``full_size`` is the decoded image's size before a JPEG draft reduced it. An image
+        decoded smaller or larger than its record (a uniformly rescaled copy, checked by ``load_image``) is
+        resized to the recorded size times ``scale``, so the recorded intrinsics and 2D boxes stay exact."""
+        w, h = self.source or full_size or image.size
         rw, rh = int(round(w * self.scale)), int(round(h * self.scale))
         if (rw, rh) != image.size:
             image = image.resize((rw, rh), Image.BILINEAR)
@@ -66,19 +70,46 @@ class ResizeCrop:
 
     def load(self, path: str) -> Image.Image:
         """Decode, resize and crop one image (see ``load_image`` for the reduced JPEG decode)."""
-        image, full_size = load_image(path, self.scale)
+        image, full_size = load_image(path, self.scale, self.source)
         return self.image(image, full_size)
 
 
-def load_image(path: str, scale: float = 1.0) -> tuple[Image.Image, tuple[int, int]]:
-    """RGB image and its full size. A JPEG to be shrunk by ``scale`` <= 1/2 is decoded at the smallest 1/2^k
-    scale still at least the resized size (libjpeg's DCT scaling, PIL's ``draft``): 2x faster at the synthetic
-    world's 800x450 -> 352x198, nothing below the network's resolution lost; other images decode in full."""
+_RESCALED_SEEN: set[tuple[tuple[int, int], tuple[int, int]]] = set()
+
+
+def size_mismatch(decoded: tuple[int, int], recorded: tuple[int, int]) -> str | None:
+    """None if an image decoded at ``decoded`` can stand for its record: the same size, or a uniform rescale
+    of it (both sides by one factor, to the pixel); otherwise why not."""
+    (dw, dh), (rw, rh) = decoded, recorded
+    if (dw, dh) == (rw, rh) or abs(round(rh * dw / rw) - dh) <= 1:
+        return None
+    return (f"decoded {dw}x{dh}, but its record says {rw}x{rh}: not a uniform rescale of it (width x{dw / rw:.3f}, "
+            f"height x{dh / rh:.3f}), so the recorded intrinsics do not apply")
+
+
+def load_image(path: str, scale: float = 1.0, recorded: tuple[int, int] | None = None) -> tuple[Image.Image, tuple[int, int]]:
+    """RGB image and its decoded full size. ``scale`` applies to the ``recorded`` size (the calibration's; by
+    default the decoded one). An image decoded at another size than its record is read as a uniformly
+    rescaled copy (e.g. nuScenes JPEGs downsampled to 800x450 with records of 1600x900), said once per pair
+    of sizes; one whose aspect differs stops with a DataError. A JPEG to be shrunk by <= 1/2 is decoded at
+    the smallest 1/2^k scale still at least the resized size (libjpeg's DCT scaling, PIL's ``draft``): 2x
+    faster at the synthetic world's 800x450 -> 352x198, nothing below the network's resolution lost."""
     try:
         with Image.open(path) as im:
             full_size = im.size
-            if im.format == "JPEG" and scale <= 0.5:
-                im.draft("RGB", (int(round(full_size[0] * scale)), int(round(full_size[1] * scale))))
+            recorded = tuple(recorded or full_size)
+            if full_size != recorded:
+                problem = size_mismatch(full_size, recorded)
+                if problem:
+                    raise DataError(f"{path}: {problem} (`smv2d data check` lists every such image)")
+                if (recorded, full_size) not in _RESCALED_SEEN:
+                    _RESCALED_SEEN.add((recorded, full_size))
+                    warnings.warn(f"{path}: decoded {full_size[0]}x{full_size[1]}, recorded {recorded[0]}x{recorded[1]}: "
+                                  "read as a uniformly rescaled copy (intrinsics and boxes as recorded); said once "
+                                  "for every image of these sizes", stacklevel=2)
+            target = (int(round(recorded[0] * scale)), int(round(recorded[1] * scale)))
+            if im.format == "JPEG" and target[0] <= full_size[0] / 2:
+                im.draft("RGB", target)
             return im.convert("RGB"), full_size
     except FileNotFoundError:
         raise DataError(f"{path}: image missing") from None

@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import warnings
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -21,6 +22,17 @@ TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrat
           "scene", "sample", "sample_data", "sample_annotation", "map")
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT")
 MAX_BOXES_PER_SAMPLE = 500  # the devkit's limit
+REQUIRED_FIELDS = {
+    "category": ("name",), "attribute": ("name",), "instance": ("category_token",),
+    "sensor": ("channel", "modality"), "calibrated_sensor": ("sensor_token", "translation", "rotation", "camera_intrinsic"),
+    "ego_pose": ("translation", "rotation", "timestamp"), "scene": ("name", "first_sample_token", "log_token"),
+    "sample": ("timestamp", "scene_token", "prev", "next"),
+    "sample_data": ("sample_token", "ego_pose_token", "calibrated_sensor_token", "filename", "width", "height",
+                    "is_key_frame", "timestamp", "prev", "next"),
+    "sample_annotation": ("sample_token", "instance_token", "translation", "size", "rotation", "num_lidar_pts",
+                          "num_radar_pts", "attribute_tokens", "prev", "next"),
+}
+"""Fields of each table that the devkit's indexing, our loader or DetectionEval read (besides 'token')."""
 
 
 def open_nuscenes(dataroot: str | Path, version: str):
@@ -45,20 +57,26 @@ def open_nuscenes(dataroot: str | Path, version: str):
         if culprit:
             raise DataError(culprit) from None
         raise DataError(f"{folder}: the devkit cannot load this version: {type(e).__name__}: {e}") from None
-    for table in TABLES:  # the devkit accepts e.g. an object for a list and fails only at the first lookup
-        problem = _records_problem(folder / f"{table}.json", getattr(nusc, table), every=False)
+    for table in TABLES:  # the devkit accepts e.g. an object for a list, or a record without a field it does not
+        problem = _records_problem(folder / f"{table}.json", getattr(nusc, table))  # index, and fails at first use
         if problem:
             raise DataError(problem)
     return nusc
 
 
-def _records_problem(path: Path, records: Any, every: bool = True) -> str | None:
-    """Why a loaded table is not a list of records with a 'token' (all records, or the first and last)."""
+def _records_problem(path: Path, records: Any) -> str | None:
+    """Why a table is not a list of records with a 'token' and the table's ``REQUIRED_FIELDS``, naming the
+    table, the record and the field."""
     if not isinstance(records, list):
         return f"{path}: expected a JSON list of records, found a {type(records).__name__}"
-    checked = enumerate(records) if every else [(i, records[i]) for i in sorted({0, len(records) - 1}) if records]
-    bad = next((i for i, r in checked if not isinstance(r, dict) or "token" not in r), None)
-    return None if bad is None else f"{path}: record {bad} is not an object with a 'token'"
+    required = {"token", *REQUIRED_FIELDS.get(path.stem, ())}
+    for i, r in enumerate(records):
+        if not isinstance(r, dict):
+            return f"{path}: record {i} is a {type(r).__name__}, not an object"
+        if not required <= r.keys():
+            lacking = sorted(required - r.keys())
+            return f"{path}: record {r.get('token', i)!r} lacks the field(s) {', '.join(lacking)}"
+    return None
 
 
 def _malformed_table(folder: Path) -> str | None:
@@ -107,12 +125,16 @@ def split_scenes(nusc, split: str) -> list[str]:
 
     official = create_splits_scenes(verbose=False)
     usable = OFFICIAL_SPLITS_OF_VERSION.get(nusc.version, ())
+    where = f"{nusc.dataroot}/{nusc.version}"
+    valid = ", ".join([*(n for n in names if n not in official), *usable]) or "none"
+    if split in names and split in official:  # the devkit's evaluator reads official names first
+        raise DataError(f"{custom}: defines split {split!r}, which is also an official nuScenes split name; the "
+                        f"devkit's evaluator would take the official scenes instead of these; rename it "
+                        f"(e.g. {'my_' + split!r}); valid here: {valid}")
     if split in names:
         return list(names[split])
-    valid = ", ".join([*names, *usable]) or "none"
     if split in usable:
         return list(official[split])
-    where = f"{nusc.dataroot}/{nusc.version}"
     if split in official:
         if nusc.version in OFFICIAL_SPLITS_OF_VERSION:
             raise DataError(f"split {split!r} is an official nuScenes split of another version than {nusc.version} "
@@ -122,8 +144,27 @@ def split_scenes(nusc, split: str) -> list[str]:
     raise DataError(f"unknown split {split!r} for {where}; valid: {valid}")
 
 
+_NO_LIDAR_SAID: set[str] = set()
+
+
+def ego_frame_data(sample: dict, where: Path) -> str:
+    """The sample_data token whose ego pose is the sample's ego frame: LIDAR_TOP's (as mmdet3d); a camera-only
+    copy without LIDAR_TOP records uses its first camera's (CAM_FRONT first), said once per copy."""
+    if "LIDAR_TOP" in sample["data"]:
+        return sample["data"]["LIDAR_TOP"]
+    channel = next((c for c in CAMERAS if c in sample["data"]), None)
+    if channel is None:
+        raise DataError(f"{where}: sample {sample['token']!r} has neither a LIDAR_TOP nor a camera sample_data record")
+    if str(where) not in _NO_LIDAR_SAID:
+        _NO_LIDAR_SAID.add(str(where))
+        warnings.warn(f"{where}: sample {sample['token']!r} has no LIDAR_TOP sample_data; its ego frame is the ego "
+                      f"pose of {channel} (said once for this copy)", stacklevel=2)
+    return sample["data"][channel]
+
+
 class NuScenesDataset(SceneDataset):
-    """Samples of a nuScenes split in scene order; the ego frame is the LIDAR_TOP ego pose (as mmdet3d)."""
+    """Samples of a nuScenes split in scene order; the ego frame is the LIDAR_TOP ego pose (as mmdet3d), or
+    the first camera's on a copy without lidar records (``ego_frame_data``). No lidar file is read."""
 
     def __init__(self, dataroot: str | Path, version: str, split: str,
                  point_cloud_range: Sequence[float] = DEFAULT_RANGE, nusc=None):
@@ -148,8 +189,7 @@ class NuScenesDataset(SceneDataset):
 
     def frame(self, key: str) -> Frame:
         sample = self.nusc.get("sample", key)
-        lidar_sd = self.nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
-        ego_to_global = self._pose(lidar_sd)
+        ego_to_global = self._pose(self.nusc.get("sample_data", ego_frame_data(sample, self.dataroot / self.version)))
         global_to_ego = invert_se3(ego_to_global)
         cameras = []
         for channel in CAMERAS:

@@ -20,11 +20,12 @@ from rich.progress import track
 
 from smv2d.config import ExperimentConfig, from_dict, to_dict
 from smv2d.config.schema import DataConfig
-from smv2d.data.factory import build_dataset, resolve_dataroot
+from smv2d.data.factory import build_dataset, check_same_classes, resolve_dataroot
 from smv2d.data.loader import SceneOrderedSampler, TorchDataset, collate
 from smv2d.engine import diagnostics
 from smv2d.engine.checkpoint import git_commit, load_checkpoint
-from smv2d.errors import CheckpointError
+from smv2d.data.classes import CLASS_NAMES
+from smv2d.errors import CheckpointError, DataError
 from smv2d.model.build import build_model
 from smv2d.utils.tensors import to_device
 from smv2d.utils.io import atomic_write_text
@@ -50,29 +51,69 @@ def load_model(checkpoint: str | Path, requested: ExperimentConfig | None = None
     return model.to(device).eval(), cfg, ckpt
 
 
-def official_scores(fmt: str, source, items, out_dir: Path, eval_cfg=None) -> tuple[dict, dict]:
-    """Write the official results of ``items`` [(Frame, Detections)] and score them with the official
-    evaluator of the format; returns (the evaluator's summary, a flat metrics row). Both formats leave a
+def write_official_results(fmt: str, items, out_dir: Path) -> Path:
+    """The official results file of ``items`` [(Frame, Detections)]: results_nusc.json or detections.feather."""
+    if fmt == "nuscenes":
+        from smv2d.data.nuscenes_dataset import detections_to_nuscenes, write_nuscenes_results
+
+        return write_nuscenes_results(out_dir / "results_nusc.json", detections_to_nuscenes(items))
+    from smv2d.data.av2 import detections_to_av2_dataframe, write_av2_detections
+
+    return write_av2_detections(out_dir / "detections.feather", detections_to_av2_dataframe(items))
+
+
+def score_results(fmt: str, source, path: Path, out_dir: Path, eval_cfg=None) -> tuple[dict, dict]:
+    """Score an official results file with the official evaluator of the format against ``source`` (the
+    split's dataset); returns (the evaluator's summary, a flat metrics row). Both formats leave a
     metrics_summary.json in ``out_dir``."""
     from smv2d.config.schema import EvalConfig
 
     eval_cfg = eval_cfg or EvalConfig()
     if fmt == "nuscenes":
-        from smv2d.data.nuscenes_dataset import detections_to_nuscenes, evaluate_nuscenes, write_nuscenes_results
+        from smv2d.data.nuscenes_dataset import evaluate_nuscenes
         from smv2d.report.metrics import nuscenes_summary_row
 
-        path = write_nuscenes_results(out_dir / "results_nusc.json", detections_to_nuscenes(items))
         summary = evaluate_nuscenes(path, source.nusc, source.split, out_dir, eval_cfg.nuscenes_eval_config)
         return summary, nuscenes_summary_row(summary)
-    from smv2d.data.av2 import detections_to_av2_dataframe, evaluate_av2, write_av2_detections
+    from smv2d.data.av2 import evaluate_av2
     from smv2d.report.metrics import av2_summary_row
 
-    df = detections_to_av2_dataframe(items)
-    write_av2_detections(out_dir / "detections.feather", df)
-    _, summary = evaluate_av2(df, source.dataroot, source.split, max_range=eval_cfg.av2_max_range,
+    _, summary = evaluate_av2(path, source.dataroot, source.split, max_range=eval_cfg.av2_max_range,
                               n_jobs=eval_cfg.av2_n_jobs, sweeps=[key for _, key in source.entries])
     atomic_write_text(out_dir / "metrics_summary.json", json.dumps(summary, indent=2))
     return summary, av2_summary_row(summary)
+
+
+def evaluated_classes(fmt: str, summary: dict) -> dict[str, str]:
+    """The provenance line of the classes the mAP averages (AV2: those with a scorable GT box, of its 26)."""
+    if fmt != "av2":
+        return {}
+    from smv2d.data.classes import AV2_CLASS_NAMES
+
+    return {"categories": f"{len(summary['categories'])} of the {len(AV2_CLASS_NAMES)} AV2 evaluation categories "
+                          f"({summary['categories_source']})"}
+
+
+def check_evaluable(fmt: str, source) -> None:
+    """Before any inference: what the official evaluator of the format needs from the split beyond what
+    training reads (nuScenes: a LIDAR_TOP record per sample, for DetectionEval's ego distances; AV2: each
+    log's vector map, for the ROI filter); one line naming what is missing."""
+    if fmt == "nuscenes":
+        lacking = [key for _, key in source.entries if "LIDAR_TOP" not in source.nusc.get("sample", key)["data"]]
+        if lacking:
+            raise DataError(f"{source.dataroot / source.version}: {len(lacking)} of the {len(source)} samples of split "
+                            f"{source.split!r} have no LIDAR_TOP sample_data record (e.g. sample {lacking[0]!r}); the "
+                            "devkit's DetectionEval takes each sample's ego pose from it (lidar files are not read); "
+                            "training works without it")
+        return
+    from smv2d.data.av2 import check_maps
+
+    check_maps(source.split_dir, dict.fromkeys(log for log, _ in (key for _, key in source.entries)))
+
+
+def official_scores(fmt: str, source, items, out_dir: Path, eval_cfg=None) -> tuple[dict, dict]:
+    """Write the official results of ``items`` and score them (``write_official_results`` + ``score_results``)."""
+    return score_results(fmt, source, write_official_results(fmt, items, out_dir), out_dir, eval_cfg)
 
 
 def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str | None = None,
@@ -80,11 +121,13 @@ def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str 
              progress: bool = True, report: bool = False) -> dict[str, Any]:
     model, cfg, ckpt = load_model(checkpoint, requested, device)
     data = data or cfg.data
+    check_same_classes(cfg.data.dataset, data.dataset, checkpoint)
     if data.image_size != cfg.data.image_size:
         data = dataclasses.replace(data, image_size=cfg.data.image_size)
     split = split or data.val_split
     fmt, root, version = resolve_dataroot(data, progress)
     source = build_dataset(data, split, progress)
+    check_evaluable(fmt, source)
     out_dir = Path(out_dir or Path(checkpoint).parent / f"eval_{split}")
     out_dir.mkdir(parents=True, exist_ok=True)
     dataset = TorchDataset(source, cfg.data.image_size, data.crop_bottom)
@@ -130,6 +173,7 @@ def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str 
         "method": f"StereoMV2D-{cfg.model.decoder_frames} ({cfg.model.query} queries)",
         "img_size": "x".join(map(str, cfg.data.image_size)), "backbone": cfg.model.backbone,
         "frames": "1" if cfg.model.query in ("fixed", "mono") and cfg.model.decoder_frames == "S" else "2",
+        **evaluated_classes(fmt, summary),
     }
     from smv2d.report.metrics import write_metrics
 
@@ -142,3 +186,70 @@ def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str 
     return {"row": row, "per_class": per_class, "provenance": provenance, "out_dir": out_dir, "summary": summary,
             "diagnostics": diag}
 
+
+
+def evaluate_results(results: str | Path, cfg: ExperimentConfig, split: str | None = None,
+                     out_dir: str | Path | None = None, progress: bool = True, report: bool = False) -> dict[str, Any]:
+    """Score an external results file (a nuScenes results JSON or an AV2 detections feather, e.g. another
+    model's) on ``cfg.data``'s split with the official evaluator, into the same files as ``evaluate``:
+    metrics_summary.json, metrics.md, metrics.csv and, with ``report``, the Table I / III layout."""
+    results = Path(results)
+    data = cfg.data
+    split = split or data.val_split
+    fmt, root, _ = resolve_dataroot(data, progress)
+    expected = ".json" if fmt == "nuscenes" else ".feather"
+    if not results.is_file():
+        raise DataError(f"{results}: results file not found")
+    if results.suffix != expected:
+        raise DataError(f"{results}: a {fmt} results file is {'a results JSON' if fmt == 'nuscenes' else 'a detections feather'} "
+                        f"(*{expected}); data.dataset = {data.dataset}")
+    source = build_dataset(data, split, progress)
+    check_evaluable(fmt, source)
+    out_dir = Path(out_dir or results.parent / f"eval_{split}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if fmt == "nuscenes":
+        check_nuscenes_results(results, source)
+    summary, row = score_results(fmt, source, results, out_dir, cfg.eval)
+    provenance = {
+        "dataset": f"{data.dataset} ({root})", "split": split, "results": str(results), "commit": git_commit(),
+        "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "samples": len(source),
+        "method": "external results file", **evaluated_classes(fmt, summary),
+    }
+    from smv2d.report.metrics import write_metrics
+
+    per_class = {k[3:]: v for k, v in row.items() if k.startswith("AP/")}
+    write_metrics(out_dir, row, provenance, per_class)
+    if report:
+        from smv2d.report.metrics import write_main_table_report
+
+        write_main_table_report(out_dir, fmt, row, provenance)
+    return {"row": row, "per_class": per_class, "provenance": provenance, "out_dir": out_dir, "summary": summary}
+
+
+def check_nuscenes_results(path: Path, source) -> None:
+    """What the devkit would only fail on with an AssertionError or KeyError, as one line naming the file:
+    the layout, the samples of the split (all, and no others) and each box's fields."""
+    try:
+        results = json.loads(path.read_text())
+    except ValueError as e:
+        raise DataError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(results, dict) or not isinstance(results.get("results"), dict) or "meta" not in results:
+        raise DataError(f"{path}: not a nuScenes results file (a JSON object with 'meta' and 'results': "
+                        "{sample_token: [box, ...]})")
+    tokens = {key for _, key in source.entries}
+    missing, extra = sorted(tokens - results["results"].keys()), sorted(results["results"].keys() - tokens)
+    if missing or extra:
+        raise DataError(f"{path}: the results must cover exactly the {len(tokens)} samples of split {source.split!r} "
+                        f"({len(missing)} missing, e.g. {missing[:1]}; {len(extra)} not in the split, e.g. {extra[:1]})")
+    fields = ("sample_token", "translation", "size", "rotation", "velocity", "detection_name", "detection_score",
+              "attribute_name")
+    for token, boxes in results["results"].items():
+        if not isinstance(boxes, list):
+            raise DataError(f"{path}: results[{token!r}] is a {type(boxes).__name__}, not a list of boxes")
+        for i, box in enumerate(boxes):
+            lacking = [f for f in fields if not isinstance(box, dict) or f not in box]
+            if lacking:
+                raise DataError(f"{path}: box {i} of sample {token!r} lacks {', '.join(lacking)}")
+            if box["detection_name"] not in CLASS_NAMES:
+                raise DataError(f"{path}: box {i} of sample {token!r} has detection_name {box['detection_name']!r}; "
+                                f"valid: {', '.join(CLASS_NAMES)}")

@@ -20,6 +20,7 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 import torch
+from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from smv2d.config import ExperimentConfig, dump, to_dict
@@ -260,7 +261,10 @@ class Trainer:
                    TextColumn("loss {task.fields[loss]:.4f} lr {task.fields[lr]:.2e} {task.fields[speed]:.2f} it/s"),
                    TimeElapsedColumn(), TimeRemainingColumn()]
         self.net.train()
-        with Progress(*columns, disable=not (self.show_progress and self.info.is_main)) as bar:
+        show = self.show_progress and self.info.is_main
+        console = Console()
+        bar_visible = show and console.is_terminal  # rich hides its bar off a terminal: print log lines there
+        with Progress(*columns, console=console, disable=not bar_visible) as bar:
             task = bar.add_task("train", total=self.total, completed=self.iteration, name=self.cfg.name, loss=0.0,
                                 lr=self.optimizer.param_groups[-1]["lr"], speed=0.0)
             for batch in self.batches():
@@ -280,6 +284,11 @@ class Trainer:
                         with open(log_path, "a") as f:
                             f.write(json.dumps(record) + "\n")
                     bar.update(task, loss=record["loss"], lr=record["lr"], speed=speed)
+                    if show and not bar_visible:
+                        eta = (self.total - self.iteration) / max(speed, 1e-9)
+                        print(f"train {self.cfg.name}: iteration {self.iteration}/{self.total} loss {record['loss']:.4f} "
+                              f"lr {record['lr']:.2e} {speed:.2f} it/s elapsed {_clock(time.perf_counter() - start)} "
+                              f"ETA {_clock(eta)}", flush=True)
                 bar.update(task, completed=self.iteration)
                 if self.iteration % t.checkpoint_interval == 0 or self.iteration == self.total:
                     self.save(periodic=self.iteration % t.checkpoint_interval == 0)
@@ -290,6 +299,11 @@ class Trainer:
 
     def close(self) -> None:
         shutdown(self.info)
+
+
+def _clock(seconds: float) -> str:
+    seconds = int(round(seconds))
+    return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
 
 
 def train(cfg: ExperimentConfig, work_dir: str | Path | None = None, resume: bool = False, device: str = "auto",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import warnings
 
 from smv2d.config.schema import ExperimentConfig
-from smv2d.data.classes import CLASS_NAMES
+from smv2d.data.classes import class_names
 from smv2d.model.backbone import build_backbone
 from smv2d.model.decoder import SparseDecoder
 from smv2d.model.detector2d import DETECTOR_STRIDES, build_detector2d
@@ -18,8 +18,12 @@ from smv2d.model.rtsm import RoITemporalStereo
 from smv2d.model.stereomv2d import StereoMV2D
 
 
-def build_model(cfg: ExperimentConfig, num_classes: int = len(CLASS_NAMES)) -> StereoMV2D:
+def build_model(cfg: ExperimentConfig) -> StereoMV2D:
+    """The network for ``cfg``; its classes are the class set of the dataset's format (nuScenes 10, AV2 26)."""
+    from smv2d.data.factory import dataset_format
+
     m, pcr = cfg.model, cfg.data.point_cloud_range
+    num_classes = len(class_names(dataset_format(cfg.data.dataset)))
     if m.frozen_bn and not m.pretrained:
         warnings.warn("model.frozen_bn = true without model.pretrained: frozen BatchNorm with default statistics is "
                       "an identity, so the backbone trains without normalisation; set model.frozen_bn = false "

@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal, Mapping
 
+import numpy as np
 import pandas as pd
 
 from smv2d.report.paper import TABLE_I, TABLE_III, PaperTable
@@ -36,7 +37,15 @@ def av2_summary_row(summary: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def _fmt(value: Any) -> str:
-    return "" if value is None else str(value)
+    """As printed in markdown and on the console: a float with more than 4 decimals at 4, as the devkits print
+    them (values a layout already rounded, e.g. percentages with 2, stay as they are; full precision stays in
+    the JSON / CSV); None empty."""
+    if value is None:
+        return ""
+    if isinstance(value, (float, np.floating)):
+        value = float(value)
+        return str(value) if not np.isfinite(value) or round(value, 4) == value else f"{value:.4f}"
+    return str(value)
 
 
 def _frame(records, columns=None) -> pd.DataFrame:

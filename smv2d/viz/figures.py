@@ -14,14 +14,14 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from smv2d.data.classes import CLASSES, CLASS_NAMES  # noqa: E402
+from smv2d.data.classes import class_names, palette  # noqa: E402
 from smv2d.data.sample import Detections  # noqa: E402
 from smv2d.geometry import box_corners, invert_se3  # noqa: E402
 from smv2d.utils.io import atomic_path  # noqa: E402
 
 DPI = 100
 FIG_SIZE = (16.0, 9.0)  # inches: 1600 x 900 px
-PALETTE = {c.name: tuple(v / 255 for v in c.color) for c in CLASSES}  # the paper's \definecolor values
+PALETTE = {**palette("av2"), **palette("nuscenes")}  # class name -> colour (the paper's \definecolor values)
 EDGES = [(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7)]
 
 
@@ -45,8 +45,11 @@ def _draw_box(ax, corners_cam: np.ndarray, K: np.ndarray, size, color, dashed: b
         ax.plot(uv[[a, b], 0], uv[[a, b], 1], color=color, lw=1.2, ls="--" if dashed else "-")
 
 
-def camera_views(item: dict[str, Any], det: Detections, path: str | Path, score_threshold: float = 0.3) -> Path:
-    """All cameras of a sample with projected predictions (solid) and GT (dashed), coloured by class."""
+def camera_views(item: dict[str, Any], det: Detections, path: str | Path, score_threshold: float = 0.3,
+                 fmt: str = "nuscenes") -> Path:
+    """All cameras of a sample with projected predictions (solid) and GT (dashed), coloured by the class of the
+    dataset format's class set."""
+    names = class_names(fmt)
     cur = item["current"]
     images = cur["images"].permute(0, 2, 3, 1).numpy()
     n = len(images)
@@ -67,10 +70,10 @@ def camera_views(item: dict[str, Any], det: Detections, path: str | Path, score_
                                                   gt["labels"].numpy(), gt["valid"].numpy()):
             if valid:
                 corners = box_corners(centre, size, yaw) @ T[:3, :3].T + T[:3, 3]
-                _draw_box(ax, corners, K, (w, h), PALETTE[CLASS_NAMES[label]], dashed=True)
+                _draw_box(ax, corners, K, (w, h), PALETTE[names[label]], dashed=True)
         for centre, size, yaw, label in zip(det.centers[keep], det.sizes[keep], det.yaws[keep], det.labels[keep]):
             corners = box_corners(centre, size, yaw) @ T[:3, :3].T + T[:3, 3]
-            _draw_box(ax, corners, K, (w, h), PALETTE[CLASS_NAMES[label]], dashed=False)
+            _draw_box(ax, corners, K, (w, h), PALETTE[names[label]], dashed=False)
         ax.set_xlim(0, w)
         ax.set_ylim(h, 0)
         ax.set_title(cur["camera_names"][c], fontsize=9)

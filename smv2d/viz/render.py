@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from smv2d.config.schema import DataConfig
-from smv2d.data.factory import build_dataset
+from smv2d.data.factory import build_dataset, check_same_classes
 from smv2d.data.loader import TorchDataset, collate
 from smv2d.engine.evaluate import load_model
 from smv2d.errors import DataError
@@ -46,6 +46,7 @@ def render(checkpoint: str | Path, out_dir: str | Path | None = None, samples: l
     model, cfg, _ = load_model(checkpoint)
     out_dir = Path(out_dir or checkpoint.parent / "figures")
     data = data or cfg.data
+    check_same_classes(cfg.data.dataset, data.dataset, checkpoint)
     source = build_dataset(data, split or data.val_split, progress=False)
     dataset = TorchDataset(source, cfg.data.image_size, data.crop_bottom)
     samples = samples if samples is not None else [0]
@@ -58,7 +59,8 @@ def render(checkpoint: str | Path, out_dir: str | Path | None = None, samples: l
         item = dataset[i]
         det, aux = out["detections"][0], {k: (v.cpu() if torch.is_tensor(v) else v) for k, v in out["aux"][0].items()}
         threshold = float(np.quantile(det.scores, 0.9)) if len(det) else 0.0  # an untrained model's scores are low
-        written.append(figures.camera_views(item, det, out_dir / f"cameras_{i:04d}.png", threshold))
+        written.append(figures.camera_views(item, det, out_dir / f"cameras_{i:04d}.png", threshold,
+                                            source.format))
         written.append(figures.bird_eye_view(item, det, out_dir / f"bev_{i:04d}.png", threshold))
         written.append(figures.query_locations(item, query_points(model, cfg, aux), out_dir / f"queries_{i:04d}.png"))
     log = checkpoint.parent / "metrics.jsonl"
