@@ -34,7 +34,15 @@ DatarootOption = typer.Option(None, "--dataroot", help="Dataset root folder (set
 VersionOption = typer.Option(None, "--version", help="nuScenes version folder, e.g. v1.0-trainval (sets data.version).")
 
 
+SPLITS_OF = {"v1.0-trainval": ("train", "val"), "v1.0-mini": ("mini_train", "mini_val"),
+             "v1.0-synth": ("synth_train", "synth_val")}
+"""The train / val splits the shortcuts select with a nuScenes version (AV2: the folders train / val)."""
+
+
 def _data_overrides(dataset: Optional[str], dataroot: Optional[Path], version: Optional[str]) -> list[str]:
+    """--set lines of the --dataset / --dataroot / --version shortcuts. They also select the format's usual
+    train / val splits (AV2: train, val; nuScenes by version: train / val, mini_train / mini_val,
+    synth_train / synth_val), which an explicit --set data.train_split / data.val_split overrides."""
     out = []
     if dataset:
         out.append(f"data.dataset={dataset}")
@@ -46,4 +54,9 @@ def _data_overrides(dataset: Optional[str], dataroot: Optional[Path], version: O
         out.append(f"data.dataroot={dataroot}")
     if version:
         out.append(f"data.version={version}")
+    splits = (("train", "val") if dataset in ("av2", "synth-av2") else
+              SPLITS_OF["v1.0-synth"] if dataset == "synth" else
+              SPLITS_OF.get(version or "") if dataset in (None, "nuscenes") else None)
+    if splits:
+        out += [f"data.train_split={splits[0]}", f"data.val_split={splits[1]}"]
     return out

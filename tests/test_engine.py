@@ -82,7 +82,7 @@ def test_killed_training_resumes_to_the_same_weights(nuscenes_world, tmp_path):
     killed = tmp_path / "killed"
     proc = subprocess.Popen([*base, "--work-dir", str(killed)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
-    while not (killed / "iter_0000004.pth").exists() and time.time() < deadline and proc.poll() is None:
+    while not (killed / "latest.pth").exists() and time.time() < deadline and proc.poll() is None:
         time.sleep(0.02)
     proc.send_signal(signal.SIGKILL)
     proc.wait()

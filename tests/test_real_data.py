@@ -53,8 +53,8 @@ def _av2_copy_with_other_categories(av2_world, tmp_path) -> tuple[Path, set[str]
 def test_data_check_scores_av2_ground_truth_1_over_every_category_present(av2_world, tmp_path, capsys):
     root, relabelled = _av2_copy_with_other_categories(av2_world, tmp_path)
     out = tmp_path / "check"
-    code, stdout, err = run_cli(["data", "check", "--dataset", "av2", "--dataroot", str(root), "--split", "val",
-                                 "--out", str(out)], capsys)
+    code, stdout, err = run_cli(["data", "check", "--dataset", "av2", "--dataroot", str(root), "--out", str(out)],
+                                capsys)  # the shortcut selects AV2's val folder
     assert code == 0, err
     summary = json.loads((out / "val" / "metrics_summary.json").read_text())
     present = set(pd.concat([pd.read_feather(p) for p in (root / "val").glob("*/annotations.feather")])["category"])
