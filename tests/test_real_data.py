@@ -110,6 +110,8 @@ def test_real_formats_need_their_dataroot_and_synthetic_ones_refuse_one(nuscenes
     code, _, err = run_cli(["train", "synth-cpu", "--set", f"data.dataroot={nuscenes_world}"], capsys)
     assert code == 1 and "the synthetic names open the embedded world and take no dataroot" in err
     assert "--dataset nuscenes --dataroot DIR --version v1.0-synth" in err
+    code, _, err = run_cli(["train", "synth-cpu", "--dataset", "synth", "--version", "v1.0-mini"], capsys)
+    assert code == 1 and "data.version = 'v1.0-mini' with data.dataset = synth: the embedded world's version is v1.0-synth" in err
     assert not (tmp_path / "work_dirs").exists(), "nothing is written for a run that cannot start"
 
 

@@ -46,6 +46,10 @@ def resolve_dataroot(data: DataConfig, progress: bool = True) -> tuple[str, Path
         from smv2d.data.default_world import WORLDS, default_world
         from smv2d.data.synth.nuscenes_writer import VERSION
 
+        if data.version not in ("", VERSION if fmt == "nuscenes" else ""):
+            raise ConfigError(f"data.version = {data.version!r} with data.dataset = {data.dataset}: the embedded "
+                              f"world's version is {VERSION if fmt == 'nuscenes' else 'empty (AV2 has none)'}")
+
         return fmt, default_world(fmt, WORLDS[data.synth_world], progress), VERSION if fmt == "nuscenes" else ""
     if not data.dataroot:
         raise ConfigError(f"data.dataroot is empty with data.dataset = {data.dataset}: give --dataroot DIR (the "
