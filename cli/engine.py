@@ -144,6 +144,10 @@ def bench(
                                     "(phases + torch.profiler operators; writes train_profile.md / .json on the CPU)."),
     train_baseline: Optional[Path] = typer.Option(None, "--train-baseline", help="With --train-step: an earlier "
                                                   "train_profile.json to compare against (its columns and the speed-up)."),
+    full_size: bool = typer.Option(False, "--full-size", help="Instead: the full-size dry run: train 2 iterations "
+                                   "and evaluate 2 samples of the preset on a 1600x900 synthetic world; writes "
+                                   "dry_run_<preset>.json and dry_run.md (time and peak memory)."),
+    work_dir: Path = typer.Option(Path("work_dirs/dry_run"), "--work-dir", help="With --full-size: where its world and runs go."),
 ) -> None:
     """Measure speed and memory, per module, and RoI-level against dense stereo (writes reports/bench.md/.csv)."""
     from smv2d.bench.run import bench as run
@@ -154,6 +158,15 @@ def bench(
     cfg = resolve_config(preset, [*extra, *(overrides or [])])
     if train_step:
         _train_step(cfg, iters, warmup, train_baseline, out)
+        return
+    if full_size:
+        from smv2d.bench.dry_run import full_size_dry_run, write_dry_run
+
+        check_writable(work_dir, "--work-dir")
+        result = full_size_dry_run(cfg, work_dir, device, log=lambda m: console.print(m, highlight=False))
+        files = write_dry_run(result, out)
+        console.print(f"{cfg.name}: {result['s_per_iteration']} s per training iteration, eval {result['eval_s']} s, "
+                      f"peak memory {result['peak_rss_mb']} MB; report {files['md']}")
         return
     result = run(cfg, device, iters, warmup, rois, (compare or "").split(","), sweep, out,
                  log=lambda m: console.print(m, highlight=False))

@@ -13,7 +13,7 @@ from smv2d.config.io import set_fields
 from smv2d.config.schema import ExperimentConfig
 from smv2d.errors import ConfigError
 
-PAPER_S_R50 = ExperimentConfig(name="stereomv2d-s-r50")
+PAPER_S_R50 = set_fields(ExperimentConfig(name="stereomv2d-s-r50"), {"model.rpn_anchor_scales": (8,)})  # mmdet's anchors
 
 
 def _derive(base: ExperimentConfig, name: str, diff: dict[str, Any]) -> ExperimentConfig:
@@ -93,6 +93,7 @@ _SYNTH_CPU = {
     "model.rpn_post_nms_top_n": 300,
     "model.box_batch_size_per_image": 64,
     "model.box_head_dims": 256,
+    "model.rpn_anchor_scales": (2, 4, 8),
     "model.detector": "oracle",
     "train.epochs": 7,
     "train.mode": "pair",
@@ -121,7 +122,7 @@ PRESETS: dict[str, ExperimentConfig] = {
         _derive(PAPER_S_R50, "stereomv2d-t-r50", _T_CONFIG),
         _derive(PAPER_S_R50, "stereomv2d-s-r101", {"model.backbone": "resnet101", "data.image_size": (1600, 640)}),
         _derive(PAPER_S_R50, "stereomv2d-t-r101", {"model.backbone": "resnet101", **_T_CONFIG}),
-        _derive(PAPER_S_R50, "stereomv2d-s-r50-released", RELEASED_CODE),
+        _derive(PAPER_S_R50, "stereomv2d-s-r50-released", {**RELEASED_CODE, "model.backbone_dcn": True}),  # + DCNv2
         _derive(PAPER_S_R50, "stereomv2d-t-r50-av2", {**_AV2, "data.image_size": (960, 640),
                                                       "model.decoder_frames": "T", "train.epochs": 6}),
         _derive(PAPER_S_R50, "synth-cpu", {**_SYNTH_CPU, **OUR_STEREO}),

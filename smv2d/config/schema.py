@@ -79,7 +79,15 @@ class ModelConfig:
     backbone: BackboneName = "resnet50"
     """torchvision ResNet depth of the image backbone."""
     pretrained: str = ""
-    """Path to backbone (or full 2D detector) weights; empty trains from scratch. Never downloaded."""
+    """Path to starting weights, never downloaded; empty trains from scratch. A torchvision / mmdetection ResNet
+    state dict loads into the trunk; an mmdetection Faster / Mask R-CNN checkpoint (e.g. the nuImages Mask R-CNN
+    R50 the released configs start from) into trunk, FPN and Faster R-CNN (`smv2d.model.mmdet_weights`); a state
+    dict of our backbone ('body.*', 'fpn.*') into the backbone. What was loaded, converted and skipped is
+    written to `<work dir>/pretrained_load.csv`."""
+    backbone_dcn: bool = False
+    """The released backbone: modulated deformable convolutions (DCNv2, torchvision's `deform_conv2d` with a
+    mask) as the 3x3 conv of every block of ResNet stages 3-4 (`layer3`, `layer4`), their offsets / masks from a
+    `conv2.conv_offset` conv initialised to zero, as mmcv's ModulatedDeformConv2dPack. False: the paper's plain ResNet."""
     frozen_stages: int = 1
     """Backbone stages whose weights are frozen (0 = none; 1 = stem + stage 1, as the released config)."""
     frozen_bn: bool = True
@@ -114,6 +122,10 @@ class ModelConfig:
     """Proposals with a side shorter than this (input pixels) are dropped."""
     gt_complement_iou: float = 0.4
     """Training: a GT 2D box whose best IoU with any detection is below this is added as a proposal."""
+    rpn_anchor_scales: tuple[int, ...] = (2, 4, 8)
+    """Faster R-CNN: anchor sizes per FPN level as multiples of its stride (each with ratios 0.5, 1, 2). (8,) is
+    mmdetection's one size per level, which the paper presets use (and which loading an mmdetection RPN needs);
+    (2, 4, 8) = ours, three sizes for the small images of the CPU presets."""
     rpn_post_nms_top_n: int = 1000
     """Faster R-CNN: RPN proposals kept per image after NMS (training and test)."""
     box_batch_size_per_image: int = 512
@@ -280,6 +292,10 @@ class ModelConfig:
         _require(self.feature_stride in self.fpn_strides, "model.fpn_strides",
                  f"{list(self.fpn_strides)} must contain model.feature_stride ({self.feature_stride})")
         _require(0 <= self.frozen_stages <= 4, "model.frozen_stages", f"{self.frozen_stages} must be in 0..4")
+        _require(len(self.rpn_anchor_scales) > 0 and all(k > 0 for k in self.rpn_anchor_scales), "model.rpn_anchor_scales",
+                 f"{list(self.rpn_anchor_scales)} must be one or more positive multiples of the stride, e.g. [8]")
+        _require(not self.backbone_dcn or self.backbone in ("resnet50", "resnet101"), "model.backbone_dcn",
+                 f"needs a Bottleneck ResNet (resnet50 / resnet101), not {self.backbone}")
         _require(self.stereo_depths >= 2, "model.stereo_depths", f"{self.stereo_depths} must be >= 2 (eq. 13 divides by D-1)")
         for name in ("matching_loss_weight", "stereo_depth_loss_weight", "gate_loss_weight", "stereo_min_window"):
             _require(getattr(self, name) >= 0.0, f"model.{name}", f"{getattr(self, name)} must be >= 0")

@@ -132,8 +132,11 @@ class Trainer:
         self.needs_previous = t.mode == "pair" and self.model.uses_history
         self.dataset = TorchDataset(self.source, cfg.data.image_size, cfg.data.crop_bottom, previous_images=self.needs_previous,
                                     previous_history=t.previous_history)
-        if cfg.model.pretrained:
-            self.model.backbone.load_pretrained(cfg.model.pretrained)
+        self.pretrained_records = []
+        if cfg.model.pretrained:  # (a resumed run's weights then come from its checkpoint)
+            from smv2d.model.mmdet_weights import load_starting_weights
+
+            self.pretrained_records = load_starting_weights(self.model, cfg.model.pretrained)
         self.net = self.model
         if self.info.enabled:
             self.net = torch.nn.parallel.DistributedDataParallel(
@@ -256,6 +259,13 @@ class Trainer:
             remove_stale_temps(self.work_dir)
             trim_log(log_path, self.iteration)
             dump(self.cfg, self.work_dir / "config.toml")
+            if self.pretrained_records and not (self.resume and self.iteration):
+                from smv2d.model.mmdet_weights import summary, write_load_report
+
+                report = write_load_report(self.pretrained_records, self.work_dir / "pretrained_load.csv")
+                if self.show_progress:
+                    print(f"starting weights {self.cfg.model.pretrained}: {summary(self.pretrained_records)}; "
+                          f"every key in {report}", flush=True)
         start, window = time.perf_counter(), time.perf_counter()
         columns = [TextColumn("[bold]train {task.fields[name]}"), BarColumn(), MofNCompleteColumn(),
                    TextColumn("loss {task.fields[loss]:.4f} lr {task.fields[lr]:.2e} {task.fields[speed]:.2f} it/s"),

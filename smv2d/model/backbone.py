@@ -21,7 +21,7 @@ import torch
 import torchvision
 from torch import nn
 from torchvision.models._utils import IntermediateLayerGetter
-from torchvision.ops import FeaturePyramidNetwork
+from torchvision.ops import FeaturePyramidNetwork, deform_conv2d
 from torchvision.ops.misc import FrozenBatchNorm2d
 
 from smv2d.errors import CheckpointError, ConfigError
@@ -46,6 +46,40 @@ def normalize_images(images: torch.Tensor) -> torch.Tensor:
     return (images.float() / 255.0 - mean) / std
 
 
+class ModulatedDeformConv2d(nn.Module):
+    """DCNv2 (modulated deformable convolution) as mmcv's ``ModulatedDeformConv2dPack``, on torchvision's
+    ``deform_conv2d``: ``conv_offset`` predicts 3 k^2 channels, the first 2 k^2 are the (dy, dx) offsets per
+    kernel tap and the last k^2 the mask logits (sigmoid). ``conv_offset`` starts at zero (offsets 0, mask 0.5),
+    as mmcv's; parameter names (``weight``, ``conv_offset.*``) are mmdetection's, so its checkpoints load."""
+
+    def __init__(self, conv: nn.Conv2d):
+        super().__init__()
+        self.stride, self.padding, self.dilation = conv.stride, conv.padding, conv.dilation
+        k = conv.kernel_size
+        self.weight = nn.Parameter(conv.weight.detach().clone())
+        self.bias = None if conv.bias is None else nn.Parameter(conv.bias.detach().clone())
+        self.conv_offset = nn.Conv2d(conv.in_channels, 3 * k[0] * k[1], k, conv.stride, conv.padding, conv.dilation,
+                                     bias=True)
+        nn.init.zeros_(self.conv_offset.weight)
+        nn.init.zeros_(self.conv_offset.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        o1, o2, mask = torch.chunk(self.conv_offset(x), 3, dim=1)
+        offset = torch.cat((o1, o2), dim=1)
+        return deform_conv2d(x, offset, self.weight, self.bias, self.stride, self.padding, self.dilation,
+                             mask.sigmoid())
+
+
+def _deformable(resnet: nn.Module, stages: Sequence[str] = ("layer3", "layer4")) -> None:
+    """Replace the 3x3 ``conv2`` of every block of ``stages`` by a DCNv2 (mmdetection's ``dcn`` +
+    ``stage_with_dcn=(False, False, True, True)``); ResNet-18/34 blocks have no conv2 of that role."""
+    for stage in stages:
+        for block in getattr(resnet, stage):
+            if not isinstance(block, torchvision.models.resnet.Bottleneck):
+                raise ConfigError("model.backbone_dcn needs a Bottleneck ResNet (resnet50 / resnet101)")
+            block.conv2 = ModulatedDeformConv2d(block.conv2)
+
+
 class ImageBackbone(nn.Module):
     """ResNet + FPN: float images (N, 3, H, W) -> OrderedDict name -> (N, out_channels, H/s, W/s).
 
@@ -55,7 +89,8 @@ class ImageBackbone(nn.Module):
     """
 
     def __init__(self, depth: str = "resnet50", out_channels: int = 256, strides: Sequence[int] = (4, 8, 16, 32),
-                 frozen_stages: int = 1, frozen_bn: bool = True, pretrained: str = "", bf16: bool = False):
+                 frozen_stages: int = 1, frozen_bn: bool = True, pretrained: str = "", bf16: bool = False,
+                 dcn: bool = False):
         super().__init__()
         self.bf16 = bf16
         if depth not in _RESNETS:
@@ -68,6 +103,8 @@ class ImageBackbone(nn.Module):
             raise ConfigError(f"strides {list(strides)} must be a subset of 4, 8, 16, 32")
         norm = FrozenBatchNorm2d if frozen_bn else nn.BatchNorm2d
         resnet = getattr(torchvision.models, depth)(weights=None, norm_layer=norm)
+        if dcn:
+            _deformable(resnet)
         self.strides: OrderedDict[str, int] = OrderedDict((feature_name(_STAGE_STRIDES[k]), _STAGE_STRIDES[k])
                                                           for k in stages)
         self.out_channels = out_channels
@@ -110,21 +147,10 @@ class ImageBackbone(nn.Module):
         Strict: missing or unexpected keys and shape mismatches raise ``CheckpointError``; only a ResNet's
         classifier ('fc.*'), BN 'num_batches_tracked' counters and trunk stages this backbone does not
         build (e.g. layer4 when stride 32 is not an output) are tolerated."""
+        from smv2d.model.mmdet_weights import read_state_dict
+
         path = Path(path)
-        if not path.is_file():
-            raise CheckpointError(f"{path}: backbone weights not found (model.pretrained)")
-        try:
-            state = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as e:  # pickle / zip errors, truncated files, non-tensor payloads
-            first = next((line.strip() for line in str(e).splitlines() if line.strip()), type(e).__name__)
-            raise CheckpointError(f"{path}: not a readable weights file (expected a torch state dict of tensors, "
-                                  f"e.g. torchvision's resnet50-*.pth; torch says: {first[:160]})") from None
-        for key in ("state_dict", "model"):
-            if isinstance(state, dict) and isinstance(state.get(key), dict):
-                state = state[key]
-        if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-            raise CheckpointError(f"{path}: not a state dict of tensors")
-        state = {k.removeprefix("module."): v for k, v in state.items()}
+        state = read_state_dict(path)
         if any(k.startswith("backbone.") for k in state):
             state = {k[len("backbone."):]: v for k, v in state.items() if k.startswith("backbone.")}
         whole = any(k.startswith(("body.", "fpn.")) for k in state)
@@ -150,6 +176,7 @@ class ImageBackbone(nn.Module):
 
 
 def build_backbone(cfg, strides: Sequence[int] = (4, 8, 16, 32)) -> ImageBackbone:
-    """ImageBackbone from a ``ModelConfig`` (backbone, fpn_channels, frozen_stages, frozen_bn, pretrained)."""
-    return ImageBackbone(cfg.backbone, cfg.fpn_channels, strides, cfg.frozen_stages, cfg.frozen_bn, cfg.pretrained,
-                         cfg.image_bf16)
+    """ImageBackbone from a ``ModelConfig`` (backbone, fpn_channels, frozen_stages, frozen_bn, bf16, dcn); the
+    starting weights (``model.pretrained``) are loaded by the trainer (``smv2d.model.mmdet_weights``)."""
+    return ImageBackbone(cfg.backbone, cfg.fpn_channels, strides, cfg.frozen_stages, cfg.frozen_bn, "",
+                         cfg.image_bf16, cfg.backbone_dcn)

@@ -51,18 +51,20 @@ DETECTOR_LEVELS = (8, 16, 32)
 class FasterRCNNDetector(nn.Module):
     """torchvision's RPN + RoI heads wired on our FPN levels (no second backbone).
 
-    Anchors: sizes (2s, 4s, 8s) x ratios (0.5, 1, 2) at each level of stride s, covering 16-256 px
-    objects with strides 8-32. ``rpn_pre_nms_top_n`` is per level (torchvision's semantics) and
+    Anchors: sizes ``anchor_scales`` x s (default (2s, 4s, 8s): 16-256 px objects with strides 8-32; (8s,) is
+    mmdetection's) x ratios (0.5, 1, 2) at each level of stride s. ``rpn_pre_nms_top_n`` is per level (torchvision's semantics) and
     defaults to ``rpn_post_nms_top_n``, as mmdet's RPN (nms_pre = max_per_img = 1000)."""
 
     def __init__(self, in_channels: int, num_classes: int, strides: tuple[int, ...] = DETECTOR_LEVELS,
                  rpn_pre_nms_top_n: int | None = None, rpn_post_nms_top_n: int = 1000,
                  box_batch_size_per_image: int = 512, box_head_dims: int = 1024, box_score_thresh: float = 0.05,
-                 box_nms_thresh: float = 0.5, box_detections_per_img: int = 100, roi_output_size: int = 7):
+                 box_nms_thresh: float = 0.5, box_detections_per_img: int = 100, roi_output_size: int = 7,
+                 anchor_scales: tuple[int, ...] = (2, 4, 8)):
         super().__init__()
         self.num_classes = num_classes
         self.featmap_names = [feature_name(s) for s in strides]
-        anchors = AnchorGenerator(tuple((2 * s, 4 * s, 8 * s) for s in strides), ((0.5, 1.0, 2.0),) * len(strides))
+        anchors = AnchorGenerator(tuple(tuple(k * s for k in anchor_scales) for s in strides),
+                                  ((0.5, 1.0, 2.0),) * len(strides))
         pre = rpn_pre_nms_top_n or rpn_post_nms_top_n
         self.rpn = RegionProposalNetwork(
             anchors, RPNHead(in_channels, anchors.num_anchors_per_location()[0]),
@@ -222,7 +224,8 @@ def build_detector2d(cfg, num_classes: int, image_size: tuple[int, int]) -> nn.M
     if cfg.detector == "faster_rcnn":
         det = FasterRCNNDetector(cfg.fpn_channels, num_classes, rpn_post_nms_top_n=cfg.rpn_post_nms_top_n,
                                  box_batch_size_per_image=cfg.box_batch_size_per_image, box_head_dims=cfg.box_head_dims,
-                                 box_score_thresh=keep_thr, box_detections_per_img=per_img)
+                                 box_score_thresh=keep_thr, box_detections_per_img=per_img,
+                                 anchor_scales=tuple(cfg.rpn_anchor_scales))
     elif cfg.detector == "yolox":
         det = YOLOXDetector(cfg.fpn_channels, num_classes, score_thresh=keep_thr, detections_per_img=per_img)
     elif cfg.detector == "oracle":
