@@ -303,3 +303,36 @@ def test_the_full_image_zncc_trains_one_step_and_keeps_the_images_in_memory(sour
     assert model.rtsm.zncc_temperature.grad is not None and float(model.rtsm.zncc_temperature.grad.abs()) > 0
     with pytest.raises(ConfigError, match="stereo_zncc_image.*needs model.stereo_pixels"):
         tiny_config(**{"model.stereo_zncc_image": 6})
+
+
+@pytest.mark.parametrize("frames", ["S", "T"])
+def test_the_decoder_projecting_once_computes_what_the_per_query_path_computes(frames, source):
+    """model.decoder_project_once (K / V of every RoI token once, gathered per query) against the per-query
+    nn.MultiheadAttention path: same outputs, same gradients, same parameters (S and T key sets)."""
+    torch.manual_seed(0)
+    cfg = tiny_config(**{"model.decoder_frames": frames})
+    model = build_model(cfg).train()
+    for m in model.modules():  # dropout off: both paths draw their masks differently
+        if isinstance(m, torch.nn.Dropout):
+            m.p = 0.0
+        if isinstance(m, torch.nn.MultiheadAttention):
+            m.dropout = 0.0
+    b0, b1 = _batches(str(source.dataroot), cfg.data.image_size)
+    with torch.no_grad():
+        memory = model(b0, None, compute_loss=False)["memory"]
+    outs, grads = [], []
+    calls = int(model.detector2d.calls)
+    for once in (True, False):
+        for layer in model.decoder.layers:
+            layer.project_once = once
+        model.zero_grad()
+        model.detector2d.calls.fill_(calls)  # the oracle's jitter is seeded by its call count: the same boxes
+        out = model(b1, memory)
+        out["losses"]["loss"].backward()
+        outs.append(out)
+        grads.append(model.decoder.layers[0].cross_attn.in_proj_weight.grad.clone())
+    assert outs[0]["aux"][0]["reference"].shape[0] > 5
+    torch.testing.assert_close(outs[0]["losses"]["loss"], outs[1]["losses"]["loss"], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(outs[0]["detections"][0].centers, outs[1]["detections"][0].centers, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(grads[0], grads[1], atol=1e-5, rtol=1e-4)
+    assert build_model(cfg).decoder.layers[0].project_once  # the default

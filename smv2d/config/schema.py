@@ -164,6 +164,10 @@ class ModelConfig:
     """T-config: each query also attends to this many of its top matched previous-frame RoIs."""
     decoder_layers: int = 6
     """Number of sparse decoder layers (l = 6)."""
+    decoder_project_once: bool = True
+    """Speed, same outputs (within float tolerance) and parameters: the cross-attention projects every RoI
+    token to K / V once per layer and gathers them per query. False: each query projects its own copy of its
+    key set (nn.MultiheadAttention on the gathered keys; kept to measure against, `smv2d bench --compare`)."""
     num_heads: int = 8
     """Attention heads in the decoder."""
     ffn_dims: int = 2048

@@ -6,15 +6,40 @@ reference-point embedding (no iterative refinement). Order: self-attn, norm, cro
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from smv2d.model.geometry import pad_intrinsics, pos2embed, project, unproject
 
 
+@dataclass
+class KeySet:
+    """Each query's cross-attention keys as indices into one pool of RoI tokens, so that every token is
+    projected to K / V once per layer, not once per query that reads it (MV2D's semantics unchanged)."""
+
+    tokens: torch.Tensor
+    """(R, T, C) the pool: T = r*r tokens of every RoI (current frame, then the previous frame's for T)."""
+    pos: torch.Tensor
+    """(R, T, C) their position embeddings."""
+    index: torch.Tensor
+    """(Q, n) long: the RoIs of each query's key set (its own, its correlated ones, its matched previous ones)."""
+    mask: torch.Tensor
+    """(Q, n) bool: True = not part of the set (no correlated RoI in that view; a negligible match)."""
+
+    def gathered(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The per-query copies (Q, n*T, C) keys, key positions and the (Q, n*T) padding mask."""
+        T = self.tokens.shape[1]
+        return (self.tokens[self.index].flatten(1, 2), self.pos[self.index].flatten(1, 2),
+                self.mask[:, :, None].expand(-1, -1, T).flatten(1))
+
+
 class SparseDecoderLayer(nn.Module):
-    def __init__(self, dims: int, heads: int, ffn_dims: int, dropout: float):
+    def __init__(self, dims: int, heads: int, ffn_dims: int, dropout: float, project_once: bool = True):
         super().__init__()
+        self.project_once = project_once
         self.self_attn = nn.MultiheadAttention(dims, heads, dropout=dropout, batch_first=True)
         self.cross_attn = nn.MultiheadAttention(dims, heads, dropout=dropout, batch_first=True)
         self.ffn = nn.Sequential(nn.Linear(dims, ffn_dims), nn.ReLU(inplace=True), nn.Dropout(dropout),
@@ -22,24 +47,49 @@ class SparseDecoderLayer(nn.Module):
         self.norms = nn.ModuleList([nn.LayerNorm(dims) for _ in range(3)])
         self.dropout = nn.Dropout(dropout)
 
-    def forward(self, query, query_pos, keys, key_pos, key_mask):
-        """query, query_pos (Q, C); keys, key_pos (Q, T, C) per query (or (1, T, C) shared); key_mask (Q|1, T) True = ignore."""
+    def forward(self, query, query_pos, keys, key_pos=None, key_mask=None):
+        """query, query_pos (Q, C); keys a ``KeySet``, or tensors: keys, key_pos (Q, T, C) per query (or (1, T, C)
+        shared); key_mask (Q|1, T) True = ignore."""
         q = query + query_pos
         x = self.self_attn(q[None], q[None], query[None], need_weights=False)[0][0]
         query = self.norms[0](query + self.dropout(x))
         q = (query + query_pos)
-        if keys.shape[0] == 1 and query.shape[0] != 1:  # shared key set (fixed queries)
+        if isinstance(keys, KeySet) and self.project_once:
+            x = self._cross_attention_projected_once(q, keys)
+        elif isinstance(keys, KeySet):  # the per-query path (kept to measure against: model.decoder_project_once)
+            keys, key_pos, key_mask = keys.gathered()
+            x = self.cross_attn(q[:, None], keys + key_pos, keys, key_padding_mask=key_mask, need_weights=False)[0][:, 0]
+        elif keys.shape[0] == 1 and query.shape[0] != 1:  # shared key set (fixed queries)
             x = self.cross_attn(q[None], keys + key_pos, keys, key_padding_mask=key_mask, need_weights=False)[0][0]
         else:
             x = self.cross_attn(q[:, None], keys + key_pos, keys, key_padding_mask=key_mask, need_weights=False)[0][:, 0]
         query = self.norms[1](query + self.dropout(x))
         return self.norms[2](query + self.dropout(self.ffn(query)))
 
+    def _cross_attention_projected_once(self, q: torch.Tensor, keys: KeySet) -> torch.Tensor:
+        """``self.cross_attn`` (its weights, its dropout) with K / V projected once per pooled token, then
+        gathered per query: the same outputs as the per-query path within float tolerance."""
+        attn = self.cross_attn
+        Q, C = q.shape
+        H = attn.num_heads
+        w_q, w_k, w_v = attn.in_proj_weight.chunk(3)
+        b_q, b_k, b_v = attn.in_proj_bias.chunk(3)
+        k_pool = F.linear(keys.tokens + keys.pos, w_k, b_k)  # (R, T, C): each token once
+        v_pool = F.linear(keys.tokens, w_v, b_v)
+        n, T = keys.index.shape[1], keys.tokens.shape[1]
+        k = k_pool[keys.index].view(Q, n * T, H, C // H).transpose(1, 2)  # (Q, H, n*T, d)
+        v = v_pool[keys.index].view(Q, n * T, H, C // H).transpose(1, 2)
+        allowed = ~keys.mask[:, None, None, :, None].expand(Q, 1, 1, n, T).reshape(Q, 1, 1, n * T)
+        out = F.scaled_dot_product_attention(F.linear(q, w_q, b_q).view(Q, H, 1, C // H), k, v, attn_mask=allowed,
+                                             dropout_p=attn.dropout if self.training else 0.0)
+        return attn.out_proj(out.reshape(Q, C))
+
 
 class SparseDecoder(nn.Module):
-    def __init__(self, dims: int, layers: int, heads: int, ffn_dims: int, dropout: float):
+    def __init__(self, dims: int, layers: int, heads: int, ffn_dims: int, dropout: float, project_once: bool = True):
         super().__init__()
-        self.layers = nn.ModuleList([SparseDecoderLayer(dims, heads, ffn_dims, dropout) for _ in range(layers)])
+        self.layers = nn.ModuleList([SparseDecoderLayer(dims, heads, ffn_dims, dropout, project_once)
+                                     for _ in range(layers)])
         self.query_pos = nn.Sequential(nn.Linear(3 * (dims // 2), dims), nn.ReLU(inplace=True), nn.Linear(dims, dims))
         self.dims = dims
 
@@ -47,7 +97,7 @@ class SparseDecoder(nn.Module):
         """Embedding of normalised reference points (Q, 3), PETR's pos2posemb3d + MLP."""
         return self.query_pos(pos2embed(reference, self.dims // 2))
 
-    def forward(self, query, reference, keys, key_pos, key_mask) -> torch.Tensor:
+    def forward(self, query, reference, keys, key_pos=None, key_mask=None) -> torch.Tensor:
         """-> (L, Q, C): the output of every layer (each supervised)."""
         pos = self.position(reference)
         outs = []

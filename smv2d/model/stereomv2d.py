@@ -21,7 +21,7 @@ from torch import nn
 from torchvision.ops import roi_align
 
 from smv2d.model.backbone import feature_name, normalize_images
-from smv2d.model.decoder import correlated_rois
+from smv2d.model.decoder import KeySet, correlated_rois
 from smv2d.model.detector2d import select_proposals
 from smv2d.model.gating import fuse
 from smv2d.model.head import BoxCoder, postprocess
@@ -230,7 +230,7 @@ class StereoMV2D(nn.Module):
             # the query content comes from the mono generator's RoI embedding, not from MASM's O_t: training
             # the matching must not move the queries (the paper does not tie the two)
             content = self.query_content(mono["embedding"])
-            keys, key_pos, key_mask = self._keys(rois, K, c2e, image_size, memory if has_memory else None, A, E)
+            keys, key_pos, key_mask = self._keys(rois, K, c2e, image_size, memory if has_memory else None, A, E), None, None
         aux["reference"] = reference.detach()
 
         if reference.shape[0] == 0:
@@ -284,16 +284,12 @@ class StereoMV2D(nn.Module):
         corr[torch.arange(M), rois["views"]] = torch.arange(M, device=corr.device)  # own RoI in its own view
         tok = feats.flatten(2).transpose(1, 2)  # (M, r*r, C)
         tok_pos = pos.flatten(2).transpose(1, 2)
-        index = corr.clamp(min=0)
-        keys = tok[index].flatten(1, 2)  # (M, N*r*r, C)
-        key_pos = tok_pos[index].flatten(1, 2)
-        mask = (corr < 0)[:, :, None].expand(-1, -1, r * r).flatten(1)
+        index, mask = corr.clamp(min=0), corr < 0
         if self.decoder_frames == "T" and memory is not None and A is not None:
             k = min(self.decoder_prev_rois, len(memory))
             weight, idx = A[:, :-1].topk(k, dim=1)
             prev_tok = memory.features.flatten(2).transpose(1, 2)
             prev_pos = self.roi_features.position_embedding(memory.Keq, E @ memory.cam_to_ego).flatten(2).transpose(1, 2)
-            keys = torch.cat([keys, prev_tok[idx].flatten(1, 2)], dim=1)
-            key_pos = torch.cat([key_pos, prev_pos[idx].flatten(1, 2)], dim=1)
-            mask = torch.cat([mask, (weight < 1e-3)[:, :, None].expand(-1, -1, r * r).flatten(1)], dim=1)
-        return keys, key_pos, mask
+            tok, tok_pos = torch.cat([tok, prev_tok]), torch.cat([tok_pos, prev_pos])
+            index, mask = torch.cat([index, M + idx], dim=1), torch.cat([mask, weight < 1e-3], dim=1)
+        return KeySet(tok, tok_pos, index, mask)
