@@ -148,6 +148,7 @@ def bench(
                                    "and evaluate 2 samples of the preset on a 1600x900 synthetic world; writes "
                                    "dry_run_<preset>.json and dry_run.md (time and peak memory)."),
     work_dir: Path = typer.Option(Path("work_dirs/dry_run"), "--work-dir", help="With --full-size: where its world and runs go."),
+    train_iters: int = typer.Option(2, "--train-iters", min=1, help="With --full-size: training iterations (it/s over them)."),
 ) -> None:
     """Measure speed and memory, per module, and RoI-level against dense stereo (writes reports/bench.md/.csv)."""
     from smv2d.bench.run import bench as run
@@ -163,7 +164,7 @@ def bench(
         from smv2d.bench.dry_run import full_size_dry_run, write_dry_run
 
         check_writable(work_dir, "--work-dir")
-        result = full_size_dry_run(cfg, work_dir, device, log=lambda m: console.print(m, highlight=False))
+        result = full_size_dry_run(cfg, work_dir, device, train_iters, log=lambda m: console.print(m, highlight=False))
         files = write_dry_run(result, out)
         console.print(f"{cfg.name}: {result['s_per_iteration']} s per training iteration, eval {result['eval_s']} s, "
                       f"peak memory {result['peak_rss_mb']} MB; report {files['md']}")

@@ -82,6 +82,7 @@ def full_size_dry_run(cfg: ExperimentConfig, work_dir: Path, device: str = "cpu"
         "world": f"{WORLD_SIZE[0]}x{WORLD_SIZE[1]}", "detector": m.detector, "backbone": m.backbone,
         "backbone_dcn": m.backbone_dcn, "decoder": f"{m.decoder_layers} layers, {m.embed_dims}-d, {m.decoder_frames}-config",
         "max_queries": 6 * m.max_proposals_per_view, "train_mode": run.train.mode, "iterations": result.iterations,
+        "it_per_s": round(result.iterations / train_s, 3),
         "world_s": round(world_s, 1), "train_s": round(train_s, 1), "s_per_iteration": round(train_s / result.iterations, 1),
         "eval_samples": ev["provenance"]["samples"], "eval_s": round(eval_s, 1),
         "peak_rss_train_mb": round(train_rss), "peak_rss_mb": round(_peak_rss_mb()),

@@ -157,7 +157,7 @@ def _frames(cfg: ExperimentConfig, progress: bool) -> tuple[dict, dict]:
     """Two consecutive frames of one scene of the small synthetic world, at the preset's image size."""
     fmt = dataset_format(cfg.data.dataset)
     data = dataclasses.replace(cfg.data, dataset="synth" if fmt == "nuscenes" else "synth-av2", dataroot="",
-                               synth_world="small")
+                               version="", synth_world="small")
     source = build_dataset(data, "synth_train" if fmt == "nuscenes" else "train", progress)
     ds = TorchDataset(source, cfg.data.image_size, cfg.data.crop_bottom)
     return collate([ds[0]]), collate([ds[1]])
