@@ -175,7 +175,7 @@ def _frame_images(root, version="v1.0-synth"):
 
 
 def test_rescaled_images_are_read_as_such_and_other_sizes_stop(nuscenes_world, tmp_path):
-    import smv2d.data.loader as loader
+    from smv2d.utils.once import forget
 
     root = tmp_path / "half"
     shutil.copytree(nuscenes_world, root)
@@ -183,7 +183,7 @@ def test_rescaled_images_are_read_as_such_and_other_sizes_stop(nuscenes_world, t
     for path in images:  # a downsampled copy, records unchanged (192x96)
         with Image.open(path) as im:
             im.convert("RGB").resize((im.width // 2, im.height // 2), Image.BILINEAR).save(path, quality=95)
-    loader._RESCALED_SEEN.clear()
+    forget("rescaled")
     with pytest.warns(UserWarning, match="decoded 96x48, recorded 192x96: read as a uniformly rescaled copy") as said:
         half = _frame_images(root)
         _frame_images(root)

@@ -29,7 +29,7 @@ WORLD_SIZE = (1600, 900)
 
 
 def full_size_world(root: Path, progress: bool = False) -> Path:
-    """The 1600x900 world of the dry run (generated once; reused when its manifest says the same config)."""
+    """The 1600x900 world of the dry run (generated once, reused while its folder is there)."""
     from smv2d.data.synth.generate import generate
     from smv2d.data.synth.world import WorldConfig
 

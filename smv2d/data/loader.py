@@ -5,7 +5,6 @@ shuffled samples."""
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 from typing import Any, Iterator, Sequence
 
@@ -16,6 +15,7 @@ from PIL import Image, UnidentifiedImageError
 from smv2d.data.base import SceneDataset
 from smv2d.data.sample import CameraView, Frame, Sample
 from smv2d.errors import DataError
+from smv2d.utils.once import warn_once
 
 
 @dataclass(frozen=True)
@@ -74,9 +74,6 @@ class ResizeCrop:
         return self.image(image, full_size)
 
 
-_RESCALED_SEEN: set[tuple[tuple[int, int], tuple[int, int]]] = set()
-
-
 def size_mismatch(decoded: tuple[int, int], recorded: tuple[int, int]) -> str | None:
     """None if an image decoded at ``decoded`` can stand for its record: the same size, or a uniform rescale
     of it (both sides by one factor, to the pixel); otherwise why not."""
@@ -102,11 +99,10 @@ def load_image(path: str, scale: float = 1.0, recorded: tuple[int, int] | None =
                 problem = size_mismatch(full_size, recorded)
                 if problem:
                     raise DataError(f"{path}: {problem} (`smv2d data check` lists every such image)")
-                if (recorded, full_size) not in _RESCALED_SEEN:
-                    _RESCALED_SEEN.add((recorded, full_size))
-                    warnings.warn(f"{path}: decoded {full_size[0]}x{full_size[1]}, recorded {recorded[0]}x{recorded[1]}: "
-                                  "read as a uniformly rescaled copy (intrinsics and boxes as recorded); said once "
-                                  "for every image of these sizes", stacklevel=2)
+                warn_once(("rescaled", recorded, full_size),
+                          f"{path}: decoded {full_size[0]}x{full_size[1]}, recorded {recorded[0]}x{recorded[1]}: read as "
+                          "a uniformly rescaled copy (intrinsics and boxes as recorded); said once for every image "
+                          "of these sizes")
             target = (int(round(recorded[0] * scale)), int(round(recorded[1] * scale)))
             if im.format == "JPEG" and target[0] <= full_size[0] / 2:
                 im.draft("RGB", target)

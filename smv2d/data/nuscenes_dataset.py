@@ -6,7 +6,6 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-import warnings
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -16,6 +15,7 @@ from smv2d.data.base import DEFAULT_RANGE, SceneDataset
 from smv2d.data.classes import CLASS_INDEX, CLASS_NAMES, attribute_for
 from smv2d.data.sample import CameraView, Detections, Frame, GroundTruth
 from smv2d.errors import DataError
+from smv2d.utils.once import warn_once
 from smv2d.geometry import invert_se3, matrix_to_quat_wxyz, rot_z, se3_from_quat, yaw_of
 
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
@@ -144,9 +144,6 @@ def split_scenes(nusc, split: str) -> list[str]:
     raise DataError(f"unknown split {split!r} for {where}; valid: {valid}")
 
 
-_NO_LIDAR_SAID: set[str] = set()
-
-
 def ego_frame_data(sample: dict, where: Path) -> str:
     """The sample_data token whose ego pose is the sample's ego frame: LIDAR_TOP's (as mmdet3d); a camera-only
     copy without LIDAR_TOP records uses its first camera's (CAM_FRONT first), said once per copy."""
@@ -155,10 +152,8 @@ def ego_frame_data(sample: dict, where: Path) -> str:
     channel = next((c for c in CAMERAS if c in sample["data"]), None)
     if channel is None:
         raise DataError(f"{where}: sample {sample['token']!r} has neither a LIDAR_TOP nor a camera sample_data record")
-    if str(where) not in _NO_LIDAR_SAID:
-        _NO_LIDAR_SAID.add(str(where))
-        warnings.warn(f"{where}: sample {sample['token']!r} has no LIDAR_TOP sample_data; its ego frame is the ego "
-                      f"pose of {channel} (said once for this copy)", stacklevel=2)
+    warn_once(("no lidar", str(where)), f"{where}: sample {sample['token']!r} has no LIDAR_TOP sample_data; its ego "
+              f"frame is the ego pose of {channel} (said once for this copy)")
     return sample["data"][channel]
 
 

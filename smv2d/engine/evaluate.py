@@ -108,7 +108,19 @@ def check_evaluable(fmt: str, source) -> None:
         return
     from smv2d.data.av2 import check_maps
 
-    check_maps(source.split_dir, dict.fromkeys(log for log, _ in (key for _, key in source.entries)))
+    check_maps(source.split_dir, source.scenes)  # an AV2 scene is a log
+
+
+def write_reports(out_dir: Path, fmt: str, row: dict, provenance: dict, report: bool,
+                  extra: list[str] | None = None) -> dict[str, float]:
+    """metrics.md / metrics.csv (and, with ``report``, the Table I / III layout); returns the per-class AP."""
+    from smv2d.report.metrics import write_main_table_report, write_metrics
+
+    per_class = {k[3:]: v for k, v in row.items() if k.startswith("AP/")}
+    write_metrics(out_dir, row, provenance, per_class, extra=extra)
+    if report:
+        write_main_table_report(out_dir, fmt, row, provenance)
+    return per_class
 
 
 def official_scores(fmt: str, source, items, out_dir: Path, eval_cfg=None) -> tuple[dict, dict]:
@@ -175,14 +187,7 @@ def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str 
         "frames": "1" if cfg.model.query in ("fixed", "mono") and cfg.model.decoder_frames == "S" else "2",
         **evaluated_classes(fmt, summary),
     }
-    from smv2d.report.metrics import write_metrics
-
-    per_class = {k[3:]: v for k, v in row.items() if k.startswith("AP/")}
-    write_metrics(out_dir, row, provenance, per_class, extra=diagnostics.markdown(diag))
-    if report:
-        from smv2d.report.metrics import write_main_table_report
-
-        write_main_table_report(out_dir, fmt, row, provenance)
+    per_class = write_reports(out_dir, fmt, row, provenance, report, extra=diagnostics.markdown(diag))
     return {"row": row, "per_class": per_class, "provenance": provenance, "out_dir": out_dir, "summary": summary,
             "diagnostics": diag}
 
@@ -215,14 +220,7 @@ def evaluate_results(results: str | Path, cfg: ExperimentConfig, split: str | No
         "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "samples": len(source),
         "method": "external results file", **evaluated_classes(fmt, summary),
     }
-    from smv2d.report.metrics import write_metrics
-
-    per_class = {k[3:]: v for k, v in row.items() if k.startswith("AP/")}
-    write_metrics(out_dir, row, provenance, per_class)
-    if report:
-        from smv2d.report.metrics import write_main_table_report
-
-        write_main_table_report(out_dir, fmt, row, provenance)
+    per_class = write_reports(out_dir, fmt, row, provenance, report)
     return {"row": row, "per_class": per_class, "provenance": provenance, "out_dir": out_dir, "summary": summary}
 
 

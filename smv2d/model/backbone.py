@@ -149,9 +149,14 @@ class ImageBackbone(nn.Module):
         build (e.g. layer4 when stride 32 is not an output) are tolerated."""
         from smv2d.model.mmdet_weights import read_state_dict
 
-        path = Path(path)
-        state = read_state_dict(path)
+        self.load_state(read_state_dict(path), path)
+
+    def load_state(self, state: dict[str, torch.Tensor], path: str | Path) -> dict[str, str]:
+        """``load_pretrained`` on a state dict already read from ``path``; returns file key -> the key of this
+        module it was loaded into (the file's other keys were tolerated and skipped)."""
+        original = {k: k for k in state}
         if any(k.startswith("backbone.") for k in state):
+            original = {k[len("backbone."):]: k for k in state if k.startswith("backbone.")}
             state = {k[len("backbone."):]: v for k, v in state.items() if k.startswith("backbone.")}
         whole = any(k.startswith(("body.", "fpn.")) for k in state)
         target = self if whole else self.body
@@ -173,6 +178,7 @@ class ImageBackbone(nn.Module):
             raise CheckpointError(f"{path}: weights do not match {type(self).__name__} "
                                   f"({'whole backbone' if whole else 'ResNet trunk'}): " + "; ".join(problems))
         target.load_state_dict(state, strict=False)  # num_batches_tracked may be absent either way
+        return {original[k]: ("" if whole else "body.") + k for k in state}
 
 
 def build_backbone(cfg, strides: Sequence[int] = (4, 8, 16, 32)) -> ImageBackbone:

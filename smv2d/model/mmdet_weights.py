@@ -83,18 +83,9 @@ def load_starting_weights(model: nn.Module, path: str | Path) -> list[LoadRecord
     state = read_state_dict(path)
     if is_mmdet_detector(state):
         return load_mmdet_detector(model, state, path)
-    model.backbone.load_pretrained(path)
-    whole = any(k.startswith(("body.", "fpn.")) for k in state)
-    own = model.backbone.state_dict() if whole else model.backbone.body.state_dict()
-    prefix = "backbone." if whole else "backbone.body."
-    out = []
-    for k in state:
-        key = k.removeprefix("backbone.")
-        if key in own:
-            out.append(LoadRecord(k, prefix + key, "loaded"))
-        else:
-            out.append(LoadRecord(k, "", "skipped", "classifier, BN counter or a stage this backbone does not build"))
-    return out
+    loaded = model.backbone.load_state(state, path)
+    return [LoadRecord(k, f"backbone.{loaded[k]}", "loaded") if k in loaded else
+            LoadRecord(k, "", "skipped", "classifier, BN counter or a stage this backbone does not build") for k in state]
 
 
 def _fpn_targets(model: nn.Module) -> dict[int, int]:
