@@ -118,3 +118,43 @@ def test_the_full_image_zncc_refines_the_prior_at_least_as_well_as_the_crops(nus
     assert len(right) == len(crops) >= 10
     assert right.median() < 0.07 and right.median() <= crops.median() + 0.005, (right.median(), crops.median())
     assert right.median() < wrong.median(), (right.median(), wrong.median())
+
+
+def _random_rtsm_inputs(M=12, Mp=9, C=16, r=7):
+    g = torch.Generator().manual_seed(0)
+    def cams(n):
+        K = torch.eye(4).repeat(n, 1, 1)
+        K[:, 0, 0] = K[:, 1, 1] = 5.0
+        K[:, 0, 2] = K[:, 1, 2] = r / 2
+        T = torch.eye(4).repeat(n, 1, 1)
+        T[:, :3, 3] = torch.randn(n, 3, generator=g) * 0.3
+        return K, T
+    (K, T), (Kp, Tp) = cams(M), cams(Mp)
+    A = torch.randn(M, Mp + 1, generator=g).softmax(1)
+    aligned = torch.randn(Mp, 3, generator=g) + torch.tensor([0.0, 0.0, 12.0])
+    feats = torch.randn(M, C, r, r, generator=g, requires_grad=True)
+    previous = torch.randn(Mp, C, r, r, generator=g, requires_grad=True)
+    E = torch.eye(4)
+    E[0, 3] = 0.4
+    return A, aligned, {"features": feats, "Keq": K, "cam_to_ego": T}, previous, Kp, Tp, E
+
+
+def test_correlating_first_computes_the_cost_volume_that_sampling_first_computes():
+    """model.stereo_correlate_first (the reference x source-RoI correlation matrix, sampled at the warped positions)
+    against sampling the C source channels and taking the inner product: same depths, same gradients, for the
+    entire RoI and the RoI centre (Table VII), the paper's and the cosine cost."""
+    for region, cosine in (("roi", False), ("center", False), ("roi", True)):
+        results = []
+        for first in (True, False):
+            torch.manual_seed(0)
+            rtsm = RoITemporalStereo(7, depths=8, region=region, cosine_cost=cosine, readout="expectation",
+                                     correlate_first=first)
+            rtsm.regularizer = RawCost()  # the cost itself reaches the softmax
+            inputs = _random_rtsm_inputs()
+            out = rtsm(*inputs)
+            out["depth"].sum().backward()
+            results.append((out["depth_prob"], inputs[2]["features"].grad, inputs[3].grad))
+        assert results[0][0].std() > 1e-3  # the cost is not flat: the comparison can fail
+        for a, b in zip(*results):
+            torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
+    assert RoITemporalStereo(7).correlate_first  # the default

@@ -168,6 +168,12 @@ class ModelConfig:
     """Speed, same outputs (within float tolerance) and parameters: the cross-attention projects every RoI
     token to K / V once per layer and gathers them per query. False: each query projects its own copy of its
     key set (nn.MultiheadAttention on the gathered keys; kept to measure against, `smv2d bench --compare`)."""
+    stereo_correlate_first: bool = True
+    """Speed, same outputs (within float tolerance) and parameters: RTSM's feature cost correlates every reference
+    pixel with every source-RoI pixel once (an r^2 x r^2 matrix per RoI) and bilinearly samples that matrix at the
+    warped positions (bilinear sampling is linear, so this equals sampling the C-channel source features and taking
+    the inner product). False: sample the C channels at all P x D positions, then multiply (the literal order;
+    kept to measure against, `smv2d bench --compare`)."""
     num_heads: int = 8
     """Attention heads in the decoder."""
     ffn_dims: int = 2048

@@ -141,8 +141,10 @@ class RoITemporalStereo(nn.Module):
                  regularizer: str = "cnn3d", readout: str = "argmax", prior: str = "weighted",
                  eps: float = 1e-6, min_depth: float = 0.5, prior_validity: bool = True, min_window: float = 0.0,
                  lift: str = "center", pixels: bool = False, roi_pooling: bool = False, window: str = "prior",
-                 zncc_logits: bool = False, cosine_cost: bool = False, zncc_only: bool = False, zncc_image: int = 0):
+                 zncc_logits: bool = False, cosine_cost: bool = False, zncc_only: bool = False, zncc_image: int = 0,
+                 correlate_first: bool = True):
         super().__init__()
+        self.correlate_first = correlate_first
         self.roi_size, self.depths, self.alpha = roi_size, depths, alpha
         self.region, self.readout, self.prior, self.eps, self.min_depth = region, readout, prior, eps, min_depth
         self.prior_validity, self.min_window, self.lift, self.pixels = prior_validity, min_window, lift, pixels
@@ -259,8 +261,13 @@ class RoITemporalStereo(nn.Module):
         grid = grid.view(M, P, self.depths, 2)
 
         def inner_product(ref: torch.Tensor, source: torch.Tensor, scale: float | None = None) -> torch.Tensor:
-            sampled = F.grid_sample(source, grid, align_corners=False)  # (M, C', P, D)
             scale = ref.shape[1] ** -0.5 if scale is None else scale
+            if self.correlate_first:  # same values: bilinear sampling is linear, so <f, sample(g, q)> = sample(<f, g>, q)
+                gram = centre_of(ref).transpose(1, 2) @ source.flatten(2)  # (M, P, r*r): every reference x source pixel
+                cost = F.grid_sample(gram.reshape(M * P, 1, r, r), grid.reshape(M * P, 1, self.depths, 2),
+                                     align_corners=False)  # (M*P, 1, 1, D)
+                return (cost.view(M, P, self.depths) * scale).transpose(1, 2)  # (M, D, P)
+            sampled = F.grid_sample(source, grid, align_corners=False)  # (M, C', P, D)
             return ((centre_of(ref)[:, :, :, None] * sampled).sum(dim=1) * scale).transpose(1, 2)  # (M, D, P)
 
         if self.regularizer is None:
