@@ -56,10 +56,10 @@ def test_profiles_scale_rows_and_keep_them_distinct():
     assert scale_image_size("704x256", 0.25) == "192x64" and scale_image_size("1600x640", 0.25) == "416x160"
     assert scale_image_size("1600x640", 1.0) == "1600x640"
     plans = plan([load_spec("detector")], PROFILES["synthetic"], [], Path("w"))["detector"]
-    assert [r.cfg.data.image_size for r in plans] == [(192, 64), (416, 160), (416, 160), (416, 160)]
+    assert [r.cfg.data.image_size for r in plans] == [(192, 64), (416, 160), (416, 160), (416, 160), (416, 160)]
     assert {r.cfg.train.max_iters for r in plans} == {360}
-    assert [r.seed for r in plans] == [0, 0, 0, 1] and plans[-1].is_noise
-    assert len({r.key for r in plans}) == 4
+    assert [r.seed for r in plans] == [0, 0, 0, 1, 2] and plans[-1].is_noise and plans[-2].is_noise
+    assert len({r.key for r in plans}) == 5
     paper = plan([load_spec("detector")], PROFILES["paper"], [], Path("w"))["detector"]
     assert [r.cfg.data.image_size for r in paper] == [(704, 256), (1600, 640), (1600, 640)]
 
@@ -114,6 +114,9 @@ def _spec(tmp_path, body, name="mine"):
     ('[[rows]]\nlabel = "a"\nsett = ["model.fusion=avg"]\n', r"row 1 .*unknown key.*sett"),
     ('colour = 1\n', r"top level: unknown key.*colour"),
     ('[[rows]]\nlabel = "a"\nset = "model.fusion=avg"\n', r"row 1 \('a'\): set = 'model.fusion=avg': expected a list"),
+    ('claims = ["mAP: a > b"]\n[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n', r"claims: .*no row labelled 'b'"),
+    ('claims = ["FPS: a > a"]\n[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n', r"claims: .*METRIC one of .*'mAP', 'NDS'"),
+    ('claims = ["mAP: a = a"]\n[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n', r"claims: .*valid operators"),
 ])
 def test_bad_specs_name_the_file_and_row(tmp_path, body, message):
     with pytest.raises(ConfigError, match=message):
@@ -260,3 +263,64 @@ def test_unwritable_report_and_out_folders_fail_before_any_work(tmp_path, capsys
         assert e.value.code == 1 and f"{option} {blocker}" in err and "cannot write there" in err, err
         assert "unexpected" not in err
     assert not (tmp_path / "w").exists(), "no row was planned into a work dir"
+
+
+@pytest.mark.parametrize("name", SPECS)
+def test_every_claimed_ordering_holds_on_the_papers_own_numbers(name):
+    """Each spec's claims are the paper's: decided on its printed values (no noise) they are all reproduced."""
+    from smv2d.report.ablation import verdict
+
+    spec = load_spec(name)
+    assert len(spec.claims) >= 2
+    for claim in spec.claims:
+        values = {}
+        for row in spec.rows:
+            cell = row.paper[claim.metric]
+            values[row.label] = float(str(cell).strip("~M")) if isinstance(cell, str) else float(cell)
+        assert verdict(claim, values, 0.0)["verdict"] == "reproduced", str(claim)
+
+
+def test_verdicts_compare_the_difference_with_twice_the_seed_noise():
+    from smv2d.ablation.spec import parse_claim
+    from smv2d.report.ablation import verdict
+
+    more, less = parse_claim("mAP: a > b", ["a", "b"], ("mAP",)), parse_claim("mAP: a < b", ["a", "b"], ("mAP",))
+    assert verdict(more, {"a": 14.1, "b": 12.5}, 0.7)["verdict"] == "reproduced"  # 1.6 >= 1.4
+    assert verdict(more, {"a": 14.1, "b": 12.5}, 0.9)["verdict"] == "undecided"  # 1.6 < 1.8
+    assert verdict(more, {"a": 12.5, "b": 14.1}, 0.7)["verdict"] == "reversed"
+    assert verdict(less, {"a": 12.5, "b": 14.1}, 0.7)["verdict"] == "reproduced"
+    assert verdict(more, {"a": 14.1, "b": float("nan")}, 0.7)["verdict"] == "not measured"
+    assert verdict(more, {"a": 14.1, "b": 12.5}, None)["verdict"].startswith("undecided (no seed noise")
+
+
+def test_reports_end_with_a_verdict_per_claim_and_the_index_summarises_them(tmp_path):
+    from smv2d.ablation.runner import plan as make_plan
+    from smv2d.report.ablation import VERDICTS_BEGIN, update_index, verdicts, seed_noise, write_report
+
+    spec = load_spec("fusion")
+    profile = PROFILES["synthetic"]
+    rows = make_plan([spec], profile, [], tmp_path)["fusion"]
+    assert sorted(r.seed for r in rows if r.row.is_base) == [0, 1, 2]  # three seeds measure the noise
+    values = {"avg-fusion": 10.0, "attn-fusion": 11.0, "statistic-gating": 13.0}
+    seeds = {0: 13.0, 1: 12.0, 2: 14.0}  # std 1.0
+    results = {r.key: {"mAP": (seeds[r.seed] if r.row.is_base else values[r.row.label]) / 100, "NDS": 0.2} for r in rows}
+    noise = seed_noise(rows, results, spec.metrics)
+    assert noise["mAP"] == pytest.approx(1.0) and noise["NDS"] == pytest.approx(0.0)
+    found = verdicts(spec, rows, results, noise)
+    assert [v["verdict"] for v in found] == ["undecided", "undecided", "undecided"]  # 13 vs 11: 2 < 2 x 1.0 ... NDS equal
+    results[next(r.key for r in rows if r.row.label == "avg-fusion")]["mAP"] = 0.08
+    found = verdicts(spec, rows, results, noise)
+    assert [v["verdict"] for v in found] == ["undecided", "reproduced", "undecided"]
+    md = write_report(spec, rows, results, {"commit": "x", "profile": "synthetic: t"}, tmp_path)[0].read_text()
+    assert "## Verdicts on the paper's orderings" in md
+    assert "- mAP: attn-fusion > avg-fusion: **reproduced** (11.00 vs 8.00, difference 3.00, noise 1.00)" in md
+    assert "sample standard deviation" in md
+    text = update_index(tmp_path, [(spec, "synthetic", found)]).read_text()
+    assert VERDICTS_BEGIN in text and text.count("[Table V](fusion.md)") == 3
+    query = load_spec("query")
+    other = [{**found[0], "claim": str(c)} for c in query.claims]
+    text = update_index(tmp_path, [(query, "synthetic", other)]).read_text()  # another table's rows are kept
+    assert text.count("[Table V](fusion.md)") == 3 and text.count("[Table IV](query.md)") == 4
+    assert text.index("[Table IV](query.md)") < text.index("[Table V](fusion.md)")
+    text = update_index(tmp_path, [(spec, "synthetic", found[:1])]).read_text()  # a table's rows are replaced
+    assert text.count("[Table V](fusion.md)") == 1 and text.count("[Table IV](query.md)") == 4

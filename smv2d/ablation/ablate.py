@@ -18,7 +18,7 @@ from smv2d.utils.io import check_writable
 from smv2d.ablation.runner import AblationError, dry_run_lines, plan, read_result, run, write_row_configs
 from smv2d.ablation.spec import load_specs
 from smv2d.engine.checkpoint import git_commit
-from smv2d.report.ablation import table_frame, update_index, write_report
+from smv2d.report.ablation import seed_noise, table_frame, update_index, verdicts, write_report
 from smv2d.report.metrics import _fmt
 
 
@@ -77,7 +77,7 @@ def ablate(name: str, profile_name: str = "synthetic", overrides: list[str] | No
     for spec in specs:
         rows = plans[spec.name]
         paths = write_report(spec, rows, results, provenance, report_dir)
-        written.append((spec, profile.name))
+        written.append((spec, profile.name, verdicts(spec, rows, results, seed_noise(rows, results, spec.metrics))))
         _print_table(console, spec, table_frame(spec, rows, results))
         console.print(f"wrote {paths[0]}, {paths[1]}, {paths[2]}", highlight=False)
     update_index(report_dir, written)

@@ -32,10 +32,10 @@ PROFILES: dict[str, Profile] = {p.name: p for p in (
     Profile("paper", "the paper's ablation protocol: nuScenes, R50, 1408x512, S-config, 24 epochs (GPUs)",
             None, ("train.epochs=24",)),
     Profile("synthetic", "CPU: the default synthetic world, the synth-cpu network at 1/4 of the paper's sizes, "
-                         "a fixed schedule; two seeds of the base row measure the noise",
+                         "a fixed schedule; three seeds of the base row measure the noise",
             "synth-cpu", ("data.dataset=synth", "train.max_iters=360", "train.warmup_iters=50",
                           "train.log_interval=20", "train.checkpoint_interval=200", "train.keep_checkpoints=1"),
-            image_scale=0.25, noise_seeds=(0, 1)),
+            image_scale=0.25, noise_seeds=(0, 1, 2)),
     Profile("smoke", "CI: the small synthetic world, a tiny network, a few iterations per row (numbers mean nothing)",
             "synth-cpu", ("data.dataset=synth", "data.synth_world=small", *_TINY, "train.max_iters=4",
                           "train.warmup_iters=2", "train.log_interval=1", "train.checkpoint_interval=4",

@@ -32,7 +32,8 @@ METRICS = ("mAP", "NDS", "Memory", "FPS")
 """Metric columns a spec may ask for: mAP / NDS from the official evaluator, Memory = peak training memory
 (MiB: CUDA max allocated, or the training process's peak RSS on a CPU), FPS = evaluation frames per second."""
 
-SPEC_KEYS = {"table", "title", "base", "metrics", "rows", "description"}
+SPEC_KEYS = {"table", "title", "base", "metrics", "rows", "description", "claims"}
+CLAIM_OPERATORS = (">=", "<=", ">", "<")
 ROW_KEYS = {"label", "set", "paper", "base"}
 
 
@@ -57,6 +58,38 @@ class SpecRow:
 
 
 @dataclass(frozen=True)
+class Claim:
+    """One ordering the paper claims between two rows of its table, e.g. ``mAP: mixed > stereo``."""
+
+    metric: str
+    better: str
+    op: str
+    worse: str
+
+    def __str__(self) -> str:
+        return f"{self.metric}: {self.better} {self.op} {self.worse}"
+
+
+def parse_claim(text: str, labels: list[str], metrics: tuple[str, ...]) -> Claim:
+    """``"METRIC: ROW OP ROW"`` (OP one of >, >=, <, <=; rows by label) -> Claim; ConfigError naming what is wrong."""
+    metric, sep, rest = text.partition(":")
+    metric = metric.strip()
+    if not sep or metric not in metrics:
+        raise ConfigError(f"claim {text!r}: expected \"METRIC: ROW OP ROW\" with METRIC one of the spec's metrics "
+                          f"{list(metrics)}")
+    for op in CLAIM_OPERATORS:
+        if op in rest:
+            a, b = (x.strip() for x in rest.split(op, 1))
+            break
+    else:
+        raise ConfigError(f"claim {text!r}: no comparison; valid operators: {' '.join(CLAIM_OPERATORS)}")
+    for label in (a, b):
+        if label not in labels:
+            raise ConfigError(f"claim {text!r}: no row labelled {label!r}; rows: {labels}")
+    return Claim(metric, a, op, b)
+
+
+@dataclass(frozen=True)
 class AblationSpec:
     name: str
     path: Path
@@ -66,6 +99,9 @@ class AblationSpec:
     metrics: tuple[str, ...]
     rows: tuple[SpecRow, ...]
     description: str = ""
+    claims: tuple[Claim, ...] = ()
+    """The orderings the paper claims (``claims = ["mAP: mixed > stereo", ...]``): each report ends with a
+    verdict per claim."""
 
     @property
     def paper_table(self):
@@ -138,8 +174,15 @@ def load_spec(name_or_path: str | Path) -> AblationSpec:
         rows.append(row)
     if not rows:
         _fail(path, "rows", "a spec needs at least one row")
+    claims = raw.get("claims", [])
+    if not isinstance(claims, list) or not all(isinstance(c, str) for c in claims):
+        _fail(path, "claims", f"{claims!r}: expected a list of \"METRIC: ROW OP ROW\" strings")
+    try:
+        parsed = tuple(parse_claim(c, [r.label for r in rows], tuple(raw["metrics"])) for c in claims)
+    except ConfigError as e:
+        _fail(path, "claims", str(e))
     return AblationSpec(path.stem, path, raw["table"], raw["title"], raw["base"], tuple(raw["metrics"]), tuple(rows),
-                        raw.get("description", ""))
+                        raw.get("description", ""), parsed)
 
 
 def load_specs(name: str) -> list[AblationSpec]:

@@ -47,6 +47,17 @@ class DataConfig:
     synth_world: Literal["default", "small"] = "default"
     """Which embedded world an empty dataroot opens: default (12 scenes x 20 frames, 800x450) or small
     (4 scenes x 6 frames, 400x225; for smoke runs)."""
+    world_ego_speed: float = 8.0
+    """Synthetic world only: mean ego speed in m/s (0 = a parked ego, no temporal baseline). Every `world_*` field
+    changes what the embedded world contains; a world is generated on first use and cached by its parameters."""
+    world_moving_fraction: float = 0.5
+    """Synthetic world only: probability that an object of a class that can move is moving."""
+    world_new_object_rate: float = 0.15
+    """Synthetic world only: fraction of objects that appear mid-scene (no previous frame to match)."""
+    world_occluders: int = 8
+    """Synthetic world only: static unannotated occluders (walls, kiosks, pillars) per scene."""
+    world_seed: int = 0
+    """Synthetic world only: the world's random seed (another seed = another set of scenes)."""
     version: str = "v1.0-trainval"
     """nuScenes version folder under the dataroot (e.g. v1.0-trainval, v1.0-mini, v1.0-synth); unused for AV2."""
     train_split: str = "train"
@@ -67,6 +78,10 @@ class DataConfig:
         _require(w > 0 and h > 0 and w % 32 == 0 and h % 32 == 0, "data.image_size",
                  f"{w}x{h} is not valid: width and height must be positive multiples of 32 (e.g. 704x256)")
         _require(self.num_workers >= 0, "data.num_workers", f"{self.num_workers} must be >= 0")
+        _require(self.world_ego_speed >= 0, "data.world_ego_speed", f"{self.world_ego_speed} must be >= 0 (m/s)")
+        for name in ("world_moving_fraction", "world_new_object_rate"):
+            _require(0.0 <= getattr(self, name) <= 1.0, f"data.{name}", f"{getattr(self, name)} must be in [0, 1]")
+        _require(self.world_occluders >= 0, "data.world_occluders", f"{self.world_occluders} must be >= 0")
         lo, hi = self.point_cloud_range[:3], self.point_cloud_range[3:]
         _require(all(a < b for a, b in zip(lo, hi)), "data.point_cloud_range",
                  f"{list(self.point_cloud_range)}: each minimum must be below its maximum")

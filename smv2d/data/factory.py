@@ -33,6 +33,20 @@ def check_same_classes(trained_on: str, dataset: str, checkpoint) -> None:
                           f"use a {a}-format dataset ({', '.join(k for k, v in SYNTHETIC.items() if v == a)} or {a})")
 
 
+WORLD_KNOBS = {"world_ego_speed": "ego_speed", "world_moving_fraction": "moving_fraction",
+               "world_new_object_rate": "new_object_rate", "world_occluders": "occluders_per_scene", "world_seed": "seed"}
+"""DataConfig fields -> the WorldConfig knobs they set."""
+
+
+def world_config(data: DataConfig):
+    """The embedded world a config opens: the named world (``data.synth_world``) with the ``data.world_*`` knobs."""
+    import dataclasses
+
+    from smv2d.data.default_world import WORLDS
+
+    return dataclasses.replace(WORLDS[data.synth_world], **{w: getattr(data, k) for k, w in WORLD_KNOBS.items()})
+
+
 def resolve_dataroot(data: DataConfig, progress: bool = True) -> tuple[str, Path, str]:
     """(format, dataroot, version). Only the synthetic names open the embedded world; a real format needs its
     dataroot, and the synthetic ones refuse one (it would be ignored)."""
@@ -43,14 +57,18 @@ def resolve_dataroot(data: DataConfig, progress: bool = True) -> tuple[str, Path
                               f"names open the embedded world and take no dataroot; to read a copy on disk (e.g. "
                               f"one written by `smv2d data synth --format {fmt}`) use --dataset {fmt} --dataroot DIR"
                               + (" --version v1.0-synth" if fmt == "nuscenes" else ""))
-        from smv2d.data.default_world import WORLDS, default_world
+        from smv2d.data.default_world import default_world
         from smv2d.data.synth.nuscenes_writer import VERSION
 
         if data.version not in ("", VERSION if fmt == "nuscenes" else ""):
             raise ConfigError(f"data.version = {data.version!r} with data.dataset = {data.dataset}: the embedded "
                               f"world's version is {VERSION if fmt == 'nuscenes' else 'empty (AV2 has none)'}")
 
-        return fmt, default_world(fmt, WORLDS[data.synth_world], progress), VERSION if fmt == "nuscenes" else ""
+        return fmt, default_world(fmt, world_config(data), progress), VERSION if fmt == "nuscenes" else ""
+    changed = [f"data.{k}" for k in WORLD_KNOBS if getattr(data, k) != getattr(DataConfig, k)]
+    if changed:
+        raise ConfigError(f"{', '.join(changed)} set with data.dataset = {data.dataset}: the world_* fields shape the "
+                          "embedded synthetic world only (data.dataset = synth or synth-av2)")
     if not data.dataroot:
         raise ConfigError(f"data.dataroot is empty with data.dataset = {data.dataset}: give --dataroot DIR (the "
                           f"{'nuScenes folder that holds ' + (data.version or '<version>') if fmt == 'nuscenes' else 'AV2 folder that holds the split folders'}), "

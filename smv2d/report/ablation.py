@@ -5,13 +5,14 @@ side), ``reports/<name>.csv`` (one row per run, every metric, the seed), a bar p
 from __future__ import annotations
 
 import math
+import statistics
 from pathlib import Path
 from typing import Any, Mapping
 
 import pandas as pd
 
 from smv2d.ablation.runner import PlannedRow
-from smv2d.ablation.spec import AblationSpec
+from smv2d.ablation.spec import AblationSpec, Claim
 from smv2d.report.metrics import ORACLE_WORDING, _fmt, _markdown
 from smv2d.utils.io import atomic_path, atomic_write_text
 
@@ -42,10 +43,43 @@ def measured_value(result: Mapping[str, Any] | None, metric: str) -> float:
 
 
 def seed_noise(rows: list[PlannedRow], results: Mapping[str, Mapping | None], metrics) -> dict[str, float]:
-    """Half the spread (max - min) / 2 of each metric over the base row's seeds: the +- the report prints."""
+    """The sample standard deviation of each metric over the base row's seeds (at least two): the +- the report
+    prints and the noise its verdicts compare differences with."""
     base = [r for r in rows if r.row.is_base]
     values = {m: [measured_value(results.get(r.key), m) for r in base] for m in metrics}
-    return {m: (max(v) - min(v)) / 2 for m, v in values.items() if len(v) > 1 and not any(math.isnan(x) for x in v)}
+    return {m: statistics.stdev(v) for m, v in values.items() if len(v) > 1 and not any(math.isnan(x) for x in v)}
+
+
+VERDICT_NOISE_FACTOR = 2.0
+"""A claimed ordering is decided when the two rows differ by at least this many seed standard deviations."""
+
+
+def verdict(claim: Claim, values: Mapping[str, float], noise: float | None) -> dict[str, Any]:
+    """reproduced / reversed / undecided for one claimed ordering, from the two rows' measured values and the seed
+    noise (standard deviation) of its metric: decided only where |difference| >= 2 x noise."""
+    a, b = values.get(claim.better, float("nan")), values.get(claim.worse, float("nan"))
+    margin = (a - b) if claim.op in (">", ">=") else (b - a)  # > 0: the claimed direction
+    if math.isnan(margin):
+        outcome = "not measured"
+    elif noise is None or math.isnan(noise):
+        outcome = "undecided (no seed noise measured)"
+    elif abs(margin) < VERDICT_NOISE_FACTOR * noise or margin == 0:
+        outcome = "undecided"
+    else:
+        outcome = "reproduced" if margin > 0 else "reversed"
+    return {"claim": str(claim), "metric": claim.metric, "a": a, "b": b, "difference": a - b, "noise": noise,
+            "verdict": outcome}
+
+
+def verdicts(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[str, Mapping | None],
+             noise: Mapping[str, float]) -> list[dict[str, Any]]:
+    """One verdict per claim of the spec, from the rows' measured values (the seed-0 run of each row, as in the
+    table) and the base row's seed noise."""
+    out = []
+    for claim in spec.claims:
+        values = {r.row.label: measured_value(results.get(r.key), claim.metric) for r in rows if not r.is_noise}
+        out.append(verdict(claim, values, noise.get(claim.metric)))
+    return out
 
 
 def table_frame(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[str, Mapping | None]) -> pd.DataFrame:
@@ -138,9 +172,9 @@ def write_report(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[st
     lines += [MEASURED_HOW[m] for m in spec.metrics if m in MEASURED_HOW] + ([""] if set(spec.metrics) & set(MEASURED_HOW) else [])
     if noise:
         seeds = sorted({r.seed for r in rows if r.row.is_base})
-        lines += [f"Seed noise (the default row trained with seeds {', '.join(map(str, seeds))}; half the spread): "
-                  + ", ".join(f"{m} +-{v:.2f}" for m, v in noise.items())
-                  + ". Differences between rows smaller than about twice this are not meaningful.", ""]
+        lines += [f"Seed noise (the default row trained with seeds {', '.join(map(str, seeds))}; sample standard "
+                  "deviation): " + ", ".join(f"{m} +-{v:.2f}" for m, v in noise.items())
+                  + ". Differences between rows smaller than twice this are not meaningful.", ""]
     else:
         lines += ["Seed noise: not measured in this profile.", ""]
     timing = [(r.row.label + (f" (seed {r.seed})" if r.is_noise else ""), (results.get(r.key) or {}).get("wall_s"))
@@ -154,9 +188,24 @@ def write_report(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[st
                   f"{table.title} ({spec.name}), profile {profile}: bars = ours (seed noise as error bars), "
                   "diamonds = paper (nuScenes val)", noise)
     lines += [f"![{table.title}](figures/{figure.name})", ""]
+    lines += verdict_lines(verdicts(spec, rows, results, noise))
     md = atomic_write_text(out_dir / f"{spec.name}.md", "\n".join(lines))
     csv = atomic_write_text(out_dir / f"{spec.name}.csv", csv_frame(spec, rows, results, str(provenance.get("profile"))).to_csv(index=False))
     return md, csv, figure
+
+
+def verdict_lines(found: list[dict[str, Any]]) -> list[str]:
+    """The report's closing section: one line per claimed ordering, with the numbers it was decided on."""
+    if not found:
+        return []
+    lines = ["## Verdicts on the paper's orderings", "",
+             f"reproduced / reversed: the two rows differ by at least {VERDICT_NOISE_FACTOR:g}x the seed noise (standard "
+             "deviation of the default row) in the claimed / the opposite direction; undecided: by less.", ""]
+    for v in found:
+        noise = "not measured" if v["noise"] is None else f"{v['noise']:.2f}"
+        lines.append(f"- {v['claim']}: **{v['verdict']}** ({v['a']:.2f} vs {v['b']:.2f}, difference {v['difference']:.2f}, "
+                     f"noise {noise})")
+    return lines + [""]
 
 
 def _roman(numeral: str) -> int:
@@ -170,22 +219,51 @@ def _roman(numeral: str) -> int:
     return total
 
 
-def update_index(out_dir: Path, entries: list[tuple[AblationSpec, str]]) -> Path:
-    """Insert / refresh the ablation lines of ``reports/README.md`` (between markers; the rest is kept)."""
+VERDICTS_BEGIN, VERDICTS_END = "<!-- verdicts:begin -->", "<!-- verdicts:end -->"
+
+
+def _between(text: str, begin: str, end: str, heading: str) -> tuple[str, str, str]:
+    """(before, block, after) around the marked block; a missing block goes at the end under ``heading``."""
+    if begin in text and end in text:
+        head, rest = text.split(begin, 1)
+        block, tail = rest.split(end, 1)
+        return head, block, tail
+    return text.rstrip("\n") + f"\n\n{heading}\n\n", "", "\n"
+
+
+def update_index(out_dir: Path, entries: list[tuple]) -> Path:
+    """Insert / refresh the ablation lines of ``reports/README.md`` (between markers; the rest is kept), and the
+    table of every claimed ordering's verdict (entries: (spec, profile[, verdicts])); other tables' lines stay."""
     path = Path(out_dir) / "README.md"
     text = path.read_text() if path.exists() else "# Reports\n"
+    head, block, tail = _between(text, INDEX_BEGIN, INDEX_END, "## Ablations (paper Tables IV-VIII)")
     existing: dict[str, str] = {}
-    if INDEX_BEGIN in text and INDEX_END in text:
-        head, rest = text.split(INDEX_BEGIN, 1)
-        block, tail = rest.split(INDEX_END, 1)
-        for line in block.splitlines():
-            if line.startswith("- [Table"):
-                existing[line.split("](", 1)[1].split(".md", 1)[0]] = line
-    else:
-        head, tail = text.rstrip("\n") + "\n\n## Ablations (paper Tables IV-VIII)\n\n", "\n"
-    for spec, profile in entries:
+    for line in block.splitlines():
+        if line.startswith("- [Table"):
+            existing[line.split("](", 1)[1].split(".md", 1)[0]] = line
+    for spec, profile, *_ in entries:
         existing[spec.name] = (f"- [{spec.paper_table.title}: {spec.title}]({spec.name}.md) "
                                f"([csv]({spec.name}.csv), [plot](figures/ablation_{spec.name}.png)), profile {profile}")
     order = sorted(existing, key=lambda n: (_roman(existing[n].split("[Table ", 1)[-1].split(":", 1)[0]), n))
-    block = "\n".join(existing[n] for n in order)
-    return atomic_write_text(path, f"{head}{INDEX_BEGIN}\n{block}\n{INDEX_END}{tail}")
+    text = f"{head}{INDEX_BEGIN}\n" + "\n".join(existing[n] for n in order) + f"\n{INDEX_END}{tail}"
+    found = [e for e in entries if len(e) > 2 and e[2]]
+    if not found:
+        return atomic_write_text(path, text)
+    head, block, tail = _between(text, VERDICTS_BEGIN, VERDICTS_END, "## Verdicts on the paper's orderings")
+    rows: dict[tuple[str, str], str] = {}
+    for line in block.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) >= 7 and cells[0].startswith("[Table"):
+            rows[(cells[0], cells[1])] = line
+    for spec, profile, claims in found:
+        table = f"[{spec.paper_table.title}]({spec.name}.md)"
+        for key in [k for k in rows if k[0] == table]:
+            del rows[key]
+        for v in claims:
+            noise = "-" if v["noise"] is None else f"{v['noise']:.2f}"
+            rows[(table, v["claim"])] = (f"| {table} | {v['claim']} | {v['a']:.2f} | {v['b']:.2f} | "
+                                         f"{noise} | **{v['verdict']}** | {profile} |")
+    order = sorted(rows, key=lambda k: (_roman(k[0].split("[Table ", 1)[-1].split("]", 1)[0]), k[0]))
+    lines = ["| table | claimed ordering (paper) | ours: first row | ours: second row | seed noise (std) | verdict | profile |",
+             "|---|---|---|---|---|---|---|", *(rows[k] for k in order)]
+    return atomic_write_text(path, f"{head}{VERDICTS_BEGIN}\n" + "\n".join(lines) + f"\n{VERDICTS_END}{tail}")
