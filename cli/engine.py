@@ -82,7 +82,7 @@ def evaluate(
 
 
 def ablate(
-    name: str = typer.Argument(..., help="An ablation under ablations/ (query, fusion, matching, region, detector), all, or a spec .toml."),
+    name: str = typer.Argument(..., help="An ablation under ablations/ (the paper tables query, fusion, matching, region, detector; the probes, ours: probe_ego_speed, probe_moving, probe_new_objects, probe_occluders), all (the five tables), probes, or a spec .toml."),
     profile: str = typer.Option("synthetic", "--profile", "-p", help="paper (nuScenes, 24 epochs; GPUs), synthetic (CPU, minutes per row) or smoke (CI, seconds per row)."),
     overrides: Optional[List[str]] = SetOption,
     dataset: Optional[str] = DatasetOption,

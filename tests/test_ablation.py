@@ -27,8 +27,15 @@ def run_cli(argv, capsys):
     return e.value.code or 0, out, err
 
 
+PROBES = ("probe_ego_speed", "probe_moving", "probe_new_objects", "probe_occluders")
+
+
 def test_one_spec_per_table():
-    assert set(available()) == set(SPECS)
+    assert set(available()) == set(SPECS) | set(PROBES)
+    from smv2d.ablation.spec import load_specs
+
+    assert [s.name for s in load_specs("all")] == list(SPECS)  # the paper's tables, in table order
+    assert [s.name for s in load_specs("probes")] == sorted(PROBES)
 
 
 @pytest.mark.parametrize("name", SPECS)
@@ -324,3 +331,49 @@ def test_reports_end_with_a_verdict_per_claim_and_the_index_summarises_them(tmp_
     assert text.index("[Table IV](query.md)") < text.index("[Table V](fusion.md)")
     text = update_index(tmp_path, [(spec, "synthetic", found[:1])]).read_text()  # a table's rows are replaced
     assert text.count("[Table V](fusion.md)") == 1 and text.count("[Table IV](query.md)") == 4
+
+
+def test_probes_cross_their_knob_with_their_arms():
+    spec = load_spec("probe_moving")
+    assert spec.knob == "data.world_moving_fraction" and len(spec.rows) == len(spec.values) * len(spec.arms) == 15
+    assert [r.label for r in spec.rows if r.is_base] == ["world_moving_fraction=0.5 / mixed"]
+    assert spec.gains == (("mixed", "mono"), ("mixed, ego-only warp", "mono"))
+    rows = plan([spec], PROFILES["synthetic"], [], Path("w"))["probe_moving"]
+    cfgs = {(r.cfg.data.world_moving_fraction, r.cfg.model.query, r.cfg.model.motion_compensation) for r in rows}
+    assert len(cfgs) == 15 and len({r.key for r in rows}) == 17  # + two noise seeds of the base row
+    ego = load_spec("probe_ego_speed")
+    assert 0.0 in ego.values  # a parked ego: no temporal baseline
+
+
+@pytest.mark.parametrize("values, gains, extra, message", [
+    ("[0.0, 4.0]", "mixed - mono", "", r"values: .*must include the base preset's data.world_ego_speed = 8.0"),
+    ("[8.0]", "mixed - mono", "", r"values: .*at least two values"),
+    ("[8.0, -1.0]", "mixed - mono", "", r"knob: .*world_ego_speed.*must be >= 0"),
+    ("[8.0, 4.0]", "mixed - fixed", "", r"gains: 'mixed - fixed'.*arms \['mixed', 'mono'\]"),
+    ("[8.0, 4.0]", "mixed - mono", "colour = 1\n", r"unknown key.*colour"),
+])
+def test_bad_probes_name_the_file_and_field(tmp_path, values, gains, extra, message):
+    path = tmp_path / "probe.toml"
+    path.write_text(f'probe = "p"\ntitle = "t"\nbase = "synth-cpu"\nmetrics = ["mAP"]\nknob = "data.world_ego_speed"\n'
+                    f'values = {values}\ngains = ["{gains}"]\n{extra}'
+                    'arms = [{ label = "mixed", set = [] }, { label = "mono", set = ["model.query=mono"] }]\n')
+    with pytest.raises(ConfigError, match=message):
+        load_spec(path)
+
+
+def test_probe_ego_speed_smoke_writes_its_report(tmp_path, capsys):
+    """CI's smoke run of a probe: every ego speed trains both arms on its own world, the report has a row per
+    speed with the gain, the plot, and the index lists it after the paper's tables."""
+    work, reports = tmp_path / "work", tmp_path / "reports"
+    ablate("probe_ego_speed", "smoke", work_dir=work, report_dir=reports, jobs=2, progress=False)
+    assert "Probe (ours): Stereo gain" in capsys.readouterr().out
+    md = (reports / "probe_ego_speed.md").read_text()
+    assert "## Provenance" in md and "smoke" in md and "mAP gain mixed - mono" in md
+    csv = pd.read_csv(reports / "probe_ego_speed.csv")
+    assert sorted(set(csv["value"])) == [0.0, 4.0, 8.0, 12.0] and set(csv["arm"]) == {"mixed", "mono"}
+    assert pd.to_numeric(csv["ours_mAP"]).notna().all()
+    worlds = csv.groupby("value")["dataset"].nunique()
+    assert (worlds == 1).all() and csv["dataset"].nunique() == 4  # both arms on one world per speed, a world per speed
+    assert (reports / "figures" / "probe_ego_speed.png").stat().st_size > 10_000
+    index = (reports / "README.md").read_text()
+    assert "[Probe (ours): Stereo gain" in index

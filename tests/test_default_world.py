@@ -51,3 +51,34 @@ def test_synth_preset_opens_the_default_world(monkeypatch):
     cfg = PRESETS["synth-cpu"]
     ds = build_dataset(cfg.data, cfg.data.val_split, progress=False)
     assert len(ds) == 2 and ds[1].previous is not None
+
+
+def test_world_knobs_are_config_fields_and_each_world_is_cached_by_them(tmp_path, monkeypatch):
+    """data.world_* reshape the embedded world (a row's config hash covers its world); the defaults open the
+    default world itself (no regeneration); a real dataset refuses them; bad values name the field."""
+    import dataclasses
+
+    import numpy as np
+
+    from smv2d.config import apply_overrides
+    from smv2d.config.schema import DataConfig
+    from smv2d.data.factory import resolve_dataroot, world_config
+    from smv2d.data.synth.world import simulate_scene
+    from smv2d.errors import ConfigError
+
+    assert world_config(DataConfig(dataset="synth")) == dw.DEFAULT_WORLD
+    parked = world_config(DataConfig(dataset="synth", synth_world="small", world_ego_speed=0.0, world_occluders=0))
+    assert parked.ego_speed == 0.0 and parked.occluders_per_scene == 0 and parked.scenes == dw.SMALL_WORLD.scenes
+    scene = simulate_scene(parked, 0)
+    assert np.allclose(scene.ego_to_world[:, :3, 3], scene.ego_to_world[0, :3, 3]) and not scene.occluders
+    moving = simulate_scene(dataclasses.replace(parked, ego_speed=8.0), 0)
+    assert np.linalg.norm(moving.ego_to_world[-1, :3, 3] - moving.ego_to_world[0, :3, 3]) > 5.0
+    assert dw.default_world_path("nuscenes", parked) != dw.default_world_path("nuscenes", dw.SMALL_WORLD)
+    cfg = apply_overrides(PRESETS["synth-cpu"], ["data.world_ego_speed=0"])
+    from smv2d.ablation.runner import config_key
+
+    assert config_key(cfg) != config_key(PRESETS["synth-cpu"])
+    with pytest.raises(ConfigError, match=r"data.world_ego_speed set with data.dataset = nuscenes.*synth"):
+        resolve_dataroot(DataConfig(dataset="nuscenes", dataroot=str(tmp_path), version="v1.0-mini", world_ego_speed=0.0))
+    with pytest.raises(ConfigError, match=r"data.world_moving_fraction.*1.5 must be in \[0, 1\]"):
+        apply_overrides(PRESETS["synth-cpu"], ["data.world_moving_fraction=1.5"])

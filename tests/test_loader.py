@@ -119,3 +119,21 @@ def test_reduced_jpeg_decode_matches_the_full_decode(train, tmp_path):
     assert 0 < np.abs(fast - slow).mean() < 2.5  # grey levels of 255 (1.5 on this 192x96 world; 0.2 at 800x450)
     assert load_image(str(tmp_path / "a.png"), rc.scale)[0].size == size
     assert load_image(path, 0.8)[0].size == size
+
+
+def test_the_image_cache_returns_what_decoding_gives_within_its_budget(train):
+    """data.image_cache_mb (ours, speed): the same items, cached or not; a hit is the same tensor as a fresh decode;
+    the least recently used images leave first when the budget is full."""
+    plain = TorchDataset(train, (352, 128), previous_images=True)
+    cached = TorchDataset(train, (352, 128), previous_images=True, image_cache_mb=64)
+    small = TorchDataset(train, (352, 128), previous_images=True, image_cache_mb=1)
+    for i in (1, 2, 1):
+        a, b, c = plain[i], cached[i], small[i]
+        for frame in ("current", "previous"):
+            assert torch.equal(a[frame]["images"], b[frame]["images"]) and torch.equal(a[frame]["images"], c[frame]["images"])
+    views = len(a["current"]["images"])
+    # item 1: its frame and the previous one decoded; item 2: its previous frame is item 1's; item 1 again: all hits
+    assert (cached.cache.misses, cached.cache.hits) == (3 * views, 3 * views)
+    per_image = 3 * 352 * 128
+    assert small.cache.used == per_image * len(small.cache.items) and len(small.cache.items) == 2**20 // per_image
+    assert TorchDataset(train, (352, 128)).cache is None  # the default: off

@@ -16,9 +16,10 @@ from rich.table import Table
 from smv2d.ablation.profiles import get_profile
 from smv2d.utils.io import check_writable
 from smv2d.ablation.runner import AblationError, dry_run_lines, plan, read_result, run, write_row_configs
-from smv2d.ablation.spec import load_specs
+from smv2d.ablation.spec import ProbeSpec, load_specs
 from smv2d.engine.checkpoint import git_commit
 from smv2d.report.ablation import seed_noise, table_frame, update_index, verdicts, write_report
+from smv2d.report.probe import probe_frame, write_probe_report
 from smv2d.report.metrics import _fmt
 
 
@@ -76,9 +77,15 @@ def ablate(name: str, profile_name: str = "synthetic", overrides: list[str] | No
     written = []
     for spec in specs:
         rows = plans[spec.name]
-        paths = write_report(spec, rows, results, provenance, report_dir)
-        written.append((spec, profile.name, verdicts(spec, rows, results, seed_noise(rows, results, spec.metrics))))
-        _print_table(console, spec, table_frame(spec, rows, results))
+        if isinstance(spec, ProbeSpec):
+            paths = write_probe_report(spec, rows, results, provenance, report_dir)
+            written.append((spec, profile.name))
+            _print_table(console, f"Probe (ours): {spec.title}", probe_frame(spec, rows, results), ())
+        else:
+            paths = write_report(spec, rows, results, provenance, report_dir)
+            written.append((spec, profile.name, verdicts(spec, rows, results, seed_noise(rows, results, spec.metrics))))
+            _print_table(console, f"{spec.paper_table.title}: {spec.title}", table_frame(spec, rows, results),
+                         spec.label_columns)
         console.print(f"wrote {paths[0]}, {paths[1]}, {paths[2]}", highlight=False)
     update_index(report_dir, written)
     missing = [f"{r.spec}: {r.row.label}" for rows in plans.values() for r in rows if results[r.key] is None]
@@ -89,10 +96,10 @@ def ablate(name: str, profile_name: str = "synthetic", overrides: list[str] | No
     return {"plans": plans, "results": results}
 
 
-def _print_table(console: Console, spec, frame) -> None:
-    table = Table(title=f"{spec.paper_table.title}: {spec.title}")
+def _print_table(console: Console, title: str, frame, label_columns) -> None:
+    table = Table(title=title)
     for c in frame.columns:
-        table.add_column(c, justify="left" if c in spec.label_columns else "right")
+        table.add_column(c, justify="left" if c in label_columns else "right")
     for _, rec in frame.iterrows():
         table.add_row(*(_fmt(v) for v in rec.tolist()))
     console.print(table)

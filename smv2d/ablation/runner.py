@@ -31,12 +31,10 @@ from smv2d.ablation.profiles import Profile, scale_image_size
 from smv2d.ablation.spec import AblationSpec, SpecRow
 from smv2d.config import ExperimentConfig, apply_overrides, get_preset, to_dict, to_toml
 from smv2d.config.io import _toml_value
+from smv2d.config.schema import BOOKKEEPING
 from smv2d.errors import SMV2DError
 from smv2d.utils.io import atomic_write_text
 
-BOOKKEEPING = {("train", "log_interval"), ("train", "checkpoint_interval"), ("train", "keep_checkpoints"),
-               ("data", "num_workers")}
-"""Fields that do not change what is trained: left out of a row's hash."""
 
 KNOWN_TRAIN_SAMPLES = {("nuscenes", "v1.0-trainval", "train"): 28130, ("nuscenes", "v1.0-mini", "mini_train"): 323}
 """Keyframes of the official training splits (nuScenes devkit), to count the iterations of epoch-based rows."""
@@ -91,6 +89,11 @@ def config_key(cfg: ExperimentConfig) -> str:
     default, d = to_dict(ExperimentConfig()), to_dict(cfg)
     changed = {f"{section}.{k}": v for section in ("data", "model", "train", "eval") for k, v in d[section].items()
                if (section, k) not in BOOKKEEPING and default[section][k] != v}
+    from smv2d.data.factory import SYNTHETIC
+    from smv2d.data.synth.world import GENERATOR_VERSION
+
+    if cfg.data.dataset in SYNTHETIC and GENERATOR_VERSION != "1":  # another world: other runs (version 1 keys kept)
+        changed["world.generator_version"] = GENERATOR_VERSION
     return hashlib.sha256(json.dumps(changed, sort_keys=True).encode()).hexdigest()[:12]
 
 

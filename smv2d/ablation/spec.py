@@ -117,17 +117,19 @@ def _fail(path: Path, where: str, message: str) -> None:
     raise ConfigError(f"{path}: {where}: {message}")
 
 
-def load_spec(name_or_path: str | Path) -> AblationSpec:
+def load_spec(name_or_path: str | Path) -> "AblationSpec | ProbeSpec":
     """A spec by name (``ablations/<name>.toml``) or by path; every field is checked, errors name the file and row."""
     text = str(name_or_path)
     path = Path(text) if text.endswith(".toml") else ablations_dir() / f"{text}.toml"
     if not path.is_file():
         valid = ", ".join(available()) or "(none found)"
-        raise ConfigError(f"unknown ablation {text!r} (no file {path}); valid ablations: {valid}, all, or a .toml spec path")
+        raise ConfigError(f"unknown ablation {text!r} (no file {path}); valid ablations: {valid}, all, probes, or a .toml spec path")
     try:
         raw = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    if "probe" in raw:
+        return _load_probe(path, raw)
     unknown = set(raw) - SPEC_KEYS
     if unknown:
         _fail(path, "top level", f"unknown key(s) {sorted(unknown)}; valid keys: {sorted(SPEC_KEYS)}")
@@ -185,8 +187,93 @@ def load_spec(name_or_path: str | Path) -> AblationSpec:
                         raw.get("description", ""), parsed)
 
 
-def load_specs(name: str) -> list[AblationSpec]:
-    """``all`` = every spec under ``ablations/`` in table order; otherwise the one named."""
-    if name == "all":
-        return sorted((load_spec(n) for n in available()), key=lambda s: s.table)
+PROBE_KEYS = {"probe", "title", "base", "metrics", "knob", "values", "arms", "gains", "description"}
+
+
+@dataclass(frozen=True)
+class ProbeSpec:
+    """Ours, beyond the paper: a probe sweeps one knob (typically of the synthetic world, ``data.world_*``) over
+    ``values`` and trains every ``arm`` (e.g. mixed and mono queries) at each value, to show how a ``gain``
+    (arm minus arm, e.g. the stereo gain mixed - mono) depends on the knob. Its rows are value x arm; the base
+    row (the knob at the base preset's value, first arm) also runs the profile's noise seeds."""
+
+    name: str
+    path: Path
+    title: str
+    base: str
+    metrics: tuple[str, ...]
+    knob: str
+    values: tuple[Any, ...]
+    arms: tuple[SpecRow, ...]
+    gains: tuple[tuple[str, str], ...]
+    rows: tuple[SpecRow, ...]
+    description: str = ""
+    table = None
+    claims: tuple[Claim, ...] = ()
+
+
+def _load_probe(path: Path, raw: dict[str, Any]) -> ProbeSpec:
+    unknown = set(raw) - PROBE_KEYS
+    if unknown:
+        _fail(path, "top level", f"unknown key(s) {sorted(unknown)}; valid keys of a probe: {sorted(PROBE_KEYS)}")
+    for key in ("title", "base", "metrics", "knob", "values", "arms", "gains"):
+        if key not in raw:
+            _fail(path, "top level", f"missing key {key!r}")
+    bad = [m for m in raw["metrics"] if m not in METRICS]
+    if bad or not raw["metrics"]:
+        _fail(path, "metrics", f"{bad or 'empty'}: valid metrics are {list(METRICS)}")
+    try:
+        base_cfg = get_preset(raw["base"])
+    except ConfigError as e:
+        _fail(path, "base", str(e))
+    knob, values = raw["knob"], raw["values"]
+    if not isinstance(values, list) or len(values) < 2:
+        _fail(path, "values", f"{values!r}: a probe needs a list of at least two values of {knob}")
+    section, _, field_name = knob.partition(".")
+    try:
+        default = getattr(getattr(base_cfg, section), field_name)
+        for v in values:
+            apply_overrides(base_cfg, [f"{knob}={v}"])
+    except (ConfigError, AttributeError) as e:
+        _fail(path, "knob", f"{knob} = {values}: {e}")
+    if default not in values:
+        _fail(path, "values", f"{values} must include the base preset's {knob} = {default} (its row measures the seed noise)")
+    arms = []
+    for i, a in enumerate(raw["arms"], 1):
+        if set(a) - {"label", "set"} or "label" not in a or not isinstance(a.get("set"), list):
+            _fail(path, f"arm {i}", 'an arm is { label = "...", set = ["section.field=value", ...] } (set may be [])')
+        arms.append(SpecRow(a["label"], tuple(a["set"])))
+    labels = [a.label for a in arms]
+    gains = []
+    for g in raw["gains"]:
+        a, sep, b = str(g).partition(" - ")
+        if not sep or a.strip() not in labels or b.strip() not in labels:
+            _fail(path, "gains", f"{g!r}: expected \"ARM - ARM\" with arms {labels}")
+        gains.append((a.strip(), b.strip()))
+    rows = []
+    seen: dict[Any, str] = {}
+    for v in values:
+        for i, arm in enumerate(arms):
+            label = f"{field_name}={v} / {arm.label}"
+            overrides = (f"{knob}={v}", *arm.overrides)
+            try:
+                cfg = apply_overrides(base_cfg, overrides)
+            except ConfigError as e:
+                _fail(path, f"arm {arm.label!r} at {knob} = {v}", str(e))
+            if cfg in seen:
+                _fail(path, f"arm {arm.label!r} at {knob} = {v}", f"resolves to the same config as {seen[cfg]!r}")
+            seen[cfg] = label
+            rows.append(SpecRow(label, overrides, {}, v == default and i == 0))
+    return ProbeSpec(path.stem, path, raw["title"], raw["base"], tuple(raw["metrics"]), knob, tuple(values),
+                     tuple(arms), tuple(gains), tuple(rows), raw.get("description", ""))
+
+
+def load_specs(name: str) -> list[AblationSpec | ProbeSpec]:
+    """``all`` = the paper's tables (every table spec under ``ablations/``, in table order); ``probes`` = every
+    probe (ours); otherwise the one named."""
+    if name in ("all", "probes"):
+        loaded = [load_spec(n) for n in available()]
+        if name == "all":
+            return sorted((s for s in loaded if isinstance(s, AblationSpec)), key=lambda s: s.table)
+        return [s for s in loaded if isinstance(s, ProbeSpec)]
     return [load_spec(name)]

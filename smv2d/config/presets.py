@@ -77,6 +77,7 @@ _SYNTH_CPU = {
     "data.val_split": "synth_val",
     "data.image_size": (352, 128),
     "data.num_workers": 0,
+    "data.image_cache_mb": 512,  # ours (speed): the world's ~1440 network-input images stay decoded (~200 MB)
     "model.backbone": "resnet18",
     "model.frozen_stages": 0,
     "model.frozen_bn": False,

@@ -70,6 +70,11 @@ class DataConfig:
     """Keep the bottom of the resized image when cropping to the input aspect (the road), as PETR/MV2D do."""
     num_workers: int = 4
     """DataLoader worker processes (0 loads in the main process)."""
+    image_cache_mb: int = 0
+    """Ours (speed, the same pixels): keep up to this many MB of decoded, resized network-input images in RAM during
+    training (per loading process; resize and crop are deterministic, so a hit is what decoding again gives), as
+    detection trainers' `cache = ram` option; 0 = decode every time. Useful where the training set fits (the
+    synthetic world at 352x128: about 200 MB)."""
     point_cloud_range: tuple[float, float, float, float, float, float] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
     """Ego-frame box (x_min, y_min, z_min, x_max, y_max, z_max) in metres used to normalise reference points."""
 
@@ -78,6 +83,7 @@ class DataConfig:
         _require(w > 0 and h > 0 and w % 32 == 0 and h % 32 == 0, "data.image_size",
                  f"{w}x{h} is not valid: width and height must be positive multiples of 32 (e.g. 704x256)")
         _require(self.num_workers >= 0, "data.num_workers", f"{self.num_workers} must be >= 0")
+        _require(self.image_cache_mb >= 0, "data.image_cache_mb", f"{self.image_cache_mb} must be >= 0 (0 = off)")
         _require(self.world_ego_speed >= 0, "data.world_ego_speed", f"{self.world_ego_speed} must be >= 0 (m/s)")
         for name in ("world_moving_fraction", "world_new_object_rate"):
             _require(0.0 <= getattr(self, name) <= 1.0, f"data.{name}", f"{getattr(self, name)} must be in [0, 1]")
@@ -432,6 +438,11 @@ class ExperimentConfig:
         _require(bool(self.name) and all(c.isalnum() or c in "-_." for c in self.name), "name",
                  f"{self.name!r} must be non-empty and use only letters, digits, '-', '_' and '.' (it names the work dir)")
 
+
+BOOKKEEPING: frozenset[tuple[str, str]] = frozenset({
+    ("train", "log_interval"), ("train", "checkpoint_interval"), ("train", "keep_checkpoints"),
+    ("data", "num_workers"), ("data", "image_cache_mb")})
+"""(section, field)s that do not change what is trained: free to differ on a resume, left out of a run's hash."""
 
 SECTIONS: dict[str, type] = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig, "eval": EvalConfig}
 

@@ -5,6 +5,8 @@ shuffled samples."""
 
 from __future__ import annotations
 
+import collections
+
 from dataclasses import dataclass
 from typing import Any, Iterator, Sequence
 
@@ -113,14 +115,46 @@ def load_image(path: str, scale: float = 1.0, recorded: tuple[int, int] | None =
         raise DataError(f"{path}: image unreadable: {e}") from None
 
 
-def frame_tensors(frame: Frame, size: tuple[int, int], crop_bottom: bool, with_images: bool = True) -> dict[str, Any]:
+class ImageCache:
+    """Ours (speed, the same pixels): the network-input images (uint8, after resize and crop) of the most recently
+    read files, up to ``megabytes``; the least recently used go first. Resize and crop are deterministic (no
+    augmentation), so a hit returns exactly what decoding again would. Lives in the loading process (with
+    DataLoader workers, each has its own for one epoch)."""
+
+    def __init__(self, megabytes: int):
+        self.budget, self.used, self.hits, self.misses = megabytes * 2**20, 0, 0, 0
+        self.items: collections.OrderedDict[tuple, torch.Tensor] = collections.OrderedDict()
+
+    def get(self, path: str, rc: "ResizeCrop") -> torch.Tensor:
+        key = (path, rc)
+        found = self.items.get(key)
+        if found is not None:
+            self.hits += 1
+            self.items.move_to_end(key)
+            return found
+        self.misses += 1
+        image = torch.from_numpy(np.array(rc.load(path))).permute(2, 0, 1).contiguous()
+        size = image.numel()
+        if size <= self.budget:
+            self.items[key] = image
+            self.used += size
+            while self.used > self.budget:
+                _, old = self.items.popitem(last=False)
+                self.used -= old.numel()
+        return image
+
+
+def frame_tensors(frame: Frame, size: tuple[int, int], crop_bottom: bool, with_images: bool = True,
+                  cache: ImageCache | None = None) -> dict[str, Any]:
     """Images (N, 3, H, W) uint8, intrinsics (N, 3, 3), camera->ego (N, 4, 4) and the frame's pose and time."""
     images, Ks, transforms = [], [], []
     for cam in frame.cameras:
         rc = ResizeCrop.fit(cam.image_size, size, crop_bottom, float(cam.K[1, 2]))
         Ks.append(rc.intrinsics(cam.K))
         transforms.append(rc)
-        if with_images:
+        if with_images and cache is not None:
+            images.append(cache.get(cam.image_path, rc))
+        elif with_images:
             im = rc.load(cam.image_path)
             images.append(torch.from_numpy(np.array(im)).permute(2, 0, 1))
     out = {
@@ -162,8 +196,9 @@ class TorchDataset(torch.utils.data.Dataset):
     calibration are always included (streaming mode only needs those)."""
 
     def __init__(self, source: SceneDataset, image_size: tuple[int, int], crop_bottom: bool = True,
-                 previous_images: bool = False, previous_history: bool = False):
+                 previous_images: bool = False, previous_history: bool = False, image_cache_mb: int = 0):
         self.source = source
+        self.cache = ImageCache(image_cache_mb) if image_cache_mb > 0 else None
         self.image_size = tuple(image_size)
         self.crop_bottom = crop_bottom
         self.previous_images = previous_images
@@ -174,7 +209,7 @@ class TorchDataset(torch.utils.data.Dataset):
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         sample: Sample = self.source[i]
-        cur = frame_tensors(sample.current, self.image_size, self.crop_bottom)
+        cur = frame_tensors(sample.current, self.image_size, self.crop_bottom, cache=self.cache)
         boxes2d, labels2d, index2d = _boxes2d(cur.pop("_transforms"), sample.gt)
         prev = self._run_frame(i - 1, sample.previous, self.previous_images)
         if prev is not None and self.previous_history:  # ours: the frame before the previous one, too
@@ -196,7 +231,7 @@ class TorchDataset(torch.utils.data.Dataset):
         mode: it is run too) also its GT 2D boxes (they feed an oracle detector), GT centres and identities."""
         if frame is None:
             return None
-        out = frame_tensors(frame, self.image_size, self.crop_bottom, with_images)
+        out = frame_tensors(frame, self.image_size, self.crop_bottom, with_images, self.cache)
         transforms = out.pop("_transforms")
         if with_images:
             gt = self.source[i].gt

@@ -256,6 +256,26 @@ def write_nuscenes_results(path: str | Path, results: dict) -> Path:
     return atomic_write_text(Path(path), json.dumps(results))
 
 
+def orientation_error_mod_pi(evaluator) -> float | None:
+    """Ours: mAOE with the orientation compared modulo pi (a box turned by 180 degrees counts as right), so that it
+    separates "the axis is learnt" from "front and back are told apart". The devkit's own matching and TP metric
+    (its accumulate at the TP distance threshold, calc_tp) with its yaw_diff at period pi, averaged over the classes
+    whose orientation the devkit scores (all but traffic_cone); None without any."""
+    import numpy as np
+    from nuscenes.eval.detection import algo
+
+    cfg, original = evaluator.cfg, algo.yaw_diff
+    algo.yaw_diff = lambda gt, pred, period=2 * np.pi: original(gt, pred, period=np.pi)
+    try:
+        errors = [algo.calc_tp(algo.accumulate(evaluator.gt_boxes, evaluator.pred_boxes, name, cfg.dist_fcn_callable,
+                                               cfg.dist_th_tp), cfg.min_recall, "orient_err")
+                  for name in cfg.class_names if name != "traffic_cone"]
+    finally:
+        algo.yaw_diff = original
+    errors = [e for e in errors if not np.isnan(e)]
+    return float(np.mean(errors)) if errors else None
+
+
 def evaluate_nuscenes(results_path: str | Path, nusc, eval_set: str, output_dir: str | Path,
                       config_name: str = "detection_cvpr_2019") -> dict:
     """Run the devkit's DetectionEval (no example plots, no curves); returns metrics_summary.json's dict."""
@@ -285,7 +305,9 @@ def evaluate_nuscenes(results_path: str | Path, nusc, eval_set: str, output_dir:
         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
             evaluator = DetectionEval(nusc, config=config, result_path=str(placeholder or results_path),
                                       eval_set=eval_set, output_dir=str(output_dir), verbose=False)
-            return evaluator.main(plot_examples=0, render_curves=False)
+            summary = evaluator.main(plot_examples=0, render_curves=False)
+            summary["mAOE_mod_pi"] = orientation_error_mod_pi(evaluator)
+            return summary
     finally:
         if placeholder is not None:
             placeholder.unlink(missing_ok=True)

@@ -195,4 +195,5 @@ def headline(summary: dict[str, Any]) -> dict[str, Any]:
             "median_depth_err_mono_correct_history": good.get("median mono"),
             "median_depth_err_stereo_correct_history": good.get("median stereo"),
             "mean_depth_err_mono": allr.get("mean mono"),
-            "mean_depth_err_stereo_correct_history": good.get("mean stereo")}
+            "mean_depth_err_stereo_correct_history": good.get("mean stereo"),
+            "mAOE_mod_pi": summary.get("mAOE_mod_pi")}

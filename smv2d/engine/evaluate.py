@@ -171,6 +171,8 @@ def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str 
     table = pd.concat([r for r in records if not r.empty], ignore_index=True) if any(not r.empty for r in records) \
         else pd.DataFrame()
     diag = diagnostics.summarise(table)
+    if summary.get("mAOE_mod_pi") is not None:  # ours, nuScenes: beside the devkit's mAOE
+        diag["mAOE_mod_pi"] = round(float(summary["mAOE_mod_pi"]), 4)
     row.update(diagnostics.headline(diag))
     table.to_csv(out_dir / "diagnostics.csv", index=False)
     summary_path = out_dir / "metrics_summary.json"

@@ -90,9 +90,9 @@ class _Skip(torch.utils.data.Sampler[int]):
 
 def _same_experiment(a: dict, b: dict) -> list[str]:
     """Fields that differ between two config dicts, except bookkeeping that may change on resume."""
-    free = {("train", "log_interval"), ("train", "checkpoint_interval"), ("train", "keep_checkpoints"),
-            ("data", "num_workers")}
-    return [f"{s}.{k}" for s in ("data", "model", "train") for k in a[s] if (s, k) not in free and a[s][k] != b[s].get(k)]
+    from smv2d.config.schema import BOOKKEEPING
+
+    return [f"{s}.{k}" for s in ("data", "model", "train") for k in a[s] if (s, k) not in BOOKKEEPING and a[s][k] != b[s].get(k)]
 
 
 def trim_log(path: Path, iteration: int) -> None:
@@ -131,7 +131,7 @@ class Trainer:
         # pair mode runs the previous frame only for a model that reads history (not query = mono, S-config)
         self.needs_previous = t.mode == "pair" and self.model.uses_history
         self.dataset = TorchDataset(self.source, cfg.data.image_size, cfg.data.crop_bottom, previous_images=self.needs_previous,
-                                    previous_history=t.previous_history)
+                                    previous_history=t.previous_history, image_cache_mb=cfg.data.image_cache_mb)
         self.pretrained_records = []
         if cfg.model.pretrained:  # (a resumed run's weights then come from its checkpoint)
             from smv2d.model.mmdet_weights import load_starting_weights

@@ -143,6 +143,30 @@ def plot(spec: AblationSpec, frame: pd.DataFrame, path: Path, title: str, noise:
     return path
 
 
+def provenance_lines(rows: list[PlannedRow], results: Mapping[str, Mapping | None], provenance: Mapping[str, Any]) -> list[str]:
+    """The Provenance section (commit, command, profile, date, and the dataset / detector / device the rows
+    measured on), with the oracle and synthetic-world warnings where they apply."""
+    measured = [results.get(r.key) for r in rows if results.get(r.key)]
+    found = {k: sorted({str(m.get(k)) for m in measured if m.get(k) is not None}) for k in ("dataset", "detector", "device")}
+    prov = {**provenance, **{k: ", ".join(v) or "-" for k, v in found.items()}}
+    lines = ["## Provenance", "", _markdown(pd.DataFrame({"Field": list(prov), "Value": [_fmt(v) for v in prov.values()]})), ""]
+    if "oracle" in found["detector"]:
+        lines += [f"Rows with detector `oracle` use {ORACLE_WORDING}: 3D-only numbers.", ""]
+    if any("synth" in d.lower() for d in found["dataset"]):
+        lines += ["**Measured on the synthetic world: our numbers are not comparable with the paper's; only the "
+                  "ordering of rows can be compared, and only where it exceeds the seed noise.**", ""]
+    return lines
+
+
+def timing_lines(rows: list[PlannedRow], results: Mapping[str, Mapping | None]) -> list[str]:
+    timing = [(r.row.label + (f" (seed {r.seed})" if r.is_noise else ""), (results.get(r.key) or {}).get("wall_s"))
+              for r in rows]
+    return ["## Wall time per row", "",
+            _markdown(pd.DataFrame({"Row": [t[0] for t in timing],
+                                    "Wall time (min)": ["-" if t[1] is None else f"{t[1] / 60:.1f}" for t in timing]})),
+            "", "Rows shared with another spec (the same resolved config) ran once; their time appears in each.", ""]
+
+
 def write_report(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[str, Mapping | None],
                  provenance: Mapping[str, Any], out_dir: Path) -> tuple[Path, Path, Path]:
     """``<out_dir>/<name>.md``, ``.csv`` and ``figures/ablation_<name>.png``; returns their paths."""
@@ -150,24 +174,12 @@ def write_report(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[st
     table = spec.paper_table
     frame = table_frame(spec, rows, results)
     noise = seed_noise(rows, results, spec.metrics)
-    measured = [results.get(r.key) for r in rows if results.get(r.key)]
-    detectors = sorted({str(m.get("detector")) for m in measured if m.get("detector") is not None})
-    datasets = sorted({str(m.get("dataset")) for m in measured if m.get("dataset") is not None})
-    devices = sorted({str(m.get("device")) for m in measured if m.get("device") is not None})
     lines = [f"# {table.title} ({spec.name}): {spec.title}", "",
              f"Paper caption: {table.caption}", "",
              "Columns marked **(paper)** are the paper's published numbers (nuScenes val, their hardware), transcribed "
              "from the tex, not measured here. Columns marked **(ours)** were measured by this project in the run "
-             "described below. \"default\" marks the paper's own configuration.", "",
-             "## Provenance", ""]
-    prov = {**provenance, "dataset": ", ".join(datasets) or "-", "detector": ", ".join(detectors) or "-",
-            "device": ", ".join(devices) or "-"}
-    lines += [_markdown(pd.DataFrame({"Field": list(prov), "Value": [_fmt(v) for v in prov.values()]})), ""]
-    if "oracle" in detectors:
-        lines += [f"Rows with detector `oracle` use {ORACLE_WORDING}: 3D-only numbers.", ""]
-    if any("synth" in d.lower() for d in datasets):
-        lines += ["**Measured on the synthetic world: our numbers are not comparable with the paper's; only the "
-                  "ordering of rows can be compared, and only where it exceeds the seed noise.**", ""]
+             "described below. \"default\" marks the paper's own configuration.", ""]
+    lines += provenance_lines(rows, results, provenance)
     lines += ["## Table", "", _markdown(frame), ""]
     lines += [MEASURED_HOW[m] for m in spec.metrics if m in MEASURED_HOW] + ([""] if set(spec.metrics) & set(MEASURED_HOW) else [])
     if noise:
@@ -177,12 +189,7 @@ def write_report(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[st
                   + ". Differences between rows smaller than twice this are not meaningful.", ""]
     else:
         lines += ["Seed noise: not measured in this profile.", ""]
-    timing = [(r.row.label + (f" (seed {r.seed})" if r.is_noise else ""), (results.get(r.key) or {}).get("wall_s"))
-              for r in rows]
-    lines += ["## Wall time per row", "",
-              _markdown(pd.DataFrame({"Row": [t[0] for t in timing],
-                                      "Wall time (min)": ["-" if t[1] is None else f"{t[1] / 60:.1f}" for t in timing]})),
-              "", "Rows shared with another table (the same resolved config) ran once; their time appears in each.", ""]
+    lines += timing_lines(rows, results)
     profile = str(provenance.get("profile", "")).split(":")[0]
     figure = plot(spec, frame, out_dir / "figures" / f"ablation_{spec.name}.png",
                   f"{table.title} ({spec.name}), profile {profile}: bars = ours (seed noise as error bars), "
@@ -236,12 +243,16 @@ def update_index(out_dir: Path, entries: list[tuple]) -> Path:
     table of every claimed ordering's verdict (entries: (spec, profile[, verdicts])); other tables' lines stay."""
     path = Path(out_dir) / "README.md"
     text = path.read_text() if path.exists() else "# Reports\n"
-    head, block, tail = _between(text, INDEX_BEGIN, INDEX_END, "## Ablations (paper Tables IV-VIII)")
+    head, block, tail = _between(text, INDEX_BEGIN, INDEX_END, "## Ablations (paper Tables IV-VIII) and probes (ours)")
     existing: dict[str, str] = {}
     for line in block.splitlines():
-        if line.startswith("- [Table"):
+        if line.startswith(("- [Table", "- [Probe")):
             existing[line.split("](", 1)[1].split(".md", 1)[0]] = line
     for spec, profile, *_ in entries:
+        if spec.table is None:  # a probe (ours): listed after the paper's tables
+            existing[spec.name] = (f"- [Probe (ours): {spec.title}]({spec.name}.md) "
+                                   f"([csv]({spec.name}.csv), [plot](figures/probe_{spec.name}.png)), profile {profile}")
+            continue
         existing[spec.name] = (f"- [{spec.paper_table.title}: {spec.title}]({spec.name}.md) "
                                f"([csv]({spec.name}.csv), [plot](figures/ablation_{spec.name}.png)), profile {profile}")
     order = sorted(existing, key=lambda n: (_roman(existing[n].split("[Table ", 1)[-1].split(":", 1)[0]), n))

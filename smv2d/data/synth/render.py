@@ -41,6 +41,7 @@ class _Solid:
     seed: int
     pattern: str
     obj_half: np.ndarray  # (3,) the object's half size (length, width, height)
+    cues: str = ""
 
 
 def solids_at(scene: SceneSim, frame: int) -> list[_Solid]:
@@ -52,7 +53,7 @@ def solids_at(scene: SceneSim, frame: int) -> list[_Solid]:
         half_obj = np.array([obj.size_wlh[1], obj.size_wlh[0], obj.size_wlh[2]]) / 2
         for part in obj.parts:
             out.append(_Solid(obj.centers[frame] + R @ part.offset, R, part.extent / 2, obj.index, part.offset,
-                              obj.color, obj.texture_seed, obj.pattern, half_obj))
+                              obj.color, obj.texture_seed, obj.pattern, half_obj, obj.cues))
     for occ in scene.occluders:
         out.append(_Solid(occ.center, rot_z(occ.yaw), occ.extent / 2, -2, np.zeros(3), occ.color,
                           occ.texture_seed, "panels", occ.extent / 2))
@@ -103,7 +104,33 @@ def _shade(solid: _Solid, axis: np.ndarray, p_local: np.ndarray, dirs: np.ndarra
     elif solid.pattern == "panels":
         seam = (np.abs((q[:, 0] / 1.2) - np.round(q[:, 0] / 1.2)) < 0.03) & (axis != 0)
         tex = np.where(seam, 0.4, tex)
+    if solid.cues:
+        _front_and_back(solid.cues, color, q / solid.obj_half, n_local[:, 0], rel_z)
     return np.clip(color * (light * tex)[:, None], 0.0, 1.0)
+
+
+HEAD_LAMP, TAIL_LAMP, GLASS, FACE, HAIR = [1.0, 0.95, 0.7], [0.85, 0.03, 0.03], [0.1, 0.14, 0.2], [0.9, 0.68, 0.52], [0.1, 0.07, 0.04]
+
+
+def _front_and_back(cues: str, color: np.ndarray, rel: np.ndarray, facing_x: np.ndarray, rel_z: np.ndarray) -> None:
+    """Mark the object's front (+x, its heading) and back so that its orientation can be seen (in place).
+    rel: object-frame hit points over the object's half size (-1..1); facing_x: the face normal's x sign."""
+    front, back = (facing_x > 0) & (rel[:, 0] > 0.97), (facing_x < 0) & (rel[:, 0] < -0.97)
+    side = np.abs(rel[:, 1])
+    if cues in ("vehicle", "trailer"):
+        lamps = (side > 0.55) & (side < 0.9) & (rel_z > 0.18) & (rel_z < 0.36)
+        color[back & lamps] = TAIL_LAMP
+        if cues == "vehicle":
+            color[front & lamps] = HEAD_LAMP
+            color[(facing_x > 0) & (rel_z > 0.6) & (side < 0.85) & (rel[:, 0] > -0.5)] = GLASS  # windscreen
+    elif cues == "cycle":
+        lamp = (side < 0.6) & (rel_z > 0.45) & (rel_z < 0.7)
+        color[front & lamp] = HEAD_LAMP
+        color[back & lamp] = TAIL_LAMP
+    elif cues == "pedestrian":
+        head = rel_z > 0.84
+        color[head & (facing_x > 0)] = FACE
+        color[head & (facing_x <= 0)] = HAIR
 
 
 def _ground_color(xy: np.ndarray, seed: int) -> np.ndarray:

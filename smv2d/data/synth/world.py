@@ -12,7 +12,7 @@ import numpy as np
 from smv2d.data.classes import CLASSES
 from smv2d.geometry import rot_z, se3
 
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "2"
 """Bump when the generator's output changes: the embedded default world is regenerated."""
 
 
@@ -97,6 +97,7 @@ class SimObject:
     color: np.ndarray  # (3,) base colour in [0, 1]
     texture_seed: int
     pattern: str  # texture style of the class
+    cues: str = ""  # front / back markings of the class (render.py): vehicle, trailer, cycle, pedestrian or none
 
     @property
     def class_name(self) -> str:
@@ -152,6 +153,11 @@ _PARTS = {
 _PATTERN = {"car": "noise", "truck": "panels", "trailer": "panels", "bus": "windows",
             "construction_vehicle": "noise", "bicycle": "noise", "motorcycle": "noise",
             "pedestrian": "noise", "traffic_cone": "bands", "barrier": "stripes"}
+_CUES = {"car": "vehicle", "truck": "vehicle", "bus": "vehicle", "construction_vehicle": "vehicle", "trailer": "trailer",
+         "bicycle": "cycle", "motorcycle": "cycle", "pedestrian": "pedestrian"}
+"""What tells an object's front from its back (render.py): head and tail lamps and a windscreen (vehicles; a trailer
+only has tail lamps), a lamp in front and a red reflector behind (cycles), a face and the back of a head
+(pedestrians). Cones and barriers stay symmetric (nuScenes scores no cone orientation, barriers modulo pi)."""
 _CLASS_WEIGHTS = np.array([0.32, 0.08, 0.04, 0.05, 0.04, 0.06, 0.06, 0.19, 0.08, 0.08])
 
 
@@ -278,7 +284,7 @@ def simulate_scene(cfg: WorldConfig, scene_index: int) -> SceneSim:
             index=len(objects), class_index=int(class_index), size_wlh=size,
             centers=np.column_stack([xy, z]), yaws=np.full(F, yaw), velocities=np.tile(v, (F, 1)),
             alive=alive, moving=moving, parts=parts, color=_base_color(rng, int(class_index)),
-            texture_seed=int(rng.integers(1, 2**31 - 1)), pattern=_PATTERN[info.name]))
+            texture_seed=int(rng.integers(1, 2**31 - 1)), pattern=_PATTERN[info.name], cues=_CUES.get(info.name, "")))
 
     occluders = []
     for _ in range(cfg.occluders_per_scene):
