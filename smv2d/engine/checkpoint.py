@@ -22,12 +22,13 @@ FORMAT = 1
 
 
 def git_commit(cwd: str | Path | None = None) -> str:
-    """The commit of the code that runs (with '+dirty' for uncommitted changes), or 'unknown'."""
+    """The commit of the code that runs (with '+dirty' for uncommitted changes outside reports/, whose files are
+    outputs), or 'unknown'."""
     here = Path(cwd or Path(__file__).resolve().parent)
     try:
         sha = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=here, capture_output=True, text=True,
                              timeout=5, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ":/", ":(top,exclude)reports"], cwd=here,
                                capture_output=True, text=True, timeout=5).stdout.strip()
         return sha + ("+dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
