@@ -375,5 +375,6 @@ def test_probe_ego_speed_smoke_writes_its_report(tmp_path, capsys):
     worlds = csv.groupby("value")["dataset"].nunique()
     assert (worlds == 1).all() and csv["dataset"].nunique() == 4  # both arms on one world per speed, a world per speed
     assert (reports / "figures" / "probe_ego_speed.png").stat().st_size > 10_000
+    assert (csv[csv["value"] == 0.0]["NDS"] > 0).all()  # the parked ego still sees objects
     index = (reports / "README.md").read_text()
     assert "[Probe (ours): Stereo gain" in index

@@ -251,7 +251,7 @@ def update_index(out_dir: Path, entries: list[tuple]) -> Path:
     for spec, profile, *_ in entries:
         if spec.table is None:  # a probe (ours): listed after the paper's tables
             existing[spec.name] = (f"- [Probe (ours): {spec.title}]({spec.name}.md) "
-                                   f"([csv]({spec.name}.csv), [plot](figures/probe_{spec.name}.png)), profile {profile}")
+                                   f"([csv]({spec.name}.csv), [plot](figures/{spec.name}.png)), profile {profile}")
             continue
         existing[spec.name] = (f"- [{spec.paper_table.title}: {spec.title}]({spec.name}.md) "
                                f"([csv]({spec.name}.csv), [plot](figures/ablation_{spec.name}.png)), profile {profile}")

@@ -1,6 +1,6 @@
 """Probe reports (ours, beyond the paper): ``reports/<name>.md`` (one row per knob value: each arm's metrics, the
 gains, the stereo and mono depth errors), ``reports/<name>.csv`` (one row per run) and
-``figures/probe_<name>.png`` (the gain against the knob, seed noise as error bars)."""
+``figures/<name>.png`` (the gain against the knob, seed noise as error bars)."""
 
 from __future__ import annotations
 
@@ -118,7 +118,7 @@ def write_probe_report(spec: ProbeSpec, rows: list[PlannedRow], results: Mapping
     else:
         lines += ["Seed noise: not measured in this profile.", ""]
     profile = str(provenance.get("profile", "")).split(":")[0]
-    figure = plot_probe(spec, rows, results, out_dir / "figures" / f"probe_{spec.name}.png",
+    figure = plot_probe(spec, rows, results, out_dir / "figures" / f"{spec.name}.png",
                         f"{spec.name}, profile {profile}: gains against {spec.knob}", noise)
     lines += [f"![{spec.name}](figures/{figure.name})", ""]
     lines += timing_lines(rows, results)

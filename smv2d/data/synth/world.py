@@ -193,8 +193,8 @@ def _ego_path(rng: np.random.Generator, cfg: WorldConfig, num: int):
 
 def _road_point(s: float, speed: float, yaw_rate: float, heading0: float):
     """Point and tangent heading of the ego's route at arc length s (extrapolated beyond the scene)."""
-    if speed <= 1e-6:
-        return np.zeros(2), heading0
+    if speed <= 1e-6:  # a parked ego: the road still runs straight ahead of it
+        return np.array([np.cos(heading0), np.sin(heading0)]) * s, heading0
     t = s / speed
     heading = heading0 + yaw_rate * t
     if abs(yaw_rate) < 1e-6:
