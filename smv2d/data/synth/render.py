@@ -109,28 +109,30 @@ def _shade(solid: _Solid, axis: np.ndarray, p_local: np.ndarray, dirs: np.ndarra
     return np.clip(color * (light * tex)[:, None], 0.0, 1.0)
 
 
-HEAD_LAMP, TAIL_LAMP, GLASS, FACE, HAIR = [1.0, 0.95, 0.7], [0.85, 0.03, 0.03], [0.1, 0.14, 0.2], [0.9, 0.68, 0.52], [0.1, 0.07, 0.04]
+HEAD_LAMP, TAIL_LAMP, GRILLE, GLASS, FACE, HAIR = [1.0, 0.95, 0.6], [0.85, 0.03, 0.03], [0.92, 0.92, 0.88], \
+    [0.1, 0.14, 0.2], [0.9, 0.68, 0.52], [0.1, 0.07, 0.04]
 
 
 def _front_and_back(cues: str, color: np.ndarray, rel: np.ndarray, facing_x: np.ndarray, rel_z: np.ndarray) -> None:
-    """Mark the object's front (+x, its heading) and back so that its orientation can be seen (in place).
+    """Mark the object's front (+x, its heading) and back so that its orientation can be seen at the CPU presets'
+    small input sizes, where an object is a few feature cells (in place): whole faces, not small lamps.
     rel: object-frame hit points over the object's half size (-1..1); facing_x: the face normal's x sign."""
     front, back = (facing_x > 0) & (rel[:, 0] > 0.97), (facing_x < 0) & (rel[:, 0] < -0.97)
     side = np.abs(rel[:, 1])
     if cues in ("vehicle", "trailer"):
-        lamps = (side > 0.55) & (side < 0.9) & (rel_z > 0.18) & (rel_z < 0.36)
-        color[back & lamps] = TAIL_LAMP
+        color[back & (rel_z < 0.5)] = TAIL_LAMP  # a red band across the back
         if cues == "vehicle":
-            color[front & lamps] = HEAD_LAMP
+            color[front & (rel_z < 0.5)] = GRILLE  # a light front with yellow head lamps
+            color[front & (side > 0.5) & (rel_z > 0.15) & (rel_z < 0.4)] = HEAD_LAMP
             color[(facing_x > 0) & (rel_z > 0.6) & (side < 0.85) & (rel[:, 0] > -0.5)] = GLASS  # windscreen
     elif cues == "cycle":
-        lamp = (side < 0.6) & (rel_z > 0.45) & (rel_z < 0.7)
-        color[front & lamp] = HEAD_LAMP
-        color[back & lamp] = TAIL_LAMP
+        color[front] = HEAD_LAMP
+        color[back] = TAIL_LAMP
     elif cues == "pedestrian":
-        head = rel_z > 0.84
+        head, torso = rel_z > 0.84, (rel_z > 0.4) & (rel_z <= 0.84)
         color[head & (facing_x > 0)] = FACE
         color[head & (facing_x <= 0)] = HAIR
+        color[torso & (facing_x < 0) & (rel[:, 0] < 0)] = HAIR  # a dark backpack
 
 
 def _ground_color(xy: np.ndarray, seed: int) -> np.ndarray:

@@ -12,7 +12,7 @@ import numpy as np
 from smv2d.data.classes import CLASSES
 from smv2d.geometry import rot_z, se3
 
-GENERATOR_VERSION = "2"
+GENERATOR_VERSION = "3"
 """Bump when the generator's output changes: the embedded default world is regenerated."""
 
 
@@ -155,9 +155,10 @@ _PATTERN = {"car": "noise", "truck": "panels", "trailer": "panels", "bus": "wind
             "pedestrian": "noise", "traffic_cone": "bands", "barrier": "stripes"}
 _CUES = {"car": "vehicle", "truck": "vehicle", "bus": "vehicle", "construction_vehicle": "vehicle", "trailer": "trailer",
          "bicycle": "cycle", "motorcycle": "cycle", "pedestrian": "pedestrian"}
-"""What tells an object's front from its back (render.py): head and tail lamps and a windscreen (vehicles; a trailer
-only has tail lamps), a lamp in front and a red reflector behind (cycles), a face and the back of a head
-(pedestrians). Cones and barriers stay symmetric (nuScenes scores no cone orientation, barriers modulo pi)."""
+"""What tells an object's front from its back (render.py): a light front with head lamps and a windscreen, a red band
+across the back (vehicles; a trailer only the red back), a light front and a red back (cycles), a face in front
+and hair and a backpack behind (pedestrians). Cones and barriers stay symmetric (nuScenes scores no cone
+orientation, barriers modulo pi)."""
 _CLASS_WEIGHTS = np.array([0.32, 0.08, 0.04, 0.05, 0.04, 0.06, 0.06, 0.19, 0.08, 0.08])
 
 
