@@ -84,6 +84,12 @@ def test_ground_truth_scores_perfectly_and_a_shift_shows_in_mate(val, tmp_path):
     shifted = [(f, dataclasses.replace(d, centers=d.centers + np.array([0.5, 0.0, 0.0]))) for f, d in items]
     metrics = _evaluate(val, shifted, tmp_path / "shifted")
     assert abs(metrics["tp_errors"]["trans_err"] - 0.5) <= 0.05
+    assert perfect["mAOE_mod_pi"] == pytest.approx(0.0, abs=1e-3)
+    turned = [(f, dataclasses.replace(d, yaws=d.yaws + np.pi)) for f, d in items]  # every box facing backwards
+    metrics = _evaluate(val, turned, tmp_path / "turned")
+    # the devkit's mAOE: pi for the 8 classes scored modulo 2 pi, 0 for barriers (modulo pi): 8 / 9 x pi
+    assert metrics["tp_errors"]["orient_err"] == pytest.approx(8 / 9 * np.pi, abs=0.02)
+    assert metrics["mAOE_mod_pi"] == pytest.approx(0.0, abs=1e-3)  # ours: the axis is right
 
 
 def test_no_detections_at_all_score_zero_instead_of_crashing_the_devkit(val, tmp_path):

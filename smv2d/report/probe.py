@@ -84,7 +84,7 @@ def plot_probe(spec: ProbeSpec, rows: list[PlannedRow], results: Mapping[str, Ma
         for label in depth_arms:
             for kind, style in (("stereo", "-o"), ("mono", "--s")):
                 ax.plot(x, [_number(results.get(g[label].key), DEPTH_ERRORS[kind]) for _, g in groups], style,
-                        label=f"{kind}, {label}")
+                        label=f"{kind} depth ({label} arm)")
         ax.set_xlabel(spec.knob)
         ax.set_ylabel("median depth error (m), correct history")
         ax.legend(fontsize=7)
