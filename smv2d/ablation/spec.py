@@ -117,6 +117,20 @@ def _fail(path: Path, where: str, message: str) -> None:
     raise ConfigError(f"{path}: {where}: {message}")
 
 
+def _required_and_base(path: Path, raw: dict[str, Any], required: tuple[str, ...]):
+    """Check a spec's required keys and its metrics (tables and probes alike); return its base preset's config."""
+    for key in required:
+        if key not in raw:
+            _fail(path, "top level", f"missing key {key!r}")
+    bad = [m for m in raw["metrics"] if m not in METRICS]
+    if bad or not raw["metrics"]:
+        _fail(path, "metrics", f"{bad or 'empty'}: valid metrics are {list(METRICS)}")
+    try:
+        return get_preset(raw["base"])
+    except ConfigError as e:
+        _fail(path, "base", str(e))
+
+
 def load_spec(name_or_path: str | Path) -> "AblationSpec | ProbeSpec":
     """A spec by name (``ablations/<name>.toml``) or by path; every field is checked, errors name the file and row."""
     text = str(name_or_path)
@@ -133,18 +147,9 @@ def load_spec(name_or_path: str | Path) -> "AblationSpec | ProbeSpec":
     unknown = set(raw) - SPEC_KEYS
     if unknown:
         _fail(path, "top level", f"unknown key(s) {sorted(unknown)}; valid keys: {sorted(SPEC_KEYS)}")
-    for key in ("table", "title", "base", "metrics", "rows"):
-        if key not in raw:
-            _fail(path, "top level", f"missing key {key!r}")
+    base_cfg = _required_and_base(path, raw, ("table", "title", "base", "metrics", "rows"))
     if raw["table"] not in TABLES:
         _fail(path, "table", f"{raw['table']!r} is not a table of the paper; valid: {sorted(TABLES)}")
-    bad = [m for m in raw["metrics"] if m not in METRICS]
-    if bad or not raw["metrics"]:
-        _fail(path, "metrics", f"{bad or 'empty'}: valid metrics are {list(METRICS)}")
-    try:
-        base_cfg = get_preset(raw["base"])
-    except ConfigError as e:
-        _fail(path, "base", str(e))
     paper_columns = set(TABLES[raw["table"]].columns)
     rows: list[SpecRow] = []
     resolved: dict[Any, str] = {}
@@ -216,16 +221,7 @@ def _load_probe(path: Path, raw: dict[str, Any]) -> ProbeSpec:
     unknown = set(raw) - PROBE_KEYS
     if unknown:
         _fail(path, "top level", f"unknown key(s) {sorted(unknown)}; valid keys of a probe: {sorted(PROBE_KEYS)}")
-    for key in ("title", "base", "metrics", "knob", "values", "arms", "gains"):
-        if key not in raw:
-            _fail(path, "top level", f"missing key {key!r}")
-    bad = [m for m in raw["metrics"] if m not in METRICS]
-    if bad or not raw["metrics"]:
-        _fail(path, "metrics", f"{bad or 'empty'}: valid metrics are {list(METRICS)}")
-    try:
-        base_cfg = get_preset(raw["base"])
-    except ConfigError as e:
-        _fail(path, "base", str(e))
+    base_cfg = _required_and_base(path, raw, ("title", "base", "metrics", "knob", "values", "arms", "gains"))
     knob, values = raw["knob"], raw["values"]
     if not isinstance(values, list) or len(values) < 2:
         _fail(path, "values", f"{values!r}: a probe needs a list of at least two values of {knob}")

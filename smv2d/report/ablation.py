@@ -135,6 +135,13 @@ def plot(spec: AblationSpec, frame: pd.DataFrame, path: Path, title: str, noise:
             twin.plot(range(len(frame)), paper, "D", color="#dd8452", label="paper (nuScenes val)")
             twin.set_ylabel(f"{m} paper", color="#dd8452")
         ax.set_title(m)
+    return save_figure(fig, path, title)
+
+
+def save_figure(fig, path: Path, title: str) -> Path:
+    """Title, layout, written atomically as a PNG (a report's figure), closed."""
+    import matplotlib.pyplot as plt
+
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     with atomic_path(path) as tmp:

@@ -12,9 +12,9 @@ import pandas as pd
 
 from smv2d.ablation.runner import PlannedRow
 from smv2d.ablation.spec import ProbeSpec
-from smv2d.report.ablation import PERCENT, measured_value, provenance_lines, seed_noise, timing_lines
+from smv2d.report.ablation import PERCENT, measured_value, provenance_lines, save_figure, seed_noise, timing_lines
 from smv2d.report.metrics import _markdown
-from smv2d.utils.io import atomic_path, atomic_write_text
+from smv2d.utils.io import atomic_write_text
 
 DEPTH_ERRORS = {"stereo": "median_depth_err_stereo_correct_history", "mono": "median_depth_err_mono_correct_history"}
 """The diagnostics (``smv2d eval``) the probe reports beside the metrics: median depth errors (m) of the stereo
@@ -88,12 +88,7 @@ def plot_probe(spec: ProbeSpec, rows: list[PlannedRow], results: Mapping[str, Ma
         ax.set_xlabel(spec.knob)
         ax.set_ylabel("median depth error (m), correct history")
         ax.legend(fontsize=7)
-    fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, title)
 
 
 def write_probe_report(spec: ProbeSpec, rows: list[PlannedRow], results: Mapping[str, Mapping | None],
