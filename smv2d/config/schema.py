@@ -364,6 +364,11 @@ class TrainConfig:
     """Samples per GPU (the released code streams scenes with batch 1 per GPU)."""
     mode: Literal["stream", "pair"] = "stream"
     """`stream`: scenes in order with the previous-frame memory; `pair`: shuffled samples, previous frame under no_grad."""
+    stream_scenes: int = 1
+    """Stream mode: scenes streamed at once by each process. 1: one scene after another (the released code, one
+    scene per GPU). > 1 (ours; speed on one process): that many scenes interleaved one frame each in turn, each
+    frame reading the memory its scene's previous frame left (computed a few iterations earlier), each scene
+    starting at a random frame per epoch; no previous frame is run again, as pair mode must."""
     previous_history: bool = False
     """Pair mode (ours): the previous frame is itself run with the memory of its own previous frame (t-2, run
     without history), so the memory the trained frame reads comes from the same kind of pass as when streaming
@@ -399,6 +404,9 @@ class TrainConfig:
             _require(getattr(self, name) > 0, f"train.{name}", f"{getattr(self, name)} must be > 0")
         for name in ("keep_checkpoints", "epochs", "max_iters", "warmup_iters", "lr", "weight_decay", "backbone_lr_mult", "grad_clip"):
             _require(getattr(self, name) >= 0, f"train.{name}", f"{getattr(self, name)} must be >= 0")
+        _require(self.stream_scenes >= 1, "train.stream_scenes", f"{self.stream_scenes} must be >= 1")
+        _require(self.stream_scenes == 1 or self.mode == "stream", "train.stream_scenes",
+                 f"{self.stream_scenes} only applies to train.mode = stream (pair mode shuffles samples)")
         _require(not self.previous_history or self.mode == "pair", "train.previous_history",
                  "only applies to train.mode = pair (streaming already carries the memory of the frame before)")
         for name in ("warmup_ratio", "min_lr_ratio"):

@@ -263,14 +263,23 @@ def collate(items: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 class SceneOrderedSampler(torch.utils.data.Sampler[int]):
     """Streaming order: whole scenes, frames in time order; scene order reshuffled each epoch (seeded);
-    scenes sharded across ``world_size`` ranks so each rank streams complete scenes."""
+    scenes sharded across ``world_size`` ranks so each rank streams complete scenes.
+
+    ``streams`` > 1 (ours, ``train.stream_scenes``): that many scenes are streamed at once, one frame of each
+    in turn (as the released code's GPUs each stream a scene, here interleaved in one process); a scene that
+    ends hands its stream to the next scene of the epoch. Each scene then starts at a seeded random frame
+    per epoch and its earlier frames follow its last one (from a scene start), so the streams are not all at
+    the same frame of their scenes."""
 
     def __init__(self, scene_indices: dict[str, list[int]], shuffle: bool = True, seed: int = 0,
-                 rank: int = 0, world_size: int = 1):
+                 rank: int = 0, world_size: int = 1, streams: int = 1):
         if world_size > len(scene_indices):
             raise DataError(f"{len(scene_indices)} scenes cannot be sharded across {world_size} ranks")
+        if streams < 1:
+            raise DataError(f"streams = {streams}: stream at least one scene at a time")
         self.scene_indices = scene_indices
         self.shuffle, self.seed, self.rank, self.world_size = shuffle, seed, rank, world_size
+        self.streams = streams
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -284,18 +293,37 @@ class SceneOrderedSampler(torch.utils.data.Sampler[int]):
         return scenes[self.rank::self.world_size]
 
     def __iter__(self) -> Iterator[int]:
+        if self.streams == 1:
+            for scene in self._scenes():
+                yield from self.scene_indices[scene]
+            return
+        g = np.random.default_rng([self.seed, self.epoch, self.rank, 1])
+        queue = collections.deque()
         for scene in self._scenes():
-            yield from self.scene_indices[scene]
+            frames = self.scene_indices[scene]
+            start = int(g.integers(len(frames))) if self.shuffle else 0
+            queue.append(iter(frames[start:] + frames[:start]))
+        active = [queue.popleft() for _ in range(min(self.streams, len(queue)))]
+        while active:
+            for k in range(len(active)):
+                while active[k] is not None:
+                    index = next(active[k], None)
+                    if index is not None:
+                        yield index
+                        break
+                    active[k] = queue.popleft() if queue else None
+            active = [a for a in active if a is not None]
 
     def __len__(self) -> int:
         return sum(len(self.scene_indices[s]) for s in self._scenes())
 
 
 def make_sampler(source: SceneDataset, mode: str, seed: int = 0, rank: int = 0, world_size: int = 1,
-                 shuffle: bool = True) -> torch.utils.data.Sampler[int]:
-    """``stream``: SceneOrderedSampler; ``pair``: shuffled samples (DistributedSampler across ranks)."""
+                 shuffle: bool = True, streams: int = 1) -> torch.utils.data.Sampler[int]:
+    """``stream``: SceneOrderedSampler (``streams`` scenes at once); ``pair``: shuffled samples
+    (DistributedSampler across ranks)."""
     if mode == "stream":
-        return SceneOrderedSampler(source.scene_indices(), shuffle, seed, rank, world_size)
+        return SceneOrderedSampler(source.scene_indices(), shuffle, seed, rank, world_size, streams)
     if mode == "pair":
         return torch.utils.data.DistributedSampler(source, num_replicas=world_size, rank=rank, shuffle=shuffle,
                                                    seed=seed, drop_last=False)

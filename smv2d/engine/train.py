@@ -35,6 +35,7 @@ from smv2d.utils.memory import peak_memory_mb
 from smv2d.engine.dist import DistInfo, all_reduce_mean, barrier, init_distributed, shutdown
 from smv2d.errors import CheckpointError, ConfigError, SMV2DError
 from smv2d.model.build import build_model
+from smv2d.model.memory import FrameMemory
 from smv2d.utils.io import atomic_write_text
 from smv2d.utils.tensors import to_device
 
@@ -126,7 +127,8 @@ class Trainer:
         self.source = build_dataset(cfg.data, cfg.data.train_split, progress=self.info.is_main and progress)
         if self.info.world_size > len(self.source.scenes) and t.mode == "stream":
             raise ConfigError(f"{len(self.source.scenes)} training scenes cannot be streamed by {self.info.world_size} ranks")
-        self.sampler = make_sampler(self.source, t.mode, t.seed, self.info.rank, self.info.world_size)
+        self.sampler = make_sampler(self.source, t.mode, t.seed, self.info.rank, self.info.world_size,
+                                    streams=t.stream_scenes)
         self.model = build_model(cfg).to(self.info.device)
         # pair mode runs the previous frame only for a model that reads history (not query = mono, S-config)
         self.needs_previous = t.mode == "pair" and self.model.uses_history
@@ -155,14 +157,17 @@ class Trainer:
         self.amp = t.amp and self.info.device.type == "cuda"
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp)
         self.iteration = 0
-        self.memory: list = [None]
+        # stream mode: per scene, the memory its last trained frame left, with that frame's epoch and index
+        self.memory: dict[str, tuple[int, int, FrameMemory]] = {}
         self.commit = git_commit()
 
     # -- checkpoints ----------------------------------------------------------------------
     def state(self) -> dict[str, Any]:
         return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(), "scaler": self.scaler.state_dict(),
-                "rng": rng_state(), "iteration": self.iteration, "memory": memory_to_state(self.memory),
+                "rng": rng_state(), "iteration": self.iteration,
+                "memory": {scene: {"epoch": e, "index": i, "state": memory_to_state([m])[0]}
+                           for scene, (e, i, m) in self.memory.items()},
                 "config": to_dict(self.cfg), "commit": self.commit, "world_size": self.info.world_size}
 
     def save(self, periodic: bool) -> Path:
@@ -191,7 +196,9 @@ class Trainer:
         self.scaler.load_state_dict(ckpt["scaler"])
         set_rng_state(ckpt["rng"])
         self.iteration = int(ckpt["iteration"])
-        self.memory = [m.to(self.info.device) if m is not None else None for m in memory_from_state(ckpt["memory"])]
+        stored = ckpt["memory"] if isinstance(ckpt["memory"], dict) else {}  # (a list: an older format, dropped)
+        self.memory = {scene: (int(v["epoch"]), int(v["index"]), memory_from_state([v["state"]])[0].to(self.info.device))
+                       for scene, v in stored.items()}
 
     # -- the loop -------------------------------------------------------------------------
     def batches(self) -> Iterator[dict[str, Any]]:
@@ -214,7 +221,18 @@ class Trainer:
             if not self.needs_previous:
                 return [None] * len(batch["scene_start"])
             return self.model.memory_from_previous(to_device(batch, self.info.device))
-        return [None if start else m for start, m in zip(batch["scene_start"].tolist(), self.memory)]
+        epoch = self.iteration // self.iters_per_epoch
+        memory = []
+        for start, scene, index in zip(batch["scene_start"].tolist(), batch["current"]["scene"], batch["index_in_scene"]):
+            kept = self.memory.get(scene)  # only the memory of this scene's previous frame, left in this epoch
+            memory.append(kept[2] if kept and not start and kept[0] == epoch and kept[1] == index - 1 else None)
+        return memory
+
+    def _keep_memory(self, batch, memory: list) -> None:
+        if self.cfg.train.mode == "stream":
+            epoch = self.iteration // self.iters_per_epoch
+            for scene, index, m in zip(batch["current"]["scene"], batch["index_in_scene"], memory):
+                self.memory[scene] = (epoch, int(index), m)
 
     def step(self, batch: dict[str, Any], mark: Callable[[str], None] = lambda phase: None):
         """One iteration (eq. 21's loss, backward, clip, AdamW, schedule); returns the model's output and the
@@ -242,7 +260,7 @@ class Trainer:
         self.scaler.update()
         self.scheduler.step()
         mark("optimizer")
-        self.memory = out["memory"]
+        self._keep_memory(batch, out["memory"])
         self.iteration += 1
         return out, grad_norm
 

@@ -77,8 +77,11 @@ class SparseDecoderLayer(nn.Module):
         k_pool = F.linear(keys.tokens + keys.pos, w_k, b_k)  # (R, T, C): each token once
         v_pool = F.linear(keys.tokens, w_v, b_v)
         n, T = keys.index.shape[1], keys.tokens.shape[1]
-        k = k_pool[keys.index].view(Q, n * T, H, C // H).transpose(1, 2)  # (Q, H, n*T, d)
-        v = v_pool[keys.index].view(Q, n * T, H, C // H).transpose(1, 2)
+        # index_select, not k_pool[index]: its backward is an index_add_, ~10x faster on the CPU than the
+        # accumulating index_put_ of advanced indexing
+        rows = keys.index.flatten()
+        k = k_pool.index_select(0, rows).view(Q, n * T, H, C // H).transpose(1, 2)  # (Q, H, n*T, d)
+        v = v_pool.index_select(0, rows).view(Q, n * T, H, C // H).transpose(1, 2)
         allowed = ~keys.mask[:, None, None, :, None].expand(Q, 1, 1, n, T).reshape(Q, 1, 1, n * T)
         out = F.scaled_dot_product_attention(F.linear(q, w_q, b_q).view(Q, H, 1, C // H), k, v, attn_mask=allowed,
                                              dropout_p=attn.dropout if self.training else 0.0)
