@@ -174,7 +174,8 @@ def test_devices_are_checked_up_front(nuscenes_world, tmp_path, capsys):
 
 
 def test_torchrun_two_cpu_processes(nuscenes_world, tmp_path):
-    cfg = tiny(nuscenes_world, "nuscenes", "train.max_iters=3", "train.checkpoint_interval=3", "train.mode=pair")
+    cfg = tiny(nuscenes_world, "nuscenes", "train.max_iters=3", "train.checkpoint_interval=3", "train.mode=pair",
+                "train.stream_scenes=1")
     cfg_path = dump(cfg, tmp_path / "cfg.toml")
     work = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -213,7 +214,8 @@ def test_nan_loss_stops_with_a_clear_error_and_keeps_the_last_good_checkpoint(nu
 @pytest.mark.parametrize("query, reads_history", [("mono", False), ("mixed", True)])
 def test_pair_mode_runs_the_previous_frame_only_for_a_model_that_reads_it(query, reads_history, nuscenes_world, tmp_path,
                                                                           monkeypatch):
-    cfg = tiny(nuscenes_world, "nuscenes", "train.mode=pair", f"model.query={query}", "train.max_iters=3")
+    cfg = tiny(nuscenes_world, "nuscenes", "train.mode=pair", "train.stream_scenes=1", f"model.query={query}",
+               "train.max_iters=3")
     trainer = Trainer(cfg, tmp_path / "w", progress=False)
     calls = []
     previous = trainer.model.memory_from_previous
@@ -292,3 +294,37 @@ def test_checkpoints_are_written_once_pruned_and_a_full_disk_is_a_clear_error(nu
         trainer.save(periodic=False)
     assert int(load_checkpoint(work / "latest.pth")["iteration"]) == 5
     assert not list(work.glob(".*.tmp"))
+
+
+def test_interleaved_streams_read_the_memory_their_own_scene_left(tmp_path, monkeypatch):
+    """train.stream_scenes (ours): with several scenes streamed at once, a frame reads the memory of its own
+    scene's previous frame when that frame was trained before it in this epoch, else none (a scene start,
+    or the random start frame of its scene)."""
+    from smv2d.data.synth.generate import generate
+    from smv2d.data.synth.world import WorldConfig
+
+    world = generate("nuscenes", tmp_path / "world", WorldConfig(scenes=4, frames=4, image_size=(192, 96),
+                                                                   objects_per_scene=12, val_fraction=0.25), progress=False)
+    cfg = tiny(world, "nuscenes", "train.mode=stream", "train.stream_scenes=3", "train.max_iters=24")
+    trainer = Trainer(cfg, tmp_path / "w", progress=False)
+    assert not trainer.needs_previous, "streaming runs no previous frame again"
+    seen, choose = [], trainer._memory_for
+
+    def spy(batch):
+        memory = choose(batch)
+        seen.append((trainer.iteration // trainer.iters_per_epoch, batch["current"]["scene"][0],
+                     int(batch["index_in_scene"][0]), float(batch["current"]["timestamp"][0]), memory[0]))
+        return memory
+
+    monkeypatch.setattr(trainer, "_memory_for", spy)
+    trainer.run()
+    assert trainer.iters_per_epoch == 12 and len({s for _, s, *_ in seen[:3]}) == 3
+    trained = {}
+    for epoch, scene, index, timestamp, memory in seen:
+        before = trained.get((epoch, scene, index - 1))
+        if before is None:
+            assert memory is None
+        else:
+            assert memory is not None and memory.scene == scene and memory.timestamp == before
+        trained[(epoch, scene, index)] = timestamp
+    assert sum(m is not None for *_, m in seen) >= 12, "most frames read a memory"

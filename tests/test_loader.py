@@ -137,3 +137,22 @@ def test_the_image_cache_returns_what_decoding_gives_within_its_budget(train):
     per_image = 3 * 352 * 128
     assert small.cache.used == per_image * len(small.cache.items) and len(small.cache.items) == 2**20 // per_image
     assert TorchDataset(train, (352, 128)).cache is None  # the default: off
+
+
+def test_interleaved_streams_cover_every_frame_once_each_scene_in_time_order_from_a_random_start():
+    scenes = {f"s{i}": list(range(10 * i, 10 * i + 4)) for i in range(5)}
+    sampler = SceneOrderedSampler(scenes, shuffle=True, seed=1, streams=3)
+    order = list(sampler)
+    assert sorted(order) == sorted(sum(scenes.values(), [])) and len(order) == len(sampler)
+    assert len({i // 10 for i in order[:3]}) == 3, "three scenes at once, one frame of each in turn"
+    starts = []
+    for frames in scenes.values():
+        seen = [i for i in order if i in frames]
+        start = frames.index(seen[0])
+        starts.append(start)
+        assert seen == frames[start:] + frames[:start], "a scene runs in time order from its start, then wraps"
+    assert len(set(starts)) > 1, "the scenes start at different frames"
+    assert list(SceneOrderedSampler(scenes, True, 1, streams=3)) == order, "seeded"
+    sampler.set_epoch(1)
+    assert list(sampler) != order
+    assert list(SceneOrderedSampler(scenes, True, 1, streams=1)) == list(SceneOrderedSampler(scenes, True, 1))

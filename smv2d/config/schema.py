@@ -406,7 +406,8 @@ class TrainConfig:
             _require(getattr(self, name) >= 0, f"train.{name}", f"{getattr(self, name)} must be >= 0")
         _require(self.stream_scenes >= 1, "train.stream_scenes", f"{self.stream_scenes} must be >= 1")
         _require(self.stream_scenes == 1 or self.mode == "stream", "train.stream_scenes",
-                 f"{self.stream_scenes} only applies to train.mode = stream (pair mode shuffles samples)")
+                 f"{self.stream_scenes} applies to train.mode = stream only (pair mode shuffles single samples): "
+                 "set train.stream_scenes = 1 with train.mode = pair")
         _require(not self.previous_history or self.mode == "pair", "train.previous_history",
                  "only applies to train.mode = pair (streaming already carries the memory of the frame before)")
         for name in ("warmup_ratio", "min_lr_ratio"):
