@@ -70,6 +70,22 @@ def test_the_gate_reads_the_sweep_statistics_only_when_asked():
     assert c[0] != c[1] and bool(((c > 0) & (c < 1)).all())
 
 
+def test_the_gate_reads_the_matched_objects_speed_only_when_asked():
+    """gate_motion (ours): two RoIs alike in everything but the speed of the object each is matched to get
+    different confidences; without the switch (the paper) the same."""
+    torch.manual_seed(0)
+    A = torch.tensor([[0.7, 0.2, 0.1], [0.2, 0.7, 0.1]])
+    feats, prev = torch.randn(1, 8, 7, 7).expand(2, 8, 7, 7), torch.randn(1, 8, 7, 7).expand(2, 8, 7, 7)
+    emb, prev_emb = torch.randn(1, 8).expand(2, 8), torch.randn(1, 8).expand(2, 8)
+    velocities = torch.tensor([[0.0, 0.0], [6.0, 8.0]])  # the first previous object parked, the second at 10 m/s
+    paper = ConfidenceGate(8, 8, "statistic")(A, feats, prev, emb, prev_emb, previous_velocities=velocities)["confidence"]
+    assert torch.allclose(paper[0], paper[1])
+    ours = ConfidenceGate(8, 8, "statistic", motion=True)
+    assert ours.mlp[0].in_features == 6
+    c = ours(A, feats, prev, emb, prev_emb, previous_velocities=velocities)["confidence"]
+    assert not torch.allclose(c[0], c[1]) and bool(((c > 0) & (c < 1)).all())
+
+
 def test_the_distance_term_matches_identical_looking_objects_by_where_they_are():
     """matching_distance (ours): three previous objects with the same embedding; the current RoIs' mono priors
     lie near one each, so with the centre-distance term every row's top-1 is its own object."""

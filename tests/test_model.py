@@ -46,7 +46,7 @@ AXES = [
     ("model.oracle_matching", True), ("model.oracle_prior_noise", 0.1), ("model.stereo_pixels", True),
     ("model.matching_position", True), ("model.gate_loss_weight", 1.0), ("model.stereo_roi_pooling", True),
     ("model.stereo_window", "prior+mono"), ("model.gate_stereo_confidence", True), ("model.matching_distance", True),
-    ("model.stereo_cosine_cost", True), ("model.stereo_zncc_logits", True),
+    ("model.stereo_cosine_cost", True), ("model.stereo_zncc_logits", True), ("model.gate_motion", True),
 ]
 
 

@@ -280,6 +280,11 @@ class ModelConfig:
     probability, normalised entropy, the window's log-width and the stereo / mono log-depth disagreement),
     detached; the eq. 17-19 statistics describe the match only, not whether the sweep found a depth. False = the
     paper's five inputs."""
+    gate_motion: bool = False
+    """Ours (fusion = statistic): the gate MLP also reads the matched previous object's predicted speed (log(1 +
+    |v| m/s), detached): temporal stereo cannot tell an object's depth from its own motion along the epipolar
+    line, so a moving object's stereo depth is worth less (measured: stereo beats mono on static objects, loses on
+    moving ones). False = the paper's inputs."""
     stereo_cosine_cost: bool = False
     """Ours: the learned-feature cost is the cosine similarity of the reference and the sampled source features
     (each pixel's feature vector at unit length) instead of their inner product / sqrt(C); the inner product of

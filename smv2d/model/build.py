@@ -45,7 +45,7 @@ def build_model(cfg: ExperimentConfig) -> StereoMV2D:
                                zncc_only=m.stereo_zncc_only, zncc_image=m.stereo_zncc_image,
                                correlate_first=m.stereo_correlate_first),
         gate=ConfidenceGate(C, D, m.fusion, m.gate_hidden_dims, m.attn_top_k, m.eps, m.gate_clamp, m.detach_matching,
-                            m.gate_stereo_confidence),
+                            m.gate_stereo_confidence, m.gate_motion),
         decoder=SparseDecoder(D, m.decoder_layers, m.num_heads, m.ffn_dims, m.dropout, m.decoder_project_once),
         head=DetectionHead(D, num_classes, m.decoder_layers, pcr),
         loss=DetectionLoss(num_classes, m.code_weights, m.loss_cls3d_weight, m.loss_reg3d_weight, pcr),

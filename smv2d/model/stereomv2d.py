@@ -190,7 +190,7 @@ class StereoMV2D(nn.Module):
                                oracle_depth, pixels, memory.pixels, mono_depth, photo, previous_photo)  # eq. 9-15
             history = stereo["history"]
             gate = self.gate(A, rois["features"], memory.features, embeddings, memory.embeddings, history,
-                             stereo["sweep_statistics"])  # eq. 17-20
+                             stereo["sweep_statistics"], memory.velocities)  # eq. 17-20
             p_stereo = torch.where(history[:, None], stereo["p_stereo"], p_mono)
             confidence = gate["confidence"]
             if self.stereo_depth_loss_weight > 0 and gt is not None:  # ours: direct depth supervision
