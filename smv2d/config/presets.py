@@ -59,14 +59,17 @@ OUR_STEREO = {
 # 3D stage reading the stride-8 level (objects are a few pixels tall here; ResNet stage 4 is not built,
 # as nothing reads it with the oracle), and the oracle 2D detector (projected GT boxes, 5 % jitter, 5 %
 # drops), where a Faster R-CNN trained from scratch would not yet give usable proposals. Two choices
-# differ from the paper's protocol, both measured on this world (README, benchmark): `pair` mode
-# (shuffled samples, the previous frame run without gradients) instead of streaming, because one
-# process streams one scene at a time, 20 correlated frames in a row, where the released code streams
-# one scene per GPU across 8 GPUs (900 iterations: mAP 0.024 streamed vs 0.097 shuffled, mono queries);
-# and the released code's detached matching (REFERENCE.md, difference 2), because in 15 minutes the
+# differ from the paper's protocol, both measured on this world (README, benchmark): nine scenes streamed
+# at once, interleaved one frame each in turn (`train.stream_scenes`, ours), where the released code streams
+# one scene per GPU across 8 GPUs: one process streaming one scene at a time sees 20 correlated frames in
+# a row (900 iterations: mAP 0.024 streamed vs 0.097 shuffled, mono queries), and `pair` mode (shuffled
+# samples, the previous frame run again without gradients) costs a third pass per iteration (1260
+# iterations, two seeds each: mAP 0.114 / 0.098 in pair mode, 0.091 / 0.111 with nine streams, which read
+# the memory of a pass with history, as eval does); and the released code's detached matching (REFERENCE.md,
+# difference 2), because in 15 minutes the
 # matching gradient only disturbs the appearance embeddings that also seed the queries (mixed queries,
 # 900 iterations: mAP 0.045 trained vs 0.096 detached; with OUR_STEREO the matching is then trained by our
-# matching loss alone). 7 epochs take about 12 minutes on 2 cores (735 s at c11a868). The
+# matching loss alone). 7 epochs take 7-9 minutes on 2 cores. The
 # Faster R-CNN settings are DESIGN.md's light CPU ones (300 RPN proposals, 64 sampled RoIs, a 256-d box
 # head) for `--set model.detector=faster_rcnn` (which adds the
 # levels it reads, 8-32).
@@ -97,7 +100,8 @@ _SYNTH_CPU = {
     "model.rpn_anchor_scales": (2, 4, 8),
     "model.detector": "oracle",
     "train.epochs": 7,
-    "train.mode": "pair",
+    "train.mode": "stream",
+    "train.stream_scenes": 9,  # ours (speed): the default world's nine training scenes streamed at once
     "train.lr": 5e-4,
     "train.backbone_lr_mult": 1.0,
     "train.warmup_iters": 100,
