@@ -35,6 +35,7 @@ def _frame():
            "identity_in_memory": (identity[:, None] == previous[None]).any(1),
            "history": torch.tensor([True, True, True, False, True]),
            "confidence": torch.tensor([0.9, 0.6, 0.8, 0.0, 0.5]),
+           "matched_speed": torch.tensor([0.0, 3.0, 3.0, 0.0, 1.0]),  # predicted speed of the matched previous RoI
            "prior_depth": torch.tensor([11.0, 30, 31, 40, 9]), "stereo_depth": torch.tensor([10.2, 29, 30.5, 40, 9]),
            "window": torch.tensor([[9.0, 13], [25, 36], [26, 37], [33, 48], [7, 11]])}
     return aux, item
@@ -65,6 +66,10 @@ def test_roi_records_and_summary_on_a_hand_made_frame():
     assert s["gate"]["stereo_closer_rate"] == pytest.approx(2 / 3, abs=1e-4)
     assert s["gate"]["mean_c_stereo_closer"] == pytest.approx(0.85)
     assert s["gate"]["mean_c_mono_closer"] == pytest.approx(0.6)
+    # speeds as scores for "mono closer" (object 1): GT speeds 0 / 0 / 3 rank it at a tie with object 0 below
+    # object 2; the matched previous RoIs' speeds 0 / 3 / 3 rank it at a tie with object 2 above object 0
+    assert s["gate"]["auc_gt_speed_mono_closer"] == pytest.approx(0.25)
+    assert s["gate"]["auc_matched_speed_mono_closer"] == pytest.approx(0.75)
     h = headline(s)
     assert h["median_depth_err_stereo_correct_history"] == pytest.approx(0.35)
 

@@ -50,6 +50,8 @@ def roi_records(aux: dict[str, Any], item: dict[str, Any], sample: int) -> pd.Da
                    correct_match=(aux["matched_identity"][rows] == aux["identity"][rows]).numpy(),
                    dummy_mass=A[:, -1].numpy(), history=aux["history"][rows].numpy(),
                    confidence=aux["confidence"][rows].numpy(), depth_prior=aux["prior_depth"][rows].numpy(),
+                   gt_speed=torch.nan_to_num(velocities).norm(dim=1).numpy(),
+                   matched_speed=aux["matched_speed"][rows].numpy(),
                    depth_stereo=aux["stereo_depth"][rows].numpy(),
                    window_lo=aux["window"][rows, 0].numpy(), window_hi=aux["window"][rows, 1].numpy())
     return pd.DataFrame(out)
@@ -134,6 +136,10 @@ def summarise(df: pd.DataFrame) -> dict[str, Any]:
             "mean_c_mono_closer": float(c[hist & ~closer].mean()) if (hist & ~closer).any() else None,
             "stereo_closer_rate": float(closer[hist].mean()) if hist.any() else None,
             "auc_c_stereo_closer": auc(c[hist], closer[hist]) if hist.any() else None,
+            # what a motion-aware gate could read: does a speed tell "mono closer" apart (0.5: no)?
+            "auc_gt_speed_mono_closer": auc(df["gt_speed"].to_numpy()[hist], ~closer[hist]) if hist.any() else None,
+            "auc_matched_speed_mono_closer":
+                auc(df["matched_speed"].to_numpy()[hist], ~closer[hist]) if hist.any() else None,
         }
         df = full
     out["depth_errors_m"] = depth_error_table(df).to_dict(orient="records")

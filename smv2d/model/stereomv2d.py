@@ -209,6 +209,7 @@ class StereoMV2D(nn.Module):
                        matched=stereo["matched"], A=A.detach(), history=history, prior_depth=stereo["prior_depth"].detach(),
                        p_prior=stereo["p_prior"].detach(), window=stereo["window"].detach(),
                        matched_identity=previous_ids[stereo["matched"]],
+                       matched_speed=memory.velocities[stereo["matched"]].detach().norm(dim=1),
                        identity_in_memory=(identity >= 0) & (identity[:, None] == previous_ids[None, :]).any(dim=1))
 
         if self.query == "fixed":
