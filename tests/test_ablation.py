@@ -252,8 +252,9 @@ def test_sigint_ends_an_ablation_with_how_to_resume(tmp_path):
         time.sleep(0.05)
     time.sleep(0.5)
     proc.send_signal(signal.SIGINT)  # the parent only (a terminal's Ctrl-C would reach the children too)
-    out, err = proc.communicate(timeout=60)
+    out, err = proc.communicate(timeout=180)  # a row left running would take minutes (train + eval)
     assert proc.returncode == 130, (out, err)
+    assert "done" not in out, "a row kept training after the interrupt"  # its child was missed
     assert "interrupted:" in err and "run the same command again to resume" in err and "Traceback" not in err
 
 

@@ -19,6 +19,7 @@ import queue
 import shlex
 import subprocess
 import sys
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -52,6 +53,8 @@ class Interrupted(SMV2DError):
 
 _CHILDREN: set[subprocess.Popen] = set()
 """The train / eval processes of the rows running now (terminated on an interrupt)."""
+_STOPPING = threading.Event()
+"""Set on Ctrl-C: a row's worker starts no further child, and a child it started just then stops itself."""
 
 
 @dataclass(frozen=True)
@@ -219,10 +222,14 @@ def _run_row(row: PlannedRow, device: str, threads: int, gpu: int | None = None)
     exe = [sys.executable, "-m", "smv2d.cli.app"]
     with open(log, "a") as f:
         for cmd in (row.train_command(device), row.eval_command("cuda" if device == "cuda" else "cpu")):
+            if _STOPPING.is_set():
+                raise AblationError(f"row {row.row.label!r} of {row.spec} interrupted before {cmd[1]} (log: {log})")
             f.write(f"$ {shlex.join(cmd)}\n")
             f.flush()
             proc = subprocess.Popen(exe + cmd[1:], stdout=f, stderr=subprocess.STDOUT, env=env)
             _CHILDREN.add(proc)
+            if _STOPPING.is_set():  # Ctrl-C came between the check above and the add: the main thread missed it
+                proc.terminate()
             try:
                 rc = proc.wait()
             finally:
@@ -245,6 +252,7 @@ def run(plans: dict[str, list[PlannedRow]], jobs: int = 1, device: str = "auto",
         for r in rows:
             unique.setdefault(r.key, r)
     todo = [r for r in unique.values() if not is_finished(r)]
+    _STOPPING.clear()
     notify = on_update or (lambda *a: None)
     for r in unique.values():
         if is_finished(r):
@@ -279,6 +287,7 @@ def run(plans: dict[str, list[PlannedRow]], jobs: int = 1, device: str = "auto",
         for future in [pool.submit(work, r) for r in todo]:
             future.result()
     except KeyboardInterrupt:
+        _STOPPING.set()  # before the snapshot of the children: a child added after it sees the flag
         for proc in list(_CHILDREN):  # the rows' train / eval children stop with us (their checkpoints stay)
             proc.terminate()
         pool.shutdown(wait=True, cancel_futures=True)
