@@ -221,18 +221,21 @@ class Trainer:
             if not self.needs_previous:
                 return [None] * len(batch["scene_start"])
             return self.model.memory_from_previous(to_device(batch, self.info.device))
-        epoch = self.iteration // self.iters_per_epoch
         memory = []
         for start, scene, index in zip(batch["scene_start"].tolist(), batch["current"]["scene"], batch["index_in_scene"]):
             kept = self.memory.get(scene)  # only the memory of this scene's previous frame, left in this epoch
-            memory.append(kept[2] if kept and not start and kept[0] == epoch and kept[1] == index - 1 else None)
+            memory.append(kept[2] if kept and not start and kept[0] == self.epoch and kept[1] == index - 1 else None)
         return memory
+
+    @property
+    def epoch(self) -> int:
+        """The epoch of the iteration being trained (0-based)."""
+        return self.iteration // self.iters_per_epoch
 
     def _keep_memory(self, batch, memory: list) -> None:
         if self.cfg.train.mode == "stream":
-            epoch = self.iteration // self.iters_per_epoch
             for scene, index, m in zip(batch["current"]["scene"], batch["index_in_scene"], memory):
-                self.memory[scene] = (epoch, int(index), m)
+                self.memory[scene] = (self.epoch, int(index), m)
 
     def step(self, batch: dict[str, Any], mark: Callable[[str], None] = lambda phase: None):
         """One iteration (eq. 21's loss, backward, clip, AdamW, schedule); returns the model's output and the
