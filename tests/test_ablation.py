@@ -1,6 +1,7 @@
 """`smv2d ablate`: the specs of Tables IV-VIII against the paper, profiles, dry runs, command lines a
 cluster can run, bad specs, and the smoke profile end to end (all five tables, cached on a rerun)."""
 
+import dataclasses
 import shlex
 import shutil
 from pathlib import Path
@@ -319,7 +320,12 @@ def test_reports_end_with_a_verdict_per_claim_and_the_index_summarises_them(tmp_
     results[next(r.key for r in rows if r.row.label == "avg-fusion")]["mAP"] = 0.08
     found = verdicts(spec, rows, results, noise)
     assert [v["verdict"] for v in found] == ["undecided", "reproduced", "undecided"]
-    md = write_report(spec, rows, results, {"commit": "x", "profile": "synthetic: t"}, tmp_path)[0].read_text()
+    for r in rows:
+        results[r.key]["trained_at_commit"] = "abc123" if r.row.is_base else "def456"
+    described = dataclasses.replace(spec, description="Why the avg row is no baseline here.")
+    md = write_report(described, rows, results, {"commit": "x", "profile": "synthetic: t"}, tmp_path)[0].read_text()
+    assert "Why the avg row is no baseline here." in md
+    assert "| rows trained at commit | abc123, def456 |" in md  # the rows' own commits, not the report's
     assert "## Verdicts on the paper's orderings" in md
     assert "- mAP: attn-fusion > avg-fusion: **reproduced** (11.00 vs 8.00, difference 3.00, noise 1.00)" in md
     assert "sample standard deviation" in md

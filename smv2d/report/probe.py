@@ -101,6 +101,7 @@ def write_probe_report(spec: ProbeSpec, rows: list[PlannedRow], results: Mapping
     lines += [" ".join(comment), ""] if comment else []
     lines += [f"Each row of the table trains every arm ({', '.join(a.label for a in spec.arms)}) with `{spec.knob}` "
               f"at that value; gains are arm minus arm on the same world. Spec: `ablations/{spec.path.name}`.", ""]
+    lines += [spec.description.strip(), ""] if spec.description.strip() else []
     lines += provenance_lines(rows, results, provenance)
     lines += ["## Table", "", _markdown(frame), ""]
     if noise:
