@@ -154,10 +154,9 @@ def provenance_lines(rows: list[PlannedRow], results: Mapping[str, Mapping | Non
     """The Provenance section (commit, command, profile, date, and the dataset / detector / device the rows
     measured on), with the oracle and synthetic-world warnings where they apply."""
     measured = [results.get(r.key) for r in rows if results.get(r.key)]
-    found = {k: sorted({str(m.get(k)) for m in measured if m.get(k) is not None})
-             for k in ("dataset", "detector", "device", "trained_at_commit")}
-    # the rows' own training commits: a report rebuilt with --collect at a later commit still names them
-    found["rows trained at commit"] = found.pop("trained_at_commit")
+    # the rows' own training commits too: a report rebuilt with --collect at a later commit still names them
+    fields = {"dataset": "dataset", "detector": "detector", "device": "device", "trained_at_commit": "rows trained at commit"}
+    found = {label: sorted({str(m.get(k)) for m in measured if m.get(k) is not None}) for k, label in fields.items()}
     prov = {**provenance, **{k: ", ".join(v) or "-" for k, v in found.items()}}
     lines = ["## Provenance", "", _markdown(pd.DataFrame({"Field": list(prov), "Value": [_fmt(v) for v in prov.values()]})), ""]
     if "oracle" in found["detector"]:
@@ -166,6 +165,12 @@ def provenance_lines(rows: list[PlannedRow], results: Mapping[str, Mapping | Non
         lines += ["**Measured on the synthetic world: our numbers are not comparable with the paper's; only the "
                   "ordering of rows can be compared, and only where it exceeds the seed noise.**", ""]
     return lines
+
+
+def description_lines(spec) -> list[str]:
+    """The spec's ``description`` (what a reader must know about its rows), as a paragraph; none: nothing."""
+    text = spec.description.strip()
+    return [text, ""] if text else []
 
 
 def timing_lines(rows: list[PlannedRow], results: Mapping[str, Mapping | None]) -> list[str]:
@@ -189,7 +194,7 @@ def write_report(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[st
              "Columns marked **(paper)** are the paper's published numbers (nuScenes val, their hardware), transcribed "
              "from the tex, not measured here. Columns marked **(ours)** were measured by this project in the run "
              "described below. \"default\" marks the paper's own configuration.", ""]
-    lines += [spec.description.strip(), ""] if spec.description.strip() else []
+    lines += description_lines(spec)
     lines += provenance_lines(rows, results, provenance)
     lines += ["## Table", "", _markdown(frame), ""]
     lines += [MEASURED_HOW[m] for m in spec.metrics if m in MEASURED_HOW] + ([""] if set(spec.metrics) & set(MEASURED_HOW) else [])

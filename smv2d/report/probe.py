@@ -12,7 +12,7 @@ import pandas as pd
 
 from smv2d.ablation.runner import PlannedRow
 from smv2d.ablation.spec import ProbeSpec
-from smv2d.report.ablation import PERCENT, measured_value, provenance_lines, save_figure, seed_noise, timing_lines
+from smv2d.report.ablation import PERCENT, description_lines, measured_value, provenance_lines, save_figure, seed_noise, timing_lines
 from smv2d.report.metrics import _markdown
 from smv2d.utils.io import atomic_write_text
 
@@ -101,7 +101,7 @@ def write_probe_report(spec: ProbeSpec, rows: list[PlannedRow], results: Mapping
     lines += [" ".join(comment), ""] if comment else []
     lines += [f"Each row of the table trains every arm ({', '.join(a.label for a in spec.arms)}) with `{spec.knob}` "
               f"at that value; gains are arm minus arm on the same world. Spec: `ablations/{spec.path.name}`.", ""]
-    lines += [spec.description.strip(), ""] if spec.description.strip() else []
+    lines += description_lines(spec)
     lines += provenance_lines(rows, results, provenance)
     lines += ["## Table", "", _markdown(frame), ""]
     if noise:
