@@ -74,6 +74,41 @@ def test_roi_records_and_summary_on_a_hand_made_frame():
     assert h["median_depth_err_stereo_correct_history"] == pytest.approx(0.35)
 
 
+def test_the_velocity_link_on_a_hand_made_frame():
+    """Predicted velocities of 0 everywhere (what the S-config learns) against the matched displacement: the final
+    centres equal the GT ones and the matched previous centres are where the objects were 0.5 s earlier, so the
+    displacement is exact for the right matches (objects 0, 2) and the predicted speed tells nothing."""
+    aux, item = _frame()
+    centres = item["gt"]["centers"]
+    aux["centre"] = torch.cat([centres, torch.tensor([[5.0, 0, 0]])])
+    aux["velocity"] = torch.zeros(5, 2)
+    aux["dt"] = torch.full((5,), 0.5)
+    # object 0: static, right match; object 1: matched to object 2's previous centre; object 2: moved 1.5 m in x
+    aux["matched_centre"] = torch.tensor([[10.0, 0, 0], [28.5, 0, 0], [28.5, 0, 0], [40, 0, 0], [5, 0, 0]])
+    v = summarise(roi_records(aux, item, 0))["velocity"]
+    assert v["correct_history_rois"] == 2
+    assert v["median_err_predicted_moving"] == pytest.approx(3.0)  # object 2's speed
+    assert v["median_err_predicted_static"] == pytest.approx(0.0)
+    assert v["median_err_displacement_correct_history_moving"] == pytest.approx(0.0, abs=1e-6)
+    assert v["median_err_displacement_correct_history_static"] == pytest.approx(0.0, abs=1e-6)
+    assert v["auc_displacement_correct_history_speed_moving"] == 1.0
+    assert v["auc_predicted_speed_moving"] == 0.5  # all tied
+
+
+def test_track_velocity_follows_the_matched_chain():
+    """model.track_velocity (ours): displacement / dt, smoothed with the matched RoI's own track velocity where
+    that was measured, zero without history."""
+    from smv2d.model.memory import track_velocity
+
+    centres = torch.tensor([[13.0, 0, 0], [20, 1, 0], [5, 5, 0]])
+    matched = torch.tensor([[10.0, 0, 0], [20, 0, 0], [0, 0, 0]])
+    previous = torch.tensor([[0.0, 0], [2, 0], [9, 9]])
+    v, known = track_velocity(centres, matched, previous, torch.tensor([False, True, True]),
+                              torch.tensor([True, True, False]), dt=0.5, alpha=0.5)
+    torch.testing.assert_close(v, torch.tensor([[6.0, 0], [1, 1], [0, 0]]))
+    assert known.tolist() == [True, True, False]
+
+
 def test_frames_without_memory_do_not_count_in_the_matching_numbers():
     aux, item = _frame()
     first = {k: aux[k] for k in ("views", "identity", "gt_index", "p_mono", "p_ref")}  # a scene start

@@ -285,6 +285,14 @@ class ModelConfig:
     |v| m/s), detached): temporal stereo cannot tell an object's depth from its own motion along the epipolar
     line, so a moving object's stereo depth is worth less (measured: stereo beats mono on static objects, loses on
     moving ones). False = the paper's inputs."""
+    track_velocity: bool = False
+    """Ours: a tracker's velocity for the queries. Each RoI with history carries in the memory the displacement of
+    its final centre from its matched previous centre (ego motion removed) over dt, smoothed along the matched
+    chain (alpha-beta filter, alpha = 0.5); the query content reads that of its match n* and its reference point's
+    displacement from n*'s centre (a zero-initialised MLP, detached inputs), so the velocity head can see motion
+    that one frame cannot show. Measured (diagnostics, `velocity`): the S-config's predicted velocities collapse to
+    about 0 (median error 5.5 m/s on moving objects, speed AUC for "moving" 0.43), the raw displacement has AUC
+    0.70. False = the paper (the S-config's queries see one frame)."""
     stereo_cosine_cost: bool = False
     """Ours: the learned-feature cost is the cosine similarity of the reference and the sampled source features
     (each pixel's feature vector at unit length) instead of their inner product / sqrt(C); the inner product of

@@ -54,6 +54,13 @@ def roi_records(aux: dict[str, Any], item: dict[str, Any], sample: int) -> pd.Da
                    matched_speed=aux["matched_speed"][rows].numpy(),
                    depth_stereo=aux["stereo_depth"][rows].numpy(),
                    window_lo=aux["window"][rows, 0].numpy(), window_hi=aux["window"][rows, 1].numpy())
+    if "velocity" in aux:  # the velocity link: the query's predicted velocity, and the matched displacement
+        v_gt = torch.nan_to_num(velocities).double()
+        out.update(gt_vx=v_gt[:, 0].numpy(), gt_vy=v_gt[:, 1].numpy(),
+                   pred_vx=aux["velocity"][rows, 0].double().numpy(), pred_vy=aux["velocity"][rows, 1].double().numpy())
+        if "matched_centre" in aux:
+            disp = (aux["centre"][rows, :2] - aux["matched_centre"][rows, :2]).double() / aux["dt"][rows, None].double()
+            out.update(disp_vx=disp[:, 0].numpy(), disp_vy=disp[:, 1].numpy())
     return pd.DataFrame(out)
 
 
@@ -142,8 +149,37 @@ def summarise(df: pd.DataFrame) -> dict[str, Any]:
                 auc(df["matched_speed"].to_numpy()[hist], ~closer[hist]) if hist.any() else None,
         }
         df = full
+    if "pred_vx" in df:
+        out["velocity"] = velocity_summary(df)
     out["depth_errors_m"] = depth_error_table(df).to_dict(orient="records")
     return {k: ({kk: _round(vv) for kk, vv in v.items()} if isinstance(v, dict) else _round(v)) for k, v in out.items()}
+
+
+def velocity_summary(df: pd.DataFrame) -> dict[str, Any]:
+    """The velocity link (m/s): the median |v - v_GT| of the queries' predicted velocities and, where the RoI
+    has a correct history, of the matched displacement (centre_t minus the ego-aligned matched previous centre,
+    over dt: how a tracker estimates velocity); static / moving; and how well each speed tells moving objects
+    apart (AUC; 0.5: not at all). The motion compensation and the motion-aware gate read the predicted one."""
+    gt = df[["gt_vx", "gt_vy"]].to_numpy()
+    moving = df["moving"].to_numpy(bool)
+    pred = df[["pred_vx", "pred_vy"]].to_numpy()
+    out: dict[str, Any] = {}
+
+    def medians(name: str, v: np.ndarray, mask: np.ndarray) -> None:
+        err = np.linalg.norm(v - gt, axis=1)
+        for part, m in (("static", mask & ~moving), ("moving", mask & moving)):
+            out[f"median_err_{name}_{part}"] = float(np.median(err[m])) if m.any() else None
+        speed = np.linalg.norm(v, axis=1)
+        out[f"auc_{name}_speed_moving"] = auc(speed[mask], moving[mask]) if mask.any() else None
+
+    everything = np.ones(len(df), dtype=bool)
+    medians("predicted", pred, everything)
+    if "disp_vx" in df:
+        good = _flag(df, "in_previous") & _flag(df, "correct_match") & _flag(df, "history")
+        out["correct_history_rois"] = int(good.sum())
+        medians("predicted_correct_history", pred, good)
+        medians("displacement_correct_history", df[["disp_vx", "disp_vy"]].to_numpy(), good)
+    return out
 
 
 def _round(v: Any, digits: int = 4) -> Any:
@@ -160,6 +196,7 @@ def markdown(summary: dict[str, Any]) -> list[str]:
              "the previous RoIs, the top-1 match is that object and the RoI was given history.", ""]
     scalars = {k: v for k, v in summary.items() if not isinstance(v, (dict, list))}
     scalars.update({f"gate.{k}": v for k, v in (summary.get("gate") or {}).items()})
+    scalars.update({f"velocity.{k}": v for k, v in (summary.get("velocity") or {}).items()})
     lines += [_markdown(_frame({"Diagnostic": list(scalars), "Value": list(scalars.values())})), ""]
     if summary.get("depth_errors_m"):
         lines += ["### Depth errors (m)", "", _markdown(_frame(summary["depth_errors_m"])), ""]
@@ -176,6 +213,7 @@ def print_summary(summary: dict[str, Any], console=None) -> None:
     console = console or Console()
     scalars = {k: v for k, v in summary.items() if not isinstance(v, (dict, list))}
     scalars.update({f"gate.{k}": v for k, v in (summary.get("gate") or {}).items()})
+    scalars.update({f"velocity.{k}": v for k, v in (summary.get("velocity") or {}).items()})
     table = Table(title="Temporal-stereo diagnostics (RoIs overlapping a GT box)")
     table.add_column("Diagnostic")
     table.add_column("Value", justify="right")

@@ -27,6 +27,8 @@ class FrameMemory:
     pixels: torch.Tensor | None = None  # (M', 3, r, r) normalised image crops of the RoIs (ours: model.stereo_pixels)
     images: torch.Tensor | None = None  # (N, 3, H, W) uint8 network-input images (ours: model.stereo_zncc_image)
     intrinsics: torch.Tensor | None = None  # (N, 3, 3) their camera intrinsics (ours: model.stereo_zncc_image)
+    track_velocities: torch.Tensor | None = None  # (M', 2) smoothed matched displacement / dt (ours: model.track_velocity)
+    track_known: torch.Tensor | None = None  # (M',) bool: the RoI had history, its track velocity is measured
 
     def __len__(self) -> int:
         return self.centers.shape[0]
@@ -39,3 +41,21 @@ class FrameMemory:
         moved = {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in self.__dict__.items()}
         return FrameMemory(**moved)
 
+
+
+TRACK_ALPHA = 0.5
+"""alpha-beta filter gain of ``model.track_velocity``: the weight of the newest displacement (measured offline on a
+synth-cpu checkpoint's diagnostics: 1.0 / 0.7 / 0.5 / 0.3 give a median error of 2.81 / 2.36 / 2.09 / 2.12 m/s on
+static, 3.26 / 2.87 / 2.85 / 2.83 m/s on moving objects)."""
+
+
+def track_velocity(centres: torch.Tensor, matched_centres: torch.Tensor, previous: torch.Tensor,
+                   previous_known: torch.Tensor, history: torch.Tensor, dt: float,
+                   alpha: float = TRACK_ALPHA) -> tuple[torch.Tensor, torch.Tensor]:
+    """Ours (``model.track_velocity``): the velocity a tracker estimates from matched positions. centres (M, 3)
+    at t, matched_centres (M, 3) the matched previous centres moved into the t ego frame by the ego motion alone,
+    previous (M, 2) / previous_known (M,) the matched RoI's own track velocity, history (M,) whether the match
+    counts. -> (M, 2) velocities (0 without history) and (M,) known."""
+    displacement = (centres[:, :2] - matched_centres[:, :2]) / max(dt, 1e-3)
+    smoothed = torch.where(previous_known[:, None], alpha * displacement + (1 - alpha) * previous, displacement)
+    return torch.where(history[:, None], smoothed, torch.zeros_like(smoothed)), history.clone()

@@ -25,8 +25,8 @@ from smv2d.model.decoder import KeySet, correlated_rois
 from smv2d.model.detector2d import select_proposals
 from smv2d.model.gating import fuse
 from smv2d.model.head import BoxCoder, postprocess
-from smv2d.model.geometry import camera_depth
-from smv2d.model.memory import FrameMemory
+from smv2d.model.geometry import apply_transform, camera_depth
+from smv2d.model.memory import FrameMemory, track_velocity
 from smv2d.model.rtsm import normalise_crops
 from smv2d.model.supervision import NO_IDENTITY, matching_nll, matching_targets, oracle_assignment, roi_identities
 
@@ -37,7 +37,8 @@ class StereoMV2D(nn.Module):
                  decoder_prev_rois: int = 4, feature_stride: int = 16, max_boxes: int = 300,
                  point_cloud_range=(-51.2, -51.2, -5.0, 51.2, 51.2, 3.0), detach_matching: bool = False,
                  matching_loss_weight: float = 0.0, stereo_depth_loss_weight: float = 0.0,
-                 gate_loss_weight: float = 0.0, oracle_matching: bool = False, oracle_prior_noise: float = -1.0):
+                 gate_loss_weight: float = 0.0, oracle_matching: bool = False, oracle_prior_noise: float = -1.0,
+                 track_velocity: bool = False):
         super().__init__()
         self.detach_matching, self.matching_loss_weight = detach_matching, matching_loss_weight
         self.stereo_depth_loss_weight, self.gate_loss_weight = stereo_depth_loss_weight, gate_loss_weight
@@ -51,6 +52,11 @@ class StereoMV2D(nn.Module):
         self.coder = BoxCoder(point_cloud_range)
         dims = decoder.dims
         self.query_content = nn.Linear(dims, dims)
+        self.track_velocity = track_velocity
+        if track_velocity:  # ours: the query reads a tracker's velocity; zero at the start (the S-config's query)
+            self.track_input = nn.Sequential(nn.Linear(6, dims), nn.ReLU(inplace=True), nn.Linear(dims, dims))
+            nn.init.zeros_(self.track_input[-1].weight)
+            nn.init.zeros_(self.track_input[-1].bias)
         if query == "fixed":
             self.fixed_reference = nn.Parameter(torch.rand(num_fixed_queries, 3))
             self.fixed_content = nn.Parameter(torch.zeros(num_fixed_queries, dims))
@@ -160,6 +166,10 @@ class StereoMV2D(nn.Module):
                                         "gt_index": gt_index, "identity": identity}
         extra_losses: dict[str, torch.Tensor] = {}
         p_stereo, confidence, A, E = p_mono, torch.zeros(M, device=boxes.device), None, None
+        # the matched previous RoI of each RoI, for the tracker's velocity (ours: model.track_velocity)
+        history = torch.zeros(M, dtype=torch.bool, device=boxes.device)
+        matched_centre, previous_track = p_mono.new_zeros(M, 3), p_mono.new_zeros(M, 2)
+        previous_known, dt = history.clone(), 1.0
         if has_memory and self.uses_history and M > 0:
             E = memory.ego_motion(ego)
             dt = timestamp - memory.timestamp
@@ -189,6 +199,12 @@ class StereoMV2D(nn.Module):
             stereo = self.rtsm(A, aligned, rois, memory.features, memory.Keq, memory.cam_to_ego, E, shift, mono["uv"],
                                oracle_depth, pixels, memory.pixels, mono_depth, photo, previous_photo)  # eq. 9-15
             history = stereo["history"]
+            # the matched previous centre moved into the current ego frame by the ego motion alone (eq. 3
+            # without motion compensation): (centre_t - it) / dt is a tracker's velocity
+            matched_centre = apply_transform(E, memory.centers)[stereo["matched"]].detach()
+            if memory.track_velocities is not None:
+                previous_track = memory.track_velocities[stereo["matched"]]
+                previous_known = memory.track_known[stereo["matched"]] & history
             gate = self.gate(A, rois["features"], memory.features, embeddings, memory.embeddings, history,
                              stereo["sweep_statistics"], memory.velocities)  # eq. 17-20
             p_stereo = torch.where(history[:, None], stereo["p_stereo"], p_mono)
@@ -210,6 +226,7 @@ class StereoMV2D(nn.Module):
                        p_prior=stereo["p_prior"].detach(), window=stereo["window"].detach(),
                        matched_identity=previous_ids[stereo["matched"]],
                        matched_speed=memory.velocities[stereo["matched"]].detach().norm(dim=1),
+                       matched_centre=matched_centre, dt=torch.full((M,), dt, device=boxes.device),
                        identity_in_memory=(identity >= 0) & (identity[:, None] == previous_ids[None, :]).any(dim=1))
 
         if self.query == "fixed":
@@ -231,6 +248,11 @@ class StereoMV2D(nn.Module):
             # the query content comes from the mono generator's RoI embedding, not from MASM's O_t: training
             # the matching must not move the queries (the paper does not tie the two)
             content = self.query_content(mono["embedding"])
+            if self.track_velocity:  # ours: what a tracker knows of the RoI's motion (m/s / 10; 0 without history)
+                moved = (p_ref.detach()[:, :2] - matched_centre[:, :2]) / max(dt, 1e-3)
+                cue = torch.cat([moved / 10.0, previous_track / 10.0, previous_known[:, None].to(moved),
+                                 history[:, None].to(moved)], dim=1) * history[:, None].to(moved)
+                content = content + self.track_input(cue)
             keys, key_pos, key_mask = self._keys(rois, K, c2e, image_size, memory if has_memory else None, A, E), None, None
         aux["reference"] = reference.detach()
 
@@ -252,10 +274,15 @@ class StereoMV2D(nn.Module):
         decoded = BoxCoder.to_boxes(final)
         centres = decoded["centers"] if self.query != "fixed" else p_mono.detach()
         velocities = decoded["velocities"] if self.query != "fixed" else p_mono.new_zeros(M, 2)
+        if self.query != "fixed":
+            aux.update(centre=centres, velocity=velocities)
+        track, known = track_velocity(centres, matched_centre, previous_track, previous_known, history, dt) \
+            if self.track_velocity else (None, None)
         result["memory"] = FrameMemory(centres, velocities, embeddings.detach(), rois["features"].detach(),
                                        rois["Keq"].detach(), rois["cam_to_ego"].detach(), boxes.detach(), views,
                                        image_size, ego.detach(), timestamp, scene, identity, pixels,
-                                       images if self.rtsm.zncc_image else None, K if self.rtsm.zncc_image else None)
+                                       images if self.rtsm.zncc_image else None, K if self.rtsm.zncc_image else None,
+                                       track, known)
         return result
 
     def _uses_loss(self, name: str) -> bool:
