@@ -304,7 +304,7 @@ def test_verdicts_compare_the_difference_with_twice_the_seed_noise():
 
 def test_reports_end_with_a_verdict_per_claim_and_the_index_summarises_them(tmp_path):
     from smv2d.ablation.runner import plan as make_plan
-    from smv2d.report.ablation import VERDICTS_BEGIN, update_index, verdicts, seed_noise, write_report
+    from smv2d.report.ablation import VERDICTS_BEGIN, update_index, verdict_lines, verdicts, seed_noise, write_report
 
     spec = load_spec("fusion")
     profile = PROFILES["synthetic"]
@@ -338,6 +338,12 @@ def test_reports_end_with_a_verdict_per_claim_and_the_index_summarises_them(tmp_
     assert text.index("[Table IV](query.md)") < text.index("[Table V](fusion.md)")
     text = update_index(tmp_path, [(spec, "synthetic", found[:1])]).read_text()  # a table's rows are replaced
     assert text.count("[Table V](fusion.md)") == 1 and text.count("[Table IV](query.md)") == 4
+    # the default row enters a verdict with the mean of its seeds: seed 0's luck (16 against 12, 14) decides nothing
+    results[next(r.key for r in rows if r.row.is_base and not r.is_noise)]["mAP"] = 0.16
+    found = verdicts(spec, rows, results, seed_noise(rows, results, spec.metrics))  # std 2.0
+    assert found[0]["a"] == pytest.approx(14.0) and found[0]["verdict"] == "undecided"  # 14 - 11 < 2 x 2
+    assert found[1]["base_seeds"] == 1 and found[0]["base_seeds"] == 3
+    assert "noise 2.00; the default row: mean of 3 seeds)" in "\n".join(verdict_lines(found))
 
 
 def test_probes_cross_their_knob_with_their_arms():

@@ -101,6 +101,52 @@ def test_killed_training_resumes_to_the_same_weights(nuscenes_world, tmp_path):
     assert log == list(range(1, 25)), "each iteration is logged once across the resume"
 
 
+def test_sigterm_stops_training_with_a_checkpoint_that_resumes(nuscenes_world, tmp_path):
+    """SIGTERM (a cluster's preemption) part-way: the iteration in progress finishes, its checkpoint is written
+    (none was due: checkpoint_interval is past the end), the exit status is 143; --resume ends with the weights
+    of an uninterrupted run."""
+    cfg = tiny(nuscenes_world, "nuscenes", "train.max_iters=16", "train.checkpoint_interval=100",
+               "train.log_interval=1")
+    cfg_path = dump(cfg, tmp_path / "cfg.toml")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    base = [*SMV2D, "train", str(cfg_path)]
+    subprocess.run([*base, "--work-dir", str(tmp_path / "straight")], check=True, env=env, capture_output=True)
+
+    stopped = tmp_path / "stopped"
+    proc = subprocess.Popen([*base, "--work-dir", str(stopped)], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    log, deadline = stopped / "metrics.jsonl", time.time() + 120
+    while time.time() < deadline and proc.poll() is None and not (log.exists() and len(log.read_text().splitlines()) >= 3):
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGTERM)
+    err = proc.communicate(timeout=120)[1]
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    at_stop = int(load_checkpoint(stopped / "latest.pth")["iteration"])
+    assert 3 <= at_stop < 16, "stopped part-way, at the end of an iteration"
+    assert "stopped by SIGTERM" in err and "--resume" in err
+    subprocess.run([*base, "--work-dir", str(stopped), "--resume"], check=True, env=env, capture_output=True)
+    a, b = _weights(tmp_path / "straight" / "latest.pth"), _weights(stopped / "latest.pth")
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=1e-6, rtol=1e-5, msg=k)
+
+
+def test_stop_requests_turn_the_first_signal_into_a_flag_and_the_second_into_an_interrupt():
+    import os as _os
+
+    from smv2d.utils.signals import stop_requests
+
+    before = signal.getsignal(signal.SIGTERM)
+    with stop_requests() as stop:
+        assert not stop
+        _os.kill(_os.getpid(), signal.SIGTERM)
+        time.sleep(0.01)
+        assert stop and stop.name == "SIGTERM"
+        with pytest.raises(KeyboardInterrupt):
+            _os.kill(_os.getpid(), signal.SIGINT)
+            time.sleep(0.5)
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
 def test_trim_log_keeps_the_records_up_to_the_checkpoint(tmp_path):
     from smv2d.engine.train import trim_log
 

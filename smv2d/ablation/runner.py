@@ -35,6 +35,7 @@ from smv2d.config.io import _toml_value
 from smv2d.config.schema import BOOKKEEPING
 from smv2d.errors import SMV2DError
 from smv2d.utils.io import atomic_write_text
+from smv2d.utils.signals import sigterm_as_interrupt
 
 
 KNOWN_TRAIN_SAMPLES = {("nuscenes", "v1.0-trainval", "train"): 28130, ("nuscenes", "v1.0-mini", "mini_train"): 323}
@@ -284,11 +285,12 @@ def run(plans: dict[str, list[PlannedRow]], jobs: int = 1, device: str = "auto",
 
     pool = ThreadPoolExecutor(max_workers=max(1, jobs))
     try:
-        for future in [pool.submit(work, r) for r in todo]:
-            future.result()
+        with sigterm_as_interrupt():  # SIGTERM (a cluster's preemption, `kill`) as Ctrl-C: the same clean stop
+            for future in [pool.submit(work, r) for r in todo]:
+                future.result()
     except KeyboardInterrupt:
         _STOPPING.set()  # before the snapshot of the children: a child added after it sees the flag
-        for proc in list(_CHILDREN):  # the rows' train / eval children stop with us (their checkpoints stay)
+        for proc in list(_CHILDREN):  # the rows' train / eval children stop with us (training writes its checkpoint)
             proc.terminate()
         pool.shutdown(wait=True, cancel_futures=True)
         done = sum(is_finished(r) for r in unique.values())

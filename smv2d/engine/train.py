@@ -37,11 +37,21 @@ from smv2d.errors import CheckpointError, ConfigError, SMV2DError
 from smv2d.model.build import build_model
 from smv2d.model.memory import FrameMemory
 from smv2d.utils.io import atomic_write_text
+from smv2d.utils.signals import stop_requests
 from smv2d.utils.tensors import to_device
 
 
 class TrainingError(SMV2DError):
     """Training cannot go on (e.g. a non-finite loss)."""
+
+
+class TrainingStopped(SMV2DError):
+    """SIGTERM or Ctrl-C stopped training after an iteration, whose checkpoint was written; exit status 128 +
+    the signal's number, as a process killed by it."""
+
+    def __init__(self, message: str, signum: int):
+        super().__init__(message)
+        self.exit_code = 128 + signum
 
 
 @dataclass
@@ -295,10 +305,13 @@ class Trainer:
         show = self.show_progress and self.info.is_main
         console = Console()
         bar_visible = show and console.is_terminal  # rich hides its bar off a terminal: print log lines there
-        with Progress(*columns, console=console, disable=not bar_visible) as bar:
+        stopping = stop_requests("{signal}: training stops after this iteration and writes its checkpoint (again: "
+                                 "at once)" if self.info.is_main else "")
+        with Progress(*columns, console=console, disable=not bar_visible) as bar, stopping as stop:
             task = bar.add_task("train", total=self.total, completed=self.iteration, name=self.cfg.name, loss=0.0,
                                 lr=self.optimizer.param_groups[-1]["lr"], speed=0.0)
-            for batch in self.batches():
+            saved_at = self.iteration
+            for batch in _until_stopped(self.batches(), stop):
                 if self.iteration >= self.total:
                     break
                 out, grad_norm = self.step(batch)
@@ -324,12 +337,45 @@ class Trainer:
                 if self.iteration % t.checkpoint_interval == 0 or self.iteration == self.total:
                     self.save(periodic=self.iteration % t.checkpoint_interval == 0)
                     barrier(self.info)
+                    saved_at = self.iteration
+                if self._stop_signal(stop):
+                    break
                 if stop_after is not None and self.iteration >= stop_after:
                     break
+        if stop and self.iteration < self.total:  # SIGTERM / Ctrl-C: the finished iterations are kept
+            if saved_at != self.iteration:
+                self.save(periodic=False)
+                barrier(self.info)
+            raise TrainingStopped(f"stopped by {stop.name} after iteration {self.iteration} of {self.total}; "
+                                  f"checkpoint {latest}; continue with the same command and --resume", stop.signum)
         return TrainResult(self.work_dir, self.iteration, latest, time.perf_counter() - start)
+
+    def _stop_signal(self, stop) -> int:
+        """The signal that asked to stop (0: none); with several ranks, all agree on rank 0's."""
+        if self.info.enabled:
+            flag = torch.tensor([float(stop.signum or 0)], device=self.info.device)
+            torch.distributed.broadcast(flag, src=0)
+            stop.signum = int(flag.item()) or None
+        return stop.signum or 0
 
     def close(self) -> None:
         shutdown(self.info)
+
+
+def _until_stopped(batches, stop) -> Iterator[Any]:
+    """The batches, ending early where a stop was requested and the loader then failed (its worker processes
+    received the same SIGINT / SIGTERM and died): the iterations done so far are still saved."""
+    iterator = iter(batches)
+    while True:
+        try:
+            batch = next(iterator)
+        except StopIteration:
+            return
+        except Exception:
+            if stop:
+                return
+            raise
+        yield batch
 
 
 def _clock(seconds: float) -> str:

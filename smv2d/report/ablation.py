@@ -73,12 +73,20 @@ def verdict(claim: Claim, values: Mapping[str, float], noise: float | None) -> d
 
 def verdicts(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[str, Mapping | None],
              noise: Mapping[str, float]) -> list[dict[str, Any]]:
-    """One verdict per claim of the spec, from the rows' measured values (the seed-0 run of each row, as in the
-    table) and the base row's seed noise."""
+    """One verdict per claim of the spec, from the rows' measured values and the base row's seed noise. A row's
+    value is its run's (seed 0, as in the table); the base row's is the mean of its seeds where several were
+    trained (one seed's luck would otherwise decide every claim that involves it)."""
     out = []
     for claim in spec.claims:
         values = {r.row.label: measured_value(results.get(r.key), claim.metric) for r in rows if not r.is_noise}
-        out.append(verdict(claim, values, noise.get(claim.metric)))
+        seeds = [measured_value(results.get(r.key), claim.metric) for r in rows if r.row.is_base]
+        seeds = [v for v in seeds if not math.isnan(v)]
+        base = next((r.row.label for r in rows if r.row.is_base and not r.is_noise), None)
+        if base is not None and len(seeds) > 1:
+            values[base] = statistics.fmean(seeds)
+        found = verdict(claim, values, noise.get(claim.metric))
+        found["base_seeds"] = len(seeds) if base in (claim.better, claim.worse) and len(seeds) > 1 else 1
+        out.append(found)
     return out
 
 
@@ -223,11 +231,13 @@ def verdict_lines(found: list[dict[str, Any]]) -> list[str]:
         return []
     lines = ["## Verdicts on the paper's orderings", "",
              f"reproduced / reversed: the two rows differ by at least {VERDICT_NOISE_FACTOR:g}x the seed noise (standard "
-             "deviation of the default row) in the claimed / the opposite direction; undecided: by less.", ""]
+             "deviation of the default row) in the claimed / the opposite direction; undecided: by less. The default "
+             "row's value is the mean of its seeds (marked), the other rows' their one run.", ""]
     for v in found:
         noise = "not measured" if v["noise"] is None else f"{v['noise']:.2f}"
+        mean = f"; the default row: mean of {v['base_seeds']} seeds" if v.get("base_seeds", 1) > 1 else ""
         lines.append(f"- {v['claim']}: **{v['verdict']}** ({v['a']:.2f} vs {v['b']:.2f}, difference {v['difference']:.2f}, "
-                     f"noise {noise})")
+                     f"noise {noise}{mean})")
     return lines + [""]
 
 
