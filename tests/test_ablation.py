@@ -4,6 +4,7 @@ cluster can run, bad specs, and the smoke profile end to end (all five tables, c
 import dataclasses
 import shlex
 import shutil
+import signal
 from pathlib import Path
 
 import pandas as pd
@@ -210,7 +211,6 @@ def test_a_row_another_process_holds_is_waited_for_and_not_trained_again(tmp_pat
 
 def test_a_rows_children_end_with_their_parent_even_on_kill_9(tmp_path):
     import os
-    import signal
     import subprocess
     import sys
     import time
@@ -238,8 +238,8 @@ def test_a_rows_children_end_with_their_parent_even_on_kill_9(tmp_path):
         raise AssertionError("the child outlived its parent")
 
 
-def test_sigint_ends_an_ablation_with_how_to_resume(tmp_path):
-    import signal
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])  # Ctrl-C; a cluster's preemption, `kill`
+def test_sigint_ends_an_ablation_with_how_to_resume(tmp_path, signum):
     import subprocess
     import sys
     import time
@@ -252,7 +252,7 @@ def test_sigint_ends_an_ablation_with_how_to_resume(tmp_path):
     while not list(work.glob("*/ablate.log")) and time.time() < deadline and proc.poll() is None:
         time.sleep(0.05)
     time.sleep(0.5)
-    proc.send_signal(signal.SIGINT)  # the parent only (a terminal's Ctrl-C would reach the children too)
+    proc.send_signal(signum)  # the parent only (a terminal's Ctrl-C would reach the children too)
     out, err = proc.communicate(timeout=180)  # a row left running would take minutes (train + eval)
     assert proc.returncode == 130, (out, err)
     assert "done" not in out, "a row kept training after the interrupt"  # its child was missed
