@@ -166,14 +166,16 @@ def per_class_ap(per_class: dict[str, float], path: str | Path, title: str = "pe
 def stereo_diagnostics(table_path: str | Path, path: str | Path, title: str = "temporal-stereo diagnostics") -> Path:
     """From an eval's diagnostics.csv (one row per GT-matched RoI): the depth-error CDFs of the mono prior, the
     eq. 9 prior and the stereo depth on RoIs with a correct history; the gate's c against how much closer the
-    stereo depth was than the mono one; matching top-1 and window hits per camera."""
+    stereo depth was than the mono one; matching top-1 and window hits per camera; the velocity errors of the
+    predicted velocities and of the matched displacement (where the table has them)."""
     import pandas as pd
 
     try:
         df = pd.read_csv(table_path)
     except pd.errors.EmptyDataError:  # no RoI overlapped a GT box
         df = pd.DataFrame()
-    fig, axes = plt.subplots(1, 3, figsize=FIG_SIZE)
+    fig, axes = plt.subplots(2, 2, figsize=FIG_SIZE)
+    axes = axes.flatten()
     if "history" not in df or df["dummy_mass"].notna().sum() == 0:
         for ax in axes:
             ax.text(0.5, 0.5, "no RoI with a memory (mono queries, or no history)", ha="center", transform=ax.transAxes)
@@ -198,7 +200,7 @@ def stereo_diagnostics(table_path: str | Path, path: str | Path, title: str = "t
     axes[1].axvline(0, color="gray", lw=0.8)
     axes[1].set_xlabel("mono error - stereo error (m; > 0: stereo closer)")
     axes[1].set_ylabel("gate confidence c")
-    axes[1].set_title("gate vs. which prior was closer (blue: correct history, red: wrong match)")
+    axes[1].set_title("gate vs. which depth was closer (blue: correct history, red: wrong match)")
     present = df["in_previous"].astype(bool)
     inside = (df["gt_depth"] >= df["window_lo"]) & (df["gt_depth"] <= df["window_hi"])
     cams = sorted(df["camera"].unique())
@@ -208,12 +210,37 @@ def stereo_diagnostics(table_path: str | Path, path: str | Path, title: str = "t
     axes[2].bar(x - 0.2, top1, width=0.4, label="matching top-1 (objects in both frames)", color="#55a868")
     axes[2].bar(x + 0.2, hits, width=0.4, label="GT depth inside the window (correct history)", color="#8172b3")
     axes[2].set_xticks(x, [f"camera {c}" for c in cams])
-    axes[2].set_ylim(0, 1)
-    axes[2].legend(fontsize=8)
+    axes[2].set_ylim(0, 1.2)  # room for the legend above the bars
+    axes[2].legend(fontsize=8, loc="upper center", ncol=2)
     axes[2].set_title("per camera")
+    _velocity_panel(axes[3], df, good)
     fig.suptitle(title)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def _velocity_panel(ax, df, good) -> None:
+    """CDFs of |v - v_GT| (m/s) on correct-history RoIs: the predicted velocities (moving / static objects) and
+    the matched displacement over dt (moving objects)."""
+    if "pred_vx" not in df or not good.any():
+        ax.text(0.5, 0.5, "no velocity columns in the table", ha="center", transform=ax.transAxes)
+        return
+    moving = df["moving"].astype(bool)
+    gt = df[["gt_vx", "gt_vy"]].to_numpy()
+    curves = [("predicted, moving", "pred", good & moving, "#c44e52", "-"),
+              ("predicted, static", "pred", good & ~moving, "#c44e52", "--")]
+    if "disp_vx" in df:
+        curves.append(("matched displacement, moving", "disp", good & moving, "#4c72b0", "-"))
+    for label, kind, mask, colour, style in curves:
+        v = df.loc[mask, [f"{kind}_vx", f"{kind}_vy"]].to_numpy()
+        err = np.sort(np.linalg.norm(v - gt[mask.to_numpy()], axis=1))
+        if len(err):
+            ax.plot(err, np.arange(1, len(err) + 1) / len(err), color=colour, ls=style,
+                    label=f"{label} (median {np.median(err):.1f})")
+    ax.set_xlim(0, 12)
+    ax.set_xlabel("|v - v_GT| (m/s)")
+    ax.set_title("velocity error CDF, correct history")
+    ax.legend(fontsize=8)
 
 
 def per_class_from_summary(summary_path: str | Path) -> dict[str, float]:
