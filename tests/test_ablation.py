@@ -316,10 +316,11 @@ def test_reports_end_with_a_verdict_per_claim_and_the_index_summarises_them(tmp_
     noise = seed_noise(rows, results, spec.metrics)
     assert noise["mAP"] == pytest.approx(1.0) and noise["NDS"] == pytest.approx(0.0)
     found = verdicts(spec, rows, results, noise)
-    assert [v["verdict"] for v in found] == ["undecided", "undecided", "undecided"]  # 13 vs 11: 2 < 2 x 1.0 ... NDS equal
+    identical = "undecided (the default row's seeds are identical: no noise measured)"  # NDS 0.2 on every seed
+    assert [v["verdict"] for v in found] == ["undecided", "undecided", identical]  # 13 vs 11: 2 < 2 x 1.0
     results[next(r.key for r in rows if r.row.label == "avg-fusion")]["mAP"] = 0.08
     found = verdicts(spec, rows, results, noise)
-    assert [v["verdict"] for v in found] == ["undecided", "reproduced", "undecided"]
+    assert [v["verdict"] for v in found] == ["undecided", "reproduced", identical]
     for r in rows:
         results[r.key]["trained_at_commit"] = "abc123" if r.row.is_base else "def456"
     described = dataclasses.replace(spec, description="Why the avg row is no baseline here.")
@@ -344,6 +345,11 @@ def test_reports_end_with_a_verdict_per_claim_and_the_index_summarises_them(tmp_
     assert found[0]["a"] == pytest.approx(14.0) and found[0]["verdict"] == "undecided"  # 14 - 11 < 2 x 2
     assert found[1]["base_seeds"] == 1 and found[0]["base_seeds"] == 3
     assert "noise 2.00; the default row: mean of 3 seeds)" in "\n".join(verdict_lines(found))
+    for r in rows:  # identical seeds (every one at 0, say) are a floor, not a measured noise: nothing is decided
+        if r.row.is_base:
+            results[r.key]["mAP"] = 0.0
+    found = verdicts(spec, rows, results, seed_noise(rows, results, spec.metrics))
+    assert found[1]["verdict"] == "undecided (the default row's seeds are identical: no noise measured)"
 
 
 def test_probes_cross_their_knob_with_their_arms():

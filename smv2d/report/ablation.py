@@ -84,7 +84,10 @@ def verdicts(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[str, M
         base = next((r.row.label for r in rows if r.row.is_base and not r.is_noise), None)
         if base is not None and len(seeds) > 1:
             values[base] = statistics.fmean(seeds)
-        found = verdict(claim, values, noise.get(claim.metric))
+        spread = noise.get(claim.metric)
+        found = verdict(claim, values, None if spread == 0 else spread)
+        if spread == 0 and found["verdict"] != "not measured":  # e.g. every seed at mAP 0: a floor, not a noise
+            found["verdict"] = "undecided (the default row's seeds are identical: no noise measured)"
         found["base_seeds"] = len(seeds) if base in (claim.better, claim.worse) and len(seeds) > 1 else 1
         out.append(found)
     return out
