@@ -49,6 +49,11 @@ synth-cpu checkpoint's diagnostics: 1.0 / 0.7 / 0.5 / 0.3 give a median error of
 static, 3.26 / 2.87 / 2.85 / 2.83 m/s on moving objects)."""
 
 
+def displacement_velocity(centres: torch.Tensor, matched_centres: torch.Tensor, dt: float) -> torch.Tensor:
+    """(M, 2) BEV displacement / dt from the matched previous centres (in the current ego frame) to ``centres``."""
+    return (centres[:, :2] - matched_centres[:, :2]) / max(dt, 1e-3)
+
+
 def track_velocity(centres: torch.Tensor, matched_centres: torch.Tensor, previous: torch.Tensor,
                    previous_known: torch.Tensor, history: torch.Tensor, dt: float,
                    alpha: float = TRACK_ALPHA) -> tuple[torch.Tensor, torch.Tensor]:
@@ -56,6 +61,6 @@ def track_velocity(centres: torch.Tensor, matched_centres: torch.Tensor, previou
     at t, matched_centres (M, 3) the matched previous centres moved into the t ego frame by the ego motion alone,
     previous (M, 2) / previous_known (M,) the matched RoI's own track velocity, history (M,) whether the match
     counts. -> (M, 2) velocities (0 without history) and (M,) known."""
-    displacement = (centres[:, :2] - matched_centres[:, :2]) / max(dt, 1e-3)
+    displacement = displacement_velocity(centres, matched_centres, dt)
     smoothed = torch.where(previous_known[:, None], alpha * displacement + (1 - alpha) * previous, displacement)
     return torch.where(history[:, None], smoothed, torch.zeros_like(smoothed)), history.clone()

@@ -26,7 +26,7 @@ from smv2d.model.detector2d import select_proposals
 from smv2d.model.gating import fuse
 from smv2d.model.head import BoxCoder, postprocess
 from smv2d.model.geometry import apply_transform, camera_depth
-from smv2d.model.memory import FrameMemory, track_velocity
+from smv2d.model.memory import FrameMemory, displacement_velocity, track_velocity
 from smv2d.model.rtsm import normalise_crops
 from smv2d.model.supervision import NO_IDENTITY, matching_nll, matching_targets, oracle_assignment, roi_identities
 
@@ -201,7 +201,7 @@ class StereoMV2D(nn.Module):
             history = stereo["history"]
             # the matched previous centre moved into the current ego frame by the ego motion alone (eq. 3
             # without motion compensation): (centre_t - it) / dt is a tracker's velocity
-            matched_centre = apply_transform(E, memory.centers)[stereo["matched"]].detach()
+            matched_centre = apply_transform(E, memory.centers[stereo["matched"]]).detach()
             if memory.track_velocities is not None:
                 previous_track = memory.track_velocities[stereo["matched"]]
                 previous_known = memory.track_known[stereo["matched"]] & history
@@ -249,7 +249,7 @@ class StereoMV2D(nn.Module):
             # the matching must not move the queries (the paper does not tie the two)
             content = self.query_content(mono["embedding"])
             if self.track_velocity:  # ours: what a tracker knows of the RoI's motion (m/s / 10; 0 without history)
-                moved = (p_ref.detach()[:, :2] - matched_centre[:, :2]) / max(dt, 1e-3)
+                moved = displacement_velocity(p_ref.detach(), matched_centre, dt)
                 cue = torch.cat([moved / 10.0, previous_track / 10.0, previous_known[:, None].to(moved),
                                  history[:, None].to(moved)], dim=1) * history[:, None].to(moved)
                 content = content + self.track_input(cue)
