@@ -73,9 +73,12 @@ def evaluate(
         return
     check_device(device, allow_auto=False)
     cfg = from_dict(load_checkpoint(checkpoint)["config"])
-    data = apply_overrides(cfg, _data_overrides(dataset, dataroot, version)).data
+    # without --config, --set changes the checkpoint's own config (data, eval, and model settings that keep the
+    # weights, e.g. an oracle); with --config it describes the config the checkpoint must match
+    own = [] if config else list(overrides or [])
+    data = apply_overrides(cfg, [*own, *_data_overrides(dataset, dataroot, version)]).data
     requested = resolve_config(config, overrides) if config else None
-    result = run(checkpoint, data, split, out, requested=requested, device=device, report=report)
+    result = run(checkpoint, data, split, out, requested=requested, device=device, report=report, overrides=own)
     print_metrics(result["row"], result["per_class"], console)
     print_summary(result["diagnostics"], console)
     console.print(f"results, metrics_summary.json, metrics.md and metrics.csv in {result['out_dir']}")

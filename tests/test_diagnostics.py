@@ -109,6 +109,34 @@ def test_track_velocity_follows_the_matched_chain():
     assert known.tolist() == [True, True, False]
 
 
+def test_motion_velocity_picks_what_the_compensation_follows():
+    """model.motion_velocity (ours): the memory's compensation velocities are the decoded ones (None: the paper's
+    memory), the tracker's where the RoI had history, or its GT object's (the oracle) where it has one."""
+    from types import SimpleNamespace
+
+    from smv2d.model.memory import FrameMemory
+    from smv2d.model.stereomv2d import StereoMV2D
+
+    decoded = torch.tensor([[0.1, 0.0], [0.2, 0.0], [0.3, 0.0]])
+    track, known = torch.tensor([[1.0, 0], [2, 0], [3, 0]]), torch.tensor([True, False, True])
+    truth, gt_index = {"velocities": torch.tensor([[5.0, 1.0], [6.0, 2.0]])}, torch.tensor([1, -1, 0])
+
+    def pick(mode, noise=0.0):
+        model = SimpleNamespace(motion_velocity=mode, oracle_velocity_noise=noise)
+        return StereoMV2D._motion_velocities(model, decoded, track, known, truth, gt_index)
+
+    assert pick("predicted") is None
+    torch.testing.assert_close(pick("track"), torch.tensor([[1.0, 0], [0.2, 0], [3, 0]]))
+    torch.testing.assert_close(pick("oracle"), torch.tensor([[6.0, 2], [0.2, 0], [5, 1]]))
+    torch.manual_seed(0)
+    noisy = pick("oracle", noise=1.0)
+    assert not torch.allclose(noisy[[0, 2]], torch.tensor([[6.0, 2], [5, 1]])) and torch.equal(noisy[1], decoded[1])
+    memory = FrameMemory(*[torch.zeros(3, 3), decoded] + [None] * 8 + [0.0, "s"])
+    assert memory.compensation_velocities is decoded
+    memory.motion_velocities = pick("oracle")
+    torch.testing.assert_close(memory.compensation_velocities, pick("oracle"))
+
+
 def test_frames_without_memory_do_not_count_in_the_matching_numbers():
     aux, item = _frame()
     first = {k: aux[k] for k in ("views", "identity", "gt_index", "p_mono", "p_ref")}  # a scene start

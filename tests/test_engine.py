@@ -290,6 +290,12 @@ def test_bad_checkpoints(nuscenes_world, tmp_path, capsys):
         load_model(ckpt, apply_overrides(cfg, ["model.fusion=avg"]))
     code, _, err = run_cli(["eval", "--checkpoint", str(ckpt), "--config", "synth-cpu"], capsys)
     assert code == 1 and "differs from the requested one" in err
+    # without --config, --set changes the checkpoint's own config, but only where the weights still fit
+    code, _, err = run_cli(["eval", "--checkpoint", str(ckpt), "--set", "model.track_velocity=true"], capsys)
+    assert code == 1 and "with the overrides ['model.track_velocity=true']" in err and "only settings that keep" in err
+    code, _, err = run_cli(["eval", "--checkpoint", str(ckpt), "--set", "model.motion_velocity=oracle",
+                            "--set", "model.motion_compensation=false"], capsys)
+    assert code == 1 and "model.motion_velocity" in err and "set model.motion_compensation = true" in err
     # resuming with another experiment, or starting over an existing run, is refused
     with pytest.raises(CheckpointError, match="cannot resume, the config differs in model.stereo_depths"):
         Trainer(apply_overrides(cfg, ["model.stereo_depths=4"]), tmp_path / "w", resume=True, progress=False).run()
@@ -321,6 +327,11 @@ def test_eval_streams_scenes_and_reports_prior_depth_errors(nuscenes_world, tmp_
     summary = json.loads((result["out_dir"] / "metrics_summary.json").read_text())
     assert {"matching_top1_accuracy", "depth_errors_m", "gate"} <= set(summary["diagnostics"])
     assert result["provenance"]["samples"] == 8 and result["provenance"]["detector"] == "oracle"
+    # a test-time oracle (ours) on the same weights: --set reaches the model, and the provenance says so
+    oracle = evaluate(tmp_path / "w" / "latest.pth", out_dir=tmp_path / "oracle", progress=False,
+                      overrides=["model.motion_velocity=oracle"])
+    assert oracle["provenance"]["overrides"] == "model.motion_velocity=oracle"
+    assert "overrides" not in result["provenance"]
 
 
 def test_checkpoints_are_written_once_pruned_and_a_full_disk_is_a_clear_error(nuscenes_world, tmp_path, monkeypatch):

@@ -47,7 +47,7 @@ AXES = [
     ("model.matching_position", True), ("model.gate_loss_weight", 1.0), ("model.stereo_roi_pooling", True),
     ("model.stereo_window", "prior+mono"), ("model.gate_stereo_confidence", True), ("model.matching_distance", True),
     ("model.stereo_cosine_cost", True), ("model.stereo_zncc_logits", True), ("model.gate_motion", True),
-    ("model.track_velocity", True),
+    ("model.track_velocity", True), ("model.motion_velocity", "track"), ("model.motion_velocity", "oracle"),
 ]
 
 

@@ -65,6 +65,8 @@ RUNGS: list[tuple[str, str, tuple[str, ...], bool]] = [
     ("oracle matching", "GT matching, our switches", _sets(OURS, NO_ORACLE, {"model.oracle_matching": "true"}), False),
     ("oracle prior", "GT-depth prior (10 % noise), learnt matching, our switches",
      _sets(OURS, NO_ORACLE, {"model.oracle_prior_noise": "0.1"}), False),
+    ("oracle velocity", "GT velocities for the motion compensation (prior and warp), learnt matching, our switches",
+     _sets(OURS, NO_ORACLE, {"model.motion_velocity": "oracle"}), False),
     ("ours", "no oracle: supervised matching (+ position, centre distance), depth loss, motion compensation, "
      "4 m window spanning prior and mono, argmax prior, ZNCC plane sweep (RoI-pooled, expectation), mono (u, v), "
      "gate loss + sweep statistics",

@@ -259,6 +259,16 @@ class ModelConfig:
     motion_compensation: bool = False
     """Ours: move the previous centres by their predicted velocity x dt before eq. 3/9 and warp with the matched
     object's motion in eq. 14. False = the paper's static-world alignment."""
+    motion_velocity: Literal["predicted", "track", "oracle"] = "predicted"
+    """Ours (with `motion_compensation`): which velocity of the previous objects the compensation follows:
+    `predicted` (the query's decoded velocity, which the S-config learns to be about 0 on this world), `track`
+    (a tracker's: the RoI's displacement from its matched previous centre over dt, alpha-beta smoothed along the
+    matched chain, `model.track_velocity`'s estimate; the predicted one where the RoI had no history) or `oracle`
+    (upper bound: the velocity of the RoI's GT object; needs GT 2D boxes, the predicted one where it has none).
+    Only the compensation reads it; MASM's motion code and the gate keep the predicted velocity."""
+    oracle_velocity_noise: float = 0.0
+    """Upper bound (ours, with `motion_velocity = oracle`): Gaussian noise (m/s, each component) added to the GT
+    velocities, to measure how accurate a velocity the compensation needs."""
     stereo_roi_pooling: bool = False
     """Ours: average the cost regulariser's depth logits over the RoI's pixels before the readout (one depth
     distribution per RoI, the product of the pixels' likelihoods), so that pixels of the background, which
@@ -347,6 +357,11 @@ class ModelConfig:
                  f"{self.oracle_prior_noise}: use a relative noise in [0, 0.5], or < 0 to switch the oracle off")
         _require(not self.stereo_zncc_only or (self.stereo_pixels and self.stereo_zncc_logits), "model.stereo_zncc_only",
                  "true needs model.stereo_pixels = true and model.stereo_zncc_logits = true (the ZNCC is then the only cost)")
+        _require(self.motion_velocity == "predicted" or self.motion_compensation, "model.motion_velocity",
+                 f"{self.motion_velocity!r} is read by the motion compensation only: set model.motion_compensation = true "
+                 "(or leave motion_velocity = 'predicted')")
+        _require(self.oracle_velocity_noise >= 0.0, "model.oracle_velocity_noise",
+                 f"{self.oracle_velocity_noise} must be >= 0 (m/s)")
         _require(self.stereo_zncc_image >= 0, "model.stereo_zncc_image", f"{self.stereo_zncc_image} must be >= 0 (0 = off)")
         _require(not self.stereo_zncc_image or (self.stereo_pixels and self.stereo_zncc_logits), "model.stereo_zncc_image",
                  f"{self.stereo_zncc_image} needs model.stereo_pixels = true and model.stereo_zncc_logits = true "

@@ -12,13 +12,13 @@ import platform
 import time
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import pandas as pd
 import torch
 from rich.progress import track
 
-from smv2d.config import ExperimentConfig, from_dict, to_dict
+from smv2d.config import ExperimentConfig, apply_overrides, from_dict, to_dict
 from smv2d.config.schema import DataConfig
 from smv2d.data.factory import build_dataset, check_same_classes, resolve_dataroot
 from smv2d.data.loader import SceneOrderedSampler, TorchDataset, collate
@@ -31,13 +31,18 @@ from smv2d.utils.tensors import to_device
 from smv2d.utils.io import atomic_write_text
 
 
-def load_model(checkpoint: str | Path, requested: ExperimentConfig | None = None, device: str = "cpu"):
-    """The model of a checkpoint (its own config); ``requested`` must describe the same model."""
+def load_model(checkpoint: str | Path, requested: ExperimentConfig | None = None, device: str = "cpu",
+               overrides: Sequence[str] = ()):
+    """The model of a checkpoint (its own config); ``requested`` must describe the same model. ``overrides``
+    (``section.field=value``) change the checkpoint's config before the model is built, e.g. an inference-time
+    switch such as ``model.motion_velocity=oracle``; the weights must still fit the changed model."""
     ckpt = load_checkpoint(checkpoint)
     try:
         cfg = from_dict(ckpt["config"])
     except Exception as e:
         raise CheckpointError(f"{checkpoint}: its config does not load with this version of smv2d: {e}") from None
+    if overrides:
+        cfg = apply_overrides(cfg, overrides)
     if requested is not None:
         a, b = to_dict(cfg)["model"], to_dict(requested)["model"]
         diff = [f"model.{k} (checkpoint {a[k]!r}, requested {b[k]!r})" for k in a if k != "pretrained" and a[k] != b[k]]
@@ -46,7 +51,9 @@ def load_model(checkpoint: str | Path, requested: ExperimentConfig | None = None
     model = build_model(cfg)
     missing, unexpected = model.load_state_dict(ckpt["model"], strict=False)
     if missing or unexpected:
-        raise CheckpointError(f"{checkpoint}: weights do not match the model of its config "
+        changed = f" with the overrides {list(overrides)} (they change the model's parameters; only settings that " \
+                  "keep the weights can be changed at evaluation)" if overrides else ""
+        raise CheckpointError(f"{checkpoint}: weights do not match the model of its config{changed} "
                               f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
     return model.to(device).eval(), cfg, ckpt
 
@@ -130,8 +137,8 @@ def official_scores(fmt: str, source, items, out_dir: Path, eval_cfg=None) -> tu
 
 def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str | None = None,
              out_dir: str | Path | None = None, requested: ExperimentConfig | None = None, device: str = "cpu",
-             progress: bool = True, report: bool = False) -> dict[str, Any]:
-    model, cfg, ckpt = load_model(checkpoint, requested, device)
+             progress: bool = True, report: bool = False, overrides: Sequence[str] = ()) -> dict[str, Any]:
+    model, cfg, ckpt = load_model(checkpoint, requested, device, overrides)
     data = data or cfg.data
     check_same_classes(cfg.data.dataset, data.dataset, checkpoint)
     if data.image_size != cfg.data.image_size:
@@ -145,6 +152,7 @@ def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str 
     dataset = TorchDataset(source, cfg.data.image_size, data.crop_bottom)
     order = list(SceneOrderedSampler(source.scene_indices(), shuffle=False))
     items, memory, seconds = [], [None], 0.0
+    torch.manual_seed(0)  # the oracles' noise (model.oracle_prior_noise, oracle_velocity_noise) is the same every run
     records = []
     for i in track(order, description=f"eval {split}", disable=not progress, transient=True):
         item = dataset[i]
@@ -181,6 +189,7 @@ def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str 
     provenance = {
         "dataset": f"{data.dataset} ({root})", "split": split, "preset": cfg.name, "detector": cfg.model.detector,
         "checkpoint": str(checkpoint), "iteration": int(ckpt.get("iteration", 0)),
+        **({"overrides": ", ".join(overrides)} if overrides else {}),
         "commit": git_commit(), "trained_at_commit": ckpt.get("commit", "unknown"),
         "device": device if device != "cpu" else f"cpu ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)",
         "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "samples": len(order), "fps": round(fps, 2),

@@ -53,5 +53,6 @@ def build_model(cfg: ExperimentConfig) -> StereoMV2D:
         decoder_prev_rois=m.decoder_prev_rois, feature_stride=m.feature_stride, max_boxes=m.max_boxes_per_sample,
         point_cloud_range=pcr, detach_matching=m.detach_matching, matching_loss_weight=m.matching_loss_weight,
         stereo_depth_loss_weight=m.stereo_depth_loss_weight, gate_loss_weight=m.gate_loss_weight, oracle_matching=m.oracle_matching,
-        oracle_prior_noise=m.oracle_prior_noise, track_velocity=m.track_velocity,
+        oracle_prior_noise=m.oracle_prior_noise, track_velocity=m.track_velocity, motion_velocity=m.motion_velocity,
+        oracle_velocity_noise=m.oracle_velocity_noise,
     )

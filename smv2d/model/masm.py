@@ -118,10 +118,10 @@ class MotionAwareSoftMatching(nn.Module):
 
     def align(self, memory: FrameMemory, E: torch.Tensor, dt: float) -> torch.Tensor:
         """Eq. 3: the previous centres in the current ego frame (M', 3). The paper assumes a static world;
-        ``motion_compensation`` (ours) first moves each centre by its predicted velocity x dt."""
+        ``motion_compensation`` (ours) first moves each centre by its velocity x dt (``model.motion_velocity``)."""
         centres = memory.centers
         if self.motion_compensation:
-            centres = centres + F.pad(memory.velocities * dt, (0, 1))
+            centres = centres + F.pad(memory.compensation_velocities * dt, (0, 1))
         return apply_transform(E, centres)
 
     def history(self, memory: FrameMemory, E: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:

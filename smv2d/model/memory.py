@@ -29,6 +29,12 @@ class FrameMemory:
     intrinsics: torch.Tensor | None = None  # (N, 3, 3) their camera intrinsics (ours: model.stereo_zncc_image)
     track_velocities: torch.Tensor | None = None  # (M', 2) smoothed matched displacement / dt (ours: model.track_velocity)
     track_known: torch.Tensor | None = None  # (M',) bool: the RoI had history, its track velocity is measured
+    motion_velocities: torch.Tensor | None = None  # (M', 2) what motion compensation follows (ours: model.motion_velocity)
+
+    @property
+    def compensation_velocities(self) -> torch.Tensor:
+        """(M', 2) the velocities that motion compensation follows: ``motion_velocities``, else the decoded ones."""
+        return self.motion_velocities if self.motion_velocities is not None else self.velocities
 
     def __len__(self) -> int:
         return self.centers.shape[0]

@@ -38,7 +38,8 @@ class StereoMV2D(nn.Module):
                  point_cloud_range=(-51.2, -51.2, -5.0, 51.2, 51.2, 3.0), detach_matching: bool = False,
                  matching_loss_weight: float = 0.0, stereo_depth_loss_weight: float = 0.0,
                  gate_loss_weight: float = 0.0, oracle_matching: bool = False, oracle_prior_noise: float = -1.0,
-                 track_velocity: bool = False):
+                 track_velocity: bool = False, motion_velocity: str = "predicted",
+                 oracle_velocity_noise: float = 0.0):
         super().__init__()
         self.detach_matching, self.matching_loss_weight = detach_matching, matching_loss_weight
         self.stereo_depth_loss_weight, self.gate_loss_weight = stereo_depth_loss_weight, gate_loss_weight
@@ -52,7 +53,8 @@ class StereoMV2D(nn.Module):
         self.coder = BoxCoder(point_cloud_range)
         dims = decoder.dims
         self.query_content = nn.Linear(dims, dims)
-        self.track_velocity = track_velocity
+        self.track_velocity, self.motion_velocity = track_velocity, motion_velocity
+        self.oracle_velocity_noise = oracle_velocity_noise
         if track_velocity:  # ours: the query reads a tracker's velocity; zero at the start (the S-config's query)
             self.track_input = nn.Sequential(nn.Linear(6, dims), nn.ReLU(inplace=True), nn.Linear(dims, dims))
             nn.init.zeros_(self.track_input[-1].weight)
@@ -138,7 +140,8 @@ class StereoMV2D(nn.Module):
         index = batch.get("boxes2d_index", [None] * (b + 1))[b]
         if gt is None or index is None or "instance" not in gt:
             return None
-        return {"boxes2d": batch["boxes2d"][b], "index2d": index, "instance": gt["instance"], "centers": gt["centers"]}
+        return {"boxes2d": batch["boxes2d"][b], "index2d": index, "instance": gt["instance"], "centers": gt["centers"],
+                "velocities": gt.get("velocities")}
 
     # -- one sample's 3D stage --------------------------------------------------------------
     def _sample(self, b, N, image_size, feats, proposals, cur, memory, gt, scene, truth=None, images=None) -> dict[str, Any]:
@@ -189,7 +192,7 @@ class StereoMV2D(nn.Module):
             oracle_depth = None
             if self.oracle_prior_noise >= 0:  # upper bound (ours): the eq. 12 prior from GT depth
                 oracle_depth = gt_depth * (1 + self.oracle_prior_noise * torch.randn_like(gt_depth))
-            shift = F.pad(memory.velocities * dt, (0, 1)) if self.masm.motion_compensation else None
+            shift = F.pad(memory.compensation_velocities * dt, (0, 1)) if self.masm.motion_compensation else None
             mono_depth = camera_depth(p_mono.detach(), rois["cam_to_ego"])
             photo = previous_photo = None
             if self.rtsm.zncc_image:  # ours: the ZNCC samples the full images
@@ -277,13 +280,26 @@ class StereoMV2D(nn.Module):
         if self.query != "fixed":
             aux.update(centre=centres, velocity=velocities)
         track, known = track_velocity(centres, matched_centre, previous_track, previous_known, history, dt) \
-            if self.track_velocity else (None, None)
+            if self.track_velocity or self.motion_velocity == "track" else (None, None)
+        motion = self._motion_velocities(velocities, track, known, truth, gt_index)
         result["memory"] = FrameMemory(centres, velocities, embeddings.detach(), rois["features"].detach(),
                                        rois["Keq"].detach(), rois["cam_to_ego"].detach(), boxes.detach(), views,
                                        image_size, ego.detach(), timestamp, scene, identity, pixels,
                                        images if self.rtsm.zncc_image else None, K if self.rtsm.zncc_image else None,
-                                       track, known)
+                                       track, known, motion)
         return result
+
+    def _motion_velocities(self, velocities, track, known, truth, gt_index) -> torch.Tensor | None:
+        """Ours (``model.motion_velocity``): the velocities the next frame's motion compensation follows, None =
+        the decoded ones. `track`: the tracker's where the RoI had history; `oracle`: the GT object's."""
+        if self.motion_velocity == "track" and track is not None:
+            return torch.where(known[:, None], track, velocities).detach()
+        if self.motion_velocity == "oracle" and truth is not None and truth.get("velocities") is not None:
+            gt_v = truth["velocities"].to(velocities)[gt_index.clamp(min=0), :2]
+            gt_v = gt_v + self.oracle_velocity_noise * torch.randn_like(gt_v)
+            usable = (gt_index >= 0)[:, None] & torch.isfinite(gt_v)
+            return torch.where(usable, gt_v, velocities).detach()
+        return None
 
     def _uses_loss(self, name: str) -> bool:
         weight = {"loss_match": self.matching_loss_weight, "loss_stereo_depth": self.stereo_depth_loss_weight,

@@ -1,0 +1,78 @@
+"""Test-time variants of one trained checkpoint (ours): the same weights evaluated with settings that keep the
+weights (an oracle, an inference switch), side by side with the temporal-stereo diagnostics.
+
+An oracle applied at evaluation only asks "what would this network do if that link were right", without
+retraining; `smv2d ladder` answers the other question (trained with it). Used by
+``scripts/velocity_oracle.py``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import pandas as pd
+
+from smv2d.report.metrics import _markdown
+from smv2d.utils.io import atomic_write_text
+
+SUBSETS = {"all": "correct history", "static": "correct history, static", "moving": "correct history, moving"}
+"""The diagnostics' depth-error subsets a row reports (RoIs whose top-1 match is their own previous RoI)."""
+
+
+def variant_row(label: str, overrides: Sequence[str], result: Mapping[str, Any]) -> dict[str, Any]:
+    """One flat row: the detection metrics, matching, and per subset the median depth errors and stereo / mono."""
+    row, diag = result["row"], result["diagnostics"]
+    out: dict[str, Any] = {"variant": label, "overrides": " ".join(overrides) or "-",
+                           "mAP": row.get("mAP"), "NDS": row.get("NDS"), "mATE": row.get("mATE"),
+                           "mAVE": row.get("mAVE"), "matching top-1": diag.get("matching_top1_accuracy"),
+                           "window hit": diag.get("window_hit_rate_correct_history")}
+    subsets = {r["subset"]: r for r in diag.get("depth_errors_m", [])}
+    for short, name in SUBSETS.items():
+        r = subsets.get(name)
+        if r is None:
+            continue
+        out[f"RoIs {short}"] = r["RoIs"]
+        for source in ("mono", "prior", "stereo", "fused"):
+            out[f"median {source} {short} (m)"] = r[f"median {source}"]
+        out[f"stereo / mono {short}"] = round(r["median stereo"] / r["median mono"], 3) if r["median mono"] else None
+    return out
+
+
+def run_variants(checkpoint: str | Path, variants: Mapping[str, Sequence[str]], work_dir: Path,
+                 progress: bool = True) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """Evaluate ``checkpoint`` once per variant (label -> ``section.field=value`` overrides, applied to the
+    checkpoint's own config) into ``work_dir/<i>/``. -> (one row per variant, the first variant's provenance)."""
+    from rich.progress import track
+
+    from smv2d.engine.evaluate import evaluate
+
+    rows, provenance = [], None
+    for i, (label, overrides) in enumerate(track(list(variants.items()), description="variants",
+                                                 disable=not progress)):
+        result = evaluate(checkpoint, out_dir=work_dir / f"{i:02d}", progress=False, overrides=list(overrides))
+        rows.append(variant_row(label, overrides, result))
+        provenance = provenance or result["provenance"]
+    return pd.DataFrame(rows), provenance
+
+
+def write_variants_report(frame: pd.DataFrame, provenance: Mapping[str, Any], path_md: Path, title: str,
+                          intro: Sequence[str], command: str, figure: str | None = None) -> Path:
+    """``path_md`` (+ the same name .csv): the intro, the provenance, the headline table and the full table."""
+    path_md.parent.mkdir(parents=True, exist_ok=True)
+    frame.to_csv(path_md.with_suffix(".csv"), index=False)
+    keys = ("dataset", "split", "preset", "detector", "checkpoint", "iteration", "trained_at_commit", "commit",
+            "device", "date", "samples")
+    prov = pd.DataFrame({"field": [*keys, "command"], "value": [provenance.get(k, "") for k in keys] + [command]})
+    headline = [c for c in frame.columns if c in ("variant", "mAP", "NDS", "mATE", "mAVE") or c.startswith("stereo / mono")
+                or c in ("median mono all (m)", "median stereo all (m)", "median fused all (m)")]
+    lines = [f"# {title}", "", *intro, "", "## Provenance", "", _markdown(prov), "", "## Headline", "",
+             _markdown(frame[headline]), ""]
+    if figure:
+        lines += [f"![{title}]({figure})", ""]
+    lines += ["## All columns", "", _markdown(frame), "",
+              "Depth errors: medians of |camera depth - GT| (m) over RoIs with a correct history (their top-1 match "
+              "is their own previous RoI), as in `smv2d eval`'s diagnostics; mAP / NDS / mATE / mAVE from the "
+              "nuScenes devkit on the split above.", ""]
+    atomic_write_text(path_md, "\n".join(lines))
+    return path_md
