@@ -92,6 +92,25 @@ def test_ground_truth_scores_perfectly_and_a_shift_shows_in_mate(val, tmp_path):
     assert metrics["mAOE_mod_pi"] == pytest.approx(0.0, abs=1e-3)  # ours: the axis is right
 
 
+def test_split_half_noise_is_zero_for_perfect_results_and_not_for_half_right_ones(val, tmp_path):
+    """Ours (smv2d/report/val_noise.py): the spread of the devkit's scores over random halves of the split."""
+    from smv2d.report.val_noise import split_half_noise
+
+    items = [(val[i].current, Detections.from_ground_truth(val[i].gt)) for i in range(len(val))]
+    perfect = write_nuscenes_results(tmp_path / "perfect.json", detections_to_nuscenes(items))
+    noise = split_half_noise(perfect, val.nusc, "synth_val", rounds=4)
+    assert noise["samples"] == len(val) and noise["mAP"] == pytest.approx(1.0)
+    assert noise["split std mAP"] == pytest.approx(0.0, abs=1e-9)
+    # every other sample's boxes 3 m off: which samples a half holds now moves its score
+    shifted = [(f, dataclasses.replace(d, centers=d.centers + np.array([3.0, 0.0, 0.0])) if i % 2 else d)
+               for i, (f, d) in enumerate(items)]
+    half_right = write_nuscenes_results(tmp_path / "half.json", detections_to_nuscenes(shifted))
+    noise = split_half_noise(half_right, val.nusc, "synth_val", rounds=4)
+    assert 0.2 < noise["mAP"] < 0.9 and noise["split std mAP"] > 0.01
+    with pytest.raises(ValueError, match="at least 2 halves"):
+        split_half_noise(perfect, val.nusc, "synth_val", rounds=1)
+
+
 def test_no_detections_at_all_score_zero_instead_of_crashing_the_devkit(val, tmp_path):
     empty = Detections.from_ground_truth(val[0].gt)
     empty = dataclasses.replace(empty, **{f.name: getattr(empty, f.name)[:0] for f in dataclasses.fields(empty)})

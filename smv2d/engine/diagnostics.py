@@ -240,4 +240,5 @@ def headline(summary: dict[str, Any]) -> dict[str, Any]:
             "median_depth_err_stereo_correct_history": good.get("median stereo"),
             "mean_depth_err_mono": allr.get("mean mono"),
             "mean_depth_err_stereo_correct_history": good.get("mean stereo"),
-            "mAOE_mod_pi": summary.get("mAOE_mod_pi")}
+            "mAOE_mod_pi": summary.get("mAOE_mod_pi"),
+            "median_vel_err_moving": (summary.get("velocity") or {}).get("median_err_predicted_moving")}

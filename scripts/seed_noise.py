@@ -1,0 +1,130 @@
+"""Seed noise, the validation split's own noise and the temporal-stereo targets (ours).
+
+Each --runs group is one configuration trained with several seeds (work dirs holding latest.pth and the
+eval_<split>/ that `smv2d eval` wrote). Per run: the full-split mAP / NDS, the spread of random half-split
+scores (the split's noise, a lower bound; smv2d/report/val_noise.py says how), the matching top-1 and the
+stereo / mono median depth error on correct-history RoIs (the diagnostics); per group: the seeds' mean and
+standard deviation; with --compare A,B the verdict "A above B by at least twice the larger seed std".
+Writes reports/seed_noise.md / .csv.
+
+    python scripts/seed_noise.py --compare mixed,mono --runs "mixed=work_dirs/synth-cpu,work_dirs/synth-cpu-s1,work_dirs/synth-cpu-s2" \\
+        --runs "mono=work_dirs/synth-cpu-mono-s0,work_dirs/synth-cpu-mono-s1,work_dirs/synth-cpu-mono-s2"
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+from datetime import datetime, timezone
+from pathlib import Path
+
+
+def parse_groups(values: list[str]) -> dict[str, list[Path]]:
+    groups: dict[str, list[Path]] = {}
+    for value in values:
+        label, sep, dirs = value.partition("=")
+        if not sep or not dirs.strip():
+            raise SystemExit(f"--runs {value!r}: expected LABEL=DIR[,DIR...]")
+        groups[label.strip()] = [Path(d.strip()) for d in dirs.split(",") if d.strip()]
+    return groups
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--runs", action="append", required=True, help="LABEL=DIR,DIR,... (repeatable)")
+    parser.add_argument("--rounds", type=int, default=50, help="random halves per run")
+    parser.add_argument("--compare", default=None, help="A,B: is group A's mean mAP above B's by >= 2x the larger seed std?")
+    parser.add_argument("--report-dir", type=Path, default=Path("reports"))
+    args = parser.parse_args(argv)
+    groups = parse_groups(args.runs)
+    compare = [c.strip() for c in args.compare.split(",")] if args.compare else None
+    if compare and (len(compare) != 2 or not set(compare) <= set(groups)):
+        raise SystemExit(f"--compare {args.compare!r}: give two of the groups {', '.join(groups)}, e.g. A,B")
+    for d in (d for ds in groups.values() for d in ds):
+        if not (d / "latest.pth").is_file():
+            print(f"{d}: no latest.pth (train it first: smv2d train ... --work-dir {d})", file=sys.stderr)
+            return 2
+
+    import json
+
+    import pandas as pd
+
+    from smv2d.config import from_dict
+    from smv2d.data.factory import build_dataset
+    from smv2d.engine.checkpoint import git_commit, load_checkpoint
+    from smv2d.report.metrics import _markdown
+    from smv2d.report.val_noise import split_half_noise
+    from smv2d.utils.io import atomic_write_text
+
+    rows, sources = [], {}
+    for label, dirs in groups.items():
+        for d in dirs:
+            ckpt = load_checkpoint(d / "latest.pth")
+            cfg = from_dict(ckpt["config"])
+            split = cfg.data.val_split
+            results = d / f"eval_{split}" / "results_nusc.json"
+            if not results.is_file():
+                print(f"{results}: missing; run smv2d eval -c {d / 'latest.pth'} first", file=sys.stderr)
+                return 2
+            key = (cfg.data.dataset, cfg.data.dataroot, split)
+            if key not in sources:
+                sources[key] = build_dataset(cfg.data, split, progress=False)
+            source = sources[key]
+            noise = split_half_noise(results, source.nusc, source.split, rounds=args.rounds)
+            diag = json.loads((results.parent / "metrics_summary.json").read_text()).get("diagnostics", {})
+            depth = {r["subset"]: r for r in diag.get("depth_errors_m", [])}
+            ratios = {f"stereo / mono {short}": round(r["median stereo"] / r["median mono"], 3)
+                      for short, name in (("all", "correct history"), ("static", "correct history, static"),
+                                          ("moving", "correct history, moving"))
+                      if (r := depth.get(name)) and r.get("median mono")}
+            rows.append({"group": label, "run": str(d), "seed": cfg.train.seed, "iterations": int(ckpt.get("iteration", 0)),
+                         "trained_at_commit": ckpt.get("commit", "unknown"), **noise,
+                         "matching top-1": diag.get("matching_top1_accuracy"), **ratios})
+    frame = pd.DataFrame(rows)
+    summary = []
+    for label, g in frame.groupby("group", sort=False):
+        summary.append({"group": label, "seeds": ", ".join(map(str, g["seed"])),
+                        "mean mAP": round(g["mAP"].mean(), 4),
+                        "seed std mAP": round(statistics.stdev(g["mAP"]), 4) if len(g) > 1 else None,
+                        "split std mAP (mean over runs)": round(g["split std mAP"].mean(), 4),
+                        "mean NDS": round(g["NDS"].mean(), 4),
+                        "seed std NDS": round(statistics.stdev(g["NDS"]), 4) if len(g) > 1 else None,
+                        "split std NDS (mean over runs)": round(g["split std NDS"].mean(), 4)})
+    summary_frame = pd.DataFrame(summary)
+    verdict = []
+    if compare:
+        a, b = (summary_frame.set_index("group").loc[g] for g in compare)
+        noise = max((float(x) for x in (a["seed std mAP"], b["seed std mAP"]) if pd.notna(x)), default=0.0)
+        gap = a["mean mAP"] - b["mean mAP"]
+        met = noise > 0 and gap >= 2 * noise
+        verdict = [f"**{compare[0]} - {compare[1]}: {gap:+.4f} mAP; twice the larger seed std: {2 * noise:.4f}: "
+                   f"{'met' if met else 'not met'}** (the target of issue 12: above by at least twice the seed noise).", ""]
+    out = args.report_dir / "seed_noise.md"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    frame.to_csv(out.with_suffix(".csv"), index=False)
+    (dataset, root, split) = next(iter(sources))
+    lines = ["# Seed noise against the validation split's noise (ours)", "",
+             "Not a table of the paper: each group is one configuration trained with several seeds on the same "
+             "schedule; `stereo / mono` is the ratio of the median camera-depth errors of the stereo depth and the "
+             "mono prior on correct-history RoIs (`smv2d eval`'s diagnostics).", "",
+             "Per run, `split std` is the standard deviation of the devkit's scores on random halves of the split's "
+             f"samples ({args.rounds} halves, seeded): for a per-sample average it equals the sampling spread of the "
+             "full-split score; frames of a scene share their objects, so it is a lower bound. `seed std` is the "
+             "standard deviation over the group's seeds (training and split noise together). Scores are fractions "
+             "(the devkit's), not percent.", "",
+             "## Provenance", "",
+             _markdown(pd.DataFrame({"field": ["dataset", "split", "samples", "commit", "date", "command"],
+                                     "value": [f"{dataset} ({sources[(dataset, root, split)].dataroot})", split,
+                                               int(frame["samples"].iloc[0]), git_commit(),
+                                               datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+                                               "python scripts/seed_noise.py " + " ".join(f'--runs "{r}"' for r in args.runs)
+                                               + (f" --compare {args.compare}" if args.compare else "")]})),
+             "", "## Per group", "", _markdown(summary_frame), "", *verdict, "## Per run", "", _markdown(frame), ""]
+    atomic_write_text(out, "\n".join(lines))
+    print(f"{out} (+ .csv)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
