@@ -85,7 +85,11 @@ def test_the_velocity_link_on_a_hand_made_frame():
     aux["dt"] = torch.full((5,), 0.5)
     # object 0: static, right match; object 1: matched to object 2's previous centre; object 2: moved 1.5 m in x
     aux["matched_centre"] = torch.tensor([[10.0, 0, 0], [28.5, 0, 0], [28.5, 0, 0], [40, 0, 0], [5, 0, 0]])
-    v = summarise(roi_records(aux, item, 0))["velocity"]
+    s = summarise(roi_records(aux, item, 0))
+    v = s["velocity"]
+    # the final centres are the GT ones: the last link of the depth chain (reference -> decoder -> box) is exact
+    assert {r["subset"]: r for r in s["depth_errors_m"]}["all RoIs"]["median final"] == pytest.approx(0.0, abs=1e-6)
+    assert "median final" not in summarise(roi_records(_frame()[0], item, 0))["depth_errors_m"][0]
     assert v["correct_history_rois"] == 2
     assert v["median_err_predicted_moving"] == pytest.approx(3.0)  # object 2's speed
     assert v["median_err_predicted_static"] == pytest.approx(0.0)

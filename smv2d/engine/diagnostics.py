@@ -22,7 +22,9 @@ from smv2d.model.geometry import camera_depth
 
 MOVING_SPEED = 0.5
 """m/s: a GT object faster than this counts as moving (nuScenes' attribute rule uses a similar threshold)."""
-ESTIMATES = ("mono", "prior", "stereo", "fused")
+ESTIMATES = ("mono", "prior", "stereo", "fused", "final")
+"""The depths compared with GT: the mono prior, the eq. 9 prior, the stereo depth, the fused reference point
+(eq. 16: where the decoder starts) and the final box centre (what the decoder made of it)."""
 
 
 def _camera_depth(points: torch.Tensor, cam_to_ego: torch.Tensor) -> np.ndarray:
@@ -44,6 +46,8 @@ def roi_records(aux: dict[str, Any], item: dict[str, Any], sample: int) -> pd.Da
            "depth_mono": _camera_depth(aux["p_mono"][rows], c2e)}
     if "p_ref" in aux:
         out["depth_fused"] = _camera_depth(aux["p_ref"][rows], c2e)
+    if "centre" in aux:
+        out["depth_final"] = _camera_depth(aux["centre"][rows], c2e)
     if "A" in aux:
         A = aux["A"][rows]
         out.update(in_previous=aux["identity_in_memory"][rows].numpy(),
@@ -236,6 +240,7 @@ def headline(summary: dict[str, Any]) -> dict[str, Any]:
     allr, good = table.get("all RoIs", {}), table.get("correct history", {})
     return {"matching_top1": summary.get("matching_top1_accuracy"),
             "median_depth_err_mono": allr.get("median mono"), "median_depth_err_fused": allr.get("median fused"),
+            "median_depth_err_final": allr.get("median final"),
             "median_depth_err_mono_correct_history": good.get("median mono"),
             "median_depth_err_stereo_correct_history": good.get("median stereo"),
             "mean_depth_err_mono": allr.get("mean mono"),

@@ -294,7 +294,8 @@ class StereoMV2D(nn.Module):
         the decoded ones. `track`: the tracker's where the RoI had history; `oracle`: the GT object's."""
         if self.motion_velocity == "track" and track is not None:
             return torch.where(known[:, None], track, velocities).detach()
-        if self.motion_velocity == "oracle" and truth is not None and truth.get("velocities") is not None:
+        if self.motion_velocity == "oracle" and truth is not None and truth.get("velocities") is not None \
+                and (gt_index >= 0).any():
             gt_v = truth["velocities"].to(velocities)[gt_index.clamp(min=0), :2]
             gt_v = gt_v + self.oracle_velocity_noise * torch.randn_like(gt_v)
             usable = (gt_index >= 0)[:, None] & torch.isfinite(gt_v)

@@ -33,8 +33,8 @@ def variant_row(label: str, overrides: Sequence[str], result: Mapping[str, Any])
         if r is None:
             continue
         out[f"RoIs {short}"] = r["RoIs"]
-        for source in ("mono", "prior", "stereo", "fused"):
-            out[f"median {source} {short} (m)"] = r[f"median {source}"]
+        for source in ("mono", "prior", "stereo", "fused", "final"):
+            out[f"median {source} {short} (m)"] = r.get(f"median {source}")
         out[f"stereo / mono {short}"] = round(r["median stereo"] / r["median mono"], 3) if r["median mono"] else None
     return out
 
@@ -65,7 +65,7 @@ def write_variants_report(frame: pd.DataFrame, provenance: Mapping[str, Any], pa
             "device", "date", "samples")
     prov = pd.DataFrame({"field": [*keys, "command"], "value": [provenance.get(k, "") for k in keys] + [command]})
     headline = [c for c in frame.columns if c in ("variant", "mAP", "NDS", "mATE", "mAVE") or c.startswith("stereo / mono")
-                or c in ("median mono all (m)", "median stereo all (m)", "median fused all (m)")]
+                or c in ("median mono all (m)", "median stereo all (m)", "median fused all (m)", "median final all (m)")]
     lines = [f"# {title}", "", *intro, "", "## Provenance", "", _markdown(prov), "", "## Headline", "",
              _markdown(frame[headline]), ""]
     if figure:
