@@ -35,10 +35,10 @@ def plot(frame, path: Path, title: str) -> Path:
     fig, ax = plt.subplots(figsize=(6.4, 3.8))
     noise = [0.0, *NOISES]
     oracle_rows = frame.iloc[3:3 + len(noise)]
-    for subset, colour in (("all", "k"), ("static", "tab:blue"), ("moving", "tab:red")):
+    for subset, name, colour in (("history", "all", "k"), ("static", "static", "tab:blue"), ("moving", "moving", "tab:red")):
         column = f"stereo / mono {subset}"
-        ax.plot(noise, oracle_rows[column], "o-", color=colour, label=f"GT velocity + noise, {subset}")
-        ax.axhline(frame[column].iloc[0], color=colour, ls="--", lw=0.8, label=f"predicted velocity, {subset}")
+        ax.plot(noise, oracle_rows[column], "o-", color=colour, label=f"GT velocity + noise, {name}")
+        ax.axhline(frame[column].iloc[0], color=colour, ls="--", lw=0.8, label=f"predicted velocity, {name}")
     ax.axhline(0.7, color="grey", ls=":", lw=1.0, label="target 0.7x (issue 12)")
     ax.set_xlabel("noise on the GT velocity the compensation follows (m/s, each component)")
     ax.set_ylabel("median stereo / mono depth error\n(correct-history RoIs)")

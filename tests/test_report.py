@@ -154,3 +154,26 @@ def test_print_metrics():
     print_metrics(nuscenes_summary_row(NUS_SUMMARY), None, console)
     out = console.export_text()
     assert "0.4172" in out and "pedestrian" in out
+
+
+def test_test_time_variant_rows_and_report(tmp_path):
+    """Ours (smv2d/report/test_time.py): one flat row per test-time variant, stereo / mono per subset."""
+    import pandas as pd
+
+    from smv2d.report.test_time import variant_row, write_variants_report
+
+    diag = {"matching_top1_accuracy": 0.9, "window_hit_rate_correct_history": 0.8, "depth_errors_m": [
+        {"subset": "correct history", "RoIs": 10, "median mono": 2.0, "median prior": 2.5, "median stereo": 1.0,
+         "median fused": 1.5},
+        {"subset": "correct history, moving", "RoIs": 3, "median mono": 2.0, "median prior": 3.0,
+         "median stereo": 3.0, "median fused": 2.0, "median final": 2.2}]}
+    row = variant_row("oracle", ["model.motion_velocity=oracle"],
+                      {"row": {"mAP": 0.1, "NDS": 0.2, "mATE": 1.0, "mAVE": 2.0}, "diagnostics": diag})
+    assert row["stereo / mono history"] == 0.5 and row["stereo / mono moving"] == 1.5
+    assert row["median final history (m)"] is None and row["median final moving (m)"] == 2.2
+    assert "RoIs static" not in row and row["overrides"] == "model.motion_velocity=oracle"
+    path = write_variants_report(pd.DataFrame([row]), {"commit": "abc", "dataset": "synth"}, tmp_path / "v.md",
+                                 "T", ["intro"], "python x.py")
+    text = path.read_text()
+    assert "| commit " in text and "abc" in text and "python x.py" in text and "| oracle " in text
+    assert pd.read_csv(tmp_path / "v.csv")["stereo / mono history"].tolist() == [0.5]

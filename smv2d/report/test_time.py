@@ -16,8 +16,9 @@ import pandas as pd
 from smv2d.report.metrics import _markdown
 from smv2d.utils.io import atomic_write_text
 
-SUBSETS = {"all": "correct history", "static": "correct history, static", "moving": "correct history, moving"}
-"""The diagnostics' depth-error subsets a row reports (RoIs whose top-1 match is their own previous RoI)."""
+SUBSETS = {"history": "correct history", "static": "correct history, static", "moving": "correct history, moving"}
+"""The diagnostics' depth-error subsets a row reports: RoIs with a correct history (their top-1 match is their own
+previous RoI), all of them / static / moving objects."""
 
 
 def variant_row(label: str, overrides: Sequence[str], result: Mapping[str, Any]) -> dict[str, Any]:
@@ -65,7 +66,7 @@ def write_variants_report(frame: pd.DataFrame, provenance: Mapping[str, Any], pa
             "device", "date", "samples")
     prov = pd.DataFrame({"field": [*keys, "command"], "value": [provenance.get(k, "") for k in keys] + [command]})
     headline = [c for c in frame.columns if c in ("variant", "mAP", "NDS", "mATE", "mAVE") or c.startswith("stereo / mono")
-                or c in ("median mono all (m)", "median stereo all (m)", "median fused all (m)", "median final all (m)")]
+                or c in ("median mono history (m)", "median stereo history (m)", "median fused history (m)", "median final history (m)")]
     lines = [f"# {title}", "", *intro, "", "## Provenance", "", _markdown(prov), "", "## Headline", "",
              _markdown(frame[headline]), ""]
     if figure:
