@@ -141,8 +141,8 @@ def test_stop_requests_turn_the_first_signal_into_a_flag_and_the_second_into_an_
         _os.kill(_os.getpid(), signal.SIGTERM)
         time.sleep(0.01)
         assert stop and stop.name == "SIGTERM"
-        with pytest.raises(KeyboardInterrupt):
-            _os.kill(_os.getpid(), signal.SIGINT)
+        with pytest.raises(KeyboardInterrupt):  # SIGTERM again: a job started with `&` ignores SIGINT
+            _os.kill(_os.getpid(), signal.SIGTERM)
             time.sleep(0.5)
     assert signal.getsignal(signal.SIGTERM) is before
 

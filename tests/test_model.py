@@ -83,7 +83,8 @@ def two_frames(model, batches):
 @pytest.mark.parametrize("key, value", AXES, ids=[f"{k}={v}" for k, v in AXES])
 def test_every_axis_value_trains_one_step(key, value, source):
     torch.manual_seed(0)
-    cfg = tiny_config(**{key: value})
+    needs = {"model.motion_velocity": {"model.motion_compensation": True}}.get(key, {})  # read by the compensation only
+    cfg = tiny_config(**{key: value, **needs})
     if key == "model.detector" and value != "oracle":
         cfg = set_fields(cfg, {"model.proposal_score_thr": 0.0})  # untrained detectors score low
     model = build_model(cfg).train()
