@@ -54,6 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     from smv2d.data.factory import build_dataset
     from smv2d.engine.checkpoint import git_commit, load_checkpoint
     from smv2d.report.metrics import _markdown
+    from smv2d.report.test_time import stereo_mono_ratios
     from smv2d.report.val_noise import split_half_noise
     from smv2d.utils.io import atomic_write_text
 
@@ -73,11 +74,8 @@ def main(argv: list[str] | None = None) -> int:
             source = sources[key]
             noise = split_half_noise(results, source.nusc, source.split, rounds=args.rounds)
             diag = json.loads((results.parent / "metrics_summary.json").read_text()).get("diagnostics", {})
-            depth = {r["subset"]: r for r in diag.get("depth_errors_m", [])}
-            ratios = {f"stereo / mono {short}": round(r["median stereo"] / r["median mono"], 3)
-                      for short, name in (("all", "correct history"), ("static", "correct history, static"),
-                                          ("moving", "correct history, moving"))
-                      if (r := depth.get(name)) and r.get("median mono")}
+            ratios = stereo_mono_ratios(diag, {"all": "correct history", "static": "correct history, static",
+                                               "moving": "correct history, moving"})
             rows.append({"group": label, "run": str(d), "seed": cfg.train.seed, "iterations": int(ckpt.get("iteration", 0)),
                          "trained_at_commit": ckpt.get("commit", "unknown"), **noise,
                          "matching top-1": diag.get("matching_top1_accuracy"), **ratios})

@@ -121,7 +121,7 @@ class MotionAwareSoftMatching(nn.Module):
         ``motion_compensation`` (ours) first moves each centre by its velocity x dt (``model.motion_velocity``)."""
         centres = memory.centers
         if self.motion_compensation:
-            centres = centres + F.pad(memory.compensation_velocities * dt, (0, 1))
+            centres = centres + memory.motion_shift(dt)
         return apply_transform(E, centres)
 
     def history(self, memory: FrameMemory, E: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 
 
 @dataclass
@@ -35,6 +36,10 @@ class FrameMemory:
     def compensation_velocities(self) -> torch.Tensor:
         """(M', 2) the velocities that motion compensation follows: ``motion_velocities``, else the decoded ones."""
         return self.motion_velocities if self.motion_velocities is not None else self.velocities
+
+    def motion_shift(self, dt: float) -> torch.Tensor:
+        """(M', 3) each previous object's own motion over dt (ours: model.motion_compensation), t-1 ego frame."""
+        return F.pad(self.compensation_velocities * dt, (0, 1))
 
     def __len__(self) -> int:
         return self.centers.shape[0]

@@ -192,7 +192,7 @@ class StereoMV2D(nn.Module):
             oracle_depth = None
             if self.oracle_prior_noise >= 0:  # upper bound (ours): the eq. 12 prior from GT depth
                 oracle_depth = gt_depth * (1 + self.oracle_prior_noise * torch.randn_like(gt_depth))
-            shift = F.pad(memory.compensation_velocities * dt, (0, 1)) if self.masm.motion_compensation else None
+            shift = memory.motion_shift(dt) if self.masm.motion_compensation else None
             mono_depth = camera_depth(p_mono.detach(), rois["cam_to_ego"])
             photo = previous_photo = None
             if self.rtsm.zncc_image:  # ours: the ZNCC samples the full images

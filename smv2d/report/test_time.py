@@ -21,6 +21,13 @@ SUBSETS = {"history": "correct history", "static": "correct history, static", "m
 previous RoI), all of them / static / moving objects."""
 
 
+def stereo_mono_ratios(diagnostics: Mapping[str, Any], subsets: Mapping[str, str] = SUBSETS) -> dict[str, float]:
+    """``stereo / mono <short>``: median stereo over median mono depth error of each subset (short -> subset name)."""
+    table = {r["subset"]: r for r in diagnostics.get("depth_errors_m", [])}
+    return {f"stereo / mono {short}": round(r["median stereo"] / r["median mono"], 3)
+            for short, name in subsets.items() if (r := table.get(name)) and r.get("median mono")}
+
+
 def variant_row(label: str, overrides: Sequence[str], result: Mapping[str, Any]) -> dict[str, Any]:
     """One flat row: the detection metrics, matching, and per subset the median depth errors and stereo / mono."""
     row, diag = result["row"], result["diagnostics"]
@@ -36,7 +43,7 @@ def variant_row(label: str, overrides: Sequence[str], result: Mapping[str, Any])
         out[f"RoIs {short}"] = r["RoIs"]
         for source in ("mono", "prior", "stereo", "fused", "final"):
             out[f"median {source} {short} (m)"] = r.get(f"median {source}")
-        out[f"stereo / mono {short}"] = round(r["median stereo"] / r["median mono"], 3) if r["median mono"] else None
+        out.update(stereo_mono_ratios(diag, {short: name}))
     return out
 
 
