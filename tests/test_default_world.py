@@ -78,7 +78,32 @@ def test_world_knobs_are_config_fields_and_each_world_is_cached_by_them(tmp_path
     from smv2d.ablation.runner import config_key
 
     assert config_key(cfg) != config_key(PRESETS["synth-cpu"])
+    current = config_key(PRESETS["synth-cpu"])
+    with monkeypatch.context() as m:  # the default world itself is in the key (e.g. a larger validation split)
+        m.setitem(dw.WORLDS, "default", dataclasses.replace(dw.DEFAULT_WORLD, scenes=12, val_fraction=0.25))
+        assert config_key(PRESETS["synth-cpu"]) != current
+    assert config_key(PRESETS["synth-cpu"]) == current
     with pytest.raises(ConfigError, match=r"data.world_ego_speed set with data.dataset = nuscenes.*synth"):
         resolve_dataroot(DataConfig(dataset="nuscenes", dataroot=str(tmp_path), version="v1.0-mini", world_ego_speed=0.0))
     with pytest.raises(ConfigError, match=r"data.world_moving_fraction.*1.5 must be in \[0, 1\]"):
         apply_overrides(PRESETS["synth-cpu"], ["data.world_moving_fraction=1.5"])
+
+
+def test_a_larger_world_keeps_the_training_scenes_and_grows_validation():
+    """The default world grew its validation split (12 -> 18 scenes, val_fraction 0.25 -> 0.5) on the promise that
+    a scene depends only on (seed, scene index): the training scenes, and the checkpoints trained on them, stay."""
+    import dataclasses
+
+    import numpy as np
+
+    from smv2d.data.synth.generate import scene_splits
+    from smv2d.data.synth.world import simulate_scene
+
+    before = dataclasses.replace(dw.DEFAULT_WORLD, scenes=12, val_fraction=0.25)
+    assert scene_splits(before)[:9] == scene_splits(dw.DEFAULT_WORLD)[:9] == ["train"] * 9
+    assert scene_splits(before).count("val") == 3 and scene_splits(dw.DEFAULT_WORLD).count("val") == 9
+    for index in (0, 8):
+        a, b = simulate_scene(before, index), simulate_scene(dw.DEFAULT_WORLD, index)
+        assert np.array_equal(a.ego_to_world, b.ego_to_world) and np.array_equal(a.timestamps_us, b.timestamps_us)
+        assert len(a.objects) == len(b.objects) > 0 and repr(a.occluders) == repr(b.occluders) and all(
+            repr(x) == repr(y) for x, y in zip(a.objects, b.objects))  # SimObject holds arrays: compared by repr

@@ -89,15 +89,17 @@ class PlannedRow:
 
 def config_key(cfg: ExperimentConfig) -> str:
     """Hash of what changes what is trained and measured: the fields that differ from the defaults (so that a
-    field added to smv2d later, at its default, keeps existing keys), without the name and the bookkeeping."""
+    field added to smv2d later, at its default, keeps existing keys), without the name and the bookkeeping, and
+    for the synthetic datasets the world they open (a changed default world, e.g. a larger validation split,
+    gives other keys: cached rows of the earlier world are not reused)."""
     default, d = to_dict(ExperimentConfig()), to_dict(cfg)
     changed = {f"{section}.{k}": v for section in ("data", "model", "train", "eval") for k, v in d[section].items()
                if (section, k) not in BOOKKEEPING and default[section][k] != v}
-    from smv2d.data.factory import SYNTHETIC
+    from smv2d.data.factory import SYNTHETIC, world_config
     from smv2d.data.synth.world import GENERATOR_VERSION
 
-    if cfg.data.dataset in SYNTHETIC and GENERATOR_VERSION != "1":  # another world: other runs (version 1 keys kept)
-        changed["world.generator_version"] = GENERATOR_VERSION
+    if cfg.data.dataset in SYNTHETIC:  # the world itself (generator and every knob, the split included), not its name
+        changed["world"] = {"generator_version": GENERATOR_VERSION, **dataclasses.asdict(world_config(cfg.data))}
     return hashlib.sha256(json.dumps(changed, sort_keys=True).encode()).hexdigest()[:12]
 
 

@@ -45,7 +45,7 @@ class DataConfig:
     dataroot: str = ""
     """Dataset root folder of `nuscenes` / `av2` (required there); must stay empty for `synth` / `synth-av2`."""
     synth_world: Literal["default", "small"] = "default"
-    """Which embedded world an empty dataroot opens: default (12 scenes x 20 frames, 800x450) or small
+    """Which embedded world an empty dataroot opens: default (18 scenes x 20 frames, 800x450; 9 train, 9 val) or small
     (4 scenes x 6 frames, 400x225; for smoke runs)."""
     world_ego_speed: float = 8.0
     """Synthetic world only: mean ego speed in m/s (0 = a parked ego, no temporal baseline). Every `world_*` field

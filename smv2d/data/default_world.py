@@ -19,8 +19,10 @@ from smv2d.data.synth.world import GENERATOR_VERSION, WorldConfig
 from smv2d.errors import DataError
 
 CACHE_ENV = "SMV2D_CACHE"
-DEFAULT_WORLD = WorldConfig(scenes=12, frames=20)
-"""The default world: 12 scenes (9 train, 3 val) of 20 keyframes, 800x450 images, seed 0."""
+DEFAULT_WORLD = WorldConfig(scenes=18, frames=20, val_fraction=0.5)
+"""The default world: 18 scenes (9 train, 9 val: 180 validation samples) of 20 keyframes, 800x450 images, seed 0.
+Scenes are drawn from (seed, scene index) and the last ones are validation, so the training scenes are those of
+the earlier 12-scene world (9 train, 3 val); only the validation split grew (its noise was most of the seed noise)."""
 SMALL_WORLD = WorldConfig(scenes=4, frames=6, image_size=(400, 225), objects_per_scene=24)
 """A small world for smoke runs (CI): 4 scenes (3 train, 1 val) of 6 keyframes, 400x225 images."""
 WORLDS = {"default": DEFAULT_WORLD, "small": SMALL_WORLD}
