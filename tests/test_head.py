@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from smv2d.model.head import (BoxCoder, DetectionHead, DetectionLoss, HungarianAssigner, inverse_sigmoid,
-                              postprocess)
+from smv2d.model.head import (BoxCoder, DetectionHead, DetectionLoss, HungarianAssigner, apply_heading_flip,
+                              inverse_sigmoid, postprocess)
 
 PCR = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 NUM_CLASSES = 10
@@ -122,6 +122,39 @@ def test_gradients_flow_to_cls_and_reg():
         for b in branches:
             g = b[-1].weight.grad
             assert g is not None and torch.isfinite(g).all() and g.abs().sum() > 0, name
+
+
+def test_heading_flip_targets_backwards_headings_and_turns_them_by_pi():
+    """Ours (model.heading_flip): the target is 'the regressed heading is backwards'; the regression gets no
+    gradient from it; at decoding a positive logit turns the heading by pi."""
+    gt = make_gt(5)
+    loss_fn = DetectionLoss(NUM_CLASSES, point_cloud_range=PCR)
+    matched = [7, 0, 3, 11, 5]
+    logits, boxes = perfect_outputs(gt, matched=matched)
+    backwards = boxes.clone()
+    backwards[:, [7, 0], 6:8] *= -1  # GT 0 and 1 regressed facing the other way (sin / cos negated)
+    backwards.requires_grad_(True)
+    right = torch.full((2, 12), -8.0)
+    right[:, [7, 0]] = 8.0  # the classifier says exactly those two are backwards
+    good = loss_fn(logits, backwards, gt, flip_logits=right)
+    wrong = (-right).requires_grad_(True)
+    bad = loss_fn(logits, backwards, gt, flip_logits=wrong)
+    assert set(good) >= {"loss_flip3d", "d0.loss_flip3d", "d1.loss_flip3d"}
+    assert good["loss_flip3d"].item() < 1e-3 < 1.0 < bad["loss_flip3d"].item()
+    torch.testing.assert_close(good["loss_3d"], good["loss_cls3d"] + good["loss_reg3d"] + good["loss_flip3d"])
+    assert "loss_flip3d" not in loss_fn(logits, boxes, gt)  # off: the paper's losses only
+    bad["loss_flip3d"].backward()
+    assert wrong.grad.abs().sum() > 0 and backwards.grad is None  # the regression is detached from this loss
+
+    decoded = apply_heading_flip(backwards.detach()[-1], right[-1])
+    yaws = BoxCoder.to_boxes(decoded[matched])["yaws"]
+    torch.testing.assert_close(torch.remainder(yaws - gt["yaws"] + math.pi, 2 * math.pi) - math.pi, torch.zeros(5),
+                               atol=1e-5, rtol=0)
+    last = boxes[-1]
+    assert apply_heading_flip(last, None) is last
+    head = DetectionHead(16, NUM_CLASSES, num_layers=2, heading_flip=True)
+    out = head(torch.randn(2, 4, 16), torch.rand(4, 3))
+    assert out.flip_logits.shape == (2, 4) and DetectionHead(16, NUM_CLASSES, 2)(torch.randn(2, 4, 16), torch.rand(4, 3)).flip_logits is None
 
 
 def test_head_bias_prior_and_shared_flag():

@@ -1,5 +1,6 @@
 import csv
 import re
+import math
 from pathlib import Path
 
 import pytest
@@ -177,3 +178,27 @@ def test_test_time_variant_rows_and_report(tmp_path):
     text = path.read_text()
     assert "| commit " in text and "abc" in text and "python x.py" in text and "| oracle " in text
     assert pd.read_csv(tmp_path / "v.csv")["stereo / mono history"].tolist() == [0.5]
+
+
+def test_orientation_probe_fits_a_separable_direction_and_not_noise():
+    """scripts/orientation_probe.py's logistic probe: near-perfect on a feature that carries the label, near the
+    base rate on one that does not (fitted on one half, scored on the other)."""
+    import importlib.util
+    from pathlib import Path
+
+    import torch
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "orientation_probe.py"
+    spec = importlib.util.spec_from_file_location("orientation_probe", path)
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    g = torch.Generator().manual_seed(0)
+    y = torch.rand(400, generator=g) > 0.5
+    noise = torch.randn(400, 8, generator=g)
+    informative = noise.clone()
+    informative[:, 3] += torch.where(y, 2.0, -2.0)
+    for x, lo, hi in ((informative, 0.9, 1.0), (noise, 0.35, 0.65)):
+        _, p_val = probe.fit_probe(x[:200], y[:200], x[200:])
+        accuracy = float(((p_val > 0.5) == y[200:]).float().mean())
+        assert lo <= accuracy <= hi
+    assert float(probe.heading_error(torch.tensor([3.0]), torch.tensor([-3.0]))) == pytest.approx(2 * math.pi - 6.0)

@@ -269,6 +269,12 @@ class ModelConfig:
     oracle_velocity_noise: float = 0.0
     """Upper bound (ours, with `motion_velocity = oracle`): Gaussian noise (m/s, each component) added to the GT
     velocities, to measure how accurate a velocity the compensation needs."""
+    heading_flip: bool = False
+    """Ours: a direction classifier beside the head's sin / cos yaw regression (per decoder layer a logit "the
+    regressed heading is backwards", binary cross-entropy on the matched queries, the regression detached; at
+    decoding the heading is turned by pi where it says so), as FCOS3D / PGD's `dir_cls` resolves front from back.
+    The L1 on sin / cos alone learns the axis on the synthetic world and not the direction (mAOE ~1.45, modulo pi
+    ~0.45; `scripts/orientation_probe.py`). False = the paper's head."""
     stereo_roi_pooling: bool = False
     """Ours: average the cost regulariser's depth logits over the RoI's pixels before the readout (one depth
     distribution per RoI, the product of the pixels' likelihoods), so that pixels of the background, which

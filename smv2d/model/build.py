@@ -47,7 +47,7 @@ def build_model(cfg: ExperimentConfig) -> StereoMV2D:
         gate=ConfidenceGate(C, D, m.fusion, m.gate_hidden_dims, m.attn_top_k, m.eps, m.gate_clamp, m.detach_matching,
                             m.gate_stereo_confidence, m.gate_motion),
         decoder=SparseDecoder(D, m.decoder_layers, m.num_heads, m.ffn_dims, m.dropout, m.decoder_project_once),
-        head=DetectionHead(D, num_classes, m.decoder_layers, pcr),
+        head=DetectionHead(D, num_classes, m.decoder_layers, pcr, heading_flip=m.heading_flip),
         loss=DetectionLoss(num_classes, m.code_weights, m.loss_cls3d_weight, m.loss_reg3d_weight, pcr),
         proposal_cfg=m, query=m.query, num_fixed_queries=m.num_fixed_queries, decoder_frames=m.decoder_frames,
         decoder_prev_rois=m.decoder_prev_rois, feature_stride=m.feature_stride, max_boxes=m.max_boxes_per_sample,

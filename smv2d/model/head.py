@@ -99,6 +99,7 @@ class HeadOutput(NamedTuple):
     cls_logits: torch.Tensor  # (L, ..., Q, num_classes)
     boxes: torch.Tensor  # (L, ..., Q, 10) decoded code, centres in metres
     reg: torch.Tensor  # (L, ..., Q, 10) raw regression (centre dims are logit-space offsets)
+    flip_logits: torch.Tensor | None = None  # (L, ..., Q) "the regressed heading is backwards" (ours: model.heading_flip)
 
 
 class DetectionHead(nn.Module):
@@ -110,7 +111,7 @@ class DetectionHead(nn.Module):
 
     def __init__(self, embed_dims: int, num_classes: int, num_layers: int,
                  point_cloud_range: Sequence[float] = DEFAULT_PC_RANGE, num_fcs: int = 2,
-                 share_layers: bool = False, prior_prob: float = 0.01):
+                 share_layers: bool = False, prior_prob: float = 0.01, heading_flip: bool = False):
         super().__init__()
         self.num_classes, self.num_layers, self.share_layers = num_classes, num_layers, share_layers
         self.coder = BoxCoder(point_cloud_range)
@@ -120,20 +121,36 @@ class DetectionHead(nn.Module):
         bias = -math.log((1.0 - prior_prob) / prior_prob)  # focal-loss prior (mmcv bias_init_with_prob)
         for branch in self.cls_branches:
             nn.init.constant_(branch[-1].bias, bias)
+        # ours (model.heading_flip): a direction classifier beside the sin / cos regression, as the field's
+        # camera detectors resolve the front / back ambiguity (FCOS3D / PGD's dir_cls, SECOND's direction bins)
+        self.flip_branches = nn.ModuleList(_mlp(embed_dims, 1, num_fcs, layer_norm=True) for _ in range(n)) \
+            if heading_flip else None
 
     def forward(self, layer_outputs: torch.Tensor, reference_points: torch.Tensor) -> HeadOutput:
         """layer_outputs (L, ..., Q, C), reference_points (..., Q, 3) in [0, 1] -> HeadOutput stacked over L."""
         L = layer_outputs.shape[0]
         if L != self.num_layers:
             raise ValueError(f"got {L} decoder layer outputs, the head was built for {self.num_layers}")
-        cls, reg = [], []
+        cls, reg, flip = [], [], []
         for i in range(L):
             b = 0 if self.share_layers else i
             cls.append(self.cls_branches[b](layer_outputs[i]))
             reg.append(self.reg_branches[b](layer_outputs[i]))
+            if self.flip_branches is not None:
+                flip.append(self.flip_branches[b](layer_outputs[i]).squeeze(-1))
         reg_t = torch.stack(reg)
         # Every layer adds the same initial reference point (REFERENCE.md: no iterative refinement).
-        return HeadOutput(torch.stack(cls), self.coder.decode(reg_t, reference_points), reg_t)
+        return HeadOutput(torch.stack(cls), self.coder.decode(reg_t, reference_points), reg_t,
+                          torch.stack(flip) if flip else None)
+
+
+def apply_heading_flip(boxes: torch.Tensor, flip_logits: torch.Tensor | None) -> torch.Tensor:
+    """Ours (``model.heading_flip``): decoded code (..., 10) with the heading turned by pi (sin and cos negated)
+    where the direction classifier says the regressed one is backwards; unchanged without a classifier."""
+    if flip_logits is None:
+        return boxes
+    sign = torch.where(flip_logits > 0, -1.0, 1.0).to(boxes)[..., None]
+    return torch.cat([boxes[..., :6], boxes[..., 6:8] * sign, boxes[..., 8:]], dim=-1)
 
 
 class HungarianAssigner:
@@ -204,10 +221,13 @@ class DetectionLoss(nn.Module):
         self.register_buffer("code_weights", torch.tensor(code_weights, dtype=torch.float32), persistent=False)
 
     def forward(self, cls_logits: torch.Tensor, boxes: torch.Tensor, gt: Mapping[str, torch.Tensor],
-                avg_factor: float | None = None) -> dict[str, torch.Tensor]:
+                avg_factor: float | None = None, flip_logits: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """cls_logits (L, Q, K) and decoded boxes (L, Q, 10) of one sample; gt a loader GT dict.
 
-        ``avg_factor`` overrides the normaliser (e.g. the GT count of a whole batch / all ranks).
+        ``avg_factor`` overrides the normaliser (e.g. the GT count of a whole batch / all ranks). ``flip_logits``
+        (L, Q) (ours, ``model.heading_flip``) adds ``d{i}.loss_flip3d``: binary cross-entropy of "the matched
+        query's regressed heading is backwards" (cos(GT yaw - regressed yaw) < 0, the regression detached),
+        weighted as the classification (``cls_weight``) and divided by the same normaliser.
         """
         cls_logits, boxes = cls_logits.float(), boxes.float()  # fp32 losses under AMP (released force_fp32)
         valid = gt["valid"].bool()
@@ -218,7 +238,7 @@ class DetectionLoss(nn.Module):
         gt_code = torch.nan_to_num(gt_code, nan=0.0, posinf=0.0, neginf=0.0)
 
         losses: dict[str, torch.Tensor] = {}
-        cls_total = reg_total = cls_logits.sum() * 0.0  # keeps the graph for zero layers / queries
+        cls_total = reg_total = flip_total = cls_logits.sum() * 0.0  # keeps the graph for zero layers / queries
         for i in range(cls_logits.shape[0]):
             q_idx, g_idx = self.assigner.assign(cls_logits[i].detach(), boxes[i].detach(), labels, gt_code)
             norm = max(float(avg_factor if avg_factor is not None else len(q_idx)), 1.0)
@@ -231,8 +251,17 @@ class DetectionLoss(nn.Module):
             losses[f"d{i}.loss_reg3d"] = self.reg_weight * torch.nan_to_num(l1)  # lambda2 * L_reg3d
             cls_total = cls_total + losses[f"d{i}.loss_cls3d"]
             reg_total = reg_total + losses[f"d{i}.loss_reg3d"]
+            if flip_logits is not None:
+                pred, true = boxes[i][q_idx, 6:8].detach(), gt_code[g_idx, 6:8]
+                backwards = ((pred * true).sum(-1) < 0).to(boxes)  # sign of cos(a - b) = (sin a, cos a) . (sin b, cos b)
+                bce = nn.functional.binary_cross_entropy_with_logits(flip_logits[i][q_idx].float(), backwards, reduction="sum") / norm
+                losses[f"d{i}.loss_flip3d"] = self.cls_weight * torch.nan_to_num(bce)
+                flip_total = flip_total + losses[f"d{i}.loss_flip3d"]
         losses["loss_cls3d"], losses["loss_reg3d"] = cls_total, reg_total
         losses["loss_3d"] = cls_total + reg_total
+        if flip_logits is not None:
+            losses["loss_flip3d"] = flip_total
+            losses["loss_3d"] = losses["loss_3d"] + flip_total
         return losses
 
 

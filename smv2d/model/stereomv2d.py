@@ -24,7 +24,7 @@ from smv2d.model.backbone import feature_name, normalize_images
 from smv2d.model.decoder import KeySet, correlated_rois
 from smv2d.model.detector2d import select_proposals
 from smv2d.model.gating import fuse
-from smv2d.model.head import BoxCoder, postprocess
+from smv2d.model.head import BoxCoder, apply_heading_flip, postprocess
 from smv2d.model.geometry import apply_transform, camera_depth
 from smv2d.model.memory import FrameMemory, displacement_velocity, track_velocity
 from smv2d.model.rtsm import normalise_crops
@@ -266,13 +266,13 @@ class StereoMV2D(nn.Module):
         out = self.head(layers, reference)
         result: dict[str, Any] = {"aux": aux}
         if gt is not None:
-            result["losses"] = self.loss(out.cls_logits, out.boxes, gt)
+            result["losses"] = self.loss(out.cls_logits, out.boxes, gt, flip_logits=out.flip_logits)
             for name in ("loss_match", "loss_stereo_depth", "loss_gate"):  # ours (0 when switched off or without history)
                 if name in extra_losses or self._uses_loss(name):
                     value = extra_losses.get(name, out.boxes.sum() * 0.0)
                     result["losses"][name] = value
                     result["losses"]["loss_3d"] = result["losses"]["loss_3d"] + value
-        final = out.boxes[-1].detach()
+        final = apply_heading_flip(out.boxes[-1].detach(), None if out.flip_logits is None else out.flip_logits[-1].detach())
         result["detections"] = postprocess(out.cls_logits[-1].detach(), final, self.max_boxes)
         decoded = BoxCoder.to_boxes(final)
         centres = decoded["centers"] if self.query != "fixed" else p_mono.detach()
