@@ -29,44 +29,35 @@ SYMMETRIC = {"traffic_cone", "barrier"}
 def collect(model, cfg, split: str, max_frames: int | None):
     """Per RoI on a GT box with a heading: query feature, pooled RoI feature, predicted / GT yaw, class, camera."""
     import torch
-    from rich.progress import track
 
     from smv2d.data.classes import class_names
     from smv2d.data.factory import build_dataset
-    from smv2d.data.loader import SceneOrderedSampler, TorchDataset, collate
-    from smv2d.model.head import BoxCoder
+    from smv2d.data.loader import SceneOrderedSampler, TorchDataset
+    from smv2d.engine.evaluate import stream
+    from smv2d.model.head import BoxCoder, apply_heading_flip
 
     source = build_dataset(cfg.data, split, progress=False)
     dataset = TorchDataset(source, cfg.data.image_size, cfg.data.crop_bottom)
-    order = list(SceneOrderedSampler(source.scene_indices(), shuffle=False))
-    if max_frames:
-        order = order[:max_frames]
+    order = list(SceneOrderedSampler(source.scene_indices(), shuffle=False))[:max_frames or None]
     names = class_names("nuscenes")
     captured = {}
-    hook = model.head.register_forward_hook(lambda m, inputs, out: captured.update(query=inputs[0][-1], boxes=out.boxes[-1]))
+    flip = (lambda out: None) if model.head.flip_branches is None else (lambda out: out.flip_logits[-1])
+    hook = model.head.register_forward_hook(  # the heading as decoded (with model.heading_flip's classifier, flipped)
+        lambda m, inputs, out: captured.update(query=inputs[0][-1], boxes=apply_heading_flip(out.boxes[-1], flip(out))))
     rows = {"query": [], "roi": [], "pred_yaw": [], "gt_yaw": [], "label": [], "camera": []}
-    memory = [None]
     torch.manual_seed(0)
     try:
-        for i in track(order, description=f"probe {split}"):
-            item = dataset[i]
-            if item["scene_start"]:
-                memory = [None]
-            with torch.no_grad():
-                out = model(collate([item]), memory, compute_loss=False)
-            memory = out["memory"]
+        for _, item, out, _ in stream(model, dataset, order, "cpu", f"probe {split}"):
             aux = out["aux"][0]
             gt_index = aux["gt_index"]
             keep = (gt_index >= 0).nonzero(as_tuple=True)[0]
-            if len(keep) == 0:
-                continue
-            labels = item["gt"]["labels"][gt_index[keep]]
-            keep = keep[torch.tensor([names[int(c)] not in SYMMETRIC for c in labels], dtype=torch.bool)]
+            keep = keep[torch.tensor([names[int(c)] not in SYMMETRIC for c in item["gt"]["labels"][gt_index[keep]]],
+                                     dtype=torch.bool)]
             if len(keep) == 0:
                 continue
             g = gt_index[keep]
             rows["query"].append(captured["query"][keep])
-            rows["roi"].append(memory[0].features[keep].mean(dim=(2, 3)))
+            rows["roi"].append(out["memory"][0].features[keep].mean(dim=(2, 3)))
             rows["pred_yaw"].append(BoxCoder.to_boxes(captured["boxes"][keep])["yaws"])
             rows["gt_yaw"].append(item["gt"]["yaws"][g])
             rows["label"].append(item["gt"]["labels"][g])

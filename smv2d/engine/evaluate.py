@@ -12,7 +12,7 @@ import platform
 import time
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import pandas as pd
 import torch
@@ -135,6 +135,26 @@ def official_scores(fmt: str, source, items, out_dir: Path, eval_cfg=None) -> tu
     return score_results(fmt, source, write_official_results(fmt, items, out_dir), out_dir, eval_cfg)
 
 
+def stream(model, dataset: TorchDataset, order: Sequence[int], device: str = "cpu", description: str = "eval",
+           progress: bool = True) -> Iterator[tuple[int, dict[str, Any], dict[str, Any], float]]:
+    """The frames ``order`` (scene by scene, in time order) through the model as at evaluation: each frame reads
+    the previous frame's memory, reset at every scene start. Yields (index, loader item, model output, seconds
+    of the forward pass)."""
+    memory: list = [None]
+    for i in track(order, description=description, disable=not progress, transient=True):
+        item = dataset[i]
+        if item["scene_start"]:
+            memory = [None]
+        start = time.perf_counter()
+        with torch.no_grad():
+            out = model(to_device(collate([item]), torch.device(device)), memory, compute_loss=False)
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        seconds = time.perf_counter() - start
+        memory = out["memory"]
+        yield i, item, out, seconds
+
+
 def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str | None = None,
              out_dir: str | Path | None = None, requested: ExperimentConfig | None = None, device: str = "cpu",
              progress: bool = True, report: bool = False, overrides: Sequence[str] = ()) -> dict[str, Any]:
@@ -151,21 +171,11 @@ def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str 
     out_dir.mkdir(parents=True, exist_ok=True)
     dataset = TorchDataset(source, cfg.data.image_size, data.crop_bottom)
     order = list(SceneOrderedSampler(source.scene_indices(), shuffle=False))
-    items, memory, seconds = [], [None], 0.0
+    items, seconds = [], 0.0
     torch.manual_seed(0)  # the oracles' noise (model.oracle_prior_noise, oracle_velocity_noise) is the same every run
     records = []
-    for i in track(order, description=f"eval {split}", disable=not progress, transient=True):
-        item = dataset[i]
-        batch = collate([item])
-        if item["scene_start"]:
-            memory = [None]
-        start = time.perf_counter()
-        with torch.no_grad():
-            out = model(to_device(batch, torch.device(device)), memory, compute_loss=False)
-        if device.startswith("cuda"):
-            torch.cuda.synchronize()
-        seconds += time.perf_counter() - start
-        memory = out["memory"]
+    for i, item, out, dt in stream(model, dataset, order, device, f"eval {split}", progress):
+        seconds += dt
         det = out["detections"][0]
         keep = det.scores >= cfg.eval.score_threshold
         det = dataclasses.replace(det, **{f.name: getattr(det, f.name)[keep] for f in dataclasses.fields(det)})
