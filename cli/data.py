@@ -39,6 +39,8 @@ def synth(
     ground_grade: float = typer.Option(0.03, help="Largest ground slope (objects at varying heights)."),
     new_object_rate: float = typer.Option(0.15, help="Fraction of objects appearing mid-scene."),
     occluders: int = typer.Option(8, help="Static unannotated occluders per scene."),
+    orientation_cues: str = typer.Option("faces", help="What shows the heading: faces (marked front / back faces) or "
+                                         "two-tone (also the front half lighter, the back half darker; ours)."),
     val_fraction: float = typer.Option(0.25, help="Fraction of scenes in the validation split."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing folder (atomically)."),
 ) -> None:
@@ -49,7 +51,8 @@ def synth(
     cfg = WorldConfig(scenes=scenes, frames=frames, seed=seed, image_size=parse_size(image_size),
                       objects_per_scene=objects, ego_speed=ego_speed, ego_speed_spread=ego_speed_spread,
                       moving_fraction=moving_fraction, size_spread=size_spread, ground_grade=ground_grade,
-                      new_object_rate=new_object_rate, occluders_per_scene=occluders, val_fraction=val_fraction)
+                      new_object_rate=new_object_rate, occluders_per_scene=occluders, val_fraction=val_fraction,
+                      orientation_cues=orientation_cues)
     start = time.perf_counter()
     generate(fmt, out, cfg, overwrite=overwrite)
     seconds = time.perf_counter() - start

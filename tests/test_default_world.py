@@ -107,3 +107,41 @@ def test_a_larger_world_keeps_the_training_scenes_and_grows_validation():
         assert np.array_equal(a.ego_to_world, b.ego_to_world) and np.array_equal(a.timestamps_us, b.timestamps_us)
         assert len(a.objects) == len(b.objects) > 0 and repr(a.occluders) == repr(b.occluders) and all(
             repr(x) == repr(y) for x, y in zip(a.objects, b.objects))  # SimObject holds arrays: compared by repr
+
+
+def test_two_tone_orientation_cues_show_the_heading_from_the_side_and_keep_the_default_world():
+    """data.world_orientation_cues (ours): `two-tone` lightens the front half and darkens the back half of the
+    objects with a heading (seen from the side too); the default `faces` leaves the world's identity (cache folder,
+    config keys) as it was before the knob existed."""
+    import dataclasses
+
+    import numpy as np
+
+    from smv2d.config import apply_overrides
+    from smv2d.config.schema import DataConfig
+    from smv2d.data.classes import CLASS_NAMES
+    from smv2d.data.factory import world_config
+    from smv2d.data.synth.render import _Solid, _shade
+    from smv2d.data.synth.world import _CUES, simulate_scene, world_identity
+    from smv2d.errors import ConfigError
+
+    faces = dw.SMALL_WORLD
+    tone = world_config(DataConfig(dataset="synth", synth_world="small", world_orientation_cues="two-tone"))
+    assert tone == dataclasses.replace(faces, orientation_cues="two-tone")
+    assert "orientation_cues" not in world_identity(faces) and world_identity(tone)["orientation_cues"] == "two-tone"
+    assert dw.default_world_path("nuscenes", tone) != dw.default_world_path("nuscenes", faces)
+    objects = simulate_scene(tone, 0).objects
+    assert all(o.two_tone == (CLASS_NAMES[o.class_index] in _CUES) for o in objects)
+    assert not any(o.two_tone for o in simulate_scene(faces, 0).objects)
+
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0.1, 1.9, 400) * np.where(np.arange(400) < 200, 1, -1)  # front half, then back half
+    side = np.column_stack([x, np.full(400, 0.9), rng.uniform(-0.5, 0.5, 400)])  # hits on the +y side face
+    half = np.array([2.0, 0.9, 0.75])
+    for two_tone, lo, hi in ((True, 1.8, 10.0), (False, 0.8, 1.25)):
+        solid = _Solid(np.zeros(3), np.eye(3), half, 0, np.zeros(3), np.array([0.5, 0.3, 0.3]), 1, "noise", half,
+                       "vehicle", two_tone)
+        colour = _shade(solid, np.full(400, 1), side, np.tile([0.0, -1.0, 0.0], (400, 1))).mean(axis=1)
+        assert lo < colour[:200].mean() / colour[200:].mean() < hi
+    with pytest.raises(ConfigError, match="world_orientation_cues"):
+        apply_overrides(PRESETS["synth-cpu"], ["data.world_orientation_cues=stripes"])

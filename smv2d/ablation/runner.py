@@ -96,10 +96,10 @@ def config_key(cfg: ExperimentConfig) -> str:
     changed = {f"{section}.{k}": v for section in ("data", "model", "train", "eval") for k, v in d[section].items()
                if (section, k) not in BOOKKEEPING and default[section][k] != v}
     from smv2d.data.factory import SYNTHETIC, world_config
-    from smv2d.data.synth.world import GENERATOR_VERSION
+    from smv2d.data.synth.world import GENERATOR_VERSION, world_identity
 
     if cfg.data.dataset in SYNTHETIC:  # the world itself (generator and every knob, the split included), not its name
-        changed["world"] = {"generator_version": GENERATOR_VERSION, **dataclasses.asdict(world_config(cfg.data))}
+        changed["world"] = {"generator_version": GENERATOR_VERSION, **world_identity(world_config(cfg.data))}
     return hashlib.sha256(json.dumps(changed, sort_keys=True).encode()).hexdigest()[:12]
 
 

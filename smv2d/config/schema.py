@@ -56,6 +56,10 @@ class DataConfig:
     """Synthetic world only: fraction of objects that appear mid-scene (no previous frame to match)."""
     world_occluders: int = 8
     """Synthetic world only: static unannotated occluders (walls, kiosks, pillars) per scene."""
+    world_orientation_cues: Literal["faces", "two-tone"] = "faces"
+    """Synthetic world only (ours): what shows an object's heading. `faces`: marked front and back faces (generator
+    version 3), seen only when the front or back is in view; `two-tone`: also the front half of every vehicle, cycle
+    and pedestrian lighter and the back half darker, visible from the side."""
     world_seed: int = 0
     """Synthetic world only: the world's random seed (another seed = another set of scenes)."""
     version: str = "v1.0-trainval"

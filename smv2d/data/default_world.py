@@ -7,7 +7,6 @@ changes; concurrent callers wait on a lock file instead of generating twice.
 
 from __future__ import annotations
 
-import dataclasses
 import fcntl
 import hashlib
 import json
@@ -15,7 +14,7 @@ import os
 from pathlib import Path
 
 from smv2d.data.synth.generate import FORMATS, generate, read_manifest
-from smv2d.data.synth.world import GENERATOR_VERSION, WorldConfig
+from smv2d.data.synth.world import GENERATOR_VERSION, WorldConfig, world_identity
 from smv2d.errors import DataError
 
 CACHE_ENV = "SMV2D_CACHE"
@@ -37,7 +36,7 @@ def default_world_path(fmt: str = "nuscenes", cfg: WorldConfig | None = None) ->
     cfg = cfg or DEFAULT_WORLD
     if fmt not in FORMATS:
         raise DataError(f"unknown dataset format {fmt!r}; valid formats: {', '.join(FORMATS)}")
-    digest = hashlib.sha1(json.dumps(dataclasses.asdict(cfg), sort_keys=True).encode()).hexdigest()[:10]
+    digest = hashlib.sha1(json.dumps(world_identity(cfg), sort_keys=True).encode()).hexdigest()[:10]
     return cache_dir() / "worlds" / f"{fmt}-g{GENERATOR_VERSION}-{digest}"
 
 

@@ -34,7 +34,8 @@ def check_same_classes(trained_on: str, dataset: str, checkpoint) -> None:
 
 
 WORLD_KNOBS = {"world_ego_speed": "ego_speed", "world_moving_fraction": "moving_fraction",
-               "world_new_object_rate": "new_object_rate", "world_occluders": "occluders_per_scene", "world_seed": "seed"}
+               "world_new_object_rate": "new_object_rate", "world_occluders": "occluders_per_scene", "world_seed": "seed",
+               "world_orientation_cues": "orientation_cues"}
 """DataConfig fields -> the WorldConfig knobs they set."""
 
 

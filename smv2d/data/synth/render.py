@@ -42,6 +42,7 @@ class _Solid:
     pattern: str
     obj_half: np.ndarray  # (3,) the object's half size (length, width, height)
     cues: str = ""
+    two_tone: bool = False
 
 
 def solids_at(scene: SceneSim, frame: int) -> list[_Solid]:
@@ -53,7 +54,7 @@ def solids_at(scene: SceneSim, frame: int) -> list[_Solid]:
         half_obj = np.array([obj.size_wlh[1], obj.size_wlh[0], obj.size_wlh[2]]) / 2
         for part in obj.parts:
             out.append(_Solid(obj.centers[frame] + R @ part.offset, R, part.extent / 2, obj.index, part.offset,
-                              obj.color, obj.texture_seed, obj.pattern, half_obj, obj.cues))
+                              obj.color, obj.texture_seed, obj.pattern, half_obj, obj.cues, obj.two_tone))
     for occ in scene.occluders:
         out.append(_Solid(occ.center, rot_z(occ.yaw), occ.extent / 2, -2, np.zeros(3), occ.color,
                           occ.texture_seed, "panels", occ.extent / 2))
@@ -104,6 +105,10 @@ def _shade(solid: _Solid, axis: np.ndarray, p_local: np.ndarray, dirs: np.ndarra
     elif solid.pattern == "panels":
         seam = (np.abs((q[:, 0] / 1.2) - np.round(q[:, 0] / 1.2)) < 0.03) & (axis != 0)
         tex = np.where(seam, 0.4, tex)
+    if solid.two_tone:  # ours (orientation_cues = two-tone): the heading shows from the side too
+        front_half = q[:, 0] > 0
+        color[front_half] = 0.45 * color[front_half] + 0.55 * np.array(GRILLE)
+        color[~front_half] *= 0.45
     if solid.cues:
         _front_and_back(solid.cues, color, q / solid.obj_half, n_local[:, 0], rel_z)
     return np.clip(color * (light * tex)[:, None], 0.0, 1.0)

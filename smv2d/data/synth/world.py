@@ -16,6 +16,21 @@ GENERATOR_VERSION = "3"
 """Bump when the generator's output changes: the embedded default world is regenerated."""
 
 
+ORIENTATION_CUES = ("faces", "two-tone")
+"""Values of WorldConfig.orientation_cues."""
+ADDED_KNOBS = {"orientation_cues": "faces"}
+"""WorldConfig fields added after generator version 3, with the value that renders what version 3 rendered: at
+that value they stay out of a world's identity (its cache folder, a run's config key), so adding a knob does not
+regenerate or re-key the worlds and runs that do not use it."""
+
+
+def world_identity(cfg: "WorldConfig") -> dict:
+    """What identifies a generated world: every field, except those of ADDED_KNOBS at their version-3 value."""
+    import dataclasses
+
+    return {k: v for k, v in dataclasses.asdict(cfg).items() if not (k in ADDED_KNOBS and v == ADDED_KNOBS[k])}
+
+
 @dataclass(frozen=True)
 class WorldConfig:
     """Knobs of the synthetic world. Defaults give a nuScenes-like urban street."""
@@ -50,6 +65,10 @@ class WorldConfig:
     """Static unannotated structures (walls, kiosks, pillars) beside the road that occlude objects."""
     frame_interval: float = 0.5
     """Seconds between annotated frames (set by the output format: 0.5 nuScenes, 0.1 AV2)."""
+    orientation_cues: str = "faces"
+    """What shows an object's heading: `faces` (generator version 3: marked front and back faces, seen only when
+    the front or back is in view) or `two-tone` (ours: also the front half of every vehicle, cycle and pedestrian
+    lighter and the back half darker, so the heading shows from the side too)."""
 
     def __post_init__(self):
         from smv2d.errors import ConfigError
@@ -64,6 +83,7 @@ class WorldConfig:
             (0.0 <= self.ego_speed_spread <= 1.0, "ego_speed_spread", "must be in [0, 1]"),
             (self.objects_per_scene >= len(CLASSES), "objects_per_scene", f"must be >= {len(CLASSES)} (every class)"),
             (0.0 <= self.moving_fraction <= 1.0, "moving_fraction", "must be in [0, 1]"),
+            (self.orientation_cues in ORIENTATION_CUES, "orientation_cues", f"must be one of {', '.join(ORIENTATION_CUES)}"),
             (0.0 <= self.size_spread <= 0.3, "size_spread", "must be in [0, 0.3]"),
             (0.0 <= self.ground_grade <= 0.2, "ground_grade", "must be in [0, 0.2]"),
             (0.0 <= self.new_object_rate <= 1.0, "new_object_rate", "must be in [0, 1]"),
@@ -98,6 +118,7 @@ class SimObject:
     texture_seed: int
     pattern: str  # texture style of the class
     cues: str = ""  # front / back markings of the class (render.py): vehicle, trailer, cycle, pedestrian or none
+    two_tone: bool = False  # front half lighter, back half darker (WorldConfig.orientation_cues = two-tone)
 
     @property
     def class_name(self) -> str:
@@ -285,7 +306,8 @@ def simulate_scene(cfg: WorldConfig, scene_index: int) -> SceneSim:
             index=len(objects), class_index=int(class_index), size_wlh=size,
             centers=np.column_stack([xy, z]), yaws=np.full(F, yaw), velocities=np.tile(v, (F, 1)),
             alive=alive, moving=moving, parts=parts, color=_base_color(rng, int(class_index)),
-            texture_seed=int(rng.integers(1, 2**31 - 1)), pattern=_PATTERN[info.name], cues=_CUES.get(info.name, "")))
+            texture_seed=int(rng.integers(1, 2**31 - 1)), pattern=_PATTERN[info.name], cues=_CUES.get(info.name, ""),
+            two_tone=cfg.orientation_cues == "two-tone" and info.name in _CUES))
 
     occluders = []
     for _ in range(cfg.occluders_per_scene):
