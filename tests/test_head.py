@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from smv2d.model.head import (BoxCoder, DetectionHead, DetectionLoss, HungarianAssigner, apply_heading_flip,
-                              inverse_sigmoid, postprocess)
+from smv2d.model.head import (BoxCoder, DetectionHead, DetectionLoss, HungarianAssigner, allocentric_to_ego_yaw,
+                              apply_heading_flip, inverse_sigmoid, postprocess)
 
 PCR = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 NUM_CLASSES = 10
@@ -155,6 +155,23 @@ def test_heading_flip_targets_backwards_headings_and_turns_them_by_pi():
     head = DetectionHead(16, NUM_CLASSES, num_layers=2, heading_flip=True)
     out = head(torch.randn(2, 4, 16), torch.rand(4, 3))
     assert out.flip_logits.shape == (2, 4) and DetectionHead(16, NUM_CLASSES, 2)(torch.randn(2, 4, 16), torch.rand(4, 3)).flip_logits is None
+
+
+def test_allocentric_yaw_adds_the_azimuth_of_the_box_centre():
+    """Ours (model.allocentric_yaw): the regressed heading is relative to the ray to the box centre."""
+    code = torch.zeros(4, 10)
+    code[:, 0:2] = torch.tensor([[10.0, 0.0], [0.0, 10.0], [-10.0, 0.0], [5.0, -5.0]])  # azimuths 0, 90, 180, -45 deg
+    alpha = torch.tensor([0.0, 0.0, math.pi / 2, 0.3])
+    code[:, 6], code[:, 7] = alpha.sin(), alpha.cos()
+    yaws = BoxCoder.to_boxes(allocentric_to_ego_yaw(code))["yaws"]
+    expected = alpha + torch.tensor([0.0, math.pi / 2, math.pi, -math.pi / 4])
+    torch.testing.assert_close(torch.remainder(yaws - expected + math.pi, 2 * math.pi) - math.pi, torch.zeros(4),
+                               atol=1e-5, rtol=0)
+    head = DetectionHead(16, NUM_CLASSES, num_layers=2, allocentric_yaw=True)
+    feats, ref = torch.randn(2, 4, 16), torch.rand(4, 3)
+    out = head(feats, ref)
+    torch.testing.assert_close(out.boxes[..., 6:8].norm(dim=-1), out.reg[..., 6:8].norm(dim=-1))  # a rotation
+    torch.testing.assert_close(out.boxes[..., :6], head.coder.decode(out.reg, ref)[..., :6])
 
 
 def test_head_bias_prior_and_shared_flag():

@@ -48,7 +48,7 @@ AXES = [
     ("model.stereo_window", "prior+mono"), ("model.gate_stereo_confidence", True), ("model.matching_distance", True),
     ("model.stereo_cosine_cost", True), ("model.stereo_zncc_logits", True), ("model.gate_motion", True),
     ("model.track_velocity", True), ("model.motion_velocity", "track"), ("model.motion_velocity", "oracle"),
-    ("model.heading_flip", True),
+    ("model.heading_flip", True), ("model.allocentric_yaw", True),
 ]
 
 

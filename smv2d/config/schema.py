@@ -279,6 +279,11 @@ class ModelConfig:
     decoding the heading is turned by pi where it says so), as FCOS3D / PGD's `dir_cls` resolves front from back.
     The L1 on sin / cos alone learns the axis on the synthetic world and not the direction (mAOE ~1.45, modulo pi
     ~0.45; `scripts/orientation_probe.py`). False = the paper's head."""
+    allocentric_yaw: bool = False
+    """Ours: the head's sin / cos regress the heading relative to the ray from the ego origin to the box centre
+    (the allocentric angle of SMOKE / FCOS3D / MonoFlex, which the appearance alone determines), turned into the
+    ego-frame yaw by the ray's azimuth; the paper's head regresses the ego-frame heading directly, which asks the
+    network to combine the look with where the object is. False = the paper's head."""
     stereo_roi_pooling: bool = False
     """Ours: average the cost regulariser's depth logits over the RoI's pixels before the readout (one depth
     distribution per RoI, the product of the pixels' likelihoods), so that pixels of the background, which

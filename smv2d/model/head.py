@@ -111,9 +111,11 @@ class DetectionHead(nn.Module):
 
     def __init__(self, embed_dims: int, num_classes: int, num_layers: int,
                  point_cloud_range: Sequence[float] = DEFAULT_PC_RANGE, num_fcs: int = 2,
-                 share_layers: bool = False, prior_prob: float = 0.01, heading_flip: bool = False):
+                 share_layers: bool = False, prior_prob: float = 0.01, heading_flip: bool = False,
+                 allocentric_yaw: bool = False):
         super().__init__()
         self.num_classes, self.num_layers, self.share_layers = num_classes, num_layers, share_layers
+        self.allocentric_yaw = allocentric_yaw
         self.coder = BoxCoder(point_cloud_range)
         n = 1 if share_layers else num_layers
         self.cls_branches = nn.ModuleList(_mlp(embed_dims, num_classes, num_fcs, layer_norm=True) for _ in range(n))
@@ -140,8 +142,20 @@ class DetectionHead(nn.Module):
                 flip.append(self.flip_branches[b](layer_outputs[i]).squeeze(-1))
         reg_t = torch.stack(reg)
         # Every layer adds the same initial reference point (REFERENCE.md: no iterative refinement).
-        return HeadOutput(torch.stack(cls), self.coder.decode(reg_t, reference_points), reg_t,
-                          torch.stack(flip) if flip else None)
+        boxes = self.coder.decode(reg_t, reference_points)
+        if self.allocentric_yaw:
+            boxes = allocentric_to_ego_yaw(boxes)
+        return HeadOutput(torch.stack(cls), boxes, reg_t, torch.stack(flip) if flip else None)
+
+
+def allocentric_to_ego_yaw(boxes: torch.Tensor) -> torch.Tensor:
+    """Ours (``model.allocentric_yaw``): decoded code (..., 10) whose (sin, cos) are read as the heading relative to
+    the ray from the ego origin to the box centre (the allocentric angle alpha of SMOKE / FCOS3D / MonoFlex: what
+    the object's appearance shows; the cameras sit within 1.6 m of the origin) -> the ego-frame heading
+    yaw = alpha + atan2(y, x), the ray's azimuth detached. A rotation: the L1 and the matching see the same code."""
+    phi = torch.atan2(boxes[..., 1], boxes[..., 0]).detach()
+    s, c, sp, cp = boxes[..., 6], boxes[..., 7], phi.sin(), phi.cos()
+    return torch.cat([boxes[..., :6], torch.stack([s * cp + c * sp, c * cp - s * sp], dim=-1), boxes[..., 8:]], dim=-1)
 
 
 def apply_heading_flip(boxes: torch.Tensor, flip_logits: torch.Tensor | None) -> torch.Tensor:
