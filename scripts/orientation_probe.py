@@ -29,7 +29,7 @@ SYMMETRIC = {"traffic_cone", "barrier"}
 
 
 def collect(model, cfg, split: str, max_frames: int | None):
-    """Per RoI on a GT box with a heading: query feature, pooled RoI feature, predicted / GT yaw, class, camera."""
+    """Per RoI on a GT box with a heading: query feature, pooled RoI feature and grid, predicted / GT yaw."""
     import torch
 
     from smv2d.data.classes import class_names
@@ -46,7 +46,7 @@ def collect(model, cfg, split: str, max_frames: int | None):
     flip = (lambda out: None) if model.head.flip_branches is None else (lambda out: out.flip_logits[-1])
     hook = model.head.register_forward_hook(  # the heading as decoded (with model.heading_flip's classifier, flipped)
         lambda m, inputs, out: captured.update(query=inputs[0][-1], boxes=apply_heading_flip(out.boxes[-1], flip(out))))
-    rows = {"query": [], "roi": [], "roi_grid": [], "pred_yaw": [], "gt_yaw": [], "label": [], "camera": []}
+    rows = {"query": [], "roi": [], "roi_grid": [], "pred_yaw": [], "gt_yaw": []}
     torch.manual_seed(0)
     try:
         for _, item, out, _ in stream(model, dataset, order, "cpu", f"probe {split}"):
@@ -63,8 +63,6 @@ def collect(model, cfg, split: str, max_frames: int | None):
             rows["roi_grid"].append(out["memory"][0].features[keep].flatten(1))  # the layout kept (which end is where)
             rows["pred_yaw"].append(BoxCoder.to_boxes(captured["boxes"][keep])["yaws"])
             rows["gt_yaw"].append(item["gt"]["yaws"][g])
-            rows["label"].append(item["gt"]["labels"][g])
-            rows["camera"].append(aux["views"][keep])
     finally:
         hook.remove()
     return {k: torch.cat(v) for k, v in rows.items()}
@@ -111,7 +109,8 @@ def probe_row(feature: str, subset: str, train: dict, val: dict) -> dict:
     import torch
 
     y_tr = heading_error(train["pred_yaw"], train["gt_yaw"]) > math.pi / 2
-    y_va = heading_error(val["pred_yaw"], val["gt_yaw"]) > math.pi / 2
+    error_va = heading_error(val["pred_yaw"], val["gt_yaw"])
+    y_va = error_va > math.pi / 2
     p_tr, p_va = fit_probe(train[feature].float(), y_tr, val[feature].float())
     flipped = torch.where(p_va > 0.5, val["pred_yaw"] + math.pi, val["pred_yaw"])
     return {"RoIs": subset, "feature": feature, "dims": int(train[feature].shape[1]),
@@ -120,8 +119,8 @@ def probe_row(feature: str, subset: str, train: dict, val: dict) -> dict:
             "majority accuracy (val)": round(float(max(y_va.float().mean(), 1 - y_va.float().mean())), 4),
             "probe accuracy (train)": round(float(((p_tr > 0.5) == y_tr).float().mean()), 4),
             "probe accuracy (val)": round(float(((p_va > 0.5) == y_va).float().mean()), 4),
-            "median heading error as predicted (val, rad)": round(float(heading_error(val["pred_yaw"], val["gt_yaw"]).median()), 4),
-            "mean heading error as predicted (val, rad)": round(float(heading_error(val["pred_yaw"], val["gt_yaw"]).mean()), 4),
+            "median heading error as predicted (val, rad)": round(float(error_va.median()), 4),
+            "mean heading error as predicted (val, rad)": round(float(error_va.mean()), 4),
             "mean heading error with the probe's flips (val, rad)": round(float(heading_error(flipped, val["gt_yaw"]).mean()), 4)}
 
 
