@@ -117,6 +117,15 @@ class ModelConfig:
     """Backbone stages whose weights are frozen (0 = none; 1 = stem + stage 1, as the released config)."""
     frozen_bn: bool = True
     """Freeze BatchNorm statistics and affine parameters in the backbone."""
+    freeze_image_stage: bool = False
+    """Ours (an ablation protocol): backbone + FPN frozen whole (no gradient, BatchNorm statistics fixed), typically
+    loaded from `model.pretrained` (the `synthetic` ablation profile's shared warm start): only the 2D detector and
+    the 3D stage train, on the same features for every row. False: the paper's (the image stage trains, apart from
+    `frozen_stages`)."""
+    feature_cache_mb: int = 0
+    """Ours (speed, the same numbers): with `model.freeze_image_stage`, keep the FPN features of the most recently seen
+    samples (by sample token and image size) up to this many MB, so the frozen image stage runs once per sample and
+    not once per epoch. 0 = off."""
     fpn_channels: int = 256
     """Channels of every FPN level."""
     image_bf16: bool = False
@@ -361,6 +370,10 @@ class ModelConfig:
         _require(self.feature_stride in self.fpn_strides, "model.fpn_strides",
                  f"{list(self.fpn_strides)} must contain model.feature_stride ({self.feature_stride})")
         _require(0 <= self.frozen_stages <= 4, "model.frozen_stages", f"{self.frozen_stages} must be in 0..4")
+        _require(self.feature_cache_mb >= 0, "model.feature_cache_mb", f"{self.feature_cache_mb} must be >= 0 (0 = off)")
+        _require(self.feature_cache_mb == 0 or self.freeze_image_stage, "model.feature_cache_mb",
+                 f"{self.feature_cache_mb} needs model.freeze_image_stage = true (a training image stage changes its "
+                 "features every step); set it to 0")
         _require(len(self.rpn_anchor_scales) > 0 and all(k > 0 for k in self.rpn_anchor_scales), "model.rpn_anchor_scales",
                  f"{list(self.rpn_anchor_scales)} must be one or more positive multiples of the stride, e.g. [8]")
         _require(not self.backbone_dcn or self.backbone in ("resnet50", "resnet101"), "model.backbone_dcn",
@@ -493,7 +506,7 @@ class ExperimentConfig:
 
 BOOKKEEPING: frozenset[tuple[str, str]] = frozenset({
     ("train", "log_interval"), ("train", "checkpoint_interval"), ("train", "keep_checkpoints"),
-    ("data", "num_workers"), ("data", "image_cache_mb")})
+    ("data", "num_workers"), ("data", "image_cache_mb"), ("model", "feature_cache_mb")})
 """(section, field)s that do not change what is trained: free to differ on a resume, left out of a run's hash."""
 
 SECTIONS: dict[str, type] = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig, "eval": EvalConfig}

@@ -17,6 +17,7 @@ from PIL import Image, UnidentifiedImageError
 from smv2d.data.base import SceneDataset
 from smv2d.data.sample import CameraView, Frame, Sample
 from smv2d.errors import DataError
+from smv2d.utils.lru import ByteBudgetLRU
 from smv2d.utils.once import warn_once
 
 
@@ -115,33 +116,17 @@ def load_image(path: str, scale: float = 1.0, recorded: tuple[int, int] | None =
         raise DataError(f"{path}: image unreadable: {e}") from None
 
 
-class ImageCache:
+class ImageCache(ByteBudgetLRU):
     """Ours (speed, the same pixels): the network-input images (uint8, after resize and crop) of the most recently
     read files, up to ``megabytes``; the least recently used go first. Resize and crop are deterministic (no
     augmentation), so a hit returns exactly what decoding again would. Lives in the loading process (with
     DataLoader workers, each has its own for one epoch)."""
 
     def __init__(self, megabytes: int):
-        self.budget, self.used, self.hits, self.misses = megabytes * 2**20, 0, 0, 0
-        self.items: collections.OrderedDict[tuple, torch.Tensor] = collections.OrderedDict()
+        super().__init__(megabytes, lambda image: image.numel())
 
     def get(self, path: str, rc: "ResizeCrop") -> torch.Tensor:
-        key = (path, rc)
-        found = self.items.get(key)
-        if found is not None:
-            self.hits += 1
-            self.items.move_to_end(key)
-            return found
-        self.misses += 1
-        image = torch.from_numpy(np.array(rc.load(path))).permute(2, 0, 1).contiguous()
-        size = image.numel()
-        if size <= self.budget:
-            self.items[key] = image
-            self.used += size
-            while self.used > self.budget:
-                _, old = self.items.popitem(last=False)
-                self.used -= old.numel()
-        return image
+        return super().get((path, rc), lambda: torch.from_numpy(np.array(rc.load(path))).permute(2, 0, 1).contiguous())
 
 
 def frame_tensors(frame: Frame, size: tuple[int, int], crop_bottom: bool, with_images: bool = True,

@@ -28,6 +28,9 @@ def build_model(cfg: ExperimentConfig) -> StereoMV2D:
         warnings.warn("model.frozen_bn = true without model.pretrained: frozen BatchNorm with default statistics is "
                       "an identity, so the backbone trains without normalisation; set model.frozen_bn = false "
                       "to train from scratch", stacklevel=2)
+    if m.freeze_image_stage and not m.pretrained:
+        warnings.warn("model.freeze_image_stage = true without model.pretrained: the 3D stage trains on the features of "
+                      "a randomly initialised backbone", stacklevel=2)
     C, D = m.fpn_channels, m.embed_dims
     return StereoMV2D(
         backbone=build_backbone(m, strides=sorted(set(m.fpn_strides) | set(DETECTOR_STRIDES[m.detector]))),
@@ -55,5 +58,6 @@ def build_model(cfg: ExperimentConfig) -> StereoMV2D:
         point_cloud_range=pcr, detach_matching=m.detach_matching, matching_loss_weight=m.matching_loss_weight,
         stereo_depth_loss_weight=m.stereo_depth_loss_weight, gate_loss_weight=m.gate_loss_weight, oracle_matching=m.oracle_matching,
         oracle_prior_noise=m.oracle_prior_noise, track_velocity=m.track_velocity, motion_velocity=m.motion_velocity,
-        oracle_velocity_noise=m.oracle_velocity_noise,
+        oracle_velocity_noise=m.oracle_velocity_noise, freeze_image_stage=m.freeze_image_stage,
+        feature_cache_mb=m.feature_cache_mb,
     )

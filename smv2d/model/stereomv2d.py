@@ -13,6 +13,7 @@ batch 1 per GPU); the image stage runs on all views of the batch at once.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from typing import Any
 
 import torch
@@ -29,6 +30,7 @@ from smv2d.model.geometry import apply_transform, camera_depth
 from smv2d.model.memory import FrameMemory, displacement_velocity, track_velocity
 from smv2d.model.rtsm import normalise_crops
 from smv2d.model.supervision import NO_IDENTITY, matching_nll, matching_targets, oracle_assignment, roi_identities
+from smv2d.utils.lru import ByteBudgetLRU
 
 
 class StereoMV2D(nn.Module):
@@ -39,7 +41,7 @@ class StereoMV2D(nn.Module):
                  matching_loss_weight: float = 0.0, stereo_depth_loss_weight: float = 0.0,
                  gate_loss_weight: float = 0.0, oracle_matching: bool = False, oracle_prior_noise: float = -1.0,
                  track_velocity: bool = False, motion_velocity: str = "predicted",
-                 oracle_velocity_noise: float = 0.0):
+                 oracle_velocity_noise: float = 0.0, freeze_image_stage: bool = False, feature_cache_mb: int = 0):
         super().__init__()
         self.detach_matching, self.matching_loss_weight = detach_matching, matching_loss_weight
         self.stereo_depth_loss_weight, self.gate_loss_weight = stereo_depth_loss_weight, gate_loss_weight
@@ -64,6 +66,37 @@ class StereoMV2D(nn.Module):
             self.fixed_content = nn.Parameter(torch.zeros(num_fixed_queries, dims))
             nn.init.normal_(self.fixed_content, std=0.02)
         self.uses_history = query in ("stereo", "mixed") or decoder_frames == "T"
+        self.freeze_image_stage = freeze_image_stage  # ours: see ModelConfig.freeze_image_stage
+        if freeze_image_stage:
+            self.backbone.requires_grad_(False)
+            self.backbone.eval()
+        self.feature_cache = ByteBudgetLRU(feature_cache_mb, lambda f: sum(t.nbytes for t in f.values())) \
+            if feature_cache_mb > 0 else None
+
+    def train(self, mode: bool = True) -> "StereoMV2D":
+        super().train(mode)
+        if self.freeze_image_stage:
+            self.backbone.eval()  # fixed BatchNorm statistics: the features are a function of the image alone
+        return self
+
+    def image_features(self, current: dict[str, Any]) -> dict[str, torch.Tensor]:
+        """Backbone + FPN on every view of the batch: (B*N, C, h, w) per level. A frozen image stage runs without
+        gradient, and with ``feature_cache_mb`` once per sample (features keyed by sample token and image size)."""
+        images = current["images"]
+        if not self.freeze_image_stage:
+            return self.backbone(normalize_images(images.flatten(0, 1)))
+        with torch.no_grad():
+            if self.feature_cache is None:
+                return self.backbone(normalize_images(images.flatten(0, 1)))
+            keys = [(token, tuple(images.shape[-2:])) for token in current["token"]]
+            found = [self.feature_cache.lookup(k) for k in keys]
+            if any(f is None for f in found):
+                features = self.backbone(normalize_images(images.flatten(0, 1)))
+                N = images.shape[1]
+                for b, key in enumerate(keys):
+                    self.feature_cache.put(key, {name: f[b * N:(b + 1) * N].clone() for name, f in features.items()})
+                return features
+            return OrderedDict((name, torch.cat([f[name] for f in found])) for name in found[0])
 
     # -- the whole batch ------------------------------------------------------------------
     def forward(self, batch: dict[str, Any], memory: list[FrameMemory | None] | None = None,
@@ -75,7 +108,7 @@ class StereoMV2D(nn.Module):
         cur = batch["current"]
         B, N = cur["images"].shape[:2]
         H, W = cur["images"].shape[-2:]
-        features = self.backbone(normalize_images(cur["images"].flatten(0, 1)))
+        features = self.image_features(cur)
         oracle = type(self.detector2d).__name__ == "OracleDetector"
         targets = [{"boxes": batch["boxes2d"][b][v], "labels": batch["labels2d"][b][v]} for b in range(B) for v in range(N)]
         if compute_loss or not self.detector2d.training:
