@@ -12,7 +12,7 @@ import pytest
 
 from smv2d.ablation.ablate import ablate
 from smv2d.ablation.profiles import PROFILES, scale_image_size
-from smv2d.ablation.runner import config_key, plan
+from smv2d.ablation.runner import all_runs, config_key, plan
 from smv2d.ablation.spec import available, load_spec
 from smv2d.cli.app import main
 from smv2d.config import apply_overrides, get_preset
@@ -73,6 +73,28 @@ def test_profiles_scale_rows_and_keep_them_distinct():
     assert [r.cfg.data.image_size for r in paper] == [(704, 256), (1600, 640), (1600, 640)]
 
 
+def test_rows_load_the_profiles_warm_start_frozen_except_where_their_spec_trains_the_image_stage(capsys):
+    plans = plan([load_spec(n) for n in SPECS], PROFILES["synthetic"], [], Path("w"))
+    warm = {r.needs.key if r.needs else None: r.needs for name, rows in plans.items() for r in rows if name != "detector"}
+    assert len(warm) == 1 and None not in warm
+    (warm,) = warm.values()
+    assert warm.cfg.train.max_iters == 1260 and not warm.cfg.model.freeze_image_stage and warm.cfg.train.seed == 0
+    for name, rows in plans.items():
+        for r in rows:
+            m = r.cfg.model
+            if name == "detector":
+                assert r.needs is None and not m.freeze_image_stage and not m.pretrained
+            else:
+                assert m.pretrained == str(Path("w") / warm.key / "latest.pth") and m.freeze_image_stage
+                assert m.feature_cache_mb > 0 and not any("pretrained" in o for o in r.row_diff)
+    assert list(all_runs(plans))[0] == warm.key
+    code, out, _ = run_cli(["ablate", "fusion", "--profile", "synthetic", "--dry-run"], capsys)
+    assert code == 0 and f"- warm start (ours: the rows' frozen image stage)  [{warm.key}]  iterations: 1260" in out
+    assert "model.freeze_image_stage=true" in out
+    no_warm = plan([load_spec("fusion")], PROFILES["paper"], [], Path("w"))["fusion"]
+    assert all(r.needs is None and not r.cfg.model.freeze_image_stage for r in no_warm)
+
+
 def test_the_default_row_is_shared_between_tables():
     plans = plan([load_spec(n) for n in ("query", "fusion", "matching", "region")], PROFILES["smoke"], [], Path("w"))
     keys = {name: {r.key for r in rows if r.row.is_base} for name, rows in plans.items()}
@@ -84,9 +106,11 @@ def test_printed_commands_rebuild_each_rows_config(profile, capsys):
     code, out, _ = run_cli(["ablate", "all", "--profile", profile, "--print-commands"], capsys)
     assert code == 0
     plans = plan([load_spec(n) for n in SPECS], PROFILES[profile], [], Path("work_dirs/ablate") / profile)
-    by_key = {r.key: r for rows in plans.values() for r in rows}
+    by_key = all_runs(plans)  # the warm start (if the profile has one) included, first
     lines = [line for line in out.splitlines() if line.strip()]
     assert len(lines) == len(by_key)
+    if PROFILES[profile].warm_start is not None:
+        assert lines[0].split("--work-dir ")[1].split()[0].endswith(next(iter(by_key)))
     for line in lines:
         train, evaluate = line.split(" && ")
         argv = shlex.split(train)
@@ -126,6 +150,7 @@ def _spec(tmp_path, body, name="mine"):
     ('claims = ["mAP: a > b"]\n[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n', r"claims: .*no row labelled 'b'"),
     ('claims = ["FPS: a > a"]\n[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n', r"claims: .*METRIC one of .*'mAP', 'NDS'"),
     ('claims = ["mAP: a = a"]\n[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n', r"claims: .*valid operators"),
+    ('warm_start = "no"\n[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n', r"mine\.toml: warm_start: 'no': expected true"),
 ])
 def test_bad_specs_name_the_file_and_row(tmp_path, body, message):
     with pytest.raises(ConfigError, match=message):
@@ -166,7 +191,7 @@ def test_smoke_profile_all_tables_then_cached(tmp_path, capsys):
     plans = plan([load_spec(n) for n in SPECS], PROFILES["smoke"], [], work)
     runner.run(plans, 1, "cpu", lambda event, row, detail: events.append((event, row.key)))
     assert [k for e, k in events if e == "start"] == [row_dir.name]
-    assert sum(e == "cached" for e, _ in events) == len({r.key for rows in plans.values() for r in rows}) - 1
+    assert sum(e == "cached" for e, _ in events) == len(all_runs(plans)) - 1
     log = (row_dir / "ablate.log").read_text()
     assert log.count("$ smv2d train") == 2 and "trained 4 iterations" in log  # resumed: nothing retrained
 

@@ -339,3 +339,30 @@ def test_the_decoder_projecting_once_computes_what_the_per_query_path_computes(f
     torch.testing.assert_close(outs[0]["detections"][0].centers, outs[1]["detections"][0].centers, atol=1e-4, rtol=1e-4)
     torch.testing.assert_close(grads[0], grads[1], atol=1e-5, rtol=1e-4)
     assert build_model(cfg).decoder.layers[0].project_once  # the default
+
+
+def test_a_frozen_image_stage_gets_no_gradient_keeps_its_statistics_and_caches_its_features(source):
+    """model.freeze_image_stage (ours): backbone + FPN stay as loaded (no gradient, BatchNorm statistics fixed even
+    in train mode), the 3D stage trains; model.feature_cache_mb returns the features computing them again gives."""
+    torch.manual_seed(0)
+    cfg = tiny_config(**{"model.freeze_image_stage": True, "model.feature_cache_mb": 64, "model.frozen_bn": False})
+    with pytest.warns(UserWarning, match="freeze_image_stage = true without model.pretrained"):
+        model = build_model(cfg).train()
+    batches = _batches(str(source.dataroot), cfg.data.image_size)
+    before = {k: v.clone() for k, v in model.backbone.state_dict().items()}
+    out = two_frames(model, batches)
+    assert not model.backbone.training and model.decoder.training
+    assert all(p.grad is None for p in model.backbone.parameters())
+    assert grad_norm(model.decoder) > 0 and grad_norm(model.mono_generator) > 0
+    assert all(torch.equal(before[k], v) for k, v in model.backbone.state_dict().items())  # running stats too
+    assert (model.feature_cache.misses, model.feature_cache.hits) == (2, 0) and len(model.feature_cache.items) == 2
+    cached = model.image_features(batches[1]["current"])
+    assert model.feature_cache.hits == 1
+    model.feature_cache = None
+    fresh = model.image_features(batches[1]["current"])
+    assert fresh.keys() == cached.keys() and all(torch.equal(fresh[k], cached[k]) for k in fresh)
+
+
+def test_a_feature_cache_needs_a_frozen_image_stage():
+    with pytest.raises(ConfigError, match="model.feature_cache_mb.*needs model.freeze_image_stage"):
+        tiny_config(**{"model.feature_cache_mb": 64})

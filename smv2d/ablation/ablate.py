@@ -15,7 +15,8 @@ from rich.table import Table
 
 from smv2d.ablation.profiles import get_profile
 from smv2d.utils.io import check_writable
-from smv2d.ablation.runner import AblationError, dry_run_lines, plan, read_result, run, write_row_configs
+from smv2d.ablation.runner import (AblationError, all_runs, dry_run_lines, plan, read_result, run,
+                                   write_row_configs)
 from smv2d.ablation.spec import ProbeSpec, load_specs
 from smv2d.engine.checkpoint import git_commit
 from smv2d.report.ablation import seed_noise, table_frame, update_index, verdicts, write_report
@@ -36,13 +37,9 @@ def ablate(name: str, profile_name: str = "synthetic", overrides: list[str] | No
         for line in dry_run_lines(plans, profile):
             console.print(line, highlight=False, markup=False, soft_wrap=True)
         return {"plans": plans}
-    if print_commands:
-        seen = set()
-        for rows in plans.values():
-            for r in rows:
-                if r.key not in seen:
-                    seen.add(r.key)
-                    console.print(r.shell(device), highlight=False, markup=False, soft_wrap=True)
+    if print_commands:  # the warm start (if any) first: the rows load its checkpoint
+        for r in all_runs(plans).values():
+            console.print(r.shell(device), highlight=False, markup=False, soft_wrap=True)
         return {"plans": plans}
 
     check_writable(report_dir, "--report-dir")  # before any row trains
@@ -52,7 +49,7 @@ def ablate(name: str, profile_name: str = "synthetic", overrides: list[str] | No
     failures: list[AblationError] = []
     if not collect:
         write_row_configs(plans)
-        unique = {r.key: r for rows in plans.values() for r in rows}
+        unique = all_runs(plans)
         columns = [TextColumn("[bold]ablate {task.fields[what]}"), BarColumn(), MofNCompleteColumn(),
                    TimeElapsedColumn(), TextColumn("{task.fields[status]}")]
         with Progress(*columns, console=console, disable=not progress) as bar:
@@ -77,6 +74,7 @@ def ablate(name: str, profile_name: str = "synthetic", overrides: list[str] | No
     written = []
     for spec in specs:
         rows = plans[spec.name]
+        provenance = {**provenance, "image stage": image_stage(rows[0].needs)}
         if isinstance(spec, ProbeSpec):
             paths = write_probe_report(spec, rows, results, provenance, report_dir)
             written.append((spec, profile.name))
@@ -94,6 +92,18 @@ def ablate(name: str, profile_name: str = "synthetic", overrides: list[str] | No
         raise AblationError(f"{len(missing)} row(s) have no results ({detail}); the report shows them as nan. "
                             "Run the same command again to retry them (finished rows are cached).")
     return {"plans": plans, "results": results}
+
+
+def image_stage(warm) -> str:
+    """The provenance line saying where the rows' backbone + FPN come from."""
+    if warm is None:
+        return "trained by every row (from scratch or the row's model.pretrained)"
+    measured = read_result(warm)
+    score = (f"; that run itself: mAP {measured['mAP']:.4f}, NDS {measured['NDS']:.4f}"
+             if measured and "mAP" in measured and "NDS" in measured else "")
+    return (f"ours: frozen, loaded from one shared run (warm start {warm.key}: the profile's config with "
+            f"{' '.join(warm.row_diff) or 'no change'}, seed {warm.seed}){score}; the rows train the 2D detector "
+            "and the 3D stage")
 
 
 def _print_table(console: Console, title: str, frame, label_columns) -> None:

@@ -21,6 +21,17 @@ class Profile:
     """Factor on every image size a row sets (rounded to multiples of 32), e.g. Table VIII's 704x256."""
     noise_seeds: tuple[int, ...] = ()
     """Seeds the base row is trained with to measure seed noise (empty: noise not measured)."""
+    warm_start: tuple[str, ...] | None = None
+    """Ours (protocol): overrides, on the profile's starting config, of one shared run (seed 0) whose backbone + FPN
+    every row of a spec with ``warm_start = true`` (the default) starts from, frozen (``model.pretrained`` +
+    ``model.freeze_image_stage``, with ``model.feature_cache_mb``): the rows then train only the 3D stage, on the
+    same features, as the paper's rows start from one pretrained backbone. None: every row trains its own image
+    stage from scratch."""
+
+
+WARM_START_CACHE_MB = 1024
+"""``model.feature_cache_mb`` of a warm-started row: the default world's 180 training samples at the synthetic
+profile's 352x128 take about 490 MB of FPN features (stride 8 and 16, 128 channels, 6 views)."""
 
 
 # The small network of the smoke profile (seconds per row); the same sizes as the engine's tests.
@@ -35,12 +46,13 @@ PROFILES: dict[str, Profile] = {p.name: p for p in (
                          "a fixed schedule; three seeds of the base row measure the noise",
             "synth-cpu", ("data.dataset=synth", "train.max_iters=360", "train.warmup_iters=50",
                           "train.log_interval=20", "train.checkpoint_interval=200", "train.keep_checkpoints=1"),
-            image_scale=0.25, noise_seeds=(0, 1, 2)),
+            image_scale=0.25, noise_seeds=(0, 1, 2),
+            warm_start=("train.max_iters=1260", "train.warmup_iters=100", "train.checkpoint_interval=500")),
     Profile("smoke", "CI: the small synthetic world, a tiny network, a few iterations per row (numbers mean nothing)",
             "synth-cpu", ("data.dataset=synth", "data.synth_world=small", *_TINY, "train.max_iters=4",
                           "train.warmup_iters=2", "train.log_interval=1", "train.checkpoint_interval=4",
                           "train.keep_checkpoints=1", "data.num_workers=0"),
-            image_scale=0.25),
+            image_scale=0.25, warm_start=("train.max_iters=4",)),
 )}
 
 

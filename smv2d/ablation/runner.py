@@ -28,7 +28,7 @@ from typing import Any, Callable, Iterable, Iterator
 
 import pandas as pd
 
-from smv2d.ablation.profiles import Profile, scale_image_size
+from smv2d.ablation.profiles import WARM_START_CACHE_MB, Profile, scale_image_size
 from smv2d.ablation.spec import AblationSpec, SpecRow
 from smv2d.config import ExperimentConfig, apply_overrides, get_preset, to_dict, to_toml
 from smv2d.config.io import _toml_value
@@ -74,6 +74,8 @@ class PlannedRow:
     """What this row changes from the profile's starting config (the ablation itself)."""
     is_noise: bool = False
     """An extra seed of the default row, run only to measure the seed noise."""
+    needs: "PlannedRow | None" = None
+    """The profile's warm start this row loads its frozen image stage from (run first); None: none."""
 
     def train_command(self, device: str = "auto") -> list[str]:
         return ["smv2d", "train", self.preset, *sum((["--set", o] for o in self.overrides), []),
@@ -128,12 +130,32 @@ def _scaled(overrides: Iterable[str], scale: float) -> list[str]:
     return out
 
 
+WARM_START = "warm start"
+"""The ``spec`` name of the profile's shared image-stage run (ours, ``Profile.warm_start``)."""
+
+
+def warm_start_row(profile: Profile, preset: str, start: ExperimentConfig, work_root: Path) -> PlannedRow:
+    """The profile's shared run whose backbone + FPN the rows load frozen: ``start`` with ``profile.warm_start``."""
+    cfg = apply_overrides(start, list(profile.warm_start or ()))
+    key = config_key(cfg)
+    cfg = dataclasses.replace(cfg, name=f"ablate-{profile.name}-{key}")
+    row = SpecRow("shared image stage", tuple(profile.warm_start or ()))
+    return PlannedRow(WARM_START, row, cfg.train.seed, cfg, preset, tuple(config_diff(get_preset(preset), cfg)), key,
+                      work_root / key, tuple(o for o in config_diff(start, cfg) if not o.startswith("name=")))
+
+
 def plan(specs: list[AblationSpec], profile: Profile, overrides: list[str], work_root: Path) -> dict[str, list[PlannedRow]]:
-    """Every spec's rows resolved (plus the base row's noise seeds), by spec name."""
+    """Every spec's rows resolved (plus the base row's noise seeds), by spec name. Where the profile has a warm
+    start and the spec uses it, every row loads that run's image stage frozen (``PlannedRow.needs``)."""
     out: dict[str, list[PlannedRow]] = {}
     for spec in specs:
         preset = profile.preset or spec.base
         start = apply_overrides(get_preset(preset), [*profile.overrides, *overrides])
+        warm = None
+        if profile.warm_start is not None and spec.warm_start:
+            warm = warm_start_row(profile, preset, start, work_root)
+            start = apply_overrides(start, [f"model.pretrained={warm.work_dir / 'latest.pth'}",
+                                            "model.freeze_image_stage=true", f"model.feature_cache_mb={WARM_START_CACHE_MB}"])
         rows = []
         for row in spec.rows:
             cfg = apply_overrides(start, _scaled(row.overrides, profile.image_scale))
@@ -145,9 +167,22 @@ def plan(specs: list[AblationSpec], profile: Profile, overrides: list[str], work
                 row_diff = tuple(o for o in config_diff(start, seeded) if not o.startswith("name="))
                 rows.append(PlannedRow(spec.name, row, seed, seeded, preset,
                                        tuple(config_diff(get_preset(preset), seeded)), key, work_root / key, row_diff,
-                                       is_noise=n > 0))
+                                       is_noise=n > 0, needs=warm))
         out[spec.name] = rows
     return out
+
+
+def all_runs(plans: dict[str, list[PlannedRow]]) -> dict[str, PlannedRow]:
+    """Every distinct run by key, the warm starts first (rows shared between specs once)."""
+    unique: dict[str, PlannedRow] = {}
+    for rows in plans.values():
+        for r in rows:
+            if r.needs is not None:
+                unique.setdefault(r.needs.key, r.needs)
+    for rows in plans.values():
+        for r in rows:
+            unique.setdefault(r.key, r)
+    return unique
 
 
 def iterations(cfg: ExperimentConfig) -> str:
@@ -162,11 +197,18 @@ def iterations(cfg: ExperimentConfig) -> str:
 
 
 def dry_run_lines(plans: dict[str, list[PlannedRow]], profile: Profile) -> list[str]:
-    lines = []
+    lines, warm_listed = [], set()
     for spec, rows in plans.items():
         shared = [o for o in rows[0].overrides if o not in rows[0].row_diff and not o.startswith("name=")]
         lines.append(f"# {spec}: {len(rows)} runs, profile {profile.name} = {rows[0].preset} + "
                      + (" ".join(shared) or "(no change)"))
+        warm = rows[0].needs
+        if warm is not None:
+            first = warm.key not in warm_listed
+            warm_listed.add(warm.key)
+            lines.append(f"- {WARM_START} (ours: the rows' frozen image stage){'' if first else ', listed above'}  "
+                         f"[{warm.key}]  iterations: {iterations(warm.cfg)}")
+            lines.append("    from the profile's config: " + (" ".join(warm.row_diff) or "(itself)"))
         for r in rows:
             noise = f", seed {r.seed} (noise)" if r.is_noise else ""
             lines.append(f"- {r.row.label}{noise}  [{r.key}]  iterations: {iterations(r.cfg)}")
@@ -250,16 +292,14 @@ def run(plans: dict[str, list[PlannedRow]], jobs: int = 1, device: str = "auto",
         on_update: Callable[[str, PlannedRow, str], None] | None = None) -> list[AblationError]:
     """Run every unfinished row once (rows shared between specs run once), ``jobs`` at a time; returns the
     failures (the other rows still run)."""
-    unique: dict[str, PlannedRow] = {}
-    for rows in plans.values():
-        for r in rows:
-            unique.setdefault(r.key, r)
-    todo = [r for r in unique.values() if not is_finished(r)]
+    unique = all_runs(plans)
     _STOPPING.clear()
     notify = on_update or (lambda *a: None)
     for r in unique.values():
         if is_finished(r):
             notify("cached", r, "")
+    warm = [r for r in unique.values() if r.spec == WARM_START and not is_finished(r)]
+    todo = [r for r in unique.values() if r.spec != WARM_START and not is_finished(r)]
     threads = max(1, (os.cpu_count() or 1) // max(1, jobs))
     failures: list[AblationError] = []
     gpus = _visible_gpus() if device != "cpu" else 0
@@ -285,10 +325,20 @@ def run(plans: dict[str, list[PlannedRow]], jobs: int = 1, device: str = "auto",
         finally:
             slots.put(slot)
 
+    def blocked(r: PlannedRow) -> bool:  # its warm start failed: it cannot start
+        if r.needs is None or is_finished(r.needs):
+            return False
+        failures.append(AblationError(f"row {r.row.label!r} of {r.spec} not run: its warm start "
+                                      f"{r.needs.work_dir} did not finish"))
+        notify("failed", r, "its warm start did not finish")
+        return True
+
     pool = ThreadPoolExecutor(max_workers=max(1, jobs))
     try:
         with sigterm_as_interrupt():  # SIGTERM (a cluster's preemption, `kill`) as Ctrl-C: the same clean stop
-            for future in [pool.submit(work, r) for r in todo]:
+            for future in [pool.submit(work, r) for r in warm]:  # the shared image stages before the rows
+                future.result()
+            for future in [pool.submit(work, r) for r in todo if not blocked(r)]:
                 future.result()
     except KeyboardInterrupt:
         _STOPPING.set()  # before the snapshot of the children: a child added after it sees the flag
@@ -311,8 +361,7 @@ def _visible_gpus() -> int:
 
 def write_row_configs(plans: dict[str, list[PlannedRow]]) -> None:
     """Each row's resolved config beside its runs (for people reading a work dir)."""
-    for rows in plans.values():
-        for r in rows:
-            if not (r.work_dir / "row.toml").exists():
-                r.work_dir.mkdir(parents=True, exist_ok=True)
-                atomic_write_text(r.work_dir / "row.toml", to_toml(r.cfg))
+    for r in all_runs(plans).values():
+        if not (r.work_dir / "row.toml").exists():
+            r.work_dir.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(r.work_dir / "row.toml", to_toml(r.cfg))

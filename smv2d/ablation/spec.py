@@ -32,7 +32,7 @@ METRICS = ("mAP", "NDS", "Memory", "FPS")
 """Metric columns a spec may ask for: mAP / NDS from the official evaluator, Memory = peak training memory
 (MiB: CUDA max allocated, or the training process's peak RSS on a CPU), FPS = evaluation frames per second."""
 
-SPEC_KEYS = {"table", "title", "base", "metrics", "rows", "description", "claims"}
+SPEC_KEYS = {"table", "title", "base", "metrics", "rows", "description", "claims", "warm_start"}
 CLAIM_OPERATORS = (">=", "<=", ">", "<")
 ROW_KEYS = {"label", "set", "paper", "base"}
 
@@ -102,6 +102,10 @@ class AblationSpec:
     claims: tuple[Claim, ...] = ()
     """The orderings the paper claims (``claims = ["mAP: mixed > stereo", ...]``): each report ends with a
     verdict per claim."""
+    warm_start: bool = True
+    """Whether the rows start from the profile's shared, frozen image stage (where the profile has one, see
+    ``Profile.warm_start``); ``warm_start = false`` for a table whose rows change the image stage itself (its
+    detector or input size): they train it."""
 
     @property
     def paper_table(self):
@@ -122,6 +126,9 @@ def _required_and_base(path: Path, raw: dict[str, Any], required: tuple[str, ...
     for key in required:
         if key not in raw:
             _fail(path, "top level", f"missing key {key!r}")
+    if not isinstance(raw.get("warm_start", True), bool):
+        _fail(path, "warm_start", f"{raw['warm_start']!r}: expected true (the rows start from the profile's shared "
+                                  "image stage) or false (each row trains its own)")
     bad = [m for m in raw["metrics"] if m not in METRICS]
     if bad or not raw["metrics"]:
         _fail(path, "metrics", f"{bad or 'empty'}: valid metrics are {list(METRICS)}")
@@ -189,10 +196,10 @@ def load_spec(name_or_path: str | Path) -> "AblationSpec | ProbeSpec":
     except ConfigError as e:
         _fail(path, "claims", str(e))
     return AblationSpec(path.stem, path, raw["table"], raw["title"], raw["base"], tuple(raw["metrics"]), tuple(rows),
-                        raw.get("description", ""), parsed)
+                        raw.get("description", ""), parsed, raw.get("warm_start", True))
 
 
-PROBE_KEYS = {"probe", "title", "base", "metrics", "knob", "values", "arms", "gains", "description"}
+PROBE_KEYS = {"probe", "title", "base", "metrics", "knob", "values", "arms", "gains", "description", "warm_start"}
 
 
 @dataclass(frozen=True)
@@ -215,6 +222,7 @@ class ProbeSpec:
     description: str = ""
     table = None
     claims: tuple[Claim, ...] = ()
+    warm_start: bool = True
 
 
 def _load_probe(path: Path, raw: dict[str, Any]) -> ProbeSpec:
@@ -261,7 +269,8 @@ def _load_probe(path: Path, raw: dict[str, Any]) -> ProbeSpec:
             seen[cfg] = label
             rows.append(SpecRow(label, overrides, {}, v == default and i == 0))
     return ProbeSpec(path.stem, path, raw["title"], raw["base"], tuple(raw["metrics"]), knob, tuple(values),
-                     tuple(arms), tuple(gains), tuple(rows), raw.get("description", ""))
+                     tuple(arms), tuple(gains), tuple(rows), raw.get("description", ""),
+                     warm_start=raw.get("warm_start", True))
 
 
 def load_specs(name: str) -> list[AblationSpec | ProbeSpec]:
