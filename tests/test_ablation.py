@@ -73,26 +73,26 @@ def test_profiles_scale_rows_and_keep_them_distinct():
     assert [r.cfg.data.image_size for r in paper] == [(704, 256), (1600, 640), (1600, 640)]
 
 
-def test_rows_load_the_profiles_warm_start_frozen_except_where_their_spec_trains_the_image_stage(capsys):
+def test_rows_load_the_profiles_warm_start_frozen_unless_their_spec_opts_out(tmp_path, capsys):
     plans = plan([load_spec(n) for n in SPECS], PROFILES["synthetic"], [], Path("w"))
-    warm = {r.needs.key if r.needs else None: r.needs for name, rows in plans.items() for r in rows if name != "detector"}
-    assert len(warm) == 1 and None not in warm
+    warm = {r.needs.key if r.needs else None: r.needs for rows in plans.values() for r in rows}
+    assert len(warm) == 1 and None not in warm  # one shared image stage for all five tables
     (warm,) = warm.values()
     assert warm.cfg.train.max_iters == 1260 and not warm.cfg.model.freeze_image_stage and warm.cfg.train.seed == 0
-    for name, rows in plans.items():
+    assert warm.cfg.model.fpn_strides == (8, 16, 32)  # the trained detectors' levels: Table VIII loads it too
+    for rows in plans.values():
         for r in rows:
             m = r.cfg.model
-            if name == "detector":
-                assert r.needs is None and not m.freeze_image_stage and not m.pretrained
-            else:
-                assert m.pretrained == str(Path("w") / warm.key / "latest.pth") and m.freeze_image_stage
-                assert m.feature_cache_mb > 0 and not any("pretrained" in o for o in r.row_diff)
+            assert m.pretrained == str(Path("w") / warm.key / "latest.pth") and m.freeze_image_stage
+            assert m.feature_cache_mb > 0 and not any("pretrained" in o for o in r.row_diff)
     assert list(all_runs(plans))[0] == warm.key
     code, out, _ = run_cli(["ablate", "fusion", "--profile", "synthetic", "--dry-run"], capsys)
     assert code == 0 and f"- warm start (ours: the rows' frozen image stage)  [{warm.key}]  iterations: 1260" in out
     assert "model.freeze_image_stage=true" in out
-    no_warm = plan([load_spec("fusion")], PROFILES["paper"], [], Path("w"))["fusion"]
-    assert all(r.needs is None and not r.cfg.model.freeze_image_stage for r in no_warm)
+    own = _spec(tmp_path, 'warm_start = false\n[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n')
+    for rows, profile in ((plan([load_spec(own)], PROFILES["synthetic"], [], Path("w"))["mine"], "synthetic"),
+                          (plan([load_spec("fusion")], PROFILES["paper"], [], Path("w"))["fusion"], "paper")):
+        assert all(r.needs is None and not r.cfg.model.freeze_image_stage and not r.cfg.model.pretrained for r in rows)
 
 
 def test_the_default_row_is_shared_between_tables():

@@ -358,8 +358,9 @@ def test_a_frozen_image_stage_gets_no_gradient_keeps_its_statistics_and_caches_i
     assert (model.feature_cache.misses, model.feature_cache.hits) == (2, 0) and len(model.feature_cache.items) == 2
     cached = model.image_features(batches[1]["current"])
     assert model.feature_cache.hits == 1
-    model.feature_cache = None
+    model.eval()
     fresh = model.image_features(batches[1]["current"])
+    assert model.feature_cache.hits == 1 and len(model.feature_cache.items) == 2  # evaluation does not cache
     assert fresh.keys() == cached.keys() and all(torch.equal(fresh[k], cached[k]) for k in fresh)
 
 

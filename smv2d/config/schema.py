@@ -124,8 +124,8 @@ class ModelConfig:
     `frozen_stages`)."""
     feature_cache_mb: int = 0
     """Ours (speed, the same numbers): with `model.freeze_image_stage`, keep the FPN features of the most recently seen
-    samples (by sample token and image size) up to this many MB, so the frozen image stage runs once per sample and
-    not once per epoch. 0 = off."""
+    training samples (by sample token and image size) up to this many MB, so the frozen image stage runs once per
+    sample and not once per epoch (evaluation, which sees each sample once, does not cache). 0 = off."""
     fpn_channels: int = 256
     """Channels of every FPN level."""
     image_bf16: bool = False

@@ -81,12 +81,12 @@ class StereoMV2D(nn.Module):
 
     def image_features(self, current: dict[str, Any]) -> dict[str, torch.Tensor]:
         """Backbone + FPN on every view of the batch: (B*N, C, h, w) per level. A frozen image stage runs without
-        gradient, and with ``feature_cache_mb`` once per sample (features keyed by sample token and image size)."""
+        gradient, and in training with ``feature_cache_mb`` once per sample (keyed by sample token and image size)."""
         images = current["images"]
         if not self.freeze_image_stage:
             return self.backbone(normalize_images(images.flatten(0, 1)))
         with torch.no_grad():
-            if self.feature_cache is None:
+            if self.feature_cache is None or not self.training:  # evaluation sees each sample once
                 return self.backbone(normalize_images(images.flatten(0, 1)))
             keys = [(token, tuple(images.shape[-2:])) for token in current["token"]]
             found = [self.feature_cache.lookup(k) for k in keys]
