@@ -12,18 +12,20 @@ def quat_wxyz_to_matrix(q) -> np.ndarray:
 
 
 def matrix_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
-    x, y, z, w = Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat()
-    q = np.array([w, x, y, z])
-    return q if q[0] >= 0 else -q  # one canonical sign
+    """(3, 3) -> (4,), or a stack (..., 3, 3) -> (..., 4) in one call (scipy per matrix costs ~0.5 ms)."""
+    q = Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat()[..., [3, 0, 1, 2]]
+    return np.where(q[..., :1] >= 0, q, -q)  # one canonical sign
 
 
 def yaw_to_quat_wxyz(yaw: float) -> np.ndarray:
     return np.array([np.cos(yaw / 2.0), 0.0, 0.0, np.sin(yaw / 2.0)])
 
 
-def rot_z(yaw: float) -> np.ndarray:
+def rot_z(yaw) -> np.ndarray:
+    """(3, 3) for a scalar yaw, (..., 3, 3) for an array of them."""
     c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    zero, one = np.zeros_like(c), np.ones_like(c)
+    return np.stack([np.stack([c, -s, zero], -1), np.stack([s, c, zero], -1), np.stack([zero, zero, one], -1)], -2)
 
 
 def se3(R: np.ndarray, t) -> np.ndarray:

@@ -66,7 +66,7 @@ def test_profiles_scale_rows_and_keep_them_distinct():
     assert scale_image_size("1600x640", 1.0) == "1600x640"
     plans = plan([load_spec("detector")], PROFILES["synthetic"], [], Path("w"))["detector"]
     assert [r.cfg.data.image_size for r in plans] == [(192, 64), (416, 160), (416, 160), (416, 160), (416, 160)]
-    assert {r.cfg.train.max_iters for r in plans} == {360}
+    assert {r.cfg.train.max_iters for r in plans} == {900}
     assert [r.seed for r in plans] == [0, 0, 0, 1, 2] and plans[-1].is_noise and plans[-2].is_noise
     assert len({r.key for r in plans}) == 5
     paper = plan([load_spec("detector")], PROFILES["paper"], [], Path("w"))["detector"]
@@ -215,7 +215,8 @@ def test_a_row_another_process_holds_is_waited_for_and_not_trained_again(tmp_pat
 
     from smv2d.ablation import runner
 
-    rows = plan([load_spec("query")], PROFILES["smoke"], [], tmp_path / "work")["query"][:1]
+    rows = [dataclasses.replace(plan([load_spec("query")], PROFILES["smoke"], [], tmp_path / "work")["query"][0],
+                                needs=None)]  # (the warm start has its own test)
     row = rows[0]
     row.work_dir.mkdir(parents=True)
     holder = subprocess.Popen([sys.executable, "-c", (

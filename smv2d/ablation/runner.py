@@ -301,6 +301,7 @@ def run(plans: dict[str, list[PlannedRow]], jobs: int = 1, device: str = "auto",
     warm = [r for r in unique.values() if r.spec == WARM_START and not is_finished(r)]
     todo = [r for r in unique.values() if r.spec != WARM_START and not is_finished(r)]
     threads = max(1, (os.cpu_count() or 1) // max(1, jobs))
+    warm_threads = max(1, (os.cpu_count() or 1) // max(1, min(jobs, len(warm))))  # they run before the rows, alone
     failures: list[AblationError] = []
     gpus = _visible_gpus() if device != "cpu" else 0
     slots: queue.Queue[int] = queue.Queue()
@@ -317,7 +318,8 @@ def run(plans: dict[str, list[PlannedRow]], jobs: int = 1, device: str = "auto",
                 if waited:
                     notify("resumed", r, "after another smv2d process released it")
                 notify("start", r, "")
-                seconds = _run_row(r, device, threads, slot % gpus if gpus > 1 else None)
+                seconds = _run_row(r, device, warm_threads if r.spec == WARM_START else threads,
+                                   slot % gpus if gpus > 1 else None)
                 notify("done", r, f"{seconds / 60:.1f} min")
         except AblationError as e:
             failures.append(e)

@@ -234,15 +234,20 @@ def detections_to_nuscenes(items: Sequence[tuple[Frame, Detections]], meta: dict
     results: dict[str, list[dict]] = {}
     for frame, det in items:
         T = frame.ego_to_global
+        order = np.argsort(-det.scores, kind="stable")[:MAX_BOXES_PER_SAMPLE]
+        if len(order) == 0:
+            results[frame.token] = []
+            continue
+        centers = np.asarray(det.centers, dtype=np.float64)[order] @ T[:3, :3].T + T[:3, 3]
+        quats = matrix_to_quat_wxyz(T[:3, :3] @ rot_z(np.asarray(det.yaws, dtype=np.float64)[order]))
+        velocities = np.asarray(det.velocities, dtype=np.float64)[order] @ T[:2, :2].T
         boxes = []
-        for i in np.argsort(-det.scores, kind="stable")[:MAX_BOXES_PER_SAMPLE]:
-            center = T[:3, :3] @ det.centers[i] + T[:3, 3]
-            R = T[:3, :3] @ rot_z(det.yaws[i])
-            v = T[:2, :2] @ det.velocities[i]
+        for k, i in enumerate(order):
+            v = velocities[k]
             name = CLASS_NAMES[int(det.labels[i])]
             boxes.append({
-                "sample_token": frame.token, "translation": center.tolist(), "size": det.sizes[i].tolist(),
-                "rotation": matrix_to_quat_wxyz(R).tolist(), "velocity": v.tolist(), "detection_name": name,
+                "sample_token": frame.token, "translation": centers[k].tolist(), "size": det.sizes[i].tolist(),
+                "rotation": quats[k].tolist(), "velocity": v.tolist(), "detection_name": name,
                 "detection_score": float(det.scores[i]), "attribute_name": attribute_for(name, float(np.hypot(*v)))})
         results[frame.token] = boxes
     meta = {"use_camera": True, "use_lidar": False, "use_radar": False, "use_map": False, "use_external": False,
