@@ -14,6 +14,7 @@ Writes reports/seed_noise.md / .csv.
 from __future__ import annotations
 
 import argparse
+import shlex
 import statistics
 import sys
 from datetime import datetime, timezone
@@ -33,7 +34,12 @@ def parse_groups(values: list[str]) -> dict[str, list[Path]]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--runs", action="append", required=True, help="LABEL=DIR,DIR,... (repeatable)")
-    parser.add_argument("--rounds", type=int, default=50, help="random halves per run")
+    parser.add_argument("--rounds", type=int, default=50,
+                        help="random halves per run (0: no split noise, the full-split scores from metrics.csv)")
+    parser.add_argument("--eval-dir", default=None,
+                        help="the folder of each run holding smv2d eval's files (default eval_<val split>)")
+    parser.add_argument("--out", default="seed_noise", help="report name under --report-dir (NAME.md / NAME.csv)")
+    parser.add_argument("--title", default="Seed noise against the validation split's noise (ours)")
     parser.add_argument("--compare", default=None, help="A,B: is group A's mean mAP above B's by >= 2x the larger seed std?")
     parser.add_argument("--report-dir", type=Path, default=Path("reports"))
     args = parser.parse_args(argv)
@@ -64,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
             ckpt = load_checkpoint(d / "latest.pth")
             cfg = from_dict(ckpt["config"])
             split = cfg.data.val_split
-            results = d / f"eval_{split}" / "results_nusc.json"
+            results = d / (args.eval_dir or f"eval_{split}") / "results_nusc.json"
             if not results.is_file():
                 print(f"{results}: missing; run smv2d eval -c {d / 'latest.pth'} first", file=sys.stderr)
                 return 2
@@ -72,12 +78,20 @@ def main(argv: list[str] | None = None) -> int:
             if key not in sources:
                 sources[key] = build_dataset(cfg.data, split, progress=False)
             source = sources[key]
-            noise = split_half_noise(results, source.nusc, source.split, rounds=args.rounds)
+            if args.rounds:
+                noise = split_half_noise(results, source.nusc, source.split, rounds=args.rounds)
+            else:
+                scored = pd.read_csv(results.parent / "metrics.csv").iloc[0]
+                noise = {"samples": int(scored["samples"]), "rounds": 0, "mAP": float(scored["mAP"]),
+                         "NDS": float(scored["NDS"]), "split std mAP": float("nan"), "split std NDS": float("nan")}
             diag = json.loads((results.parent / "metrics_summary.json").read_text()).get("diagnostics", {})
             ratios = stereo_mono_ratios(diag, {"all": "correct history", "static": "correct history, static",
                                                "moving": "correct history, moving"})
             rows.append({"group": label, "run": str(d), "seed": cfg.train.seed, "iterations": int(ckpt.get("iteration", 0)),
-                         "trained_at_commit": ckpt.get("commit", "unknown"), **noise,
+                         "trained_at_commit": ckpt.get("commit", "unknown"),
+                         "image stage": (f"frozen, from {cfg.model.pretrained}" if cfg.model.freeze_image_stage
+                                         else "trained" + (f", from {cfg.model.pretrained}" if cfg.model.pretrained else "")),
+                         **noise,
                          "matching top-1": diag.get("matching_top1_accuracy"), **ratios})
     frame = pd.DataFrame(rows)
     summary = []
@@ -98,26 +112,27 @@ def main(argv: list[str] | None = None) -> int:
         met = noise > 0 and gap >= 2 * noise
         verdict = [f"**{compare[0]} - {compare[1]}: {gap:+.4f} mAP; twice the larger seed std: {2 * noise:.4f}: "
                    f"{'met' if met else 'not met'}** (the target of issue 12: above by at least twice the seed noise).", ""]
-    out = args.report_dir / "seed_noise.md"
+    out = args.report_dir / f"{args.out}.md"
     out.parent.mkdir(parents=True, exist_ok=True)
     frame.to_csv(out.with_suffix(".csv"), index=False)
     (dataset, root, split) = next(iter(sources))
-    lines = ["# Seed noise against the validation split's noise (ours)", "",
+    lines = [f"# {args.title}", "",
              "Not a table of the paper: each group is one configuration trained with several seeds on the same "
              "schedule; `stereo / mono` is the ratio of the median camera-depth errors of the stereo depth and the "
              "mono prior on correct-history RoIs (`smv2d eval`'s diagnostics).", "",
-             "Per run, `split std` is the standard deviation of the devkit's scores on random halves of the split's "
-             f"samples ({args.rounds} halves, seeded): for a per-sample average it equals the sampling spread of the "
-             "full-split score; frames of a scene share their objects, so it is a lower bound. `seed std` is the "
-             "standard deviation over the group's seeds (training and split noise together). Scores are fractions "
-             "(the devkit's), not percent.", "",
+             *(["Per run, `split std` is the standard deviation of the devkit's scores on random halves of the split's "
+                f"samples ({args.rounds} halves, seeded): for a per-sample average it equals the sampling spread of the "
+                "full-split score; frames of a scene share their objects, so it is a lower bound. `seed std` is the "
+                "standard deviation over the group's seeds (training and split noise together). Scores are fractions "
+                "(the devkit's), not percent.", ""] if args.rounds else
+               ["`split std` not computed (`--rounds 0`: the full-split scores of each run's metrics.csv). `seed std` is "
+                "the standard deviation over the group's seeds. Scores are fractions (the devkit's), not percent.", ""]),
              "## Provenance", "",
              _markdown(pd.DataFrame({"field": ["dataset", "split", "samples", "commit", "date", "command"],
                                      "value": [f"{dataset} ({sources[(dataset, root, split)].dataroot})", split,
                                                int(frame["samples"].iloc[0]), git_commit(),
                                                datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-                                               "python scripts/seed_noise.py " + " ".join(f'--runs "{r}"' for r in args.runs)
-                                               + (f" --compare {args.compare}" if args.compare else "")]})),
+                                               "python scripts/seed_noise.py " + shlex.join(sys.argv[1:] if argv is None else argv)]})),
              "", "## Per group", "", _markdown(summary_frame), "", *verdict, "## Per run", "", _markdown(frame), ""]
     atomic_write_text(out, "\n".join(lines))
     print(f"{out} (+ .csv)")
