@@ -83,15 +83,19 @@ class StereoMV2D(nn.Module):
         """Backbone + FPN on every view of the batch: (B*N, C, h, w) per level. A frozen image stage runs without
         gradient, and in training with ``feature_cache_mb`` once per sample (keyed by sample token and image size)."""
         images = current["images"]
-        if not self.freeze_image_stage:
+
+        def run() -> dict[str, torch.Tensor]:
             return self.backbone(normalize_images(images.flatten(0, 1)))
+
+        if not self.freeze_image_stage:
+            return run()
         with torch.no_grad():
             if self.feature_cache is None or not self.training:  # evaluation sees each sample once
-                return self.backbone(normalize_images(images.flatten(0, 1)))
+                return run()
             keys = [(token, tuple(images.shape[-2:])) for token in current["token"]]
             found = [self.feature_cache.lookup(k) for k in keys]
             if any(f is None for f in found):
-                features = self.backbone(normalize_images(images.flatten(0, 1)))
+                features = run()
                 N = images.shape[1]
                 for b, key in enumerate(keys):
                     self.feature_cache.put(key, {name: f[b * N:(b + 1) * N].clone() for name, f in features.items()})
