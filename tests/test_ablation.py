@@ -85,6 +85,7 @@ def test_rows_load_the_profiles_warm_start_frozen_unless_their_spec_opts_out(tmp
             m = r.cfg.model
             assert m.pretrained == str(Path("w") / warm.key / "latest.pth") and m.freeze_image_stage
             assert m.feature_cache_mb > 0 and not any("pretrained" in o for o in r.row_diff)
+            assert m.feature_cache_dir == str(Path("w") / warm.key / "features")  # shared by the rows, on disk
     assert list(all_runs(plans))[0] == warm.key
     code, out, _ = run_cli(["ablate", "fusion", "--profile", "synthetic", "--dry-run"], capsys)
     assert code == 0 and f"- warm start (ours: the rows' frozen image stage)  [{warm.key}]  iterations: 1260" in out

@@ -364,6 +364,40 @@ def test_a_frozen_image_stage_gets_no_gradient_keeps_its_statistics_and_caches_i
     assert fresh.keys() == cached.keys() and all(torch.equal(fresh[k], cached[k]) for k in fresh)
 
 
+def test_a_feature_store_on_disk_is_shared_by_runs_of_the_same_frozen_weights_and_inputs_only(source, tmp_path):
+    """model.feature_cache_dir (ours): the first model writes each training sample's features, a second one with the
+    same frozen weights reads them (the same loss as computing them); other weights or inputs get another folder,
+    and evaluation computes its own."""
+    torch.manual_seed(0)
+    cfg = tiny_config(**{"model.freeze_image_stage": True, "model.frozen_bn": False,
+                         "model.feature_cache_dir": str(tmp_path / "features")})
+    with pytest.warns(UserWarning, match="freeze_image_stage = true without model.pretrained"):
+        first, second, other = (build_model(cfg).train() for _ in range(3))
+        plain = build_model(set_fields(cfg, {"model.feature_cache_dir": ""})).train()
+    second.load_state_dict(first.state_dict())
+    plain.load_state_dict(first.state_dict())
+    batches = _batches(str(source.dataroot), cfg.data.image_size)
+    losses = []
+    for model in (first, second, plain):
+        torch.manual_seed(1)
+        losses.append(two_frames(model, batches)["losses"]["loss"])
+    assert (first.feature_store.misses, first.feature_store.hits) == (2, 0)
+    assert (second.feature_store.misses, second.feature_store.hits) == (0, 2)
+    assert plain.feature_store is None and torch.equal(losses[0], losses[1]) and torch.equal(losses[1], losses[2])
+    folder = first.feature_store.folder
+    assert second.feature_store.folder == folder and (folder / "identity.json").is_file()
+    assert sorted(p.stem for p in folder.glob("*.pt")) == sorted(b["current"]["token"][0] for b in batches)
+    assert other.feature_store.bind(other.backbone) != folder  # other weights
+    from smv2d.model.build import feature_store
+    smaller = set_fields(cfg, {"data.image_size": (cfg.data.image_size[0] - 32, cfg.data.image_size[1])})
+    assert feature_store(smaller).bind(first.backbone) != folder  # other inputs
+    second.eval()
+    second.image_features(batches[1]["current"])
+    assert second.feature_store.hits == 2  # evaluation does not read it (its FPS counts the image stage)
+    with pytest.raises(ConfigError, match="model.feature_cache_dir.*needs model.freeze_image_stage"):
+        tiny_config(**{"model.feature_cache_dir": str(tmp_path)})
+
+
 def test_a_feature_cache_needs_a_frozen_image_stage():
     with pytest.raises(ConfigError, match="model.feature_cache_mb.*needs model.freeze_image_stage"):
         tiny_config(**{"model.feature_cache_mb": 64})

@@ -24,8 +24,10 @@ class Profile:
     warm_start: tuple[str, ...] | None = None
     """Ours (protocol): overrides, on the profile's starting config, of one shared run (seed 0) whose backbone + FPN
     every row of a spec with ``warm_start = true`` (the default) starts from, frozen (``model.pretrained`` +
-    ``model.freeze_image_stage``, with ``model.feature_cache_mb``): the rows then train only the 3D stage, on the
-    same features, as the paper's rows start from one pretrained backbone. None: every row trains its own image
+    ``model.freeze_image_stage``, with ``model.feature_cache_mb`` and the features on disk in the warm start's
+    ``features/``, ``model.feature_cache_dir``, written by the first row that sees a sample and read by the later
+    ones): the rows then train only the 3D stage, on the same features, as the paper's rows start from one
+    pretrained backbone. None: every row trains its own image
     stage from scratch."""
 
 

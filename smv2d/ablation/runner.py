@@ -155,7 +155,8 @@ def plan(specs: list[AblationSpec], profile: Profile, overrides: list[str], work
         if profile.warm_start is not None and spec.warm_start:
             warm = warm_start_row(profile, preset, start, work_root)
             start = apply_overrides(start, [f"model.pretrained={warm.work_dir / 'latest.pth'}",
-                                            "model.freeze_image_stage=true", f"model.feature_cache_mb={WARM_START_CACHE_MB}"])
+                                            "model.freeze_image_stage=true", f"model.feature_cache_mb={WARM_START_CACHE_MB}",
+                                            f"model.feature_cache_dir={warm.work_dir / 'features'}"])
         rows = []
         for row in spec.rows:
             cfg = apply_overrides(start, _scaled(row.overrides, profile.image_scale))

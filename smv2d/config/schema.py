@@ -126,6 +126,13 @@ class ModelConfig:
     """Ours (speed, the same numbers): with `model.freeze_image_stage`, keep the FPN features of the most recently seen
     training samples (by sample token and image size) up to this many MB, so the frozen image stage runs once per
     sample and not once per epoch (evaluation, which sees each sample once, does not cache). 0 = off."""
+    feature_cache_dir: str = ""
+    """Ours (speed, the same numbers): with `model.freeze_image_stage`, a folder where the training samples' FPN
+    features are kept on disk and shared between runs: the first run that sees a sample under these frozen weights
+    writes them, every later one reads them (the `synthetic` ablation profile's rows, all on one warm start). A
+    subfolder per identity: a hash of the image stage's weights and of the images and levels they are computed
+    from, so other weights or inputs never read them. About 2.7 MB per sample at 352x128; evaluation does not read
+    it (its FPS counts the image stage). Empty = off."""
     fpn_channels: int = 256
     """Channels of every FPN level."""
     image_bf16: bool = False
@@ -374,6 +381,9 @@ class ModelConfig:
         _require(self.feature_cache_mb == 0 or self.freeze_image_stage, "model.feature_cache_mb",
                  f"{self.feature_cache_mb} needs model.freeze_image_stage = true (a training image stage changes its "
                  "features every step); set it to 0")
+        _require(not self.feature_cache_dir or self.freeze_image_stage, "model.feature_cache_dir",
+                 f"{self.feature_cache_dir!r} needs model.freeze_image_stage = true (a training image stage changes its "
+                 "features every step); set it to \"\"")
         _require(len(self.rpn_anchor_scales) > 0 and all(k > 0 for k in self.rpn_anchor_scales), "model.rpn_anchor_scales",
                  f"{list(self.rpn_anchor_scales)} must be one or more positive multiples of the stride, e.g. [8]")
         _require(not self.backbone_dcn or self.backbone in ("resnet50", "resnet101"), "model.backbone_dcn",
@@ -506,7 +516,8 @@ class ExperimentConfig:
 
 BOOKKEEPING: frozenset[tuple[str, str]] = frozenset({
     ("train", "log_interval"), ("train", "checkpoint_interval"), ("train", "keep_checkpoints"),
-    ("data", "num_workers"), ("data", "image_cache_mb"), ("model", "feature_cache_mb")})
+    ("data", "num_workers"), ("data", "image_cache_mb"), ("model", "feature_cache_mb"),
+    ("model", "feature_cache_dir")})
 """(section, field)s that do not change what is trained: free to differ on a resume, left out of a run's hash."""
 
 SECTIONS: dict[str, type] = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig, "eval": EvalConfig}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import warnings
+from pathlib import Path
 
 from smv2d.config.schema import ExperimentConfig
 from smv2d.data.classes import class_names
@@ -16,6 +17,7 @@ from smv2d.model.mono_query import MonoQueryGenerator
 from smv2d.model.roi_features import RoIFeatures, RoIPositionEmbedding
 from smv2d.model.rtsm import RoITemporalStereo
 from smv2d.model.stereomv2d import StereoMV2D
+from smv2d.utils.feature_store import FeatureStore
 
 
 def build_model(cfg: ExperimentConfig) -> StereoMV2D:
@@ -59,5 +61,22 @@ def build_model(cfg: ExperimentConfig) -> StereoMV2D:
         stereo_depth_loss_weight=m.stereo_depth_loss_weight, gate_loss_weight=m.gate_loss_weight, oracle_matching=m.oracle_matching,
         oracle_prior_noise=m.oracle_prior_noise, track_velocity=m.track_velocity, motion_velocity=m.motion_velocity,
         oracle_velocity_noise=m.oracle_velocity_noise, freeze_image_stage=m.freeze_image_stage,
-        feature_cache_mb=m.feature_cache_mb,
+        feature_cache_mb=m.feature_cache_mb, feature_store=feature_store(cfg) if m.feature_cache_dir else None,
     )
+
+
+def feature_store(cfg: ExperimentConfig) -> FeatureStore:
+    """The on-disk store of ``model.feature_cache_dir`` (ours, speed), identified besides the image stage's weights by
+    what else its features depend on: the images (dataset, its world, input size and crop) and the levels built."""
+    from smv2d.data.factory import SYNTHETIC, world_config
+    from smv2d.data.synth.world import GENERATOR_VERSION, world_identity
+
+    d, m = cfg.data, cfg.model
+    images: dict = {"dataset": d.dataset, "image_size": list(d.image_size), "crop_bottom": d.crop_bottom}
+    if d.dataset in SYNTHETIC:
+        images["world"] = {"generator_version": GENERATOR_VERSION, **world_identity(world_config(d))}
+    else:
+        images.update(dataroot=str(Path(d.dataroot).resolve()), version=d.version)
+    network = {"backbone": m.backbone, "backbone_dcn": m.backbone_dcn, "fpn_channels": m.fpn_channels,
+               "strides": sorted(set(m.fpn_strides) | set(DETECTOR_STRIDES[m.detector])), "image_bf16": m.image_bf16}
+    return FeatureStore(m.feature_cache_dir, {"images": images, "network": network})

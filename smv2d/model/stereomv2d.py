@@ -30,6 +30,7 @@ from smv2d.model.geometry import apply_transform, camera_depth
 from smv2d.model.memory import FrameMemory, displacement_velocity, track_velocity
 from smv2d.model.rtsm import normalise_crops
 from smv2d.model.supervision import NO_IDENTITY, matching_nll, matching_targets, oracle_assignment, roi_identities
+from smv2d.utils.feature_store import FeatureStore
 from smv2d.utils.lru import ByteBudgetLRU
 
 
@@ -41,7 +42,8 @@ class StereoMV2D(nn.Module):
                  matching_loss_weight: float = 0.0, stereo_depth_loss_weight: float = 0.0,
                  gate_loss_weight: float = 0.0, oracle_matching: bool = False, oracle_prior_noise: float = -1.0,
                  track_velocity: bool = False, motion_velocity: str = "predicted",
-                 oracle_velocity_noise: float = 0.0, freeze_image_stage: bool = False, feature_cache_mb: int = 0):
+                 oracle_velocity_noise: float = 0.0, freeze_image_stage: bool = False, feature_cache_mb: int = 0,
+                 feature_store: FeatureStore | None = None):
         super().__init__()
         self.detach_matching, self.matching_loss_weight = detach_matching, matching_loss_weight
         self.stereo_depth_loss_weight, self.gate_loss_weight = stereo_depth_loss_weight, gate_loss_weight
@@ -72,6 +74,7 @@ class StereoMV2D(nn.Module):
             self.backbone.eval()
         self.feature_cache = ByteBudgetLRU(feature_cache_mb, lambda f: sum(t.nbytes for t in f.values())) \
             if feature_cache_mb > 0 else None
+        self.feature_store = feature_store  # ours (speed): a FeatureStore shared between runs, or None
 
     def train(self, mode: bool = True) -> "StereoMV2D":
         super().train(mode)
@@ -81,7 +84,8 @@ class StereoMV2D(nn.Module):
 
     def image_features(self, current: dict[str, Any]) -> dict[str, torch.Tensor]:
         """Backbone + FPN on every view of the batch: (B*N, C, h, w) per level. A frozen image stage runs without
-        gradient, and in training with ``feature_cache_mb`` once per sample (keyed by sample token and image size)."""
+        gradient, and in training once per sample: kept in RAM with ``feature_cache_mb`` (keyed by sample token and
+        image size) and on disk, shared between runs, with a ``feature_store`` (``model.feature_cache_dir``)."""
         images = current["images"]
 
         def run() -> dict[str, torch.Tensor]:
@@ -90,17 +94,34 @@ class StereoMV2D(nn.Module):
         if not self.freeze_image_stage:
             return run()
         with torch.no_grad():
-            if self.feature_cache is None or not self.training:  # evaluation sees each sample once
-                return run()
+            if not self.training or (self.feature_cache is None and self.feature_store is None):
+                return run()  # evaluation sees each sample once, and its FPS counts the image stage
             keys = [(token, tuple(images.shape[-2:])) for token in current["token"]]
-            found = [self.feature_cache.lookup(k) for k in keys]
+            found = [self._kept_features(key) for key in keys]
             if any(f is None for f in found):
                 features = run()
                 N = images.shape[1]
-                for b, key in enumerate(keys):
-                    self.feature_cache.put(key, {name: f[b * N:(b + 1) * N].clone() for name, f in features.items()})
+                for b, (key, f) in enumerate(zip(keys, found)):
+                    if f is None:
+                        self._keep_features(key, {name: level[b * N:(b + 1) * N].clone() for name, level in features.items()})
                 return features
-            return OrderedDict((name, torch.cat([f[name] for f in found])) for name in found[0])
+            return OrderedDict((name, torch.cat([f[name] for f in found]).to(images.device)) for name in found[0])
+
+    def _kept_features(self, key: tuple[str, tuple[int, int]]) -> dict[str, torch.Tensor] | None:
+        found = self.feature_cache.lookup(key) if self.feature_cache is not None else None
+        if found is None and self.feature_store is not None:
+            self.feature_store.bind(self.backbone)
+            found = self.feature_store.lookup(key[0])
+            if found is not None and self.feature_cache is not None:
+                self.feature_cache.put(key, found)
+        return found
+
+    def _keep_features(self, key: tuple[str, tuple[int, int]], features: dict[str, torch.Tensor]) -> None:
+        if self.feature_cache is not None:
+            self.feature_cache.put(key, features)
+        if self.feature_store is not None:
+            self.feature_store.bind(self.backbone)
+            self.feature_store.put(key[0], features)
 
     # -- the whole batch ------------------------------------------------------------------
     def forward(self, batch: dict[str, Any], memory: list[FrameMemory | None] | None = None,
