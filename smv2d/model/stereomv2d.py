@@ -96,6 +96,8 @@ class StereoMV2D(nn.Module):
         with torch.no_grad():
             if not self.training or (self.feature_cache is None and self.feature_store is None):
                 return run()  # evaluation sees each sample once, and its FPS counts the image stage
+            if self.feature_store is not None:
+                self.feature_store.bind(self.backbone)  # once: the frozen weights name the store's folder
             keys = [(token, tuple(images.shape[-2:])) for token in current["token"]]
             found = [self._kept_features(key) for key in keys]
             if any(f is None for f in found):
@@ -110,7 +112,6 @@ class StereoMV2D(nn.Module):
     def _kept_features(self, key: tuple[str, tuple[int, int]]) -> dict[str, torch.Tensor] | None:
         found = self.feature_cache.lookup(key) if self.feature_cache is not None else None
         if found is None and self.feature_store is not None:
-            self.feature_store.bind(self.backbone)
             found = self.feature_store.lookup(key[0])
             if found is not None and self.feature_cache is not None:
                 self.feature_cache.put(key, found)
@@ -120,7 +121,6 @@ class StereoMV2D(nn.Module):
         if self.feature_cache is not None:
             self.feature_cache.put(key, features)
         if self.feature_store is not None:
-            self.feature_store.bind(self.backbone)
             self.feature_store.put(key[0], features)
 
     # -- the whole batch ------------------------------------------------------------------
