@@ -1,0 +1,196 @@
+"""Is an object's heading in the pixels the network sees? A probe on raw image crops (ours: a measurement of the
+world, not a model switch).
+
+mAOE sits at the chance level on the synthetic world while the axis is learnt, and a linear probe on the trained
+network's features finds no front / back in them (reports/orientation_probe.md). This asks the question one step
+earlier: whether the network's input images carry the heading at all. Every GT box of a class with a heading (cones
+and barriers left out) that projects into a camera with both sides at least `--min-px` pixels is cut out of the
+network-input image (the preset's `data.image_size`, resized and cropped as training does; torchvision's
+roi_align, a 10 % margin, `--crop` x `--crop` pixels). The target is the box's allocentric heading: the yaw
+relative to the ray from the camera to the box centre in the ego's ground plane (0 = the object faces away from
+the camera, its back in view; pi = it faces the camera), which the appearance determines alone. A small CNN
+trained from scratch on the training split's crops regresses (sin, cos) of it (loss 1 - cos of the error); on the
+validation split's crops it is scored by the median error modulo 2 pi and modulo pi (the axis alone), the
+accuracy of the sign of cos (front or back in view, crops with |cos| > 0.5) and of the sign of sin (which way a
+side view points, |sin| > 0.5). Accuracy near 0.5 = the pixels do not tell the direction at this size; near 1 =
+they do, and a network that does not learn it fails to use them.
+
+    python scripts/orientation_pixel_probe.py [--preset synth-cpu] [--set data.world_orientation_cues=two-tone] ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from datetime import datetime, timezone
+from pathlib import Path
+
+SYMMETRIC = {"traffic_cone", "barrier"}
+"""Classes without a heading to tell (the devkit scores no cone orientation and barriers modulo pi)."""
+
+
+def crops(cfg, split: str, size: int, min_px: float, max_frames: int | None):
+    """Per GT box view: the crop (3, size, size) in [0, 1], its allocentric heading, class and pixel height."""
+    import numpy as np
+    import torch
+    from torchvision.ops import roi_align
+
+    from smv2d.data.classes import class_names
+    from smv2d.data.factory import build_dataset
+    from smv2d.data.loader import TorchDataset
+
+    source = build_dataset(cfg.data, split, progress=False)
+    dataset = TorchDataset(source, cfg.data.image_size, cfg.data.crop_bottom)
+    names = class_names("nuscenes")
+    out = {"crop": [], "alpha": [], "label": [], "height_px": []}
+    for i in range(min(len(dataset), max_frames or len(dataset))):
+        item = dataset[i]
+        images = item["current"]["images"].float() / 255.0
+        cam_xy = item["current"]["cam_to_ego"][:, :2, 3]
+        gt = item["gt"]
+        for cam, (boxes, index) in enumerate(zip(item["boxes2d"], item["boxes2d_index"])):
+            if len(boxes) == 0:
+                continue
+            w, h = boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]
+            keep = (w >= min_px) & (h >= min_px) & torch.tensor(
+                [names[int(c)] not in SYMMETRIC for c in gt["labels"][index]], dtype=torch.bool)
+            if not keep.any():
+                continue
+            b, g = boxes[keep], index[keep]
+            margin = 0.1 * torch.stack([b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]], 1).repeat(1, 2) * torch.tensor([-1, -1, 1, 1])
+            out["crop"].append(roi_align(images[cam:cam + 1], [b + margin], size, aligned=True))
+            ray = torch.atan2(gt["centers"][g, 1] - cam_xy[cam, 1], gt["centers"][g, 0] - cam_xy[cam, 0])
+            out["alpha"].append(torch.remainder(gt["yaws"][g] - ray + math.pi, 2 * math.pi) - math.pi)
+            out["label"].append(gt["labels"][g])
+            out["height_px"].append(b[:, 3] - b[:, 1])
+    result = {k: torch.cat(v) for k, v in out.items()}
+    result["class"] = np.array([names[int(c)] for c in result["label"]])
+    return result
+
+
+def small_cnn():
+    from torch import nn
+
+    def block(i, o):
+        return [nn.Conv2d(i, o, 3, padding=1, bias=False), nn.BatchNorm2d(o), nn.ReLU(inplace=True)]
+
+    return nn.Sequential(*block(3, 32), nn.MaxPool2d(2), *block(32, 64), nn.MaxPool2d(2), *block(64, 128),
+                         nn.AdaptiveAvgPool2d(4), nn.Flatten(), nn.Linear(128 * 16, 128), nn.ReLU(inplace=True),
+                         nn.Linear(128, 2))
+
+
+def train_probe(train: dict, epochs: int, seed: int):
+    import torch
+
+    torch.manual_seed(seed)
+    model = small_cnn()
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=1e-4)
+    n = len(train["alpha"])
+    steps = epochs * math.ceil(n / 128)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=2e-3, total_steps=steps)
+    target = torch.stack([train["alpha"].sin(), train["alpha"].cos()], 1)
+    model.train()
+    for _ in range(epochs):
+        for idx in torch.randperm(n).split(128):
+            pred = torch.nn.functional.normalize(model(train["crop"][idx]), dim=1)
+            loss = (1 - (pred * target[idx]).sum(1)).mean()  # 1 - cos(alpha_hat - alpha)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+    return model
+
+
+def predict(model, data: dict):
+    import torch
+
+    model.eval()
+    with torch.no_grad():
+        out = torch.cat([model(c) for c in data["crop"].split(512)])
+    return torch.atan2(out[:, 0], out[:, 1])
+
+
+def scores(alpha_hat, alpha) -> dict:
+    import torch
+
+    err = (torch.remainder(alpha_hat - alpha + math.pi, 2 * math.pi) - math.pi).abs()
+    axis = torch.minimum(err, math.pi - err)
+    front_back = alpha.cos().abs() > 0.5
+    side = alpha.sin().abs() > 0.5
+
+    def accuracy(trig, mask):
+        return round(float((torch.sign(trig(alpha_hat[mask])) == torch.sign(trig(alpha[mask]))).float().mean()), 4) if mask.any() else float("nan")
+
+    return {"crops": len(alpha), "median error (rad)": round(float(err.median()), 4),
+            "median error modulo pi (rad)": round(float(axis.median()), 4),
+            "front / back accuracy": accuracy(torch.cos, front_back),
+            "front / back base rate": round(float(max((alpha[front_back].cos() > 0).float().mean(),
+                                                      (alpha[front_back].cos() <= 0).float().mean())), 4) if front_back.any() else float("nan"),
+            "side direction accuracy": accuracy(torch.sin, side),
+            "side direction base rate": round(float(max((alpha[side].sin() > 0).float().mean(),
+                                                        (alpha[side].sin() <= 0).float().mean())), 4) if side.any() else float("nan")}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--preset", default="synth-cpu")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        help="config override (repeatable), e.g. data.image_size=704x256")
+    parser.add_argument("--crop", type=int, default=32, help="crop side in pixels")
+    parser.add_argument("--min-px", type=float, default=6.0, help="smallest box side kept, network-input pixels")
+    parser.add_argument("--epochs", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--max-frames", type=int, default=None, help="frames per split (default: all)")
+    parser.add_argument("--report-dir", type=Path, default=Path("reports"))
+    args = parser.parse_args(argv)
+    import pandas as pd
+    import torch
+
+    from smv2d.config import apply_overrides, get_preset
+    from smv2d.engine.checkpoint import git_commit
+    from smv2d.report.metrics import _markdown
+    from smv2d.utils.io import atomic_write_text
+
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    cfg = apply_overrides(get_preset(args.preset), args.overrides)
+    train = crops(cfg, cfg.data.train_split, args.crop, args.min_px, args.max_frames)
+    val = crops(cfg, cfg.data.val_split, args.crop, args.min_px, args.max_frames)
+    model = train_probe(train, args.epochs, args.seed)
+    setting = {"image size": "x".join(map(str, cfg.data.image_size)), "cues": cfg.data.world_orientation_cues,
+               "crop": args.crop, "min px": args.min_px, "train crops": len(train["alpha"])}
+    rows = [{**setting, "split": split, "class": "all", **scores(predict(model, data), data["alpha"])}
+            for split, data in (("train", train), ("val", val))]
+    alpha_hat = predict(model, val)
+    for name in sorted(set(val["class"])):
+        mask = torch.from_numpy(val["class"] == name)
+        rows.append({**setting, "split": "val", "class": name, **scores(alpha_hat[mask], val["alpha"][mask])})
+    frame = pd.DataFrame(rows)
+    tag = "_".join(f"{k.replace(' ', '')}{v}" for k, v in setting.items() if k in ("image size", "cues"))
+    out = args.report_dir / "orientation_pixels.md"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    csv = out.with_suffix(".csv")
+    previous = pd.read_csv(csv) if csv.is_file() else pd.DataFrame()
+    if len(previous):  # one report, a block per (image size, cues): a rerun of a setting replaces its rows
+        same = (previous["image size"].astype(str) == setting["image size"]) & (previous["cues"] == setting["cues"])
+        frame = pd.concat([previous[~same], frame], ignore_index=True)
+    frame.to_csv(csv, index=False)
+    command = "python scripts/orientation_pixel_probe.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    runs_log = out.with_name("orientation_pixels_runs.csv")
+    runs = pd.read_csv(runs_log) if runs_log.is_file() else pd.DataFrame()
+    runs = pd.concat([runs[runs.get("setting", pd.Series(dtype=str)) != tag] if len(runs) else runs,
+                      pd.DataFrame([{"setting": tag, "dataset": f"{cfg.data.dataset} ({cfg.data.synth_world} world)",
+                                     "splits": f"fit on {cfg.data.train_split}, scored on {cfg.data.val_split}",
+                                     "commit": git_commit(), "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+                                     "command": command}])], ignore_index=True)
+    runs.to_csv(runs_log, index=False)
+    lines = ["# Orientation: is the heading in the pixels? (ours, a probe on raw image crops)", "",
+             __doc__.split("\n\n", 1)[1].split("\n\n    python")[0].replace("\n", " "), "", "## Provenance", "",
+             _markdown(runs), "", "## Probe", "", _markdown(frame), ""]
+    atomic_write_text(out, "\n".join(lines))
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
