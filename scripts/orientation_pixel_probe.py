@@ -152,7 +152,6 @@ def main(argv: list[str] | None = None) -> int:
     from smv2d.report.metrics import _markdown
     from smv2d.utils.io import atomic_write_text
 
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     cfg = apply_overrides(get_preset(args.preset), args.overrides)
     train = crops(cfg, cfg.data.train_split, args.crop, args.min_px, args.max_frames)
     val = crops(cfg, cfg.data.val_split, args.crop, args.min_px, args.max_frames)
