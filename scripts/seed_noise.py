@@ -4,7 +4,8 @@ Each --runs group is one configuration trained with several seeds (work dirs hol
 eval_<split>/ that `smv2d eval` wrote). Per run: the full-split mAP / NDS, the spread of random half-split
 scores (the split's noise, a lower bound; smv2d/report/val_noise.py says how), the matching top-1 and the
 stereo / mono median depth error on correct-history RoIs (the diagnostics); per group: the seeds' mean and
-standard deviation; with --compare A,B the verdict "A above B by at least twice the larger seed std".
+standard deviation; each --compare A,B gives the gap A - B with issue 12's criterion (above by at least twice the
+larger seed std) and issue 13's (A's seed std at most a third of the gap); several also a plot.
 Writes reports/seed_noise.md / .csv.
 
     python scripts/seed_noise.py --compare mixed,mono --runs "mixed=work_dirs/synth-cpu,work_dirs/synth-cpu-s1,work_dirs/synth-cpu-s2" \\
@@ -31,6 +32,30 @@ def parse_groups(values: list[str]) -> dict[str, list[Path]]:
     return groups
 
 
+def plot_pairs(summary, compares: list[list[str]], path: Path, title: str) -> None:
+    """Each compared pair at its own x position: both groups' mean mAP (percent) with their seed std as error bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from smv2d.report.ablation import save_figure
+
+    by = summary.set_index("group")
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for side, colour in ((0, "tab:blue"), (1, "tab:orange")):
+        means = [100 * by.loc[pair[side], "mean mAP"] for pair in compares]
+        stds = [100 * (by.loc[pair[side], "seed std mAP"] or 0.0) for pair in compares]
+        ax.errorbar([i + (side - 0.5) * 0.1 for i in range(len(compares))], means, yerr=stds, fmt="o", capsize=4,
+                    color=colour, label="B (second)" if side else "A (first of each pair)")
+    ax.set_xticks(range(len(compares)), [f"{a}\nvs {b}" for a, b in compares], fontsize=8)
+    ax.set_ylabel("mAP (%), mean +- seed std")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_figure(fig, path, title)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--runs", action="append", required=True, help="LABEL=DIR,DIR,... (repeatable)")
@@ -40,13 +65,17 @@ def main(argv: list[str] | None = None) -> int:
                         help="the folder of each run holding smv2d eval's files (default eval_<val split>)")
     parser.add_argument("--out", default="seed_noise", help="report name under --report-dir (NAME.md / NAME.csv)")
     parser.add_argument("--title", default="Seed noise against the validation split's noise (ours)")
-    parser.add_argument("--compare", default=None, help="A,B: is group A's mean mAP above B's by >= 2x the larger seed std?")
+    parser.add_argument("--compare", action="append", default=[],
+                        help="A,B (repeatable): group A's mean mAP against B's, with the two noise criteria (issue 12: "
+                             "above by >= 2x the larger seed std; issue 13: A's seed std <= a third of the gap); "
+                             "with several, also a plot of the pairs (figures/NAME.png)")
     parser.add_argument("--report-dir", type=Path, default=Path("reports"))
     args = parser.parse_args(argv)
     groups = parse_groups(args.runs)
-    compare = [c.strip() for c in args.compare.split(",")] if args.compare else None
-    if compare and (len(compare) != 2 or not set(compare) <= set(groups)):
-        raise SystemExit(f"--compare {args.compare!r}: give two of the groups {', '.join(groups)}, e.g. A,B")
+    compares = [[c.strip() for c in value.split(",")] for value in args.compare]
+    for value, pair in zip(args.compare, compares):
+        if len(pair) != 2 or not set(pair) <= set(groups):
+            raise SystemExit(f"--compare {value!r}: give two of the groups {', '.join(groups)}, e.g. A,B")
     for d in (d for ds in groups.values() for d in ds):
         if not (d / "latest.pth").is_file():
             print(f"{d}: no latest.pth (train it first: smv2d train ... --work-dir {d})", file=sys.stderr)
@@ -92,8 +121,16 @@ def main(argv: list[str] | None = None) -> int:
                          "image stage": (f"frozen, from {cfg.model.pretrained}" if cfg.model.freeze_image_stage
                                          else "trained" + (f", from {cfg.model.pretrained}" if cfg.model.pretrained else "")),
                          **noise,
-                         "matching top-1": diag.get("matching_top1_accuracy"), **ratios})
+                         "matching top-1": diag.get("matching_top1_accuracy"), **ratios,
+                         **{k: v for k, v in pd.read_csv(results.parent / "metrics.csv").iloc[0].items()
+                            if k.startswith("AP/")}})
     frame = pd.DataFrame(rows)
+    ap_columns = [c for c in frame.columns if c.startswith("AP/")]
+    per_class = pd.DataFrame([{"group": label, "mean mAP": round(g["mAP"].mean(), 4),
+                               "seed std mAP": round(g["mAP"].std(), 4) if len(g) > 1 else None,
+                               **{f"{c[3:]} (mean +- std)": f"{g[c].mean():.3f} +- {g[c].std():.3f}" if len(g) > 1
+                                  else f"{g[c].mean():.3f}" for c in ap_columns}}
+                              for label, g in frame.groupby("group", sort=False)])
     summary = []
     for label, g in frame.groupby("group", sort=False):
         summary.append({"group": label, "seeds": ", ".join(map(str, g["seed"])),
@@ -104,14 +141,26 @@ def main(argv: list[str] | None = None) -> int:
                         "seed std NDS": round(statistics.stdev(g["NDS"]), 4) if len(g) > 1 else None,
                         "split std NDS (mean over runs)": round(g["split std NDS"].mean(), 4)})
     summary_frame = pd.DataFrame(summary)
-    verdict = []
-    if compare:
-        a, b = (summary_frame.set_index("group").loc[g] for g in compare)
+    verdict, pairs = [], []
+    for a_name, b_name in compares:
+        a, b = (summary_frame.set_index("group").loc[g] for g in (a_name, b_name))
         noise = max((float(x) for x in (a["seed std mAP"], b["seed std mAP"]) if pd.notna(x)), default=0.0)
         gap = a["mean mAP"] - b["mean mAP"]
-        met = noise > 0 and gap >= 2 * noise
-        verdict = [f"**{compare[0]} - {compare[1]}: {gap:+.4f} mAP; twice the larger seed std: {2 * noise:.4f}: "
-                   f"{'met' if met else 'not met'}** (the target of issue 12: above by at least twice the seed noise).", ""]
+        met_12 = noise > 0 and gap >= 2 * noise
+        met_13 = pd.notna(a["seed std mAP"]) and gap > 0 and float(a["seed std mAP"]) <= gap / 3
+        pairs.append({"A - B": f"{a_name} - {b_name}", "gap mAP": round(gap, 4), "seed std mAP A": a["seed std mAP"],
+                      "seed std mAP B": b["seed std mAP"], "twice the larger std": round(2 * noise, 4),
+                      "issue 12 (gap >= 2 x larger std)": "met" if met_12 else "not met",
+                      "a third of the gap": round(gap / 3, 4),
+                      "issue 13 (std A <= gap / 3)": "met" if met_13 else "not met"})
+    if pairs:
+        verdict = ["## Comparisons", "", "Issue 12's target: A above B by at least twice the larger seed std; issue "
+                   "13's: A's seed std at most a third of the gap A - B (A: the paper's default row).", "",
+                   _markdown(pd.DataFrame(pairs)), ""]
+        if len(pairs) > 1:
+            figure = args.report_dir / "figures" / f"{args.out}.png"
+            plot_pairs(summary_frame, compares, figure, args.title)
+            verdict += [f"![{args.out}](figures/{figure.name})", ""]
     out = args.report_dir / f"{args.out}.md"
     out.parent.mkdir(parents=True, exist_ok=True)
     frame.to_csv(out.with_suffix(".csv"), index=False)
@@ -133,7 +182,10 @@ def main(argv: list[str] | None = None) -> int:
                                                int(frame["samples"].iloc[0]), git_commit(),
                                                datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
                                                "python scripts/seed_noise.py " + shlex.join(sys.argv[1:] if argv is None else argv)]})),
-             "", "## Per group", "", _markdown(summary_frame), "", *verdict, "## Per run", "", _markdown(frame), ""]
+             "", "## Per group", "", _markdown(summary_frame), "", *verdict,
+             "## Per class", "", "Each class's AP over the group's seeds (mean +- sample standard deviation): the mAP "
+             "is their mean, so a class whose AP swings between seeds carries the seed noise.", "",
+             _markdown(per_class), "", "## Per run", "", _markdown(frame.drop(columns=ap_columns)), ""]
     atomic_write_text(out, "\n".join(lines))
     print(f"{out} (+ .csv)")
     return 0
