@@ -13,9 +13,12 @@ trained from scratch on the training split's crops regresses (sin, cos) of it (l
 validation split's crops it is scored by the median error modulo 2 pi and modulo pi (the axis alone), the
 accuracy of the sign of cos (front or back in view, crops with |cos| > 0.5) and of the sign of sin (which way a
 side view points, |sin| > 0.5). Accuracy near 0.5 = the pixels do not tell the direction at this size; near 1 =
-they do, and a network that does not learn it fails to use them.
+they do, and a network that does not learn it fails to use them. With `--features CHECKPOINT` the same probe (two
+conv blocks instead of three with pooling) reads that checkpoint's frozen image stage's RoI features (the level and
+RoI size its 3D stage reads) instead of the pixels: whether the image stage keeps what the pixels show.
 
     python scripts/orientation_pixel_probe.py [--preset synth-cpu] [--set data.world_orientation_cues=two-tone] ...
+    python scripts/orientation_pixel_probe.py --features work_dirs/synth-cpu/latest.pth   # the network's RoI features
 """
 
 from __future__ import annotations
@@ -30,8 +33,9 @@ SYMMETRIC = {"traffic_cone", "barrier"}
 """Classes without a heading to tell (the devkit scores no cone orientation and barriers modulo pi)."""
 
 
-def crops(cfg, split: str, size: int, min_px: float, max_frames: int | None):
-    """Per GT box view: the crop (3, size, size) in [0, 1], its allocentric heading, class and pixel height."""
+def crops(cfg, split: str, size: int, min_px: float, max_frames: int | None, model=None):
+    """Per GT box view: the crop (3, size, size) in [0, 1] (with ``model``: its frozen image stage's RoI feature
+    instead, (C, 7, 7) at the level the 3D stage reads), its allocentric heading, class and pixel height."""
     import numpy as np
     import torch
     from torchvision.ops import roi_align
@@ -39,6 +43,7 @@ def crops(cfg, split: str, size: int, min_px: float, max_frames: int | None):
     from smv2d.data.classes import class_names
     from smv2d.data.factory import build_dataset
     from smv2d.data.loader import TorchDataset
+    from smv2d.model.backbone import normalize_images
 
     source = build_dataset(cfg.data, split, progress=False)
     dataset = TorchDataset(source, cfg.data.image_size, cfg.data.crop_bottom)
@@ -47,6 +52,9 @@ def crops(cfg, split: str, size: int, min_px: float, max_frames: int | None):
     for i in range(min(len(dataset), max_frames or len(dataset))):
         item = dataset[i]
         images = item["current"]["images"].float() / 255.0
+        if model is not None:
+            with torch.no_grad():
+                level = model.backbone(normalize_images(item["current"]["images"]))[model.level]
         cam_xy = item["current"]["cam_to_ego"][:, :2, 3]
         gt = item["gt"]
         for cam, (boxes, index) in enumerate(zip(item["boxes2d"], item["boxes2d_index"])):
@@ -59,7 +67,11 @@ def crops(cfg, split: str, size: int, min_px: float, max_frames: int | None):
                 continue
             b, g = boxes[keep], index[keep]
             margin = 0.1 * torch.stack([b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]], 1).repeat(1, 2) * torch.tensor([-1, -1, 1, 1])
-            out["crop"].append(roi_align(images[cam:cam + 1], [b + margin], size, aligned=True))
+            if model is None:
+                out["crop"].append(roi_align(images[cam:cam + 1], [b + margin], size, aligned=True))
+            else:  # the 3D stage's own RoI size and level (no margin: its RoIs are the boxes)
+                out["crop"].append(roi_align(level[cam:cam + 1], [b], model.roi_features.roi_size,
+                                             spatial_scale=level.shape[-1] / images.shape[-1], aligned=True))
             ray = torch.atan2(gt["centers"][g, 1] - cam_xy[cam, 1], gt["centers"][g, 0] - cam_xy[cam, 0])
             out["alpha"].append(torch.remainder(gt["yaws"][g] - ray + math.pi, 2 * math.pi) - math.pi)
             out["label"].append(gt["labels"][g])
@@ -69,14 +81,17 @@ def crops(cfg, split: str, size: int, min_px: float, max_frames: int | None):
     return result
 
 
-def small_cnn():
+def small_cnn(in_channels: int = 3, pixels: bool = True):
+    """Pixels: three conv blocks with pooling; RoI features (7 x 7, already the image stage's output): two conv
+    blocks; both keep the layout (which end is where) into the fully connected head."""
     from torch import nn
 
     def block(i, o):
         return [nn.Conv2d(i, o, 3, padding=1, bias=False), nn.BatchNorm2d(o), nn.ReLU(inplace=True)]
 
-    return nn.Sequential(*block(3, 32), nn.MaxPool2d(2), *block(32, 64), nn.MaxPool2d(2), *block(64, 128),
-                         nn.AdaptiveAvgPool2d(4), nn.Flatten(), nn.Linear(128 * 16, 128), nn.ReLU(inplace=True),
+    trunk = ([*block(in_channels, 32), nn.MaxPool2d(2), *block(32, 64), nn.MaxPool2d(2), *block(64, 128)] if pixels
+             else [*block(in_channels, 128), *block(128, 128)])
+    return nn.Sequential(*trunk, nn.AdaptiveAvgPool2d(4), nn.Flatten(), nn.Linear(128 * 16, 128), nn.ReLU(inplace=True),
                          nn.Linear(128, 2))
 
 
@@ -84,7 +99,7 @@ def train_probe(train: dict, epochs: int, seed: int):
     import torch
 
     torch.manual_seed(seed)
-    model = small_cnn()
+    model = small_cnn(train["crop"].shape[1], pixels=train["crop"].shape[1] == 3)
     opt = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=1e-4)
     n = len(train["alpha"])
     steps = epochs * math.ceil(n / 128)
@@ -142,6 +157,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--epochs", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-frames", type=int, default=None, help="frames per split (default: all)")
+    parser.add_argument("--features", type=Path, default=None,
+                        help="a checkpoint: probe its image stage's RoI features (the 3D stage's level and RoI size) "
+                             "instead of the pixels, on its own config's world and input size")
     parser.add_argument("--report-dir", type=Path, default=Path("reports"))
     args = parser.parse_args(argv)
     import pandas as pd
@@ -152,12 +170,25 @@ def main(argv: list[str] | None = None) -> int:
     from smv2d.report.metrics import _markdown
     from smv2d.utils.io import atomic_write_text
 
-    cfg = apply_overrides(get_preset(args.preset), args.overrides)
-    train = crops(cfg, cfg.data.train_split, args.crop, args.min_px, args.max_frames)
-    val = crops(cfg, cfg.data.val_split, args.crop, args.min_px, args.max_frames)
+    network = None
+    if args.features is not None:
+        from smv2d.engine.evaluate import load_model
+
+        network, cfg, ckpt = load_model(args.features, None, "cpu")
+        network.eval()
+        cfg = apply_overrides(cfg, args.overrides)
+    else:
+        cfg = apply_overrides(get_preset(args.preset), args.overrides)
+    train = crops(cfg, cfg.data.train_split, args.crop, args.min_px, args.max_frames, network)
+    val = crops(cfg, cfg.data.val_split, args.crop, args.min_px, args.max_frames, network)
     model = train_probe(train, args.epochs, args.seed)
-    setting = {"image size": "x".join(map(str, cfg.data.image_size)), "cues": cfg.data.world_orientation_cues,
-               "crop": args.crop, "min px": args.min_px, "train crops": len(train["alpha"])}
+    source = ("pixels" if network is None else
+              f"RoI features of {args.features} ({network.level}, {network.roi_features.roi_size}x{network.roi_features.roi_size}; "
+              f"{int(ckpt.get('iteration', 0))} iterations at {ckpt.get('commit', 'unknown')})")
+    setting = {"input": source, "image size": "x".join(map(str, cfg.data.image_size)),
+               "cues": cfg.data.world_orientation_cues,
+               "crop": args.crop if network is None else network.roi_features.roi_size, "min px": args.min_px,
+               "train crops": len(train["alpha"])}
     rows = [{**setting, "split": split, "class": "all", **scores(predict(model, data), data["alpha"])}
             for split, data in (("train", train), ("val", val))]
     alpha_hat = predict(model, val)
@@ -165,13 +196,14 @@ def main(argv: list[str] | None = None) -> int:
         mask = torch.from_numpy(val["class"] == name)
         rows.append({**setting, "split": "val", "class": name, **scores(alpha_hat[mask], val["alpha"][mask])})
     frame = pd.DataFrame(rows)
-    tag = "_".join(f"{k.replace(' ', '')}{v}" for k, v in setting.items() if k in ("image size", "cues"))
+    tag = "_".join(f"{k.replace(' ', '')}{v}" for k, v in setting.items() if k in ("input", "image size", "cues"))
     out = args.report_dir / "orientation_pixels.md"
     out.parent.mkdir(parents=True, exist_ok=True)
     csv = out.with_suffix(".csv")
     previous = pd.read_csv(csv) if csv.is_file() else pd.DataFrame()
     if len(previous):  # one report, a block per (image size, cues): a rerun of a setting replaces its rows
-        same = (previous["image size"].astype(str) == setting["image size"]) & (previous["cues"] == setting["cues"])
+        same = ((previous.get("input", "pixels") == setting["input"])
+                & (previous["image size"].astype(str) == setting["image size"]) & (previous["cues"] == setting["cues"]))
         frame = pd.concat([previous[~same], frame], ignore_index=True)
     frame.to_csv(csv, index=False)
     command = "python scripts/orientation_pixel_probe.py " + " ".join(argv if argv is not None else sys.argv[1:])
