@@ -196,13 +196,13 @@ def main(argv: list[str] | None = None) -> int:
         mask = torch.from_numpy(val["class"] == name)
         rows.append({**setting, "split": "val", "class": name, **scores(alpha_hat[mask], val["alpha"][mask])})
     frame = pd.DataFrame(rows)
-    tag = "_".join(f"{k.replace(' ', '')}{v}" for k, v in setting.items() if k in ("input", "image size", "cues"))
+    tag = "_".join(f"{k.replace(' ', '')}{v}" for k, v in setting.items() if k in ("input", "crop", "image size", "cues"))
     out = args.report_dir / "orientation_pixels.md"
     out.parent.mkdir(parents=True, exist_ok=True)
     csv = out.with_suffix(".csv")
     previous = pd.read_csv(csv) if csv.is_file() else pd.DataFrame()
-    if len(previous):  # one report, a block per (image size, cues): a rerun of a setting replaces its rows
-        same = ((previous.get("input", "pixels") == setting["input"])
+    if len(previous):  # one report, a block per (input, crop, image size, cues): a rerun replaces its rows
+        same = ((previous["input"] == setting["input"]) & (previous["crop"] == setting["crop"])
                 & (previous["image size"].astype(str) == setting["image size"]) & (previous["cues"] == setting["cues"]))
         frame = pd.concat([previous[~same], frame], ignore_index=True)
     frame.to_csv(csv, index=False)
