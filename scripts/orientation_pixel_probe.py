@@ -29,13 +29,12 @@ import sys
 from datetime import datetime, timezone
 from pathlib import Path
 
-SYMMETRIC = {"traffic_cone", "barrier"}
-"""Classes without a heading to tell (the devkit scores no cone orientation and barriers modulo pi)."""
+from orientation_probe import SYMMETRIC, axis_error, heading_error  # the sibling script (scripts/ is on sys.path)
 
 
 def crops(cfg, split: str, size: int, min_px: float, max_frames: int | None, model=None):
     """Per GT box view: the crop (3, size, size) in [0, 1] (with ``model``: its frozen image stage's RoI feature
-    instead, (C, 7, 7) at the level the 3D stage reads), its allocentric heading, class and pixel height."""
+    instead, (C, 7, 7) at the level the 3D stage reads), its allocentric heading and class."""
     import numpy as np
     import torch
     from torchvision.ops import roi_align
@@ -48,7 +47,7 @@ def crops(cfg, split: str, size: int, min_px: float, max_frames: int | None, mod
     source = build_dataset(cfg.data, split, progress=False)
     dataset = TorchDataset(source, cfg.data.image_size, cfg.data.crop_bottom)
     names = class_names("nuscenes")
-    out = {"crop": [], "alpha": [], "label": [], "height_px": []}
+    out = {"crop": [], "alpha": [], "label": []}
     for i in range(min(len(dataset), max_frames or len(dataset))):
         item = dataset[i]
         images = item["current"]["images"].float() / 255.0
@@ -75,7 +74,6 @@ def crops(cfg, split: str, size: int, min_px: float, max_frames: int | None, mod
             ray = torch.atan2(gt["centers"][g, 1] - cam_xy[cam, 1], gt["centers"][g, 0] - cam_xy[cam, 0])
             out["alpha"].append(torch.remainder(gt["yaws"][g] - ray + math.pi, 2 * math.pi) - math.pi)
             out["label"].append(gt["labels"][g])
-            out["height_px"].append(b[:, 3] - b[:, 1])
     result = {k: torch.cat(v) for k, v in out.items()}
     result["class"] = np.array([names[int(c)] for c in result["label"]])
     return result
@@ -129,22 +127,23 @@ def predict(model, data: dict):
 def scores(alpha_hat, alpha) -> dict:
     import torch
 
-    err = (torch.remainder(alpha_hat - alpha + math.pi, 2 * math.pi) - math.pi).abs()
-    axis = torch.minimum(err, math.pi - err)
+    err, axis = heading_error(alpha_hat, alpha), axis_error(alpha_hat, alpha)
     front_back = alpha.cos().abs() > 0.5
     side = alpha.sin().abs() > 0.5
 
     def accuracy(trig, mask):
         return round(float((torch.sign(trig(alpha_hat[mask])) == torch.sign(trig(alpha[mask]))).float().mean()), 4) if mask.any() else float("nan")
 
+    def base_rate(trig, mask):  # the accuracy of always answering the more frequent sign
+        positive = (trig(alpha[mask]) > 0).float().mean()
+        return round(float(max(positive, 1 - positive)), 4) if mask.any() else float("nan")
+
     return {"crops": len(alpha), "median error (rad)": round(float(err.median()), 4),
             "median error modulo pi (rad)": round(float(axis.median()), 4),
             "front / back accuracy": accuracy(torch.cos, front_back),
-            "front / back base rate": round(float(max((alpha[front_back].cos() > 0).float().mean(),
-                                                      (alpha[front_back].cos() <= 0).float().mean())), 4) if front_back.any() else float("nan"),
+            "front / back base rate": base_rate(torch.cos, front_back),
             "side direction accuracy": accuracy(torch.sin, side),
-            "side direction base rate": round(float(max((alpha[side].sin() > 0).float().mean(),
-                                                        (alpha[side].sin() <= 0).float().mean())), 4) if side.any() else float("nan")}
+            "side direction base rate": base_rate(torch.sin, side)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -189,9 +188,9 @@ def main(argv: list[str] | None = None) -> int:
                "cues": cfg.data.world_orientation_cues,
                "crop": args.crop if network is None else network.roi_features.roi_size, "min px": args.min_px,
                "train crops": len(train["alpha"])}
-    rows = [{**setting, "split": split, "class": "all", **scores(predict(model, data), data["alpha"])}
-            for split, data in (("train", train), ("val", val))]
     alpha_hat = predict(model, val)
+    rows = [{**setting, "split": split, "class": "all", **scores(predicted, data["alpha"])}
+            for split, data, predicted in (("train", train, predict(model, train)), ("val", val, alpha_hat))]
     for name in sorted(set(val["class"])):
         mask = torch.from_numpy(val["class"] == name)
         rows.append({**setting, "split": "val", "class": name, **scores(alpha_hat[mask], val["alpha"][mask])})
@@ -209,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     command = "python scripts/orientation_pixel_probe.py " + " ".join(argv if argv is not None else sys.argv[1:])
     runs_log = out.with_name("orientation_pixels_runs.csv")
     runs = pd.read_csv(runs_log) if runs_log.is_file() else pd.DataFrame()
-    runs = pd.concat([runs[runs.get("setting", pd.Series(dtype=str)) != tag] if len(runs) else runs,
+    runs = pd.concat([runs[runs["setting"] != tag] if len(runs) else runs,
                       pd.DataFrame([{"setting": tag, "dataset": f"{cfg.data.dataset} ({cfg.data.synth_world} world)",
                                      "splits": f"fit on {cfg.data.train_split}, scored on {cfg.data.val_split}",
                                      "commit": git_commit(), "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),

@@ -107,10 +107,10 @@ def main(argv: list[str] | None = None) -> int:
             if key not in sources:
                 sources[key] = build_dataset(cfg.data, split, progress=False)
             source = sources[key]
+            scored = pd.read_csv(results.parent / "metrics.csv").iloc[0]  # smv2d eval's full-split scores
             if args.rounds:
                 noise = split_half_noise(results, source.nusc, source.split, rounds=args.rounds)
             else:
-                scored = pd.read_csv(results.parent / "metrics.csv").iloc[0]
                 noise = {"samples": int(scored["samples"]), "rounds": 0, "mAP": float(scored["mAP"]),
                          "NDS": float(scored["NDS"]), "split std mAP": float("nan"), "split std NDS": float("nan")}
             diag = json.loads((results.parent / "metrics_summary.json").read_text()).get("diagnostics", {})
@@ -122,8 +122,7 @@ def main(argv: list[str] | None = None) -> int:
                                          else "trained" + (f", from {cfg.model.pretrained}" if cfg.model.pretrained else "")),
                          **noise,
                          "matching top-1": diag.get("matching_top1_accuracy"), **ratios,
-                         **{k: v for k, v in pd.read_csv(results.parent / "metrics.csv").iloc[0].items()
-                            if k.startswith("AP/")}})
+                         **{k: v for k, v in scored.items() if k.startswith("AP/")}})
     frame = pd.DataFrame(rows)
     ap_columns = [c for c in frame.columns if c.startswith("AP/")]
     per_class = pd.DataFrame([{"group": label, "mean mAP": round(g["mAP"].mean(), 4),
