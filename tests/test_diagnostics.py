@@ -170,3 +170,25 @@ def test_identities_targets_nll_and_oracle():
     assert matching_nll(A, targets, rows).item() == pytest.approx(-(math.log(0.8) + math.log(0.5)) / 2, rel=1e-5)
     oracle = oracle_assignment(torch.tensor([7, 8, -1]), torch.tensor([8, 5]))
     assert oracle.tolist() == [[0, 0, 1], [1, 0, 0], [0, 0, 1]]
+
+
+def test_the_roi_heading_diagnostic_on_a_hand_made_frame():
+    """Ours (model.roi_heading_loss_weight): front / back accuracy of the RoI head against the GT allocentric
+    heading, over the RoIs of objects with a front and a back (object 3 here is a symmetric class)."""
+    from smv2d.model.roi_heading import ray_azimuth
+
+    aux, item = _frame()
+    c2e = item["current"]["cam_to_ego"][0]
+    yaws = torch.tensor([0.0, 1.0, -2.0, 0.5])
+    item["gt"]["yaws"] = yaws
+    alpha = yaws - ray_azimuth(item["gt"]["centers"], c2e.expand(4, 4, 4))
+    turn = torch.tensor([0.1, math.pi, 0.3, math.pi])  # object 1 backwards; object 3 backwards but not counted
+    pred = torch.stack([(alpha + turn).sin(), (alpha + turn).cos()], dim=-1)
+    aux["roi_heading"] = torch.cat([pred, torch.tensor([[0.0, 1.0]])])
+    aux["heading_directed"] = torch.tensor([True, True, True, False, False])
+    s = summarise(roi_records(aux, item, 0))
+    assert s["roi_heading"]["rois"] == 3
+    assert s["roi_heading"]["front_back_accuracy"] == pytest.approx(2 / 3, abs=1e-4)
+    assert s["roi_heading"]["median_error_rad"] == pytest.approx(0.3, abs=1e-4)
+    assert headline(s)["roi_heading_front_back"] == pytest.approx(2 / 3, abs=1e-4)
+    assert "roi_heading" not in summarise(roi_records(_frame()[0], item, 0))

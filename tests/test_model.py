@@ -48,7 +48,7 @@ AXES = [
     ("model.stereo_window", "prior+mono"), ("model.gate_stereo_confidence", True), ("model.matching_distance", True),
     ("model.stereo_cosine_cost", True), ("model.stereo_zncc_logits", True), ("model.gate_motion", True),
     ("model.track_velocity", True), ("model.motion_velocity", "track"), ("model.motion_velocity", "oracle"),
-    ("model.heading_flip", True), ("model.allocentric_yaw", True),
+    ("model.heading_flip", True), ("model.allocentric_yaw", True), ("model.roi_heading_loss_weight", 1.0),
 ]
 
 
@@ -115,6 +115,9 @@ def test_every_axis_value_trains_one_step(key, value, source):
         assert "loss_stereo_depth" in out["losses"]
     if m.gate_loss_weight > 0:
         assert "loss_gate" in out["losses"]
+    if m.roi_heading_loss_weight > 0:
+        assert out["losses"]["loss_roi_heading"] > 0 and grad_norm(model.roi_heading) > 0
+        assert grad_norm(model.backbone) > 0, "the RoI heading trains the image stage"
     if m.query == "mixed" and m.fusion != "avg" and out["aux"][0]["history"].any():
         assert grad_norm(model.gate) > 0
     if m.query == "mono":

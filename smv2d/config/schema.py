@@ -295,6 +295,12 @@ class ModelConfig:
     decoding the heading is turned by pi where it says so), as FCOS3D / PGD's `dir_cls` resolves front from back.
     The L1 on sin / cos alone learns the axis on the synthetic world and not the direction (mAOE ~1.45, modulo pi
     ~0.45; `scripts/orientation_probe.py`). False = the paper's head."""
+    roi_heading_loss_weight: float = 0.0
+    """Ours: > 0 adds a head on each RoI's 7x7 features that regresses the allocentric heading (relative to the ray
+    from the RoI's camera to its object, what the appearance shows), trained with this weight on 1 - cos(alpha error)
+    on the RoIs that overlap a GT box of a class with a front and a back (its gradient reaches the image stage where
+    that trains); at decoding the decoder's heading is turned by pi where it points away from the RoI's (the field's
+    `dir_cls` on image features; `smv2d.model.roi_heading`). 0 = the paper's head."""
     allocentric_yaw: bool = False
     """Ours: the head's sin / cos regress the heading relative to the ray from the ego origin to the box centre
     (the allocentric angle of SMOKE / FCOS3D / MonoFlex, which the appearance alone determines), turned into the
@@ -398,6 +404,8 @@ class ModelConfig:
         _require(self.motion_velocity == "predicted" or self.motion_compensation, "model.motion_velocity",
                  f"{self.motion_velocity!r} is read by the motion compensation only: set model.motion_compensation = true "
                  "(or leave motion_velocity = 'predicted')")
+        _require(self.roi_heading_loss_weight >= 0.0, "model.roi_heading_loss_weight",
+                 f"{self.roi_heading_loss_weight} must be >= 0 (0 switches the RoI heading head off)")
         _require(self.oracle_velocity_noise >= 0.0, "model.oracle_velocity_noise",
                  f"{self.oracle_velocity_noise} must be >= 0 (m/s)")
         _require(self.stereo_zncc_image >= 0, "model.stereo_zncc_image", f"{self.stereo_zncc_image} must be >= 0 (0 = off)")

@@ -19,6 +19,7 @@ import torch
 from scipy.stats import rankdata
 
 from smv2d.model.geometry import camera_depth
+from smv2d.model.roi_heading import ray_azimuth
 
 MOVING_SPEED = 0.5
 """m/s: a GT object faster than this counts as moving (nuScenes' attribute rule uses a similar threshold)."""
@@ -58,6 +59,10 @@ def roi_records(aux: dict[str, Any], item: dict[str, Any], sample: int) -> pd.Da
                    matched_speed=aux["matched_speed"][rows].numpy(),
                    depth_stereo=aux["stereo_depth"][rows].numpy(),
                    window_lo=aux["window"][rows, 0].numpy(), window_hi=aux["window"][rows, 1].numpy())
+    if "roi_heading" in aux and "heading_directed" in aux:  # ours (model.roi_heading_loss_weight)
+        alpha = item["gt"]["yaws"][g].double() - ray_azimuth(centres.double(), c2e.double())
+        cos = (aux["roi_heading"][rows].double() * torch.stack([alpha.sin(), alpha.cos()], dim=-1)).sum(-1)
+        out.update(roi_heading_cos=torch.where(aux["heading_directed"][rows], cos, torch.nan).numpy())
     if "velocity" in aux:  # the velocity link: the query's predicted velocity, and the matched displacement
         v_gt = torch.nan_to_num(velocities).double()
         out.update(gt_vx=v_gt[:, 0].numpy(), gt_vy=v_gt[:, 1].numpy(),
@@ -155,6 +160,10 @@ def summarise(df: pd.DataFrame) -> dict[str, Any]:
         df = full
     if "pred_vx" in df:
         out["velocity"] = velocity_summary(df)
+    if "roi_heading_cos" in df and df["roi_heading_cos"].notna().any():  # the RoI heading head (ours)
+        cos = df["roi_heading_cos"].dropna().to_numpy()
+        out["roi_heading"] = {"rois": int(len(cos)), "front_back_accuracy": float((cos > 0).mean()),
+                              "median_error_rad": float(np.median(np.arccos(np.clip(cos, -1.0, 1.0))))}
     out["depth_errors_m"] = depth_error_table(df).to_dict(orient="records")
     return {k: ({kk: _round(vv) for kk, vv in v.items()} if isinstance(v, dict) else _round(v)) for k, v in out.items()}
 
@@ -190,6 +199,14 @@ def _round(v: Any, digits: int = 4) -> Any:
     return round(v, digits) if isinstance(v, float) else v
 
 
+def _scalars(summary: dict[str, Any]) -> dict[str, Any]:
+    """The summary's scalars, its sections' flattened as ``section.name``."""
+    scalars = {k: v for k, v in summary.items() if not isinstance(v, (dict, list))}
+    for section in ("gate", "velocity", "roi_heading"):
+        scalars.update({f"{section}.{k}": v for k, v in (summary.get(section) or {}).items()})
+    return scalars
+
+
 def markdown(summary: dict[str, Any]) -> list[str]:
     """The diagnostics section of metrics.md."""
     from smv2d.report.metrics import _markdown, _frame
@@ -198,9 +215,7 @@ def markdown(summary: dict[str, Any]) -> list[str]:
              "RoIs overlapping a GT box (IoU >= 0.5, same view); identities from the GT track ids. Depths are "
              "camera depths of the object centre; errors in metres. \"Correct history\": the object was among "
              "the previous RoIs, the top-1 match is that object and the RoI was given history.", ""]
-    scalars = {k: v for k, v in summary.items() if not isinstance(v, (dict, list))}
-    scalars.update({f"gate.{k}": v for k, v in (summary.get("gate") or {}).items()})
-    scalars.update({f"velocity.{k}": v for k, v in (summary.get("velocity") or {}).items()})
+    scalars = _scalars(summary)
     lines += [_markdown(_frame({"Diagnostic": list(scalars), "Value": list(scalars.values())})), ""]
     if summary.get("depth_errors_m"):
         lines += ["### Depth errors (m)", "", _markdown(_frame(summary["depth_errors_m"])), ""]
@@ -215,9 +230,7 @@ def print_summary(summary: dict[str, Any], console=None) -> None:
     from smv2d.report.metrics import _fmt
 
     console = console or Console()
-    scalars = {k: v for k, v in summary.items() if not isinstance(v, (dict, list))}
-    scalars.update({f"gate.{k}": v for k, v in (summary.get("gate") or {}).items()})
-    scalars.update({f"velocity.{k}": v for k, v in (summary.get("velocity") or {}).items()})
+    scalars = _scalars(summary)
     table = Table(title="Temporal-stereo diagnostics (RoIs overlapping a GT box)")
     table.add_column("Diagnostic")
     table.add_column("Value", justify="right")
@@ -246,4 +259,5 @@ def headline(summary: dict[str, Any]) -> dict[str, Any]:
             "mean_depth_err_mono": allr.get("mean mono"),
             "mean_depth_err_stereo_correct_history": good.get("mean stereo"),
             "mAOE_mod_pi": summary.get("mAOE_mod_pi"),
-            "median_vel_err_moving": (summary.get("velocity") or {}).get("median_err_predicted_moving")}
+            "median_vel_err_moving": (summary.get("velocity") or {}).get("median_err_predicted_moving"),
+            "roi_heading_front_back": (summary.get("roi_heading") or {}).get("front_back_accuracy")}

@@ -15,6 +15,7 @@ from smv2d.model.head import DetectionHead, DetectionLoss
 from smv2d.model.masm import MotionAwareSoftMatching
 from smv2d.model.mono_query import MonoQueryGenerator
 from smv2d.model.roi_features import RoIFeatures, RoIPositionEmbedding
+from smv2d.model.roi_heading import SYMMETRIC_CLASSES, RoIHeading
 from smv2d.model.rtsm import RoITemporalStereo
 from smv2d.model.stereomv2d import StereoMV2D
 from smv2d.utils.feature_store import FeatureStore
@@ -25,7 +26,8 @@ def build_model(cfg: ExperimentConfig) -> StereoMV2D:
     from smv2d.data.factory import dataset_format
 
     m, pcr = cfg.model, cfg.data.point_cloud_range
-    num_classes = len(class_names(dataset_format(cfg.data.dataset)))
+    names = class_names(dataset_format(cfg.data.dataset))
+    num_classes = len(names)
     if m.frozen_bn and not m.pretrained:
         warnings.warn("model.frozen_bn = true without model.pretrained: frozen BatchNorm with default statistics is "
                       "an identity, so the backbone trains without normalisation; set model.frozen_bn = false "
@@ -62,6 +64,9 @@ def build_model(cfg: ExperimentConfig) -> StereoMV2D:
         oracle_prior_noise=m.oracle_prior_noise, track_velocity=m.track_velocity, motion_velocity=m.motion_velocity,
         oracle_velocity_noise=m.oracle_velocity_noise, freeze_image_stage=m.freeze_image_stage,
         feature_cache_mb=m.feature_cache_mb, feature_store=feature_store(cfg) if m.feature_cache_dir else None,
+        roi_heading=RoIHeading(C, m.roi_size) if m.roi_heading_loss_weight > 0 else None,
+        roi_heading_loss_weight=m.roi_heading_loss_weight,
+        symmetric_labels=tuple(i for i, n in enumerate(names) if n.lower() in SYMMETRIC_CLASSES),
     )
 
 

@@ -28,6 +28,7 @@ from smv2d.model.gating import fuse
 from smv2d.model.head import BoxCoder, apply_heading_flip, postprocess
 from smv2d.model.geometry import apply_transform, camera_depth
 from smv2d.model.memory import FrameMemory, displacement_velocity, track_velocity
+from smv2d.model.roi_heading import heading_loss, resolve_direction
 from smv2d.model.rtsm import normalise_crops
 from smv2d.model.supervision import NO_IDENTITY, matching_nll, matching_targets, oracle_assignment, roi_identities
 from smv2d.utils.feature_store import FeatureStore
@@ -43,7 +44,8 @@ class StereoMV2D(nn.Module):
                  gate_loss_weight: float = 0.0, oracle_matching: bool = False, oracle_prior_noise: float = -1.0,
                  track_velocity: bool = False, motion_velocity: str = "predicted",
                  oracle_velocity_noise: float = 0.0, freeze_image_stage: bool = False, feature_cache_mb: int = 0,
-                 feature_store: FeatureStore | None = None):
+                 feature_store: FeatureStore | None = None, roi_heading: nn.Module | None = None,
+                 roi_heading_loss_weight: float = 0.0, symmetric_labels: tuple[int, ...] = ()):
         super().__init__()
         self.detach_matching, self.matching_loss_weight = detach_matching, matching_loss_weight
         self.stereo_depth_loss_weight, self.gate_loss_weight = stereo_depth_loss_weight, gate_loss_weight
@@ -59,6 +61,9 @@ class StereoMV2D(nn.Module):
         self.query_content = nn.Linear(dims, dims)
         self.track_velocity, self.motion_velocity = track_velocity, motion_velocity
         self.oracle_velocity_noise = oracle_velocity_noise
+        # ours (model.roi_heading_loss_weight): the allocentric heading from the RoI features, resolving front / back
+        self.roi_heading, self.roi_heading_loss_weight = roi_heading, roi_heading_loss_weight
+        self.register_buffer("symmetric_labels", torch.tensor(symmetric_labels, dtype=torch.long), persistent=False)
         if track_velocity:  # ours: the query reads a tracker's velocity; zero at the start (the S-config's query)
             self.track_input = nn.Sequential(nn.Linear(6, dims), nn.ReLU(inplace=True), nn.Linear(dims, dims))
             nn.init.zeros_(self.track_input[-1].weight)
@@ -199,7 +204,7 @@ class StereoMV2D(nn.Module):
         if gt is None or index is None or "instance" not in gt:
             return None
         return {"boxes2d": batch["boxes2d"][b], "index2d": index, "instance": gt["instance"], "centers": gt["centers"],
-                "velocities": gt.get("velocities")}
+                "velocities": gt.get("velocities"), "labels": gt.get("labels")}
 
     # -- one sample's 3D stage --------------------------------------------------------------
     def _sample(self, b, N, image_size, feats, proposals, cur, memory, gt, scene, truth=None, images=None) -> dict[str, Any]:
@@ -226,6 +231,20 @@ class StereoMV2D(nn.Module):
         aux: dict[str, torch.Tensor] = {"boxes": boxes, "views": views, "p_mono": p_mono.detach(),
                                         "gt_index": gt_index, "identity": identity}
         extra_losses: dict[str, torch.Tensor] = {}
+        roi_heading = None
+        if self.roi_heading is not None:  # ours: the heading the RoI's appearance shows
+            roi_heading = self.roi_heading(rois["features"])
+            aux["roi_heading"] = roi_heading.detach()
+            labels = gt["labels"] if gt is not None else (truth or {}).get("labels")
+            g = gt_index.clamp(min=0)
+            if labels is not None:  # the RoIs of an object with a front and a back (diagnostics, the loss)
+                directed = (gt_index >= 0) & ~torch.isin(labels.to(boxes.device)[g], self.symmetric_labels) \
+                    if len(labels) else gt_index >= 0
+                aux["heading_directed"] = directed
+            if gt is not None:
+                extra_losses["loss_roi_heading"] = self.roi_heading_loss_weight * heading_loss(
+                    roi_heading, gt["yaws"].to(boxes)[g] if len(gt["yaws"]) else boxes.new_zeros(M),
+                    gt["centers"].to(boxes)[g] if len(gt["centers"]) else boxes.new_zeros(M, 3), rois["cam_to_ego"], directed)
         p_stereo, confidence, A, E = p_mono, torch.zeros(M, device=boxes.device), None, None
         # the matched previous RoI of each RoI, for the tracker's velocity (ours: model.track_velocity)
         history = torch.zeros(M, dtype=torch.bool, device=boxes.device)
@@ -325,12 +344,14 @@ class StereoMV2D(nn.Module):
         result: dict[str, Any] = {"aux": aux}
         if gt is not None:
             result["losses"] = self.loss(out.cls_logits, out.boxes, gt, flip_logits=out.flip_logits)
-            for name in ("loss_match", "loss_stereo_depth", "loss_gate"):  # ours (0 when switched off or without history)
+            for name in ("loss_match", "loss_stereo_depth", "loss_gate", "loss_roi_heading"):  # ours (0 when off / no history)
                 if name in extra_losses or self._uses_loss(name):
                     value = extra_losses.get(name, out.boxes.sum() * 0.0)
                     result["losses"][name] = value
                     result["losses"]["loss_3d"] = result["losses"]["loss_3d"] + value
         final = apply_heading_flip(out.boxes[-1].detach(), None if out.flip_logits is None else out.flip_logits[-1].detach())
+        if roi_heading is not None and self.query != "fixed":  # one query per RoI
+            final = resolve_direction(final, roi_heading.detach(), rois["cam_to_ego"])
         result["detections"] = postprocess(out.cls_logits[-1].detach(), final, self.max_boxes)
         decoded = BoxCoder.to_boxes(final)
         centres = decoded["centers"] if self.query != "fixed" else p_mono.detach()
@@ -362,7 +383,9 @@ class StereoMV2D(nn.Module):
 
     def _uses_loss(self, name: str) -> bool:
         weight = {"loss_match": self.matching_loss_weight, "loss_stereo_depth": self.stereo_depth_loss_weight,
-                  "loss_gate": self.gate_loss_weight}[name]
+                  "loss_gate": self.gate_loss_weight, "loss_roi_heading": self.roi_heading_loss_weight}[name]
+        if name == "loss_roi_heading":
+            return weight > 0
         return weight > 0 and self.uses_history and not (name == "loss_match" and self.oracle_matching)
 
     @staticmethod
