@@ -58,7 +58,11 @@ OUR_STEREO = {
 # A small CPU configuration for the synthetic world: ResNet-18 trained from scratch, 352x128, a narrow
 # 3D stage reading the stride-8 level (objects are a few pixels tall here; ResNet stage 4 is not built,
 # as nothing reads it with the oracle), and the oracle 2D detector (projected GT boxes, 5 % jitter, 5 %
-# drops), where a Faster R-CNN trained from scratch would not yet give usable proposals. Two choices
+# drops), where a Faster R-CNN trained from scratch would not yet give usable proposals. The released code's
+# 8-pixel minimum proposal side, at its 1408x512 input, is 2 pixels at this quarter-size input: at 8 pixels
+# here 58 % of the validation split's traffic cones, 36 % of its pedestrians and 32 % of its barriers could
+# never be proposed (measured: the warm start of the ablations, mAP 0.080 -> 0.128, cone AP 0.25 -> 0.45;
+# README, "Ablations"). Two choices
 # differ from the paper's protocol, both measured on this world (README, benchmark): nine scenes streamed
 # at once, interleaved one frame each in turn (`train.stream_scenes`, ours), where the released code streams
 # one scene per GPU across 8 GPUs: one process streaming one scene at a time sees 20 correlated frames in
@@ -94,6 +98,7 @@ _SYNTH_CPU = {
     "model.decoder_layers": 3,
     "model.pe_depth_bins": 32,
     "model.max_proposals_per_view": 30,
+    "model.min_proposal_size": 2.0,  # the released 8 px at 1408 px wide, scaled to 352
     "model.rpn_post_nms_top_n": 300,
     "model.box_batch_size_per_image": 64,
     "model.box_head_dims": 256,
