@@ -154,17 +154,25 @@ def allocentric_to_ego_yaw(boxes: torch.Tensor) -> torch.Tensor:
     the object's appearance shows; the cameras sit within 1.6 m of the origin) -> the ego-frame heading
     yaw = alpha + atan2(y, x), the ray's azimuth detached. A rotation: the L1 and the matching see the same code."""
     phi = torch.atan2(boxes[..., 1], boxes[..., 0]).detach()
-    s, c, sp, cp = boxes[..., 6], boxes[..., 7], phi.sin(), phi.cos()
-    return torch.cat([boxes[..., :6], torch.stack([s * cp + c * sp, c * cp - s * sp], dim=-1), boxes[..., 8:]], dim=-1)
+    return torch.cat([boxes[..., :6], rotate_heading(boxes[..., 6:8], phi), boxes[..., 8:]], dim=-1)
+
+
+def rotate_heading(sin_cos: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
+    """(..., 2) (sin a, cos a) and (...,) angles phi -> (sin (a + phi), cos (a + phi))."""
+    s, c, sp, cp = sin_cos[..., 0], sin_cos[..., 1], phi.sin(), phi.cos()
+    return torch.stack([s * cp + c * sp, c * cp - s * sp], dim=-1)
+
+
+def turn_heading(boxes: torch.Tensor, backwards: torch.Tensor) -> torch.Tensor:
+    """Decoded code (..., 10) with the heading turned by pi (sin and cos negated) where ``backwards`` (...,) holds."""
+    sign = torch.where(backwards, -1.0, 1.0).to(boxes)[..., None]
+    return torch.cat([boxes[..., :6], boxes[..., 6:8] * sign, boxes[..., 8:]], dim=-1)
 
 
 def apply_heading_flip(boxes: torch.Tensor, flip_logits: torch.Tensor | None) -> torch.Tensor:
-    """Ours (``model.heading_flip``): decoded code (..., 10) with the heading turned by pi (sin and cos negated)
-    where the direction classifier says the regressed one is backwards; unchanged without a classifier."""
-    if flip_logits is None:
-        return boxes
-    sign = torch.where(flip_logits > 0, -1.0, 1.0).to(boxes)[..., None]
-    return torch.cat([boxes[..., :6], boxes[..., 6:8] * sign, boxes[..., 8:]], dim=-1)
+    """Ours (``model.heading_flip``): decoded code (..., 10) with the heading turned by pi where the direction
+    classifier says the regressed one is backwards; unchanged without a classifier."""
+    return boxes if flip_logits is None else turn_heading(boxes, flip_logits > 0)
 
 
 class HungarianAssigner:

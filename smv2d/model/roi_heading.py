@@ -16,6 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from smv2d.model.head import rotate_heading, turn_heading
+
 SYMMETRIC_CLASSES = frozenset({"traffic_cone", "barrier", "construction_cone", "construction_barrel", "bollard"})
 """Classes without a front and a back (nuScenes' devkit scores no cone orientation and barriers modulo pi; AV2's
 cones, barrels, bollards): no heading target."""
@@ -54,8 +56,5 @@ def heading_loss(pred: torch.Tensor, yaws: torch.Tensor, centres: torch.Tensor, 
 def resolve_direction(boxes: torch.Tensor, pred: torch.Tensor, cam_to_ego: torch.Tensor) -> torch.Tensor:
     """Decoded code (M, 10) of the queries built from the M RoIs -> the same with (sin, cos) negated where the decoded
     heading is more than 90 degrees from the RoI's (its alpha turned into the ego frame at the decoded centre)."""
-    phi = ray_azimuth(boxes[:, :2], cam_to_ego)
-    s, c = pred[:, 0], pred[:, 1]
-    roi_yaw = torch.stack([s * phi.cos() + c * phi.sin(), c * phi.cos() - s * phi.sin()], dim=-1)  # alpha + phi
-    sign = torch.where((boxes[:, 6:8] * roi_yaw).sum(-1) < 0, -1.0, 1.0).to(boxes)[:, None]
-    return torch.cat([boxes[:, :6], boxes[:, 6:8] * sign, boxes[:, 8:]], dim=-1)
+    roi_yaw = rotate_heading(pred, ray_azimuth(boxes[:, :2], cam_to_ego))  # alpha + the ray's azimuth
+    return turn_heading(boxes, (boxes[:, 6:8] * roi_yaw).sum(-1) < 0)
