@@ -152,6 +152,9 @@ def _spec(tmp_path, body, name="mine"):
     ('claims = ["FPS: a > a"]\n[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n', r"claims: .*METRIC one of .*'mAP', 'NDS'"),
     ('claims = ["mAP: a = a"]\n[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n', r"claims: .*valid operators"),
     ('warm_start = "no"\n[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n', r"mine\.toml: warm_start: 'no': expected true"),
+    ('[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\nnoise = true\n[[rows]]\nlabel = "b"\nset = ["model.fusion=attn"]\n'
+     'noise = true\n', r"rows: noise = true on \['a', 'b'\]: at most one row"),
+    ('[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\nnoise = "yes"\n', r"row 1 \('a'\): base / noise must be true or false"),
 ])
 def test_bad_specs_name_the_file_and_row(tmp_path, body, message):
     with pytest.raises(ConfigError, match=message):
@@ -377,6 +380,29 @@ def test_reports_end_with_a_verdict_per_claim_and_the_index_summarises_them(tmp_
             results[r.key]["mAP"] = 0.0
     found = verdicts(spec, rows, results, seed_noise(rows, results, spec.metrics))
     assert found[1]["verdict"] == "undecided (the default row's seeds are identical: no noise measured)"
+
+
+def test_a_row_flagged_noise_measures_the_tables_noise_instead_of_the_default_row(tmp_path):
+    from smv2d.report.ablation import seed_noise, verdict_lines, verdicts, write_report
+
+    spec = load_spec("detector")
+    assert [r.label for r in spec.rows if r.measures_noise] == ["YOLOX 704x256"]
+    assert [r.label for r in load_spec("fusion").rows if r.measures_noise] == ["statistic-gating"]  # the default
+    rows = plan([spec], PROFILES["synthetic"], [], tmp_path)["detector"]
+    assert sorted(r.seed for r in rows if r.row.label == "YOLOX 704x256") == [0, 1, 2]
+    assert [r.seed for r in rows if r.row.is_base] == [0]  # the default row trains once
+    maps = {"YOLOX 704x256": {0: 1.0, 1: 2.0, 2: 3.0}, "YOLOX 1600x640": {0: 6.0}, "Faster-RCNN 1600x640": {0: 5.0}}
+    results = {r.key: {"mAP": maps[r.row.label][r.seed] / 100, "NDS": 0.1, "FPS": 1.0 + r.seed} for r in rows}
+    noise = seed_noise(rows, results, spec.metrics)
+    assert noise["mAP"] == pytest.approx(1.0)  # YOLOX 704x256's seeds 1, 2, 3
+    found = {v["claim"]: v for v in verdicts(spec, rows, results, noise)}
+    low = found["mAP: YOLOX 1600x640 > YOLOX 704x256"]
+    assert low["b"] == pytest.approx(2.0) and low["verdict"] == "reproduced" and low["base_seeds"] == 3  # 6 - 2 >= 2
+    assert found["mAP: Faster-RCNN 1600x640 >= YOLOX 1600x640"]["verdict"] == "undecided"  # 1 < 2 x 1
+    text = "\n".join(verdict_lines(list(found.values()), "YOLOX 704x256 row"))
+    assert "the YOLOX 704x256 row: mean of 3 seeds" in text and "default row" not in text
+    md = write_report(spec, rows, results, {"commit": "x", "profile": "synthetic: t"}, tmp_path)[0].read_text()
+    assert "Seed noise (the YOLOX 704x256 row trained with seeds 0, 1, 2" in md
 
 
 def test_probes_cross_their_knob_with_their_arms():

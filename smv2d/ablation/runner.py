@@ -73,7 +73,7 @@ class PlannedRow:
     row_diff: tuple[str, ...] = ()
     """What this row changes from the profile's starting config (the ablation itself)."""
     is_noise: bool = False
-    """An extra seed of the default row, run only to measure the seed noise."""
+    """An extra seed of the row that measures the noise (the default row unless the spec names another)."""
     needs: "PlannedRow | None" = None
     """The profile's warm start this row loads its frozen image stage from (run first); None: none."""
 
@@ -160,7 +160,7 @@ def plan(specs: list[AblationSpec], profile: Profile, overrides: list[str], work
         rows = []
         for row in spec.rows:
             cfg = apply_overrides(start, _scaled(row.overrides, profile.image_scale))
-            seeds = [cfg.train.seed] + ([s for s in profile.noise_seeds if s != cfg.train.seed] if row.is_base else [])
+            seeds = [cfg.train.seed] + ([s for s in profile.noise_seeds if s != cfg.train.seed] if row.measures_noise else [])
             for n, seed in enumerate(seeds):
                 seeded = apply_overrides(cfg, [f"train.seed={seed}"])
                 key = config_key(seeded)

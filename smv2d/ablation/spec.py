@@ -14,13 +14,14 @@ label, its ``set`` overrides (the same strings as ``--set``) and the paper's cel
     paper = { "Fusion Methods" = "avg-fusion", mAP = 38.2, NDS = 41.1 }
 
 ``base = true`` on a row marks the paper's default configuration (it may resolve to the base preset);
-every other row must change the config, and no two rows may resolve to the same config.
+every other row must change the config, and no two rows may resolve to the same config. ``noise = true`` on one
+row (ours) makes its seeds, not the base row's, measure the table's seed noise (e.g. a far cheaper row).
 """
 
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +35,7 @@ METRICS = ("mAP", "NDS", "Memory", "FPS")
 
 SPEC_KEYS = {"table", "title", "base", "metrics", "rows", "description", "claims", "warm_start"}
 CLAIM_OPERATORS = (">=", "<=", ">", "<")
-ROW_KEYS = {"label", "set", "paper", "base"}
+ROW_KEYS = {"label", "set", "paper", "base", "noise"}
 
 
 def ablations_dir() -> Path:
@@ -55,6 +56,9 @@ class SpecRow:
     """The paper's cells for this row (label columns and metrics), as printed in its table."""
     is_base: bool = False
     """The paper's default configuration (the gray / "ours" row)."""
+    measures_noise: bool = False
+    """Trained with the profile's noise seeds: its seeds' spread is the table's seed noise (the base row unless a
+    row of the spec says ``noise = true``)."""
 
 
 @dataclass(frozen=True)
@@ -178,7 +182,9 @@ def load_spec(name_or_path: str | Path) -> "AblationSpec | ProbeSpec":
             cfg = apply_overrides(base_cfg, r["set"])
         except ConfigError as e:
             _fail(path, where, str(e))
-        row = SpecRow(r["label"], tuple(r["set"]), paper, bool(r.get("base", False)))
+        if not isinstance(r.get("noise", False), bool) or not isinstance(r.get("base", False), bool):
+            _fail(path, where, "base / noise must be true or false")
+        row = SpecRow(r["label"], tuple(r["set"]), paper, bool(r.get("base", False)), bool(r.get("noise", False)))
         if cfg == base_cfg and not row.is_base:
             _fail(path, where, f"{list(row.overrides)} changes nothing from the base preset {raw['base']!r} "
                                "(mark the paper's default row with base = true)")
@@ -188,6 +194,11 @@ def load_spec(name_or_path: str | Path) -> "AblationSpec | ProbeSpec":
         rows.append(row)
     if not rows:
         _fail(path, "rows", "a spec needs at least one row")
+    flagged = [r.label for r in rows if r.measures_noise]
+    if len(flagged) > 1:
+        _fail(path, "rows", f"noise = true on {flagged}: at most one row measures the seed noise")
+    if not flagged:  # the paper's default row measures it
+        rows = [replace(r, measures_noise=r.is_base) for r in rows]
     claims = raw.get("claims", [])
     if not isinstance(claims, list) or not all(isinstance(c, str) for c in claims):
         _fail(path, "claims", f"{claims!r}: expected a list of \"METRIC: ROW OP ROW\" strings")
@@ -267,7 +278,7 @@ def _load_probe(path: Path, raw: dict[str, Any]) -> ProbeSpec:
             if cfg in seen:
                 _fail(path, f"arm {arm.label!r} at {knob} = {v}", f"resolves to the same config as {seen[cfg]!r}")
             seen[cfg] = label
-            rows.append(SpecRow(label, overrides, {}, v == default and i == 0))
+            rows.append(SpecRow(label, overrides, {}, v == default and i == 0, v == default and i == 0))
     return ProbeSpec(path.stem, path, raw["title"], raw["base"], tuple(raw["metrics"]), knob, tuple(values),
                      tuple(arms), tuple(gains), tuple(rows), raw.get("description", ""),
                      warm_start=raw.get("warm_start", True))

@@ -43,9 +43,10 @@ def measured_value(result: Mapping[str, Any] | None, metric: str) -> float:
 
 
 def seed_noise(rows: list[PlannedRow], results: Mapping[str, Mapping | None], metrics) -> dict[str, float]:
-    """The sample standard deviation of each metric over the base row's seeds (at least two): the +- the report
-    prints and the noise its verdicts compare differences with."""
-    base = [r for r in rows if r.row.is_base]
+    """The sample standard deviation of each metric over the seeds of the row that measures the noise (the base
+    row unless the spec names another; at least two seeds): the +- the report prints and the noise its verdicts
+    compare differences with."""
+    base = [r for r in rows if r.row.measures_noise]
     values = {m: [measured_value(results.get(r.key), m) for r in base] for m in metrics}
     return {m: statistics.stdev(v) for m, v in values.items() if len(v) > 1 and not any(math.isnan(x) for x in v)}
 
@@ -73,22 +74,23 @@ def verdict(claim: Claim, values: Mapping[str, float], noise: float | None) -> d
 
 def verdicts(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[str, Mapping | None],
              noise: Mapping[str, float]) -> list[dict[str, Any]]:
-    """One verdict per claim of the spec, from the rows' measured values and the base row's seed noise. A row's
-    value is its run's (seed 0, as in the table); the base row's is the mean of its seeds where several were
-    trained (one seed's luck would otherwise decide every claim that involves it)."""
+    """One verdict per claim of the spec, from the rows' measured values and the seed noise. A row's value is its
+    run's (seed 0, as in the table); the noise row's is the mean of its seeds where several were trained (one
+    seed's luck would otherwise decide every claim that involves it)."""
     out = []
     for claim in spec.claims:
         values = {r.row.label: measured_value(results.get(r.key), claim.metric) for r in rows if not r.is_noise}
-        seeds = [measured_value(results.get(r.key), claim.metric) for r in rows if r.row.is_base]
+        seeds = [measured_value(results.get(r.key), claim.metric) for r in rows if r.row.measures_noise]
         seeds = [v for v in seeds if not math.isnan(v)]
-        base = next((r.row.label for r in rows if r.row.is_base and not r.is_noise), None)
+        base = next((r.row.label for r in rows if r.row.measures_noise and not r.is_noise), None)
         if base is not None and len(seeds) > 1:
             values[base] = statistics.fmean(seeds)
         spread = noise.get(claim.metric)
         found = verdict(claim, values, None if spread == 0 else spread)
         if spread == 0 and found["verdict"] != "not measured":  # e.g. every seed at mAP 0: a floor, not a noise
-            found["verdict"] = "undecided (the default row's seeds are identical: no noise measured)"
+            found["verdict"] = f"undecided (the {noise_row_name(rows)}'s seeds are identical: no noise measured)"
         found["base_seeds"] = len(seeds) if base in (claim.better, claim.worse) and len(seeds) > 1 else 1
+        found["noise_row"] = base
         out.append(found)
     return out
 
@@ -210,8 +212,8 @@ def write_report(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[st
     lines += ["## Table", "", _markdown(frame), ""]
     lines += [MEASURED_HOW[m] for m in spec.metrics if m in MEASURED_HOW] + ([""] if set(spec.metrics) & set(MEASURED_HOW) else [])
     if noise:
-        seeds = sorted({r.seed for r in rows if r.row.is_base})
-        lines += [f"Seed noise (the default row trained with seeds {', '.join(map(str, seeds))}; sample standard "
+        seeds = sorted({r.seed for r in rows if r.row.measures_noise})
+        lines += [f"Seed noise (the {noise_row_name(rows)} trained with seeds {', '.join(map(str, seeds))}; sample standard "
                   "deviation): " + ", ".join(f"{m} +-{v:.2f}" for m, v in noise.items())
                   + ". Differences between rows smaller than twice this are not meaningful.", ""]
     else:
@@ -222,23 +224,29 @@ def write_report(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[st
                   f"{table.title} ({spec.name}), profile {profile}: bars = ours (seed noise as error bars), "
                   "diamonds = paper (nuScenes val)", noise)
     lines += [f"![{table.title}](figures/{figure.name})", ""]
-    lines += verdict_lines(verdicts(spec, rows, results, noise))
+    lines += verdict_lines(verdicts(spec, rows, results, noise), noise_row_name(rows))
     md = atomic_write_text(out_dir / f"{spec.name}.md", "\n".join(lines))
     csv = atomic_write_text(out_dir / f"{spec.name}.csv", csv_frame(spec, rows, results, str(provenance.get("profile"))).to_csv(index=False))
     return md, csv, figure
 
 
-def verdict_lines(found: list[dict[str, Any]]) -> list[str]:
+def noise_row_name(rows: list[PlannedRow]) -> str:
+    """How a report names the row whose seeds measure the noise: "default row" where it is the paper's default."""
+    row = next((r.row for r in rows if r.row.measures_noise), None)
+    return "default row" if row is None or row.is_base else f"{row.label} row"
+
+
+def verdict_lines(found: list[dict[str, Any]], noise_row: str = "default row") -> list[str]:
     """The report's closing section: one line per claimed ordering, with the numbers it was decided on."""
     if not found:
         return []
     lines = ["## Verdicts on the paper's orderings", "",
              f"reproduced / reversed: the two rows differ by at least {VERDICT_NOISE_FACTOR:g}x the seed noise (standard "
-             "deviation of the default row) in the claimed / the opposite direction; undecided: by less. The default "
-             "row's value is the mean of its seeds (marked), the other rows' their one run.", ""]
+             f"deviation of the {noise_row}) in the claimed / the opposite direction; undecided: by less. The "
+             f"{noise_row}'s value is the mean of its seeds (marked), the other rows' their one run.", ""]
     for v in found:
         noise = "not measured" if v["noise"] is None else f"{v['noise']:.2f}"
-        mean = f"; the default row: mean of {v['base_seeds']} seeds" if v.get("base_seeds", 1) > 1 else ""
+        mean = f"; the {noise_row}: mean of {v['base_seeds']} seeds" if v.get("base_seeds", 1) > 1 else ""
         lines.append(f"- {v['claim']}: **{v['verdict']}** ({v['a']:.2f} vs {v['b']:.2f}, difference {v['difference']:.2f}, "
                      f"noise {noise}{mean})")
     return lines + [""]
