@@ -200,6 +200,20 @@ def test_smoke_profile_all_tables_then_cached(tmp_path, capsys):
     assert log.count("$ smv2d train") == 2 and "trained 4 iterations" in log  # resumed: nothing retrained
 
 
+def test_rows_start_longest_first_by_the_reports_measured_times(tmp_path):
+    from smv2d.ablation.runner import longest_first, recorded_wall_times
+
+    rows = plan([load_spec("region")], PROFILES["synthetic"], [], tmp_path)["region"]
+    centre, entire = (next(r for r in rows if r.row.label == label and not r.is_noise) for label in ("RoI center", "entire RoI"))
+    pd.DataFrame({"key": [centre.key, entire.key], "wall_s": [428.0, 384.0]}).to_csv(tmp_path / "region.csv", index=False)
+    (tmp_path / "notes.csv").write_text("a,b\n1,2\n")  # a csv of something else is ignored
+    expected = recorded_wall_times(tmp_path)
+    assert expected == {centre.key: 428.0, entire.key: 384.0}
+    order = longest_first(rows, expected)
+    assert [r.key for r in order][-2:] == [centre.key, entire.key]  # unknown (the noise seeds) first, then 428 s, 384 s
+    assert longest_first(rows, {}) == rows  # nothing measured: the plan's order
+
+
 def test_the_reports_index_is_ordered_by_the_papers_table_numbers(tmp_path):
     from smv2d.report.ablation import INDEX_BEGIN, INDEX_END, update_index
 

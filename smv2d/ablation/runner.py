@@ -14,6 +14,7 @@ import dataclasses
 import fcntl
 import hashlib
 import json
+import math
 import os
 import queue
 import shlex
@@ -289,10 +290,31 @@ def _run_row(row: PlannedRow, device: str, threads: int, gpu: int | None = None)
     return seconds
 
 
+def recorded_wall_times(report_dir: Path) -> dict[str, float]:
+    """Row key -> its measured wall time (s), from the reports' csv files (``key`` and ``wall_s`` columns)."""
+    found: dict[str, float] = {}
+    for path in sorted(Path(report_dir).glob("*.csv")):
+        try:
+            frame = pd.read_csv(path, usecols=lambda c: c in ("key", "wall_s"))
+        except (ValueError, OSError, pd.errors.ParserError):
+            continue
+        if {"key", "wall_s"} <= set(frame.columns):
+            found.update({str(k): float(w) for k, w in zip(frame["key"], frame["wall_s"]) if pd.notna(w)})
+    return found
+
+
+def longest_first(rows: list[PlannedRow], expected: dict[str, float]) -> list[PlannedRow]:
+    """The rows in the order they start: those whose time is unknown first (in plan order), then the longest
+    measured first, so that with several jobs no long row starts last and runs alone at the end."""
+    return sorted(rows, key=lambda r: -expected.get(r.key, math.inf))
+
+
 def run(plans: dict[str, list[PlannedRow]], jobs: int = 1, device: str = "auto",
-        on_update: Callable[[str, PlannedRow, str], None] | None = None) -> list[AblationError]:
-    """Run every unfinished row once (rows shared between specs run once), ``jobs`` at a time; returns the
-    failures (the other rows still run)."""
+        on_update: Callable[[str, PlannedRow, str], None] | None = None,
+        expected: dict[str, float] | None = None) -> list[AblationError]:
+    """Run every unfinished row once (rows shared between specs run once), ``jobs`` at a time, longest first by
+    ``expected`` (row key -> seconds, e.g. ``recorded_wall_times``); returns the failures (the other rows still
+    run)."""
     unique = all_runs(plans)
     _STOPPING.clear()
     notify = on_update or (lambda *a: None)
@@ -300,7 +322,7 @@ def run(plans: dict[str, list[PlannedRow]], jobs: int = 1, device: str = "auto",
         if is_finished(r):
             notify("cached", r, "")
     warm = [r for r in unique.values() if r.spec == WARM_START and not is_finished(r)]
-    todo = [r for r in unique.values() if r.spec != WARM_START and not is_finished(r)]
+    todo = longest_first([r for r in unique.values() if r.spec != WARM_START and not is_finished(r)], expected or {})
     threads = max(1, (os.cpu_count() or 1) // max(1, jobs))
     warm_threads = max(1, (os.cpu_count() or 1) // max(1, min(jobs, len(warm))))  # they run before the rows, alone
     failures: list[AblationError] = []
