@@ -54,6 +54,7 @@ def evaluate(
     config: Optional[str] = typer.Option(None, "--config", help="Preset or .toml the checkpoint's model must match (with --results: whose [data] and [eval] sections are used)."),
     overrides: Optional[List[str]] = SetOption,
     device: str = typer.Option("cpu", help="cpu or cuda."),
+    stored_features: bool = typer.Option(False, "--stored-features", help="Ours (speed): a checkpoint with a frozen image stage and model.feature_cache_dir reads / writes its features there, as in training (the same detections; FPS not measured). What smv2d ablate does for the rows of tables without an FPS column."),
 ) -> None:
     """Evaluate a checkpoint (or score a results file) with the official nuScenes / AV2 evaluators."""
     from smv2d.config import apply_overrides, from_dict
@@ -78,7 +79,8 @@ def evaluate(
     own = [] if config else list(overrides or [])
     data = apply_overrides(cfg, [*own, *_data_overrides(dataset, dataroot, version)]).data
     requested = resolve_config(config, overrides) if config else None
-    result = run(checkpoint, data, split, out, requested=requested, device=device, report=report, overrides=own)
+    result = run(checkpoint, data, split, out, requested=requested, device=device, report=report, overrides=own,
+                 stored_features=stored_features)
     print_metrics(result["row"], result["per_class"], console)
     print_summary(result["diagnostics"], console)
     console.print(f"results, metrics_summary.json, metrics.md and metrics.csv in {result['out_dir']}")

@@ -18,7 +18,7 @@ from smv2d.config import PRESETS, apply_overrides, dump
 from smv2d.engine.checkpoint import load_checkpoint
 from smv2d.engine.evaluate import evaluate, load_model
 from smv2d.engine.train import Trainer, TrainingError
-from smv2d.errors import CheckpointError, DataError
+from smv2d.errors import CheckpointError, ConfigError, DataError
 
 TINY = ["model.fpn_channels=32", "model.embed_dims=32", "model.num_heads=2", "model.ffn_dims=64",
         "model.decoder_layers=1", "model.pe_depth_bins=8", "data.image_size=128x64", "model.max_proposals_per_view=10",
@@ -332,6 +332,27 @@ def test_eval_streams_scenes_and_reports_prior_depth_errors(nuscenes_world, tmp_
                       overrides=["model.motion_velocity=oracle"])
     assert oracle["provenance"]["overrides"] == "model.motion_velocity=oracle"
     assert "overrides" not in result["provenance"]
+
+
+def test_eval_with_stored_features_gives_the_same_detections_without_fps(nuscenes_world, tmp_path):
+    """smv2d eval --stored-features (ours): a frozen image stage's features read from its store, as in training."""
+    cfg = tiny(nuscenes_world, "nuscenes", "train.max_iters=2")
+    Trainer(cfg, tmp_path / "plain", progress=False).run()
+    with pytest.raises(ConfigError, match="--stored-features .*model.freeze_image_stage=False"):
+        evaluate(tmp_path / "plain" / "latest.pth", out_dir=tmp_path / "x", progress=False, stored_features=True)
+    frozen = apply_overrides(cfg, [f"model.pretrained={tmp_path / 'plain' / 'latest.pth'}", "model.freeze_image_stage=true",
+                                   f"model.feature_cache_dir={tmp_path / 'features'}"])
+    Trainer(frozen, tmp_path / "w", progress=False).run()
+    full = evaluate(tmp_path / "w" / "latest.pth", out_dir=tmp_path / "full", progress=False)
+    trained = len(list((tmp_path / "features").rglob("*.pt")))  # the training samples the two iterations saw
+    first = evaluate(tmp_path / "w" / "latest.pth", out_dir=tmp_path / "first", progress=False, stored_features=True)
+    added = len(list((tmp_path / "features").rglob("*.pt"))) - trained
+    assert trained > 0 and added == full["provenance"]["samples"]  # every validation sample, once
+    again = evaluate(tmp_path / "w" / "latest.pth", out_dir=tmp_path / "again", progress=False, stored_features=True)
+    results = [json.loads((tmp_path / d / "results_nusc.json").read_text())["results"] for d in ("full", "first", "again")]
+    assert results[0] == results[1] == results[2]  # written, then read back: the same detections as the full pass
+    assert full["row"]["FPS"] > 0 and all(r["row"]["FPS"] != r["row"]["FPS"] for r in (first, again))  # nan
+    assert "FPS not measured" in again["provenance"]["image_stage"] and "image_stage" not in full["provenance"]
 
 
 def test_checkpoints_are_written_once_pruned_and_a_full_disk_is_a_clear_error(nuscenes_world, tmp_path, monkeypatch):

@@ -77,6 +77,9 @@ class PlannedRow:
     """An extra seed of the row that measures the noise (the default row unless the spec names another)."""
     needs: "PlannedRow | None" = None
     """The profile's warm start this row loads its frozen image stage from (run first); None: none."""
+    stored_features: bool = False
+    """Ours (speed): its evaluation reads the warm start's stored features (``smv2d eval --stored-features``): a row
+    on the warm start whose tables have no FPS column."""
 
     def train_command(self, device: str = "auto") -> list[str]:
         return ["smv2d", "train", self.preset, *sum((["--set", o] for o in self.overrides), []),
@@ -84,7 +87,7 @@ class PlannedRow:
 
     def eval_command(self, device: str = "cpu") -> list[str]:
         return ["smv2d", "eval", "--checkpoint", str(self.work_dir / "latest.pth"),
-                "--out", str(self.work_dir / "eval"), "--device", device]
+                "--out", str(self.work_dir / "eval"), "--device", device, *(["--stored-features"] if self.stored_features else [])]
 
     def shell(self, train_device: str = "auto", eval_device: str = "cpu") -> str:
         return f"{shlex.join(self.train_command(train_device))} && {shlex.join(self.eval_command(eval_device))}"
@@ -169,7 +172,8 @@ def plan(specs: list[AblationSpec], profile: Profile, overrides: list[str], work
                 row_diff = tuple(o for o in config_diff(start, seeded) if not o.startswith("name="))
                 rows.append(PlannedRow(spec.name, row, seed, seeded, preset,
                                        tuple(config_diff(get_preset(preset), seeded)), key, work_root / key, row_diff,
-                                       is_noise=n > 0, needs=warm))
+                                       is_noise=n > 0, needs=warm,
+                                       stored_features=warm is not None and "FPS" not in spec.metrics))
         out[spec.name] = rows
     return out
 
@@ -183,7 +187,9 @@ def all_runs(plans: dict[str, list[PlannedRow]]) -> dict[str, PlannedRow]:
                 unique.setdefault(r.needs.key, r.needs)
     for rows in plans.values():
         for r in rows:
-            unique.setdefault(r.key, r)
+            found = unique.setdefault(r.key, r)
+            if found.stored_features and not r.stored_features:  # a table that reports its FPS runs it too
+                unique[r.key] = dataclasses.replace(found, stored_features=False)
     return unique
 
 

@@ -25,7 +25,7 @@ from smv2d.data.loader import SceneOrderedSampler, TorchDataset, collate
 from smv2d.engine import diagnostics
 from smv2d.engine.checkpoint import git_commit, load_checkpoint
 from smv2d.data.classes import CLASS_NAMES
-from smv2d.errors import CheckpointError, DataError
+from smv2d.errors import CheckpointError, ConfigError, DataError
 from smv2d.model.build import build_model
 from smv2d.utils.tensors import to_device
 from smv2d.utils.io import atomic_write_text
@@ -157,8 +157,18 @@ def stream(model, dataset: TorchDataset, order: Sequence[int], device: str = "cp
 
 def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str | None = None,
              out_dir: str | Path | None = None, requested: ExperimentConfig | None = None, device: str = "cpu",
-             progress: bool = True, report: bool = False, overrides: Sequence[str] = ()) -> dict[str, Any]:
+             progress: bool = True, report: bool = False, overrides: Sequence[str] = (),
+             stored_features: bool = False) -> dict[str, Any]:
+    """``stored_features`` (ours, speed): a frozen image stage's features are read from (and written to) its
+    ``model.feature_cache_dir`` store, as in training: the same detections, several times faster where many runs
+    evaluate one frozen image stage (the ablations' warm start); FPS is then not measured (nan)."""
     model, cfg, ckpt = load_model(checkpoint, requested, device, overrides)
+    if stored_features:
+        if not (cfg.model.freeze_image_stage and cfg.model.feature_cache_dir):
+            raise ConfigError(f"{checkpoint}: --stored-features reads a frozen image stage's features from its store, "
+                              f"but this checkpoint has model.freeze_image_stage={cfg.model.freeze_image_stage}, "
+                              f"model.feature_cache_dir={cfg.model.feature_cache_dir!r} (both needed: true and a folder)")
+        model.stored_features_at_eval = True
     data = data or cfg.data
     check_same_classes(cfg.data.dataset, data.dataset, checkpoint)
     if data.image_size != cfg.data.image_size:
@@ -182,7 +192,7 @@ def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str 
         items.append((source.frame(source.entries[i][1]), det))
         aux = {k: (v.cpu() if torch.is_tensor(v) else v) for k, v in out["aux"][0].items()}
         records.append(diagnostics.roi_records(aux, item, i))
-    fps = len(order) / seconds if seconds > 0 else float("nan")
+    fps = len(order) / seconds if seconds > 0 and not stored_features else float("nan")
 
     summary, row = official_scores(fmt, source, items, out_dir, cfg.eval)
     row["FPS"] = fps
@@ -203,6 +213,8 @@ def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str 
         "commit": git_commit(), "trained_at_commit": ckpt.get("commit", "unknown"),
         "device": device if device != "cpu" else f"cpu ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)",
         "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "samples": len(order), "fps": round(fps, 2),
+        **({"image_stage": "features read from model.feature_cache_dir (--stored-features): FPS not measured"}
+           if stored_features else {}),
         "method": f"StereoMV2D-{cfg.model.decoder_frames} ({cfg.model.query} queries)",
         "img_size": "x".join(map(str, cfg.data.image_size)), "backbone": cfg.model.backbone,
         "frames": "1" if cfg.model.query in ("fixed", "mono") and cfg.model.decoder_frames == "S" else "2",

@@ -80,6 +80,7 @@ class StereoMV2D(nn.Module):
         self.feature_cache = ByteBudgetLRU(feature_cache_mb, lambda f: sum(t.nbytes for t in f.values())) \
             if feature_cache_mb > 0 else None
         self.feature_store = feature_store  # ours (speed): a FeatureStore shared between runs, or None
+        self.stored_features_at_eval = False  # ours (speed): evaluation reads / writes the store too (no FPS then)
 
     def train(self, mode: bool = True) -> "StereoMV2D":
         super().train(mode)
@@ -90,7 +91,8 @@ class StereoMV2D(nn.Module):
     def image_features(self, current: dict[str, Any]) -> dict[str, torch.Tensor]:
         """Backbone + FPN on every view of the batch: (B*N, C, h, w) per level. A frozen image stage runs without
         gradient, and in training once per sample: kept in RAM with ``feature_cache_mb`` (keyed by sample token and
-        image size) and on disk, shared between runs, with a ``feature_store`` (``model.feature_cache_dir``)."""
+        image size) and on disk, shared between runs, with a ``feature_store`` (``model.feature_cache_dir``); at
+        evaluation only with ``stored_features_at_eval`` (``smv2d eval --stored-features``)."""
         images = current["images"]
 
         def run() -> dict[str, torch.Tensor]:
@@ -99,7 +101,8 @@ class StereoMV2D(nn.Module):
         if not self.freeze_image_stage:
             return run()
         with torch.no_grad():
-            if not self.training or (self.feature_cache is None and self.feature_store is None):
+            if (not self.training and not self.stored_features_at_eval) or \
+                    (self.feature_cache is None and self.feature_store is None):
                 return run()  # evaluation sees each sample once, and its FPS counts the image stage
             if self.feature_store is not None:
                 self.feature_store.bind(self.backbone)  # once: the frozen weights name the store's folder
