@@ -51,7 +51,7 @@ PROFILES: dict[str, Profile] = {p.name: p for p in (
             None, ("train.epochs=24",)),
     Profile("synthetic", "CPU: the default synthetic world, the synth-cpu network at 1/4 of the paper's sizes; one "
                          "shared warm start (1260 iterations) whose image stage every row loads frozen, then 720 "
-                         "iterations per row; three seeds of the base row measure the noise",
+                         "iterations per row; three seeds of the base row (or of a spec's noise = true row) measure the noise",
             "synth-cpu", ("data.dataset=synth", "train.max_iters=720", "train.warmup_iters=100",
                           "train.log_interval=20", "train.checkpoint_interval=200", "train.keep_checkpoints=1",
                           _ALL_LEVELS),
