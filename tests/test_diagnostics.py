@@ -192,3 +192,20 @@ def test_the_roi_heading_diagnostic_on_a_hand_made_frame():
     assert s["roi_heading"]["median_error_rad"] == pytest.approx(0.3, abs=1e-4)
     assert headline(s)["roi_heading_front_back"] == pytest.approx(2 / 3, abs=1e-4)
     assert "roi_heading" not in summarise(roi_records(_frame()[0], item, 0))
+
+
+def test_the_proposal_link_on_a_hand_made_frame():
+    """Two views: view 0 has three GT boxes (one 1 px tall, under the 2-px rule) and two proposals, one on a GT box
+    (IoU 0.81) and one on nothing; view 1 has one GT box and no proposal."""
+    from smv2d.engine.diagnostics import proposal_counts, proposal_summary
+
+    gt = [torch.tensor([[0.0, 0, 10, 10], [20, 20, 30, 30], [40, 40, 50, 41]]), torch.tensor([[5.0, 5, 15, 15]])]
+    aux = {"boxes": torch.tensor([[0.0, 0, 9, 9], [60, 60, 70, 70]]), "views": torch.tensor([0, 0])}
+    counts = proposal_counts(aux, {"boxes2d": gt}, min_size=2.0)
+    assert counts == dict(views=2, proposals=2, proposals_on_gt=1, gt=4, gt_found=1, gt_min_size=3, gt_min_size_found=1)
+    moved = {"boxes": torch.tensor([[0.0, 0, 9, 9]]) + 3, "views": torch.tensor([0])}  # IoU 0.29: not found
+    summary = proposal_summary([counts, proposal_counts(moved, {"boxes2d": gt}, min_size=2.0)])
+    assert summary == {"per_view_mean": 0.75, "gt_boxes": 8, "recall_iou50": 0.125, "recall_iou50_min_size": 0.1667,
+                       "precision_iou50": 0.3333}
+    assert headline({"proposals": summary})["proposal_recall"] == 0.125
+    assert proposal_summary([]) == {}

@@ -326,6 +326,8 @@ def test_eval_streams_scenes_and_reports_prior_depth_errors(nuscenes_world, tmp_
     assert 0 <= row["matching_top1"] <= 1
     summary = json.loads((result["out_dir"] / "metrics_summary.json").read_text())
     assert {"matching_top1_accuracy", "depth_errors_m", "gate"} <= set(summary["diagnostics"])
+    proposals = summary["diagnostics"]["proposals"]  # the oracle detector: every GT box the size rule allows, jittered
+    assert proposals["recall_iou50_min_size"] >= 0.9 and row["proposal_recall"] == proposals["recall_iou50"]
     assert result["provenance"]["samples"] == 8 and result["provenance"]["detector"] == "oracle"
     # a test-time oracle (ours) on the same weights: --set reaches the model, and the provenance says so
     oracle = evaluate(tmp_path / "w" / "latest.pth", out_dir=tmp_path / "oracle", progress=False,

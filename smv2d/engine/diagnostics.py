@@ -1,4 +1,4 @@
-"""Diagnostics of the temporal-stereo chain (matching -> prior -> window -> stereo depth -> gate), measured
+"""Diagnostics of the temporal-stereo chain ((2D proposals ->) matching -> prior -> window -> stereo depth -> gate), measured
 against ground truth on the RoIs that overlap a GT box (IoU >= 0.5, same view; identities from the GT
 track ids, see ``smv2d.model.supervision``).
 
@@ -17,6 +17,7 @@ import numpy as np
 import pandas as pd
 import torch
 from scipy.stats import rankdata
+from torchvision.ops import box_iou
 
 from smv2d.model.geometry import camera_depth
 from smv2d.model.roi_heading import ray_azimuth
@@ -71,6 +72,49 @@ def roi_records(aux: dict[str, Any], item: dict[str, Any], sample: int) -> pd.Da
             disp = (aux["centre"][rows, :2] - aux["matched_centre"][rows, :2]).double() / aux["dt"][rows, None].double()
             out.update(disp_vx=disp[:, 0].numpy(), disp_vy=disp[:, 1].numpy())
     return pd.DataFrame(out)
+
+
+PROPOSAL_IOU = 0.5
+"""A GT 2D box counts as found when a proposal of its view overlaps it at this IoU."""
+
+
+def proposal_counts(aux: dict[str, Any], item: dict[str, Any], min_size: float) -> dict[str, int]:
+    """The chain's first link on one frame: the 2D proposals the 3D stage received (``aux`` boxes / views, at
+    evaluation no GT added) against the frame's GT 2D boxes (the loader item's, per view). Counts, summed over the
+    split by ``proposal_summary``; ``min_size``: the proposal rule's minimum box side (``model.min_proposal_size``),
+    GT boxes under it cannot be found by any detector."""
+    counts = dict(views=0, proposals=0, proposals_on_gt=0, gt=0, gt_found=0, gt_min_size=0, gt_min_size_found=0)
+    for v, gt in enumerate(item["boxes2d"]):
+        props = aux["boxes"][aux["views"] == v].double()
+        gt = gt.double()
+        counts["views"] += 1
+        counts["proposals"] += len(props)
+        counts["gt"] += len(gt)
+        if len(gt) == 0:
+            continue
+        big = (gt[:, 2:] - gt[:, :2]).min(dim=1).values >= min_size
+        counts["gt_min_size"] += int(big.sum())
+        if len(props) == 0:
+            continue
+        iou = box_iou(gt, props)
+        found = iou.max(dim=1).values >= PROPOSAL_IOU
+        counts["gt_found"] += int(found.sum())
+        counts["gt_min_size_found"] += int((found & big).sum())
+        counts["proposals_on_gt"] += int((iou.max(dim=0).values >= PROPOSAL_IOU).sum())
+    return counts
+
+
+def proposal_summary(counts: list[dict[str, int]]) -> dict[str, Any]:
+    """The ``proposals`` section of the diagnostics: recall of the GT 2D boxes (all, and those the size rule
+    allows), the share of proposals on a GT box, and proposals per view."""
+    total = {k: sum(c[k] for c in counts) for k in (counts[0] if counts else {})}
+    if not total or not total["views"]:
+        return {}
+    ratio = lambda a, b: float(total[a] / total[b]) if total[b] else None  # noqa: E731
+    out = {"per_view_mean": total["proposals"] / total["views"], "gt_boxes": total["gt"],
+           "recall_iou50": ratio("gt_found", "gt"), "recall_iou50_min_size": ratio("gt_min_size_found", "gt_min_size"),
+           "precision_iou50": ratio("proposals_on_gt", "proposals")}
+    return {k: _round(v) for k, v in out.items()}
 
 
 def auc(scores: np.ndarray, positive: np.ndarray) -> float | None:
@@ -202,7 +246,7 @@ def _round(v: Any, digits: int = 4) -> Any:
 def _scalars(summary: dict[str, Any]) -> dict[str, Any]:
     """The summary's scalars, its sections' flattened as ``section.name``."""
     scalars = {k: v for k, v in summary.items() if not isinstance(v, (dict, list))}
-    for section in ("gate", "velocity", "roi_heading"):
+    for section in ("proposals", "gate", "velocity", "roi_heading"):
         scalars.update({f"{section}.{k}": v for k, v in (summary.get(section) or {}).items()})
     return scalars
 
@@ -214,7 +258,9 @@ def markdown(summary: dict[str, Any]) -> list[str]:
     lines = ["## Temporal-stereo diagnostics", "",
              "RoIs overlapping a GT box (IoU >= 0.5, same view); identities from the GT track ids. Depths are "
              "camera depths of the object centre; errors in metres. \"Correct history\": the object was among "
-             "the previous RoIs, the top-1 match is that object and the RoI was given history.", ""]
+             "the previous RoIs, the top-1 match is that object and the RoI was given history. `proposals.*`: the 2D "
+             "proposals the 3D stage received against all GT 2D boxes of the frame (found: IoU >= 0.5 in the same "
+             "view; `min_size`: the boxes the proposal size rule allows).", ""]
     scalars = _scalars(summary)
     lines += [_markdown(_frame({"Diagnostic": list(scalars), "Value": list(scalars.values())})), ""]
     if summary.get("depth_errors_m"):
@@ -251,7 +297,8 @@ def headline(summary: dict[str, Any]) -> dict[str, Any]:
     """The few diagnostics that go into the flat metrics row (metrics.csv, ablation tables)."""
     table = {r["subset"]: r for r in summary.get("depth_errors_m", [])}
     allr, good = table.get("all RoIs", {}), table.get("correct history", {})
-    return {"matching_top1": summary.get("matching_top1_accuracy"),
+    return {"proposal_recall": (summary.get("proposals") or {}).get("recall_iou50"),
+            "matching_top1": summary.get("matching_top1_accuracy"),
             "median_depth_err_mono": allr.get("median mono"), "median_depth_err_fused": allr.get("median fused"),
             "median_depth_err_final": allr.get("median final"),
             "median_depth_err_mono_correct_history": good.get("median mono"),

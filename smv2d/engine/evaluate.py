@@ -183,7 +183,7 @@ def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str 
     order = list(SceneOrderedSampler(source.scene_indices(), shuffle=False))
     items, seconds = [], 0.0
     torch.manual_seed(0)  # the oracles' noise (model.oracle_prior_noise, oracle_velocity_noise) is the same every run
-    records = []
+    records, proposals = [], []
     for i, item, out, dt in stream(model, dataset, order, device, f"eval {split}", progress):
         seconds += dt
         det = out["detections"][0]
@@ -192,13 +192,14 @@ def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str 
         items.append((source.frame(source.entries[i][1]), det))
         aux = {k: (v.cpu() if torch.is_tensor(v) else v) for k, v in out["aux"][0].items()}
         records.append(diagnostics.roi_records(aux, item, i))
+        proposals.append(diagnostics.proposal_counts(aux, item, cfg.model.min_proposal_size))
     fps = len(order) / seconds if seconds > 0 and not stored_features else float("nan")
 
     summary, row = official_scores(fmt, source, items, out_dir, cfg.eval)
     row["FPS"] = fps
     table = pd.concat([r for r in records if not r.empty], ignore_index=True) if any(not r.empty for r in records) \
         else pd.DataFrame()
-    diag = diagnostics.summarise(table)
+    diag = {**diagnostics.summarise(table), "proposals": diagnostics.proposal_summary(proposals)}
     if summary.get("mAOE_mod_pi") is not None:  # ours, nuScenes: beside the devkit's mAOE
         diag["mAOE_mod_pi"] = round(float(summary["mAOE_mod_pi"]), 4)
     row.update(diagnostics.headline(diag))
