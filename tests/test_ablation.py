@@ -65,9 +65,9 @@ def test_profiles_scale_rows_and_keep_them_distinct():
     assert scale_image_size("704x256", 0.25) == "192x64" and scale_image_size("1600x640", 0.25) == "416x160"
     assert scale_image_size("1600x640", 1.0) == "1600x640"
     plans = plan([load_spec("detector")], PROFILES["synthetic"], [], Path("w"))["detector"]
-    assert [r.cfg.data.image_size for r in plans] == [(192, 64), (416, 160), (416, 160), (416, 160), (416, 160)]
+    assert [r.cfg.data.image_size for r in plans] == [(192, 64), (192, 64), (192, 64), (416, 160), (416, 160)]
     assert {r.cfg.train.max_iters for r in plans} == {720}
-    assert [r.seed for r in plans] == [0, 0, 0, 1, 2] and plans[-1].is_noise and plans[-2].is_noise
+    assert [r.seed for r in plans] == [0, 1, 2, 0, 0] and plans[1].is_noise and plans[2].is_noise  # YOLOX 704x256's
     assert len({r.key for r in plans}) == 5
     paper = plan([load_spec("detector")], PROFILES["paper"], [], Path("w"))["detector"]
     assert [r.cfg.data.image_size for r in paper] == [(704, 256), (1600, 640), (1600, 640)]
