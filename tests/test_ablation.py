@@ -213,6 +213,14 @@ def test_rows_start_longest_first_by_the_reports_measured_times(tmp_path):
     assert [r.key for r in order][-2:] == [centre.key, entire.key]  # unknown (the noise seeds) first, then 428 s, 384 s
     assert longest_first(rows, {}) == rows  # nothing measured: the plan's order
 
+    # A changed profile gives every row a new key: the same spec / row / seed's time orders it instead.
+    pd.DataFrame({"key": ["old1", "old2"], "wall_s": [100.0, 900.0], "ablation": ["region", "region"],
+                  "row": ["RoI center", "entire RoI"], "seed": [0, 0]}).to_csv(tmp_path / "region.csv", index=False)
+    by_label = recorded_wall_times(tmp_path)
+    assert by_label["region/entire RoI/seed0"] == 900.0 and by_label["old1"] == 100.0
+    order = longest_first(rows, by_label)
+    assert [r.key for r in order][-2:] == [entire.key, centre.key]
+
 
 def test_the_reports_index_is_ordered_by_the_papers_table_numbers(tmp_path):
     from smv2d.report.ablation import INDEX_BEGIN, INDEX_END, update_index

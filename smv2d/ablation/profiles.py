@@ -46,15 +46,21 @@ _TINY = ("model.fpn_channels=32", "model.embed_dims=32", "model.num_heads=2", "m
 # tables, Table VIII's included.
 _ALL_LEVELS = "model.fpn_strides=[8, 16, 32]"
 
+# Ours (speed): no dropout in the CPU profile's decoder. PyTorch's CPU attention takes its unfused path when the
+# attention weights have dropout: 7.0x slower (1500 x 5280 queries x keys, 1 thread, forward + backward), and a
+# fixed-1500 training iteration 1.9x slower (0.22 against 0.41 it/s, one thread). It changes every row's result,
+# the warm start's too; the paper's 0.1 stays the default of `model.dropout`.
+_NO_DROPOUT = "model.dropout=0.0"
+
 PROFILES: dict[str, Profile] = {p.name: p for p in (
     Profile("paper", "the paper's ablation protocol: nuScenes, R50, 1408x512, S-config, 24 epochs (GPUs)",
             None, ("train.epochs=24",)),
     Profile("synthetic", "CPU: the default synthetic world, the synth-cpu network at 1/4 of the paper's sizes; one "
                          "shared warm start (1260 iterations) whose image stage every row loads frozen, then 720 "
-                         "iterations per row; three seeds of the base row (or of a spec's noise = true row) measure the noise",
+                         "iterations per row, no attention dropout (speed); three seeds of the base row (or of a spec's noise = true row) measure the noise",
             "synth-cpu", ("data.dataset=synth", "train.max_iters=720", "train.warmup_iters=100",
                           "train.log_interval=20", "train.checkpoint_interval=200", "train.keep_checkpoints=1",
-                          _ALL_LEVELS),
+                          _ALL_LEVELS, _NO_DROPOUT),
             image_scale=0.25, noise_seeds=(0, 1, 2),
             warm_start=("train.max_iters=1260", "train.warmup_iters=100", "train.checkpoint_interval=500")),
     Profile("smoke", "CI: the small synthetic world, a tiny network, a few iterations per row (numbers mean nothing)",

@@ -296,23 +296,41 @@ def _run_row(row: PlannedRow, device: str, threads: int, gpu: int | None = None)
     return seconds
 
 
+def row_label_key(spec: str, label: str, seed: int) -> str:
+    """The name a row's wall time is also recorded under: after a change of the profile every row key is new, while
+    the rows' relative times mostly hold."""
+    return f"{spec}/{label}/seed{seed}"
+
+
 def recorded_wall_times(report_dir: Path) -> dict[str, float]:
-    """Row key -> its measured wall time (s), from the reports' csv files (``key`` and ``wall_s`` columns)."""
+    """Row key -> its measured wall time (s), from the reports' csv files (``key`` and ``wall_s`` columns); also
+    under ``row_label_key`` (``ablation``, ``row`` and ``seed`` columns), the fallback for a row whose key is new."""
     found: dict[str, float] = {}
+    by_label: dict[str, float] = {}
     for path in sorted(Path(report_dir).glob("*.csv")):
         try:
-            frame = pd.read_csv(path, usecols=lambda c: c in ("key", "wall_s"))
+            frame = pd.read_csv(path, usecols=lambda c: c in ("key", "wall_s", "ablation", "row", "seed"))
         except (ValueError, OSError, pd.errors.ParserError):
             continue
-        if {"key", "wall_s"} <= set(frame.columns):
-            found.update({str(k): float(w) for k, w in zip(frame["key"], frame["wall_s"]) if pd.notna(w)})
-    return found
+        if not {"key", "wall_s"} <= set(frame.columns):
+            continue
+        timed = frame[frame["wall_s"].notna()]
+        found.update({str(k): float(w) for k, w in zip(timed["key"], timed["wall_s"])})
+        if {"ablation", "row", "seed"} <= set(frame.columns):
+            for spec, label, seed, w in zip(timed["ablation"], timed["row"], timed["seed"], timed["wall_s"]):
+                if pd.notna(seed):
+                    by_label.setdefault(row_label_key(str(spec), str(label), int(seed)), float(w))
+    return {**by_label, **found}
 
 
 def longest_first(rows: list[PlannedRow], expected: dict[str, float]) -> list[PlannedRow]:
     """The rows in the order they start: those whose time is unknown first (in plan order), then the longest
-    measured first, so that with several jobs no long row starts last and runs alone at the end."""
-    return sorted(rows, key=lambda r: -expected.get(r.key, math.inf))
+    measured first, so that with several jobs no long row starts last and runs alone at the end. A row's time is
+    its key's, else that of the same spec, row label and seed (``row_label_key``)."""
+    def expected_s(r: PlannedRow) -> float:
+        return expected.get(r.key, expected.get(row_label_key(r.spec, r.row.label, r.seed), math.inf))
+
+    return sorted(rows, key=lambda r: -expected_s(r))
 
 
 def run(plans: dict[str, list[PlannedRow]], jobs: int = 1, device: str = "auto",
