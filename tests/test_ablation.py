@@ -2,6 +2,7 @@
 cluster can run, bad specs, and the smoke profile end to end (all five tables, cached on a rerun)."""
 
 import dataclasses
+import json
 import shlex
 import shutil
 import signal
@@ -185,7 +186,13 @@ def test_smoke_profile_all_tables_then_cached(tmp_path, capsys):
         assert (reports / "figures" / f"ablation_{name}.png").stat().st_size > 10_000
         assert f"({name}.md)" in (reports / "README.md").read_text()
     assert (pd.read_csv(reports / "region.csv")["ours_Memory"] > 100).all()
-    assert (pd.read_csv(reports / "detector.csv")["ours_FPS"] > 0).all()
+    detector = pd.read_csv(reports / "detector.csv")
+    assert (detector["ours_FPS"] > 0).all()
+    # Ours: the FPS column is each row timed again alone once every row had run; the eval's FPS is kept beside it
+    assert (detector["FPS_concurrent"] > 0).all() and (detector["ours_FPS"] != detector["FPS_concurrent"]).all()
+    assert "FPS_concurrent" not in pd.read_csv(reports / "query.csv").columns  # tables without FPS: not timed
+    timed = [json.loads(p.read_text()) for p in work.glob("*/fps_alone.json")]
+    assert len(timed) == len(load_spec("detector").rows) and all(t["frames"] == 2 for t in timed)
 
     events = []
     row_dir = next(p for p in work.iterdir() if p.is_dir())

@@ -16,7 +16,7 @@ from rich.table import Table
 from smv2d.ablation.profiles import get_profile
 from smv2d.utils.io import check_writable
 from smv2d.ablation.runner import (AblationError, all_runs, dry_run_lines, plan, read_result, recorded_wall_times, run,
-                                   write_row_configs)
+                                   time_fps_alone, write_row_configs)
 from smv2d.ablation.spec import ProbeSpec, ablations_dir, load_specs
 from smv2d.engine.checkpoint import git_commit
 from smv2d.report.ablation import seed_noise, table_frame, update_index, verdicts, write_report
@@ -66,6 +66,8 @@ def ablate(name: str, profile_name: str = "synthetic", overrides: list[str] | No
             # the rows' times as the committed reports measured them (then this invocation's report dir's)
             expected = {**recorded_wall_times(ablations_dir().parent / "reports"), **recorded_wall_times(report_dir)}
             failures = run(plans, jobs, device, on_update, expected)
+            time_fps_alone([r for s in specs if "FPS" in getattr(s, "metrics", ()) for r in plans[s.name]],
+                           profile.fps_frames, device, on_update)
 
     results = {r.key: read_result(r) for rows in plans.values() for r in rows}
     command = "smv2d " + shlex.join(sys.argv[1:]) if Path(sys.argv[0]).name == "smv2d" else f"smv2d ablate {name} --profile {profile.name}"

@@ -29,6 +29,9 @@ class Profile:
     ones): the rows then train only the 3D stage, on the same features, as the paper's rows start from one
     pretrained backbone. None: every row trains its own image
     stage from scratch."""
+    fps_frames: int = 30
+    """Ours (measurement): validation frames over which each row of a table with an FPS column is timed again once
+    every row has run, with nothing else running (``runner.time_fps_alone``); 0: the evaluation's FPS only."""
 
 
 WARM_START_CACHE_MB = 1024
@@ -67,7 +70,7 @@ PROFILES: dict[str, Profile] = {p.name: p for p in (
             "synth-cpu", ("data.dataset=synth", "data.synth_world=small", *_TINY, _ALL_LEVELS, "train.max_iters=4",
                           "train.warmup_iters=2", "train.log_interval=1", "train.checkpoint_interval=4",
                           "train.keep_checkpoints=1", "data.num_workers=0"),
-            image_scale=0.25, warm_start=("train.max_iters=4",)),
+            image_scale=0.25, warm_start=("train.max_iters=4",), fps_frames=2),
 )}
 
 

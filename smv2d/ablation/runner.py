@@ -241,7 +241,33 @@ def read_result(row: PlannedRow) -> dict[str, Any] | None:
     timing = row.work_dir / "ablate_row.json"
     if timing.is_file():
         measured.update(json.loads(timing.read_text()))
+    alone = row.work_dir / FPS_ALONE
+    if alone.is_file():  # the FPS column is the measurement alone; the eval's (other rows running) is kept beside it
+        measured["FPS_concurrent"] = measured.get("FPS", float("nan"))
+        measured["FPS"] = float(json.loads(alone.read_text())["fps"])
     return measured
+
+
+FPS_ALONE = "fps_alone.json"
+
+
+def time_fps_alone(rows: Iterable[PlannedRow], frames: int, device: str = "auto",
+                   notify: Callable[[str, PlannedRow, str], None] | None = None) -> None:
+    """Ours (measurement): once every row has run, the FPS of each finished row given here (those of tables with an
+    FPS column) measured again with nothing else running, over ``frames`` validation frames (``time_frames``),
+    into ``<row>/fps_alone.json``: with ``--jobs N`` a row's own evaluation shares the machine with N - 1 other rows.
+    A row already timed is not timed again; ``frames`` 0: nothing measured."""
+    from smv2d.engine.evaluate import time_frames
+
+    notify = notify or (lambda *a: None)
+    for r in {r.key: r for r in rows}.values():
+        path = r.work_dir / FPS_ALONE
+        if frames <= 0 or not is_finished(r) or path.is_file() or _STOPPING.is_set():
+            continue
+        notify("start", r, "FPS alone")
+        result = time_frames(r.work_dir / "latest.pth", frames, device="cuda" if device == "cuda" else "cpu")
+        atomic_write_text(path, json.dumps(result))
+        notify("timed", r, f"{result['fps']:.2f} FPS alone ({result['frames']} frames, {result['threads']} threads)")
 
 
 @contextlib.contextmanager

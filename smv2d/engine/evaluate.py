@@ -227,6 +227,22 @@ def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str 
 
 
 
+def time_frames(checkpoint: str | Path, frames: int = 30, warmup: int = 3, device: str = "cpu") -> dict[str, Any]:
+    """Frames per second of the full pipeline as ``evaluate`` measures it (forward passes only, batch 1, memory
+    streamed), over the validation split's first ``warmup + frames`` frames in scene order, the first ``warmup``
+    not timed: meant to run with nothing else on the machine (ours: the ablations' FPS pass)."""
+    model, cfg, _ = load_model(checkpoint, None, device, ())
+    source = build_dataset(cfg.data, cfg.data.val_split, False)
+    order = list(SceneOrderedSampler(source.scene_indices(), shuffle=False))[:warmup + frames]
+    if len(order) <= warmup:
+        raise ConfigError(f"{checkpoint}: split {cfg.data.val_split!r} has {len(order)} samples, fewer than "
+                          f"warmup + 1 = {warmup + 1}; lower the warm-up")
+    seconds = [dt for _, _, _, dt in stream(model, TorchDataset(source, cfg.data.image_size, cfg.data.crop_bottom),
+                                            order, device, "time frames", False)][warmup:]
+    return {"fps": len(seconds) / sum(seconds), "frames": len(seconds), "warmup": warmup, "device": device,
+            "threads": torch.get_num_threads()}
+
+
 def evaluate_results(results: str | Path, cfg: ExperimentConfig, split: str | None = None,
                      out_dir: str | Path | None = None, progress: bool = True, report: bool = False) -> dict[str, Any]:
     """Score an external results file (a nuScenes results JSON or an AV2 detections feather, e.g. another

@@ -22,7 +22,10 @@ UNITS = {"Memory": " MiB", "FPS": ""}
 MEASURED_HOW = {
     "Memory": "Memory (ours) is the peak memory of the row's training process in MiB: CUDA max allocated on a GPU, "
               "the process's peak RSS on a CPU (so it includes the data pipeline and the weights).",
-    "FPS": "FPS (ours) is the evaluation's frames per second of the full pipeline (batch 1, the eval device).",
+    "FPS": "FPS (ours) is the evaluation's frames per second of the full pipeline (batch 1, the eval device); where "
+           "the csv has `FPS_concurrent`, FPS was measured again once every row had run, alone on the machine, over "
+           "the profile's `fps_frames` validation frames, and `FPS_concurrent` is the evaluation's own (other rows "
+           "running).",
 }
 INDEX_BEGIN, INDEX_END = "<!-- ablations:begin -->", "<!-- ablations:end -->"
 
