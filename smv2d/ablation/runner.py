@@ -228,6 +228,10 @@ def is_finished(row: PlannedRow) -> bool:
     return (row.work_dir / "eval" / "metrics.csv").is_file()
 
 
+FPS_ALONE = "fps_alone.json"
+"""A row's FPS measured alone (``time_fps_alone``), beside its work dir's eval."""
+
+
 def read_result(row: PlannedRow) -> dict[str, Any] | None:
     """The measured values of a finished row: the eval's metrics row, peak training memory and timing."""
     if not is_finished(row):
@@ -248,7 +252,9 @@ def read_result(row: PlannedRow) -> dict[str, Any] | None:
     return measured
 
 
-FPS_ALONE = "fps_alone.json"
+def eval_device(device: str) -> str:
+    """A row's evaluation runs on the GPU only when one was asked for by name; ``auto`` evaluates on the CPU."""
+    return "cuda" if device == "cuda" else "cpu"
 
 
 def time_fps_alone(rows: Iterable[PlannedRow], frames: int, device: str = "auto",
@@ -259,13 +265,15 @@ def time_fps_alone(rows: Iterable[PlannedRow], frames: int, device: str = "auto"
     A row already timed is not timed again; ``frames`` 0: nothing measured."""
     from smv2d.engine.evaluate import time_frames
 
+    if frames <= 0:
+        return
     notify = notify or (lambda *a: None)
     for r in {r.key: r for r in rows}.values():
         path = r.work_dir / FPS_ALONE
-        if frames <= 0 or not is_finished(r) or path.is_file() or _STOPPING.is_set():
+        if not is_finished(r) or path.is_file() or _STOPPING.is_set():
             continue
         notify("start", r, "FPS alone")
-        result = time_frames(r.work_dir / "latest.pth", frames, device="cuda" if device == "cuda" else "cpu")
+        result = time_frames(r.work_dir / "latest.pth", frames, device=eval_device(device))
         atomic_write_text(path, json.dumps(result))
         notify("timed", r, f"{result['fps']:.2f} FPS alone ({result['frames']} frames, {result['threads']} threads)")
 
@@ -300,7 +308,7 @@ def _run_row(row: PlannedRow, device: str, threads: int, gpu: int | None = None)
     start = time.perf_counter()
     exe = [sys.executable, "-m", "smv2d.cli.app"]
     with open(log, "a") as f:
-        for cmd in (row.train_command(device), row.eval_command("cuda" if device == "cuda" else "cpu")):
+        for cmd in (row.train_command(device), row.eval_command(eval_device(device))):
             if _STOPPING.is_set():
                 raise AblationError(f"row {row.row.label!r} of {row.spec} interrupted before {cmd[1]} (log: {log})")
             f.write(f"$ {shlex.join(cmd)}\n")
