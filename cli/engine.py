@@ -104,7 +104,8 @@ def ablate(
     """Run an ablation (paper Tables IV-VIII): train + evaluate each row (cached), write reports/<name>.md/.csv."""
     from smv2d.ablation.ablate import ablate as run
 
-    check_device(device)
+    if not (print_commands or dry_run):  # printed commands run elsewhere (a cluster's GPUs): no check here
+        check_device(device)
     run(name, profile, [*_data_overrides(dataset, dataroot, version), *(overrides or [])], work_dir, report_dir, jobs,
         device, dry_run, print_commands, collect, console)
 

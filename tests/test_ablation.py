@@ -13,7 +13,7 @@ import pytest
 
 from smv2d.ablation.ablate import ablate
 from smv2d.ablation.profiles import PROFILES, scale_image_size
-from smv2d.ablation.runner import all_runs, config_key, plan
+from smv2d.ablation.runner import all_runs, config_key, eval_device, plan
 from smv2d.ablation.spec import available, load_spec
 from smv2d.cli.app import main
 from smv2d.config import apply_overrides, get_preset
@@ -122,6 +122,16 @@ def test_printed_commands_rebuild_each_rows_config(profile, capsys):
         key = config_key(cfg)
         assert key in by_key and cfg == by_key[key].cfg
         assert argv[argv.index("--work-dir") + 1].endswith(key)
+
+
+@pytest.mark.parametrize("device,expected", [("cuda", "cuda"), ("auto", "cpu"), ("cpu", "cpu")])
+def test_printed_commands_evaluate_where_the_runner_would(device, expected, capsys):
+    code, out, _ = run_cli(["ablate", "query", "--profile", "smoke", "--print-commands", "--device", device], capsys)
+    assert code == 0
+    for line in (line for line in out.splitlines() if line.strip()):
+        train, evaluate = (shlex.split(part) for part in line.split(" && "))
+        assert train[train.index("--device") + 1] == device
+        assert evaluate[evaluate.index("--device") + 1] == expected == eval_device(device)
 
 
 def test_row_keys_ignore_the_name_the_bookkeeping_and_defaults():

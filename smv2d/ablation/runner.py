@@ -89,8 +89,9 @@ class PlannedRow:
         return ["smv2d", "eval", "--checkpoint", str(self.work_dir / "latest.pth"),
                 "--out", str(self.work_dir / "eval"), "--device", device, *(["--stored-features"] if self.stored_features else [])]
 
-    def shell(self, train_device: str = "auto", eval_device: str = "cpu") -> str:
-        return f"{shlex.join(self.train_command(train_device))} && {shlex.join(self.eval_command(eval_device))}"
+    def shell(self, train_device: str = "auto") -> str:
+        """The row's train && eval command line; the eval's device follows ``eval_device`` (as the runner's)."""
+        return f"{shlex.join(self.train_command(train_device))} && {shlex.join(self.eval_command(eval_device(train_device)))}"
 
 
 def config_key(cfg: ExperimentConfig) -> str:
