@@ -209,3 +209,48 @@ def test_the_proposal_link_on_a_hand_made_frame():
                        "precision_iou50": 0.3333}
     assert headline({"proposals": summary})["proposal_recall"] == 0.125
     assert proposal_summary([]) == {}
+
+
+def test_the_ideal_two_view_sweep_gets_static_objects_right_and_moving_ones_as_their_motion_fakes():
+    """A camera looking left (ego y) at an object abeam at D = 12 m; the ego drove b = 4 m forward (ego x).
+    Static: the sweep finds D. Moving forward by m metres over the frame: the previous view is that of a static
+    object at D b / (b - m) (m = 2: 24 m; m = -4, towards the ego's rear: 6 m)."""
+    from smv2d.engine.two_view import static_world_depth
+
+    D, b = 12.0, 4.0
+    origin, axis, target = np.zeros((3, 3)), np.tile([0.0, 1.0, 0.0], (3, 1)), np.tile([0.0, D, 0.0], (3, 1))
+    previous_origin = np.tile([-b, 0.0, 0.0], (3, 1))
+    previous_target = np.array([[0.0, D, 0.0], [-2.0, D, 0.0], [4.0, D, 0.0]])
+    depth = static_world_depth(origin, axis, target, previous_origin, previous_target)
+    np.testing.assert_allclose(depth, [D, D * b / (b - 2.0), D * b / (b + 4.0)], rtol=3e-3)
+    # an object that keeps pace with the ego shows no parallax: the sweep runs to its farthest hypothesis
+    pace = static_world_depth(origin[:1], axis[:1], target[:1], previous_origin[:1], np.array([[-b, D, 0.0]]))
+    assert pace[0] > 100.0
+
+
+def test_two_view_depth_joins_the_diagnostics_rois_to_the_world(nuscenes_world):
+    """On the small synthetic world (exact GT): a static RoI's ideal two-view depth is its GT depth; the
+    baseline alignment is NaN at rest and in [0, 1] for moving objects."""
+    from smv2d.engine.two_view import add_two_view_depth
+    from smv2d.data.nuscenes_dataset import NuScenesDataset
+    from smv2d.model.geometry import camera_depth
+    from smv2d.model.supervision import identity_hash
+
+    dataset = NuScenesDataset(nuscenes_world, "v1.0-synth", "synth_val")
+    rows = []
+    for i in range(1, min(len(dataset), 4)):
+        sample = dataset[i]
+        gt = sample.gt
+        for v, (boxes, index) in enumerate(zip(gt.boxes2d, gt.boxes2d_index)):
+            for g in index:
+                c2e = torch.as_tensor(sample.current.cameras[v].cam_to_ego, dtype=torch.float64)
+                depth = float(camera_depth(torch.as_tensor(gt.centers[g][None], dtype=torch.float64), c2e[None])[0])
+                rows.append({"sample": i, "camera": v, "identity": identity_hash(gt.instance_ids[g]),
+                             "gt_depth": depth, "moving": bool(np.hypot(*gt.velocities[g]) > 0.5), "history": True})
+    out = add_two_view_depth(pd.DataFrame(rows), dataset)
+    known = out.dropna(subset=["depth_two_view"])
+    static = known[~known["moving"]]
+    assert len(static) > 5 and len(known[known["moving"]]) > 0
+    np.testing.assert_allclose(static["depth_two_view"], static["gt_depth"], rtol=5e-3)
+    assert static["motion_along_baseline"].isna().all()
+    assert known[known["moving"]]["motion_along_baseline"].between(0, 1).all()
