@@ -456,6 +456,25 @@ def test_probes_cross_their_knob_with_their_arms():
     assert 0.0 in ego.values  # a parked ego: no temporal baseline
 
 
+def test_probe_gain_verdicts_decide_at_twice_the_noise_of_a_difference():
+    from smv2d.report.probe import gain_verdicts
+
+    spec = load_spec("probe_moving")
+    frame = pd.DataFrame({"world_moving_fraction": spec.values})
+    for m in spec.metrics:
+        frame[f"{m} gain mixed - mono"] = [4.0, 3.0, 1.0, -0.5, -1.2]
+        frame[f"{m} gain mixed, ego-only warp - mono"] = [0.5, 0.5, 0.5, 0.5, 0.5]
+    lines = gain_verdicts(spec, frame, {"mAP": 0.4})  # a gain's bar: 2 x sqrt2 x 0.4 = 1.13
+    by = {line.split(": **")[0]: line.split("**")[1] for line in lines if "**" in line}
+    assert by["- mAP, mixed - mono at world_moving_fraction = 0.0"] == "positive"
+    assert by["- mAP, mixed - mono at world_moving_fraction = 0.75"] == "within the noise"
+    assert by["- mAP, mixed - mono at world_moving_fraction = 1.0"] == "negative"
+    assert by["- mAP, mixed - mono from world_moving_fraction = 0.0 to 1.0"] == "falls"
+    assert by["- mAP, mixed, ego-only warp - mono from world_moving_fraction = 0.0 to 1.0"] \
+        == "within the noise"
+    assert "- NDS, mixed - mono: no seed noise measured, no verdict" in lines
+
+
 @pytest.mark.parametrize("values, gains, extra, message", [
     ("[0.0, 4.0]", "mixed - mono", "", r"values: .*must include the base preset's data.world_ego_speed = 8.0"),
     ("[8.0]", "mixed - mono", "", r"values: .*at least two values"),
@@ -487,5 +506,10 @@ def test_probe_ego_speed_smoke_writes_its_report(tmp_path, capsys):
     assert (worlds == 1).all() and csv["dataset"].nunique() == 4  # both arms on one world per speed, a world per speed
     assert (reports / "figures" / "probe_ego_speed.png").stat().st_size > 10_000
     assert (csv[csv["value"] == 0.0]["NDS"] > 0).all()  # the parked ego still sees objects
+    verdicts = md.split("## Verdicts on the gains", 1)[1].split("##", 1)[0]
+    per_value = [line for line in verdicts.splitlines() if " at world_ego_speed = " in line]
+    assert len(per_value) == 2 * 4  # mAP and NDS, one gain, four speeds
+    assert all(any(w in line for w in ("**positive**", "**negative**", "**within the noise**")) for line in per_value)
+    assert sum("from world_ego_speed = 0.0 to 12.0" in line for line in verdicts.splitlines()) == 2
     index = (reports / "README.md").read_text()
     assert "[Probe (ours): Stereo gain" in index

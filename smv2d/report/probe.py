@@ -12,7 +12,8 @@ import pandas as pd
 
 from smv2d.ablation.runner import PlannedRow
 from smv2d.ablation.spec import ProbeSpec
-from smv2d.report.ablation import PERCENT, description_lines, measured_value, provenance_lines, save_figure, seed_noise, timing_lines
+from smv2d.report.ablation import (PERCENT, VERDICT_NOISE_FACTOR, description_lines, measured_value, provenance_lines,
+                                   save_figure, seed_noise, timing_lines)
 from smv2d.report.metrics import _markdown
 from smv2d.utils.io import atomic_write_text
 
@@ -53,6 +54,32 @@ def probe_frame(spec: ProbeSpec, rows: list[PlannedRow], results: Mapping[str, M
                 rec[f"depth err. stereo / mono (m), {label}"] = f"{stereo:.2f} / {mono:.2f}"
         records.append(rec)
     return pd.DataFrame(records)
+
+
+def gain_verdicts(spec: ProbeSpec, frame: pd.DataFrame, noise: Mapping[str, float]) -> list[str]:
+    """One line per knob value and gain: above / below zero, or within the noise (a gain is a difference of two
+    runs: its noise is sqrt(2) x the seed std, decided at VERDICT_NOISE_FACTOR times that); and per gain the trend
+    from the knob's first value to its last (a difference of two gains: 2 x the seed std)."""
+    knob = spec.knob.split(".")[-1]
+    lines = []
+    for m in spec.metrics:
+        std = noise.get(m)
+        for a, b in spec.gains:
+            column = f"{m} gain {a} - {b}"
+            if std is None:
+                lines.append(f"- {m}, {a} - {b}: no seed noise measured, no verdict")
+                continue
+            for value, gain in zip(frame[knob], frame[column]):
+                bar = VERDICT_NOISE_FACTOR * math.sqrt(2) * std
+                word = "within the noise" if math.isnan(gain) or abs(gain) < bar else ("positive" if gain > 0 else "negative")
+                lines.append(f"- {m}, {a} - {b} at {knob} = {value}: **{word}** ({gain:+.2f}, twice its noise {bar:.2f})")
+            first, last = frame[column].iloc[0], frame[column].iloc[-1]
+            bar = VERDICT_NOISE_FACTOR * 2 * std
+            change = last - first
+            word = "within the noise" if math.isnan(change) or abs(change) < bar else ("rises" if change > 0 else "falls")
+            lines.append(f"- {m}, {a} - {b} from {knob} = {frame[knob].iloc[0]} to {frame[knob].iloc[-1]}: "
+                         f"**{word}** ({first:+.2f} -> {last:+.2f}, change {change:+.2f}, twice its noise {bar:.2f})")
+    return lines
 
 
 def plot_probe(spec: ProbeSpec, rows: list[PlannedRow], results: Mapping[str, Mapping | None], path: Path, title: str,
@@ -117,6 +144,9 @@ def write_probe_report(spec: ProbeSpec, rows: list[PlannedRow], results: Mapping
     figure = plot_probe(spec, rows, results, out_dir / "figures" / f"{spec.name}.png",
                         f"{spec.name}, profile {profile}: gains against {spec.knob}", noise)
     lines += [f"![{spec.name}](figures/{figure.name})", ""]
+    lines += ["## Verdicts on the gains", "",
+              "Ours (no claim of the paper): each gain against zero, and its change across the knob, decided where it "
+              "exceeds twice its noise.", "", *gain_verdicts(spec, frame, noise), ""]
     lines += timing_lines(rows, results)
     records = []
     for r in rows:
