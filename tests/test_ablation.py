@@ -513,3 +513,6 @@ def test_probe_ego_speed_smoke_writes_its_report(tmp_path, capsys):
     assert sum("from world_ego_speed = 0.0 to 12.0" in line for line in verdicts.splitlines()) == 2
     index = (reports / "README.md").read_text()
     assert "[Probe (ours): Stereo gain" in index
+    ablate("probe_ego_speed", "smoke", work_dir=work, report_dir=reports, collect=True, progress=False)  # no training
+    rebuilt = (reports / "probe_ego_speed.md").read_text()
+    assert "--collect: rebuilt from finished rows" in rebuilt and rebuilt.count("**positive**") == md.count("**positive**")

@@ -73,7 +73,8 @@ def ablate(name: str, profile_name: str = "synthetic", overrides: list[str] | No
     command = "smv2d " + shlex.join(sys.argv[1:]) if Path(sys.argv[0]).name == "smv2d" else f"smv2d ablate {name} --profile {profile.name}"
     provenance = {"commit": git_commit(), "command": command, "profile": f"{profile.name}: {profile.description}",
                   "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-                  "wall time of this invocation (min)": round((time.perf_counter() - start) / 60, 2),
+                  "wall time of this invocation (min)": ("- (--collect: rebuilt from finished rows; their times below)"
+                                                         if collect else round((time.perf_counter() - start) / 60, 2)),
                   "work dir": str(work_root)}
     written = []
     for spec in specs:
