@@ -39,13 +39,20 @@ def _median(values: pd.Series) -> float:
     return float(values.median()) if len(values) else float("nan")
 
 
+def eval_dir(run: Path) -> Path | None:
+    """The run's evaluation: ``eval/`` (ablation rows) or ``eval_<split>/`` (``smv2d eval``'s default)."""
+    found = [d for d in [run / "eval", *sorted(run.glob("eval_*"))] if (d / "diagnostics.csv").is_file()]
+    return found[0] if found else None
+
+
 def run_row(label: str, run: Path) -> tuple[dict, pd.DataFrame]:
     from smv2d.config.io import load
     from smv2d.data.factory import build_dataset
     from smv2d.engine.two_view import add_two_view_depth
 
     cfg = load(run / "config.toml")
-    diagnostics = pd.read_csv(run / "eval" / "diagnostics.csv")
+    evaluation = eval_dir(run)
+    diagnostics = pd.read_csv(evaluation / "diagnostics.csv")
     rois = add_two_view_depth(diagnostics, build_dataset(cfg.data, cfg.data.val_split, progress=False))
     rois = rois[rois["correct_match"].astype(str) == "True"].dropna(subset=["depth_two_view"])
     err = {k: (rois[f"depth_{k}"] - rois["gt_depth"]).abs() for k in ("mono", "stereo", "two_view")}
@@ -65,7 +72,17 @@ def run_row(label: str, run: Path) -> tuple[dict, pd.DataFrame]:
     row["moving: ideal sweep worse than mono"] = round(float((err["two_view"][moving] > err["mono"][moving]).mean()), 3)
     row["moving: rank corr. stereo vs ideal-sweep error"] = round(
         float(err["stereo"][moving].rank().corr(err["two_view"][moving].rank())), 3)
-    metrics = pd.read_csv(run / "eval" / "metrics.csv").iloc[0]
+    # static objects: how closely the sweep's depth follows the GT inside the window (log-position in [0, 1])
+    static = rois[~moving]
+    lo, hi = np.log(static["window_lo"]), np.log(static["window_hi"])
+    gt_at, stereo_at = (np.log(static["gt_depth"]) - lo) / (hi - lo), (np.log(static["depth_stereo"]) - lo) / (hi - lo)
+    inside = (gt_at >= 0) & (gt_at <= 1)
+    slope = np.polyfit(gt_at[inside], stereo_at[inside], 1)[0] if inside.sum() > 2 else float("nan")
+    row["static: GT inside the window"] = round(float(inside.mean()), 3)
+    row["static, GT inside: median stereo error (m)"] = round(_median(err["stereo"][~moving][inside]), 3)
+    row["static, GT inside: slope of stereo on GT position"] = round(float(slope), 3)
+    row["static, GT inside: corr. stereo / GT position"] = round(float(np.corrcoef(gt_at[inside], stereo_at[inside])[0, 1]), 3)
+    metrics = pd.read_csv(evaluation / "metrics.csv").iloc[0]
     row.update({k: metrics.get(k, "") for k in ("dataset", "split", "preset", "detector", "trained_at_commit")})
     rois = rois.assign(run=label, err_mono=err["mono"], err_stereo=err["stereo"], err_two_view=err["two_view"])
     return row, rois
@@ -105,10 +122,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", action="append", default=[], help="LABEL=RUN_DIR (repeatable); default: Table IV's mixed seeds")
     parser.add_argument("--report-dir", type=Path, default=Path("reports"))
     args = parser.parse_args(argv)
-    runs = dict(r.split("=", 1) for r in args.runs) if args.runs else default_runs()
+    runs = dict(r.rsplit("=", 1) for r in args.runs) if args.runs else default_runs()  # a label may hold "="
     for label, run in runs.items():
-        if not (Path(run) / "eval" / "diagnostics.csv").is_file():
-            print(f"{run}: no eval/diagnostics.csv (run `smv2d eval` on it first)", file=sys.stderr)
+        if eval_dir(Path(run)) is None:
+            print(f"{run}: no eval/ or eval_<split>/ with a diagnostics.csv (run `smv2d eval` on it first)", file=sys.stderr)
             return 2
     rows, frames = zip(*(run_row(label, Path(run)) for label, run in runs.items()))
     table = pd.DataFrame(rows)
@@ -132,6 +149,9 @@ def main(argv: list[str] | None = None) -> int:
                 "median two_view moving (m)", "stereo / mono (as measured)", "stereo / mono, moving at their mono depth",
                 "stereo / mono, moving at the ideal sweep", "moving: ideal sweep worse than mono",
                 "moving: rank corr. stereo vs ideal-sweep error"]
+    static_columns = ["run", "median mono static (m)", "median stereo static (m)", "median two_view static (m)",
+                      "static: GT inside the window", "static, GT inside: median stereo error (m)",
+                      "static, GT inside: slope of stereo on GT position", "static, GT inside: corr. stereo / GT position"]
     lines = [f"# {title}", "",
              "Not a table of the paper. For each run's RoIs with a correct history, the depth an ideal static-world "
              "temporal-stereo sweep picks: the GT centres in both frames (a perfect match and a perfect matching "
@@ -142,9 +162,13 @@ def main(argv: list[str] | None = None) -> int:
              "(median stereo error over median mono error, correct history, target <= 0.7) with the moving "
              "objects' stereo error replaced by their mono error, or by the ideal sweep's.", "",
              "## Provenance", "", _markdown(prov), "", "## Headline", "", _markdown(table[headline]), "",
+             "## Static objects: what limits the sweep", "", _markdown(table[static_columns]), "",
              f"![{title}](figures/{figure.name})", "", "## All columns", "", _markdown(table), "",
              f"Errors: medians of |camera depth - GT| (m). Moving: GT speed > 0.5 m/s; along the baseline: |cos| of "
-             f"the angle between the object's motion and the ego's displacement > {ALONG}.", ""]
+             f"the angle between the object's motion and the ego's displacement > {ALONG}. Static objects whose GT "
+             "depth lies inside the search window: the slope and correlation of the stereo depth's position in the "
+             "window (log depth, 0 = near end, 1 = far end) against the GT's (1 and 1 for a sweep that finds the GT; "
+             "0 for one that returns the window's centre).", ""]
     atomic_write_text(out / "two_view_bound.md", "\n".join(lines))
     print(f"{out / 'two_view_bound.md'} (+ .csv, {figure})")
     print(table[headline].to_string(index=False))

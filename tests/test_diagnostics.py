@@ -74,6 +74,22 @@ def test_roi_records_and_summary_on_a_hand_made_frame():
     assert h["median_depth_err_stereo_correct_history"] == pytest.approx(0.35)
 
 
+def test_printed_depth_errors_are_whole_in_a_log():
+    """Written to a file (a log, CI), the 12-column depth-error table is not cut to rich's 80 columns."""
+    import io
+
+    from rich.console import Console
+
+    from smv2d.engine.diagnostics import print_summary
+
+    aux, item = _frame()
+    out = io.StringIO()
+    print_summary(summarise(roi_records(aux, item, sample=0)), Console(file=out, width=80))
+    text = out.getvalue()
+    assert "…" not in text.split("Depth errors", 1)[1]
+    assert "correct history, moving" in text and "median stereo" in text
+
+
 def test_the_velocity_link_on_a_hand_made_frame():
     """Predicted velocities of 0 everywhere (what the S-config learns) against the matched displacement: the final
     centres equal the GT ones and the matched previous centres are where the objects were 0.5 s earlier, so the

@@ -268,6 +268,10 @@ def markdown(summary: dict[str, Any]) -> list[str]:
     return lines
 
 
+LOG_WIDTH = 170
+"""Columns of the depth-error table when ``smv2d eval`` writes to a file or a pipe (not a terminal)."""
+
+
 def print_summary(summary: dict[str, Any], console=None) -> None:
     """The diagnostics as rich tables (``smv2d eval``)."""
     from rich.console import Console
@@ -290,7 +294,14 @@ def print_summary(summary: dict[str, Any], console=None) -> None:
             errors.add_column(c, justify="left" if c == "subset" else "right")
         for r in rows:
             errors.add_row(*(_fmt(v) for v in r.values()))
-        console.print(errors)
+        # a log or a pipe gets rich's 80 columns, too narrow for 12 columns of numbers: print those at full width
+        width = console.width
+        if not console.is_terminal:
+            console.width = max(width, LOG_WIDTH)
+        try:
+            console.print(errors)
+        finally:
+            console.width = width
 
 
 def headline(summary: dict[str, Any]) -> dict[str, Any]:
