@@ -506,13 +506,12 @@ def test_probe_ego_speed_smoke_writes_its_report(tmp_path, capsys):
     assert (worlds == 1).all() and csv["dataset"].nunique() == 4  # both arms on one world per speed, a world per speed
     assert (reports / "figures" / "probe_ego_speed.png").stat().st_size > 10_000
     assert (csv[csv["value"] == 0.0]["NDS"] > 0).all()  # the parked ego still sees objects
-    verdicts = md.split("## Verdicts on the gains", 1)[1].split("##", 1)[0]
-    per_value = [line for line in verdicts.splitlines() if " at world_ego_speed = " in line]
-    assert len(per_value) == 2 * 4  # mAP and NDS, one gain, four speeds
-    assert all(any(w in line for w in ("**positive**", "**negative**", "**within the noise**")) for line in per_value)
-    assert sum("from world_ego_speed = 0.0 to 12.0" in line for line in verdicts.splitlines()) == 2
+    verdicts = md.split("## Verdicts on the gains", 1)[1].split("##", 1)[0]  # the smoke profile measures no noise
+    assert [line for line in verdicts.splitlines() if line.startswith("- ")] == [
+        "- mAP, mixed - mono: no seed noise measured, no verdict", "- NDS, mixed - mono: no seed noise measured, no verdict"]
     index = (reports / "README.md").read_text()
     assert "[Probe (ours): Stereo gain" in index
     ablate("probe_ego_speed", "smoke", work_dir=work, report_dir=reports, collect=True, progress=False)  # no training
     rebuilt = (reports / "probe_ego_speed.md").read_text()
-    assert "--collect: rebuilt from finished rows" in rebuilt and rebuilt.count("**positive**") == md.count("**positive**")
+    assert "--collect: rebuilt from finished rows" in rebuilt
+    assert rebuilt.split("## Table", 1)[1] == md.split("## Table", 1)[1]  # the same rows, the same report below

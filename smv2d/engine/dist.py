@@ -26,9 +26,9 @@ class DistInfo:
         return self.world_size > 1
 
 
-def check_device(device: str, allow_auto: bool = True) -> str:
+def check_device(device: str, allow_auto: bool = True, here: bool = True) -> str:
     """``device`` if it is one this machine has: auto (CUDA if available), cpu, cuda or cuda:N; else a
-    ConfigError naming what is valid here."""
+    ConfigError naming what is valid here. ``here = False``: the name only (commands printed to run elsewhere)."""
     from smv2d.errors import ConfigError
 
     valid = ("auto, " if allow_auto else "") + "cpu, cuda or cuda:N"
@@ -38,6 +38,8 @@ def check_device(device: str, allow_auto: bool = True) -> str:
         return name
     if not match:
         raise ConfigError(f"--device {device!r} is not a device this toolkit runs on; valid: {valid}")
+    if not here:
+        return name
     if not torch.cuda.is_available():
         raise ConfigError(f"--device {device}: no CUDA device is available on this machine "
                           f"(torch {torch.__version__}, torch.cuda.is_available() is False); use --device cpu")
