@@ -15,10 +15,10 @@ def check_writable(folder: Path, option: str) -> Path:
     return check(folder, option)
 
 
-def check_device(device: str, allow_auto: bool = True) -> str:
+def check_device(device: str, allow_auto: bool = True, here: bool = True) -> str:
     from smv2d.engine.dist import check_device as check
 
-    return check(device, allow_auto)
+    return check(device, allow_auto, here)
 
 
 def train(
@@ -104,8 +104,7 @@ def ablate(
     """Run an ablation (paper Tables IV-VIII): train + evaluate each row (cached), write reports/<name>.md/.csv."""
     from smv2d.ablation.ablate import ablate as run
 
-    if not (print_commands or dry_run):  # printed commands run elsewhere (a cluster's GPUs): no check here
-        check_device(device)
+    check_device(device, here=not (print_commands or dry_run))  # printed commands run elsewhere (a cluster's GPUs)
     run(name, profile, [*_data_overrides(dataset, dataroot, version), *(overrides or [])], work_dir, report_dir, jobs,
         device, dry_run, print_commands, collect, console)
 
