@@ -309,9 +309,13 @@ def test_a_rows_children_end_with_their_parent_even_on_kill_9(tmp_path):
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])  # Ctrl-C; a cluster's preemption, `kill`
 def test_sigint_ends_an_ablation_with_how_to_resume(tmp_path, signum):
+    import signal
     import subprocess
     import sys
     import time
+
+    if signum == signal.SIGINT and signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        pytest.skip("SIGINT is ignored in this process (a background job without job control): the child inherits that")
 
     work = tmp_path / "work"
     proc = subprocess.Popen([sys.executable, "-m", "smv2d.cli.app", "ablate", "query", "--profile", "smoke",
