@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import shlex
-import subprocess
 import sys
 from datetime import datetime, timezone
 from pathlib import Path
@@ -35,8 +34,10 @@ def default_runs(csv: Path = Path("reports/query.csv"), root: Path = Path("work_
 
 
 def _median(values: pd.Series) -> float:
-    values = values.dropna()
-    return float(values.median()) if len(values) else float("nan")
+    from smv2d.engine.diagnostics import _stat
+
+    median = _stat(values, "median")
+    return float("nan") if median is None else median
 
 
 def eval_dir(run: Path) -> Path | None:
@@ -129,21 +130,21 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     rows, frames = zip(*(run_row(label, Path(run)) for label, run in runs.items()))
     table = pd.DataFrame(rows)
+    from smv2d.engine.checkpoint import git_commit
     from smv2d.report.metrics import _markdown
     from smv2d.utils.io import atomic_write_text
 
     out = args.report_dir
+    (out / "figures").mkdir(parents=True, exist_ok=True)
     table.to_csv(out / "two_view_bound.csv", index=False)
     title = "Temporal stereo without velocities: the two-view bound (ours)"
     figure = plot(pd.concat(frames), out / "figures" / "two_view_bound.png", title)
-    commit = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True).stdout.strip()
-    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True).stdout
     command = "python scripts/two_view_bound.py" + "".join(f" --runs {shlex.quote(r)}" for r in args.runs)
     prov = pd.DataFrame({"field": ["dataset", "split", "preset", "detector", "runs", "trained_at_commit", "commit", "date", "command"],
                          "value": [table["dataset"].iloc[0], table["split"].iloc[0], table["preset"].iloc[0],
                                    table["detector"].iloc[0], ", ".join(str(r) for r in runs.values()),
                                    ", ".join(sorted(set(map(str, table["trained_at_commit"])))),
-                                   commit + ("+dirty" if dirty else ""),
+                                   git_commit(),
                                    datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), command]})
     headline = ["run", "RoIs (correct history)", "moving share", "median mono moving (m)", "median stereo moving (m)",
                 "median two_view moving (m)", "stereo / mono (as measured)", "stereo / mono, moving at their mono depth",

@@ -12,6 +12,7 @@ whether its error is the method's (two frames, no velocity) or the network's.
 
 from __future__ import annotations
 
+from functools import cache
 from typing import Any
 
 import numpy as np
@@ -43,7 +44,7 @@ def static_world_depth(origin: np.ndarray, axis: np.ndarray, target: np.ndarray,
 
 
 def _boxes(dataset, index: int) -> tuple[Any, dict[int, np.ndarray]]:
-    scene, key = dataset.entries[index]
+    key = dataset.entries[index][1]
     frame = dataset.frame(key)
     gt = dataset.ground_truth(key, frame)
     return frame, {identity_hash(t): c for t, c in zip(gt.instance_ids, np.asarray(gt.centers))}
@@ -57,12 +58,7 @@ def add_two_view_depth(diagnostics: pd.DataFrame, dataset) -> pd.DataFrame:
     out = diagnostics[diagnostics["history"].astype(str) == "True"].copy()
     out["depth_two_view"] = np.nan
     out["motion_along_baseline"] = np.nan
-    cache: dict[int, tuple] = {}
-
-    def boxes(i: int):
-        if i not in cache:
-            cache[i] = _boxes(dataset, i)
-        return cache[i]
+    boxes = cache(lambda i: _boxes(dataset, i))  # each frame's GT is read once, as "now" and as "before"
 
     for sample, rows in out.groupby("sample"):
         sample = int(sample)
@@ -85,8 +81,8 @@ def add_two_view_depth(diagnostics: pd.DataFrame, dataset) -> pd.DataFrame:
             continue
         origin, axis, target, previous_origin, previous_target = (np.stack(a) for a in zip(*args))
         out.loc[picked, "depth_two_view"] = static_world_depth(origin, axis, target, previous_origin, previous_target)
-        moved = target - previous_target
-        norm = np.linalg.norm(moved[:, :2], axis=1) * max(np.linalg.norm(baseline[:2]), 1e-9)
-        cosine = np.abs(moved[:, :2] @ baseline[:2]) / np.maximum(norm, 1e-9)
-        out.loc[picked, "motion_along_baseline"] = np.where(np.linalg.norm(moved[:, :2], axis=1) > 0.05, cosine, np.nan)
+        moved = (target - previous_target)[:, :2]
+        distance = np.linalg.norm(moved, axis=1)
+        cosine = np.abs(moved @ baseline[:2]) / np.maximum(distance * np.linalg.norm(baseline[:2]), 1e-9)
+        out.loc[picked, "motion_along_baseline"] = np.where(distance > 0.05, cosine, np.nan)
     return out
