@@ -60,6 +60,9 @@ def gain_verdicts(spec: ProbeSpec, frame: pd.DataFrame, noise: Mapping[str, floa
     """One line per knob value and gain: above / below zero, or within the noise (a gain is a difference of two
     runs: its noise is sqrt(2) x the seed std, decided at VERDICT_NOISE_FACTOR times that); and per gain the trend
     from the knob's first value to its last (a difference of two gains: 2 x the seed std)."""
+    def decided(x: float, bar: float, up: str, down: str) -> str:
+        return "within the noise" if math.isnan(x) or abs(x) < bar else (up if x > 0 else down)
+
     knob = spec.knob.split(".")[-1]
     lines = []
     for m in spec.metrics:
@@ -69,16 +72,15 @@ def gain_verdicts(spec: ProbeSpec, frame: pd.DataFrame, noise: Mapping[str, floa
             if std is None:
                 lines.append(f"- {m}, {a} - {b}: no seed noise measured, no verdict")
                 continue
+            bar = VERDICT_NOISE_FACTOR * math.sqrt(2) * std
             for value, gain in zip(frame[knob], frame[column]):
-                bar = VERDICT_NOISE_FACTOR * math.sqrt(2) * std
-                word = "within the noise" if math.isnan(gain) or abs(gain) < bar else ("positive" if gain > 0 else "negative")
-                lines.append(f"- {m}, {a} - {b} at {knob} = {value}: **{word}** ({gain:+.2f}, twice its noise {bar:.2f})")
+                lines.append(f"- {m}, {a} - {b} at {knob} = {value}: **{decided(gain, bar, 'positive', 'negative')}** "
+                             f"({gain:+.2f}, twice its noise {bar:.2f})")
             first, last = frame[column].iloc[0], frame[column].iloc[-1]
             bar = VERDICT_NOISE_FACTOR * 2 * std
-            change = last - first
-            word = "within the noise" if math.isnan(change) or abs(change) < bar else ("rises" if change > 0 else "falls")
             lines.append(f"- {m}, {a} - {b} from {knob} = {frame[knob].iloc[0]} to {frame[knob].iloc[-1]}: "
-                         f"**{word}** ({first:+.2f} -> {last:+.2f}, change {change:+.2f}, twice its noise {bar:.2f})")
+                         f"**{decided(last - first, bar, 'rises', 'falls')}** ({first:+.2f} -> {last:+.2f}, change "
+                         f"{last - first:+.2f}, twice its noise {bar:.2f})")
     return lines
 
 
