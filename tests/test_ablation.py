@@ -309,7 +309,6 @@ def test_a_rows_children_end_with_their_parent_even_on_kill_9(tmp_path):
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])  # Ctrl-C; a cluster's preemption, `kill`
 def test_sigint_ends_an_ablation_with_how_to_resume(tmp_path, signum):
-    import signal
     import subprocess
     import sys
     import time
