@@ -270,3 +270,38 @@ def test_two_view_depth_joins_the_diagnostics_rois_to_the_world(nuscenes_world):
     np.testing.assert_allclose(static["depth_two_view"], static["gt_depth"], rtol=5e-3)
     assert static["motion_along_baseline"].isna().all()
     assert known[known["moving"]]["motion_along_baseline"].between(0, 1).all()
+
+
+def test_the_moving_head_and_the_branch_on_a_hand_made_frame():
+    """Ours (model.moving_head_loss_weight, stereo_static_only): the head's AUC and calls against the GT motion, and
+    the branch's depth on the right matches counting the mono prior where the branch declined the sweep."""
+    aux, item = _frame()
+    aux["moving_prob"] = torch.tensor([0.1, 0.6, 0.9, 0.2, 0.5])  # object 1 is called moving but stands still
+    aux["history"] = torch.tensor([True, True, False, False, True])  # object 2 (moving) declined: mono prior
+    s = summarise(roi_records(aux, item, sample=0))
+    head = s["moving_head"]
+    assert head["auc_moving"] == 1.0  # the moving object has the highest probability
+    assert head["called_moving_rate"] == 0.5 and head["recall_moving"] == 1.0
+    assert head["false_moving_rate_static"] == pytest.approx(1 / 3, abs=1e-4)
+    branch = s["branch"]
+    # right matches: objects 0 (stereo 10.2, err 0.2) and 2 (declined: mono 27, err 3); mono errors 2 and 3
+    assert branch["correct_match_rois"] == 2 and branch["correct_match_history_rate"] == 0.5
+    assert branch["median_depth_err_branch_correct_match"] == pytest.approx(1.6)
+    assert branch["median_depth_err_mono_correct_match"] == pytest.approx(2.5)
+    assert branch["branch_to_mono_correct_match"] == pytest.approx(0.64)
+    # the depth table's "correct history" leaves the declined RoI out
+    assert {r["subset"]: r for r in s["depth_errors_m"]}["correct history"]["RoIs"] == 1
+
+
+def test_moving_targets_and_loss():
+    from smv2d.model.moving_head import moving_loss, moving_targets
+
+    velocities = torch.tensor([[0.0, 0.0], [0.3, 0.5], [2.0, 0.0], [float("nan"), 0.0]])
+    target, known = moving_targets(velocities, torch.tensor([0, 1, 2, 3, -1]))
+    assert target[:3].tolist() == [0.0, 1.0, 1.0] and known.tolist() == [True, True, True, False, False]
+    logits = torch.tensor([-10.0, 10.0, 10.0, 0.0, 0.0], requires_grad=True)
+    loss = moving_loss(logits, velocities, torch.tensor([0, 1, 2, 3, -1]))
+    assert loss.item() < 1e-3  # right and confident on the three known; the NaN velocity and the RoI without GT left out
+    loss.backward()
+    assert logits.grad[3:].abs().sum() == 0
+    assert moving_loss(logits, torch.zeros(0, 2), torch.tensor([-1, -1, -1, -1, -1])).item() == 0.0

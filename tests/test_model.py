@@ -36,7 +36,7 @@ AXES = [
     *[("model.stereo_regularizer", v) for v in ("cnn3d", "mlp")],
     *[("model.detach_matching", v) for v in (False, True)],
     *[("model.sinkhorn_mode", v) for v in ("entropic", "released")],
-    *[("model.stereo_depth_readout", v) for v in ("argmax", "expectation")],
+    *[("model.stereo_depth_readout", v) for v in ("argmax", "expectation", "peak")],
     *[("model.stereo_prior", v) for v in ("weighted", "topk", "argmax")],
     *[("model.gate_clamp", v) for v in (False, True)],
     *[("model.prior_validity", v) for v in (False, True)],
@@ -49,6 +49,7 @@ AXES = [
     ("model.stereo_cosine_cost", True), ("model.stereo_zncc_logits", True), ("model.gate_motion", True),
     ("model.track_velocity", True), ("model.motion_velocity", "track"), ("model.motion_velocity", "oracle"),
     ("model.heading_flip", True), ("model.allocentric_yaw", True), ("model.roi_heading_loss_weight", 1.0),
+    ("model.moving_head_loss_weight", 1.0), ("model.stereo_static_only", True),
 ]
 
 
@@ -84,7 +85,8 @@ def two_frames(model, batches):
 @pytest.mark.parametrize("key, value", AXES, ids=[f"{k}={v}" for k, v in AXES])
 def test_every_axis_value_trains_one_step(key, value, source):
     torch.manual_seed(0)
-    needs = {"model.motion_velocity": {"model.motion_compensation": True}}.get(key, {})  # read by the compensation only
+    needs = {"model.motion_velocity": {"model.motion_compensation": True},  # read by the compensation only
+             "model.stereo_static_only": {"model.moving_head_loss_weight": 1.0}}.get(key, {})  # its head says what moves
     cfg = tiny_config(**{key: value, **needs})
     if key == "model.detector" and value != "oracle":
         cfg = set_fields(cfg, {"model.proposal_score_thr": 0.0})  # untrained detectors score low
@@ -118,6 +120,12 @@ def test_every_axis_value_trains_one_step(key, value, source):
     if m.roi_heading_loss_weight > 0:
         assert out["losses"]["loss_roi_heading"] > 0 and grad_norm(model.roi_heading) > 0
         assert grad_norm(model.backbone) > 0, "the RoI heading trains the image stage"
+    if m.moving_head_loss_weight > 0:
+        assert out["losses"]["loss_moving"] > 0 and grad_norm(model.moving_head) > 0
+        assert "moving_prob" in out["aux"][0]
+    if m.stereo_static_only:
+        aux = out["aux"][0]
+        assert not (aux["history"] & (aux["moving_prob"] > 0.5)).any(), "the RoIs called moving keep the mono prior"
     if m.query == "mixed" and m.fusion != "avg" and out["aux"][0]["history"].any():
         assert grad_norm(model.gate) > 0
     if m.query == "mono":

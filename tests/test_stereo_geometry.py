@@ -6,6 +6,7 @@ With the prior 10 % off, the RoI's photometric ZNCC (``stereo_zncc_logits``, our
 samples normalised on their own) moves the depth from the prior towards the truth for static objects in the
 side cameras (lateral baseline)."""
 
+import pytest
 import torch
 from torchvision.ops import roi_align
 
@@ -158,3 +159,18 @@ def test_correlating_first_computes_the_cost_volume_that_sampling_first_computes
         for a, b in zip(*results):
             torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
     assert RoITemporalStereo(7).correlate_first  # the default
+
+
+def test_the_depth_readouts_on_a_two_mode_distribution():
+    from smv2d.model.rtsm import read_depth
+
+    depths = torch.tensor([[10.0, 11, 12, 13, 14, 15, 16, 17]])
+    logits = torch.tensor([[[0.0], [4.0], [3.0], [0.0], [0.0], [0.0], [3.5], [0.0]]], requires_grad=True)
+    argmax, soft = read_depth(logits, depths, "argmax")
+    assert argmax.item() == pytest.approx(11.0) and 12.0 < soft.item() < 14.0  # the second mode at 16 m pulls the expectation
+    peak, _ = read_depth(logits, depths, "peak")
+    p = torch.tensor([0.0, 4.0, 3.0]).softmax(0)
+    assert peak.item() == pytest.approx(float((p * torch.tensor([10.0, 11, 12])).sum()), abs=1e-5)
+    peak.backward()
+    assert logits.grad[0, 3:].abs().sum() == 0 and logits.grad[0, :3].abs().sum() > 0  # only the peak's neighbours learn
+    assert read_depth(logits, depths, "expectation")[0].item() == pytest.approx(soft.item())

@@ -242,8 +242,10 @@ class ModelConfig:
     """`entropic` log-domain Sinkhorn with a dummy column (paper) or the released softmax-with-temperature variant."""
     stereo_regularizer: Literal["cnn3d", "mlp"] = "cnn3d"
     """Cost-volume regulariser: a 3D CNN (paper) or the released RoI-averaged MLP (D -> 64 -> D)."""
-    stereo_depth_readout: Literal["argmax", "expectation"] = "argmax"
-    """Per-pixel argmax averaged over the RoI (paper) or the released softmax expected depth."""
+    stereo_depth_readout: Literal["argmax", "expectation", "peak"] = "argmax"
+    """Per-pixel argmax averaged over the RoI (paper), the released softmax expected depth, or (ours) `peak`: the
+    softmax expectation over the argmax hypothesis and its two neighbours only (the local soft-argmax of stereo
+    networks), so that a second mode of the distribution cannot pull the depth towards the window's centre."""
     stereo_prior: Literal["weighted", "topk", "argmax"] = "weighted"
     """Prior centre: all-row weighted sum (eq. 9), the released top-k matches covering 90 % of the mass, or
     (ours) the centre of the top-1 match n* alone, which a soft row cannot mix with its neighbours' centres."""
@@ -332,6 +334,17 @@ class ModelConfig:
     |v| m/s), detached): temporal stereo cannot tell an object's depth from its own motion along the epipolar
     line, so a moving object's stereo depth is worth less (measured: stereo beats mono on static objects, loses on
     moving ones). False = the paper's inputs."""
+    moving_head_loss_weight: float = 0.0
+    """Ours: > 0 adds a head that classifies each RoI's object as moving or not (binary cross-entropy with this
+    weight on the GT speed > 0.5 m/s, the RoIs that overlap a GT box), from the mono query's embedding, its mono
+    position and its displacement from the matched previous centre over dt, all detached (`smv2d.model.moving_head`);
+    the gate (fusion = statistic) reads its probability. The field classifies motion (nuScenes' moving / parked
+    attributes) where the S-config's velocity regression learns about 0 for every object. 0 = the paper."""
+    stereo_static_only: bool = False
+    """Ours (needs `moving_head_loss_weight` > 0): the RoIs the moving head calls moving (probability > 0.5) get no
+    stereo history, so their reference point is the mono prior (eq. 20's second case): eq. 14's ego-only warp
+    assumes a static world, and two frames cannot tell a moving object's depth from its own motion along the
+    baseline (reports/two_view_bound.md). False = the paper (every matched RoI gets the sweep)."""
     track_velocity: bool = False
     """Ours: a tracker's velocity for the queries. Each RoI with history carries in the memory the displacement of
     its final centre from its matched previous centre (ego motion removed) over dt, smoothed along the matched
@@ -406,6 +419,10 @@ class ModelConfig:
                  "(or leave motion_velocity = 'predicted')")
         _require(self.roi_heading_loss_weight >= 0.0, "model.roi_heading_loss_weight",
                  f"{self.roi_heading_loss_weight} must be >= 0 (0 switches the RoI heading head off)")
+        _require(self.moving_head_loss_weight >= 0.0, "model.moving_head_loss_weight",
+                 f"{self.moving_head_loss_weight} must be >= 0 (0 switches the moving head off)")
+        _require(not self.stereo_static_only or self.moving_head_loss_weight > 0, "model.stereo_static_only",
+                 "true needs model.moving_head_loss_weight > 0 (the moving head says which RoIs move)")
         _require(self.oracle_velocity_noise >= 0.0, "model.oracle_velocity_noise",
                  f"{self.oracle_velocity_noise} must be >= 0 (m/s)")
         _require(self.stereo_zncc_image >= 0, "model.stereo_zncc_image", f"{self.stereo_zncc_image} must be >= 0 (0 = off)")

@@ -20,10 +20,9 @@ from scipy.stats import rankdata
 from torchvision.ops import box_iou
 
 from smv2d.model.geometry import camera_depth
+from smv2d.model.moving_head import MOVING_SPEED
 from smv2d.model.roi_heading import ray_azimuth
 
-MOVING_SPEED = 0.5
-"""m/s: a GT object faster than this counts as moving (nuScenes' attribute rule uses a similar threshold)."""
 ESTIMATES = ("mono", "prior", "stereo", "fused", "final")
 """The depths compared with GT: the mono prior, the eq. 9 prior, the stereo depth, the fused reference point
 (eq. 16: where the decoder starts) and the final box centre (what the decoder made of it)."""
@@ -60,6 +59,8 @@ def roi_records(aux: dict[str, Any], item: dict[str, Any], sample: int) -> pd.Da
                    matched_speed=aux["matched_speed"][rows].numpy(),
                    depth_stereo=aux["stereo_depth"][rows].numpy(),
                    window_lo=aux["window"][rows, 0].numpy(), window_hi=aux["window"][rows, 1].numpy())
+    if "moving_prob" in aux:  # ours (model.moving_head_loss_weight)
+        out["moving_prob"] = aux["moving_prob"][rows].double().numpy()
     if "roi_heading" in aux and "heading_directed" in aux:  # ours (model.roi_heading_loss_weight)
         alpha = item["gt"]["yaws"][g].double() - ray_azimuth(centres.double(), c2e.double())
         cos = (aux["roi_heading"][rows].double() * torch.stack([alpha.sin(), alpha.cos()], dim=-1)).sum(-1)
@@ -188,6 +189,7 @@ def summarise(df: pd.DataFrame) -> dict[str, Any]:
         })
         stereo_err = np.abs(df["depth_stereo"].to_numpy() - gt)
         mono_err = np.abs(df["depth_mono"].to_numpy() - gt)
+        out["branch"] = branch_summary(present & correct, hist, stereo_err, mono_err)
         closer = stereo_err < mono_err
         c = df["confidence"].to_numpy()
         out["gate"] = {
@@ -204,12 +206,32 @@ def summarise(df: pd.DataFrame) -> dict[str, Any]:
         df = full
     if "pred_vx" in df:
         out["velocity"] = velocity_summary(df)
+    if "moving_prob" in df:  # ours: the moving head
+        p, moving = df["moving_prob"].to_numpy(), df["moving"].to_numpy(bool)
+        out["moving_head"] = {"auc_moving": auc(p, moving), "called_moving_rate": float((p > 0.5).mean()),
+                              "accuracy": float(((p > 0.5) == moving).mean()),
+                              "recall_moving": float((p[moving] > 0.5).mean()) if moving.any() else None,
+                              "false_moving_rate_static": float((p[~moving] > 0.5).mean()) if (~moving).any() else None}
     if "roi_heading_cos" in df and df["roi_heading_cos"].notna().any():  # the RoI heading head (ours)
         cos = df["roi_heading_cos"].dropna().to_numpy()
         out["roi_heading"] = {"rois": int(len(cos)), "front_back_accuracy": float((cos > 0).mean()),
                               "median_error_rad": float(np.median(np.arccos(np.clip(cos, -1.0, 1.0))))}
     out["depth_errors_m"] = depth_error_table(df).to_dict(orient="records")
     return {k: ({kk: _round(vv) for kk, vv in v.items()} if isinstance(v, dict) else _round(v)) for k, v in out.items()}
+
+
+def branch_summary(matched: np.ndarray, history: np.ndarray, stereo_err: np.ndarray, mono_err: np.ndarray) -> dict:
+    """What the stereo branch gives the RoIs whose top-1 match is right (the object in both frames), with or without
+    history: the stereo depth where it gave history, the mono prior where it fell back (eq. 20). The depth-error table's
+    "correct history" rows leave out the RoIs the branch declined; these numbers do not."""
+    if not matched.any():
+        return {}
+    branch = np.where(history, stereo_err, mono_err)[matched]
+    mono = float(np.median(mono_err[matched]))
+    return {"correct_match_rois": int(matched.sum()), "correct_match_history_rate": float(history[matched].mean()),
+            "median_depth_err_branch_correct_match": float(np.median(branch)),
+            "median_depth_err_mono_correct_match": mono,
+            "branch_to_mono_correct_match": float(np.median(branch) / mono) if mono > 0 else None}
 
 
 def velocity_summary(df: pd.DataFrame) -> dict[str, Any]:
@@ -246,7 +268,7 @@ def _round(v: Any, digits: int = 4) -> Any:
 def _scalars(summary: dict[str, Any]) -> dict[str, Any]:
     """The summary's scalars, its sections' flattened as ``section.name``."""
     scalars = {k: v for k, v in summary.items() if not isinstance(v, (dict, list))}
-    for section in ("proposals", "gate", "velocity", "roi_heading"):
+    for section in ("proposals", "branch", "gate", "velocity", "moving_head", "roi_heading"):
         scalars.update({f"{section}.{k}": v for k, v in (summary.get(section) or {}).items()})
     return scalars
 

@@ -14,6 +14,7 @@ from smv2d.model.gating import ConfidenceGate
 from smv2d.model.head import DetectionHead, DetectionLoss
 from smv2d.model.masm import MotionAwareSoftMatching
 from smv2d.model.mono_query import MonoQueryGenerator
+from smv2d.model.moving_head import MovingHead
 from smv2d.model.roi_features import RoIFeatures, RoIPositionEmbedding
 from smv2d.model.roi_heading import SYMMETRIC_CLASSES, RoIHeading
 from smv2d.model.rtsm import RoITemporalStereo
@@ -52,7 +53,7 @@ def build_model(cfg: ExperimentConfig) -> StereoMV2D:
                                zncc_only=m.stereo_zncc_only, zncc_image=m.stereo_zncc_image,
                                correlate_first=m.stereo_correlate_first),
         gate=ConfidenceGate(C, D, m.fusion, m.gate_hidden_dims, m.attn_top_k, m.eps, m.gate_clamp, m.detach_matching,
-                            m.gate_stereo_confidence, m.gate_motion),
+                            m.gate_stereo_confidence, m.gate_motion, moving=m.moving_head_loss_weight > 0),
         decoder=SparseDecoder(D, m.decoder_layers, m.num_heads, m.ffn_dims, m.dropout, m.decoder_project_once),
         head=DetectionHead(D, num_classes, m.decoder_layers, pcr, heading_flip=m.heading_flip,
                            allocentric_yaw=m.allocentric_yaw),
@@ -66,6 +67,8 @@ def build_model(cfg: ExperimentConfig) -> StereoMV2D:
         feature_cache_mb=m.feature_cache_mb, feature_store=feature_store(cfg) if m.feature_cache_dir else None,
         roi_heading=RoIHeading(C, m.roi_size) if m.roi_heading_loss_weight > 0 else None,
         roi_heading_loss_weight=m.roi_heading_loss_weight,
+        moving_head=MovingHead(D) if m.moving_head_loss_weight > 0 else None,
+        moving_head_loss_weight=m.moving_head_loss_weight, stereo_static_only=m.stereo_static_only,
         symmetric_labels=tuple(i for i, n in enumerate(names) if n.lower() in SYMMETRIC_CLASSES),
     )
 

@@ -10,7 +10,8 @@ lifted to 3D at the RoI centre (eq. 15).
 
 Ours (switches whose defaults keep the paper; README, "Temporal stereo"): a window spanning the prior and the
 mono depth, a photometric ZNCC per hypothesis added to the logits (or alone: a plane sweep without a learnt
-regulariser), a cosine feature cost, RoI-pooled logits, statistics of the sweep for the gate.
+regulariser), a cosine feature cost, RoI-pooled logits, statistics of the sweep for the gate, a local soft-argmax
+readout (``peak``).
 
 The paper's argmax has no gradient; we keep its forward value and pass the gradient of the soft
 expectation (straight-through), so the regulariser still learns from the detection losses.
@@ -77,6 +78,21 @@ def warp_to_source(uv: torch.Tensor, depth: torch.Tensor, Keq: torch.Tensor, cam
     out = h @ P.transpose(-1, -2)
     d_src = out[..., 2]
     return out[..., :2] / d_src.clamp(min=1e-5)[..., None], d_src
+
+
+def read_depth(logits: torch.Tensor, depths: torch.Tensor, readout: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Depth logits (M, D, P) over the hypotheses (M, D) -> the RoI's depth (M,) and the softmax expectation (M,),
+    both averaged over the P pixels. ``argmax``: the paper (forward the argmax, backward the expectation's gradient);
+    ``expectation``: the released code; ``peak`` (ours): the expectation over the argmax and its two neighbours."""
+    soft = (logits.softmax(dim=1) * depths[:, :, None]).sum(dim=1).mean(dim=1)
+    if readout == "argmax":
+        hard = depths.gather(1, logits.argmax(dim=1)).mean(dim=1)
+        return hard + soft - soft.detach(), soft  # forward: the paper's argmax; backward: the expectation
+    if readout == "peak":  # a local soft-argmax: a second mode cannot pull the depth towards the window's centre
+        offset = torch.arange(depths.shape[1], device=logits.device)[None, :, None] - logits.argmax(dim=1, keepdim=True)
+        local = logits.masked_fill(offset.abs() > 1, float("-inf")).softmax(dim=1)
+        return (local * depths[:, :, None]).sum(dim=1).mean(dim=1), soft
+    return soft, soft
 
 
 class CostRegularizer3D(nn.Module):
@@ -289,12 +305,7 @@ class RoITemporalStereo(nn.Module):
         if self.roi_pooling:  # ours: one distribution per RoI, so that background pixels cannot average it out
             logits = logits.mean(dim=2, keepdim=True)
         prob = logits.softmax(dim=1)
-        soft = (prob * depths[:, :, None]).sum(dim=1).mean(dim=1)
-        if self.readout == "argmax":
-            hard = depths.gather(1, logits.argmax(dim=1)).mean(dim=1)
-            depth = hard + soft - soft.detach()  # forward: the paper's argmax; backward: the expectation
-        else:
-            depth = soft
+        depth, soft = read_depth(logits, depths, self.readout)
         if self.lift == "mono" and mono_uv is not None:
             centre = mono_uv[:, None]
         else:

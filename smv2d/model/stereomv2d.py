@@ -28,6 +28,7 @@ from smv2d.model.gating import fuse
 from smv2d.model.head import BoxCoder, apply_heading_flip, postprocess
 from smv2d.model.geometry import apply_transform, camera_depth
 from smv2d.model.memory import FrameMemory, displacement_velocity, track_velocity
+from smv2d.model.moving_head import moving_loss
 from smv2d.model.roi_heading import heading_loss, resolve_direction
 from smv2d.model.rtsm import normalise_crops
 from smv2d.model.supervision import NO_IDENTITY, matching_nll, matching_targets, oracle_assignment, roi_identities
@@ -45,7 +46,9 @@ class StereoMV2D(nn.Module):
                  track_velocity: bool = False, motion_velocity: str = "predicted",
                  oracle_velocity_noise: float = 0.0, freeze_image_stage: bool = False, feature_cache_mb: int = 0,
                  feature_store: FeatureStore | None = None, roi_heading: nn.Module | None = None,
-                 roi_heading_loss_weight: float = 0.0, symmetric_labels: tuple[int, ...] = ()):
+                 roi_heading_loss_weight: float = 0.0, symmetric_labels: tuple[int, ...] = (),
+                 moving_head: nn.Module | None = None, moving_head_loss_weight: float = 0.0,
+                 stereo_static_only: bool = False):
         super().__init__()
         self.detach_matching, self.matching_loss_weight = detach_matching, matching_loss_weight
         self.stereo_depth_loss_weight, self.gate_loss_weight = stereo_depth_loss_weight, gate_loss_weight
@@ -63,6 +66,9 @@ class StereoMV2D(nn.Module):
         self.oracle_velocity_noise = oracle_velocity_noise
         # ours (model.roi_heading_loss_weight): the allocentric heading from the RoI features, resolving front / back
         self.roi_heading, self.roi_heading_loss_weight = roi_heading, roi_heading_loss_weight
+        # ours (model.moving_head_loss_weight / stereo_static_only): which RoIs move, and no static-world sweep for them
+        self.moving_head, self.moving_head_loss_weight = moving_head, moving_head_loss_weight
+        self.stereo_static_only = stereo_static_only and moving_head is not None
         self.register_buffer("symmetric_labels", torch.tensor(symmetric_labels, dtype=torch.long), persistent=False)
         if track_velocity:  # ours: the query reads a tracker's velocity; zero at the start (the S-config's query)
             self.track_input = nn.Sequential(nn.Linear(6, dims), nn.ReLU(inplace=True), nn.Linear(dims, dims))
@@ -253,6 +259,7 @@ class StereoMV2D(nn.Module):
         history = torch.zeros(M, dtype=torch.bool, device=boxes.device)
         matched_centre, previous_track = p_mono.new_zeros(M, 3), p_mono.new_zeros(M, 2)
         previous_known, dt = history.clone(), 1.0
+        moving_logits = None
         if has_memory and self.uses_history and M > 0:
             E = memory.ego_motion(ego)
             dt = timestamp - memory.timestamp
@@ -268,6 +275,11 @@ class StereoMV2D(nn.Module):
                     extra_losses["loss_match"] = self.matching_loss_weight * matching_nll(A, targets, rows)
                 if self.detach_matching:  # released code: no detection-loss gradient reaches the matching
                     A = A.detach()
+            if self.moving_head is not None:  # ours: the displacement from the matched previous centre is one cue
+                n_star = A[:, :-1].argmax(dim=1)
+                matched = A[:, :-1].max(dim=1).values > A[:, -1]
+                displacement = displacement_velocity(p_mono, apply_transform(E, memory.centers[n_star]), dt)
+                moving_logits = self._moving_logits(mono["embedding"], p_mono, displacement, matched)
             gt_depth = self._gt_depth(truth, gt_index, rois)
             oracle_depth = None
             if self.oracle_prior_noise >= 0:  # upper bound (ours): the eq. 12 prior from GT depth
@@ -282,6 +294,8 @@ class StereoMV2D(nn.Module):
             stereo = self.rtsm(A, aligned, rois, memory.features, memory.Keq, memory.cam_to_ego, E, shift, mono["uv"],
                                oracle_depth, pixels, memory.pixels, mono_depth, photo, previous_photo)  # eq. 9-15
             history = stereo["history"]
+            if self.stereo_static_only:  # ours: the sweep reads a static world; the RoIs called moving keep mono
+                history = history & (moving_logits <= 0)
             # the matched previous centre moved into the current ego frame by the ego motion alone (eq. 3
             # without motion compensation): (centre_t - it) / dt is a tracker's velocity
             matched_centre = apply_transform(E, memory.centers[stereo["matched"]]).detach()
@@ -289,7 +303,8 @@ class StereoMV2D(nn.Module):
                 previous_track = memory.track_velocities[stereo["matched"]]
                 previous_known = memory.track_known[stereo["matched"]] & history
             gate = self.gate(A, rois["features"], memory.features, embeddings, memory.embeddings, history,
-                             stereo["sweep_statistics"], memory.velocities)  # eq. 17-20
+                             stereo["sweep_statistics"], memory.velocities,
+                             moving_logits.sigmoid() if moving_logits is not None else None)  # eq. 17-20
             p_stereo = torch.where(history[:, None], stereo["p_stereo"], p_mono)
             confidence = gate["confidence"]
             if self.stereo_depth_loss_weight > 0 and gt is not None:  # ours: direct depth supervision
@@ -311,6 +326,13 @@ class StereoMV2D(nn.Module):
                        matched_speed=memory.velocities[stereo["matched"]].detach().norm(dim=1),
                        matched_centre=matched_centre, dt=torch.full((M,), dt, device=boxes.device),
                        identity_in_memory=(identity >= 0) & (identity[:, None] == previous_ids[None, :]).any(dim=1))
+        if self.moving_head is not None:
+            if moving_logits is None:  # no memory: position and appearance only
+                moving_logits = self._moving_logits(mono["embedding"], p_mono, p_mono.new_zeros(M, 2), history)
+            aux["moving_prob"] = moving_logits.sigmoid().detach()
+            if gt is not None:
+                extra_losses["loss_moving"] = self.moving_head_loss_weight * moving_loss(
+                    moving_logits, gt["velocities"] if "velocities" in gt else p_mono.new_zeros(0, 2), gt_index)
 
         if self.query == "fixed":
             reference = self.fixed_reference.sigmoid()
@@ -347,7 +369,7 @@ class StereoMV2D(nn.Module):
         result: dict[str, Any] = {"aux": aux}
         if gt is not None:
             result["losses"] = self.loss(out.cls_logits, out.boxes, gt, flip_logits=out.flip_logits)
-            for name in ("loss_match", "loss_stereo_depth", "loss_gate", "loss_roi_heading"):  # ours (0 when off / no history)
+            for name in ("loss_match", "loss_stereo_depth", "loss_gate", "loss_roi_heading", "loss_moving"):  # ours (0 when off / no history)
                 if name in extra_losses or self._uses_loss(name):
                     value = extra_losses.get(name, out.boxes.sum() * 0.0)
                     result["losses"][name] = value
@@ -386,10 +408,17 @@ class StereoMV2D(nn.Module):
 
     def _uses_loss(self, name: str) -> bool:
         weight = {"loss_match": self.matching_loss_weight, "loss_stereo_depth": self.stereo_depth_loss_weight,
-                  "loss_gate": self.gate_loss_weight, "loss_roi_heading": self.roi_heading_loss_weight}[name]
-        if name == "loss_roi_heading":
+                  "loss_gate": self.gate_loss_weight, "loss_roi_heading": self.roi_heading_loss_weight,
+                  "loss_moving": self.moving_head_loss_weight}[name]
+        if name in ("loss_roi_heading", "loss_moving"):
             return weight > 0
         return weight > 0 and self.uses_history and not (name == "loss_match" and self.oracle_matching)
+
+    def _moving_logits(self, embedding, p_mono, displacement, matched) -> torch.Tensor:
+        """(M,) logits of the moving head (ours) from the mono embedding, the normalised mono position and the
+        displacement from the matched previous centre (m/s; 0 where ``matched`` is false)."""
+        position = self.coder.normalize_points(p_mono.detach()).clamp(0.0, 1.0)
+        return self.moving_head(embedding, position, displacement, matched)
 
     @staticmethod
     def _gt_depth(truth, gt_index: torch.Tensor, rois: dict[str, torch.Tensor]) -> torch.Tensor:

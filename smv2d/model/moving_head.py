@@ -1,0 +1,56 @@
+"""Ours, beyond the paper (``model.moving_head_loss_weight``): which RoIs show a moving object.
+
+Eq. 14 warps with the ego motion alone, so the sweep of RTSM reads the depth of a static world: an object moving
+along the temporal baseline fakes a depth (an ideal velocity-free sweep errs by 5.6 m on this world's moving objects
+against 1.8-2.0 m for the mono prior; reports/two_view_bound.md), and the S-config's velocity head, trained with an
+L1 loss where most objects stand still, predicts about 0 for every object. Detectors of the field classify motion
+instead of regressing it (nuScenes' ``vehicle.moving`` / ``vehicle.parked`` attributes, FCOS3D / PGD's attribute
+branch): this head does so per RoI, from the mono query's embedding (what the object is), its mono position (where
+it is: a driving lane, a kerb) and its displacement from the matched previous centre over dt (what a tracker
+sees), all detached, so that it reads the 3D stage without moving it. Trained with a binary cross-entropy on
+"the RoI's GT object is faster than ``MOVING_SPEED``". The gate reads its probability, and with
+``model.stereo_static_only`` RTSM gives the RoIs it calls moving no stereo history (eq. 20's mono fallback).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+MOVING_SPEED = 0.5
+"""m/s: a GT object faster than this counts as moving (the diagnostics' rule; nuScenes' attribute rule is similar)."""
+
+
+class MovingHead(nn.Module):
+    """(M, D) embeddings, (M, 3) normalised positions, (M, 2) displacement velocities (m/s), (M,) bool matched ->
+    (M,) logits of "the RoI's object moves"."""
+
+    def __init__(self, embed_dims: int, hidden_dims: int = 64):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(embed_dims + 6, hidden_dims), nn.ReLU(inplace=True),
+                                 nn.Linear(hidden_dims, hidden_dims), nn.ReLU(inplace=True), nn.Linear(hidden_dims, 1))
+
+    def forward(self, embedding: torch.Tensor, position: torch.Tensor, displacement: torch.Tensor,
+                matched: torch.Tensor) -> torch.Tensor:
+        m = matched.to(embedding)[:, None]
+        cue = torch.cat([position, (displacement / 10.0).clamp(-3.0, 3.0) * m, m], dim=1)
+        return self.net(torch.cat([embedding, cue], dim=1).detach()).squeeze(1)
+
+
+def moving_targets(velocities: torch.Tensor, gt_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(G, >=2) GT velocities (NaN: unknown) and (M,) GT index per RoI (-1: none) -> (M,) float targets and the
+    (M,) bool mask of RoIs that have one."""
+    if len(velocities) == 0:
+        return gt_index.new_zeros(gt_index.shape, dtype=torch.float32), gt_index < -1
+    v = velocities[gt_index.clamp(min=0), :2]
+    known = (gt_index >= 0) & torch.isfinite(v).all(dim=1)
+    return (torch.nan_to_num(v).norm(dim=1) > MOVING_SPEED).float(), known
+
+
+def moving_loss(logits: torch.Tensor, velocities: torch.Tensor, gt_index: torch.Tensor) -> torch.Tensor:
+    """Binary cross-entropy of the head on the RoIs with a GT object of known velocity (0 without any)."""
+    target, known = moving_targets(velocities.to(logits), gt_index)
+    if not known.any():
+        return logits.sum() * 0.0
+    return F.binary_cross_entropy_with_logits(logits[known], target[known])
