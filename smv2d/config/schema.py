@@ -242,6 +242,12 @@ class ModelConfig:
     """`entropic` log-domain Sinkhorn with a dummy column (paper) or the released softmax-with-temperature variant."""
     stereo_regularizer: Literal["cnn3d", "mlp"] = "cnn3d"
     """Cost-volume regulariser: a 3D CNN (paper) or the released RoI-averaged MLP (D -> 64 -> D)."""
+    stereo_prior_weight: float = 0.0
+    """Ours: w > 0 adds -w (log d - log d_prior)^2 to the depth logits of every hypothesis d (a Gaussian prior in log
+    depth around the eq. 12 prior: the sweep's posterior, not its likelihood alone; w = 50 costs 0.45 at 10 %
+    off the prior). The window spans the prior and the mono depth, and the softmax expectation of a weak ZNCC
+    profile falls towards the window's centre, while for static objects the temporal prior is closer to the truth
+    than that centre. 0 = the paper (a uniform prior over the window)."""
     stereo_depth_readout: Literal["argmax", "expectation", "peak"] = "argmax"
     """Per-pixel argmax averaged over the RoI (paper), the released softmax expected depth, or (ours) `peak`: the
     softmax expectation over the argmax hypothesis and its two neighbours only (the local soft-argmax of stereo
@@ -408,7 +414,8 @@ class ModelConfig:
         _require(not self.backbone_dcn or self.backbone in ("resnet50", "resnet101"), "model.backbone_dcn",
                  f"needs a Bottleneck ResNet (resnet50 / resnet101), not {self.backbone}")
         _require(self.stereo_depths >= 2, "model.stereo_depths", f"{self.stereo_depths} must be >= 2 (eq. 13 divides by D-1)")
-        for name in ("matching_loss_weight", "stereo_depth_loss_weight", "gate_loss_weight", "stereo_min_window"):
+        for name in ("matching_loss_weight", "stereo_depth_loss_weight", "gate_loss_weight", "stereo_min_window",
+                     "stereo_prior_weight"):
             _require(getattr(self, name) >= 0.0, f"model.{name}", f"{getattr(self, name)} must be >= 0")
         _require(self.oracle_prior_noise < 0.0 or self.oracle_prior_noise <= 0.5, "model.oracle_prior_noise",
                  f"{self.oracle_prior_noise}: use a relative noise in [0, 0.5], or < 0 to switch the oracle off")

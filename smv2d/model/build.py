@@ -51,7 +51,7 @@ def build_model(cfg: ExperimentConfig) -> StereoMV2D:
                                roi_pooling=m.stereo_roi_pooling, window=m.stereo_window,
                                zncc_logits=m.stereo_zncc_logits, cosine_cost=m.stereo_cosine_cost,
                                zncc_only=m.stereo_zncc_only, zncc_image=m.stereo_zncc_image,
-                               correlate_first=m.stereo_correlate_first),
+                               correlate_first=m.stereo_correlate_first, prior_weight=m.stereo_prior_weight),
         gate=ConfidenceGate(C, D, m.fusion, m.gate_hidden_dims, m.attn_top_k, m.eps, m.gate_clamp, m.detach_matching,
                             m.gate_stereo_confidence, m.gate_motion, moving=m.moving_head_loss_weight > 0),
         decoder=SparseDecoder(D, m.decoder_layers, m.num_heads, m.ffn_dims, m.dropout, m.decoder_project_once),

@@ -23,7 +23,7 @@ MOVING_SPEED = 0.5
 
 
 class MovingHead(nn.Module):
-    """(M, D) embeddings, (M, 3) normalised positions, (M, 2) displacement velocities (m/s), (M,) bool matched ->
+    """(M, D) embeddings, (M, 3) ego-frame positions (m), (M, 2) displacement velocities (m/s), (M,) bool matched ->
     (M,) logits of "the RoI's object moves"."""
 
     def __init__(self, embed_dims: int, hidden_dims: int = 64):
@@ -34,7 +34,10 @@ class MovingHead(nn.Module):
     def forward(self, embedding: torch.Tensor, position: torch.Tensor, displacement: torch.Tensor,
                 matched: torch.Tensor) -> torch.Tensor:
         m = matched.to(embedding)[:, None]
-        cue = torch.cat([position, (displacement / 10.0).clamp(-3.0, 3.0) * m, m], dim=1)
+        # in units of about a lane (10 m): a driving lane (|y| ~ 3.5 m) against a kerb (6-7.5 m) is a difference the
+        # first layer sees at its initial scale, which a position normalised to the 100 m range would hide
+        where = torch.cat([position[:, :2], position[:, 1:2].abs()], dim=1) / 10.0
+        cue = torch.cat([where.clamp(-6.0, 6.0), (displacement / 10.0).clamp(-3.0, 3.0) * m, m], dim=1)
         return self.net(torch.cat([embedding, cue], dim=1).detach()).squeeze(1)
 
 

@@ -11,7 +11,7 @@ lifted to 3D at the RoI centre (eq. 15).
 Ours (switches whose defaults keep the paper; README, "Temporal stereo"): a window spanning the prior and the
 mono depth, a photometric ZNCC per hypothesis added to the logits (or alone: a plane sweep without a learnt
 regulariser), a cosine feature cost, RoI-pooled logits, statistics of the sweep for the gate, a local soft-argmax
-readout (``peak``).
+readout (``peak``), a log-prior around the temporal prior added to the logits (``prior_weight``).
 
 The paper's argmax has no gradient; we keep its forward value and pass the gradient of the soft
 expectation (straight-through), so the regulariser still learns from the detection losses.
@@ -158,8 +158,9 @@ class RoITemporalStereo(nn.Module):
                  eps: float = 1e-6, min_depth: float = 0.5, prior_validity: bool = True, min_window: float = 0.0,
                  lift: str = "center", pixels: bool = False, roi_pooling: bool = False, window: str = "prior",
                  zncc_logits: bool = False, cosine_cost: bool = False, zncc_only: bool = False, zncc_image: int = 0,
-                 correlate_first: bool = True):
+                 correlate_first: bool = True, prior_weight: float = 0.0):
         super().__init__()
+        self.prior_weight = prior_weight
         self.correlate_first = correlate_first
         self.roi_size, self.depths, self.alpha = roi_size, depths, alpha
         self.region, self.readout, self.prior, self.eps, self.min_depth = region, readout, prior, eps, min_depth
@@ -302,6 +303,8 @@ class RoITemporalStereo(nn.Module):
             else:
                 zncc = self.zncc(pixels, previous_pixels[n_star], grid, centre_of)
             logits = logits + F.softplus(self.zncc_temperature) * zncc[:, :, None]
+        if self.prior_weight > 0:  # ours: a Gaussian log-prior in log depth around the eq. 12 prior (a Bayesian sweep)
+            logits = logits - self.prior_weight * (depths.log() - d_prior.log()[:, None])[:, :, None] ** 2
         if self.roi_pooling:  # ours: one distribution per RoI, so that background pixels cannot average it out
             logits = logits.mean(dim=2, keepdim=True)
         prob = logits.softmax(dim=1)

@@ -415,10 +415,9 @@ class StereoMV2D(nn.Module):
         return weight > 0 and self.uses_history and not (name == "loss_match" and self.oracle_matching)
 
     def _moving_logits(self, embedding, p_mono, displacement, matched) -> torch.Tensor:
-        """(M,) logits of the moving head (ours) from the mono embedding, the normalised mono position and the
-        displacement from the matched previous centre (m/s; 0 where ``matched`` is false)."""
-        position = self.coder.normalize_points(p_mono.detach()).clamp(0.0, 1.0)
-        return self.moving_head(embedding, position, displacement, matched)
+        """(M,) logits of the moving head (ours) from the mono embedding, the mono position and the displacement from
+        the matched previous centre (m/s; 0 where ``matched`` is false)."""
+        return self.moving_head(embedding, p_mono, displacement, matched)
 
     @staticmethod
     def _gt_depth(truth, gt_index: torch.Tensor, rois: dict[str, torch.Tensor]) -> torch.Tensor:
