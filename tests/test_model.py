@@ -50,6 +50,7 @@ AXES = [
     ("model.track_velocity", True), ("model.motion_velocity", "track"), ("model.motion_velocity", "oracle"),
     ("model.heading_flip", True), ("model.allocentric_yaw", True), ("model.roi_heading_loss_weight", 1.0),
     ("model.moving_head_loss_weight", 1.0), ("model.stereo_static_only", True), ("model.stereo_prior_weight", 50.0),
+    ("model.oracle_moving", True), ("model.moving_head_roi_features", True),
 ]
 
 
@@ -86,7 +87,8 @@ def two_frames(model, batches):
 def test_every_axis_value_trains_one_step(key, value, source):
     torch.manual_seed(0)
     needs = {"model.motion_velocity": {"model.motion_compensation": True},  # read by the compensation only
-             "model.stereo_static_only": {"model.moving_head_loss_weight": 1.0}}.get(key, {})  # its head says what moves
+             **{k: {"model.moving_head_loss_weight": 1.0}  # the moving head's own switches
+                for k in ("model.stereo_static_only", "model.oracle_moving", "model.moving_head_roi_features")}}.get(key, {})
     cfg = tiny_config(**{key: value, **needs})
     if key == "model.detector" and value != "oracle":
         cfg = set_fields(cfg, {"model.proposal_score_thr": 0.0})  # untrained detectors score low
@@ -121,8 +123,14 @@ def test_every_axis_value_trains_one_step(key, value, source):
         assert out["losses"]["loss_roi_heading"] > 0 and grad_norm(model.roi_heading) > 0
         assert grad_norm(model.backbone) > 0, "the RoI heading trains the image stage"
     if m.moving_head_loss_weight > 0:
-        assert out["losses"]["loss_moving"] > 0 and grad_norm(model.moving_head) > 0
         assert "moving_prob" in out["aux"][0]
+        if m.oracle_moving:  # the GT replaces the head's call where the RoI has a GT box
+            aux = out["aux"][0]
+            assert ((aux["moving_prob"] > 0.5) | (aux["moving_prob"] < 0.5)).all() and grad_norm(model.moving_head) == 0
+        else:
+            assert out["losses"]["loss_moving"] > 0 and grad_norm(model.moving_head) > 0
+        if m.moving_head_roi_features:
+            assert grad_norm(model.moving_head.roi_branch) > 0 and grad_norm(model.backbone) > 0
     if m.stereo_static_only:
         aux = out["aux"][0]
         assert not (aux["history"] & (aux["moving_prob"] > 0.5)).any(), "the RoIs called moving keep the mono prior"

@@ -346,6 +346,14 @@ class ModelConfig:
     position and its displacement from the matched previous centre over dt, all detached (`smv2d.model.moving_head`);
     the gate (fusion = statistic) reads its probability. The field classifies motion (nuScenes' moving / parked
     attributes) where the S-config's velocity regression learns about 0 for every object. 0 = the paper."""
+    moving_head_roi_features: bool = False
+    """Ours (with `moving_head_loss_weight` > 0): the moving head also reads the RoI's 7x7 features through a small
+    conv branch, whose gradient trains the image stage (which way an object faces against its lane). False = the
+    head reads the detached embedding, position and displacement only."""
+    oracle_moving: bool = False
+    """Upper bound (ours, with `moving_head_loss_weight` > 0): the moving head's call replaced by the RoI's GT object's
+    motion (speed > 0.5 m/s; the head's own call where the RoI has no GT box), to measure what a perfect moving
+    classifier would give `stereo_static_only` and the gate. Needs GT 2D boxes (train and val)."""
     stereo_static_only: bool = False
     """Ours (needs `moving_head_loss_weight` > 0): the RoIs the moving head calls moving (probability > 0.5) get no
     stereo history, so their reference point is the mono prior (eq. 20's second case): eq. 14's ego-only warp
@@ -428,6 +436,10 @@ class ModelConfig:
                  f"{self.roi_heading_loss_weight} must be >= 0 (0 switches the RoI heading head off)")
         _require(self.moving_head_loss_weight >= 0.0, "model.moving_head_loss_weight",
                  f"{self.moving_head_loss_weight} must be >= 0 (0 switches the moving head off)")
+        _require(not self.moving_head_roi_features or self.moving_head_loss_weight > 0, "model.moving_head_roi_features",
+                 "true needs model.moving_head_loss_weight > 0 (it is an input of the moving head)")
+        _require(not self.oracle_moving or self.moving_head_loss_weight > 0, "model.oracle_moving",
+                 "true needs model.moving_head_loss_weight > 0 (the oracle replaces the moving head's call)")
         _require(not self.stereo_static_only or self.moving_head_loss_weight > 0, "model.stereo_static_only",
                  "true needs model.moving_head_loss_weight > 0 (the moving head says which RoIs move)")
         _require(self.oracle_velocity_noise >= 0.0, "model.oracle_velocity_noise",

@@ -7,7 +7,8 @@ L1 loss where most objects stand still, predicts about 0 for every object. Detec
 instead of regressing it (nuScenes' ``vehicle.moving`` / ``vehicle.parked`` attributes, FCOS3D / PGD's attribute
 branch): this head does so per RoI, from the mono query's embedding (what the object is), its mono position (where
 it is: a driving lane, a kerb) and its displacement from the matched previous centre over dt (what a tracker
-sees), all detached, so that it reads the 3D stage without moving it. Trained with a binary cross-entropy on
+sees), all detached, so that it reads the 3D stage without moving it (with ``model.moving_head_roi_features`` also
+the RoI's features, whose gradient reaches the image stage, as the RoI heading's does). Trained with a binary cross-entropy on
 "the RoI's GT object is faster than ``MOVING_SPEED``". The gate reads its probability, and with
 ``model.stereo_static_only`` RTSM gives the RoIs it calls moving no stereo history (eq. 20's mono fallback).
 """
@@ -26,19 +27,28 @@ class MovingHead(nn.Module):
     """(M, D) embeddings, (M, 3) ego-frame positions (m), (M, 2) displacement velocities (m/s), (M,) bool matched ->
     (M,) logits of "the RoI's object moves"."""
 
-    def __init__(self, embed_dims: int, hidden_dims: int = 64):
+    def __init__(self, embed_dims: int, hidden_dims: int = 64, roi_channels: int = 0, roi_size: int = 7):
         super().__init__()
         self.net = nn.Sequential(nn.Linear(embed_dims + 6, hidden_dims), nn.ReLU(inplace=True),
                                  nn.Linear(hidden_dims, hidden_dims), nn.ReLU(inplace=True), nn.Linear(hidden_dims, 1))
+        # ``model.moving_head_roi_features``: a branch on the RoI's own features, trained into the image stage (which
+        # way the object faces against its lane: an oncoming car in a lane, a parked one at the kerb)
+        self.roi_branch = nn.Sequential(
+            nn.Conv2d(roi_channels, max(roi_channels // 2, 16), 3, padding=1), nn.ReLU(inplace=True), nn.Flatten(),
+            nn.Linear(max(roi_channels // 2, 16) * roi_size * roi_size, hidden_dims)) if roi_channels else None
 
     def forward(self, embedding: torch.Tensor, position: torch.Tensor, displacement: torch.Tensor,
-                matched: torch.Tensor) -> torch.Tensor:
+                matched: torch.Tensor, roi_features: torch.Tensor | None = None) -> torch.Tensor:
         m = matched.to(embedding)[:, None]
         # in units of about a lane (10 m): a driving lane (|y| ~ 3.5 m) against a kerb (6-7.5 m) is a difference the
         # first layer sees at its initial scale, which a position normalised to the 100 m range would hide
         where = torch.cat([position[:, :2], position[:, 1:2].abs()], dim=1) / 10.0
         cue = torch.cat([where.clamp(-6.0, 6.0), (displacement / 10.0).clamp(-3.0, 3.0) * m, m], dim=1)
-        return self.net(torch.cat([embedding, cue], dim=1).detach()).squeeze(1)
+        x = torch.cat([embedding, cue], dim=1).detach()
+        if self.roi_branch is None:
+            return self.net(x).squeeze(1)
+        hidden = self.net[0](x) + self.roi_branch(roi_features)
+        return self.net[1:](hidden).squeeze(1)
 
 
 def moving_targets(velocities: torch.Tensor, gt_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -28,7 +28,7 @@ from smv2d.model.gating import fuse
 from smv2d.model.head import BoxCoder, apply_heading_flip, postprocess
 from smv2d.model.geometry import apply_transform, camera_depth
 from smv2d.model.memory import FrameMemory, displacement_velocity, track_velocity
-from smv2d.model.moving_head import moving_loss
+from smv2d.model.moving_head import moving_loss, moving_targets
 from smv2d.model.roi_heading import heading_loss, resolve_direction
 from smv2d.model.rtsm import normalise_crops
 from smv2d.model.supervision import NO_IDENTITY, matching_nll, matching_targets, oracle_assignment, roi_identities
@@ -48,7 +48,7 @@ class StereoMV2D(nn.Module):
                  feature_store: FeatureStore | None = None, roi_heading: nn.Module | None = None,
                  roi_heading_loss_weight: float = 0.0, symmetric_labels: tuple[int, ...] = (),
                  moving_head: nn.Module | None = None, moving_head_loss_weight: float = 0.0,
-                 stereo_static_only: bool = False):
+                 stereo_static_only: bool = False, oracle_moving: bool = False):
         super().__init__()
         self.detach_matching, self.matching_loss_weight = detach_matching, matching_loss_weight
         self.stereo_depth_loss_weight, self.gate_loss_weight = stereo_depth_loss_weight, gate_loss_weight
@@ -69,6 +69,7 @@ class StereoMV2D(nn.Module):
         # ours (model.moving_head_loss_weight / stereo_static_only): which RoIs move, and no static-world sweep for them
         self.moving_head, self.moving_head_loss_weight = moving_head, moving_head_loss_weight
         self.stereo_static_only = stereo_static_only and moving_head is not None
+        self.oracle_moving = oracle_moving and moving_head is not None
         self.register_buffer("symmetric_labels", torch.tensor(symmetric_labels, dtype=torch.long), persistent=False)
         if track_velocity:  # ours: the query reads a tracker's velocity; zero at the start (the S-config's query)
             self.track_input = nn.Sequential(nn.Linear(6, dims), nn.ReLU(inplace=True), nn.Linear(dims, dims))
@@ -279,7 +280,8 @@ class StereoMV2D(nn.Module):
                 n_star = A[:, :-1].argmax(dim=1)
                 matched = A[:, :-1].max(dim=1).values > A[:, -1]
                 displacement = displacement_velocity(p_mono, apply_transform(E, memory.centers[n_star]), dt)
-                moving_logits = self._moving_logits(mono["embedding"], p_mono, displacement, matched)
+                moving_logits = self._moving_logits(mono["embedding"], p_mono, displacement, matched, truth, gt_index,
+                                                    rois["features"])
             gt_depth = self._gt_depth(truth, gt_index, rois)
             oracle_depth = None
             if self.oracle_prior_noise >= 0:  # upper bound (ours): the eq. 12 prior from GT depth
@@ -328,9 +330,10 @@ class StereoMV2D(nn.Module):
                        identity_in_memory=(identity >= 0) & (identity[:, None] == previous_ids[None, :]).any(dim=1))
         if self.moving_head is not None:
             if moving_logits is None:  # no memory: position and appearance only
-                moving_logits = self._moving_logits(mono["embedding"], p_mono, p_mono.new_zeros(M, 2), history)
+                moving_logits = self._moving_logits(mono["embedding"], p_mono, p_mono.new_zeros(M, 2), history, truth,
+                                                    gt_index, rois["features"])
             aux["moving_prob"] = moving_logits.sigmoid().detach()
-            if gt is not None:
+            if gt is not None and not self.oracle_moving:
                 extra_losses["loss_moving"] = self.moving_head_loss_weight * moving_loss(
                     moving_logits, gt["velocities"] if "velocities" in gt else p_mono.new_zeros(0, 2), gt_index)
 
@@ -414,10 +417,15 @@ class StereoMV2D(nn.Module):
             return weight > 0
         return weight > 0 and self.uses_history and not (name == "loss_match" and self.oracle_matching)
 
-    def _moving_logits(self, embedding, p_mono, displacement, matched) -> torch.Tensor:
+    def _moving_logits(self, embedding, p_mono, displacement, matched, truth, gt_index, roi_features) -> torch.Tensor:
         """(M,) logits of the moving head (ours) from the mono embedding, the mono position and the displacement from
-        the matched previous centre (m/s; 0 where ``matched`` is false)."""
-        return self.moving_head(embedding, p_mono, displacement, matched)
+        the matched previous centre (m/s; 0 where ``matched`` is false); with ``oracle_moving`` +-10 from the GT
+        object's motion where the RoI has one."""
+        logits = self.moving_head(embedding, p_mono, displacement, matched, roi_features)
+        if self.oracle_moving and truth is not None and truth.get("velocities") is not None:
+            target, known = moving_targets(truth["velocities"].to(logits), gt_index)
+            logits = torch.where(known, 20.0 * target - 10.0, logits.detach())
+        return logits
 
     @staticmethod
     def _gt_depth(truth, gt_index: torch.Tensor, rois: dict[str, torch.Tensor]) -> torch.Tensor:
