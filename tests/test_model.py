@@ -50,7 +50,7 @@ AXES = [
     ("model.track_velocity", True), ("model.motion_velocity", "track"), ("model.motion_velocity", "oracle"),
     ("model.heading_flip", True), ("model.allocentric_yaw", True), ("model.roi_heading_loss_weight", 1.0),
     ("model.moving_head_loss_weight", 1.0), ("model.stereo_static_only", True), ("model.stereo_prior_weight", 50.0),
-    ("model.oracle_moving", True), ("model.moving_head_roi_features", True),
+    ("model.oracle_moving", True), ("model.moving_head_roi_features", True), ("model.stereo_isolated", True),
 ]
 
 
@@ -88,7 +88,8 @@ def test_every_axis_value_trains_one_step(key, value, source):
     torch.manual_seed(0)
     needs = {"model.motion_velocity": {"model.motion_compensation": True},  # read by the compensation only
              **{k: {"model.moving_head_loss_weight": 1.0}  # the moving head's own switches
-                for k in ("model.stereo_static_only", "model.oracle_moving", "model.moving_head_roi_features")}}.get(key, {})
+                for k in ("model.stereo_static_only", "model.oracle_moving", "model.moving_head_roi_features")},
+             "model.stereo_isolated": {"model.gate_loss_weight": 1.0}}.get(key, {})
     cfg = tiny_config(**{key: value, **needs})
     if key == "model.detector" and value != "oracle":
         cfg = set_fields(cfg, {"model.proposal_score_thr": 0.0})  # untrained detectors score low
@@ -227,6 +228,24 @@ def test_the_gate_loss_trains_the_gate_towards_the_closer_prior(source):
     assert out["aux"][0]["history"].any() and loss > 0
     loss.backward()
     assert grad_norm(model.gate.mlp) > 0 and grad_norm(model.decoder) == 0 and grad_norm(model.head) == 0
+
+
+def test_an_isolated_stereo_branch_trains_on_its_own_losses_and_leaves_the_image_stage_to_detection(source):
+    """stereo_isolated (ours): the branch's losses reach no parameter of the image stage or the mono generator;
+    the detection loss reaches the mono generator but not the gate; the reference keeps eq. 16's value."""
+    stereo = {"model.oracle_matching": True, "model.gate_loss_weight": 1.0, "model.stereo_depth_loss_weight": 1.0,
+              "model.matching_loss_weight": 1.0, "model.stereo_pixels": True}
+    model, out = _second_frame(source, **stereo, **{"model.stereo_isolated": True})
+    _, end_to_end = _second_frame(source, **stereo)
+    assert torch.equal(out["aux"][0]["reference"], end_to_end["aux"][0]["reference"])
+    losses = out["losses"]
+    assert out["aux"][0]["history"].any() and losses["loss_gate"] > 0
+    (losses["loss_gate"] + losses["loss_stereo_depth"]).backward(retain_graph=True)
+    assert grad_norm(model.gate.mlp) > 0
+    assert grad_norm(model.backbone) == 0 and grad_norm(model.mono_generator) == 0
+    model.zero_grad(set_to_none=True)
+    (losses["loss"] - losses["loss_gate"] - losses["loss_stereo_depth"]).backward()
+    assert grad_norm(model.mono_generator) > 0 and grad_norm(model.backbone) > 0 and grad_norm(model.gate) == 0
 
 
 def test_pair_mode_runs_the_previous_frame_without_gradients(source):

@@ -359,6 +359,13 @@ class ModelConfig:
     stereo history, so their reference point is the mono prior (eq. 20's second case): eq. 14's ego-only warp
     assumes a static world, and two frames cannot tell a moving object's depth from its own motion along the
     baseline (reports/two_view_bound.md). False = the paper (every matched RoI gets the sweep)."""
+    stereo_isolated: bool = False
+    """Ours: the temporal-stereo branch trains on its own losses only. MASM's embedding, RTSM and the gate read the
+    RoI features detached, and the eq. 16 reference passes the detection loss's gradient to the mono prior alone
+    (straight-through: the value is the fused point). The image stage and the mono generator then train as with
+    mono queries; c is trained by `gate_loss_weight`, the sweep by `stereo_depth_loss_weight`, the matching by
+    `matching_loss_weight`. Measured: with the branch's losses and the (1 - c)-scaled gradient into the mono
+    prior, mixed queries' seed spread was 3.1 mAP against mono's 0.7 (README). False = the paper (end to end)."""
     track_velocity: bool = False
     """Ours: a tracker's velocity for the queries. Each RoI with history carries in the memory the displacement of
     its final centre from its matched previous centre (ego motion removed) over dt, smoothed along the matched
@@ -440,6 +447,8 @@ class ModelConfig:
                  "true needs model.moving_head_loss_weight > 0 (it is an input of the moving head)")
         _require(not self.oracle_moving or self.moving_head_loss_weight > 0, "model.oracle_moving",
                  "true needs model.moving_head_loss_weight > 0 (the oracle replaces the moving head's call)")
+        _require(not self.stereo_isolated or self.gate_loss_weight > 0, "model.stereo_isolated",
+                 "true needs model.gate_loss_weight > 0 (nothing else would train the gate's c)")
         _require(not self.stereo_static_only or self.moving_head_loss_weight > 0, "model.stereo_static_only",
                  "true needs model.moving_head_loss_weight > 0 (the moving head says which RoIs move)")
         _require(self.oracle_velocity_noise >= 0.0, "model.oracle_velocity_noise",

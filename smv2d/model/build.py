@@ -70,7 +70,7 @@ def build_model(cfg: ExperimentConfig) -> StereoMV2D:
         moving_head=MovingHead(D, roi_channels=C if m.moving_head_roi_features else 0, roi_size=m.roi_size)
         if m.moving_head_loss_weight > 0 else None,
         moving_head_loss_weight=m.moving_head_loss_weight, stereo_static_only=m.stereo_static_only,
-        oracle_moving=m.oracle_moving,
+        oracle_moving=m.oracle_moving, stereo_isolated=m.stereo_isolated,
         symmetric_labels=tuple(i for i, n in enumerate(names) if n.lower() in SYMMETRIC_CLASSES),
     )
 

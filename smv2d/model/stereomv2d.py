@@ -48,7 +48,7 @@ class StereoMV2D(nn.Module):
                  feature_store: FeatureStore | None = None, roi_heading: nn.Module | None = None,
                  roi_heading_loss_weight: float = 0.0, symmetric_labels: tuple[int, ...] = (),
                  moving_head: nn.Module | None = None, moving_head_loss_weight: float = 0.0,
-                 stereo_static_only: bool = False, oracle_moving: bool = False):
+                 stereo_static_only: bool = False, oracle_moving: bool = False, stereo_isolated: bool = False):
         super().__init__()
         self.detach_matching, self.matching_loss_weight = detach_matching, matching_loss_weight
         self.stereo_depth_loss_weight, self.gate_loss_weight = stereo_depth_loss_weight, gate_loss_weight
@@ -70,6 +70,7 @@ class StereoMV2D(nn.Module):
         self.moving_head, self.moving_head_loss_weight = moving_head, moving_head_loss_weight
         self.stereo_static_only = stereo_static_only and moving_head is not None
         self.oracle_moving = oracle_moving and moving_head is not None
+        self.stereo_isolated = stereo_isolated  # ours: the branch trains on its own losses (see _sample)
         self.register_buffer("symmetric_labels", torch.tensor(symmetric_labels, dtype=torch.long), persistent=False)
         if track_velocity:  # ours: the query reads a tracker's velocity; zero at the start (the S-config's query)
             self.track_input = nn.Sequential(nn.Linear(6, dims), nn.ReLU(inplace=True), nn.Linear(dims, dims))
@@ -230,7 +231,10 @@ class StereoMV2D(nn.Module):
             crops = roi_align(images.float() / 255.0, torch.cat([views[:, None].to(boxes.dtype), boxes], dim=1),
                               output_size=self.rtsm.roi_size, spatial_scale=1.0, sampling_ratio=2, aligned=True)
             pixels = normalise_crops(crops) if M else crops
-        embeddings = self.masm.embed(rois["features"])  # O_t
+        # ours (model.stereo_isolated): the temporal-stereo branch reads the RoI features without gradient, so the
+        # image stage trains from the detection losses alone, as with mono queries
+        stereo_rois = {**rois, "features": rois["features"].detach()} if self.stereo_isolated else rois
+        embeddings = self.masm.embed(stereo_rois["features"])  # O_t
         mono = self.mono_generator(rois["features"], rois["Keq"], rois["cam_to_ego"], boxes)
         p_mono = mono["p_mono"]
         has_memory = memory is not None and len(memory) > 0 and memory.scene == scene
@@ -293,7 +297,8 @@ class StereoMV2D(nn.Module):
                 photo = {"images": images.float() / 255.0, "intrinsics": K, "views": views}
                 previous_photo = {"images": memory.images.float() / 255.0, "intrinsics": memory.intrinsics,
                                   "views": memory.views, "cam_to_ego": memory.cam_to_ego}
-            stereo = self.rtsm(A, aligned, rois, memory.features, memory.Keq, memory.cam_to_ego, E, shift, mono["uv"],
+            mono_uv = mono["uv"].detach() if self.stereo_isolated else mono["uv"]
+            stereo = self.rtsm(A, aligned, stereo_rois, memory.features, memory.Keq, memory.cam_to_ego, E, shift, mono_uv,
                                oracle_depth, pixels, memory.pixels, mono_depth, photo, previous_photo)  # eq. 9-15
             history = stereo["history"]
             if self.stereo_static_only:  # ours: the sweep reads a static world; the RoIs called moving keep mono
@@ -304,7 +309,7 @@ class StereoMV2D(nn.Module):
             if memory.track_velocities is not None:
                 previous_track = memory.track_velocities[stereo["matched"]]
                 previous_known = memory.track_known[stereo["matched"]] & history
-            gate = self.gate(A, rois["features"], memory.features, embeddings, memory.embeddings, history,
+            gate = self.gate(A, stereo_rois["features"], memory.features, embeddings, memory.embeddings, history,
                              stereo["sweep_statistics"], memory.velocities,
                              moving_logits.sigmoid() if moving_logits is not None else None)  # eq. 17-20
             p_stereo = torch.where(history[:, None], stereo["p_stereo"], p_mono)
@@ -351,6 +356,8 @@ class StereoMV2D(nn.Module):
                 p_ref = p_stereo
             else:
                 p_ref = fuse(p_stereo, p_mono, confidence)  # eq. 16
+                if self.stereo_isolated:  # ours: the detection loss moves the mono prior as with mono queries,
+                    p_ref = p_ref.detach() + (p_mono - p_mono.detach())  # not c or the sweep (their own losses do)
             aux["p_ref"] = p_ref.detach()
             reference = self.coder.normalize_points(p_ref).clamp(0.0, 1.0)
             # the query content comes from the mono generator's RoI embedding, not from MASM's O_t: training
