@@ -4,7 +4,8 @@ Each --runs group is one configuration trained with several seeds (work dirs hol
 eval_<split>/ that `smv2d eval` wrote). Per run: the full-split mAP / NDS, the spread of random half-split
 scores (the split's noise, a lower bound; smv2d/report/val_noise.py says how), the matching top-1 and the
 stereo / mono median depth error on correct-history RoIs (the diagnostics); per group: the seeds' mean and
-standard deviation; each --compare A,B gives the gap A - B with issue 12's criterion (above by at least twice the
+standard deviation (--from-csv takes a group's runs from an earlier report's per-run csv, as measured and
+labelled there: runs whose work dirs are gone, e.g. on a fresh machine); each --compare A,B gives the gap A - B with issue 12's criterion (above by at least twice the
 larger seed std) and issue 13's (A's seed std at most a third of the gap); several also a plot.
 Writes reports/seed_noise.md / .csv.
 
@@ -30,6 +31,23 @@ def parse_groups(values: list[str]) -> dict[str, list[Path]]:
             raise SystemExit(f"--runs {value!r}: expected LABEL=DIR[,DIR...]")
         groups[label.strip()] = [Path(d.strip()) for d in dirs.split(",") if d.strip()]
     return groups
+
+
+def rows_from_csv(label: str, path: Path) -> list[dict]:
+    """Group `label`'s per-run rows of an earlier seed_noise csv, each run marked with the file it came from."""
+    import pandas as pd
+
+    if not path.is_file():
+        raise SystemExit(f"--from-csv {label}={path}: no such file (a seed_noise report's csv, e.g. reports/seed_noise.csv)")
+    earlier = pd.read_csv(path)
+    missing = {"group", "run", "seed", "mAP", "NDS"} - set(earlier.columns)
+    if missing:
+        raise SystemExit(f"--from-csv {label}={path}: not a seed_noise csv (no column {', '.join(sorted(missing))})")
+    picked = earlier[earlier["group"] == label]
+    if picked.empty:
+        raise SystemExit(f"--from-csv {label}={path}: no rows of group {label!r} (it has "
+                         f"{', '.join(map(str, earlier['group'].unique()))})")
+    return [{**row, "run": f"{row['run']} (from {path})"} for row in picked.to_dict("records")]
 
 
 def plot_pairs(summary, compares: list[list[str]], path: Path, title: str) -> None:
@@ -59,6 +77,9 @@ def plot_pairs(summary, compares: list[list[str]], path: Path, title: str) -> No
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--runs", action="append", required=True, help="LABEL=DIR,DIR,... (repeatable)")
+    parser.add_argument("--from-csv", action="append", default=[],
+                        help="LABEL=CSV (repeatable): group LABEL's rows of an earlier seed_noise report's csv, "
+                             "with the commits and numbers measured there")
     parser.add_argument("--rounds", type=int, default=50,
                         help="random halves per run (0: no split noise, the full-split scores from metrics.csv)")
     parser.add_argument("--eval-dir", default=None,
@@ -72,10 +93,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--report-dir", type=Path, default=Path("reports"))
     args = parser.parse_args(argv)
     groups = parse_groups(args.runs)
+    previous = {label: paths[0] for label, paths in parse_groups(args.from_csv).items()}
+    for label in set(previous) & set(groups):
+        raise SystemExit(f"group {label!r} given both by --runs and --from-csv: name one source")
     compares = [[c.strip() for c in value.split(",")] for value in args.compare]
     for value, pair in zip(args.compare, compares):
-        if len(pair) != 2 or not set(pair) <= set(groups):
-            raise SystemExit(f"--compare {value!r}: give two of the groups {', '.join(groups)}, e.g. A,B")
+        if len(pair) != 2 or not set(pair) <= set(groups) | set(previous):
+            raise SystemExit(f"--compare {value!r}: give two of the groups {', '.join([*groups, *previous])}, e.g. A,B")
     for d in (d for ds in groups.values() for d in ds):
         if not (d / "latest.pth").is_file():
             print(f"{d}: no latest.pth (train it first: smv2d train ... --work-dir {d})", file=sys.stderr)
@@ -123,6 +147,8 @@ def main(argv: list[str] | None = None) -> int:
                          **noise,
                          "matching top-1": diag.get("matching_top1_accuracy"), **ratios,
                          **{k: v for k, v in scored.items() if k.startswith("AP/")}})
+    for label, path in previous.items():
+        rows += rows_from_csv(label, path)
     frame = pd.DataFrame(rows)
     ap_columns = [c for c in frame.columns if c.startswith("AP/")]
     per_class = pd.DataFrame([{"group": label, "mean mAP": round(g["mAP"].mean(), 4),

@@ -202,3 +202,30 @@ def test_orientation_probe_fits_a_separable_direction_and_not_noise():
         accuracy = float(((p_val > 0.5) == y[200:]).float().mean())
         assert lo <= accuracy <= hi
     assert float(probe.heading_error(torch.tensor([3.0]), torch.tensor([-3.0]))) == pytest.approx(2 * math.pi - 6.0)
+
+
+def test_seed_noise_takes_a_group_from_an_earlier_report_and_names_what_is_wrong(tmp_path):
+    """scripts/seed_noise.py --from-csv: a group's rows of an earlier per-run csv, marked with their source; a
+    missing file, a foreign csv or an absent group stop with the path and what would be valid."""
+    import importlib.util
+    from pathlib import Path
+
+    import pandas as pd
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "seed_noise.py"
+    spec = importlib.util.spec_from_file_location("seed_noise", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    earlier = tmp_path / "earlier.csv"
+    pd.DataFrame({"group": ["mixed", "mono", "mono"], "run": ["a", "b", "c"], "seed": [0, 0, 1],
+                  "mAP": [0.2, 0.18, 0.17], "NDS": [0.23, 0.21, 0.2], "AP/car": [0.1, 0.2, 0.3]}).to_csv(earlier, index=False)
+    rows = script.rows_from_csv("mono", earlier)
+    assert [r["seed"] for r in rows] == [0, 1] and [r["mAP"] for r in rows] == [0.18, 0.17]
+    assert rows[0]["run"] == f"b (from {earlier})" and rows[1]["AP/car"] == 0.3
+    with pytest.raises(SystemExit, match="no rows of group 'stereo' \\(it has mixed, mono\\)"):
+        script.rows_from_csv("stereo", earlier)
+    with pytest.raises(SystemExit, match="no such file"):
+        script.rows_from_csv("mono", tmp_path / "absent.csv")
+    pd.DataFrame({"group": ["mono"]}).to_csv(tmp_path / "foreign.csv", index=False)
+    with pytest.raises(SystemExit, match="not a seed_noise csv \\(no column NDS, mAP, run, seed\\)"):
+        script.rows_from_csv("mono", tmp_path / "foreign.csv")
