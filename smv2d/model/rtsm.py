@@ -95,6 +95,11 @@ def read_depth(logits: torch.Tensor, depths: torch.Tensor, readout: str) -> tupl
     return soft, soft
 
 
+def real_match(A: torch.Tensor) -> torch.Tensor:
+    """(M,) whether each row's top-1 column n* is a previous object rather than the dummy (A_t has M' + 1 columns)."""
+    return A[:, :-1].max(dim=1).values > A[:, -1]
+
+
 class CostRegularizer3D(nn.Module):
     """The paper's 3D CNN over the (D, H_roi, W_roi) cost volume -> per-pixel depth logits."""
 
@@ -199,9 +204,8 @@ class RoITemporalStereo(nn.Module):
         if not self.prior_validity:
             return has
         r = self.roi_size
-        real_match = A[:, :-1].max(dim=1).values > A[:, -1]
         near = ((prior_uv > -r) & (prior_uv < 2 * r)).all(dim=1)
-        return has & real_match & (raw_depth > self.min_depth) & near
+        return has & real_match(A) & (raw_depth > self.min_depth) & near
 
     @staticmethod
     def zncc(pixels: torch.Tensor, source: torch.Tensor, grid: torch.Tensor, centre_of) -> torch.Tensor:
@@ -319,5 +323,5 @@ class RoITemporalStereo(nn.Module):
         disagreement = (depth.detach() / d_mono).log().abs() if d_mono is not None else torch.zeros_like(depth)
         sweep = torch.stack([pooled.max(dim=1).values, entropy, (far / near).log(), disagreement], dim=1)
         return {"p_stereo": p_stereo, "depth": depth, "soft_depth": soft, "prior_depth": d_prior, "p_prior": p_prior,
-                "matched": n_star, "depth_prob": prob, "history": history,
+                "matched": n_star, "real_match": real_match(A), "depth_prob": prob, "history": history,
                 "window": torch.stack([depths[:, 0], depths[:, -1]], dim=1), "sweep_statistics": sweep}

@@ -280,12 +280,6 @@ class StereoMV2D(nn.Module):
                     extra_losses["loss_match"] = self.matching_loss_weight * matching_nll(A, targets, rows)
                 if self.detach_matching:  # released code: no detection-loss gradient reaches the matching
                     A = A.detach()
-            if self.moving_head is not None:  # ours: the displacement from the matched previous centre is one cue
-                n_star = A[:, :-1].argmax(dim=1)
-                matched = A[:, :-1].max(dim=1).values > A[:, -1]
-                displacement = displacement_velocity(p_mono, apply_transform(E, memory.centers[n_star]), dt)
-                moving_logits = self._moving_logits(mono["embedding"], p_mono, displacement, matched, truth, gt_index,
-                                                    rois["features"])
             gt_depth = self._gt_depth(truth, gt_index, rois)
             oracle_depth = None
             if self.oracle_prior_noise >= 0:  # upper bound (ours): the eq. 12 prior from GT depth
@@ -301,11 +295,15 @@ class StereoMV2D(nn.Module):
             stereo = self.rtsm(A, aligned, stereo_rois, memory.features, memory.Keq, memory.cam_to_ego, E, shift, mono_uv,
                                oracle_depth, pixels, memory.pixels, mono_depth, photo, previous_photo)  # eq. 9-15
             history = stereo["history"]
-            if self.stereo_static_only:  # ours: the sweep reads a static world; the RoIs called moving keep mono
-                history = history & (moving_logits <= 0)
             # the matched previous centre moved into the current ego frame by the ego motion alone (eq. 3
             # without motion compensation): (centre_t - it) / dt is a tracker's velocity
             matched_centre = apply_transform(E, memory.centers[stereo["matched"]]).detach()
+            if self.moving_head is not None:  # ours: the displacement from the matched previous centre is one cue
+                displacement = displacement_velocity(p_mono, matched_centre, dt)
+                moving_logits = self._moving_logits(mono["embedding"], p_mono, displacement, stereo["real_match"], truth,
+                                                    gt_index, rois["features"])
+            if self.stereo_static_only:  # ours: the sweep reads a static world; the RoIs called moving keep mono
+                history = history & (moving_logits <= 0)
             if memory.track_velocities is not None:
                 previous_track = memory.track_velocities[stereo["matched"]]
                 previous_known = memory.track_known[stereo["matched"]] & history
