@@ -51,6 +51,7 @@ AXES = [
     ("model.heading_flip", True), ("model.allocentric_yaw", True), ("model.roi_heading_loss_weight", 1.0),
     ("model.moving_head_loss_weight", 1.0), ("model.stereo_static_only", True), ("model.stereo_prior_weight", 50.0),
     ("model.oracle_moving", True), ("model.moving_head_roi_features", True), ("model.stereo_isolated", True),
+    ("model.isolated_mono_gradient", "mono_rois"),
 ]
 
 
@@ -89,7 +90,8 @@ def test_every_axis_value_trains_one_step(key, value, source):
     needs = {"model.motion_velocity": {"model.motion_compensation": True},  # read by the compensation only
              **{k: {"model.moving_head_loss_weight": 1.0}  # the moving head's own switches
                 for k in ("model.stereo_static_only", "model.oracle_moving", "model.moving_head_roi_features")},
-             "model.stereo_isolated": {"model.gate_loss_weight": 1.0}}.get(key, {})
+             "model.stereo_isolated": {"model.gate_loss_weight": 1.0},
+             "model.isolated_mono_gradient": {"model.stereo_isolated": True, "model.gate_loss_weight": 1.0}}.get(key, {})
     cfg = tiny_config(**{key: value, **needs})
     if key == "model.detector" and value != "oracle":
         cfg = set_fields(cfg, {"model.proposal_score_thr": 0.0})  # untrained detectors score low
@@ -246,6 +248,37 @@ def test_an_isolated_stereo_branch_trains_on_its_own_losses_and_leaves_the_image
     model.zero_grad(set_to_none=True)
     (losses["loss"] - losses["loss_gate"] - losses["loss_stereo_depth"]).backward()
     assert grad_norm(model.mono_generator) > 0 and grad_norm(model.backbone) > 0 and grad_norm(model.gate) == 0
+
+
+def test_isolated_mono_gradient_mono_rois_reaches_the_mono_prior_only_through_rois_without_history(source):
+    """isolated_mono_gradient = mono_rois (ours): the detection gradient on the reference reaches p_mono on the RoIs
+    without history and on no RoI with history; the reference keeps eq. 16's value."""
+    stereo = {"model.oracle_matching": True, "model.gate_loss_weight": 1.0, "model.stereo_isolated": True}
+    grads = {}
+    for mode in ("all", "mono_rois"):
+        kept = []
+
+        def keep(module, inputs, output):  # frame 1's p_mono (frame 0 runs without gradients), its gradient retained
+            if output["p_mono"].requires_grad:
+                output["p_mono"].retain_grad()
+                kept.append(output["p_mono"])
+
+        torch.manual_seed(0)
+        cfg = tiny_config(**stereo, **{"model.isolated_mono_gradient": mode})
+        model = build_model(cfg).train()
+        model.mono_generator.register_forward_hook(keep)
+        b0, b1 = _batches(str(source.dataroot), cfg.data.image_size)
+        with torch.no_grad():
+            memory = model(b0, None, compute_loss=False)["memory"]
+        out = model(b1, memory)
+        aux, p_mono = out["aux"][0], kept[-1]
+        assert aux["history"].any() and (~aux["history"]).any()
+        (out["losses"]["loss"] - out["losses"]["loss_gate"]).backward()
+        grads[mode] = (p_mono.grad.abs().sum(dim=1), aux["history"], aux["reference"])
+    (g_all, h, ref_all), (g_rois, h2, ref_rois) = grads["all"], grads["mono_rois"]
+    assert torch.equal(h, h2) and torch.equal(ref_all, ref_rois)
+    assert (g_rois[h] == 0).all() and (g_rois[~h] > 0).any() and (g_all[h] > 0).any()
+    assert torch.allclose(g_rois[~h], g_all[~h])
 
 
 def test_pair_mode_runs_the_previous_frame_without_gradients(source):

@@ -366,6 +366,12 @@ class ModelConfig:
     mono queries; c is trained by `gate_loss_weight`, the sweep by `stereo_depth_loss_weight`, the matching by
     `matching_loss_weight`. Measured: with the branch's losses and the (1 - c)-scaled gradient into the mono
     prior, mixed queries' seed spread was 3.1 mAP against mono's 0.7 (README). False = the paper (end to end)."""
+    isolated_mono_gradient: Literal["all", "mono_rois"] = "all"
+    """Ours, with `stereo_isolated`: which RoIs pass the detection gradient to the mono prior. `all`: every RoI,
+    straight-through (on a RoI with history the gradient is the fused point's, not the mono prior's own);
+    `mono_rois`: only the RoIs whose reference is the mono prior (no history), where the gradient is exact, as with
+    mono queries. Measured (README, "Which objects move"): with `all`, the mixed model's mono prior errs more than
+    the mono-query model's on the RoIs without history."""
     track_velocity: bool = False
     """Ours: a tracker's velocity for the queries. Each RoI with history carries in the memory the displacement of
     its final centre from its matched previous centre (ego motion removed) over dt, smoothed along the matched
@@ -449,6 +455,8 @@ class ModelConfig:
                  "true needs model.moving_head_loss_weight > 0 (the oracle replaces the moving head's call)")
         _require(not self.stereo_isolated or self.gate_loss_weight > 0, "model.stereo_isolated",
                  "true needs model.gate_loss_weight > 0 (nothing else would train the gate's c)")
+        _require(self.isolated_mono_gradient == "all" or self.stereo_isolated, "model.isolated_mono_gradient",
+                 f"{self.isolated_mono_gradient!r} is read with model.stereo_isolated = true only (or leave it 'all')")
         _require(not self.stereo_static_only or self.moving_head_loss_weight > 0, "model.stereo_static_only",
                  "true needs model.moving_head_loss_weight > 0 (the moving head says which RoIs move)")
         _require(self.oracle_velocity_noise >= 0.0, "model.oracle_velocity_noise",

@@ -48,7 +48,8 @@ class StereoMV2D(nn.Module):
                  feature_store: FeatureStore | None = None, roi_heading: nn.Module | None = None,
                  roi_heading_loss_weight: float = 0.0, symmetric_labels: tuple[int, ...] = (),
                  moving_head: nn.Module | None = None, moving_head_loss_weight: float = 0.0,
-                 stereo_static_only: bool = False, oracle_moving: bool = False, stereo_isolated: bool = False):
+                 stereo_static_only: bool = False, oracle_moving: bool = False, stereo_isolated: bool = False,
+                 isolated_mono_gradient: str = "all"):
         super().__init__()
         self.detach_matching, self.matching_loss_weight = detach_matching, matching_loss_weight
         self.stereo_depth_loss_weight, self.gate_loss_weight = stereo_depth_loss_weight, gate_loss_weight
@@ -71,6 +72,7 @@ class StereoMV2D(nn.Module):
         self.stereo_static_only = stereo_static_only and moving_head is not None
         self.oracle_moving = oracle_moving and moving_head is not None
         self.stereo_isolated = stereo_isolated  # ours: the branch trains on its own losses (see _sample)
+        self.isolated_mono_gradient = isolated_mono_gradient
         self.register_buffer("symmetric_labels", torch.tensor(symmetric_labels, dtype=torch.long), persistent=False)
         if track_velocity:  # ours: the query reads a tracker's velocity; zero at the start (the S-config's query)
             self.track_input = nn.Sequential(nn.Linear(6, dims), nn.ReLU(inplace=True), nn.Linear(dims, dims))
@@ -355,7 +357,10 @@ class StereoMV2D(nn.Module):
             else:
                 p_ref = fuse(p_stereo, p_mono, confidence)  # eq. 16
                 if self.stereo_isolated:  # ours: the detection loss moves the mono prior as with mono queries,
-                    p_ref = p_ref.detach() + (p_mono - p_mono.detach())  # not c or the sweep (their own losses do)
+                    straight_through = p_mono - p_mono.detach()  # not c or the sweep (their own losses do)
+                    if self.isolated_mono_gradient == "mono_rois":  # only where the reference is the mono prior
+                        straight_through = straight_through * (~history)[:, None].to(p_mono)
+                    p_ref = p_ref.detach() + straight_through
             aux["p_ref"] = p_ref.detach()
             reference = self.coder.normalize_points(p_ref).clamp(0.0, 1.0)
             # the query content comes from the mono generator's RoI embedding, not from MASM's O_t: training
