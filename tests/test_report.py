@@ -229,3 +229,30 @@ def test_seed_noise_takes_a_group_from_an_earlier_report_and_names_what_is_wrong
     pd.DataFrame({"group": ["mono"]}).to_csv(tmp_path / "foreign.csv", index=False)
     with pytest.raises(SystemExit, match="not a seed_noise csv \\(no column NDS, mAP, run, seed\\)"):
         script.rows_from_csv("mono", tmp_path / "foreign.csv")
+
+
+def test_subset_depth_compares_mixed_with_mono_on_the_same_rois_and_refuses_other_rois(tmp_path):
+    """scripts/subset_depth.py: each subset of a mixed run's RoIs (by its own history flags) against the mono runs'
+    errors on the very same RoIs; runs whose RoIs differ are refused."""
+    import importlib.util
+
+    import pandas as pd
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "subset_depth.py"
+    spec = importlib.util.spec_from_file_location("subset_depth", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    base = {"sample": [0, 0, 1, 1], "camera": [0, 1, 0, 1], "identity": [1, 2, 1, 3], "gt_depth": [10.0, 20.0, 10.0, 30.0],
+            "moving": [False, True, False, False]}
+    mono = pd.DataFrame({**base, "depth_mono": [12.0, 21.0, 11.0, 33.0], "depth_final": [11.0, 20.5, 11.0, 32.0]})
+    mixed = pd.DataFrame({**base, "depth_mono": [13.0, 22.0, 11.0, 34.0], "depth_final": [10.2, 22.0, 10.4, 33.0],
+                          "history": [True, True, True, None], "in_previous": [True, True, True, False]})
+    table = module.table([mono], {"mixed": [mixed]}).set_index("subset")
+    static = table.loc["stereo reference, static"]
+    assert static["RoIs (mean over runs)"] == 2
+    assert static["median final (group)"] == pytest.approx(0.3) and static["median final, mono queries"] == pytest.approx(1.0)
+    assert table.loc["stereo reference, moving", "median final (group)"] == pytest.approx(2.0)
+    new = table.loc["new objects"]
+    assert new["RoIs (mean over runs)"] == 1 and new["median mono prior (group)"] == pytest.approx(4.0)
+    with pytest.raises(SystemExit, match="not those of the first run"):
+        module.aligned(mono, mixed.assign(gt_depth=[10.0, 20.0, 10.0, 31.0]), "other")
