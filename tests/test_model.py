@@ -51,7 +51,7 @@ AXES = [
     ("model.heading_flip", True), ("model.allocentric_yaw", True), ("model.roi_heading_loss_weight", 1.0),
     ("model.moving_head_loss_weight", 1.0), ("model.stereo_static_only", True), ("model.stereo_prior_weight", 50.0),
     ("model.oracle_moving", True), ("model.moving_head_roi_features", True), ("model.stereo_isolated", True),
-    ("model.isolated_mono_gradient", "mono_rois"),
+    ("model.isolated_mono_gradient", "mono_rois"), ("model.query_reference_source", True),
 ]
 
 
@@ -279,6 +279,19 @@ def test_isolated_mono_gradient_mono_rois_reaches_the_mono_prior_only_through_ro
     assert torch.equal(h, h2) and torch.equal(ref_all, ref_rois)
     assert (g_rois[h] == 0).all() and (g_rois[~h] > 0).any() and (g_all[h] > 0).any()
     assert torch.allclose(g_rois[~h], g_all[~h])
+
+
+def test_the_reference_source_cue_starts_as_a_no_op_and_trains(source):
+    """query_reference_source (ours): zero-initialised on a forked RNG, the model's first step is that of the model
+    without it (same parameters, same loss); the detection loss trains its last layer from the history flags."""
+    stereo = {"model.oracle_matching": True, "model.gate_loss_weight": 1.0}
+    model, out = _second_frame(source, **stereo, **{"model.query_reference_source": True})
+    plain_model, plain = _second_frame(source, **stereo)
+    plain_params = dict(plain_model.named_parameters())
+    assert all(torch.equal(p, plain_params[n]) for n, p in model.named_parameters() if not n.startswith("source_input"))
+    assert torch.equal(out["losses"]["loss"], plain["losses"]["loss"]) and out["aux"][0]["history"].any()
+    out["losses"]["loss"].backward()
+    assert grad_norm(model.source_input[-1]) > 0
 
 
 def test_pair_mode_runs_the_previous_frame_without_gradients(source):

@@ -372,6 +372,11 @@ class ModelConfig:
     `mono_rois`: only the RoIs whose reference is the mono prior (no history), where the gradient is exact, as with
     mono queries. Measured (README, "Which objects move"): with `all`, the mixed model's mono prior errs more than
     the mono-query model's on the RoIs without history."""
+    query_reference_source: bool = False
+    """Ours: the query content also reads where its reference point came from, whether the stereo branch gave it
+    (history) and the gate's c, through a zero-initialised MLP, so the decoder can regress a different correction
+    from a sweep's reference than from the mono prior's (measured: with mixed queries the decoder corrected the
+    RoIs without history less than the mono-query model did; README). False = the paper."""
     track_velocity: bool = False
     """Ours: a tracker's velocity for the queries. Each RoI with history carries in the memory the displacement of
     its final centre from its matched previous centre (ego motion removed) over dt, smoothed along the matched

@@ -71,7 +71,7 @@ def build_model(cfg: ExperimentConfig) -> StereoMV2D:
         if m.moving_head_loss_weight > 0 else None,
         moving_head_loss_weight=m.moving_head_loss_weight, stereo_static_only=m.stereo_static_only,
         oracle_moving=m.oracle_moving, stereo_isolated=m.stereo_isolated,
-        isolated_mono_gradient=m.isolated_mono_gradient,
+        isolated_mono_gradient=m.isolated_mono_gradient, query_reference_source=m.query_reference_source,
         symmetric_labels=tuple(i for i, n in enumerate(names) if n.lower() in SYMMETRIC_CLASSES),
     )
 

@@ -49,7 +49,7 @@ class StereoMV2D(nn.Module):
                  roi_heading_loss_weight: float = 0.0, symmetric_labels: tuple[int, ...] = (),
                  moving_head: nn.Module | None = None, moving_head_loss_weight: float = 0.0,
                  stereo_static_only: bool = False, oracle_moving: bool = False, stereo_isolated: bool = False,
-                 isolated_mono_gradient: str = "all"):
+                 isolated_mono_gradient: str = "all", query_reference_source: bool = False):
         super().__init__()
         self.detach_matching, self.matching_loss_weight = detach_matching, matching_loss_weight
         self.stereo_depth_loss_weight, self.gate_loss_weight = stereo_depth_loss_weight, gate_loss_weight
@@ -91,6 +91,12 @@ class StereoMV2D(nn.Module):
             if feature_cache_mb > 0 else None
         self.feature_store = feature_store  # ours (speed): a FeatureStore shared between runs, or None
         self.stored_features_at_eval = False  # ours (speed): evaluation reads / writes the store too (no FPS then)
+        self.query_reference_source = query_reference_source
+        if query_reference_source:  # ours: built on a forked RNG, so every other parameter starts as without it
+            with torch.random.fork_rng(devices=[]):
+                self.source_input = nn.Sequential(nn.Linear(2, dims), nn.ReLU(inplace=True), nn.Linear(dims, dims))
+                nn.init.zeros_(self.source_input[-1].weight)
+                nn.init.zeros_(self.source_input[-1].bias)
 
     def train(self, mode: bool = True) -> "StereoMV2D":
         super().train(mode)
@@ -371,6 +377,9 @@ class StereoMV2D(nn.Module):
                 cue = torch.cat([moved / 10.0, previous_track / 10.0, previous_known[:, None].to(moved),
                                  history[:, None].to(moved)], dim=1) * history[:, None].to(moved)
                 content = content + self.track_input(cue)
+            if self.query_reference_source:  # ours: the decoder knows whether its reference is the sweep's or mono's
+                used = history[:, None].to(content)
+                content = content + self.source_input(torch.cat([used, confidence.detach()[:, None] * used], dim=1))
             keys, key_pos, key_mask = self._keys(rois, K, c2e, image_size, memory if has_memory else None, A, E), None, None
         aux["reference"] = reference.detach()
 
