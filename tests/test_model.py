@@ -52,6 +52,7 @@ AXES = [
     ("model.moving_head_loss_weight", 1.0), ("model.stereo_static_only", True), ("model.stereo_prior_weight", 50.0),
     ("model.oracle_moving", True), ("model.moving_head_roi_features", True), ("model.stereo_isolated", True),
     ("model.isolated_mono_gradient", "mono_rois"), ("model.query_reference_source", True),
+    ("model.moving_threshold", 0.3),
 ]
 
 
@@ -90,6 +91,7 @@ def test_every_axis_value_trains_one_step(key, value, source):
     needs = {"model.motion_velocity": {"model.motion_compensation": True},  # read by the compensation only
              **{k: {"model.moving_head_loss_weight": 1.0}  # the moving head's own switches
                 for k in ("model.stereo_static_only", "model.oracle_moving", "model.moving_head_roi_features")},
+             "model.moving_threshold": {"model.moving_head_loss_weight": 1.0, "model.stereo_static_only": True},
              "model.stereo_isolated": {"model.gate_loss_weight": 1.0},
              "model.isolated_mono_gradient": {"model.stereo_isolated": True, "model.gate_loss_weight": 1.0}}.get(key, {})
     cfg = tiny_config(**{key: value, **needs})
@@ -292,6 +294,20 @@ def test_the_reference_source_cue_starts_as_a_no_op_and_trains(source):
     assert torch.equal(out["losses"]["loss"], plain["losses"]["loss"]) and out["aux"][0]["history"].any()
     out["losses"]["loss"].backward()
     assert grad_norm(model.source_input[-1]) > 0
+
+
+def test_the_moving_threshold_decides_which_rois_keep_the_sweep(source):
+    """moving_threshold (ours, with stereo_static_only): a RoI keeps its history where the moving head's probability
+    is at most the threshold, so a higher threshold keeps a superset; 0.5 is the head's logit sign."""
+    base = {"model.oracle_matching": True, "model.moving_head_loss_weight": 1.0, "model.stereo_static_only": True}
+    kept = {}
+    for t in (0.01, 0.5, 0.99):
+        model, out = _second_frame(source, **base, **{"model.moving_threshold": t})
+        kept[t], prob = out["aux"][0]["history"], out["aux"][0]["moving_prob"]
+    _, free = _second_frame(source, **{k: v for k, v in base.items() if k != "model.stereo_static_only"})
+    has = free["aux"][0]["history"]
+    assert torch.equal(kept[0.5], has & (prob <= 0.5)) and torch.equal(kept[0.99], has & (prob <= 0.99))
+    assert (kept[0.01] <= kept[0.5]).all() and (kept[0.5] <= kept[0.99]).all() and kept[0.99].sum() > kept[0.01].sum()
 
 
 def test_pair_mode_runs_the_previous_frame_without_gradients(source):

@@ -359,6 +359,9 @@ class ModelConfig:
     stereo history, so their reference point is the mono prior (eq. 20's second case): eq. 14's ego-only warp
     assumes a static world, and two frames cannot tell a moving object's depth from its own motion along the
     baseline (reports/two_view_bound.md). False = the paper (every matched RoI gets the sweep)."""
+    moving_threshold: float = 0.5
+    """Ours, with `stereo_static_only`: the moving head's probability above which a RoI is called moving (and keeps
+    the mono prior). Lower: fewer moving objects pass to the sweep, more static ones lose it."""
     stereo_isolated: bool = False
     """Ours: the temporal-stereo branch trains on its own losses only. MASM's embedding, RTSM and the gate read the
     RoI features detached, and the eq. 16 reference passes the detection loss's gradient to the mono prior alone
@@ -462,6 +465,8 @@ class ModelConfig:
                  "true needs model.gate_loss_weight > 0 (nothing else would train the gate's c)")
         _require(self.isolated_mono_gradient == "all" or self.stereo_isolated, "model.isolated_mono_gradient",
                  f"{self.isolated_mono_gradient!r} is read with model.stereo_isolated = true only (or leave it 'all')")
+        _require(0.0 < self.moving_threshold < 1.0, "model.moving_threshold",
+                 f"{self.moving_threshold} must be a probability strictly between 0 and 1")
         _require(not self.stereo_static_only or self.moving_head_loss_weight > 0, "model.stereo_static_only",
                  "true needs model.moving_head_loss_weight > 0 (the moving head says which RoIs move)")
         _require(self.oracle_velocity_noise >= 0.0, "model.oracle_velocity_noise",

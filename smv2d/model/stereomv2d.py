@@ -13,6 +13,7 @@ batch 1 per GPU); the image stage runs on all views of the batch at once.
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from typing import Any
 
@@ -49,7 +50,8 @@ class StereoMV2D(nn.Module):
                  roi_heading_loss_weight: float = 0.0, symmetric_labels: tuple[int, ...] = (),
                  moving_head: nn.Module | None = None, moving_head_loss_weight: float = 0.0,
                  stereo_static_only: bool = False, oracle_moving: bool = False, stereo_isolated: bool = False,
-                 isolated_mono_gradient: str = "all", query_reference_source: bool = False):
+                 isolated_mono_gradient: str = "all", query_reference_source: bool = False,
+                 moving_threshold: float = 0.5):
         super().__init__()
         self.detach_matching, self.matching_loss_weight = detach_matching, matching_loss_weight
         self.stereo_depth_loss_weight, self.gate_loss_weight = stereo_depth_loss_weight, gate_loss_weight
@@ -71,6 +73,7 @@ class StereoMV2D(nn.Module):
         self.moving_head, self.moving_head_loss_weight = moving_head, moving_head_loss_weight
         self.stereo_static_only = stereo_static_only and moving_head is not None
         self.oracle_moving = oracle_moving and moving_head is not None
+        self.moving_threshold = moving_threshold
         self.stereo_isolated = stereo_isolated  # ours: the branch trains on its own losses (see _sample)
         self.isolated_mono_gradient = isolated_mono_gradient
         self.register_buffer("symmetric_labels", torch.tensor(symmetric_labels, dtype=torch.long), persistent=False)
@@ -311,7 +314,7 @@ class StereoMV2D(nn.Module):
                 moving_logits = self._moving_logits(mono["embedding"], p_mono, displacement, stereo["real_match"], truth,
                                                     gt_index, rois["features"])
             if self.stereo_static_only:  # ours: the sweep reads a static world; the RoIs called moving keep mono
-                history = history & (moving_logits <= 0)
+                history = history & (moving_logits <= math.log(self.moving_threshold / (1 - self.moving_threshold)))
             if memory.track_velocities is not None:
                 previous_track = memory.track_velocities[stereo["matched"]]
                 previous_known = memory.track_known[stereo["matched"]] & history
