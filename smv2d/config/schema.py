@@ -368,7 +368,8 @@ class ModelConfig:
     (straight-through: the value is the fused point). The image stage and the mono generator then train as with
     mono queries; c is trained by `gate_loss_weight`, the sweep by `stereo_depth_loss_weight`, the matching by
     `matching_loss_weight`. Measured: with the branch's losses and the (1 - c)-scaled gradient into the mono
-    prior, mixed queries' seed spread was 3.1 mAP against mono's 0.7 (README). False = the paper (end to end)."""
+    prior, mixed queries' seed spread was 3.1 mAP against mono's 0.7; with it 0.84 (three seeds), mixed 20.22 against
+    mono 18.34 mAP, a gap inside twice mono's spread (README). False = the paper (end to end)."""
     isolated_mono_gradient: Literal["all", "mono_rois"] = "all"
     """Ours, with `stereo_isolated`: which RoIs pass the detection gradient to the mono prior. `all`: every RoI,
     straight-through (on a RoI with history the gradient is the fused point's, not the mono prior's own);
