@@ -37,6 +37,14 @@ from smv2d.utils.feature_store import FeatureStore
 from smv2d.utils.lru import ByteBudgetLRU
 
 
+def zero_output_mlp(inputs: int, dims: int) -> nn.Sequential:
+    """A two-layer MLP whose output layer starts at zero: a cue added to the query content starts as a no-op."""
+    mlp = nn.Sequential(nn.Linear(inputs, dims), nn.ReLU(inplace=True), nn.Linear(dims, dims))
+    nn.init.zeros_(mlp[-1].weight)
+    nn.init.zeros_(mlp[-1].bias)
+    return mlp
+
+
 class StereoMV2D(nn.Module):
     def __init__(self, backbone, detector2d, roi_features, mono_generator, masm, rtsm, gate, decoder, head, loss,
                  *, proposal_cfg, query: str = "mixed", num_fixed_queries: int = 900, decoder_frames: str = "S",
@@ -73,14 +81,12 @@ class StereoMV2D(nn.Module):
         self.moving_head, self.moving_head_loss_weight = moving_head, moving_head_loss_weight
         self.stereo_static_only = stereo_static_only and moving_head is not None
         self.oracle_moving = oracle_moving and moving_head is not None
-        self.moving_threshold = moving_threshold
+        self.moving_logit_threshold = math.log(moving_threshold / (1 - moving_threshold))  # sigmoid(l) <= t
         self.stereo_isolated = stereo_isolated  # ours: the branch trains on its own losses (see _sample)
         self.isolated_mono_gradient = isolated_mono_gradient
         self.register_buffer("symmetric_labels", torch.tensor(symmetric_labels, dtype=torch.long), persistent=False)
         if track_velocity:  # ours: the query reads a tracker's velocity; zero at the start (the S-config's query)
-            self.track_input = nn.Sequential(nn.Linear(6, dims), nn.ReLU(inplace=True), nn.Linear(dims, dims))
-            nn.init.zeros_(self.track_input[-1].weight)
-            nn.init.zeros_(self.track_input[-1].bias)
+            self.track_input = zero_output_mlp(6, dims)
         if query == "fixed":
             self.fixed_reference = nn.Parameter(torch.rand(num_fixed_queries, 3))
             self.fixed_content = nn.Parameter(torch.zeros(num_fixed_queries, dims))
@@ -97,9 +103,7 @@ class StereoMV2D(nn.Module):
         self.query_reference_source = query_reference_source
         if query_reference_source:  # ours: built on a forked RNG, so every other parameter starts as without it
             with torch.random.fork_rng(devices=[]):
-                self.source_input = nn.Sequential(nn.Linear(2, dims), nn.ReLU(inplace=True), nn.Linear(dims, dims))
-                nn.init.zeros_(self.source_input[-1].weight)
-                nn.init.zeros_(self.source_input[-1].bias)
+                self.source_input = zero_output_mlp(2, dims)
 
     def train(self, mode: bool = True) -> "StereoMV2D":
         super().train(mode)
@@ -314,7 +318,7 @@ class StereoMV2D(nn.Module):
                 moving_logits = self._moving_logits(mono["embedding"], p_mono, displacement, stereo["real_match"], truth,
                                                     gt_index, rois["features"])
             if self.stereo_static_only:  # ours: the sweep reads a static world; the RoIs called moving keep mono
-                history = history & (moving_logits <= math.log(self.moving_threshold / (1 - self.moving_threshold)))
+                history = history & (moving_logits <= self.moving_logit_threshold)
             if memory.track_velocities is not None:
                 previous_track = memory.track_velocities[stereo["matched"]]
                 previous_known = memory.track_known[stereo["matched"]] & history
