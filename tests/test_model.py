@@ -52,7 +52,7 @@ AXES = [
     ("model.moving_head_loss_weight", 1.0), ("model.stereo_static_only", True), ("model.stereo_prior_weight", 50.0),
     ("model.oracle_moving", True), ("model.moving_head_roi_features", True), ("model.stereo_isolated", True),
     ("model.isolated_mono_gradient", "mono_rois"), ("model.query_reference_source", True),
-    ("model.moving_threshold", 0.3),
+    ("model.moving_threshold", 0.3), ("model.gate_context", True),
 ]
 
 

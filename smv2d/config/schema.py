@@ -340,6 +340,13 @@ class ModelConfig:
     |v| m/s), detached): temporal stereo cannot tell an object's depth from its own motion along the epipolar
     line, so a moving object's stereo depth is worth less (measured: stereo beats mono on static objects, loses on
     moving ones). False = the paper's inputs."""
+    gate_context: bool = False
+    """Ours (fusion = statistic): the gate MLP also reads where the RoI looks and how far, detached: the sine and
+    cosine of its ray's azimuth in the ego frame, the log of its mono prior's range and log(1 + the sweep's parallax,
+    the source-RoI cells between the window's near and far hypotheses), as BEVDepth's depth net reads the camera.
+    Measured offline (a boosted-tree selector on the diagnostics of the isolated mixed runs): with the camera and the
+    range beside the gate's inputs, the median error of the fused reference fell from 1.46 to 1.36 m. False = the
+    paper's inputs."""
     moving_head_loss_weight: float = 0.0
     """Ours: > 0 adds a head that classifies each RoI's object as moving or not (binary cross-entropy with this
     weight on the GT speed > 0.5 m/s, the RoIs that overlap a GT box), from the mono query's embedding, its mono

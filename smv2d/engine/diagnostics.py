@@ -59,6 +59,8 @@ def roi_records(aux: dict[str, Any], item: dict[str, Any], sample: int) -> pd.Da
                    matched_speed=aux["matched_speed"][rows].numpy(),
                    depth_stereo=aux["stereo_depth"][rows].numpy(),
                    window_lo=aux["window"][rows, 0].numpy(), window_hi=aux["window"][rows, 1].numpy())
+        if "parallax" in aux:  # the source-RoI cells between the window's ends (what the sweep can resolve)
+            out["parallax"] = aux["parallax"][rows].numpy()
     if "moving_prob" in aux:  # ours (model.moving_head_loss_weight)
         out["moving_prob"] = aux["moving_prob"][rows].double().numpy()
     if "roi_heading" in aux and "heading_directed" in aux:  # ours (model.roi_heading_loss_weight)

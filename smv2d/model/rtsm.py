@@ -10,7 +10,7 @@ lifted to 3D at the RoI centre (eq. 15).
 
 Ours (switches whose defaults keep the paper; README, "Temporal stereo"): a window spanning the prior and the
 mono depth, a photometric ZNCC per hypothesis added to the logits (or alone: a plane sweep without a learnt
-regulariser), a cosine feature cost, RoI-pooled logits, statistics of the sweep for the gate, a local soft-argmax
+regulariser), a cosine feature cost, RoI-pooled logits, statistics of the sweep for the gate (and its parallax), a local soft-argmax
 readout (``peak``), a log-prior around the temporal prior added to the logits (``prior_weight``).
 
 The paper's argmax has no gradient; we keep its forward value and pass the gradient of the soft
@@ -27,6 +27,9 @@ from torch import nn
 
 from smv2d.model.geometry import pad_intrinsics, project, unproject
 from smv2d.model.roi_features import roi_grid
+
+PARALLAX_CAP = 100.0
+"""RoI cells: the sweep's parallax is capped here (a hypothesis behind the source camera projects anywhere)."""
 
 
 def window_alpha(prior: torch.Tensor, alpha: float, min_width: float) -> torch.Tensor:
@@ -277,6 +280,10 @@ class RoITemporalStereo(nn.Module):
         n_star = A[:, :-1].argmax(dim=1)
         shift = object_shift[n_star] if object_shift is not None else None
         uv_src, depth_src = warp_to_source(uv_d, d, Keq, c2e, previous_Keq[n_star], previous_cam_to_ego[n_star], E, shift)
+        # ours (gate input, model.gate_parallax): how many source-RoI cells the window's near and far hypotheses lie
+        # apart, the resolving power of this sweep (about 0 for a baseline along the ray or an ego standing still)
+        ends = uv_src.detach().view(M, P, self.depths, 2)[:, :, [0, -1]]
+        parallax = (ends[:, :, 1] - ends[:, :, 0]).norm(dim=-1).mean(dim=1).clamp(max=PARALLAX_CAP)
         grid = (uv_src / r) * 2 - 1  # RoI pixel -> [-1, 1] (align_corners=False)
         grid = torch.where((depth_src > 1e-3)[..., None], grid, grid.new_full((), 2.0))  # behind: outside
         grid = grid.view(M, P, self.depths, 2)
@@ -324,4 +331,5 @@ class RoITemporalStereo(nn.Module):
         sweep = torch.stack([pooled.max(dim=1).values, entropy, (far / near).log(), disagreement], dim=1)
         return {"p_stereo": p_stereo, "depth": depth, "soft_depth": soft, "prior_depth": d_prior, "p_prior": p_prior,
                 "matched": n_star, "real_match": real_match(A), "depth_prob": prob, "history": history,
-                "window": torch.stack([depths[:, 0], depths[:, -1]], dim=1), "sweep_statistics": sweep}
+                "window": torch.stack([depths[:, 0], depths[:, -1]], dim=1), "sweep_statistics": sweep,
+                "parallax": parallax}

@@ -25,7 +25,7 @@ from torchvision.ops import roi_align
 from smv2d.model.backbone import feature_name, normalize_images
 from smv2d.model.decoder import KeySet, correlated_rois
 from smv2d.model.detector2d import select_proposals
-from smv2d.model.gating import fuse
+from smv2d.model.gating import fuse, view_context
 from smv2d.model.head import BoxCoder, apply_heading_flip, postprocess
 from smv2d.model.geometry import apply_transform, camera_depth
 from smv2d.model.memory import FrameMemory, displacement_velocity, track_velocity
@@ -324,7 +324,8 @@ class StereoMV2D(nn.Module):
                 previous_known = memory.track_known[stereo["matched"]] & history
             gate = self.gate(A, stereo_rois["features"], memory.features, embeddings, memory.embeddings, history,
                              stereo["sweep_statistics"], memory.velocities,
-                             moving_logits.sigmoid() if moving_logits is not None else None)  # eq. 17-20
+                             moving_logits.sigmoid() if moving_logits is not None else None,
+                             view_context(p_mono.detach(), rois["cam_to_ego"], stereo["parallax"]))  # eq. 17-20
             p_stereo = torch.where(history[:, None], stereo["p_stereo"], p_mono)
             confidence = gate["confidence"]
             if self.stereo_depth_loss_weight > 0 and gt is not None:  # ours: direct depth supervision
@@ -341,7 +342,7 @@ class StereoMV2D(nn.Module):
                 extra_losses["loss_gate"] = self.gate_loss_weight * bce
             aux.update(p_stereo=p_stereo.detach(), confidence=confidence.detach(), stereo_depth=stereo["depth"].detach(),
                        matched=stereo["matched"], A=A.detach(), history=history, prior_depth=stereo["prior_depth"].detach(),
-                       p_prior=stereo["p_prior"].detach(), window=stereo["window"].detach(),
+                       p_prior=stereo["p_prior"].detach(), window=stereo["window"].detach(), parallax=stereo["parallax"],
                        matched_identity=previous_ids[stereo["matched"]],
                        matched_speed=memory.velocities[stereo["matched"]].detach().norm(dim=1),
                        matched_centre=matched_centre, dt=torch.full((M,), dt, device=boxes.device),
