@@ -256,3 +256,38 @@ def test_subset_depth_compares_mixed_with_mono_on_the_same_rois_and_refuses_othe
     assert new["RoIs (mean over runs)"] == 1 and new["median mono prior (group)"] == pytest.approx(4.0)
     with pytest.raises(SystemExit, match="not those of the first run"):
         module.aligned(mono, mixed.assign(gt_depth=[10.0, 20.0, 10.0, 31.0]), "other")
+
+
+def test_gate_selector_bound_finds_the_camera_whose_sweep_is_right(tmp_path):
+    """scripts/gate_selector_bound.py: the stereo depth right in camera 1 and wrong in camera 0, every other input
+    alike: a selector that reads the camera fuses to about the right depth, one that does not cannot."""
+    import importlib.util
+
+    import numpy as np
+    import pandas as pd
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "gate_selector_bound.py"
+    spec = importlib.util.spec_from_file_location("gate_selector_bound", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    rng = np.random.default_rng(0)
+    n = 400
+    camera = np.arange(n) % 2
+    gt = rng.uniform(5.0, 40.0, n)
+    f = 1.0 + rng.normal(0.0, 0.02, n)
+    # the same stereo / mono ratio in both cameras: camera 0's mono prior is right, camera 1's sweep is
+    mono = np.where(camera == 1, 1.2 * gt * f, gt * f)
+    stereo = np.where(camera == 1, gt * f, gt * f / 1.2)
+    df = pd.DataFrame({"sample": np.arange(n) // 2, "camera": camera, "gt_depth": gt, "depth_mono": mono,
+                       "depth_stereo": stereo, "depth_fused": 0.5 * (mono + stereo), "window_lo": 0.5 * gt,
+                       "window_hi": 2.0 * gt, "dummy_mass": 0.1, "moving_prob": 0.2, "parallax": 3.0,
+                       "history": True})
+    table = module.table({"run": df}).set_index(["run", "fusion"])
+    with_camera = table.loc[("run", "selector: + camera"), "median all"]
+    without = table.loc[("run", "selector: gate"), "median all"]
+    assert with_camera < 0.5 * without
+    assert table.loc[("mean over runs", "selector: + camera"), "median all"] == with_camera
+    with pytest.raises(SystemExit, match="no column parallax"):
+        (tmp_path / "eval_synth_val").mkdir()
+        df.drop(columns="parallax").to_csv(tmp_path / "eval_synth_val" / "diagnostics.csv", index=False)
+        module.load(tmp_path, "synth_val")
