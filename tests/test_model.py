@@ -52,7 +52,7 @@ AXES = [
     ("model.moving_head_loss_weight", 1.0), ("model.stereo_static_only", True), ("model.stereo_prior_weight", 50.0),
     ("model.oracle_moving", True), ("model.moving_head_roi_features", True), ("model.stereo_isolated", True),
     ("model.isolated_mono_gradient", "mono_rois"), ("model.query_reference_source", True),
-    ("model.moving_threshold", 0.3), ("model.gate_context", True),
+    ("model.moving_threshold", 0.3), ("model.gate_context", True), ("model.reference_dropout", 0.3),
 ]
 
 
@@ -281,6 +281,23 @@ def test_isolated_mono_gradient_mono_rois_reaches_the_mono_prior_only_through_ro
     assert torch.equal(h, h2) and torch.equal(ref_all, ref_rois)
     assert (g_rois[h] == 0).all() and (g_rois[~h] > 0).any() and (g_all[h] > 0).any()
     assert torch.allclose(g_rois[~h], g_all[~h])
+
+
+def test_reference_dropout_gives_training_rois_the_mono_reference_and_leaves_eval_alone(source):
+    """reference_dropout (ours): at 1, every training RoI's reference is its mono prior although the gate gives the
+    RoIs with history c > 0; in eval mode the reference is eq. 16's fused point, as without the switch."""
+    stereo = {"model.oracle_matching": True, "model.gate_loss_weight": 1.0}
+    model, out = _second_frame(source, **stereo, **{"model.reference_dropout": 1.0})
+    aux = out["aux"][0]
+    assert aux["history"].any() and (aux["confidence"][aux["history"]] > 0).all()
+    torch.testing.assert_close(aux["p_ref"], aux["p_mono"])
+    cfg = tiny_config(**stereo, **{"model.reference_dropout": 1.0})
+    torch.manual_seed(0)
+    model = build_model(cfg).eval()
+    b0, b1 = _batches(str(source.dataroot), cfg.data.image_size)
+    with torch.no_grad():
+        aux = model(b1, model(b0, None, compute_loss=False)["memory"], compute_loss=False)["aux"][0]
+    assert aux["history"].any() and not torch.allclose(aux["p_ref"][aux["history"]], aux["p_mono"][aux["history"]])
 
 
 def test_the_reference_source_cue_starts_as_a_no_op_and_trains(source):

@@ -369,6 +369,11 @@ class ModelConfig:
     moving_threshold: float = 0.5
     """Ours, with `stereo_static_only`: the moving head's probability above which a RoI is called moving (and keeps
     the mono prior). Lower: fewer moving objects pass to the sweep, more static ones lose it."""
+    reference_dropout: float = 0.0
+    """Ours (mixed queries): in training, each RoI's reference is the mono prior with this probability (c = 0 in
+    eq. 16 for the reference, the gate's loss unchanged), so that the decoder also learns to correct the mono prior on
+    the RoIs the sweep serves: a mixed-trained decoder evaluated with mono references scored 16.36 / 14.62 mAP
+    against 20.24 / 16.39 for mono-trained ones (seeds 0 / 1, README "Where the gate looks"). 0 = the paper."""
     stereo_isolated: bool = False
     """Ours: the temporal-stereo branch trains on its own losses only. MASM's embedding, RTSM and the gate read the
     RoI features detached, and the eq. 16 reference passes the detection loss's gradient to the mono prior alone
@@ -473,6 +478,8 @@ class ModelConfig:
                  "true needs model.gate_loss_weight > 0 (nothing else would train the gate's c)")
         _require(self.isolated_mono_gradient == "all" or self.stereo_isolated, "model.isolated_mono_gradient",
                  f"{self.isolated_mono_gradient!r} is read with model.stereo_isolated = true only (or leave it 'all')")
+        _require(0.0 <= self.reference_dropout <= 1.0, "model.reference_dropout",
+                 f"{self.reference_dropout} must be a probability in [0, 1]")
         _require(0.0 < self.moving_threshold < 1.0, "model.moving_threshold",
                  f"{self.moving_threshold} must be a probability strictly between 0 and 1")
         _require(not self.stereo_static_only or self.moving_head_loss_weight > 0, "model.stereo_static_only",

@@ -73,7 +73,7 @@ def build_model(cfg: ExperimentConfig) -> StereoMV2D:
         moving_head_loss_weight=m.moving_head_loss_weight, stereo_static_only=m.stereo_static_only,
         oracle_moving=m.oracle_moving, stereo_isolated=m.stereo_isolated,
         isolated_mono_gradient=m.isolated_mono_gradient, query_reference_source=m.query_reference_source,
-        moving_threshold=m.moving_threshold,
+        moving_threshold=m.moving_threshold, reference_dropout=m.reference_dropout,
         symmetric_labels=tuple(i for i, n in enumerate(names) if n.lower() in SYMMETRIC_CLASSES),
     )
 

@@ -59,7 +59,7 @@ class StereoMV2D(nn.Module):
                  moving_head: nn.Module | None = None, moving_head_loss_weight: float = 0.0,
                  stereo_static_only: bool = False, oracle_moving: bool = False, stereo_isolated: bool = False,
                  isolated_mono_gradient: str = "all", query_reference_source: bool = False,
-                 moving_threshold: float = 0.5):
+                 moving_threshold: float = 0.5, reference_dropout: float = 0.0):
         super().__init__()
         self.detach_matching, self.matching_loss_weight = detach_matching, matching_loss_weight
         self.stereo_depth_loss_weight, self.gate_loss_weight = stereo_depth_loss_weight, gate_loss_weight
@@ -84,6 +84,7 @@ class StereoMV2D(nn.Module):
         self.moving_logit_threshold = math.log(moving_threshold / (1 - moving_threshold))  # sigmoid(l) <= t
         self.stereo_isolated = stereo_isolated  # ours: the branch trains on its own losses (see _sample)
         self.isolated_mono_gradient = isolated_mono_gradient
+        self.reference_dropout = reference_dropout  # ours: training RoIs with history that keep the mono reference
         self.register_buffer("symmetric_labels", torch.tensor(symmetric_labels, dtype=torch.long), persistent=False)
         if track_velocity:  # ours: the query reads a tracker's velocity; zero at the start (the S-config's query)
             self.track_input = zero_output_mlp(6, dims)
@@ -369,7 +370,11 @@ class StereoMV2D(nn.Module):
             elif self.query == "stereo":
                 p_ref = p_stereo
             else:
-                p_ref = fuse(p_stereo, p_mono, confidence)  # eq. 16
+                c_ref = confidence
+                if self.training and self.reference_dropout > 0:  # ours: the decoder also learns to correct the
+                    # mono prior on RoIs the sweep serves (a mixed-trained decoder corrects it less than a mono one)
+                    c_ref = torch.where(torch.rand_like(confidence) < self.reference_dropout, 0.0, confidence)
+                p_ref = fuse(p_stereo, p_mono, c_ref)  # eq. 16
                 if self.stereo_isolated:  # ours: the detection loss moves the mono prior as with mono queries,
                     straight_through = p_mono - p_mono.detach()  # not c or the sweep (their own losses do)
                     if self.isolated_mono_gradient == "mono_rois":  # only where the reference is the mono prior
