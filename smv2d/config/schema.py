@@ -344,8 +344,9 @@ class ModelConfig:
     """Ours (fusion = statistic): the gate MLP also reads where the RoI looks and how far, detached: the sine and
     cosine of its ray's azimuth in the ego frame, the log of its mono prior's range and log(1 + the sweep's parallax,
     the source-RoI cells between the window's near and far hypotheses), as BEVDepth's depth net reads the camera.
-    Measured offline (a boosted-tree selector on the diagnostics of the isolated mixed runs): with the camera and the
-    range beside the gate's inputs, the median error of the fused reference fell from 1.46 to 1.36 m. False = the
+    Offline (`scripts/gate_selector_bound.py` on the isolated mixed runs' diagnostics) these inputs took a selector's
+    fused error from 1.46 to 1.34 m; trained (four seeds, without `stereo_static_only`) the fused reference erred
+    1.52 against 1.58 m and mAP did not move (20.61 +- 1.49 against 20.69 on the same seeds; README). False = the
     paper's inputs."""
     moving_head_loss_weight: float = 0.0
     """Ours: > 0 adds a head that classifies each RoI's object as moving or not (binary cross-entropy with this
@@ -373,7 +374,9 @@ class ModelConfig:
     """Ours (mixed queries): in training, each RoI's reference is the mono prior with this probability (c = 0 in
     eq. 16 for the reference, the gate's loss unchanged), so that the decoder also learns to correct the mono prior on
     the RoIs the sweep serves: a mixed-trained decoder evaluated with mono references scored 16.36 / 14.62 mAP
-    against 20.24 / 16.39 for mono-trained ones (seeds 0 / 1, README "Where the gate looks"). 0 = the paper."""
+    against 20.24 / 16.39 for mono-trained ones (seeds 0 / 1, README "Where the gate looks"). Measured at 0.3 (three
+    seeds): 20.13 +- 0.33 mAP against 20.22 +- 0.84, with mono references 16.31 against 15.65: no effect on the mean.
+    0 = the paper."""
     stereo_isolated: bool = False
     """Ours: the temporal-stereo branch trains on its own losses only. MASM's embedding, RTSM and the gate read the
     RoI features detached, and the eq. 16 reference passes the detection loss's gradient to the mono prior alone
