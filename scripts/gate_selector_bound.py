@@ -18,14 +18,13 @@ with the camera's azimuth in place of its index).
 from __future__ import annotations
 
 import argparse
-import shlex
-import subprocess
 import sys
-from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+from smv2d.report.script_report import write_script_report
 
 GATE = ["moving_prob", "disagreement", "window_log_width", "dummy_mass"]
 INPUT_SETS = {"gate": GATE, "+ camera": GATE + ["camera"], "+ range": GATE + ["log_range"],
@@ -100,23 +99,16 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     dirs = [Path(d) for d in args.runs.split(",") if d.strip()]
     result = table({str(d): load(d, args.split) for d in dirs})
-    commit = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True).stdout.strip()
-    command = "python scripts/gate_selector_bound.py " + " ".join(
-        shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
-    lines = ["# What the gate could make of more inputs: an offline selector on the diagnostics (ours)", "",
-             "Not a table of the paper. Median |camera depth - GT| (m) of the depth fused as eq. 16 does, over the RoIs "
-             "matched to a GT box that have a memory (a sweep ran), on all of them and split by the run's own history "
-             "flag (no history: the RoIs the moving head called moving and those without a valid prior, whose "
-             "reference is the mono prior). `selector: X`: c from a boosted-tree classifier of \"stereo closer than "
-             "mono\" on the inputs X, fit on the other half of the split's samples (see the script's docstring).", "",
-             f"Dataset: synth, split {args.split}; runs: {', '.join(map(str, dirs))}. Commit {commit}, "
-             f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC. Command: `{command}`", "",
-             result.to_markdown(index=False), ""]
-    out = Path("reports") / args.out
-    out.parent.mkdir(exist_ok=True)
-    out.with_suffix(".md").write_text("\n".join(lines))
-    result.to_csv(out.with_suffix(".csv"), index=False)
-    print("\n".join(lines))
+    text = write_script_report(
+        args.out, "What the gate could make of more inputs: an offline selector on the diagnostics (ours)",
+        "Not a table of the paper. Median |camera depth - GT| (m) of the depth fused as eq. 16 does, over the RoIs "
+        "matched to a GT box that have a memory (a sweep ran), on all of them and split by the run's own history "
+        "flag (no history: the RoIs the moving head called moving and those without a valid prior, whose "
+        "reference is the mono prior). `selector: X`: c from a boosted-tree classifier of \"stereo closer than "
+        "mono\" on the inputs X, fit on the other half of the split's samples (see the script's docstring).",
+        f"Dataset: synth, split {args.split}; runs: {', '.join(map(str, dirs))}", result, "gate_selector_bound.py",
+        argv if argv is not None else sys.argv[1:])
+    print(text)
 
 
 if __name__ == "__main__":

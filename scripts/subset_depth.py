@@ -14,14 +14,13 @@ speed > 0.5 m/s), and the new objects (not in the previous frame).
 from __future__ import annotations
 
 import argparse
-import shlex
-import subprocess
 import sys
-from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+from smv2d.report.script_report import write_script_report
 
 ALIGN = ["sample", "camera", "identity", "gt_depth"]
 
@@ -106,21 +105,15 @@ def main(argv: list[str] | None = None) -> None:
         for d, run in zip(names.get(label, mono_dirs), runs):
             aligned(mono_runs[0], run, str(d))
     result = table(mono_runs, groups)
-    commit = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True).stdout.strip()
-    command = "python scripts/subset_depth.py " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
-    lines = [f"# {args.title}", "",
-             "Not a table of the paper (ours). Median |camera depth - GT| (m) of the final boxes and of the mono prior "
-             "on each subset of RoIs matched to a GT box; each mixed run's subsets come from its own history flags and "
-             "are compared with the mono-query runs on the very same RoIs (mean of the per-run medians).", "",
-             f"Dataset: synth, split {args.split}; mono-query runs: {', '.join(map(str, mono_dirs))}; "
-             + "; ".join(f"{k}: {', '.join(map(str, v))}" for k, v in names.items()) + f". Commit {commit}, "
-             f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC. Command: `{command}`", "",
-             result.to_markdown(index=False), ""]
-    out = Path("reports") / args.out
-    out.parent.mkdir(exist_ok=True)
-    out.with_suffix(".md").write_text("\n".join(lines))
-    result.to_csv(out.with_suffix(".csv"), index=False)
-    print("\n".join(lines))
+    text = write_script_report(
+        args.out, args.title,
+        "Not a table of the paper (ours). Median |camera depth - GT| (m) of the final boxes and of the mono prior "
+        "on each subset of RoIs matched to a GT box; each mixed run's subsets come from its own history flags and "
+        "are compared with the mono-query runs on the very same RoIs (mean of the per-run medians).",
+        f"Dataset: synth, split {args.split}; mono-query runs: {', '.join(map(str, mono_dirs))}; "
+        + "; ".join(f"{k}: {', '.join(map(str, v))}" for k, v in names.items()),
+        result, "subset_depth.py", argv if argv is not None else sys.argv[1:])
+    print(text)
 
 
 if __name__ == "__main__":
