@@ -33,7 +33,7 @@ def association_statistics(A: torch.Tensor, eps: float) -> dict[str, torch.Tenso
 
 
 SWEEP_STATISTICS = 4  # RTSM's peak probability, normalised entropy, window log-width, stereo / mono disagreement
-VIEW_CONTEXT = 4  # ours: sin / cos of the RoI's ray azimuth in the ego frame, log mono depth, log(1 + sweep parallax)
+VIEW_CONTEXT = 4  # ours: sin / cos of the ray azimuth in the ego frame, log BEV range of the mono prior, log(1 + parallax)
 
 
 def view_context(p_mono: torch.Tensor, cam_to_ego: torch.Tensor, parallax: torch.Tensor) -> torch.Tensor:
