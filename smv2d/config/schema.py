@@ -375,8 +375,8 @@ class ModelConfig:
     eq. 16 for the reference, the gate's loss unchanged), so that the decoder also learns to correct the mono prior on
     the RoIs the sweep serves: a mixed-trained decoder evaluated with mono references scored 16.36 / 14.62 mAP
     against 20.24 / 16.39 for mono-trained ones (seeds 0 / 1, README "Where the gate looks"). Measured at 0.3 (three
-    seeds): 20.13 +- 0.33 mAP against 20.22 +- 0.84, with mono references 16.31 against 15.65: no effect on the mean.
-    0 = the paper."""
+    seeds): 20.13 +- 0.33 mAP against 20.22 +- 0.84 (five: 20.60 +- 0.72 against 20.86 +- 1.08), with mono references
+    16.31 against 15.65: no effect on the mean. 0 = the paper."""
     stereo_isolated: bool = False
     """Ours: the temporal-stereo branch trains on its own losses only. MASM's embedding, RTSM and the gate read the
     RoI features detached, and the eq. 16 reference passes the detection loss's gradient to the mono prior alone
