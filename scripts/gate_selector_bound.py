@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from smv2d.report.script_report import write_script_report
+from smv2d.report.script_report import load_diagnostics, write_script_report
 
 GATE = ["moving_prob", "disagreement", "window_log_width", "dummy_mass"]
 INPUT_SETS = {"gate": GATE, "+ camera": GATE + ["camera"], "+ range": GATE + ["log_range"],
@@ -32,14 +32,11 @@ INPUT_SETS = {"gate": GATE, "+ camera": GATE + ["camera"], "+ range": GATE + ["l
 
 
 def load(run: Path, split: str) -> pd.DataFrame:
-    path = run / f"eval_{split}" / "diagnostics.csv"
-    if not path.is_file():
-        raise SystemExit(f"{path}: no such file (run `smv2d eval -c {run}/latest.pth` first)")
-    df = pd.read_csv(path)
+    df = load_diagnostics(run, split)
     missing = [c for c in ("depth_stereo", "depth_fused", "window_lo", "dummy_mass", "moving_prob", "parallax")
                if c not in df]
     if missing:
-        raise SystemExit(f"{path}: no column {', '.join(missing)} (a mixed-query run with the moving head, evaluated "
+        raise SystemExit(f"{run / f'eval_{split}' / 'diagnostics.csv'}: no column {', '.join(missing)} (a mixed-query run with the moving head, evaluated "
                          "at a commit whose diagnostics carry the sweep's parallax, is needed)")
     return df
 

@@ -20,16 +20,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from smv2d.report.script_report import write_script_report
+from smv2d.report.script_report import load_diagnostics, write_script_report
 
 ALIGN = ["sample", "camera", "identity", "gt_depth"]
-
-
-def load(run: Path, split: str) -> pd.DataFrame:
-    path = run / f"eval_{split}" / "diagnostics.csv"
-    if not path.is_file():
-        raise SystemExit(f"{path}: no such file (run `smv2d eval -c {run}/latest.pth` first)")
-    return pd.read_csv(path)
 
 
 def aligned(reference: pd.DataFrame, other: pd.DataFrame, name: str) -> None:
@@ -92,7 +85,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     mono_dirs = [Path(d) for d in args.mono.split(",") if d.strip()]
-    mono_runs = [load(d, args.split) for d in mono_dirs]
+    mono_runs = [load_diagnostics(d, args.split) for d in mono_dirs]
     groups: dict[str, list[pd.DataFrame]] = {}
     names: dict[str, list[Path]] = {}
     for value in args.runs:
@@ -100,7 +93,7 @@ def main(argv: list[str] | None = None) -> None:
         if not sep or not dirs.strip():
             raise SystemExit(f"--runs {value!r}: expected LABEL=DIR[,DIR...]")
         names[label] = [Path(d) for d in dirs.split(",") if d.strip()]
-        groups[label] = [load(d, args.split) for d in names[label]]
+        groups[label] = [load_diagnostics(d, args.split) for d in names[label]]
     for label, runs in [("mono", mono_runs), *groups.items()]:
         for d, run in zip(names.get(label, mono_dirs), runs):
             aligned(mono_runs[0], run, str(d))

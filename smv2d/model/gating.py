@@ -15,6 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from smv2d.model.roi_heading import ray_azimuth
+
 
 def association_statistics(A: torch.Tensor, eps: float) -> dict[str, torch.Tensor]:
     """Eq. 17-18 and the peak / gap statistics of each row of A_t (M, M'+1)."""
@@ -39,9 +41,9 @@ VIEW_CONTEXT = 4  # ours: sin / cos of the ray azimuth in the ego frame, log BEV
 def view_context(p_mono: torch.Tensor, cam_to_ego: torch.Tensor, parallax: torch.Tensor) -> torch.Tensor:
     """(M, 3) mono priors, (M, 4, 4) their cameras, (M,) RTSM's parallax (source-RoI cells between the window's ends)
     -> (M, VIEW_CONTEXT) where the RoI looks and how far (BEVDepth's camera-aware depth, for the gate; ours)."""
-    ray = p_mono[:, :2] - cam_to_ego[:, :2, 3]
-    azimuth = torch.atan2(ray[:, 1], ray[:, 0])
-    return torch.stack([azimuth.sin(), azimuth.cos(), ray.norm(dim=1).clamp(min=1.0).log(), parallax.log1p()], dim=1)
+    azimuth = ray_azimuth(p_mono, cam_to_ego)
+    distance = (p_mono[:, :2] - cam_to_ego[:, :2, 3]).norm(dim=1)
+    return torch.stack([azimuth.sin(), azimuth.cos(), distance.clamp(min=1.0).log(), parallax.log1p()], dim=1)
 
 
 class ConfidenceGate(nn.Module):

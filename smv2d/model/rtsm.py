@@ -280,7 +280,7 @@ class RoITemporalStereo(nn.Module):
         n_star = A[:, :-1].argmax(dim=1)
         shift = object_shift[n_star] if object_shift is not None else None
         uv_src, depth_src = warp_to_source(uv_d, d, Keq, c2e, previous_Keq[n_star], previous_cam_to_ego[n_star], E, shift)
-        # ours (gate input, model.gate_parallax): how many source-RoI cells the window's near and far hypotheses lie
+        # ours (gate input, model.gate_context; a diagnostic): how many source-RoI cells the window's near and far hypotheses lie
         # apart, the resolving power of this sweep (about 0 for a baseline along the ray or an ego standing still)
         ends = uv_src.detach().view(M, P, self.depths, 2)[:, :, [0, -1]]
         parallax = (ends[:, :, 1] - ends[:, :, 0]).norm(dim=-1).mean(dim=1).clamp(max=PARALLAX_CAP)

@@ -326,7 +326,8 @@ class StereoMV2D(nn.Module):
             gate = self.gate(A, stereo_rois["features"], memory.features, embeddings, memory.embeddings, history,
                              stereo["sweep_statistics"], memory.velocities,
                              moving_logits.sigmoid() if moving_logits is not None else None,
-                             view_context(p_mono.detach(), rois["cam_to_ego"], stereo["parallax"]))  # eq. 17-20
+                             view_context(p_mono.detach(), rois["cam_to_ego"], stereo["parallax"])
+                             if self.gate.context else None)  # eq. 17-20
             p_stereo = torch.where(history[:, None], stereo["p_stereo"], p_mono)
             confidence = gate["confidence"]
             if self.stereo_depth_loss_weight > 0 and gt is not None:  # ours: direct depth supervision

@@ -12,6 +12,14 @@ import pandas as pd
 from smv2d.engine.checkpoint import git_commit
 
 
+def load_diagnostics(run: Path, split: str) -> pd.DataFrame:
+    """The per-RoI diagnostics that `smv2d eval` wrote for ``run`` (a work dir) on ``split``."""
+    path = run / f"eval_{split}" / "diagnostics.csv"
+    if not path.is_file():
+        raise SystemExit(f"{path}: no such file (run `smv2d eval -c {run}/latest.pth` first)")
+    return pd.read_csv(path)
+
+
 def write_script_report(name: str, title: str, about: str, provenance: str, table: pd.DataFrame, script: str,
                         argv: list[str], report_dir: Path = Path("reports")) -> str:
     """Writes ``report_dir/name.md`` and ``.csv`` and returns the markdown. ``provenance`` names the dataset and the
