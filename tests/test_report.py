@@ -12,6 +12,16 @@ from smv2d.report.paper import TABLE_I, TABLE_III, TABLES
 TEX = Path(__file__).resolve().parents[1].parent / "shared" / "paper" / "stereomv2d.tex"
 
 
+def load_script(name: str):
+    """scripts/<name>.py as a module (the scripts are not a package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def _clean(cell: str) -> str:
     cell = re.sub(r"\\rowcolor\{[^}]*\}|\\cite\{[^}]*\}|\$\\(up|down)arrow\$", "", cell)
     cell = re.sub(r"\\textbf\{([^}]*)\}", r"\1", cell)
@@ -183,15 +193,9 @@ def test_test_time_variant_rows_and_report(tmp_path):
 def test_orientation_probe_fits_a_separable_direction_and_not_noise():
     """scripts/orientation_probe.py's logistic probe: near-perfect on a feature that carries the label, near the
     base rate on one that does not (fitted on one half, scored on the other)."""
-    import importlib.util
-    from pathlib import Path
-
     import torch
 
-    path = Path(__file__).resolve().parents[1] / "scripts" / "orientation_probe.py"
-    spec = importlib.util.spec_from_file_location("orientation_probe", path)
-    probe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(probe)
+    probe = load_script("orientation_probe")
     g = torch.Generator().manual_seed(0)
     y = torch.rand(400, generator=g) > 0.5
     noise = torch.randn(400, 8, generator=g)
@@ -207,15 +211,9 @@ def test_orientation_probe_fits_a_separable_direction_and_not_noise():
 def test_seed_noise_takes_a_group_from_an_earlier_report_and_names_what_is_wrong(tmp_path):
     """scripts/seed_noise.py --from-csv: a group's rows of an earlier per-run csv, marked with their source; a
     missing file, a foreign csv or an absent group stop with the path and what would be valid."""
-    import importlib.util
-    from pathlib import Path
-
     import pandas as pd
 
-    path = Path(__file__).resolve().parents[1] / "scripts" / "seed_noise.py"
-    spec = importlib.util.spec_from_file_location("seed_noise", path)
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = load_script("seed_noise")
     earlier = tmp_path / "earlier.csv"
     pd.DataFrame({"group": ["mixed", "mono", "mono"], "run": ["a", "b", "c"], "seed": [0, 0, 1],
                   "mAP": [0.2, 0.18, 0.17], "NDS": [0.23, 0.21, 0.2], "AP/car": [0.1, 0.2, 0.3]}).to_csv(earlier, index=False)
@@ -234,14 +232,9 @@ def test_seed_noise_takes_a_group_from_an_earlier_report_and_names_what_is_wrong
 def test_subset_depth_compares_mixed_with_mono_on_the_same_rois_and_refuses_other_rois(tmp_path):
     """scripts/subset_depth.py: each subset of a mixed run's RoIs (by its own history flags) against the mono runs'
     errors on the very same RoIs; runs whose RoIs differ are refused."""
-    import importlib.util
-
     import pandas as pd
 
-    path = Path(__file__).resolve().parents[1] / "scripts" / "subset_depth.py"
-    spec = importlib.util.spec_from_file_location("subset_depth", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("subset_depth")
     base = {"sample": [0, 0, 1, 1], "camera": [0, 1, 0, 1], "identity": [1, 2, 1, 3], "gt_depth": [10.0, 20.0, 10.0, 30.0],
             "moving": [False, True, False, False]}
     mono = pd.DataFrame({**base, "depth_mono": [12.0, 21.0, 11.0, 33.0], "depth_final": [11.0, 20.5, 11.0, 32.0]})
@@ -261,15 +254,10 @@ def test_subset_depth_compares_mixed_with_mono_on_the_same_rois_and_refuses_othe
 def test_gate_selector_bound_finds_the_camera_whose_sweep_is_right(tmp_path):
     """scripts/gate_selector_bound.py: the stereo depth right in camera 1 and wrong in camera 0, every other input
     alike: a selector that reads the camera fuses to about the right depth, one that does not cannot."""
-    import importlib.util
-
     import numpy as np
     import pandas as pd
 
-    path = Path(__file__).resolve().parents[1] / "scripts" / "gate_selector_bound.py"
-    spec = importlib.util.spec_from_file_location("gate_selector_bound", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("gate_selector_bound")
     rng = np.random.default_rng(0)
     n = 400
     camera = np.arange(n) % 2
