@@ -14,9 +14,12 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/pip install --quiet -e '.[dev]'
 	touch $@
 
+# The main job: stage 1 trains the image stage (mono queries), stage 2 the 3D stage with temporal stereo on it,
+# frozen (smv2d/config/presets.py, STEREO_CPU); the evaluation prints mAP / NDS and the stereo diagnostics.
 demo: setup
-	$(BIN)/smv2d train synth-cpu --resume
-	$(BIN)/smv2d eval --checkpoint work_dirs/synth-cpu/latest.pth --report
+	$(BIN)/smv2d train synth-cpu-image --resume
+	$(BIN)/smv2d train synth-cpu-stereo --resume
+	$(BIN)/smv2d eval --checkpoint work_dirs/synth-cpu-stereo/latest.pth --report
 
 test: setup
 	$(BIN)/python -m pytest -q

@@ -199,3 +199,16 @@ def test_presets_are_small_diffs_of_the_base():
 def test_resolve_unknown():
     with pytest.raises(ConfigError, match="neither a preset.*synth-cpu"):
         resolve("nope")
+
+
+def test_the_stereo_preset_is_its_image_stage_plus_the_3d_stage_on_those_weights_frozen():
+    from smv2d.ablation.runner import config_diff
+
+    image, stereo = PRESETS["synth-cpu-image"], PRESETS["synth-cpu-stereo"]
+    assert sorted(config_diff(image, stereo)) == sorted([
+        "name=synth-cpu-stereo", "model.query=mixed", "model.pretrained=work_dirs/synth-cpu-image/latest.pth",
+        "model.freeze_image_stage=true", "model.feature_cache_mb=1024"])
+    assert image.model.stereo_isolated and image.model.stereo_static_only and image.model.moving_head_loss_weight > 0
+    # apart from the branch's switches, stage 1 is synth-cpu with mono queries
+    assert all(o.startswith(("name=", "model.query=", "model.moving_head", "model.stereo_"))
+               for o in config_diff(PRESETS["synth-cpu"], image))

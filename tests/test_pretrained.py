@@ -207,3 +207,14 @@ def test_the_dcn_backbone_loads_its_offsets_and_trains_one_step(tmp_path, nuscen
     trainer.run()
     after = trainer.model.backbone.body.layer3[0].conv2.conv_offset.weight
     assert not torch.equal(before, after), "the offsets receive gradients"
+
+
+def test_a_missing_checkpoint_of_another_run_names_the_command_that_writes_it(tmp_path):
+    from smv2d.model.mmdet_weights import read_state_dict
+
+    missing = tmp_path / "work_dirs" / "synth-cpu-image" / "latest.pth"
+    with pytest.raises(CheckpointError, match=r"latest.pth: starting weights not found \(model.pretrained\); "
+                                              r"`smv2d train synth-cpu-image` writes it"):
+        read_state_dict(missing)
+    with pytest.raises(CheckpointError, match=r"weights.pth: starting weights not found \(model.pretrained\)$"):
+        read_state_dict(tmp_path / "weights.pth")

@@ -119,6 +119,30 @@ _SYNTH_CPU = {
 # literal eq. 20 rule, none of our switches); the ladder's "paper-faithful" rung.
 PAPER_STEREO = {"model.detach_matching": False, "model.prior_validity": False}
 
+# Ours (issue 12, point 5): the CPU preset in which the temporal-stereo branch earns its place, trained in two
+# stages by `make demo`. Stage 1, `synth-cpu-image`, plays the part of the paper's pretrained backbone: synth-cpu
+# with mono queries (so the image stage owes nothing to the branch it is then used to measure), 1260 iterations.
+# Stage 2, `synth-cpu-stereo`, loads that run's backbone + FPN frozen (model.pretrained, a path relative to the
+# working directory as mmdetection's `load_from`) and trains the 3D stage with the branch's switches below: the
+# RoIs the moving head calls moving keep the mono prior, a log-depth prior around the temporal prior, the sweep
+# trained on its own losses. Seeds then vary the 3D stage alone, as the paper's rows all start from one set of
+# pretrained weights; trained jointly from scratch, the image stage's seed noise (mono queries: 18.34 +- 1.57 mAP,
+# five seeds) swamps the branch's gain (README, "Temporal stereo").
+STEREO_CPU = {
+    "model.moving_head_loss_weight": 1.0,   # a head classifies which RoIs move ...
+    "model.moving_head_roi_features": True,  # ... from their RoI features too ...
+    "model.stereo_static_only": True,        # ... and those it calls moving get no sweep (eq. 20's mono case)
+    "model.stereo_prior_weight": 50.0,       # the sweep's posterior: a Gaussian prior in log depth around eq. 12's
+    "model.stereo_isolated": True,           # the branch trains on its own losses (the image stage as with mono)
+}
+IMAGE_STAGE_CHECKPOINT = "work_dirs/synth-cpu-image/latest.pth"
+"""Where `synth-cpu-stereo` reads its frozen image stage: the latest checkpoint of `smv2d train synth-cpu-image`."""
+_FROZEN_IMAGE_STAGE = {
+    "model.pretrained": IMAGE_STAGE_CHECKPOINT,
+    "model.freeze_image_stage": True,
+    "model.feature_cache_mb": 1024,  # (speed, the same numbers) the 180 training samples' features stay in memory
+}
+
 # Argoverse 2: 150 m evaluation range (paper Sec. IV-A), so the reference-point range covers it.
 _AV2 = {
     "data.dataset": "av2", "data.version": "", "data.train_split": "train", "data.val_split": "val",
@@ -137,6 +161,8 @@ PRESETS: dict[str, ExperimentConfig] = {
                                                       "model.decoder_frames": "T", "train.epochs": 6}),
         _derive(PAPER_S_R50, "synth-cpu", {**_SYNTH_CPU, **OUR_STEREO}),
         _derive(PAPER_S_R50, "synth-cpu-paper", {**_SYNTH_CPU, **PAPER_STEREO}),
+        _derive(PAPER_S_R50, "synth-cpu-image", {**_SYNTH_CPU, **OUR_STEREO, **STEREO_CPU, "model.query": "mono"}),
+        _derive(PAPER_S_R50, "synth-cpu-stereo", {**_SYNTH_CPU, **OUR_STEREO, **STEREO_CPU, **_FROZEN_IMAGE_STAGE}),
         _derive(PAPER_S_R50, "synth-av2-cpu", {**_SYNTH_CPU, **OUR_STEREO, **_AV2, "data.dataset": "synth-av2"}),
     ]
 }
@@ -150,6 +176,8 @@ PRESET_SUMMARIES = {
     "stereomv2d-t-r50-av2": "paper Table III (R50: no VoVNetV2 in torchvision)",
     "synth-cpu": "CPU, synthetic world (nuScenes format), with our temporal-stereo switches",
     "synth-cpu-paper": "synth-cpu with the paper's temporal stereo as written (none of our switches)",
+    "synth-cpu-image": "stage 1 of make demo: synth-cpu's image stage, trained with mono queries",
+    "synth-cpu-stereo": "stage 2 of make demo: the 3D stage with our stereo switches on synth-cpu-image's frozen image stage",
     "synth-av2-cpu": "CPU, synthetic world (AV2 format), with our temporal-stereo switches",
 }
 

@@ -59,7 +59,10 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     """A file's tensors, unwrapped from mmdetection's / torchvision's 'state_dict' / 'model' and DDP's 'module.'."""
     path = Path(path)
     if not path.is_file():
-        raise CheckpointError(f"{path}: starting weights not found (model.pretrained)")
+        hint = ""
+        if path.name == "latest.pth" and path.parent.parent.name == "work_dirs":  # another run's checkpoint
+            hint = f"; `smv2d train {path.parent.name}` writes it"
+        raise CheckpointError(f"{path}: starting weights not found (model.pretrained){hint}")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # pickle / zip errors, truncated files, non-tensor payloads
