@@ -1,11 +1,11 @@
 """How good a velocity does temporal stereo need? (ours; README, "Temporal stereo", the velocity link.)
 
-One trained checkpoint (default: `make demo`'s, work_dirs/synth-cpu/latest.pth) evaluated with the velocity its
+One trained checkpoint (default: `make demo`'s, work_dirs/synth-cpu-stereo/latest.pth) evaluated with the velocity its
 motion compensation follows (`model.motion_velocity`) swapped at test time: the predicted one (as trained), a
 tracker's, the GT one (an oracle) and the GT one with Gaussian noise, plus the paper's static-world warp. Writes
 reports/velocity_oracle.md / .csv and reports/figures/velocity_oracle.png.
 
-    python scripts/velocity_oracle.py [--checkpoint work_dirs/synth-cpu/latest.pth]
+    python scripts/velocity_oracle.py [--checkpoint work_dirs/synth-cpu-stereo/latest.pth]
 """
 
 from __future__ import annotations
@@ -48,13 +48,13 @@ def plot(frame, path: Path, title: str) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--checkpoint", type=Path, default=Path("work_dirs/synth-cpu/latest.pth"))
+    parser.add_argument("--checkpoint", type=Path, default=Path("work_dirs/synth-cpu-stereo/latest.pth"))
     parser.add_argument("--work-dir", type=Path, default=Path("work_dirs/velocity_oracle"))
     parser.add_argument("--report-dir", type=Path, default=Path("reports"))
     args = parser.parse_args(argv)
     if not args.checkpoint.is_file():
-        print(f"{args.checkpoint}: no such checkpoint; train one first (make demo, or smv2d train synth-cpu)",
-              file=sys.stderr)
+        print(f"{args.checkpoint}: no such checkpoint; train one first (make demo, or smv2d train synth-cpu-image, "
+              "then smv2d train synth-cpu-stereo)", file=sys.stderr)
         return 2
     from smv2d.report.test_time import run_variants, write_variants_report
 
