@@ -305,3 +305,27 @@ def test_moving_targets_and_loss():
     loss.backward()
     assert logits.grad[3:].abs().sum() == 0
     assert moving_loss(logits, torch.zeros(0, 2), torch.tensor([-1, -1, -1, -1, -1])).item() == 0.0
+
+
+def test_the_sweeps_motion_evidence_and_the_moving_head_reading_it():
+    from smv2d.model.moving_head import SWEEP_EVIDENCE, MovingHead
+    from smv2d.model.rtsm import MOTION_EVIDENCE, RoITemporalStereo as RTSM
+
+    depths = torch.tensor([[8.0, 9.0, 10.0, 11.0, 12.0], [8.0, 9.0, 10.0, 11.0, 12.0]])
+    # RoI 0: the photometry peaks at the prior (a static object); RoI 1: 2 m beyond it (its own motion)
+    zncc = torch.tensor([[0.1, 0.3, 0.9, 0.2, 0.0], [0.0, 0.1, 0.2, 0.4, 0.8]])
+    d_prior, d_mono, d_stereo = torch.tensor([10.2, 10.0]), torch.tensor([10.0, 12.0]), torch.tensor([10.0, 11.0])
+    e = RTSM.motion_evidence(zncc, depths, d_prior, d_mono, d_stereo)
+    assert e.shape == (2, MOTION_EVIDENCE)
+    expected = [[0.9, 0.9, math.log(10.0 / 10.2), math.log(10.2 / 10.0), 0.0],
+                [0.2, 0.8, math.log(12.0 / 10.0), math.log(10.0 / 12.0), math.log(11.0 / 12.0)]]
+    assert torch.allclose(e, torch.tensor(expected), atol=1e-6)
+    assert RTSM.motion_evidence(None, depths, d_prior, None, d_stereo).abs().sum() == 0  # nothing to say: zeros
+    head = MovingHead(8, sweep=True)
+    embedding, position, displacement = torch.zeros(2, 8), torch.zeros(2, 3), torch.zeros(2, 2)
+    evidence = torch.cat([e, torch.zeros(2, SWEEP_EVIDENCE - MOTION_EVIDENCE)], dim=1)
+    matched = torch.tensor([True, False])
+    with_evidence = head(embedding, position, displacement, matched, evidence=evidence)
+    without = head(embedding, position, displacement, matched)
+    assert with_evidence[0] != without[0]  # a matched RoI's evidence reaches the logit ...
+    assert with_evidence[1] == without[1]  # ... an unmatched one's does not

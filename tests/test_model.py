@@ -53,6 +53,7 @@ AXES = [
     ("model.oracle_moving", True), ("model.moving_head_roi_features", True), ("model.stereo_isolated", True),
     ("model.isolated_mono_gradient", "mono_rois"), ("model.query_reference_source", True),
     ("model.moving_threshold", 0.3), ("model.gate_context", True), ("model.reference_dropout", 0.3),
+    ("model.moving_head_sweep", True),
 ]
 
 
@@ -90,7 +91,8 @@ def test_every_axis_value_trains_one_step(key, value, source):
     torch.manual_seed(0)
     needs = {"model.motion_velocity": {"model.motion_compensation": True},  # read by the compensation only
              **{k: {"model.moving_head_loss_weight": 1.0}  # the moving head's own switches
-                for k in ("model.stereo_static_only", "model.oracle_moving", "model.moving_head_roi_features")},
+                for k in ("model.stereo_static_only", "model.oracle_moving", "model.moving_head_roi_features",
+                          "model.moving_head_sweep")},
              "model.moving_threshold": {"model.moving_head_loss_weight": 1.0, "model.stereo_static_only": True},
              "model.stereo_isolated": {"model.gate_loss_weight": 1.0},
              "model.isolated_mono_gradient": {"model.stereo_isolated": True, "model.gate_loss_weight": 1.0}}.get(key, {})

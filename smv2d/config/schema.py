@@ -358,6 +358,13 @@ class ModelConfig:
     """Ours (with `moving_head_loss_weight` > 0): the moving head also reads the RoI's 7x7 features through a small
     conv branch, whose gradient trains the image stage (which way an object faces against its lane). False = the
     head reads the detached embedding, position and displacement only."""
+    moving_head_sweep: bool = False
+    """Ours (with `moving_head_loss_weight` > 0): the moving head also reads what the sweep says about a static world,
+    detached, for the matched RoIs: the ZNCC at the hypothesis of the eq. 12 prior (the ego-warped previous object) and
+    its best ZNCC in the window, where that best lies against the prior, log(prior / mono) and log(stereo / mono), and
+    the sin / cos of the RoI's ray azimuth (which motions a baseline sees). Motion segmentation's photometric
+    residual under the static assumption; measured offline on the diagnostics first (AUC of "moving" 0.76 -> 0.86
+    with such inputs beside the head's probability). False = the head's inputs above."""
     oracle_moving: bool = False
     """Upper bound (ours, with `moving_head_loss_weight` > 0): the moving head's call replaced by the RoI's GT object's
     motion (speed > 0.5 m/s; the head's own call where the RoI has no GT box), to measure what a perfect moving
@@ -474,6 +481,8 @@ class ModelConfig:
         _require(self.moving_head_loss_weight >= 0.0, "model.moving_head_loss_weight",
                  f"{self.moving_head_loss_weight} must be >= 0 (0 switches the moving head off)")
         _require(not self.moving_head_roi_features or self.moving_head_loss_weight > 0, "model.moving_head_roi_features",
+                 "true needs model.moving_head_loss_weight > 0 (it is an input of the moving head)")
+        _require(not self.moving_head_sweep or self.moving_head_loss_weight > 0, "model.moving_head_sweep",
                  "true needs model.moving_head_loss_weight > 0 (it is an input of the moving head)")
         _require(not self.oracle_moving or self.moving_head_loss_weight > 0, "model.oracle_moving",
                  "true needs model.moving_head_loss_weight > 0 (the oracle replaces the moving head's call)")

@@ -68,7 +68,8 @@ def build_model(cfg: ExperimentConfig) -> StereoMV2D:
         feature_cache_mb=m.feature_cache_mb, feature_store=feature_store(cfg) if m.feature_cache_dir else None,
         roi_heading=RoIHeading(C, m.roi_size) if m.roi_heading_loss_weight > 0 else None,
         roi_heading_loss_weight=m.roi_heading_loss_weight,
-        moving_head=MovingHead(D, roi_channels=C if m.moving_head_roi_features else 0, roi_size=m.roi_size)
+        moving_head=MovingHead(D, roi_channels=C if m.moving_head_roi_features else 0, roi_size=m.roi_size,
+                               sweep=m.moving_head_sweep)
         if m.moving_head_loss_weight > 0 else None,
         moving_head_loss_weight=m.moving_head_loss_weight, stereo_static_only=m.stereo_static_only,
         oracle_moving=m.oracle_moving, stereo_isolated=m.stereo_isolated,

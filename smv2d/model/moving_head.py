@@ -19,6 +19,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+SWEEP_EVIDENCE = 7
+"""Inputs of ``model.moving_head_sweep``: RTSM's ``motion_evidence`` (5) and the sin / cos of the RoI's ray azimuth."""
+
 MOVING_SPEED = 0.5
 """m/s: a GT object faster than this counts as moving (the diagnostics' rule; nuScenes' attribute rule is similar)."""
 
@@ -27,9 +30,11 @@ class MovingHead(nn.Module):
     """(M, D) embeddings, (M, 3) ego-frame positions (m), (M, 2) displacement velocities (m/s), (M,) bool matched ->
     (M,) logits of "the RoI's object moves"."""
 
-    def __init__(self, embed_dims: int, hidden_dims: int = 64, roi_channels: int = 0, roi_size: int = 7):
+    def __init__(self, embed_dims: int, hidden_dims: int = 64, roi_channels: int = 0, roi_size: int = 7,
+                 sweep: bool = False):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(embed_dims + 6, hidden_dims), nn.ReLU(inplace=True),
+        self.sweep = sweep  # ours (model.moving_head_sweep): what the static-world sweep says, see forward's evidence
+        self.net = nn.Sequential(nn.Linear(embed_dims + 6 + (SWEEP_EVIDENCE if sweep else 0), hidden_dims), nn.ReLU(inplace=True),
                                  nn.Linear(hidden_dims, hidden_dims), nn.ReLU(inplace=True), nn.Linear(hidden_dims, 1))
         # ``model.moving_head_roi_features``: a branch on the RoI's own features, trained into the image stage (which
         # way the object faces against its lane: an oncoming car in a lane, a parked one at the kerb)
@@ -38,12 +43,19 @@ class MovingHead(nn.Module):
             nn.Linear(max(roi_channels // 2, 16) * roi_size * roi_size, hidden_dims)) if roi_channels else None
 
     def forward(self, embedding: torch.Tensor, position: torch.Tensor, displacement: torch.Tensor,
-                matched: torch.Tensor, roi_features: torch.Tensor | None = None) -> torch.Tensor:
+                matched: torch.Tensor, roi_features: torch.Tensor | None = None,
+                evidence: torch.Tensor | None = None) -> torch.Tensor:
+        """``evidence`` (with ``sweep``): (M, SWEEP_EVIDENCE) RTSM's ``motion_evidence`` and sin / cos of the ray
+        azimuth; None (no memory) reads as zeros, and unmatched RoIs' evidence is zeroed as their displacement."""
         m = matched.to(embedding)[:, None]
         # in units of about a lane (10 m): a driving lane (|y| ~ 3.5 m) against a kerb (6-7.5 m) is a difference the
         # first layer sees at its initial scale, which a position normalised to the 100 m range would hide
         where = torch.cat([position[:, :2], position[:, 1:2].abs()], dim=1) / 10.0
         cue = torch.cat([where.clamp(-6.0, 6.0), (displacement / 10.0).clamp(-3.0, 3.0) * m, m], dim=1)
+        if self.sweep:
+            if evidence is None:
+                evidence = cue.new_zeros(len(cue), SWEEP_EVIDENCE)
+            cue = torch.cat([cue, evidence.clamp(-3.0, 3.0) * m], dim=1)
         x = torch.cat([embedding, cue], dim=1).detach()
         if self.roi_branch is None:
             return self.net(x).squeeze(1)

@@ -31,6 +31,9 @@ from smv2d.model.roi_features import roi_grid
 PARALLAX_CAP = 100.0
 """RoI cells: the sweep's parallax is capped here (a hypothesis behind the source camera projects anywhere)."""
 
+MOTION_EVIDENCE = 5
+"""Columns of RTSM's ``motion_evidence`` (ours, the moving head's input with ``model.moving_head_sweep``)."""
+
 
 def window_alpha(prior: torch.Tensor, alpha: float, min_width: float) -> torch.Tensor:
     """(M,) per-RoI alpha: the paper's alpha, widened (ours) where alpha d - d / alpha < ``min_width`` metres
@@ -211,6 +214,24 @@ class RoITemporalStereo(nn.Module):
         return has & real_match(A) & (raw_depth > self.min_depth) & near
 
     @staticmethod
+    def motion_evidence(zncc: torch.Tensor | None, depths: torch.Tensor, d_prior: torch.Tensor,
+                        d_mono: torch.Tensor | None, depth: torch.Tensor) -> torch.Tensor:
+        """Ours (``model.moving_head_sweep``): (M, MOTION_EVIDENCE), detached, what the sweep says about a static
+        world: the ZNCC (M, D; None: zeros) at the hypothesis nearest the eq. 12 prior, where a static object's
+        ego-warped previous view lands, its best ZNCC in the window and log(that hypothesis / prior), then
+        log(prior / mono) and log(stereo / mono) (zeros without the mono depth)."""
+        M = len(depths)
+        photometric = depths.new_zeros(M, 3)
+        if zncc is not None:
+            z = zncc.detach()
+            at_prior = (depths.log() - d_prior.log()[:, None]).abs().argmin(dim=1, keepdim=True)
+            best, peak = z.max(dim=1, keepdim=True)
+            photometric = torch.cat([z.gather(1, at_prior), best, (depths.gather(1, peak) / d_prior[:, None]).log()], dim=1)
+        if d_mono is None:
+            return torch.cat([photometric, depths.new_zeros(M, 2)], dim=1).detach()
+        return torch.cat([photometric, (d_prior / d_mono).log()[:, None], (depth / d_mono).log()[:, None]], dim=1).detach()
+
+    @staticmethod
     def zncc(pixels: torch.Tensor, source: torch.Tensor, grid: torch.Tensor, centre_of) -> torch.Tensor:
         """(M, D) zero-mean normalised cross-correlation of each RoI's (normalised) pixels with the source pixels
         sampled at every hypothesis (normalised per hypothesis over channels and RoI pixels)."""
@@ -308,6 +329,7 @@ class RoITemporalStereo(nn.Module):
             if self.pixels:  # ours: the photometric cost of the image crops
                 costs.append(inner_product(pixels, previous_pixels[n_star]))
             logits = self.regularizer(torch.stack(costs, dim=1))  # (M, K, D, P) -> (M, D, P or 1)
+        zncc = None
         if self.zncc_logits:  # ours: the RoI's photometric ZNCC per hypothesis, a skip around the regulariser
             if self.zncc_image:
                 zncc = self.image_zncc(Keq, c2e, depths, n_star, E, shift, photo, previous_photo)
@@ -332,4 +354,4 @@ class RoITemporalStereo(nn.Module):
         return {"p_stereo": p_stereo, "depth": depth, "soft_depth": soft, "prior_depth": d_prior, "p_prior": p_prior,
                 "matched": n_star, "real_match": real_match(A), "depth_prob": prob, "history": history,
                 "window": torch.stack([depths[:, 0], depths[:, -1]], dim=1), "sweep_statistics": sweep,
-                "parallax": parallax}
+                "parallax": parallax, "motion_evidence": self.motion_evidence(zncc, depths, d_prior, d_mono, depth)}

@@ -30,7 +30,7 @@ from smv2d.model.head import BoxCoder, apply_heading_flip, postprocess
 from smv2d.model.geometry import apply_transform, camera_depth
 from smv2d.model.memory import FrameMemory, displacement_velocity, track_velocity
 from smv2d.model.moving_head import moving_loss, moving_targets
-from smv2d.model.roi_heading import heading_loss, resolve_direction
+from smv2d.model.roi_heading import heading_loss, ray_azimuth, resolve_direction
 from smv2d.model.rtsm import normalise_crops
 from smv2d.model.supervision import NO_IDENTITY, matching_nll, matching_targets, oracle_assignment, roi_identities
 from smv2d.utils.feature_store import FeatureStore
@@ -316,8 +316,12 @@ class StereoMV2D(nn.Module):
             matched_centre = apply_transform(E, memory.centers[stereo["matched"]]).detach()
             if self.moving_head is not None:  # ours: the displacement from the matched previous centre is one cue
                 displacement = displacement_velocity(p_mono, matched_centre, dt)
+                evidence = None
+                if self.moving_head.sweep:  # ours (model.moving_head_sweep): the static-world sweep's verdict
+                    azimuth = ray_azimuth(p_mono.detach(), rois["cam_to_ego"])
+                    evidence = torch.cat([stereo["motion_evidence"], azimuth.sin()[:, None], azimuth.cos()[:, None]], dim=1)
                 moving_logits = self._moving_logits(mono["embedding"], p_mono, displacement, stereo["real_match"], truth,
-                                                    gt_index, rois["features"])
+                                                    gt_index, rois["features"], evidence)
             if self.stereo_static_only:  # ours: the sweep reads a static world; the RoIs called moving keep mono
                 history = history & (moving_logits <= self.moving_logit_threshold)
             if memory.track_velocities is not None:
@@ -450,11 +454,12 @@ class StereoMV2D(nn.Module):
             return weight > 0
         return weight > 0 and self.uses_history and not (name == "loss_match" and self.oracle_matching)
 
-    def _moving_logits(self, embedding, p_mono, displacement, matched, truth, gt_index, roi_features) -> torch.Tensor:
-        """(M,) logits of the moving head (ours) from the mono embedding, the mono position and the displacement from
-        the matched previous centre (m/s; 0 where ``matched`` is false); with ``oracle_moving`` +-10 from the GT
-        object's motion where the RoI has one."""
-        logits = self.moving_head(embedding, p_mono, displacement, matched, roi_features)
+    def _moving_logits(self, embedding, p_mono, displacement, matched, truth, gt_index, roi_features,
+                       evidence=None) -> torch.Tensor:
+        """(M,) logits of the moving head (ours) from the mono embedding, the mono position, the displacement from
+        the matched previous centre (m/s; 0 where ``matched`` is false) and, with ``moving_head_sweep``, the sweep's
+        ``evidence``; with ``oracle_moving`` +-10 from the GT object's motion where the RoI has one."""
+        logits = self.moving_head(embedding, p_mono, displacement, matched, roi_features, evidence)
         if self.oracle_moving and truth is not None and truth.get("velocities") is not None:
             target, known = moving_targets(truth["velocities"].to(logits), gt_index)
             logits = torch.where(known, 20.0 * target - 10.0, logits.detach())
