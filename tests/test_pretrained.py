@@ -218,3 +218,18 @@ def test_a_missing_checkpoint_of_another_run_names_the_command_that_writes_it(tm
         read_state_dict(missing)
     with pytest.raises(CheckpointError, match=r"weights.pth: starting weights not found \(model.pretrained\)$"):
         read_state_dict(tmp_path / "weights.pth")
+
+
+def test_one_of_our_checkpoints_gives_its_image_stage_and_says_what_it_left(tmp_path):
+    tiny = ["model.fpn_channels=32", "model.embed_dims=32", "model.num_heads=2", "model.ffn_dims=64",
+            "model.decoder_layers=1", "model.pe_depth_bins=8"]
+    torch.manual_seed(0)
+    trained = build_model(apply_overrides(PRESETS["synth-cpu"], tiny))
+    torch.save({"model": trained.state_dict(), "iteration": 3}, tmp_path / "latest.pth")
+    torch.manual_seed(1)
+    fresh = build_model(apply_overrides(PRESETS["synth-cpu"], tiny))
+    records = load_starting_weights(fresh, tmp_path / "latest.pth")
+    assert all(torch.equal(v, trained.backbone.state_dict()[k]) for k, v in fresh.backbone.state_dict().items())
+    skipped = {r.source: r.note for r in records if r.status == "skipped" and "num_batches_tracked" not in r.source}
+    assert skipped and all(not k.startswith("backbone.") for k in skipped)  # the 3D stage, left to the new run
+    assert set(skipped.values()) == {"not the image stage (the 3D stage or 2D detector of one of our checkpoints)"}

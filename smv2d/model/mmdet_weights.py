@@ -87,8 +87,15 @@ def load_starting_weights(model: nn.Module, path: str | Path) -> list[LoadRecord
     if is_mmdet_detector(state):
         return load_mmdet_detector(model, state, path)
     loaded = model.backbone.load_state(state, path)
-    return [LoadRecord(k, f"backbone.{loaded[k]}", "loaded") if k in loaded else
-            LoadRecord(k, "", "skipped", "classifier, BN counter or a stage this backbone does not build") for k in state]
+    return [LoadRecord(k, f"backbone.{loaded[k]}", "loaded") if k in loaded else LoadRecord(k, "", "skipped", _skip_note(k))
+            for k in state]
+
+
+def _skip_note(key: str) -> str:
+    """Why a key of a ResNet / backbone state dict (or of one of our checkpoints) was not loaded."""
+    if key.startswith(("backbone.", "body.", "fpn.", "conv1.", "bn1.", "layer", "fc.")):
+        return "classifier, BN counter or a stage this backbone does not build"
+    return "not the image stage (the 3D stage or 2D detector of one of our checkpoints)"
 
 
 def _fpn_targets(model: nn.Module) -> dict[int, int]:
