@@ -60,7 +60,7 @@ def plot_pairs(summary, compares: list[list[str]], path: Path, title: str) -> No
     from smv2d.report.ablation import save_figure
 
     by = summary.set_index("group")
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    fig, ax = plt.subplots(figsize=(max(6.4, 1.5 * len(compares)), 4.0))  # room for each pair's two-line label
     for side, colour in ((0, "tab:blue"), (1, "tab:orange")):
         means = [100 * by.loc[pair[side], "mean mAP"] for pair in compares]
         stds = [100 * (by.loc[pair[side], "seed std mAP"] or 0.0) for pair in compares]

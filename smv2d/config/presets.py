@@ -127,7 +127,9 @@ PAPER_STEREO = {"model.detach_matching": False, "model.prior_validity": False}
 # RoIs the moving head calls moving keep the mono prior, a log-depth prior around the temporal prior, the sweep
 # trained on its own losses. Seeds then vary the 3D stage alone, as the paper's rows all start from one set of
 # pretrained weights; trained jointly from scratch, the image stage's seed noise (mono queries: 18.34 +- 1.57 mAP,
-# five seeds) swamps the branch's gain (README, "Temporal stereo").
+# five seeds) swamps the branch's gain (README, "Temporal stereo"). Measured on one image stage, three seeds each
+# (reports/seed_noise_stereo_preset.md): mixed 23.75 +- 0.45 mAP against mono 22.03 +- 0.62, stereo 0.57-0.60x the
+# mono prior's depth error; without STEREO_CPU 24.07 +- 0.77 but 0.80-0.82x (the switches serve the depth target).
 STEREO_CPU = {
     "model.moving_head_loss_weight": 1.0,   # a head classifies which RoIs move ...
     "model.moving_head_roi_features": True,  # ... from their RoI features too ...

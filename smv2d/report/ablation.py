@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 import statistics
+import textwrap
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -158,7 +159,7 @@ def save_figure(fig, path: Path, title: str) -> Path:
     """Title, layout, written atomically as a PNG (a report's figure), closed."""
     import matplotlib.pyplot as plt
 
-    fig.suptitle(title, fontsize=9)
+    fig.suptitle("\n".join(textwrap.wrap(title, width=int(fig.get_figwidth() * 14))), fontsize=9)  # ~14 chars / inch
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
