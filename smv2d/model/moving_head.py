@@ -34,7 +34,8 @@ class MovingHead(nn.Module):
                  sweep: bool = False):
         super().__init__()
         self.sweep = sweep  # ours (model.moving_head_sweep): what the static-world sweep says, see forward's evidence
-        self.net = nn.Sequential(nn.Linear(embed_dims + 6 + (SWEEP_EVIDENCE if sweep else 0), hidden_dims), nn.ReLU(inplace=True),
+        inputs = embed_dims + 6 + (SWEEP_EVIDENCE if sweep else 0)
+        self.net = nn.Sequential(nn.Linear(inputs, hidden_dims), nn.ReLU(inplace=True),
                                  nn.Linear(hidden_dims, hidden_dims), nn.ReLU(inplace=True), nn.Linear(hidden_dims, 1))
         # ``model.moving_head_roi_features``: a branch on the RoI's own features, trained into the image stage (which
         # way the object faces against its lane: an oncoming car in a lane, a parked one at the kerb)
