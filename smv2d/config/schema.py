@@ -363,8 +363,9 @@ class ModelConfig:
     detached, for the matched RoIs: the ZNCC at the hypothesis of the eq. 12 prior (the ego-warped previous object) and
     its best ZNCC in the window, where that best lies against the prior, log(prior / mono) and log(stereo / mono), and
     the sin / cos of the RoI's ray azimuth (which motions a baseline sees). Motion segmentation's photometric
-    residual under the static assumption; measured offline on the diagnostics first (AUC of "moving" 0.76 -> 0.86
-    with such inputs beside the head's probability). False = the head's inputs above."""
+    residual under the static assumption. Offline, a boosted tree on these quantities beside the head's probability
+    separates moving objects with AUC 0.80-0.84 on held-out scenes (the head alone 0.76); trained into the head, no
+    effect (AUC 0.75-0.78, mAP 23.93 +- 0.18 against 23.75 +- 0.45; README). False = the head's inputs above."""
     oracle_moving: bool = False
     """Upper bound (ours, with `moving_head_loss_weight` > 0): the moving head's call replaced by the RoI's GT object's
     motion (speed > 0.5 m/s; the head's own call where the RoI has no GT box), to measure what a perfect moving

@@ -216,7 +216,8 @@ class RoITemporalStereo(nn.Module):
     @staticmethod
     def motion_evidence(zncc: torch.Tensor | None, depths: torch.Tensor, d_prior: torch.Tensor,
                         d_mono: torch.Tensor | None, depth: torch.Tensor) -> torch.Tensor:
-        """Ours (``model.moving_head_sweep``): (M, MOTION_EVIDENCE), detached, what the sweep says about a static
+        """Ours (``model.moving_head_sweep``; from forward's ``zncc``, ``hypotheses``, ``prior_depth`` and ``depth``, only
+        when the moving head reads it): (M, MOTION_EVIDENCE), detached, what the sweep says about a static
         world: the ZNCC (M, D; None: zeros) at the hypothesis nearest the eq. 12 prior, where a static object's
         ego-warped previous view lands, its best ZNCC in the window and log(that hypothesis / prior), then
         log(prior / mono) and log(stereo / mono) (zeros without the mono depth)."""
@@ -354,4 +355,4 @@ class RoITemporalStereo(nn.Module):
         return {"p_stereo": p_stereo, "depth": depth, "soft_depth": soft, "prior_depth": d_prior, "p_prior": p_prior,
                 "matched": n_star, "real_match": real_match(A), "depth_prob": prob, "history": history,
                 "window": torch.stack([depths[:, 0], depths[:, -1]], dim=1), "sweep_statistics": sweep,
-                "parallax": parallax, "motion_evidence": self.motion_evidence(zncc, depths, d_prior, d_mono, depth)}
+                "parallax": parallax, "hypotheses": depths, "zncc": zncc}

@@ -319,7 +319,9 @@ class StereoMV2D(nn.Module):
                 evidence = None
                 if self.moving_head.sweep:  # ours (model.moving_head_sweep): the static-world sweep's verdict
                     azimuth = ray_azimuth(p_mono.detach(), rois["cam_to_ego"])
-                    evidence = torch.cat([stereo["motion_evidence"], azimuth.sin()[:, None], azimuth.cos()[:, None]], dim=1)
+                    motion = self.rtsm.motion_evidence(stereo["zncc"], stereo["hypotheses"], stereo["prior_depth"],
+                                                       mono_depth.clamp(min=self.rtsm.min_depth), stereo["depth"])
+                    evidence = torch.cat([motion, azimuth.sin()[:, None], azimuth.cos()[:, None]], dim=1)
                 moving_logits = self._moving_logits(mono["embedding"], p_mono, displacement, stereo["real_match"], truth,
                                                     gt_index, rois["features"], evidence)
             if self.stereo_static_only:  # ours: the sweep reads a static world; the RoIs called moving keep mono
