@@ -147,7 +147,7 @@ AXES = {
     "model.stereo_regularizer": ["cnn3d", "mlp"],
     "model.detach_matching": [False, True],
     "model.sinkhorn_mode": ["entropic", "released"],
-    "model.stereo_depth_readout": ["argmax", "expectation", "peak"],
+    "model.stereo_depth_readout": ["argmax", "expectation"],
     "model.stereo_prior": ["weighted", "topk", "argmax"],
     "model.gate_clamp": [False, True],
 }

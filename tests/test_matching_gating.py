@@ -88,28 +88,6 @@ def test_the_gate_reads_the_matched_objects_speed_only_when_asked():
     assert not torch.allclose(c[0], c[1]) and bool(((c > 0) & (c < 1)).all())
 
 
-def test_the_gate_reads_where_the_roi_looks_only_when_asked():
-    """gate_context (ours): two RoIs alike in their match, one ahead of the ego and one to its side (its sweep with
-    more parallax), get different confidences; the paper's gate gives both the same."""
-    from smv2d.model.gating import VIEW_CONTEXT, view_context
-
-    torch.manual_seed(0)
-    A = torch.tensor([[0.7, 0.2, 0.1], [0.7, 0.2, 0.1]])
-    feats, prev = torch.randn(1, 8, 7, 7).expand(2, 8, 7, 7), torch.randn(2, 8, 7, 7)
-    emb, prev_emb = torch.randn(1, 8).expand(2, 8), torch.randn(2, 8)
-    cam_to_ego = torch.eye(4).repeat(2, 1, 1)
-    context = view_context(torch.tensor([[20.0, 0.0, 0.0], [0.0, 20.0, 0.0]]), cam_to_ego, torch.tensor([0.2, 6.0]))
-    assert context.shape == (2, VIEW_CONTEXT)
-    torch.testing.assert_close(context[:, :2], torch.tensor([[0.0, 1.0], [1.0, 0.0]]), atol=1e-6, rtol=0)
-    torch.testing.assert_close(context[:, 2], torch.full((2,), math.log(20.0)))
-    paper = ConfidenceGate(8, 8, "statistic")(A, feats, prev, emb, prev_emb, context=context)["confidence"]
-    assert paper[0] == paper[1]
-    ours = ConfidenceGate(8, 8, "statistic", context=True)
-    assert ours.mlp[0].in_features == 5 + VIEW_CONTEXT
-    c = ours(A, feats, prev, emb, prev_emb, context=context)["confidence"]
-    assert c[0] != c[1] and bool(((c > 0) & (c < 1)).all())
-
-
 def test_the_distance_term_matches_identical_looking_objects_by_where_they_are():
     """matching_distance (ours): three previous objects with the same embedding; the current RoIs' mono priors
     lie near one each, so with the centre-distance term every row's top-1 is its own object."""

@@ -36,7 +36,7 @@ AXES = [
     *[("model.stereo_regularizer", v) for v in ("cnn3d", "mlp")],
     *[("model.detach_matching", v) for v in (False, True)],
     *[("model.sinkhorn_mode", v) for v in ("entropic", "released")],
-    *[("model.stereo_depth_readout", v) for v in ("argmax", "expectation", "peak")],
+    *[("model.stereo_depth_readout", v) for v in ("argmax", "expectation")],
     *[("model.stereo_prior", v) for v in ("weighted", "topk", "argmax")],
     *[("model.gate_clamp", v) for v in (False, True)],
     *[("model.prior_validity", v) for v in (False, True)],
@@ -51,9 +51,7 @@ AXES = [
     ("model.heading_flip", True), ("model.allocentric_yaw", True), ("model.roi_heading_loss_weight", 1.0),
     ("model.moving_head_loss_weight", 1.0), ("model.stereo_static_only", True), ("model.stereo_prior_weight", 50.0),
     ("model.oracle_moving", True), ("model.moving_head_roi_features", True), ("model.stereo_isolated", True),
-    ("model.isolated_mono_gradient", "mono_rois"), ("model.query_reference_source", True),
-    ("model.moving_threshold", 0.3), ("model.gate_context", True), ("model.reference_dropout", 0.3),
-    ("model.moving_head_sweep", True),
+    ("model.moving_threshold", 0.3), ("model.moving_head_sweep", True),
 ]
 
 
@@ -94,8 +92,7 @@ def test_every_axis_value_trains_one_step(key, value, source):
                 for k in ("model.stereo_static_only", "model.oracle_moving", "model.moving_head_roi_features",
                           "model.moving_head_sweep")},
              "model.moving_threshold": {"model.moving_head_loss_weight": 1.0, "model.stereo_static_only": True},
-             "model.stereo_isolated": {"model.gate_loss_weight": 1.0},
-             "model.isolated_mono_gradient": {"model.stereo_isolated": True, "model.gate_loss_weight": 1.0}}.get(key, {})
+             "model.stereo_isolated": {"model.gate_loss_weight": 1.0}}.get(key, {})
     cfg = tiny_config(**{key: value, **needs})
     if key == "model.detector" and value != "oracle":
         cfg = set_fields(cfg, {"model.proposal_score_thr": 0.0})  # untrained detectors score low
@@ -252,67 +249,6 @@ def test_an_isolated_stereo_branch_trains_on_its_own_losses_and_leaves_the_image
     model.zero_grad(set_to_none=True)
     (losses["loss"] - losses["loss_gate"] - losses["loss_stereo_depth"]).backward()
     assert grad_norm(model.mono_generator) > 0 and grad_norm(model.backbone) > 0 and grad_norm(model.gate) == 0
-
-
-def test_isolated_mono_gradient_mono_rois_reaches_the_mono_prior_only_through_rois_without_history(source):
-    """isolated_mono_gradient = mono_rois (ours): the detection gradient on the reference reaches p_mono on the RoIs
-    without history and on no RoI with history; the reference keeps eq. 16's value."""
-    stereo = {"model.oracle_matching": True, "model.gate_loss_weight": 1.0, "model.stereo_isolated": True}
-    grads = {}
-    for mode in ("all", "mono_rois"):
-        kept = []
-
-        def keep(module, inputs, output):  # frame 1's p_mono (frame 0 runs without gradients), its gradient retained
-            if output["p_mono"].requires_grad:
-                output["p_mono"].retain_grad()
-                kept.append(output["p_mono"])
-
-        torch.manual_seed(0)
-        cfg = tiny_config(**stereo, **{"model.isolated_mono_gradient": mode})
-        model = build_model(cfg).train()
-        model.mono_generator.register_forward_hook(keep)
-        b0, b1 = _batches(str(source.dataroot), cfg.data.image_size)
-        with torch.no_grad():
-            memory = model(b0, None, compute_loss=False)["memory"]
-        out = model(b1, memory)
-        aux, p_mono = out["aux"][0], kept[-1]
-        assert aux["history"].any() and (~aux["history"]).any()
-        (out["losses"]["loss"] - out["losses"]["loss_gate"]).backward()
-        grads[mode] = (p_mono.grad.abs().sum(dim=1), aux["history"], aux["reference"])
-    (g_all, h, ref_all), (g_rois, h2, ref_rois) = grads["all"], grads["mono_rois"]
-    assert torch.equal(h, h2) and torch.equal(ref_all, ref_rois)
-    assert (g_rois[h] == 0).all() and (g_rois[~h] > 0).any() and (g_all[h] > 0).any()
-    assert torch.allclose(g_rois[~h], g_all[~h])
-
-
-def test_reference_dropout_gives_training_rois_the_mono_reference_and_leaves_eval_alone(source):
-    """reference_dropout (ours): at 1, every training RoI's reference is its mono prior although the gate gives the
-    RoIs with history c > 0; in eval mode the reference is eq. 16's fused point, as without the switch."""
-    stereo = {"model.oracle_matching": True, "model.gate_loss_weight": 1.0}
-    model, out = _second_frame(source, **stereo, **{"model.reference_dropout": 1.0})
-    aux = out["aux"][0]
-    assert aux["history"].any() and (aux["confidence"][aux["history"]] > 0).all()
-    torch.testing.assert_close(aux["p_ref"], aux["p_mono"])
-    cfg = tiny_config(**stereo, **{"model.reference_dropout": 1.0})
-    torch.manual_seed(0)
-    model = build_model(cfg).eval()
-    b0, b1 = _batches(str(source.dataroot), cfg.data.image_size)
-    with torch.no_grad():
-        aux = model(b1, model(b0, None, compute_loss=False)["memory"], compute_loss=False)["aux"][0]
-    assert aux["history"].any() and not torch.allclose(aux["p_ref"][aux["history"]], aux["p_mono"][aux["history"]])
-
-
-def test_the_reference_source_cue_starts_as_a_no_op_and_trains(source):
-    """query_reference_source (ours): zero-initialised on a forked RNG, the model's first step is that of the model
-    without it (same parameters, same loss); the detection loss trains its last layer from the history flags."""
-    stereo = {"model.oracle_matching": True, "model.gate_loss_weight": 1.0}
-    model, out = _second_frame(source, **stereo, **{"model.query_reference_source": True})
-    plain_model, plain = _second_frame(source, **stereo)
-    plain_params = dict(plain_model.named_parameters())
-    assert all(torch.equal(p, plain_params[n]) for n, p in model.named_parameters() if not n.startswith("source_input"))
-    assert torch.equal(out["losses"]["loss"], plain["losses"]["loss"]) and out["aux"][0]["history"].any()
-    out["losses"]["loss"].backward()
-    assert grad_norm(model.source_input[-1]) > 0
 
 
 def test_the_moving_threshold_decides_which_rois_keep_the_sweep(source):

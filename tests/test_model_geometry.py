@@ -8,7 +8,7 @@ from torchvision.ops import roi_align
 from smv2d.data.synth.rigs import NUSCENES_RIG
 from smv2d.geometry import rot_z, se3
 from smv2d.model.roi_features import equivalent_intrinsics, roi_grid
-from smv2d.model.rtsm import RoITemporalStereo, search_window, sid_depths, warp_to_source
+from smv2d.model.rtsm import RoITemporalStereo, StereoConfig, search_window, sid_depths, warp_to_source
 
 torch.set_default_dtype(torch.float32)
 W, H = 704, 256
@@ -106,7 +106,7 @@ def test_the_argmax_prior_is_the_matched_centre_where_eq9_mixes_the_row():
     mass-normalised mixture, the released top-k keeps both, argmax gives object 0's centre exactly."""
     A = torch.tensor([[0.6, 0.3, 0.1]])
     aligned = torch.tensor([[10.0, 0.0, 0.0], [0.0, 10.0, 0.0]])
-    prior = {p: RoITemporalStereo(7, prior=p).prior_centres(A, aligned) for p in ("weighted", "topk", "argmax")}
+    prior = {p: RoITemporalStereo(7, StereoConfig(prior=p)).prior_centres(A, aligned) for p in ("weighted", "topk", "argmax")}
     assert torch.allclose(prior["weighted"], torch.tensor([[20 / 3, 10 / 3, 0.0]]))
     assert torch.allclose(prior["topk"], prior["weighted"])
     assert torch.equal(prior["argmax"], aligned[:1])

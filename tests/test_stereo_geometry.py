@@ -6,6 +6,8 @@ With the prior 10 % off, the RoI's photometric ZNCC (``stereo_zncc_logits``, our
 samples normalised on their own) moves the depth from the prior towards the truth for static objects in the
 side cameras (lateral baseline)."""
 
+from types import SimpleNamespace
+
 import pytest
 import torch
 from torchvision.ops import roi_align
@@ -15,7 +17,7 @@ from smv2d.data.nuscenes_dataset import NuScenesDataset
 from smv2d.data.synth.nuscenes_writer import VERSION
 from smv2d.model.geometry import apply_transform
 from smv2d.model.roi_features import equivalent_intrinsics
-from smv2d.model.rtsm import RoITemporalStereo, normalise_crops
+from smv2d.model.rtsm import RoITemporalStereo, StereoConfig, StereoInputs, normalise_crops
 
 
 class RawCost(torch.nn.Module):
@@ -26,6 +28,12 @@ class RawCost(torch.nn.Module):
 class NoCost(torch.nn.Module):
     def forward(self, cost):  # only the ZNCC skip speaks
         return cost.new_zeros(cost.shape[0], cost.shape[2], cost.shape[3])
+
+def _previous(features, Keq, cam_to_ego, pixels=None, images=None, intrinsics=None, views=None):
+    """The fields of a FrameMemory that RTSM reads of the previous RoIs."""
+    return SimpleNamespace(features=features, Keq=Keq, cam_to_ego=cam_to_ego, pixels=pixels, images=images,
+                           intrinsics=intrinsics, views=views)
+
 
 SIDE = (1, 2, 4, 5)  # CAM_FRONT_RIGHT, CAM_BACK_RIGHT, CAM_BACK_LEFT, CAM_FRONT_LEFT
 
@@ -40,7 +48,8 @@ def _relative_errors(ds, shuffle_source: bool, prior_error: float = 0.0, zncc: b
     """Relative depth errors of RTSM for static objects with the true (or a shuffled) source RoI; the prior is
     the true depth times 1 -/+ ``prior_error`` (alternating); ``zncc``: side cameras, the ZNCC skip alone;
     ``zncc_image``: its full-image variant (``wrong_image``: the previous image of another frame)."""
-    rtsm = RoITemporalStereo(7, depths=8, alpha=1.2, pixels=zncc, zncc_logits=zncc, roi_pooling=zncc, zncc_image=zncc_image)
+    rtsm = RoITemporalStereo(7, StereoConfig(depths=8, alpha=1.2, pixels=zncc, zncc_logits=zncc, roi_pooling=zncc,
+                                             zncc_image=zncc_image))
     rtsm.regularizer = NoCost() if zncc else RawCost()
     errors = []
     for i in range(1, len(ds)):
@@ -64,15 +73,19 @@ def _relative_errors(ds, shuffle_source: bool, prior_error: float = 0.0, zncc: b
                         for x, b in ((cur, gb[k]), (prev, pb[j]))]
                 Keq = [equivalent_intrinsics(x["current"]["intrinsics"][v:v + 1], b[None], 7) for x, b in ((cur, gb[k]), (prev, pb[j]))]
                 prior = depth * (1 + prior_error * (-1) ** len(errors))
-                crops = {"pixels": normalise_crops(rois[0]), "previous_pixels": normalise_crops(rois[1])} if zncc else {}
+                previous = _previous(rois[1], Keq[1], c2e, normalise_crops(rois[1]) if zncc else None)
+                photo = None
                 if zncc_image:
                     source = ds[(i + len(ds) // 2) % len(ds)] if wrong_image else prev
-                    photo = [{"images": x["current"]["images"][v:v + 1].float() / 255, "views": torch.zeros(1, dtype=torch.long),
-                              "intrinsics": x["current"]["intrinsics"][v:v + 1], "cam_to_ego": c2e} for x in (cur, source)]
-                    crops.update(photo=photo[0], previous_photo=photo[1])
-                out = rtsm(torch.tensor([[1.0, 0.0]]), apply_transform(E, prev["gt"]["centers"][pi[j]][None]),
-                           {"features": rois[0], "Keq": Keq[0], "cam_to_ego": c2e}, rois[1], Keq[1], c2e, E,
-                           oracle_depth=prior, **crops)
+                    views = torch.zeros(1, dtype=torch.long)
+                    photo = {"images": cur["current"]["images"][v:v + 1].float() / 255, "views": views,
+                             "intrinsics": cur["current"]["intrinsics"][v:v + 1]}
+                    previous.images, previous.views = source["current"]["images"][v:v + 1], views
+                    previous.intrinsics = source["current"]["intrinsics"][v:v + 1]
+                inputs = StereoInputs(torch.tensor([[1.0, 0.0]]), apply_transform(E, prev["gt"]["centers"][pi[j]][None]),
+                                      {"features": rois[0], "Keq": Keq[0], "cam_to_ego": c2e}, previous, E,
+                                      pixels=normalise_crops(rois[0]) if zncc else None, photo=photo)
+                out = rtsm(inputs, prior_depth=prior)
                 errors.append(float((out["depth"][0].detach() - depth).abs() / depth))
     return torch.tensor(errors)
 
@@ -137,7 +150,7 @@ def _random_rtsm_inputs(M=12, Mp=9, C=16, r=7):
     previous = torch.randn(Mp, C, r, r, generator=g, requires_grad=True)
     E = torch.eye(4)
     E[0, 3] = 0.4
-    return A, aligned, {"features": feats, "Keq": K, "cam_to_ego": T}, previous, Kp, Tp, E
+    return StereoInputs(A, aligned, {"features": feats, "Keq": K, "cam_to_ego": T}, _previous(previous, Kp, Tp), E)
 
 
 def test_correlating_first_computes_the_cost_volume_that_sampling_first_computes():
@@ -148,13 +161,13 @@ def test_correlating_first_computes_the_cost_volume_that_sampling_first_computes
         results = []
         for first in (True, False):
             torch.manual_seed(0)
-            rtsm = RoITemporalStereo(7, depths=8, region=region, cosine_cost=cosine, readout="expectation",
-                                     correlate_first=first)
+            rtsm = RoITemporalStereo(7, StereoConfig(depths=8, region=region, cosine_cost=cosine, readout="expectation",
+                                                     correlate_first=first))
             rtsm.regularizer = RawCost()  # the cost itself reaches the softmax
             inputs = _random_rtsm_inputs()
-            out = rtsm(*inputs)
+            out = rtsm(inputs)
             out["depth"].sum().backward()
-            results.append((out["depth_prob"], inputs[2]["features"].grad, inputs[3].grad))
+            results.append((out["depth_prob"], inputs.current["features"].grad, inputs.previous.features.grad))
         assert results[0][0].std() > 1e-3  # the cost is not flat: the comparison can fail
         for a, b in zip(*results):
             torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
@@ -168,9 +181,6 @@ def test_the_depth_readouts_on_a_two_mode_distribution():
     logits = torch.tensor([[[0.0], [4.0], [3.0], [0.0], [0.0], [0.0], [3.5], [0.0]]], requires_grad=True)
     argmax, soft = read_depth(logits, depths, "argmax")
     assert argmax.item() == pytest.approx(11.0) and 12.0 < soft.item() < 14.0  # the second mode at 16 m pulls the expectation
-    peak, _ = read_depth(logits, depths, "peak")
-    p = torch.tensor([0.0, 4.0, 3.0]).softmax(0)
-    assert peak.item() == pytest.approx(float((p * torch.tensor([10.0, 11, 12])).sum()), abs=1e-5)
-    peak.backward()
-    assert logits.grad[0, 3:].abs().sum() == 0 and logits.grad[0, :3].abs().sum() > 0  # only the peak's neighbours learn
+    argmax.backward()
+    assert logits.grad.abs().sum() > 0  # straight-through: the expectation's gradient
     assert read_depth(logits, depths, "expectation")[0].item() == pytest.approx(soft.item())

@@ -17,7 +17,7 @@ from typing import Any, Iterable, Literal, Mapping
 
 import tomli_w
 
-from smv2d.config.schema import SECTIONS, ExperimentConfig, field_docs
+from smv2d.config.schema import RETIRED_FIELDS, RETIRED_VALUES, SECTIONS, ExperimentConfig, field_docs, retired_message
 from smv2d.errors import ConfigError
 
 if sys.version_info >= (3, 11):
@@ -87,8 +87,24 @@ def check_value(value: Any, tp: Any, where: str) -> Any:
     raise TypeError(f"unsupported config field type {tp!r} at {where}")  # a bug in schema.py
 
 
+def _without_retired(values: Mapping[str, Any], section: str) -> dict[str, Any]:
+    """``values`` less the retired keys set to today's behaviour; a retired key or value set otherwise is an error."""
+    kept = {}
+    for key, value in values.items():
+        name = f"{section}.{key}"
+        if name in RETIRED_FIELDS:
+            if value != RETIRED_FIELDS[name][0]:
+                raise ConfigError(retired_message(name))
+            continue
+        if name in RETIRED_VALUES and isinstance(value, str) and value in RETIRED_VALUES[name]:
+            raise ConfigError(retired_message(name, value))
+        kept[key] = value
+    return kept
+
+
 def _build_section(cls: type, values: Mapping[str, Any], section: str, base: Any = None) -> Any:
     names = [f.name for f in dataclasses.fields(cls)]
+    values = _without_retired(values, section)
     unknown = [k for k in values if k not in names]
     if unknown:
         raise ConfigError(f"unknown key {section}.{unknown[0]}; valid keys of [{section}]: {', '.join(names)}")
@@ -188,6 +204,8 @@ def _field_type(key: str) -> tuple[str, str | None, Any]:
         raise ConfigError(f"unknown section {section!r} in {key!r}; valid sections: {', '.join(SECTIONS)}")
     cls = SECTIONS[section]
     hints = _hints(cls)
+    if key in RETIRED_FIELDS:
+        raise ConfigError(retired_message(key))
     if name not in hints:
         names = [f.name for f in dataclasses.fields(cls)]
         raise ConfigError(f"unknown key {key}; valid keys of [{section}]: {', '.join(names)}")
@@ -201,6 +219,8 @@ def parse_value(raw: str, tp: Any, where: str) -> Any:
     if tp is str or origin is Literal:
         if len(raw) >= 2 and raw[0] == raw[-1] and raw[0] in "'\"":
             raw = raw[1:-1]
+        if where in RETIRED_VALUES and raw in RETIRED_VALUES[where]:
+            raise ConfigError(retired_message(where, raw))
         return check_value(raw, tp, where)
     if tp is bool and raw.lower() in ("true", "false", "yes", "no", "on", "off", "1", "0"):
         return raw.lower() in ("true", "yes", "on", "1")

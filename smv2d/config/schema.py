@@ -248,10 +248,8 @@ class ModelConfig:
     off the prior). The window spans the prior and the mono depth, and the softmax expectation of a weak ZNCC
     profile falls towards the window's centre, while for static objects the temporal prior is closer to the truth
     than that centre. 0 = the paper (a uniform prior over the window)."""
-    stereo_depth_readout: Literal["argmax", "expectation", "peak"] = "argmax"
-    """Per-pixel argmax averaged over the RoI (paper), the released softmax expected depth, or (ours) `peak`: the
-    softmax expectation over the argmax hypothesis and its two neighbours only (the local soft-argmax of stereo
-    networks), so that a second mode of the distribution cannot pull the depth towards the window's centre."""
+    stereo_depth_readout: Literal["argmax", "expectation"] = "argmax"
+    """Per-pixel argmax averaged over the RoI (paper) or the released code's softmax expected depth."""
     stereo_prior: Literal["weighted", "topk", "argmax"] = "weighted"
     """Prior centre: all-row weighted sum (eq. 9), the released top-k matches covering 90 % of the mass, or
     (ours) the centre of the top-1 match n* alone, which a soft row cannot mix with its neighbours' centres."""
@@ -340,14 +338,6 @@ class ModelConfig:
     |v| m/s), detached): temporal stereo cannot tell an object's depth from its own motion along the epipolar
     line, so a moving object's stereo depth is worth less (measured: stereo beats mono on static objects, loses on
     moving ones). False = the paper's inputs."""
-    gate_context: bool = False
-    """Ours (fusion = statistic): the gate MLP also reads where the RoI looks and how far, detached: the sine and
-    cosine of its ray's azimuth in the ego frame, the log of its mono prior's range and log(1 + the sweep's parallax,
-    the source-RoI cells between the window's near and far hypotheses), as BEVDepth's depth net reads the camera.
-    Offline (`scripts/gate_selector_bound.py` on the isolated mixed runs' diagnostics) these inputs took a selector's
-    fused error from 1.46 to 1.34 m; trained (four seeds, without `stereo_static_only`) the fused reference erred
-    1.52 against 1.58 m and mAP did not move (20.61 +- 1.49 against 20.69 on the same seeds; README). False = the
-    paper's inputs."""
     moving_head_loss_weight: float = 0.0
     """Ours: > 0 adds a head that classifies each RoI's object as moving or not (binary cross-entropy with this
     weight on the GT speed > 0.5 m/s, the RoIs that overlap a GT box), from the mono query's embedding, its mono
@@ -378,13 +368,6 @@ class ModelConfig:
     moving_threshold: float = 0.5
     """Ours, with `stereo_static_only`: the moving head's probability above which a RoI is called moving (and keeps
     the mono prior). Lower: fewer moving objects pass to the sweep, more static ones lose it."""
-    reference_dropout: float = 0.0
-    """Ours (mixed queries): in training, each RoI's reference is the mono prior with this probability (c = 0 in
-    eq. 16 for the reference, the gate's loss unchanged), so that the decoder also learns to correct the mono prior on
-    the RoIs the sweep serves: a mixed-trained decoder evaluated with mono references scored 16.36 / 14.62 mAP
-    against 20.24 / 16.39 for mono-trained ones (seeds 0 / 1, README "Where the gate looks"). Measured at 0.3 (three
-    seeds): 20.13 +- 0.33 mAP against 20.22 +- 0.84 (five: 20.60 +- 0.72 against 20.86 +- 1.08), with mono references
-    16.31 against 15.65: no effect on the mean. 0 = the paper."""
     stereo_isolated: bool = False
     """Ours: the temporal-stereo branch trains on its own losses only. MASM's embedding, RTSM and the gate read the
     RoI features detached, and the eq. 16 reference passes the detection loss's gradient to the mono prior alone
@@ -393,17 +376,6 @@ class ModelConfig:
     `matching_loss_weight`. Measured: with the branch's losses and the (1 - c)-scaled gradient into the mono
     prior, mixed queries' seed spread was 3.1 mAP against mono's 0.7; with it 0.84 (three seeds), mixed 20.22 against
     mono 18.34 mAP, a gap inside twice mono's spread (README). False = the paper (end to end)."""
-    isolated_mono_gradient: Literal["all", "mono_rois"] = "all"
-    """Ours, with `stereo_isolated`: which RoIs pass the detection gradient to the mono prior. `all`: every RoI,
-    straight-through (on a RoI with history the gradient is the fused point's, not the mono prior's own);
-    `mono_rois`: only the RoIs whose reference is the mono prior (no history), where the gradient is exact, as with
-    mono queries. Measured (README, "Which objects move"): with `all`, the mixed model's mono prior errs more than
-    the mono-query model's on the RoIs without history."""
-    query_reference_source: bool = False
-    """Ours: the query content also reads where its reference point came from, whether the stereo branch gave it
-    (history) and the gate's c, through a zero-initialised MLP, so the decoder can regress a different correction
-    from a sweep's reference than from the mono prior's (measured: with mixed queries the decoder corrected the
-    RoIs without history less than the mono-query model did; README). False = the paper."""
     track_velocity: bool = False
     """Ours: a tracker's velocity for the queries. Each RoI with history carries in the memory the displacement of
     its final centre from its matched previous centre (ego motion removed) over dt, smoothed along the matched
@@ -489,10 +461,6 @@ class ModelConfig:
                  "true needs model.moving_head_loss_weight > 0 (the oracle replaces the moving head's call)")
         _require(not self.stereo_isolated or self.gate_loss_weight > 0, "model.stereo_isolated",
                  "true needs model.gate_loss_weight > 0 (nothing else would train the gate's c)")
-        _require(self.isolated_mono_gradient == "all" or self.stereo_isolated, "model.isolated_mono_gradient",
-                 f"{self.isolated_mono_gradient!r} is read with model.stereo_isolated = true only (or leave it 'all')")
-        _require(0.0 <= self.reference_dropout <= 1.0, "model.reference_dropout",
-                 f"{self.reference_dropout} must be a probability in [0, 1]")
         _require(0.0 < self.moving_threshold < 1.0, "model.moving_threshold",
                  f"{self.moving_threshold} must be a probability strictly between 0 and 1")
         _require(not self.stereo_static_only or self.moving_head_loss_weight > 0, "model.stereo_static_only",
@@ -620,6 +588,34 @@ BOOKKEEPING: frozenset[tuple[str, str]] = frozenset({
 """(section, field)s that do not change what is trained: free to differ on a resume, left out of a run's hash."""
 
 SECTIONS: dict[str, type] = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig, "eval": EvalConfig}
+
+
+NEGATIVE_RESULTS = "docs/experiments/negative-results.md"
+
+RETIRED_FIELDS: dict[str, tuple[object, str]] = {
+    "model.query_reference_source": (False, "the query content read whether its reference was the sweep's: no effect"),
+    "model.gate_context": (False, "the gate read the ray azimuth, mono range and sweep parallax: no effect on mAP"),
+    "model.reference_dropout": (0.0, "training RoIs kept the mono reference with this probability: no effect"),
+    "model.isolated_mono_gradient": ("all", "mono_rois: the mono prior's gradient from RoIs without history: worse"),
+}
+"""Switches measured to do nothing or worse and removed (ours): key -> (the value that is today's behaviour, what was
+measured). A config or checkpoint that sets one to that value loads (the key is dropped); any other value is an
+error that names the field and its entry in docs/experiments/negative-results.md."""
+
+RETIRED_VALUES: dict[str, dict[object, str]] = {
+    "model.stereo_depth_readout": {"peak": "a local soft-argmax over the argmax hypothesis: worse than the expectation"},
+}
+"""Values of a kept field retired the same way: key -> {value: what was measured}."""
+
+
+def retired_message(key: str, value: object = None) -> str:
+    """The one-line error for a retired field (or a retired value of a field)."""
+    if key in RETIRED_VALUES and value in RETIRED_VALUES[key]:
+        anchor = f"{key.split('.')[-1]}-{value}"
+        return (f"{key} = {value!r} was retired ({RETIRED_VALUES[key][value]}); see {NEGATIVE_RESULTS}#{anchor}")
+    keep, what = RETIRED_FIELDS[key]
+    return (f"{key} was retired ({what}); remove it (today's behaviour is {keep!r}); see "
+            f"{NEGATIVE_RESULTS}#{key.split('.')[-1]}")
 
 
 @functools.cache

@@ -125,4 +125,31 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"{path}: not a readable smv2d checkpoint ({type(e).__name__}: {str(e)[:200]})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT or "model" not in ckpt or "config" not in ckpt:
         raise CheckpointError(f"{path}: not an smv2d checkpoint (expected keys format={FORMAT}, model, config)")
-    return ckpt
+    return upgrade_checkpoint(ckpt)
+
+
+LEGACY_KEYS = {"query_content.": "queries.content.", "fixed_reference": "queries.reference",
+               "fixed_content": "queries.content"}
+"""State-dict keys of the layout before the query generator became a module (up to 44de846) -> today's."""
+
+
+def upgrade_checkpoint(ckpt: dict[str, Any]) -> dict[str, Any]:
+    """A checkpoint of an earlier layout in today's: its weights renamed by ``LEGACY_KEYS`` (fixed-query models also
+    carried an unused ``query_content`` layer, dropped), its config without the retired fields that it leaves at
+    today's behaviour (``RETIRED_FIELDS``; any other value stays, and loading the config then names it)."""
+    from smv2d.config.schema import RETIRED_FIELDS
+
+    state = ckpt["model"]
+    fixed = "fixed_reference" in state
+    renamed = {}
+    for key, value in state.items():
+        if fixed and key.startswith("query_content."):
+            continue
+        new = next((new + key[len(old):] for old, new in LEGACY_KEYS.items() if key.startswith(old)), key)
+        renamed[new] = value
+    model_cfg = ckpt["config"].get("model", {}) if isinstance(ckpt["config"], dict) else {}
+    for key, (keep, _) in RETIRED_FIELDS.items():
+        name = key.split(".", 1)[1]
+        if name in model_cfg and model_cfg[name] == keep:
+            del model_cfg[name]
+    return {**ckpt, "model": renamed}

@@ -26,6 +26,7 @@ from smv2d.engine import diagnostics
 from smv2d.engine.checkpoint import git_commit, load_checkpoint
 from smv2d.data.classes import CLASS_NAMES
 from smv2d.errors import CheckpointError, ConfigError, DataError
+from smv2d.model.queries import query_strategy
 from smv2d.model.build import build_model
 from smv2d.utils.tensors import to_device
 from smv2d.utils.io import atomic_write_text
@@ -218,7 +219,7 @@ def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str 
            if stored_features else {}),
         "method": f"StereoMV2D-{cfg.model.decoder_frames} ({cfg.model.query} queries)",
         "img_size": "x".join(map(str, cfg.data.image_size)), "backbone": cfg.model.backbone,
-        "frames": "1" if cfg.model.query in ("fixed", "mono") and cfg.model.decoder_frames == "S" else "2",
+        "frames": "2" if query_strategy(cfg.model.query).reads_history or cfg.model.decoder_frames == "T" else "1",
         **evaluated_classes(fmt, summary),
     }
     per_class = write_reports(out_dir, fmt, row, provenance, report, extra=diagnostics.markdown(diag))

@@ -55,6 +55,8 @@ class FasterRCNNDetector(nn.Module):
     mmdetection's) x ratios (0.5, 1, 2) at each level of stride s. ``rpn_pre_nms_top_n`` is per level (torchvision's semantics) and
     defaults to ``rpn_post_nms_top_n``, as mmdet's RPN (nms_pre = max_per_img = 1000)."""
 
+    reads_ground_truth = False
+
     def __init__(self, in_channels: int, num_classes: int, strides: tuple[int, ...] = DETECTOR_LEVELS,
                  rpn_pre_nms_top_n: int | None = None, rpn_post_nms_top_n: int = 1000,
                  box_batch_size_per_image: int = 512, box_head_dims: int = 1024, box_score_thresh: float = 0.05,
@@ -111,6 +113,8 @@ class YOLOXDetector(nn.Module):
     The head's own ``forward`` returns either losses or decoded outputs; we run its layers once and call
     its ``get_output_and_grid`` / ``get_losses`` so that training yields both. Its hidden width is the
     FPN width (``width = C / 256``). The extra L1 loss YOLOX switches on for its last 15 epochs is off."""
+
+    reads_ground_truth = False
 
     strides = DETECTOR_LEVELS
 
@@ -186,6 +190,9 @@ class OracleDetector(nn.Module):
     horizontally and N(0, ``jitter`` x box height) vertically; score 1.0. The noise comes from a
     ``torch.Generator`` seeded at every call with ``seed`` (the caller passes e.g. the sample index for
     reproducible evaluations) or, when omitted, with ``self.seed + number of previous calls``."""
+
+    reads_ground_truth = True
+    """The GT 2D boxes are its input at inference too (the model passes them)."""
 
     def __init__(self, num_classes: int, jitter: float = 0.05, drop: float = 0.05, seed: int = 0):
         super().__init__()

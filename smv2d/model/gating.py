@@ -15,8 +15,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from smv2d.model.roi_heading import ray_azimuth
-
 
 def association_statistics(A: torch.Tensor, eps: float) -> dict[str, torch.Tensor]:
     """Eq. 17-18 and the peak / gap statistics of each row of A_t (M, M'+1)."""
@@ -35,33 +33,22 @@ def association_statistics(A: torch.Tensor, eps: float) -> dict[str, torch.Tenso
 
 
 SWEEP_STATISTICS = 4  # RTSM's peak probability, normalised entropy, window log-width, stereo / mono disagreement
-VIEW_CONTEXT = 4  # ours: sin / cos of the ray azimuth in the ego frame, log BEV range of the mono prior, log(1 + parallax)
-
-
-def view_context(p_mono: torch.Tensor, cam_to_ego: torch.Tensor, parallax: torch.Tensor) -> torch.Tensor:
-    """(M, 3) mono priors, (M, 4, 4) their cameras, (M,) RTSM's parallax (source-RoI cells between the window's ends)
-    -> (M, VIEW_CONTEXT) where the RoI looks and how far (BEVDepth's camera-aware depth, for the gate; ours)."""
-    azimuth = ray_azimuth(p_mono, cam_to_ego)
-    distance = (p_mono[:, :2] - cam_to_ego[:, :2, 3]).norm(dim=1)
-    return torch.stack([azimuth.sin(), azimuth.cos(), distance.clamp(min=1.0).log(), parallax.log1p()], dim=1)
 
 
 class ConfidenceGate(nn.Module):
     def __init__(self, channels: int, embed_dims: int, fusion: str = "statistic", hidden: int = 32,
                  top_k: int = 4, eps: float = 1e-6, clamp: bool = False, detach: bool = False,
-                 sweep_statistics: bool = False, motion: bool = False, moving: bool = False, context: bool = False):
+                 sweep_statistics: bool = False, motion: bool = False, moving: bool = False):
         super().__init__()
         self.fusion, self.eps, self.clamp, self.detach, self.top_k = fusion, eps, clamp, detach, top_k
         self.sweep_statistics = sweep_statistics and fusion == "statistic"
         self.motion = motion and fusion == "statistic"
         self.moving = moving and fusion == "statistic"
-        self.context = context and fusion == "statistic"
         if fusion == "statistic":
             # psi: global average pooling, a linear projection and layer normalisation (eq. 19)
             self.psi = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(channels, embed_dims),
                                      nn.LayerNorm(embed_dims))
-            inputs = 5 + (SWEEP_STATISTICS if self.sweep_statistics else 0) + int(self.motion) + int(self.moving) + \
-                (VIEW_CONTEXT if self.context else 0)
+            inputs = 5 + (SWEEP_STATISTICS if self.sweep_statistics else 0) + int(self.motion) + int(self.moving)
             self.mlp = nn.Sequential(nn.Linear(inputs, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 1))  # f_theta
         elif fusion == "attn":
             self.q = nn.Linear(embed_dims, embed_dims)
@@ -73,13 +60,12 @@ class ConfidenceGate(nn.Module):
                 embeddings: torch.Tensor, previous_embeddings: torch.Tensor,
                 history: torch.Tensor | None = None, sweep: torch.Tensor | None = None,
                 previous_velocities: torch.Tensor | None = None,
-                moving_prob: torch.Tensor | None = None, context: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                moving_prob: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Returns the confidence c (M,) of the stereo prior and the statistics behind it. ``history`` (M,)
         bool: the RoIs with a usable history (RTSM's mask); default eq. 20's rho_real > eps. ``sweep`` (M, 4):
         RTSM's sweep statistics, read when built with ``sweep_statistics`` (ours); ``previous_velocities`` (M', 2)
         the previous objects' predicted velocities, read when built with ``motion`` (ours); ``moving_prob`` (M,) the
-        moving head's probability that the RoI's object moves, read when built with ``moving`` (ours); ``context``
-        (M, VIEW_CONTEXT) `view_context`, read when built with ``context`` (ours)."""
+        moving head's probability that the RoI's object moves, read when built with ``moving`` (ours)."""
         stats = association_statistics(A.detach() if self.detach else A, self.eps)
         has_history = stats["rho_real"] > self.eps if history is None else history
         if self.fusion == "avg":
@@ -102,8 +88,6 @@ class ConfidenceGate(nn.Module):
             if self.moving:  # ours: whether the RoI's object moves, classified (model.moving_head_loss_weight)
                 p = moving_prob.detach() if moving_prob is not None else z.new_zeros(len(z))
                 z = torch.cat([z, p[:, None]], dim=1)
-            if self.context:  # ours: where the RoI looks and how far (which cameras' sweeps beat which mono priors)
-                z = torch.cat([z, context.detach() if context is not None else z.new_zeros(len(z), VIEW_CONTEXT)], dim=1)
             if self.detach:
                 z = z.detach()
             stats["phi"] = phi

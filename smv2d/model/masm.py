@@ -144,10 +144,14 @@ class MotionAwareSoftMatching(nn.Module):
             return aligned, self.mln(self.pos_mlp(box), code) + self.mln(memory.embeddings, code)
         return aligned, self.norm(memory.embeddings)
 
+    trainable = True
+    """Whether the matching loss trains it (``OracleMatching``: no)."""
+
     def forward(self, embeddings: torch.Tensor, memory: FrameMemory, E: torch.Tensor, dt: float,
-                positions: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                positions: torch.Tensor | None = None, truth=None) -> dict[str, torch.Tensor]:
         """embeddings O_t (M, C) of the current RoIs -> A_t (M, M'+1), aligned history points (M', 3).
-        A_t keeps its gradient; the model detaches it for the rest of the network (``detach_matching``)."""
+        A_t keeps its gradient; the model detaches it for the rest of the network (``detach_matching``).
+        ``truth`` is read by the oracle only (``OracleMatching``)."""
         aligned, q_hat = self.history(memory, E, dt)
         q_hat = torch.cat([q_hat, q_hat.new_zeros(1, q_hat.shape[1])], dim=0)  # the all-zero dummy
         q_proj = self.proj_history(q_hat)

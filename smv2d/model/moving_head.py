@@ -43,11 +43,15 @@ class MovingHead(nn.Module):
             nn.Conv2d(roi_channels, max(roi_channels // 2, 16), 3, padding=1), nn.ReLU(inplace=True), nn.Flatten(),
             nn.Linear(max(roi_channels // 2, 16) * roi_size * roi_size, hidden_dims)) if roi_channels else None
 
+    trainable = True
+    """Whether its loss trains it (``OracleMovingHead``: no)."""
+
     def forward(self, embedding: torch.Tensor, position: torch.Tensor, displacement: torch.Tensor,
                 matched: torch.Tensor, roi_features: torch.Tensor | None = None,
-                evidence: torch.Tensor | None = None) -> torch.Tensor:
+                evidence: torch.Tensor | None = None, truth=None) -> torch.Tensor:
         """``evidence`` (with ``sweep``): (M, SWEEP_EVIDENCE) RTSM's ``motion_evidence`` and sin / cos of the ray
-        azimuth; None (no memory) reads as zeros, and unmatched RoIs' evidence is zeroed as their displacement."""
+        azimuth; None (no memory) reads as zeros, and unmatched RoIs' evidence is zeroed as their displacement.
+        ``truth`` is read by the oracle only (``OracleMovingHead``)."""
         m = matched.to(embedding)[:, None]
         # in units of about a lane (10 m): a driving lane (|y| ~ 3.5 m) against a kerb (6-7.5 m) is a difference the
         # first layer sees at its initial scale, which a position normalised to the 100 m range would hide

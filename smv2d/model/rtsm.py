@@ -8,10 +8,10 @@ reference features is the cost volume, regularised by a 3D CNN (paper) or the re
 depth read out (per-pixel argmax averaged over the RoI, paper; or the released expected depth) is
 lifted to 3D at the RoI centre (eq. 15).
 
-Ours (switches whose defaults keep the paper; README, "Temporal stereo"): a window spanning the prior and the
+Ours (switches whose defaults keep the paper; docs/model.md, "RTSM"): a window spanning the prior and the
 mono depth, a photometric ZNCC per hypothesis added to the logits (or alone: a plane sweep without a learnt
-regulariser), a cosine feature cost, RoI-pooled logits, statistics of the sweep for the gate (and its parallax), a local soft-argmax
-readout (``peak``), a log-prior around the temporal prior added to the logits (``prior_weight``).
+regulariser), a cosine feature cost, RoI-pooled logits, statistics of the sweep for the gate (and its parallax),
+a log-prior around the temporal prior added to the logits (``prior_weight``).
 
 The paper's argmax has no gradient; we keep its forward value and pass the gradient of the soft
 expectation (straight-through), so the regulariser still learns from the detection losses.
@@ -19,7 +19,10 @@ expectation (straight-through), so the regulariser still learns from the detecti
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -89,15 +92,11 @@ def warp_to_source(uv: torch.Tensor, depth: torch.Tensor, Keq: torch.Tensor, cam
 def read_depth(logits: torch.Tensor, depths: torch.Tensor, readout: str) -> tuple[torch.Tensor, torch.Tensor]:
     """Depth logits (M, D, P) over the hypotheses (M, D) -> the RoI's depth (M,) and the softmax expectation (M,),
     both averaged over the P pixels. ``argmax``: the paper (forward the argmax, backward the expectation's gradient);
-    ``expectation``: the released code; ``peak`` (ours): the expectation over the argmax and its two neighbours."""
+    ``expectation``: the released code."""
     soft = (logits.softmax(dim=1) * depths[:, :, None]).sum(dim=1).mean(dim=1)
     if readout == "argmax":
         hard = depths.gather(1, logits.argmax(dim=1)).mean(dim=1)
         return hard + soft - soft.detach(), soft  # forward: the paper's argmax; backward: the expectation
-    if readout == "peak":  # a local soft-argmax: a second mode cannot pull the depth towards the window's centre
-        offset = torch.arange(depths.shape[1], device=logits.device)[None, :, None] - logits.argmax(dim=1, keepdim=True)
-        local = logits.masked_fill(offset.abs() > 1, float("-inf")).softmax(dim=1)
-        return (local * depths[:, :, None]).sum(dim=1).mean(dim=1), soft
     return soft, soft
 
 
@@ -163,31 +162,75 @@ def sample_views(images: torch.Tensor, views: torch.Tensor, pixels: torch.Tensor
     return out
 
 
+@dataclass(frozen=True)
+class StereoConfig:
+    """RTSM's settings (the ``model.stereo_*`` fields; see their docs in ``ModelConfig``)."""
+
+    depths: int = 8
+    alpha: float = 1.2
+    region: str = "roi"
+    regularizer: str = "cnn3d"
+    readout: str = "argmax"
+    prior: str = "weighted"
+    eps: float = 1e-6
+    min_depth: float = 0.5
+    prior_validity: bool = True
+    min_window: float = 0.0  # ours
+    lift: str = "center"  # ours: mono
+    pixels: bool = False  # ours
+    roi_pooling: bool = False  # ours
+    window: str = "prior"  # ours: prior+mono
+    zncc_logits: bool = False  # ours
+    cosine_cost: bool = False  # ours
+    zncc_only: bool = False  # ours
+    zncc_image: int = 0  # ours
+    correlate_first: bool = True  # ours (speed, the same values)
+    prior_weight: float = 0.0  # ours
+
+
+@dataclass
+class StereoInputs:
+    """What RTSM reads for the M current RoIs and the M' previous ones of the frame memory."""
+
+    A: torch.Tensor
+    """(M, M'+1) the association matrix A_t."""
+    aligned: torch.Tensor
+    """(M', 3) the history points in the current ego frame (eq. 3)."""
+    current: dict[str, torch.Tensor]
+    """RoI dict: features (M, C, r, r), Keq and cam_to_ego (M, 4, 4)."""
+    previous: Any
+    """The ``FrameMemory`` (features, Keq, cam_to_ego, pixels, images, intrinsics, views of the previous RoIs)."""
+    E: torch.Tensor
+    """(4, 4) ego motion t-1 -> t."""
+    object_shift: torch.Tensor | None = None
+    """Ours: (M', 3) each previous object's motion over the interval (t-1 ego frame)."""
+    mono_uv: torch.Tensor | None = None
+    """Ours: (M, 2) where eq. 15 lifts with ``lift = mono``."""
+    pixels: torch.Tensor | None = None
+    """Ours: (M, 3, r, r) normalised image crops (``pixels``)."""
+    mono_depth: torch.Tensor | None = None
+    """Ours: (M,) the mono prior's camera depth (``window = prior+mono`` and the gate's disagreement statistic)."""
+    photo: dict | None = None
+    """Ours (``zncc_image``): the current images (N, 3, H, W) in [0, 1], their intrinsics and the RoIs' views."""
+
+
 class RoITemporalStereo(nn.Module):
-    def __init__(self, roi_size: int, depths: int = 8, alpha: float = 1.2, region: str = "roi",
-                 regularizer: str = "cnn3d", readout: str = "argmax", prior: str = "weighted",
-                 eps: float = 1e-6, min_depth: float = 0.5, prior_validity: bool = True, min_window: float = 0.0,
-                 lift: str = "center", pixels: bool = False, roi_pooling: bool = False, window: str = "prior",
-                 zncc_logits: bool = False, cosine_cost: bool = False, zncc_only: bool = False, zncc_image: int = 0,
-                 correlate_first: bool = True, prior_weight: float = 0.0):
+    def __init__(self, roi_size: int, config: StereoConfig = StereoConfig()):
         super().__init__()
-        self.prior_weight = prior_weight
-        self.correlate_first = correlate_first
-        self.roi_size, self.depths, self.alpha = roi_size, depths, alpha
-        self.region, self.readout, self.prior, self.eps, self.min_depth = region, readout, prior, eps, min_depth
-        self.prior_validity, self.min_window, self.lift, self.pixels = prior_validity, min_window, lift, pixels
-        self.roi_pooling, self.window = roi_pooling, window
-        channels = 2 if pixels else 1
-        self.zncc_logits, self.cosine_cost = zncc_logits and pixels, cosine_cost
-        self.zncc_image = zncc_image if self.zncc_logits else 0
+        self.roi_size, self.config = roi_size, config
+        for name, value in dataclasses.asdict(config).items():  # self.depths, self.alpha, ... read like the fields
+            setattr(self, name, value)
+        self.zncc_logits = config.zncc_logits and config.pixels
+        self.zncc_image = config.zncc_image if self.zncc_logits else 0
+        channels = 2 if config.pixels else 1
         if self.zncc_logits:  # ours: a learnt temperature on the photometric ZNCC, softplus(20) = 20 at the start
             self.zncc_temperature = nn.Parameter(torch.tensor(20.0))
-        if zncc_only and zncc_logits and pixels:  # ours: no learnt regulariser, the ZNCC skip alone (a plane sweep)
+        if config.zncc_only and self.zncc_logits:  # ours: no learnt regulariser, the ZNCC skip alone (a plane sweep)
             self.regularizer = None
-        elif regularizer == "cnn3d":
+        elif config.regularizer == "cnn3d":
             self.regularizer = CostRegularizer3D(channels=channels)
         else:
-            self.regularizer = CostRegularizerMLP(depths, channels=channels)
+            self.regularizer = CostRegularizerMLP(config.depths, channels=channels)
 
     def prior_centres(self, A: torch.Tensor, aligned: torch.Tensor) -> torch.Tensor:
         """Eq. 9: each row of A_t weights the aligned history points (normalised by the real mass)."""
@@ -259,100 +302,123 @@ class RoITemporalStereo(nn.Module):
         ref = standardise(sample_views(photo["images"], photo["views"], ref_pix))  # (M, 3, Q)
         return correlate(ref, sample_views(previous_photo["images"], src_views, src_pix).view(M, 3, Q, D))
 
-    def forward(self, A: torch.Tensor, aligned: torch.Tensor, current: dict[str, torch.Tensor],
-                previous_features: torch.Tensor, previous_Keq: torch.Tensor, previous_cam_to_ego: torch.Tensor,
-                E: torch.Tensor, object_shift: torch.Tensor | None = None, mono_uv: torch.Tensor | None = None,
-                oracle_depth: torch.Tensor | None = None, pixels: torch.Tensor | None = None,
-                previous_pixels: torch.Tensor | None = None, mono_depth: torch.Tensor | None = None,
-                photo: dict | None = None, previous_photo: dict | None = None) -> dict[str, torch.Tensor]:
-        """A (M, M'+1); aligned (M', 3) history points in the current ego frame; current: RoI dict with
-        features (M, C, r, r), Keq, cam_to_ego (M, 4, 4); previous_*: the memory's RoIs; E: t-1 -> t.
-        Ours: object_shift (M', 3) each previous object's motion over the interval (t-1 ego frame), mono_uv
-        (M, 2) where eq. 15 lifts (``lift = mono``), oracle_depth (M,) replacing the eq. 12 prior (NaN: keep),
-        pixels (M, 3, r, r) / previous_pixels (M', 3, r, r) normalised image crops (``pixels``), mono_depth (M,)
-        the mono prior's camera depth (``window = prior+mono``, and the gate's disagreement statistic),
-        photo / previous_photo the full images for ``zncc_image`` (see ``image_zncc``; previous_photo also
-        carries the previous RoIs' cam_to_ego)."""
-        feats, Keq, c2e = current["features"], current["Keq"], current["cam_to_ego"]
-        M, C, r = feats.shape[0], feats.shape[1], self.roi_size
-        p_prior = self.prior_centres(A, aligned)
+    def forward(self, x: StereoInputs, truth=None, prior_depth: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """-> p_stereo (M, 3) and what the sweep saw: its depth, the eq. 12 prior, the matched n*, the history mask,
+        the window, the gate's sweep statistics (ours) and the parallax (ours, a diagnostic). ``truth`` is read by
+        the oracle only (``OraclePriorStereo``), which passes ``prior_depth`` (M,): the eq. 12 prior where finite."""
+        feats, Keq, c2e = x.current["features"], x.current["Keq"], x.current["cam_to_ego"]
+        M, r = feats.shape[0], self.roi_size
+        p_prior = self.prior_centres(x.A, x.aligned)
         P_ref = Keq @ torch.linalg.inv(c2e)  # K_eq^m T_i: ego -> RoI frame
         prior_uv, d_prior = project(P_ref, p_prior[:, None])  # eq. 12
         raw_depth, prior_uv = d_prior[:, 0], prior_uv[:, 0]
-        history = self.history_mask(A, raw_depth, prior_uv)
-        if oracle_depth is not None:
-            known = torch.isfinite(oracle_depth)
-            raw_depth = torch.where(known, oracle_depth, raw_depth)
-            history = history | (known & (A[:, :-1].sum(dim=1) > self.eps) & (raw_depth > self.min_depth))
+        history = self.history_mask(x.A, raw_depth, prior_uv)
+        if prior_depth is not None:
+            known = torch.isfinite(prior_depth)
+            raw_depth = torch.where(known, prior_depth, raw_depth)
+            history = history | (known & (x.A[:, :-1].sum(dim=1) > self.eps) & (raw_depth > self.min_depth))
         d_prior = raw_depth.clamp(min=self.min_depth)
-        d_mono = mono_depth.clamp(min=self.min_depth) if mono_depth is not None else None
+        d_mono = x.mono_depth.clamp(min=self.min_depth) if x.mono_depth is not None else None
         near, far = search_window(d_prior, self.alpha, self.min_window, d_mono if self.window == "prior+mono" else None)
         depths = sid_between(near, far, self.depths)  # eq. 13, (M, D)
+        uv, centre_of = self._region(feats)
+        n_star = x.A[:, :-1].argmax(dim=1)
+        shift = x.object_shift[n_star] if x.object_shift is not None else None
+        grid, parallax = self._warp(uv, depths, x, n_star, shift)  # eq. 14
+        logits, zncc = self._depth_logits(x, grid, centre_of, depths, d_prior, n_star, shift)
+        prob = logits.softmax(dim=1)
+        depth, soft = read_depth(logits, depths, self.readout)
+        if self.lift == "mono" and x.mono_uv is not None:
+            centre = x.mono_uv[:, None]
+        else:
+            centre = uv.new_tensor([[r / 2.0, r / 2.0]]).expand(M, 1, 2)
+        p_stereo = unproject(torch.linalg.inv(P_ref), centre, depth[:, None])[:, 0]  # eq. 15
+        return {"p_stereo": p_stereo, "depth": depth, "soft_depth": soft, "prior_depth": d_prior, "p_prior": p_prior,
+                "matched": n_star, "real_match": real_match(x.A), "depth_prob": prob, "history": history,
+                "window": torch.stack([depths[:, 0], depths[:, -1]], dim=1),
+                "sweep_statistics": self._sweep_statistics(prob, depth, d_mono, self.depths, near, far),
+                "parallax": parallax, "hypotheses": depths, "zncc": zncc}
 
+    def _region(self, feats: torch.Tensor):
+        """The reference pixels (P, 2) of ``region`` and the function that reads their features (M, C, P)."""
+        M, r = feats.shape[0], self.roi_size
         if self.region == "center":
             uv = feats.new_tensor([[r / 2.0, r / 2.0]])
-            centre_of = lambda x: F.grid_sample(x, x.new_zeros(M, 1, 1, 2), align_corners=False).flatten(2)  # noqa: E731
-        else:
-            uv = roi_grid(r, feats.device, feats.dtype)
-            centre_of = lambda x: x.flatten(2)  # noqa: E731  (M, C, P)
-        P = uv.shape[0]
-        uv_d = uv[None, :, None, :].expand(M, P, self.depths, 2).reshape(M, P * self.depths, 2)
-        d = depths[:, None, :].expand(M, P, self.depths).reshape(M, P * self.depths)
+            return uv, lambda x: F.grid_sample(x, x.new_zeros(M, 1, 1, 2), align_corners=False).flatten(2)
+        return roi_grid(r, feats.device, feats.dtype), lambda x: x.flatten(2)
 
-        n_star = A[:, :-1].argmax(dim=1)
-        shift = object_shift[n_star] if object_shift is not None else None
-        uv_src, depth_src = warp_to_source(uv_d, d, Keq, c2e, previous_Keq[n_star], previous_cam_to_ego[n_star], E, shift)
-        # ours (gate input, model.gate_context; a diagnostic): how many source-RoI cells the window's near and far hypotheses lie
-        # apart, the resolving power of this sweep (about 0 for a baseline along the ray or an ego standing still)
-        ends = uv_src.detach().view(M, P, self.depths, 2)[:, :, [0, -1]]
+    def _warp(self, uv: torch.Tensor, depths: torch.Tensor, x: StereoInputs, n_star: torch.Tensor,
+              shift: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Eq. 14 for every reference pixel at every hypothesis -> the sampling grid (M, P, D, 2) in the matched
+        source RoI and the parallax (M,): how many source-RoI cells the window's ends lie apart (a diagnostic)."""
+        M, P, D, r = depths.shape[0], uv.shape[0], self.depths, self.roi_size
+        uv_d = uv[None, :, None, :].expand(M, P, D, 2).reshape(M, P * D, 2)
+        d = depths[:, None, :].expand(M, P, D).reshape(M, P * D)
+        previous = x.previous
+        uv_src, depth_src = warp_to_source(uv_d, d, x.current["Keq"], x.current["cam_to_ego"], previous.Keq[n_star],
+                                           previous.cam_to_ego[n_star], x.E, shift)
+        ends = uv_src.detach().view(M, P, D, 2)[:, :, [0, -1]]
         parallax = (ends[:, :, 1] - ends[:, :, 0]).norm(dim=-1).mean(dim=1).clamp(max=PARALLAX_CAP)
         grid = (uv_src / r) * 2 - 1  # RoI pixel -> [-1, 1] (align_corners=False)
         grid = torch.where((depth_src > 1e-3)[..., None], grid, grid.new_full((), 2.0))  # behind: outside
-        grid = grid.view(M, P, self.depths, 2)
+        return grid.view(M, P, D, 2), parallax
 
-        def inner_product(ref: torch.Tensor, source: torch.Tensor, scale: float | None = None) -> torch.Tensor:
-            scale = ref.shape[1] ** -0.5 if scale is None else scale
-            if self.correlate_first:  # same values: bilinear sampling is linear, so <f, sample(g, q)> = sample(<f, g>, q)
-                gram = centre_of(ref).transpose(1, 2) @ source.flatten(2)  # (M, P, r*r): every reference x source pixel
-                cost = F.grid_sample(gram.reshape(M * P, 1, r, r), grid.reshape(M * P, 1, self.depths, 2),
-                                     align_corners=False)  # (M*P, 1, 1, D)
-                return (cost.view(M, P, self.depths) * scale).transpose(1, 2)  # (M, D, P)
-            sampled = F.grid_sample(source, grid, align_corners=False)  # (M, C', P, D)
-            return ((centre_of(ref)[:, :, :, None] * sampled).sum(dim=1) * scale).transpose(1, 2)  # (M, D, P)
+    def _inner_product(self, ref: torch.Tensor, source: torch.Tensor, grid: torch.Tensor, centre_of,
+                       scale: float | None = None) -> torch.Tensor:
+        """(M, D, P) scaled inner products of the reference features with the source sampled at the grid."""
+        M, P, D, _ = grid.shape
+        r = self.roi_size
+        scale = ref.shape[1] ** -0.5 if scale is None else scale
+        if self.correlate_first:  # same values: bilinear sampling is linear, so <f, sample(g, q)> = sample(<f, g>, q)
+            gram = centre_of(ref).transpose(1, 2) @ source.flatten(2)  # (M, P, r*r): every reference x source pixel
+            cost = F.grid_sample(gram.reshape(M * P, 1, r, r), grid.reshape(M * P, 1, D, 2),
+                                 align_corners=False)  # (M*P, 1, 1, D)
+            return (cost.view(M, P, D) * scale).transpose(1, 2)  # (M, D, P)
+        sampled = F.grid_sample(source, grid, align_corners=False)  # (M, C', P, D)
+        return ((centre_of(ref)[:, :, :, None] * sampled).sum(dim=1) * scale).transpose(1, 2)  # (M, D, P)
 
+    def _depth_logits(self, x: StereoInputs, grid: torch.Tensor, centre_of, depths: torch.Tensor,
+                      d_prior: torch.Tensor, n_star: torch.Tensor, shift: torch.Tensor | None):
+        """The cost volume, regularised -> depth logits (M, D, P or 1), and the ZNCC per hypothesis (ours, or None)."""
+        feats, previous = x.current["features"], x.previous
+        M = feats.shape[0]
         if self.regularizer is None:
             logits = feats.new_zeros(M, self.depths, 1)
         else:
             if self.cosine_cost:  # ours: unit-length feature vectors, so that the cost measures similarity, not magnitude
-                costs = [inner_product(F.normalize(feats, dim=1), F.normalize(previous_features[n_star], dim=1), 1.0)]
+                costs = [self._inner_product(F.normalize(feats, dim=1), F.normalize(previous.features[n_star], dim=1),
+                                             grid, centre_of, 1.0)]
             else:
-                costs = [inner_product(feats, previous_features[n_star])]
+                costs = [self._inner_product(feats, previous.features[n_star], grid, centre_of)]
             if self.pixels:  # ours: the photometric cost of the image crops
-                costs.append(inner_product(pixels, previous_pixels[n_star]))
+                costs.append(self._inner_product(x.pixels, previous.pixels[n_star], grid, centre_of))
             logits = self.regularizer(torch.stack(costs, dim=1))  # (M, K, D, P) -> (M, D, P or 1)
         zncc = None
         if self.zncc_logits:  # ours: the RoI's photometric ZNCC per hypothesis, a skip around the regulariser
             if self.zncc_image:
-                zncc = self.image_zncc(Keq, c2e, depths, n_star, E, shift, photo, previous_photo)
+                zncc = self.image_zncc(x.current["Keq"], x.current["cam_to_ego"], depths, n_star, x.E, shift, x.photo,
+                                       previous_photo(previous))
             else:
-                zncc = self.zncc(pixels, previous_pixels[n_star], grid, centre_of)
+                zncc = self.zncc(x.pixels, previous.pixels[n_star], grid, centre_of)
             logits = logits + F.softplus(self.zncc_temperature) * zncc[:, :, None]
         if self.prior_weight > 0:  # ours: a Gaussian log-prior in log depth around the eq. 12 prior (a Bayesian sweep)
             logits = logits - self.prior_weight * (depths.log() - d_prior.log()[:, None])[:, :, None] ** 2
         if self.roi_pooling:  # ours: one distribution per RoI, so that background pixels cannot average it out
             logits = logits.mean(dim=2, keepdim=True)
-        prob = logits.softmax(dim=1)
-        depth, soft = read_depth(logits, depths, self.readout)
-        if self.lift == "mono" and mono_uv is not None:
-            centre = mono_uv[:, None]
-        else:
-            centre = uv.new_tensor([[r / 2.0, r / 2.0]]).expand(M, 1, 2)
-        p_stereo = unproject(torch.linalg.inv(P_ref), centre, depth[:, None])[:, 0]  # eq. 15
-        pooled = prob.detach().mean(dim=2)  # (M, D): how the sweep's distribution looks (ours: gate inputs)
-        entropy = -(pooled * pooled.clamp(min=1e-9).log()).sum(dim=1) / math.log(self.depths)
+        return logits, zncc
+
+    @staticmethod
+    def _sweep_statistics(prob: torch.Tensor, depth: torch.Tensor, d_mono: torch.Tensor | None, num: int,
+                          near: torch.Tensor, far: torch.Tensor) -> torch.Tensor:
+        """Ours (the gate's inputs): (M, SWEEP_STATISTICS) peak probability, normalised entropy, window log-width and
+        |log(stereo / mono)| of the sweep's RoI-pooled depth distribution."""
+        pooled = prob.detach().mean(dim=2)  # (M, D)
+        entropy = -(pooled * pooled.clamp(min=1e-9).log()).sum(dim=1) / math.log(num)
         disagreement = (depth.detach() / d_mono).log().abs() if d_mono is not None else torch.zeros_like(depth)
-        sweep = torch.stack([pooled.max(dim=1).values, entropy, (far / near).log(), disagreement], dim=1)
-        return {"p_stereo": p_stereo, "depth": depth, "soft_depth": soft, "prior_depth": d_prior, "p_prior": p_prior,
-                "matched": n_star, "real_match": real_match(A), "depth_prob": prob, "history": history,
-                "window": torch.stack([depths[:, 0], depths[:, -1]], dim=1), "sweep_statistics": sweep,
-                "parallax": parallax, "hypotheses": depths, "zncc": zncc}
+        return torch.stack([pooled.max(dim=1).values, entropy, (far / near).log(), disagreement], dim=1)
+
+
+def previous_photo(memory) -> dict:
+    """Ours (``zncc_image``): the memory's images in [0, 1], intrinsics, RoI views and cameras."""
+    return {"images": memory.images.float() / 255.0, "intrinsics": memory.intrinsics, "views": memory.views,
+            "cam_to_ego": memory.cam_to_ego}

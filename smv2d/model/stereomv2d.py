@@ -2,19 +2,21 @@
 
     images -> backbone + FPN -> 2D detector -> proposals -> RoIAlign (+ K_eq, PE)
       -> mono query generator -> p_mono
-      -> MASM (A_t) -> RTSM (p_stereo) -> gating (c) -> p_ref            (query = mixed)
-      -> sparse decoder -> heads -> boxes;  losses: eq. 21
+      -> MASM (A_t) -> RTSM (p_stereo) -> gating (c)            (queries that read the history)
+      -> query generator (p_ref, eq. 16) -> sparse decoder -> heads -> boxes;  losses: eq. 21
 
-Query strategies (Table IV): ``fixed`` (learnable reference points, PETR style, attending to every
-RoI), ``mono`` (p_mono), ``stereo`` (p_stereo where the RoI has history, else p_mono; no gating),
-``mixed`` (the gated fusion, eq. 16). The 3D stage runs per sample (the released code trains with
-batch 1 per GPU); the image stage runs on all views of the batch at once.
+The query generator (``smv2d.model.queries``, Table IV) is chosen once, by ``build_model``; oracles
+(``smv2d.model.oracles``) are modules ``build_model`` swaps in for the link they replace. The 3D stage runs per
+sample (the released code trains with batch 1 per GPU); the image stage runs on all views of the batch at once.
+Each stage below keeps the order of its operations: the autograd graph, and so every summation order of the
+gradients, is what it was before the stages were named (the demo's metrics are identical to every digit).
 """
 
 from __future__ import annotations
 
 import math
 from collections import OrderedDict
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
@@ -25,16 +27,18 @@ from torchvision.ops import roi_align
 from smv2d.model.backbone import feature_name, normalize_images
 from smv2d.model.decoder import KeySet, correlated_rois
 from smv2d.model.detector2d import select_proposals
-from smv2d.model.gating import fuse, view_context
-from smv2d.model.head import BoxCoder, apply_heading_flip, postprocess
 from smv2d.model.geometry import apply_transform, camera_depth
+from smv2d.model.head import BoxCoder, apply_heading_flip, postprocess
 from smv2d.model.memory import FrameMemory, displacement_velocity, track_velocity
-from smv2d.model.moving_head import moving_loss, moving_targets
+from smv2d.model.moving_head import moving_loss
 from smv2d.model.roi_heading import heading_loss, ray_azimuth, resolve_direction
-from smv2d.model.rtsm import normalise_crops
-from smv2d.model.supervision import NO_IDENTITY, matching_nll, matching_targets, oracle_assignment, roi_identities
+from smv2d.model.rtsm import StereoInputs, normalise_crops
+from smv2d.model.supervision import NO_IDENTITY, RoITruth, matching_nll, matching_targets, roi_identities
 from smv2d.utils.feature_store import FeatureStore
 from smv2d.utils.lru import ByteBudgetLRU
+
+EXTRA_LOSSES = ("loss_match", "loss_stereo_depth", "loss_gate", "loss_roi_heading", "loss_moving")
+"""The 3D stage's losses beyond eq. 21's detection terms (ours), in the order they are added to loss_3d."""
 
 
 def zero_output_mlp(inputs: int, dims: int) -> nn.Sequential:
@@ -45,66 +49,107 @@ def zero_output_mlp(inputs: int, dims: int) -> nn.Sequential:
     return mlp
 
 
+@dataclass(frozen=True)
+class LossWeights:
+    """Weights of the 3D stage's extra losses (ours; 0 = off)."""
+
+    matching: float = 0.0
+    stereo_depth: float = 0.0
+    gate: float = 0.0
+    roi_heading: float = 0.0
+    moving: float = 0.0
+
+    def of(self, name: str) -> float:
+        return {"loss_match": self.matching, "loss_stereo_depth": self.stereo_depth, "loss_gate": self.gate,
+                "loss_roi_heading": self.roi_heading, "loss_moving": self.moving}[name]
+
+
+@dataclass(frozen=True)
+class ModelOptions:
+    """The model's settings that are not modules (from ``ModelConfig``; see its field docs)."""
+
+    proposal_cfg: Any = None
+    """The proposal rules (``select_proposals`` reads a ``ModelConfig``'s proposal_* fields)."""
+    decoder_frames: str = "S"
+    decoder_prev_rois: int = 4
+    feature_stride: int = 16
+    max_boxes: int = 300
+    point_cloud_range: tuple[float, ...] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
+    detach_matching: bool = False
+    losses: LossWeights = field(default_factory=LossWeights)
+    stereo_isolated: bool = False  # ours
+    stereo_static_only: bool = False  # ours
+    moving_threshold: float = 0.5  # ours (motion)
+    track_velocity: bool = False  # ours (motion)
+    motion_velocity: str = "predicted"  # ours (motion)
+    oracle_velocity_noise: float = 0.0  # ours (motion)
+    freeze_image_stage: bool = False  # ours
+    feature_cache_mb: int = 0  # ours (speed)
+    symmetric_labels: tuple[int, ...] = ()
+
+
+@dataclass
+class Sample:
+    """One sample's inputs to the 3D stage."""
+
+    features: torch.Tensor  # (N, C, h, w) the feature level the 3D stage reads
+    proposals: list[dict[str, torch.Tensor]]  # per view: boxes, scores, labels, is_gt
+    intrinsics: torch.Tensor  # (N, 3, 3)
+    cam_to_ego: torch.Tensor  # (N, 4, 4)
+    ego_to_global: torch.Tensor  # (4, 4)
+    timestamp: float
+    scene: str
+    image_size: tuple[int, int]  # (W, H)
+    images: torch.Tensor  # (N, 3, H, W) uint8
+    memory: FrameMemory | None  # the previous frame's (None at a scene start)
+    gt: dict[str, Any] | None  # the 3D targets when the loss is computed
+    truth: dict[str, Any] | None  # GT 2D boxes, indices, identities, centres (train and val; ``_truth``)
+
+
+@dataclass
+class TemporalBranch:
+    """What the temporal-stereo branch gives the queries: the mono prior's defaults where a RoI has no history."""
+
+    p_stereo: torch.Tensor  # (M, 3): RTSM's point where the RoI has history, else p_mono
+    confidence: torch.Tensor  # (M,) the gate's c (0 without history)
+    history: torch.Tensor  # (M,) bool: the RoI has a usable history
+    matched_centre: torch.Tensor  # (M, 3) the matched previous centre in the current ego frame (ego motion alone)
+    previous_track: torch.Tensor  # (M, 2) the matched RoI's track velocity (ours, motion)
+    previous_known: torch.Tensor  # (M,) bool: it is measured
+    dt: float = 1.0
+    A: torch.Tensor | None = None  # (M, M'+1) the association
+    E: torch.Tensor | None = None  # (4, 4) ego motion t-1 -> t
+    moving_logits: torch.Tensor | None = None  # (M,) the moving head's (ours)
+
+
 class StereoMV2D(nn.Module):
-    def __init__(self, backbone, detector2d, roi_features, mono_generator, masm, rtsm, gate, decoder, head, loss,
-                 *, proposal_cfg, query: str = "mixed", num_fixed_queries: int = 900, decoder_frames: str = "S",
-                 decoder_prev_rois: int = 4, feature_stride: int = 16, max_boxes: int = 300,
-                 point_cloud_range=(-51.2, -51.2, -5.0, 51.2, 51.2, 3.0), detach_matching: bool = False,
-                 matching_loss_weight: float = 0.0, stereo_depth_loss_weight: float = 0.0,
-                 gate_loss_weight: float = 0.0, oracle_matching: bool = False, oracle_prior_noise: float = -1.0,
-                 track_velocity: bool = False, motion_velocity: str = "predicted",
-                 oracle_velocity_noise: float = 0.0, freeze_image_stage: bool = False, feature_cache_mb: int = 0,
-                 feature_store: FeatureStore | None = None, roi_heading: nn.Module | None = None,
-                 roi_heading_loss_weight: float = 0.0, symmetric_labels: tuple[int, ...] = (),
-                 moving_head: nn.Module | None = None, moving_head_loss_weight: float = 0.0,
-                 stereo_static_only: bool = False, oracle_moving: bool = False, stereo_isolated: bool = False,
-                 isolated_mono_gradient: str = "all", query_reference_source: bool = False,
-                 moving_threshold: float = 0.5, reference_dropout: float = 0.0):
+    def __init__(self, backbone, detector2d, roi_features, mono_generator, masm, rtsm, gate, queries, decoder, head,
+                 loss, options: ModelOptions, roi_heading: nn.Module | None = None,
+                 moving_head: nn.Module | None = None, feature_store: FeatureStore | None = None):
         super().__init__()
-        self.detach_matching, self.matching_loss_weight = detach_matching, matching_loss_weight
-        self.stereo_depth_loss_weight, self.gate_loss_weight = stereo_depth_loss_weight, gate_loss_weight
-        self.oracle_matching, self.oracle_prior_noise = oracle_matching, oracle_prior_noise
+        o = self.options = options
         self.backbone, self.detector2d, self.roi_features = backbone, detector2d, roi_features
         self.mono_generator, self.masm, self.rtsm, self.gate = mono_generator, masm, rtsm, gate
         self.decoder, self.head, self.loss = decoder, head, loss
-        self.proposal_cfg, self.query, self.decoder_frames = proposal_cfg, query, decoder_frames
-        self.decoder_prev_rois, self.max_boxes = decoder_prev_rois, max_boxes
-        self.level = feature_name(feature_stride)
-        self.coder = BoxCoder(point_cloud_range)
-        dims = decoder.dims
-        self.query_content = nn.Linear(dims, dims)
-        self.track_velocity, self.motion_velocity = track_velocity, motion_velocity
-        self.oracle_velocity_noise = oracle_velocity_noise
-        # ours (model.roi_heading_loss_weight): the allocentric heading from the RoI features, resolving front / back
-        self.roi_heading, self.roi_heading_loss_weight = roi_heading, roi_heading_loss_weight
-        # ours (model.moving_head_loss_weight / stereo_static_only): which RoIs move, and no static-world sweep for them
-        self.moving_head, self.moving_head_loss_weight = moving_head, moving_head_loss_weight
-        self.stereo_static_only = stereo_static_only and moving_head is not None
-        self.oracle_moving = oracle_moving and moving_head is not None
-        self.moving_logit_threshold = math.log(moving_threshold / (1 - moving_threshold))  # sigmoid(l) <= t
-        self.stereo_isolated = stereo_isolated  # ours: the branch trains on its own losses (see _sample)
-        self.isolated_mono_gradient = isolated_mono_gradient
-        self.reference_dropout = reference_dropout  # ours: training RoIs with history that keep the mono reference
-        self.register_buffer("symmetric_labels", torch.tensor(symmetric_labels, dtype=torch.long), persistent=False)
-        if track_velocity:  # ours: the query reads a tracker's velocity; zero at the start (the S-config's query)
-            self.track_input = zero_output_mlp(6, dims)
-        if query == "fixed":
-            self.fixed_reference = nn.Parameter(torch.rand(num_fixed_queries, 3))
-            self.fixed_content = nn.Parameter(torch.zeros(num_fixed_queries, dims))
-            nn.init.normal_(self.fixed_content, std=0.02)
-        self.uses_history = query in ("stereo", "mixed") or decoder_frames == "T"
-        self.freeze_image_stage = freeze_image_stage  # ours: see ModelConfig.freeze_image_stage
-        if freeze_image_stage:
+        self.queries = queries  # registered here: its parameters follow the loss's, as they always have
+        self.roi_heading = roi_heading  # ours (model.roi_heading_loss_weight): the heading the RoI's appearance shows
+        self.moving_head = moving_head  # ours (model.moving_head_loss_weight): which RoIs move
+        self.level = feature_name(o.feature_stride)
+        self.coder = BoxCoder(o.point_cloud_range)
+        self.stereo_static_only = o.stereo_static_only and moving_head is not None
+        self.moving_logit_threshold = math.log(o.moving_threshold / (1 - o.moving_threshold))  # sigmoid(l) <= t
+        self.register_buffer("symmetric_labels", torch.tensor(o.symmetric_labels, dtype=torch.long), persistent=False)
+        if o.track_velocity:  # ours: the query reads a tracker's velocity; zero at the start (the S-config's query)
+            self.track_input = zero_output_mlp(6, decoder.dims)
+        self.uses_history = queries.strategy.reads_history or o.decoder_frames == "T"
+        self.freeze_image_stage = o.freeze_image_stage  # ours: see ModelConfig.freeze_image_stage
+        if o.freeze_image_stage:
             self.backbone.requires_grad_(False)
             self.backbone.eval()
-        self.feature_cache = ByteBudgetLRU(feature_cache_mb, lambda f: sum(t.nbytes for t in f.values())) \
-            if feature_cache_mb > 0 else None
+        self.feature_cache = ByteBudgetLRU(o.feature_cache_mb, lambda f: sum(t.nbytes for t in f.values())) \
+            if o.feature_cache_mb > 0 else None
         self.feature_store = feature_store  # ours (speed): a FeatureStore shared between runs, or None
         self.stored_features_at_eval = False  # ours (speed): evaluation reads / writes the store too (no FPS then)
-        self.query_reference_source = query_reference_source
-        if query_reference_source:  # ours: built on a forked RNG, so every other parameter starts as without it
-            with torch.random.fork_rng(devices=[]):
-                self.source_input = zero_output_mlp(2, dims)
 
     def train(self, mode: bool = True) -> "StereoMV2D":
         super().train(mode)
@@ -166,23 +211,15 @@ class StereoMV2D(nn.Module):
         B, N = cur["images"].shape[:2]
         H, W = cur["images"].shape[-2:]
         features = self.image_features(cur)
-        oracle = type(self.detector2d).__name__ == "OracleDetector"
-        targets = [{"boxes": batch["boxes2d"][b][v], "labels": batch["labels2d"][b][v]} for b in range(B) for v in range(N)]
-        if compute_loss or not self.detector2d.training:
-            detections, losses = self.detector2d(features, (W, H), targets if (compute_loss or oracle) else None)
-        else:  # e.g. the previous frame of pair mode: the detector's inference path, no loss
-            self.detector2d.eval()
-            detections, _ = self.detector2d(features, (W, H), targets if oracle else None)
-            self.detector2d.train()
-            losses = {}
-        proposals = select_proposals(detections, targets if compute_loss else None, self.proposal_cfg)
+        proposals, losses = self._proposals(features, batch, (W, H), compute_loss)
         memory = memory or [None] * B
         outputs = {"detections": [], "memory": [], "aux": []}
         loss_3d = []
         for b in range(B):
-            sample = self._sample(b, N, (W, H), features[self.level][b * N:(b + 1) * N], proposals[b * N:(b + 1) * N],
-                                  cur, memory[b], batch["gt"][b] if compute_loss else None, batch["current"]["scene"][b],
-                                  self._truth(batch, b), cur["images"][b])
+            sample = self._sample(Sample(
+                features[self.level][b * N:(b + 1) * N], proposals[b * N:(b + 1) * N], cur["intrinsics"][b],
+                cur["cam_to_ego"][b], cur["ego_to_global"][b], float(cur["timestamp"][b]), cur["scene"][b], (W, H),
+                cur["images"][b], memory[b], batch["gt"][b] if compute_loss else None, self._truth(batch, b)))
             outputs["detections"].append(sample["detections"])
             outputs["memory"].append(sample["memory"])
             outputs["aux"].append(sample["aux"])
@@ -194,6 +231,22 @@ class StereoMV2D(nn.Module):
             losses["loss"] = sum(v for k, v in losses.items() if k.endswith("2d")) + losses["loss_3d"]  # eq. 21
         outputs["losses"] = losses
         return outputs
+
+    def _proposals(self, features: dict[str, torch.Tensor], batch: dict[str, Any], image_size: tuple[int, int],
+                   compute_loss: bool) -> tuple[list[dict[str, torch.Tensor]], dict[str, torch.Tensor]]:
+        """The 2D detector on every view and the proposal rules -> per view the proposals, and its 2D losses. An
+        oracle detector (``reads_ground_truth``) reads the GT 2D boxes at inference too."""
+        B, N = batch["current"]["images"].shape[:2]
+        oracle = getattr(self.detector2d, "reads_ground_truth", False)
+        targets = [{"boxes": batch["boxes2d"][b][v], "labels": batch["labels2d"][b][v]} for b in range(B) for v in range(N)]
+        if compute_loss or not self.detector2d.training:
+            detections, losses = self.detector2d(features, image_size, targets if (compute_loss or oracle) else None)
+        else:  # e.g. the previous frame of pair mode: the detector's inference path, no loss
+            self.detector2d.eval()
+            detections, _ = self.detector2d(features, image_size, targets if oracle else None)
+            self.detector2d.train()
+            losses = {}
+        return select_proposals(detections, targets if compute_loss else None, self.options.proposal_cfg), losses
 
     @torch.no_grad()
     def memory_from_previous(self, batch: dict[str, Any]) -> list[FrameMemory | None]:
@@ -234,253 +287,239 @@ class StereoMV2D(nn.Module):
                 "velocities": gt.get("velocities"), "labels": gt.get("labels")}
 
     # -- one sample's 3D stage --------------------------------------------------------------
-    def _sample(self, b, N, image_size, feats, proposals, cur, memory, gt, scene, truth=None, images=None) -> dict[str, Any]:
-        boxes = torch.cat([p["boxes"] for p in proposals])
-        views = torch.cat([torch.full((len(p["boxes"]),), v, dtype=torch.long, device=boxes.device)
-                           for v, p in enumerate(proposals)])
-        K, c2e = cur["intrinsics"][b], cur["cam_to_ego"][b]
-        ego, timestamp = cur["ego_to_global"][b], float(cur["timestamp"][b])
-        rois = self.roi_features(feats, boxes, views, K, c2e)  # eq. 1, 10-11
-        M = boxes.shape[0]
-        pixels = None
-        if self.rtsm.pixels:  # ours: normalised image crops of the RoIs for the photometric cost
-            crops = roi_align(images.float() / 255.0, torch.cat([views[:, None].to(boxes.dtype), boxes], dim=1),
-                              output_size=self.rtsm.roi_size, spatial_scale=1.0, sampling_ratio=2, aligned=True)
-            pixels = normalise_crops(crops) if M else crops
+    def _sample(self, s: Sample) -> dict[str, Any]:
+        rois = self._rois(s)  # eq. 1, 10-11
         # ours (model.stereo_isolated): the temporal-stereo branch reads the RoI features without gradient, so the
         # image stage trains from the detection losses alone, as with mono queries
-        stereo_rois = {**rois, "features": rois["features"].detach()} if self.stereo_isolated else rois
+        stereo_rois = {**rois, "features": rois["features"].detach()} if self.options.stereo_isolated else rois
         embeddings = self.masm.embed(stereo_rois["features"])  # O_t
-        mono = self.mono_generator(rois["features"], rois["Keq"], rois["cam_to_ego"], boxes)
-        p_mono = mono["p_mono"]
-        has_memory = memory is not None and len(memory) > 0 and memory.scene == scene
-        if truth is not None:
-            gt_index, identity = roi_identities(boxes, views, truth["boxes2d"], truth["index2d"], truth["instance"])
-        else:
-            gt_index = identity = torch.full((M,), NO_IDENTITY, dtype=torch.long, device=boxes.device)
-        aux: dict[str, torch.Tensor] = {"boxes": boxes, "views": views, "p_mono": p_mono.detach(),
-                                        "gt_index": gt_index, "identity": identity}
-        extra_losses: dict[str, torch.Tensor] = {}
-        roi_heading = None
-        if self.roi_heading is not None:  # ours: the heading the RoI's appearance shows
-            roi_heading = self.roi_heading(rois["features"])
-            aux["roi_heading"] = roi_heading.detach()
-            labels = gt["labels"] if gt is not None else (truth or {}).get("labels")
-            g = gt_index.clamp(min=0)
-            if labels is not None:  # the RoIs of an object with a front and a back (diagnostics, the loss)
-                directed = (gt_index >= 0) & ~torch.isin(labels.to(boxes.device)[g], self.symmetric_labels) \
-                    if len(labels) else gt_index >= 0
-                aux["heading_directed"] = directed
-            if gt is not None:
-                extra_losses["loss_roi_heading"] = self.roi_heading_loss_weight * heading_loss(
-                    roi_heading, gt["yaws"].to(boxes)[g] if len(gt["yaws"]) else boxes.new_zeros(M),
-                    gt["centers"].to(boxes)[g] if len(gt["centers"]) else boxes.new_zeros(M, 3), rois["cam_to_ego"], directed)
-        p_stereo, confidence, A, E = p_mono, torch.zeros(M, device=boxes.device), None, None
-        # the matched previous RoI of each RoI, for the tracker's velocity (ours: model.track_velocity)
-        history = torch.zeros(M, dtype=torch.bool, device=boxes.device)
-        matched_centre, previous_track = p_mono.new_zeros(M, 3), p_mono.new_zeros(M, 2)
-        previous_known, dt = history.clone(), 1.0
-        moving_logits = None
-        if has_memory and self.uses_history and M > 0:
-            E = memory.ego_motion(ego)
-            dt = timestamp - memory.timestamp
-            previous_ids = memory.identities if memory.identities is not None else \
-                torch.full((len(memory),), NO_IDENTITY, dtype=torch.long, device=boxes.device)
-            if self.oracle_matching:  # upper bound (ours): A_t from GT identities
-                A, aligned = oracle_assignment(identity, previous_ids), self.masm.align(memory, E, dt)
-            else:
-                match = self.masm(embeddings, memory, E, dt, p_mono)  # eq. 2-8
-                A, aligned = match["A"], match["aligned"]
-                if self.matching_loss_weight > 0 and gt is not None:  # ours: supervised matching
-                    targets, rows = matching_targets(identity, previous_ids)
-                    extra_losses["loss_match"] = self.matching_loss_weight * matching_nll(A, targets, rows)
-                if self.detach_matching:  # released code: no detection-loss gradient reaches the matching
-                    A = A.detach()
-            gt_depth = self._gt_depth(truth, gt_index, rois)
-            oracle_depth = None
-            if self.oracle_prior_noise >= 0:  # upper bound (ours): the eq. 12 prior from GT depth
-                oracle_depth = gt_depth * (1 + self.oracle_prior_noise * torch.randn_like(gt_depth))
-            shift = memory.motion_shift(dt) if self.masm.motion_compensation else None
-            mono_depth = camera_depth(p_mono.detach(), rois["cam_to_ego"])
-            photo = previous_photo = None
-            if self.rtsm.zncc_image:  # ours: the ZNCC samples the full images
-                photo = {"images": images.float() / 255.0, "intrinsics": K, "views": views}
-                previous_photo = {"images": memory.images.float() / 255.0, "intrinsics": memory.intrinsics,
-                                  "views": memory.views, "cam_to_ego": memory.cam_to_ego}
-            mono_uv = mono["uv"].detach() if self.stereo_isolated else mono["uv"]
-            stereo = self.rtsm(A, aligned, stereo_rois, memory.features, memory.Keq, memory.cam_to_ego, E, shift, mono_uv,
-                               oracle_depth, pixels, memory.pixels, mono_depth, photo, previous_photo)  # eq. 9-15
-            history = stereo["history"]
-            # the matched previous centre moved into the current ego frame by the ego motion alone (eq. 3
-            # without motion compensation): (centre_t - it) / dt is a tracker's velocity
-            matched_centre = apply_transform(E, memory.centers[stereo["matched"]]).detach()
-            if self.moving_head is not None:  # ours: the displacement from the matched previous centre is one cue
-                displacement = displacement_velocity(p_mono, matched_centre, dt)
-                evidence = None
-                if self.moving_head.sweep:  # ours (model.moving_head_sweep): the static-world sweep's verdict
-                    azimuth = ray_azimuth(p_mono.detach(), rois["cam_to_ego"])
-                    motion = self.rtsm.motion_evidence(stereo["zncc"], stereo["hypotheses"], stereo["prior_depth"],
-                                                       mono_depth.clamp(min=self.rtsm.min_depth), stereo["depth"])
-                    evidence = torch.cat([motion, azimuth.sin()[:, None], azimuth.cos()[:, None]], dim=1)
-                moving_logits = self._moving_logits(mono["embedding"], p_mono, displacement, stereo["real_match"], truth,
-                                                    gt_index, rois["features"], evidence)
-            if self.stereo_static_only:  # ours: the sweep reads a static world; the RoIs called moving keep mono
-                history = history & (moving_logits <= self.moving_logit_threshold)
-            if memory.track_velocities is not None:
-                previous_track = memory.track_velocities[stereo["matched"]]
-                previous_known = memory.track_known[stereo["matched"]] & history
-            gate = self.gate(A, stereo_rois["features"], memory.features, embeddings, memory.embeddings, history,
-                             stereo["sweep_statistics"], memory.velocities,
-                             moving_logits.sigmoid() if moving_logits is not None else None,
-                             view_context(p_mono.detach(), rois["cam_to_ego"], stereo["parallax"])
-                             if self.gate.context else None)  # eq. 17-20
-            p_stereo = torch.where(history[:, None], stereo["p_stereo"], p_mono)
-            confidence = gate["confidence"]
-            if self.stereo_depth_loss_weight > 0 and gt is not None:  # ours: direct depth supervision
-                right = history & (identity >= 0) & (previous_ids[stereo["matched"]] == identity) & torch.isfinite(gt_depth)
-                # select before the arithmetic: a NaN depth (no GT box) would give NaN gradients even masked
-                d, target = stereo["soft_depth"][right], gt_depth[right]
-                err = ((d - target).abs() / target.clamp(min=1.0)).mean() if right.any() else stereo["soft_depth"].sum() * 0.0
-                extra_losses["loss_stereo_depth"] = self.stereo_depth_loss_weight * err
-            if self.gate_loss_weight > 0 and gt is not None:  # ours: c learns whether stereo beats mono
-                known = history & torch.isfinite(gt_depth)
-                closer = ((stereo["depth"] - gt_depth).abs() < (mono_depth - gt_depth).abs()).to(confidence)
-                bce = F.binary_cross_entropy(confidence[known].clamp(1e-4, 1 - 1e-4), closer[known].detach()) \
-                    if known.any() else confidence.sum() * 0.0
-                extra_losses["loss_gate"] = self.gate_loss_weight * bce
-            aux.update(p_stereo=p_stereo.detach(), confidence=confidence.detach(), stereo_depth=stereo["depth"].detach(),
-                       matched=stereo["matched"], A=A.detach(), history=history, prior_depth=stereo["prior_depth"].detach(),
-                       p_prior=stereo["p_prior"].detach(), window=stereo["window"].detach(), parallax=stereo["parallax"],
-                       matched_identity=previous_ids[stereo["matched"]],
-                       matched_speed=memory.velocities[stereo["matched"]].detach().norm(dim=1),
-                       matched_centre=matched_centre, dt=torch.full((M,), dt, device=boxes.device),
-                       identity_in_memory=(identity >= 0) & (identity[:, None] == previous_ids[None, :]).any(dim=1))
+        mono = self.mono_generator(rois["features"], rois["Keq"], rois["cam_to_ego"], rois["boxes"])
+        truth: RoITruth = rois["truth"]
+        aux: dict[str, torch.Tensor] = {"boxes": rois["boxes"], "views": rois["views"], "p_mono": mono["p_mono"].detach(),
+                                        "gt_index": truth.gt_index, "identity": truth.identity}
+        losses: dict[str, torch.Tensor] = {}
+        roi_heading = self._roi_heading(s, rois, truth, aux, losses)
+        has_memory = s.memory is not None and len(s.memory) > 0 and s.memory.scene == s.scene
+        branch = self._mono_branch(mono["p_mono"])
+        if has_memory and self.uses_history and len(rois["boxes"]) > 0:
+            branch = self._temporal_branch(s, rois, stereo_rois, embeddings, mono, truth, aux, losses)
         if self.moving_head is not None:
-            if moving_logits is None:  # no memory: position and appearance only
-                moving_logits = self._moving_logits(mono["embedding"], p_mono, p_mono.new_zeros(M, 2), history, truth,
-                                                    gt_index, rois["features"])
-            aux["moving_prob"] = moving_logits.sigmoid().detach()
-            if gt is not None and not self.oracle_moving:
-                extra_losses["loss_moving"] = self.moving_head_loss_weight * moving_loss(
-                    moving_logits, gt["velocities"] if "velocities" in gt else p_mono.new_zeros(0, 2), gt_index)
-
-        if self.query == "fixed":
-            reference = self.fixed_reference.sigmoid()
-            content = self.fixed_content
-            pooled = rois["features"].mean(dim=(2, 3))
-            keys = pooled[None] if M else pooled.new_zeros(1, 1, pooled.shape[1])
-            key_pos = rois["pos"].mean(dim=(2, 3))[None] if M else keys.clone()
-            key_mask = None
+            self._moving_without_memory(s, rois, mono, truth, branch, aux, losses)
+        queries = self._queries(s, rois, mono, branch, has_memory, aux)
+        if queries.reference.shape[0] == 0:
+            layers = torch.zeros(len(self.decoder.layers), 0, self.decoder.dims, device=queries.reference.device)
         else:
-            if self.query == "mono":
-                p_ref = p_mono
-            elif self.query == "stereo":
-                p_ref = p_stereo
-            else:
-                c_ref = confidence
-                if self.training and self.reference_dropout > 0:  # ours: the decoder also learns to correct the
-                    # mono prior on RoIs the sweep serves (a mixed-trained decoder corrects it less than a mono one)
-                    c_ref = torch.where(torch.rand_like(confidence) < self.reference_dropout, 0.0, confidence)
-                p_ref = fuse(p_stereo, p_mono, c_ref)  # eq. 16
-                if self.stereo_isolated:  # ours: the detection loss moves the mono prior as with mono queries,
-                    straight_through = p_mono - p_mono.detach()  # not c or the sweep (their own losses do)
-                    if self.isolated_mono_gradient == "mono_rois":  # only where the reference is the mono prior
-                        straight_through = straight_through * (~history)[:, None].to(p_mono)
-                    p_ref = p_ref.detach() + straight_through
-            aux["p_ref"] = p_ref.detach()
-            reference = self.coder.normalize_points(p_ref).clamp(0.0, 1.0)
-            # the query content comes from the mono generator's RoI embedding, not from MASM's O_t: training
-            # the matching must not move the queries (the paper does not tie the two)
-            content = self.query_content(mono["embedding"])
-            if self.track_velocity:  # ours: what a tracker knows of the RoI's motion (m/s / 10; 0 without history)
-                moved = displacement_velocity(p_ref.detach(), matched_centre, dt)
-                cue = torch.cat([moved / 10.0, previous_track / 10.0, previous_known[:, None].to(moved),
-                                 history[:, None].to(moved)], dim=1) * history[:, None].to(moved)
-                content = content + self.track_input(cue)
-            if self.query_reference_source:  # ours: the decoder knows whether its reference is the sweep's or mono's
-                used = history[:, None].to(content)
-                content = content + self.source_input(torch.cat([used, confidence.detach()[:, None] * used], dim=1))
-            keys, key_pos, key_mask = self._keys(rois, K, c2e, image_size, memory if has_memory else None, A, E), None, None
-        aux["reference"] = reference.detach()
-
-        if reference.shape[0] == 0:
-            layers = torch.zeros(self.decoder_layers, 0, self.decoder.dims, device=boxes.device)
-        else:
-            layers = self.decoder(content, reference, keys, key_pos, key_mask)
-        out = self.head(layers, reference)
+            keys, key_pos = queries.keys, queries.key_pos
+            layers = self.decoder(queries.content, queries.reference, keys, key_pos, None)
+        out = self.head(layers, queries.reference)
         result: dict[str, Any] = {"aux": aux}
-        if gt is not None:
-            result["losses"] = self.loss(out.cls_logits, out.boxes, gt, flip_logits=out.flip_logits)
-            for name in ("loss_match", "loss_stereo_depth", "loss_gate", "loss_roi_heading", "loss_moving"):  # ours (0 when off / no history)
-                if name in extra_losses or self._uses_loss(name):
-                    value = extra_losses.get(name, out.boxes.sum() * 0.0)
-                    result["losses"][name] = value
-                    result["losses"]["loss_3d"] = result["losses"]["loss_3d"] + value
-        final = apply_heading_flip(out.boxes[-1].detach(), None if out.flip_logits is None else out.flip_logits[-1].detach())
-        if roi_heading is not None and self.query != "fixed":  # one query per RoI
-            final = resolve_direction(final, roi_heading.detach(), rois["cam_to_ego"])
-        result["detections"] = postprocess(out.cls_logits[-1].detach(), final, self.max_boxes)
-        decoded = BoxCoder.to_boxes(final)
-        centres = decoded["centers"] if self.query != "fixed" else p_mono.detach()
-        velocities = decoded["velocities"] if self.query != "fixed" else p_mono.new_zeros(M, 2)
-        if self.query != "fixed":
-            aux.update(centre=centres, velocity=velocities)
-        track, known = track_velocity(centres, matched_centre, previous_track, previous_known, history, dt) \
-            if self.track_velocity or self.motion_velocity == "track" else (None, None)
-        motion = self._motion_velocities(velocities, track, known, truth, gt_index)
-        result["memory"] = FrameMemory(centres, velocities, embeddings.detach(), rois["features"].detach(),
-                                       rois["Keq"].detach(), rois["cam_to_ego"].detach(), boxes.detach(), views,
-                                       image_size, ego.detach(), timestamp, scene, identity, pixels,
-                                       images if self.rtsm.zncc_image else None, K if self.rtsm.zncc_image else None,
-                                       track, known, motion)
+        if s.gt is not None:
+            result["losses"] = self._losses(out, s.gt, losses)
+        result["detections"], centres, velocities = self._boxes(out, roi_heading, rois, mono, aux)
+        result["memory"] = self._frame_memory(s, rois, embeddings, branch, truth, centres, velocities)
         return result
 
-    def _motion_velocities(self, velocities, track, known, truth, gt_index) -> torch.Tensor | None:
-        """Ours (``model.motion_velocity``): the velocities the next frame's motion compensation follows, None =
-        the decoded ones. `track`: the tracker's where the RoI had history; `oracle`: the GT object's."""
-        if self.motion_velocity == "track" and track is not None:
-            return torch.where(known[:, None], track, velocities).detach()
-        if self.motion_velocity == "oracle" and truth is not None and truth.get("velocities") is not None \
-                and (gt_index >= 0).any():
-            gt_v = truth["velocities"].to(velocities)[gt_index.clamp(min=0), :2]
-            gt_v = gt_v + self.oracle_velocity_noise * torch.randn_like(gt_v)
-            usable = (gt_index >= 0)[:, None] & torch.isfinite(gt_v)
-            return torch.where(usable, gt_v, velocities).detach()
-        return None
-
-    def _uses_loss(self, name: str) -> bool:
-        weight = {"loss_match": self.matching_loss_weight, "loss_stereo_depth": self.stereo_depth_loss_weight,
-                  "loss_gate": self.gate_loss_weight, "loss_roi_heading": self.roi_heading_loss_weight,
-                  "loss_moving": self.moving_head_loss_weight}[name]
-        if name in ("loss_roi_heading", "loss_moving"):
-            return weight > 0
-        return weight > 0 and self.uses_history and not (name == "loss_match" and self.oracle_matching)
-
-    def _moving_logits(self, embedding, p_mono, displacement, matched, truth, gt_index, roi_features,
-                       evidence=None) -> torch.Tensor:
-        """(M,) logits of the moving head (ours) from the mono embedding, the mono position, the displacement from
-        the matched previous centre (m/s; 0 where ``matched`` is false) and, with ``moving_head_sweep``, the sweep's
-        ``evidence``; with ``oracle_moving`` +-10 from the GT object's motion where the RoI has one."""
-        logits = self.moving_head(embedding, p_mono, displacement, matched, roi_features, evidence)
-        if self.oracle_moving and truth is not None and truth.get("velocities") is not None:
-            target, known = moving_targets(truth["velocities"].to(logits), gt_index)
-            logits = torch.where(known, 20.0 * target - 10.0, logits.detach())
-        return logits
+    def _rois(self, s: Sample) -> dict[str, Any]:
+        """RoIAlign + K_eq + PE of the proposals (eq. 1, 10-11); ours: their normalised image crops
+        (``model.stereo_pixels``) and what the ground truth says of them (``RoITruth``)."""
+        boxes = torch.cat([p["boxes"] for p in s.proposals])
+        views = torch.cat([torch.full((len(p["boxes"]),), v, dtype=torch.long, device=boxes.device)
+                           for v, p in enumerate(s.proposals)])
+        rois = self.roi_features(s.features, boxes, views, s.intrinsics, s.cam_to_ego)
+        rois["pixels"] = None
+        if self.rtsm.pixels:  # ours: normalised image crops of the RoIs for the photometric cost
+            crops = roi_align(s.images.float() / 255.0, torch.cat([views[:, None].to(boxes.dtype), boxes], dim=1),
+                              output_size=self.rtsm.roi_size, spatial_scale=1.0, sampling_ratio=2, aligned=True)
+            rois["pixels"] = normalise_crops(crops) if len(boxes) else crops
+        rois["truth"] = self._roi_truth(s.truth, rois)
+        return rois
 
     @staticmethod
-    def _gt_depth(truth, gt_index: torch.Tensor, rois: dict[str, torch.Tensor]) -> torch.Tensor:
-        """(M,) camera depth of each RoI's GT object centre in its own view; NaN without a GT box."""
+    def _roi_truth(truth: dict[str, Any] | None, rois: dict[str, torch.Tensor]) -> RoITruth:
+        """Each RoI's GT object (IoU >= 0.5 with its GT 2D box), identity and camera depth; -1 / NaN without."""
+        boxes, views = rois["boxes"], rois["views"]
+        if truth is None:
+            none = torch.full((boxes.shape[0],), NO_IDENTITY, dtype=torch.long, device=boxes.device)
+            return RoITruth(none, none, torch.full(none.shape, float("nan"), device=boxes.device))
+        gt_index, identity = roi_identities(boxes, views, truth["boxes2d"], truth["index2d"], truth["instance"])
         depth = torch.full(gt_index.shape, float("nan"), device=gt_index.device)
-        if truth is None or not (gt_index >= 0).any():
-            return depth
-        centres = truth["centers"].to(depth)[gt_index.clamp(min=0)]
-        return torch.where(gt_index >= 0, camera_depth(centres, rois["cam_to_ego"]), depth)
+        if (gt_index >= 0).any():
+            centres = truth["centers"].to(depth)[gt_index.clamp(min=0)]
+            depth = torch.where(gt_index >= 0, camera_depth(centres, rois["cam_to_ego"]), depth)
+        return RoITruth(gt_index, identity, depth, truth.get("velocities"))
 
-    @property
-    def decoder_layers(self) -> int:
-        return len(self.decoder.layers)
+    def _roi_heading(self, s: Sample, rois, truth: RoITruth, aux, losses) -> torch.Tensor | None:
+        """Ours (``model.roi_heading_loss_weight``): the allocentric heading the RoI's appearance shows."""
+        if self.roi_heading is None:
+            return None
+        boxes, gt_index, M = rois["boxes"], truth.gt_index, len(rois["boxes"])
+        roi_heading = self.roi_heading(rois["features"])
+        aux["roi_heading"] = roi_heading.detach()
+        labels = s.gt["labels"] if s.gt is not None else (s.truth or {}).get("labels")
+        g = gt_index.clamp(min=0)
+        if labels is not None:  # the RoIs of an object with a front and a back (diagnostics, the loss)
+            directed = (gt_index >= 0) & ~torch.isin(labels.to(boxes.device)[g], self.symmetric_labels) \
+                if len(labels) else gt_index >= 0
+            aux["heading_directed"] = directed
+        if s.gt is not None:
+            gt = s.gt
+            losses["loss_roi_heading"] = self.options.losses.roi_heading * heading_loss(
+                roi_heading, gt["yaws"].to(boxes)[g] if len(gt["yaws"]) else boxes.new_zeros(M),
+                gt["centers"].to(boxes)[g] if len(gt["centers"]) else boxes.new_zeros(M, 3), rois["cam_to_ego"], directed)
+        return roi_heading
 
-    def _keys(self, rois, K, c2e, image_size, memory, A, E):
+    @staticmethod
+    def _mono_branch(p_mono: torch.Tensor) -> TemporalBranch:
+        """No history: every RoI keeps the mono prior."""
+        M = p_mono.shape[0]
+        history = torch.zeros(M, dtype=torch.bool, device=p_mono.device)
+        return TemporalBranch(p_mono, torch.zeros(M, device=p_mono.device), history, p_mono.new_zeros(M, 3),
+                              p_mono.new_zeros(M, 2), history.clone())
+
+    # -- the temporal-stereo branch: MASM -> RTSM -> gate -----------------------------------------
+    def _temporal_branch(self, s: Sample, rois, stereo_rois, embeddings, mono, truth: RoITruth, aux,
+                         losses) -> TemporalBranch:
+        memory, p_mono = s.memory, mono["p_mono"]
+        E, dt = memory.ego_motion(s.ego_to_global), s.timestamp - memory.timestamp
+        A, aligned = self._match(embeddings, memory, E, dt, p_mono, truth, s.gt, losses)  # eq. 2-8
+        stereo = self._sweep(A, aligned, stereo_rois, rois, mono, memory, E, dt, s, truth)  # eq. 9-15
+        history = stereo["history"]
+        # the matched previous centre moved into the current ego frame by the ego motion alone (eq. 3
+        # without motion compensation): (centre_t - it) / dt is a tracker's velocity
+        matched_centre = apply_transform(E, memory.centers[stereo["matched"]]).detach()
+        moving_logits = None
+        if self.moving_head is not None:  # ours: the displacement from the matched previous centre is one cue
+            moving_logits = self._moving_logits(mono, rois, matched_centre, dt, stereo, truth)
+        if self.stereo_static_only:  # ours: the sweep reads a static world; the RoIs called moving keep mono
+            history = history & (moving_logits <= self.moving_logit_threshold)
+        previous_track, previous_known = p_mono.new_zeros(len(p_mono), 2), torch.zeros_like(history)
+        if memory.track_velocities is not None:
+            previous_track = memory.track_velocities[stereo["matched"]]
+            previous_known = memory.track_known[stereo["matched"]] & history
+        gate = self.gate(A, stereo_rois["features"], memory.features, embeddings, memory.embeddings, history,
+                         stereo["sweep_statistics"], memory.velocities,
+                         moving_logits.sigmoid() if moving_logits is not None else None)  # eq. 17-20
+        branch = TemporalBranch(torch.where(history[:, None], stereo["p_stereo"], p_mono), gate["confidence"], history,
+                                matched_centre, previous_track, previous_known, dt, A, E, moving_logits)
+        if s.gt is not None:
+            self._branch_losses(stereo, branch, memory, mono, rois, truth, losses)
+        previous_ids = self._previous_identities(memory, p_mono.device)
+        aux.update(p_stereo=branch.p_stereo.detach(), confidence=branch.confidence.detach(),
+                   stereo_depth=stereo["depth"].detach(), matched=stereo["matched"], A=A.detach(), history=history,
+                   prior_depth=stereo["prior_depth"].detach(), p_prior=stereo["p_prior"].detach(),
+                   window=stereo["window"].detach(), parallax=stereo["parallax"],
+                   matched_identity=previous_ids[stereo["matched"]],
+                   matched_speed=memory.velocities[stereo["matched"]].detach().norm(dim=1),
+                   matched_centre=matched_centre, dt=torch.full((len(p_mono),), dt, device=p_mono.device),
+                   identity_in_memory=(truth.identity >= 0)
+                   & (truth.identity[:, None] == previous_ids[None, :]).any(dim=1))
+        return branch
+
+    @staticmethod
+    def _previous_identities(memory: FrameMemory, device) -> torch.Tensor:
+        return memory.identities if memory.identities is not None else \
+            torch.full((len(memory),), NO_IDENTITY, dtype=torch.long, device=device)
+
+    def _match(self, embeddings, memory, E, dt, p_mono, truth: RoITruth, gt, losses):
+        """MASM (eq. 2-8; or the oracle) -> A_t and the aligned history points; ours: its supervised loss."""
+        match = self.masm(embeddings, memory, E, dt, p_mono, truth=truth)
+        A = match["A"]
+        if self.masm.trainable:
+            if self.options.losses.matching > 0 and gt is not None:  # ours: supervised matching
+                targets, rows = matching_targets(truth.identity, self._previous_identities(memory, A.device))
+                losses["loss_match"] = self.options.losses.matching * matching_nll(A, targets, rows)
+            if self.options.detach_matching:  # released code: no detection-loss gradient reaches the matching
+                A = A.detach()
+        return A, match["aligned"]
+
+    def _sweep(self, A, aligned, stereo_rois, rois, mono, memory, E, dt, s: Sample, truth: RoITruth):
+        """RTSM (eq. 9-15; or the oracle prior): the sweep around the temporal prior -> p_stereo."""
+        shift = memory.motion_shift(dt) if self.masm.motion_compensation else None
+        photo = None
+        if self.rtsm.zncc_image:  # ours: the ZNCC samples the full images
+            photo = {"images": s.images.float() / 255.0, "intrinsics": s.intrinsics, "views": rois["views"]}
+        inputs = StereoInputs(A=A, aligned=aligned, current=stereo_rois, previous=memory, E=E, object_shift=shift,
+                              mono_uv=mono["uv"].detach() if self.options.stereo_isolated else mono["uv"],
+                              pixels=rois["pixels"], mono_depth=camera_depth(mono["p_mono"].detach(), rois["cam_to_ego"]),
+                              photo=photo)
+        return self.rtsm(inputs, truth=truth)
+
+    def _moving_logits(self, mono, rois, matched_centre, dt, stereo, truth: RoITruth) -> torch.Tensor:
+        """Ours: (M,) the moving head's logits from the mono embedding and position, the displacement from the
+        matched previous centre and, with ``moving_head_sweep``, the sweep's evidence."""
+        p_mono = mono["p_mono"]
+        displacement = displacement_velocity(p_mono, matched_centre, dt)
+        evidence = None
+        if self.moving_head.sweep:  # ours (model.moving_head_sweep): the static-world sweep's verdict
+            azimuth = ray_azimuth(p_mono.detach(), rois["cam_to_ego"])
+            mono_depth = camera_depth(p_mono.detach(), rois["cam_to_ego"])
+            motion = self.rtsm.motion_evidence(stereo["zncc"], stereo["hypotheses"], stereo["prior_depth"],
+                                               mono_depth.clamp(min=self.rtsm.min_depth), stereo["depth"])
+            evidence = torch.cat([motion, azimuth.sin()[:, None], azimuth.cos()[:, None]], dim=1)
+        return self.moving_head(mono["embedding"], p_mono, displacement, stereo["real_match"], rois["features"],
+                                evidence, truth=truth)
+
+    def _branch_losses(self, stereo, branch: TemporalBranch, memory, mono, rois, truth: RoITruth, losses) -> None:
+        """Ours: the sweep's depth against the GT depth, and the gate against "stereo is closer than mono"."""
+        w, history, gt_depth = self.options.losses, branch.history, truth.depth
+        if w.stereo_depth > 0:  # ours: direct depth supervision
+            previous_ids = self._previous_identities(memory, history.device)
+            right = history & (truth.identity >= 0) & (previous_ids[stereo["matched"]] == truth.identity) \
+                & torch.isfinite(gt_depth)
+            # select before the arithmetic: a NaN depth (no GT box) would give NaN gradients even masked
+            d, target = stereo["soft_depth"][right], gt_depth[right]
+            err = ((d - target).abs() / target.clamp(min=1.0)).mean() if right.any() else stereo["soft_depth"].sum() * 0.0
+            losses["loss_stereo_depth"] = w.stereo_depth * err
+        if w.gate > 0:  # ours: c learns whether stereo beats mono
+            confidence = branch.confidence
+            mono_depth = camera_depth(mono["p_mono"].detach(), rois["cam_to_ego"])
+            known = history & torch.isfinite(gt_depth)
+            closer = ((stereo["depth"] - gt_depth).abs() < (mono_depth - gt_depth).abs()).to(confidence)
+            bce = F.binary_cross_entropy(confidence[known].clamp(1e-4, 1 - 1e-4), closer[known].detach()) \
+                if known.any() else confidence.sum() * 0.0
+            losses["loss_gate"] = w.gate * bce
+
+    def _moving_without_memory(self, s: Sample, rois, mono, truth: RoITruth, branch: TemporalBranch, aux,
+                               losses) -> None:
+        """Ours: the moving head where the branch did not run (position and appearance only), and its loss."""
+        p_mono = mono["p_mono"]
+        if branch.moving_logits is None:  # no memory: position and appearance only
+            branch.moving_logits = self.moving_head(mono["embedding"], p_mono, p_mono.new_zeros(len(p_mono), 2),
+                                                    branch.history, rois["features"], truth=truth)
+        aux["moving_prob"] = branch.moving_logits.sigmoid().detach()
+        if s.gt is not None and self.moving_head.trainable:
+            gt = s.gt
+            losses["loss_moving"] = self.options.losses.moving * moving_loss(
+                branch.moving_logits, gt["velocities"] if "velocities" in gt else p_mono.new_zeros(0, 2), truth.gt_index)
+
+    # -- queries, decoder, heads ------------------------------------------------------------------
+    def _queries(self, s: Sample, rois, mono, branch: TemporalBranch, has_memory: bool, aux):
+        """The query generator (Table IV): fixed queries, or one per RoI at its reference point."""
+        if not self.queries.strategy.per_roi:
+            queries = self.queries(rois)
+        else:
+            cue = self._track_cue(branch) if self.options.track_velocity else None
+            queries = self.queries(
+                mono["embedding"], mono["p_mono"], branch.p_stereo, branch.confidence,
+                keys=lambda: self._keys(rois, s.intrinsics, s.cam_to_ego, s.image_size,
+                                        s.memory if has_memory else None, branch.A, branch.E),
+                content_cue=cue)
+            aux["p_ref"] = queries.p_ref.detach()
+        aux["reference"] = queries.reference.detach()
+        return queries
+
+    def _track_cue(self, branch: TemporalBranch):
+        """Ours (``model.track_velocity``): what a tracker knows of the RoI's motion (m/s / 10; 0 without history)."""
+        history = branch.history
+
+        def cue(p_ref: torch.Tensor) -> torch.Tensor:
+            moved = displacement_velocity(p_ref, branch.matched_centre, branch.dt)
+            x = torch.cat([moved / 10.0, branch.previous_track / 10.0, branch.previous_known[:, None].to(moved),
+                           history[:, None].to(moved)], dim=1) * history[:, None].to(moved)
+            return self.track_input(x)
+        return cue
+
+    def _keys(self, rois, K, c2e, image_size, memory, A, E) -> KeySet:
         """Per query: its own RoI's tokens and those of its correlated RoIs (one per other view);
         T-config: also its top matched previous RoIs (their PE recomputed in the current ego frame)."""
         feats, pos = rois["features"], rois["pos"]
@@ -490,11 +529,74 @@ class StereoMV2D(nn.Module):
         tok = feats.flatten(2).transpose(1, 2)  # (M, r*r, C)
         tok_pos = pos.flatten(2).transpose(1, 2)
         index, mask = corr.clamp(min=0), corr < 0
-        if self.decoder_frames == "T" and memory is not None and A is not None:
-            k = min(self.decoder_prev_rois, len(memory))
+        if self.options.decoder_frames == "T" and memory is not None and A is not None:
+            k = min(self.options.decoder_prev_rois, len(memory))
             weight, idx = A[:, :-1].topk(k, dim=1)
             prev_tok = memory.features.flatten(2).transpose(1, 2)
             prev_pos = self.roi_features.position_embedding(memory.Keq, E @ memory.cam_to_ego).flatten(2).transpose(1, 2)
             tok, tok_pos = torch.cat([tok, prev_tok]), torch.cat([tok_pos, prev_pos])
             index, mask = torch.cat([index, M + idx], dim=1), torch.cat([mask, weight < 1e-3], dim=1)
         return KeySet(tok, tok_pos, index, mask)
+
+    def _losses(self, out, gt, extra: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Eq. 21's 3D terms, plus ours (0 where a loss is on but had nothing to read, e.g. no history)."""
+        losses = self.loss(out.cls_logits, out.boxes, gt, flip_logits=out.flip_logits)
+        for name in EXTRA_LOSSES:
+            if name in extra or self._uses_loss(name):
+                value = extra.get(name, out.boxes.sum() * 0.0)
+                losses[name] = value
+                losses["loss_3d"] = losses["loss_3d"] + value
+        return losses
+
+    def _uses_loss(self, name: str) -> bool:
+        weight = self.options.losses.of(name)
+        if name in ("loss_roi_heading", "loss_moving"):
+            return weight > 0
+        return weight > 0 and self.uses_history and not (name == "loss_match" and not self.masm.trainable)
+
+    def _boxes(self, out, roi_heading, rois, mono, aux):
+        """The last layer's boxes (heading resolved, ours) -> the sample's detections, and per query its centre
+        and velocity (per-RoI queries; the mono prior and 0 for fixed queries) for the memory."""
+        per_roi = self.queries.strategy.per_roi
+        final = apply_heading_flip(out.boxes[-1].detach(),
+                                   None if out.flip_logits is None else out.flip_logits[-1].detach())
+        if roi_heading is not None and per_roi:  # one query per RoI
+            final = resolve_direction(final, roi_heading.detach(), rois["cam_to_ego"])
+        detections = postprocess(out.cls_logits[-1].detach(), final, self.options.max_boxes)
+        decoded = BoxCoder.to_boxes(final)
+        p_mono = mono["p_mono"]
+        centres = decoded["centers"] if per_roi else p_mono.detach()
+        velocities = decoded["velocities"] if per_roi else p_mono.new_zeros(len(p_mono), 2)
+        if per_roi:
+            aux.update(centre=centres, velocity=velocities)
+        return detections, centres, velocities
+
+    def _frame_memory(self, s: Sample, rois, embeddings, branch: TemporalBranch, truth: RoITruth, centres,
+                      velocities) -> FrameMemory:
+        """What this frame leaves for the next (all detached)."""
+        o = self.options
+        track, known = track_velocity(centres, branch.matched_centre, branch.previous_track, branch.previous_known,
+                                      branch.history, branch.dt) \
+            if o.track_velocity or o.motion_velocity == "track" else (None, None)
+        full_images = self.rtsm.zncc_image
+        return FrameMemory(
+            centers=centres, velocities=velocities, embeddings=embeddings.detach(), features=rois["features"].detach(),
+            Keq=rois["Keq"].detach(), cam_to_ego=rois["cam_to_ego"].detach(), boxes=rois["boxes"].detach(),
+            views=rois["views"], image_size=s.image_size, ego_to_global=s.ego_to_global.detach(),
+            timestamp=s.timestamp, scene=s.scene, identities=truth.identity, pixels=rois["pixels"],
+            images=s.images if full_images else None, intrinsics=s.intrinsics if full_images else None,
+            track_velocities=track, track_known=known,
+            motion_velocities=self._motion_velocities(velocities, track, known, truth))
+
+    def _motion_velocities(self, velocities, track, known, truth: RoITruth) -> torch.Tensor | None:
+        """Ours (``model.motion_velocity``): the velocities the next frame's motion compensation follows, None =
+        the decoded ones. `track`: the tracker's where the RoI had history; `oracle`: the GT object's."""
+        o, gt_index = self.options, truth.gt_index
+        if o.motion_velocity == "track" and track is not None:
+            return torch.where(known[:, None], track, velocities).detach()
+        if o.motion_velocity == "oracle" and truth.velocities is not None and (gt_index >= 0).any():
+            gt_v = truth.velocities.to(velocities)[gt_index.clamp(min=0), :2]
+            gt_v = gt_v + o.oracle_velocity_noise * torch.randn_like(gt_v)
+            usable = (gt_index >= 0)[:, None] & torch.isfinite(gt_v)
+            return torch.where(usable, gt_v, velocities).detach()
+        return None

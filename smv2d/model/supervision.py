@@ -10,6 +10,7 @@ the oracle assignment (an upper bound) and the diagnostics of ``smv2d eval``.
 from __future__ import annotations
 
 import hashlib
+from dataclasses import dataclass
 
 import torch
 from torchvision.ops import box_iou
@@ -65,3 +66,17 @@ def oracle_assignment(current: torch.Tensor, previous: torch.Tensor) -> torch.Te
     targets[~known, -1] = True  # no identity (a false positive): no history
     A = targets.float()
     return A / A.sum(dim=1, keepdim=True)
+
+
+@dataclass
+class RoITruth:
+    """What the ground truth says about a sample's M RoIs (ours: supervision, oracles, diagnostics)."""
+
+    gt_index: torch.Tensor
+    """(M,) long: the GT object of each RoI (-1: none)."""
+    identity: torch.Tensor
+    """(M,) long: its track identity (-1: none)."""
+    depth: torch.Tensor | None = None
+    """(M,) its centre's camera depth in the RoI's view (NaN: none)."""
+    velocities: torch.Tensor | None = None
+    """(G, >=2) the sample's GT velocities (NaN: unknown), indexed by ``gt_index``."""

@@ -30,8 +30,8 @@ def _run_to(model, dataset: TorchDataset, index: int) -> dict[str, Any]:
 def query_points(model, cfg, aux: dict[str, Any]) -> dict[str, np.ndarray]:
     lo = np.array(cfg.data.point_cloud_range[:3])
     hi = np.array(cfg.data.point_cloud_range[3:])
-    if cfg.model.query == "fixed":
-        fixed, label = model.fixed_reference.detach().sigmoid().numpy(), "fixed (learned)"
+    if not model.queries.strategy.per_roi:
+        fixed, label = model.queries.reference.detach().sigmoid().numpy(), "fixed (learned)"
     else:  # this checkpoint has no learned fixed queries: show PETR's uniform initialisation
         fixed = np.random.default_rng(0).random((cfg.model.num_fixed_queries, 3))
         label = "fixed (uniform init)"
