@@ -104,103 +104,123 @@ def _fpn_targets(model: nn.Module) -> dict[int, int]:
     return {int(name[-1]) - 1: j for j, name in enumerate(stages)}
 
 
-def load_mmdet_detector(model: nn.Module, state: dict[str, torch.Tensor], path: str | Path) -> list[LoadRecord]:
-    own = model.state_dict()
-    has_frcnn = hasattr(model.detector2d, "roi_heads")
-    built = {name for name, _ in model.backbone.body.named_children()}
-    fpn = _fpn_targets(model)
-    records: list[LoadRecord] = []
-    new: dict[str, torch.Tensor] = {}
-    problems: list[str] = []
+_SHAPE_HINTS = {"rpn_head.rpn_cls": " (mmdetection has 3 anchors per location: set model.rpn_anchor_scales=[8])",
+                "rpn_head.rpn_reg": " (mmdetection has 3 anchors per location: set model.rpn_anchor_scales=[8])",
+                "neck.": " (set model.fpn_channels to the checkpoint's width)",
+                "roi_head.bbox_head.shared_fcs": " (set model.box_head_dims to the checkpoint's, 1024)"}
+_RPN_NAMES = {"rpn_conv": "conv.0.0", "rpn_cls": "cls_logits", "rpn_reg": "bbox_pred"}
 
-    def put(source: str, target: str, value: torch.Tensor, note: str = "") -> None:
-        if target not in own:
-            problems.append(f"{source} -> {target}: no such parameter in this model")
+
+class _Conversion:
+    """One mmdetection -> smv2d conversion: the converted tensors, a record per file key, the problems found."""
+
+    def __init__(self, model: nn.Module):
+        self.model, self.own = model, model.state_dict()
+        self.has_frcnn = hasattr(model.detector2d, "roi_heads")
+        self.built = {name for name, _ in model.backbone.body.named_children()}
+        self.fpn = _fpn_targets(model)
+        self.records: list[LoadRecord] = []
+        self.new: dict[str, torch.Tensor] = {}
+        self.problems: list[str] = []
+
+    def put(self, source: str, target: str, value: torch.Tensor, note: str = "") -> None:
+        if target not in self.own:
+            self.problems.append(f"{source} -> {target}: no such parameter in this model")
             return
-        if value.shape != own[target].shape:
-            hint = {"rpn_head.rpn_cls": " (mmdetection has 3 anchors per location: set model.rpn_anchor_scales=[8])",
-                    "rpn_head.rpn_reg": " (mmdetection has 3 anchors per location: set model.rpn_anchor_scales=[8])",
-                    "neck.": " (set model.fpn_channels to the checkpoint's width)",
-                    "roi_head.bbox_head.shared_fcs": " (set model.box_head_dims to the checkpoint's, 1024)"}
-            extra = next((h for p, h in hint.items() if source.startswith(p)), "")
-            problems.append(f"{source}: file {tuple(value.shape)} vs {target} {tuple(own[target].shape)}{extra}")
+        if value.shape != self.own[target].shape:
+            extra = next((h for p, h in _SHAPE_HINTS.items() if source.startswith(p)), "")
+            self.problems.append(f"{source}: file {tuple(value.shape)} vs {target} {tuple(self.own[target].shape)}{extra}")
             return
-        new[target] = value
-        records.append(LoadRecord(source, target, "converted" if note else "loaded", note))
+        self.new[target] = value
+        self.records.append(LoadRecord(source, target, "converted" if note else "loaded", note))
 
-    def skip(source: str, note: str) -> None:
-        records.append(LoadRecord(source, "", "skipped", note))
+    def skip(self, source: str, note: str) -> None:
+        self.records.append(LoadRecord(source, "", "skipped", note))
 
-    rpn_names = {"rpn_conv": "conv.0.0", "rpn_cls": "cls_logits", "rpn_reg": "bbox_pred"}
-    for key, value in state.items():
+    def convert(self, key: str, value: torch.Tensor) -> None:
         if key.endswith("num_batches_tracked"):
-            skip(key, "BN step counter")
+            self.skip(key, "BN step counter")
         elif key.startswith("backbone."):
-            name = key[len("backbone."):]
-            stage = name.split(".")[0]
-            if stage.startswith("layer") and stage not in built:
-                skip(key, f"ResNet {stage} is not built (no FPN level reads it)")
-            elif name.startswith("fc."):
-                skip(key, "ImageNet classifier")
-            elif ".conv_offset." in name and f"backbone.body.{name}" not in own:
-                problems.append(f"{key}: a DCN offset, but this backbone has none (set model.backbone_dcn=true)")
-            else:
-                put(key, f"backbone.body.{name}", value)
+            self.backbone(key, value)
         elif m := re.fullmatch(r"neck\.(lateral_convs|fpn_convs)\.(\d+)\.conv\.(weight|bias)", key):
             kind, i, param = m.group(1), int(m.group(2)), m.group(3)
-            if i not in fpn:
-                skip(key, f"FPN level of ResNet stage {i + 1} is not built")
-                continue
+            if i not in self.fpn:
+                self.skip(key, f"FPN level of ResNet stage {i + 1} is not built")
+                return
             block = "inner_blocks" if kind == "lateral_convs" else "layer_blocks"
-            put(key, f"backbone.fpn.{block}.{fpn[i]}.0.{param}", value)
+            self.put(key, f"backbone.fpn.{block}.{self.fpn[i]}.0.{param}", value)
         elif m := re.fullmatch(r"rpn_head\.(rpn_conv|rpn_cls|rpn_reg)\.(weight|bias)", key):
-            if not has_frcnn:
-                skip(key, "model.detector is not faster_rcnn")
+            if not self.has_frcnn:
+                self.skip(key, "model.detector is not faster_rcnn")
             else:
-                put(key, f"detector2d.rpn.head.{rpn_names[m.group(1)]}.{m.group(2)}", value)
+                self.put(key, f"detector2d.rpn.head.{_RPN_NAMES[m.group(1)]}.{m.group(2)}", value)
         elif m := re.fullmatch(r"roi_head\.bbox_head\.(shared_fcs\.[01]|fc_cls|fc_reg)\.(weight|bias)", key):
-            if not has_frcnn:
-                skip(key, "model.detector is not faster_rcnn")
-                continue
-            layer, param = m.group(1), m.group(2)
-            head = "detector2d.roi_heads"
-            if layer.startswith("shared_fcs"):
-                put(key, f"{head}.box_head.fc{6 + int(layer[-1])}.{param}", value)
-                continue
-            classes = model.detector2d.num_classes
-            file_classes = value.shape[0] - 1 if layer == "fc_cls" else value.shape[0] // 4
-            if layer == "fc_reg" and value.shape[0] == 4:  # reg_class_agnostic: one box for every class
-                put(key, f"{head}.box_predictor.bbox_pred.{param}", value.repeat(classes + 1, *([1] * (value.dim() - 1))),
-                    "class-agnostic deltas repeated for every class (and the background slot)")
-            elif file_classes != classes:
-                skip(key, f"class layer of {file_classes} classes; this model has {classes}: left at its initialisation")
-            elif layer == "fc_cls":
-                put(key, f"{head}.box_predictor.cls_score.{param}", torch.cat([value[-1:], value[:-1]]),
-                    "background class moved from last (mmdetection) to first (torchvision)")
-            else:
-                put(key, f"{head}.box_predictor.bbox_pred.{param}", torch.cat([value.new_zeros(4, *value.shape[1:]), value]),
-                    "4 zero rows prepended for torchvision's background slot")
+            self.bbox_head(key, value, m.group(1), m.group(2))
         elif key.startswith(("roi_head.mask_head.", "roi_head.mask_roi_extractor.")):
-            skip(key, "Mask R-CNN mask branch: no counterpart")
+            self.skip(key, "Mask R-CNN mask branch: no counterpart")
         else:
-            problems.append(f"{key}: no counterpart in this model")
+            self.problems.append(f"{key}: no counterpart in this model")
 
-    covered = ["backbone.body.", "backbone.fpn."] + (["detector2d.rpn.", "detector2d.roi_heads."] if has_frcnn else [])
-    class_layers = {r.source.rsplit(".", 1)[0] for r in records if r.status == "skipped" and "class layer" in r.note}
-    uncovered = [k for k in own if k.startswith(tuple(covered)) and k not in new and not k.endswith("num_batches_tracked")
-                 and not (class_layers and ".box_predictor." in k)]
-    if not any(".conv_offset." in k for k in state):  # a plain ResNet checkpoint into the DCN backbone (as mmdet)
-        offsets = [k for k in uncovered if ".conv_offset." in k]
-        records += [LoadRecord("", k, "initialised", "DCN offsets not in the file: zero (offsets 0, mask 0.5), as mmcv")
-                    for k in offsets]
-        uncovered = [k for k in uncovered if ".conv_offset." not in k]
-    if uncovered:
-        problems.append(f"{len(uncovered)} parameters of the loaded parts are not in the file, e.g. {uncovered[:3]}")
+    def backbone(self, key: str, value: torch.Tensor) -> None:
+        name = key[len("backbone."):]
+        stage = name.split(".")[0]
+        if stage.startswith("layer") and stage not in self.built:
+            self.skip(key, f"ResNet {stage} is not built (no FPN level reads it)")
+        elif name.startswith("fc."):
+            self.skip(key, "ImageNet classifier")
+        elif ".conv_offset." in name and f"backbone.body.{name}" not in self.own:
+            self.problems.append(f"{key}: a DCN offset, but this backbone has none (set model.backbone_dcn=true)")
+        else:
+            self.put(key, f"backbone.body.{name}", value)
+
+    def bbox_head(self, key: str, value: torch.Tensor, layer: str, param: str) -> None:
+        if not self.has_frcnn:
+            self.skip(key, "model.detector is not faster_rcnn")
+            return
+        head = "detector2d.roi_heads"
+        if layer.startswith("shared_fcs"):
+            self.put(key, f"{head}.box_head.fc{6 + int(layer[-1])}.{param}", value)
+            return
+        classes = self.model.detector2d.num_classes
+        file_classes = value.shape[0] - 1 if layer == "fc_cls" else value.shape[0] // 4
+        if layer == "fc_reg" and value.shape[0] == 4:  # reg_class_agnostic: one box for every class
+            self.put(key, f"{head}.box_predictor.bbox_pred.{param}", value.repeat(classes + 1, *([1] * (value.dim() - 1))),
+                     "class-agnostic deltas repeated for every class (and the background slot)")
+        elif file_classes != classes:
+            self.skip(key, f"class layer of {file_classes} classes; this model has {classes}: left at its initialisation")
+        elif layer == "fc_cls":
+            self.put(key, f"{head}.box_predictor.cls_score.{param}", torch.cat([value[-1:], value[:-1]]),
+                     "background class moved from last (mmdetection) to first (torchvision)")
+        else:
+            self.put(key, f"{head}.box_predictor.bbox_pred.{param}", torch.cat([value.new_zeros(4, *value.shape[1:]), value]),
+                     "4 zero rows prepended for torchvision's background slot")
+
+    def check_coverage(self, state: dict[str, torch.Tensor]) -> None:
+        """Every parameter of the parts the file loads must come from the file (DCN offsets may start at zero)."""
+        covered = ["backbone.body.", "backbone.fpn."] + (["detector2d.rpn.", "detector2d.roi_heads."] if self.has_frcnn else [])
+        class_layers = {r.source.rsplit(".", 1)[0] for r in self.records if r.status == "skipped" and "class layer" in r.note}
+        uncovered = [k for k in self.own if k.startswith(tuple(covered)) and k not in self.new
+                     and not k.endswith("num_batches_tracked") and not (class_layers and ".box_predictor." in k)]
+        if not any(".conv_offset." in k for k in state):  # a plain ResNet checkpoint into the DCN backbone (as mmdet)
+            offsets = [k for k in uncovered if ".conv_offset." in k]
+            self.records += [LoadRecord("", k, "initialised", "DCN offsets not in the file: zero (offsets 0, mask 0.5), as mmcv")
+                             for k in offsets]
+            uncovered = [k for k in uncovered if ".conv_offset." not in k]
+        if uncovered:
+            self.problems.append(f"{len(uncovered)} parameters of the loaded parts are not in the file, e.g. {uncovered[:3]}")
+
+
+def load_mmdet_detector(model: nn.Module, state: dict[str, torch.Tensor], path: str | Path) -> list[LoadRecord]:
+    conversion = _Conversion(model)
+    for key, value in state.items():
+        conversion.convert(key, value)
+    conversion.check_coverage(state)
+    problems = conversion.problems
     if problems:
         raise CheckpointError(f"{path}: mmdetection checkpoint does not fit this model: " + "; ".join(problems[:4])
                               + (f" (and {len(problems) - 4} more)" if len(problems) > 4 else ""))
-    model.load_state_dict(new, strict=False)
-    return records
+    model.load_state_dict(conversion.new, strict=False)
+    return conversion.records
 
 
 def write_load_report(records: list[LoadRecord], path: str | Path) -> Path:
