@@ -1,10 +1,10 @@
 # The README's two commands: `make demo` (set up + run the main job on the embedded default)
-# and `make test` (set up + run the tests). Both create .venv on first use.
+# and `make test` (set up + run the tests). Both create .venv on first use. `make lint`: ruff.
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup demo test clean
+.PHONY: setup demo test lint clean
 
 setup: $(VENV)/.installed
 
@@ -23,6 +23,11 @@ demo: setup
 
 test: setup
 	$(BIN)/python -m pytest -q
+
+# ruff (lint + format check, configured in pyproject.toml); CI runs it before the tests
+lint: setup
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 
 clean:
 	rm -rf $(VENV) build *.egg-info

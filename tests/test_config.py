@@ -130,7 +130,8 @@ def test_overrides_apply_in_order():
     assert cfg.model.fusion == "attn"
 
 
-# DESIGN.md's ablation axes and further axes: each is a field that takes each listed value.
+# The ablation axes and further axes (docs/design.md#ablation-axes-are-config-fields): each is a field that takes
+# each listed value.
 AXES = {
     "model.query": ["fixed", "mono", "stereo", "mixed"],
     "model.num_fixed_queries": [300, 900, 1500],

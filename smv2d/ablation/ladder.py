@@ -41,7 +41,8 @@ def _text(v: Any) -> str:
 
 
 OURS = {"model.detach_matching": "true", "model.prior_validity": "true", **{k: _text(v) for k, v in OUR_STEREO.items()}}
-"""Our switches as the CPU preset sets them (README, "Temporal stereo"); each rung below states all of them."""
+"""Our switches as the CPU preset sets them (docs/user-guide.md#fields-beyond-the-paper-ours); each rung below states
+all of them."""
 OFF = {k: _text(getattr(ModelConfig(), k.split(".", 1)[1])) for k in OUR_STEREO}
 """The same switches at their defaults: the paper's behaviour."""
 NO_ORACLE = {"model.oracle_matching": "false", "model.oracle_prior_noise": "-1.0"}
@@ -103,7 +104,8 @@ RUNGS: list[tuple[str, str, tuple[str, ...], bool]] = [
      _sets(OURS, OFF, NO_ORACLE, {"model.detach_matching": "false"}), False),
     ("paper-faithful", "the paper's method as written: trained matching, the literal eq. 20 rule",
      _sets(OURS, OFF, NO_ORACLE, {"model.detach_matching": "false", "model.prior_validity": "false"}), False),
-    ("released code", "REFERENCE.md's released-code behaviours, the literal eq. 20 rule",
+    ("released code", "the released code's behaviours (docs/reference.md#released-code-vs-paper), the literal "
+     "eq. 20 rule",
      _sets(OURS, OFF, NO_ORACLE, _released(), {"model.prior_validity": "false"}), False),
     ("mono queries", "MV2D's mono prior only (the reference; reads no history, so the stereo switches are off)",
      _sets(OURS, OFF, NO_ORACLE, {"model.query": "mono"}), True),
@@ -263,9 +265,9 @@ def write_report(rows: list[PlannedRow], provenance: dict[str, Any], out_dir: Pa
     lines = ["# Temporal-stereo oracle ladder (ours; not a table of the paper)", "",
              "Every rung is the same network and schedule (the preset below), trained and evaluated here; only the "
              "overrides in the CSV differ. Oracles are upper bounds that read the GT at train and val time. The "
-             "diagnostics are those of `smv2d eval` (README, \"Temporal-stereo diagnostics\"): RoIs overlapping a GT "
-             "box; \"correct history\" = the object was among the previous RoIs, the top-1 match is it and the RoI "
-             "was given history. Depth errors are medians of |camera depth - GT|, in metres. The commit of this "
+             "diagnostics are those of `smv2d eval` (docs/user-guide.md#temporal-stereo-diagnostics): RoIs overlapping "
+             "a GT box; \"correct history\" = the object was among the previous RoIs, the top-1 match is it and "
+             "the RoI was given history. Depth errors are medians of |camera depth - GT|, in metres. The commit of this "
              "report is below; the commit each run was trained at is the CSV's `trained_at_commit`.", "",
              "## Provenance", "", _markdown(pd.DataFrame({"Field": list(prov), "Value": [_fmt(v) for v in prov.values()]})), ""]
     if prov["detector"] == "oracle":

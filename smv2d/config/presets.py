@@ -22,7 +22,7 @@ def _derive(base: ExperimentConfig, name: str, diff: dict[str, Any]) -> Experime
 
 _T_CONFIG = {"model.decoder_frames": "T", "data.image_size": (1600, 640)}
 
-# The released code's behaviours (REFERENCE.md, "What the released StereoMV2D code does differently").
+# The released code's behaviours (docs/reference.md#released-code-vs-paper; the numbers are its differences).
 RELEASED_CODE = {
     "model.matching": "appearance",        # 1. motion-aware LN switched off
     "model.detach_matching": True,          # 2. similarity / Sinkhorn / gate statistics detached
@@ -33,8 +33,9 @@ RELEASED_CODE = {
     "model.gate_clamp": True,               # 7. gate clamped to [1e-3, 1 - 1e-3]
 }
 
-# Our temporal-stereo switches (beyond the paper; README, "Temporal stereo"; reports/stereo_ladder.md): the
-# CPU presets set them, the paper presets leave them at the defaults, which are the paper's behaviour.
+# Our temporal-stereo switches (beyond the paper; docs/user-guide.md#fields-beyond-the-paper-ours, how each was
+# found: docs/experiments/stereo-ladder.md): the CPU presets set them, the paper presets leave them at the
+# defaults, which are the paper's behaviour.
 OUR_STEREO = {
     "model.matching_loss_weight": 1.0,      # supervised matching (SuperGlue NLL on A_t, GT track identities)
     "model.matching_position": True,        # the current side of eq. 7 carries the mono position
@@ -55,28 +56,18 @@ OUR_STEREO = {
     "model.matching_distance": True,        # a tracker's centre-distance term in the association score
 }
 
-# A small CPU configuration for the synthetic world: ResNet-18 trained from scratch, 352x128, a narrow
-# 3D stage reading the stride-8 level (objects are a few pixels tall here; ResNet stage 4 is not built,
-# as nothing reads it with the oracle), and the oracle 2D detector (projected GT boxes, 5 % jitter, 5 %
-# drops), where a Faster R-CNN trained from scratch would not yet give usable proposals. The released code's
-# 8-pixel minimum proposal side, at its 1408x512 input, is 2 pixels at this quarter-size input: at 8 pixels
-# here 58 % of the validation split's traffic cones, 36 % of its pedestrians and 32 % of its barriers could
-# never be proposed (measured: the warm start of the ablations, mAP 0.080 -> 0.128, cone AP 0.25 -> 0.45;
-# README, "Ablations"). Two choices
-# differ from the paper's protocol, both measured on this world (README, benchmark): nine scenes streamed
-# at once, interleaved one frame each in turn (`train.stream_scenes`, ours), where the released code streams
-# one scene per GPU across 8 GPUs: one process streaming one scene at a time sees 20 correlated frames in
-# a row (900 iterations: mAP 0.024 streamed vs 0.097 shuffled, mono queries), and `pair` mode (shuffled
-# samples, the previous frame run again without gradients) costs a third pass per iteration (1260
-# iterations, two seeds each: mAP 0.114 / 0.098 in pair mode, 0.091 / 0.111 with nine streams, which read
-# the memory of a pass with history, as eval does); and the released code's detached matching (REFERENCE.md,
-# difference 2), because in 15 minutes the
-# matching gradient only disturbs the appearance embeddings that also seed the queries (mixed queries,
-# 900 iterations: mAP 0.045 trained vs 0.096 detached; with OUR_STEREO the matching is then trained by our
-# matching loss alone). 7 epochs take 7-9 minutes on 2 cores. The
-# Faster R-CNN settings are DESIGN.md's light CPU ones (300 RPN proposals, 64 sampled RoIs, a 256-d box
-# head) for `--set model.detector=faster_rcnn` (which adds the
-# levels it reads, 8-32).
+# A small CPU configuration for the synthetic world: ResNet-18 trained from scratch, 352x128, a narrow 3D stage
+# reading the stride-8 level (objects are a few pixels tall here; ResNet stage 4 is not built, as nothing reads it
+# with the oracle), and the oracle 2D detector (projected GT boxes, 5 % jitter, 5 % drops), where a Faster R-CNN
+# trained from scratch would not yet give usable proposals. The minimum proposal side is the released 8 pixels
+# at 1408 wide scaled to this quarter-size input (docs/experiments/seed-noise.md#the-lever-was-the-proposal-rule).
+# Two choices differ from the paper's protocol (docs/experiments/synth-cpu-history.md): nine scenes streamed at
+# once, one frame each in turn (`train.stream_scenes`, ours), the one-process stand-in for the released code's
+# one scene per GPU on 8 GPUs; and the released code's detached matching (difference 2 of
+# docs/reference.md#released-code-vs-paper), as on a short schedule the matching gradient disturbs the appearance
+# embeddings that also seed the queries (OUR_STEREO then trains the matching by our matching loss alone). The
+# Faster R-CNN settings are the light CPU ones of docs/design.md#cost-facts, for `--set model.detector=faster_rcnn`
+# (which adds the levels it reads, 8-32).
 _SYNTH_CPU = {
     "data.dataset": "synth",
     "data.version": "v1.0-synth",
@@ -84,7 +75,7 @@ _SYNTH_CPU = {
     "data.val_split": "synth_val",
     "data.image_size": (352, 128),
     "data.num_workers": 0,
-    "data.image_cache_mb": 512,  # ours (speed): the world's ~1440 network-input images stay decoded (~200 MB)
+    "data.image_cache_mb": 512,  # ours (speed): the world's network-input images stay decoded
     "model.backbone": "resnet18",
     "model.frozen_stages": 0,
     "model.frozen_bn": False,
@@ -119,17 +110,15 @@ _SYNTH_CPU = {
 # literal eq. 20 rule, none of our switches); the ladder's "paper-faithful" rung.
 PAPER_STEREO = {"model.detach_matching": False, "model.prior_validity": False}
 
-# Ours (issue 12, point 5): the CPU preset in which the temporal-stereo branch earns its place, trained in two
-# stages by `make demo`. Stage 1, `synth-cpu-image`, plays the part of the paper's pretrained backbone: synth-cpu
-# with mono queries (so the image stage owes nothing to the branch it is then used to measure), 1260 iterations.
-# Stage 2, `synth-cpu-stereo`, loads that run's backbone + FPN frozen (model.pretrained, a path relative to the
-# working directory as mmdetection's `load_from`) and trains the 3D stage with the branch's switches below: the
-# RoIs the moving head calls moving keep the mono prior, a log-depth prior around the temporal prior, the sweep
-# trained on its own losses. Seeds then vary the 3D stage alone, as the paper's rows all start from one set of
-# pretrained weights; trained jointly from scratch, the image stage's seed noise (mono queries: 18.34 +- 1.57 mAP,
-# five seeds) swamps the branch's gain (README, "Temporal stereo"). Measured on one image stage, three seeds each
-# (reports/seed_noise_stereo_preset.md): mixed 23.75 +- 0.45 mAP against mono 22.03 +- 0.62, stereo 0.57-0.60x the
-# mono prior's depth error; without STEREO_CPU 24.07 +- 0.77 but 0.80-0.82x (the switches serve the depth target).
+# Ours: the CPU preset in which the temporal-stereo branch earns its place, trained in two stages by
+# `make demo`. Stage 1, `synth-cpu-image`, plays the part of the paper's pretrained backbone: synth-cpu with
+# mono queries (so the image stage owes nothing to the branch it is then used to measure). Stage 2,
+# `synth-cpu-stereo`, loads that run's backbone + FPN frozen (model.pretrained, a path relative to the working
+# directory as mmdetection's `load_from`) and trains the 3D stage with the switches below: the RoIs the moving
+# head calls moving keep the mono prior, a log-depth prior around the temporal prior, the branch trained on its
+# own losses. Seeds then vary the 3D stage alone, as the paper's rows all start from one set of pretrained
+# weights; trained jointly from scratch, the image stage's seed noise swamps the branch's gain. The numbers,
+# with and without STEREO_CPU: docs/experiments/stereo-preset.md (seed noise: docs/experiments/seed-noise.md).
 STEREO_CPU = {
     "model.moving_head_loss_weight": 1.0,   # a head classifies which RoIs move ...
     "model.moving_head_roi_features": True,  # ... from their RoI features too ...

@@ -1,9 +1,10 @@
 """Typed experiment config: frozen dataclasses for data, model, train and eval.
 
 The defaults are the paper's StereoMV2D-S with ResNet-50 at 1408x512 on nuScenes (Sec. IV-B);
-presets (``presets.py``) and ablation rows are small diffs of it. Every ablation axis of
-DESIGN.md is a field; the released code's differences from the paper (REFERENCE.md, last
-section) are named switches whose defaults follow the paper.
+presets (``presets.py``) and ablation rows are small diffs of it. Every ablation axis is a
+field (docs/design.md#ablation-axes-are-config-fields); the released code's differences from
+the paper (docs/reference.md#released-code-vs-paper) are named switches whose defaults follow
+the paper.
 
 Each field carries a docstring (the string literal below it); ``field_docs`` reads them so
 that ``smv2d config show`` can print them as TOML comments.
@@ -76,9 +77,8 @@ class DataConfig:
     """DataLoader worker processes (0 loads in the main process)."""
     image_cache_mb: int = 0
     """Ours (speed, the same pixels): keep up to this many MB of decoded, resized network-input images in RAM during
-    training (per loading process; resize and crop are deterministic, so a hit is what decoding again gives), as
-    detection trainers' `cache = ram` option; 0 = decode every time. Useful where the training set fits (the
-    synthetic world at 352x128: about 200 MB)."""
+    training (per loading process), as detection trainers' `cache = ram`; resize and crop are deterministic, so a hit is
+    what decoding again gives. 0 = decode every time."""
     point_cloud_range: tuple[float, float, float, float, float, float] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
     """Ego-frame box (x_min, y_min, z_min, x_max, y_max, z_max) in metres used to normalise reference points."""
 
@@ -104,11 +104,9 @@ class ModelConfig:
     backbone: BackboneName = "resnet50"
     """torchvision ResNet depth of the image backbone."""
     pretrained: str = ""
-    """Path to starting weights, never downloaded; empty trains from scratch. A torchvision / mmdetection ResNet
-    state dict loads into the trunk; an mmdetection Faster / Mask R-CNN checkpoint (e.g. the nuImages Mask R-CNN
-    R50 the released configs start from) into trunk, FPN and Faster R-CNN (`smv2d.model.mmdet_weights`); a state
-    dict of our backbone ('body.*', 'fpn.*') into the backbone. What was loaded, converted and skipped is
-    written to `<work dir>/pretrained_load.csv`."""
+    """Path to starting weights (never downloaded; empty = from scratch): a torchvision / mmdetection ResNet state dict,
+    an mmdetection Faster / Mask R-CNN checkpoint (trunk, FPN, Faster R-CNN; `smv2d.model.mmdet_weights`) or our
+    backbone's ('body.*', 'fpn.*'). What loaded is listed in `<work dir>/pretrained_load.csv`."""
     backbone_dcn: bool = False
     """The released backbone: modulated deformable convolutions (DCNv2, torchvision's `deform_conv2d` with a
     mask) as the 3x3 conv of every block of ResNet stages 3-4 (`layer3`, `layer4`), their offsets / masks from a
@@ -119,26 +117,22 @@ class ModelConfig:
     """Freeze BatchNorm statistics and affine parameters in the backbone."""
     freeze_image_stage: bool = False
     """Ours (an ablation protocol): backbone + FPN frozen whole (no gradient, BatchNorm statistics fixed), typically
-    loaded from `model.pretrained` (the `synthetic` ablation profile's shared warm start): only the 2D detector and
-    the 3D stage train, on the same features for every row. False: the paper's (the image stage trains, apart from
-    `frozen_stages`)."""
+    from `model.pretrained`, so that only the 2D detector and the 3D stage train, on the same features for every row.
+    False = the paper's (the image stage trains, apart from `frozen_stages`)."""
     feature_cache_mb: int = 0
     """Ours (speed, the same numbers): with `model.freeze_image_stage`, keep the FPN features of the most recently seen
     training samples (by sample token and image size) up to this many MB, so the frozen image stage runs once per
     sample and not once per epoch (evaluation, which sees each sample once, does not cache). 0 = off."""
     feature_cache_dir: str = ""
     """Ours (speed, the same numbers): with `model.freeze_image_stage`, a folder where the training samples' FPN
-    features are kept on disk and shared between runs: the first run that sees a sample under these frozen weights
-    writes them, every later one reads them (the `synthetic` ablation profile's rows, all on one warm start). A
-    subfolder per identity: a hash of the image stage's weights and of the images and levels they are computed
-    from, so other weights or inputs never read them. About 2.7 MB per sample at 352x128; evaluation does not read
-    it (its FPS counts the image stage). Empty = off."""
+    features are written by the first run and read by later ones, in a subfolder per hash of the image stage's weights
+    and inputs (other weights never read them); evaluation does not read it. Empty = off."""
     fpn_channels: int = 256
     """Channels of every FPN level."""
     image_bf16: bool = False
-    """Ours (speed): run backbone + FPN under bfloat16 autocast, at training and eval, on the CPU (worth it
-    with AMX / AVX512-BF16: 3.3x faster image stage measured on this project's CPU machine) or on CUDA;
-    features come back in float32, so the 3D stage stays in float32. False: float32 (CUDA AMP aside)."""
+    """Ours (speed): backbone + FPN under bfloat16 autocast, at training and eval, on the CPU (worth it with AMX /
+    AVX512-BF16) or CUDA; the features come back in float32, so the 3D stage stays float32. False = float32 (CUDA AMP
+    aside) (docs/experiments/speed.md)."""
     feature_stride: int = 16
     """FPN level (image stride) read by the 3D stage: RoIAlign, RTSM and the decoder."""
     fpn_strides: tuple[int, ...] = (8, 16, 32)
@@ -206,15 +200,13 @@ class ModelConfig:
     decoder_layers: int = 6
     """Number of sparse decoder layers (l = 6)."""
     decoder_project_once: bool = True
-    """Speed, same outputs (within float tolerance) and parameters: the cross-attention projects every RoI
-    token to K / V once per layer and gathers them per query. False: each query projects its own copy of its
-    key set (nn.MultiheadAttention on the gathered keys; kept to measure against, `smv2d bench --compare`)."""
+    """Ours (speed; the same outputs within float tolerance, the same parameters): the cross-attention projects every
+    RoI token to K / V once per layer and gathers them per query. False: each query projects its own copy of its key set
+    (nn.MultiheadAttention on the gathered keys; the reference of `smv2d bench --compare`)."""
     stereo_correlate_first: bool = True
-    """Speed, same outputs (within float tolerance) and parameters: RTSM's feature cost correlates every reference
-    pixel with every source-RoI pixel once (an r^2 x r^2 matrix per RoI) and bilinearly samples that matrix at the
-    warped positions (bilinear sampling is linear, so this equals sampling the C-channel source features and taking
-    the inner product). False: sample the C channels at all P x D positions, then multiply (the literal order;
-    kept to measure against, `smv2d bench --compare`)."""
+    """Ours (speed; the same outputs within float tolerance, the same parameters): RTSM's feature cost correlates each
+    reference pixel with each source-RoI pixel once (r^2 x r^2 per RoI) and samples that bilinearly at the warped
+    positions (sampling is linear). False: sample the C channels at all P x D positions, then multiply."""
     num_heads: int = 8
     """Attention heads in the decoder."""
     ffn_dims: int = 2048
@@ -234,7 +226,7 @@ class ModelConfig:
     code_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.5, 1.5, 2.0, 2.0)
     """Per-dimension weights of the box code (cx, cy, log w, log l, cz, log h, sin, cos, vx, vy) in the L1 loss."""
 
-    # The released code's behaviours (REFERENCE.md, differences 2-7); defaults follow the paper.
+    # The released code's behaviours (docs/reference.md#released-code-vs-paper, 2-7); defaults follow the paper.
     detach_matching: bool = False
     """Released code: A_t, its similarity and the gate statistics carry no gradient: the detection losses never
     reach the matching (with model.matching_loss_weight > 0 it is trained by that loss alone)."""
@@ -243,11 +235,9 @@ class ModelConfig:
     stereo_regularizer: Literal["cnn3d", "mlp"] = "cnn3d"
     """Cost-volume regulariser: a 3D CNN (paper) or the released RoI-averaged MLP (D -> 64 -> D)."""
     stereo_prior_weight: float = 0.0
-    """Ours: w > 0 adds -w (log d - log d_prior)^2 to the depth logits of every hypothesis d (a Gaussian prior in log
-    depth around the eq. 12 prior: the sweep's posterior, not its likelihood alone; w = 50 costs 0.45 at 10 %
-    off the prior). The window spans the prior and the mono depth, and the softmax expectation of a weak ZNCC
-    profile falls towards the window's centre, while for static objects the temporal prior is closer to the truth
-    than that centre. 0 = the paper (a uniform prior over the window)."""
+    """Ours: w > 0 adds -w (log d - log d_prior)^2 to the depth logit of every hypothesis d, a Gaussian prior in log
+    depth around the eq. 12 prior (the sweep's posterior), since a weak ZNCC profile's expectation falls to the window's
+    centre while a static object's temporal prior is closer. 0 = the paper, uniform (docs/experiments/motion.md)."""
     stereo_depth_readout: Literal["argmax", "expectation"] = "argmax"
     """Per-pixel argmax averaged over the RoI (paper) or the released code's softmax expected depth."""
     stereo_prior: Literal["weighted", "topk", "argmax"] = "weighted"
@@ -262,7 +252,7 @@ class ModelConfig:
     front of the camera and projects near its RoI; otherwise the mono prior is used (eq. 20's intent). False:
     the literal rule (history wherever rho_real > eps; priors behind the camera clamped to 0.5 m)."""
 
-    # Ours, beyond the paper (defaults keep the paper); measured in reports/stereo_ladder.md.
+    # Ours, beyond the paper (defaults keep the paper); the findings are in docs/experiments/ (stereo-ladder.md first).
     matching_loss_weight: float = 0.0
     """Ours: weight of a SuperGlue-style negative log-likelihood on A_t from GT track identities (the previous
     RoIs of the same object, or the dummy for a new object). 0 = the paper (matching learnt only from eq. 21)."""
@@ -271,10 +261,9 @@ class ModelConfig:
     applied to the (detached) mono prior, so that the similarity can compare where objects are, not only how
     they look (matching = motion3d only). False = the paper's O_t (appearance only)."""
     matching_distance: bool = False
-    """Ours: eq. 7's similarity minus a learnt weight times the BEV distance (m) between each current RoI's
-    (detached) mono prior and each aligned previous centre, a tracker's centre-distance association cost
-    (CenterPoint); the position embedding of `matching_position` has to learn a distance from dot products.
-    False = the paper."""
+    """Ours: eq. 7's similarity minus a learnt weight times the BEV distance (m) between each current RoI's (detached)
+    mono prior and each aligned previous centre, a tracker's centre-distance cost (CenterPoint), which
+    `matching_position`'s embedding would have to learn from dot products. False = the paper."""
     stereo_depth_loss_weight: float = 0.0
     """Ours: weight of a direct loss on the stereo depth (relative L1 to the matched GT object's camera depth).
     0 = the paper."""
@@ -286,37 +275,28 @@ class ModelConfig:
     """Ours: move the previous centres by their predicted velocity x dt before eq. 3/9 and warp with the matched
     object's motion in eq. 14. False = the paper's static-world alignment."""
     motion_velocity: Literal["predicted", "track", "oracle"] = "predicted"
-    """Ours (with `motion_compensation`): which velocity of the previous objects the compensation follows:
-    `predicted` (the query's decoded velocity, which the S-config learns to be about 0 on this world), `track`
-    (a tracker's: the RoI's displacement from its matched previous centre over dt, alpha-beta smoothed along the
-    matched chain, `model.track_velocity`'s estimate; the predicted one where the RoI had no history) or `oracle`
-    (upper bound: the velocity of the RoI's GT object; needs GT 2D boxes, the predicted one where it has none).
-    Only the compensation reads it; MASM's motion code and the gate keep the predicted velocity."""
+    """Ours (with `motion_compensation`): the previous objects' velocity the compensation follows: `predicted`
+    (decoded), `track` (`model.track_velocity`'s estimate; predicted without history) or `oracle` (upper bound: the GT
+    object's; needs GT 2D boxes). MASM and the gate keep the predicted one (docs/experiments/motion.md)."""
     oracle_velocity_noise: float = 0.0
-    """Upper bound (ours, with `motion_velocity = oracle`): Gaussian noise (m/s, each component) added to the GT
+    """Ours (upper bound, with `motion_velocity = oracle`): Gaussian noise (m/s, each component) added to the GT
     velocities, to measure how accurate a velocity the compensation needs."""
     heading_flip: bool = False
-    """Ours: a direction classifier beside the head's sin / cos yaw regression (per decoder layer a logit "the
-    regressed heading is backwards", binary cross-entropy on the matched queries, the regression detached; at
-    decoding the heading is turned by pi where it says so), as FCOS3D / PGD's `dir_cls` resolves front from back.
-    The L1 on sin / cos alone learns the axis on the synthetic world and not the direction (mAOE ~1.45, modulo pi
-    ~0.45; `scripts/orientation_probe.py`). False = the paper's head."""
+    """Ours: a direction classifier beside the sin / cos yaw regression (FCOS3D / PGD's `dir_cls`), as that L1 can learn
+    the axis and not the direction: per layer a logit "backwards" (BCE on matched queries, regression detached) turns
+    the decoded heading by pi. False = the paper's head (docs/experiments/orientation.md)."""
     roi_heading_loss_weight: float = 0.0
-    """Ours: > 0 adds a head on each RoI's 7x7 features that regresses the allocentric heading (relative to the ray
-    from the RoI's camera to its object, what the appearance shows), trained with this weight on 1 - cos(alpha error)
-    on the RoIs that overlap a GT box of a class with a front and a back (its gradient reaches the image stage where
-    that trains); at decoding the decoder's heading is turned by pi where it points away from the RoI's (the field's
-    `dir_cls` on image features; `smv2d.model.roi_heading`). 0 = the paper's head."""
+    """Ours: > 0 adds a head on each RoI's 7x7 features regressing the allocentric heading (to the camera ray), trained
+    with this weight on 1 - cos(error) on RoIs overlapping a GT box with a front and back; the decoder's heading is
+    turned by pi where it points away from it (`smv2d.model.roi_heading`). 0 = the paper's head."""
     allocentric_yaw: bool = False
-    """Ours: the head's sin / cos regress the heading relative to the ray from the ego origin to the box centre
-    (the allocentric angle of SMOKE / FCOS3D / MonoFlex, which the appearance alone determines), turned into the
-    ego-frame yaw by the ray's azimuth; the paper's head regresses the ego-frame heading directly, which asks the
-    network to combine the look with where the object is. False = the paper's head."""
+    """Ours: the head's sin / cos regress the heading relative to the ray from the ego origin to the box centre (the
+    allocentric angle of SMOKE / FCOS3D / MonoFlex, which the appearance alone determines), turned into the ego-frame
+    yaw by the ray's azimuth. False = the paper's head (the ego-frame heading)."""
     stereo_roi_pooling: bool = False
-    """Ours: average the cost regulariser's depth logits over the RoI's pixels before the readout (one depth
-    distribution per RoI, the product of the pixels' likelihoods), so that pixels of the background, which
-    match no depth of the window, do not pull the RoI's depth to the window's centre. False = the paper's
-    per-pixel argmax averaged over the RoI (the released MLP pools the cost anyway)."""
+    """Ours: average the regulariser's depth logits over the RoI's pixels before the readout (one depth distribution per
+    RoI, the product of the pixels' likelihoods), so that background pixels, matching no depth, do not pull it to the
+    window's centre. False = the paper's per-pixel argmax averaged over the RoI."""
     stereo_min_window: float = 0.0
     """Ours: minimum width (m) of the search window of eq. 13 (alpha is widened where alpha d - d / alpha is
     smaller). 0 = the paper's [d / alpha, alpha d]."""
@@ -329,89 +309,68 @@ class ModelConfig:
     and the mono branch's depth d_mono, so that the sweep can refine the mono prior where the temporal prior is
     off (a wrong match, a mispredicted previous box). `prior` = the paper's [d / alpha, alpha d]."""
     gate_stereo_confidence: bool = False
-    """Ours (fusion = statistic): the gate MLP also reads how the stereo depth distribution looks (its peak
-    probability, normalised entropy, the window's log-width and the stereo / mono log-depth disagreement),
-    detached; the eq. 17-19 statistics describe the match only, not whether the sweep found a depth. False = the
-    paper's five inputs."""
+    """Ours (fusion = statistic): the gate MLP also reads the stereo depth distribution, detached (peak probability,
+    normalised entropy, the window's log-width, the stereo / mono log-depth disagreement), as eq. 17-19 describe the
+    match, not whether the sweep found a depth. False = the paper's five inputs."""
     gate_motion: bool = False
-    """Ours (fusion = statistic): the gate MLP also reads the matched previous object's predicted speed (log(1 +
-    |v| m/s), detached): temporal stereo cannot tell an object's depth from its own motion along the epipolar
-    line, so a moving object's stereo depth is worth less (measured: stereo beats mono on static objects, loses on
-    moving ones). False = the paper's inputs."""
+    """Ours (fusion = statistic): the gate MLP also reads the matched previous object's predicted speed (log(1 + |v|), v
+    in m/s, detached): two-frame stereo cannot tell an object's depth from its own motion along the epipolar line.
+    False = the paper's inputs (docs/experiments/motion.md)."""
     moving_head_loss_weight: float = 0.0
-    """Ours: > 0 adds a head that classifies each RoI's object as moving or not (binary cross-entropy with this
-    weight on the GT speed > 0.5 m/s, the RoIs that overlap a GT box), from the mono query's embedding, its mono
-    position and its displacement from the matched previous centre over dt, all detached (`smv2d.model.moving_head`);
-    the gate (fusion = statistic) reads its probability. The field classifies motion (nuScenes' moving / parked
-    attributes) where the S-config's velocity regression learns about 0 for every object. 0 = the paper."""
+    """Ours: > 0 adds a head classifying each RoI's object as moving (BCE with this weight on GT speed > 0.5 m/s, RoIs
+    overlapping a GT box) from its detached mono embedding, mono position and displacement from the matched previous
+    centre over dt (`smv2d.model.moving_head`); the gate reads it. 0 = the paper (docs/experiments/motion.md)."""
     moving_head_roi_features: bool = False
     """Ours (with `moving_head_loss_weight` > 0): the moving head also reads the RoI's 7x7 features through a small
     conv branch, whose gradient trains the image stage (which way an object faces against its lane). False = the
     head reads the detached embedding, position and displacement only."""
     moving_head_sweep: bool = False
-    """Ours (with `moving_head_loss_weight` > 0): the moving head also reads what the sweep says about a static world,
-    detached, for the matched RoIs: the ZNCC at the hypothesis of the eq. 12 prior (the ego-warped previous object) and
-    its best ZNCC in the window, where that best lies against the prior, log(prior / mono) and log(stereo / mono), and
-    the sin / cos of the RoI's ray azimuth (which motions a baseline sees). Motion segmentation's photometric
-    residual under the static assumption. Offline, a boosted tree on these quantities beside the head's probability
-    separates moving objects with AUC 0.80-0.84 on held-out scenes (the head alone 0.76); trained into the head, no
-    effect (AUC 0.75-0.78, mAP 23.93 +- 0.18 against 23.75 +- 0.45; README). False = the head's inputs above."""
+    """Ours (with `moving_head_loss_weight` > 0): the moving head also reads the sweep's static-world evidence,
+    detached, for matched RoIs: the ZNCC at the eq. 12 prior's hypothesis and its best in the window, where that lies,
+    log(prior / mono), log(stereo / mono), the ray azimuth's sin / cos. False = without (docs/experiments/motion.md)."""
     oracle_moving: bool = False
-    """Upper bound (ours, with `moving_head_loss_weight` > 0): the moving head's call replaced by the RoI's GT object's
-    motion (speed > 0.5 m/s; the head's own call where the RoI has no GT box), to measure what a perfect moving
-    classifier would give `stereo_static_only` and the gate. Needs GT 2D boxes (train and val)."""
+    """Ours (upper bound, with `moving_head_loss_weight` > 0): the moving head's call replaced by the RoI's GT object's
+    motion (speed > 0.5 m/s; the head's call where it has no GT box), for what a perfect classifier would give
+    `stereo_static_only` and the gate. Needs GT 2D boxes (train and val)."""
     stereo_static_only: bool = False
-    """Ours (needs `moving_head_loss_weight` > 0): the RoIs the moving head calls moving (probability > 0.5) get no
-    stereo history, so their reference point is the mono prior (eq. 20's second case): eq. 14's ego-only warp
-    assumes a static world, and two frames cannot tell a moving object's depth from its own motion along the
-    baseline (reports/two_view_bound.md). False = the paper (every matched RoI gets the sweep)."""
+    """Ours (needs `moving_head_loss_weight` > 0): RoIs the moving head calls moving (`moving_threshold`) get no stereo
+    history and keep the mono prior (eq. 20's second case), as eq. 14's ego-only warp assumes a static world. False =
+    the paper: every matched RoI gets the sweep (docs/experiments/motion.md)."""
     moving_threshold: float = 0.5
-    """Ours, with `stereo_static_only`: the moving head's probability above which a RoI is called moving (and keeps
-    the mono prior). Lower: fewer moving objects pass to the sweep, more static ones lose it."""
+    """Ours (with `stereo_static_only`): the moving head's probability above which a RoI is called moving (and keeps the
+    mono prior). Lower: fewer moving objects pass to the sweep, more static ones lose it."""
     stereo_isolated: bool = False
-    """Ours: the temporal-stereo branch trains on its own losses only. MASM's embedding, RTSM and the gate read the
-    RoI features detached, and the eq. 16 reference passes the detection loss's gradient to the mono prior alone
-    (straight-through: the value is the fused point). The image stage and the mono generator then train as with
-    mono queries; c is trained by `gate_loss_weight`, the sweep by `stereo_depth_loss_weight`, the matching by
-    `matching_loss_weight`. Measured: with the branch's losses and the (1 - c)-scaled gradient into the mono
-    prior, mixed queries' seed spread was 3.1 mAP against mono's 0.7; with it 0.84 (three seeds), mixed 20.22 against
-    mono 18.34 mAP, a gap inside twice mono's spread (README). False = the paper (end to end)."""
+    """Ours: the stereo branch trains on its own losses (c: `gate_loss_weight`, the sweep: `stereo_depth_loss_weight`,
+    the matching: `matching_loss_weight`); MASM, RTSM and the gate read detached RoI features, eq. 16 passes the
+    detection gradient to the mono prior only. False = end to end (docs/experiments/isolated-branch.md)."""
     track_velocity: bool = False
-    """Ours: a tracker's velocity for the queries. Each RoI with history carries in the memory the displacement of
-    its final centre from its matched previous centre (ego motion removed) over dt, smoothed along the matched
-    chain (alpha-beta filter, alpha = 0.5); the query content reads that of its match n* and its reference point's
-    displacement from n*'s centre (a zero-initialised MLP, detached inputs), so the velocity head can see motion
-    that one frame cannot show. Measured (diagnostics, `velocity`): the S-config's predicted velocities collapse to
-    about 0 (median error 5.5 m/s on moving objects, speed AUC for "moving" 0.43), the raw displacement has AUC
-    0.70. False = the paper (the S-config's queries see one frame)."""
+    """Ours: a tracker's velocity for the queries: each RoI with history keeps its centre's displacement from its match
+    over dt (ego motion removed, alpha-beta smoothed, alpha = 0.5); the query reads that of its match n* and its offset
+    from n* (zero-initialised MLP, detached). False = the paper, one frame (docs/experiments/motion.md)."""
     stereo_cosine_cost: bool = False
-    """Ours: the learned-feature cost is the cosine similarity of the reference and the sampled source features
-    (each pixel's feature vector at unit length) instead of their inner product / sqrt(C); the inner product of
-    unnormalised features is dominated by their magnitude and by how many samples fall inside the source RoI
-    (measured: costs of ~500 that fall off monotonically across the window). False = the paper's inner product."""
+    """Ours: the learned-feature cost is the cosine similarity of the reference and sampled source features (unit length
+    per pixel) instead of their inner product / sqrt(C), which the features' magnitude and the samples inside the source
+    RoI dominate. False = the paper's inner product (docs/experiments/stereo-ladder.md)."""
     stereo_zncc_logits: bool = False
-    """Ours (with `stereo_pixels`): add the RoI's photometric zero-mean normalised cross-correlation at each
-    hypothesis, times a learnt temperature (20 at the start), to the regulariser's depth logits: a skip
-    connection, so that the sweep's evidence reaches the readout before the 3D CNN has learnt to pass it on.
-    False = the paper (the regulariser alone)."""
+    """Ours (with `stereo_pixels`): add the RoI's photometric zero-mean normalised cross-correlation at each hypothesis,
+    times a learnt temperature (20 at the start), to the depth logits: a skip, so the sweep's evidence reaches the
+    readout before the 3D CNN learns to pass it on. False = the paper (the regulariser alone)."""
     stereo_zncc_only: bool = False
-    """Ours (with `stereo_zncc_logits`): no learnt regulariser, the depth logits are the photometric ZNCC times its
-    learnt temperature (a plane sweep). Measured: the regulariser's logits saturate early in training at one end
-    of the window (softmax one-hot, +25 against -30), where no gradient moves them again. False = the paper's
-    regulariser (`stereo_regularizer`)."""
+    """Ours (with `stereo_zncc_logits`): no learnt regulariser; the depth logits are the photometric ZNCC times its
+    learnt temperature (a plane sweep), as the regulariser's logits can saturate at one end of the window, where no
+    gradient moves them. False = `stereo_regularizer` (docs/experiments/stereo-ladder.md)."""
     stereo_zncc_image: int = 0
-    """Ours (with `stereo_zncc_logits`): > 0 = the ZNCC compares a g x g grid of samples of the full current and
-    previous images (each RoI's grid warped into the matched RoI's camera image per hypothesis) instead of the
-    r x r RoI crops: finer than a 7x7 crop of an object a few pixels tall, and samples that leave the previous
-    RoI read the image around it instead of zeros. 0 = the RoI crops."""
+    """Ours (with `stereo_zncc_logits`): > 0 = the ZNCC compares a g x g grid sampled from the full current and previous
+    images (warped per hypothesis) instead of the r x r RoI crops: finer for objects a few pixels tall, and samples
+    leaving the previous RoI read the image, not zeros. 0 = the crops."""
     stereo_lift: Literal["center", "mono"] = "center"
     """Eq. 15 lifts the stereo depth at the RoI centre (`center`, the paper) or at the mono branch's (u, v)
     (`mono`, ours: truncated boxes' centres are not the object's)."""
     oracle_matching: bool = False
-    """Upper bound (ours): A_t from GT track identities instead of MASM (needs GT 2D boxes: train and val)."""
+    """Ours (upper bound): A_t from GT track identities instead of MASM (needs GT 2D boxes: train and val)."""
     oracle_prior_noise: float = -1.0
-    """Upper bound (ours): when >= 0, the eq. 12 prior depth of each GT-matched RoI is its GT camera depth times
-    (1 + noise x N(0, 1)); < 0 = off."""
+    """Ours (upper bound): when >= 0, the eq. 12 prior depth of each GT-matched RoI is its GT camera depth times (1 +
+    noise x N(0, 1)); < 0 = off."""
 
     def __post_init__(self):
         positive = ("fpn_channels", "embed_dims", "max_proposals_per_view", "rpn_post_nms_top_n",
@@ -498,10 +457,9 @@ class TrainConfig:
     mode: Literal["stream", "pair"] = "stream"
     """`stream`: scenes in order with the previous-frame memory; `pair`: shuffled samples, previous frame under no_grad."""
     stream_scenes: int = 1
-    """Stream mode: scenes streamed at once by each process. 1: one scene after another (the released code, one
-    scene per GPU). > 1 (ours; speed on one process): that many scenes interleaved one frame each in turn, each
-    frame reading the memory its scene's previous frame left (computed a few iterations earlier), each scene
-    starting at a random frame per epoch; no previous frame is run again, as pair mode must."""
+    """Stream mode: scenes each process streams at once. 1: one after another (the released code, one per GPU). > 1
+    (ours, speed on one process): that many interleaved one frame each, each reading its scene's memory and starting at
+    a random frame per epoch; unlike pair mode, no frame runs twice."""
     previous_history: bool = False
     """Pair mode (ours): the previous frame is itself run with the memory of its own previous frame (t-2, run
     without history), so the memory the trained frame reads comes from the same kind of pass as when streaming

@@ -1,4 +1,4 @@
-"""The sample contract every dataset adapter yields (DESIGN.md, "Data contract").
+"""The sample contract every dataset adapter yields (docs/design.md#data-contract).
 
 A sample is the current frame plus the previous frame of the same scene (None at a scene start).
 Ego frame: x forward, y left, z up. Camera frame: x right, y down, z forward. Sizes are (w, l, h)

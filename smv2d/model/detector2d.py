@@ -244,8 +244,8 @@ def build_detector2d(cfg, num_classes: int, image_size: tuple[int, int]) -> nn.M
 
 
 def select_proposals(detections: Detections, targets: list[dict[str, Tensor]] | None, cfg) -> Detections:
-    """REFERENCE.md's proposal rules, per view: score >= ``proposal_score_thr``, both sides >=
-    ``min_proposal_size`` px, class-agnostic NMS at ``proposal_nms_iou``, the ``max_proposals_per_view``
+    """The proposal rules (docs/reference.md#released-config-values), per view: score >= ``proposal_score_thr``,
+    both sides >= ``min_proposal_size`` px, class-agnostic NMS at ``proposal_nms_iou``, the ``max_proposals_per_view``
     best; then, in training (``targets`` given), every GT box whose best IoU with the kept detections is
     below ``gt_complement_iou`` is appended (score 1, its GT label; GT boxes under the min size are not,
     as in MV2D). Returns per view dict(boxes, scores, labels, is_gt) with ``is_gt`` marking GT complements;

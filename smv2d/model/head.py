@@ -1,6 +1,6 @@
 """3D detection head, box code, Hungarian assignment, losses (paper eq. 21) and NMS-free decoding.
 
-Conventions (REFERENCE.md, "Released-config values"; MV2D's CrossAttentionBoxHead / NMSFreeCoder):
+Conventions (docs/reference.md#released-config-values; MV2D's CrossAttentionBoxHead / NMSFreeCoder):
 
 - Box code, 10 dims: (cx, cy, log w, log l, cz, log h, sin yaw, cos yaw, vx, vy). Centres are in
   metres in the ego frame, sizes are (w, l, h) as in ``smv2d.data.sample``, velocities m/s.
@@ -141,7 +141,8 @@ class DetectionHead(nn.Module):
             if self.flip_branches is not None:
                 flip.append(self.flip_branches[b](layer_outputs[i]).squeeze(-1))
         reg_t = torch.stack(reg)
-        # Every layer adds the same initial reference point (REFERENCE.md: no iterative refinement).
+        # Every layer adds the same initial reference point (docs/reference.md#released-config-values: no iterative
+        # refinement).
         boxes = self.coder.decode(reg_t, reference_points)
         if self.allocentric_yaw:
             boxes = allocentric_to_ego_yaw(boxes)
@@ -222,7 +223,7 @@ class DetectionLoss(nn.Module):
     ``code_weights`` (velocities included; non-finite target entries get weight 0). Both are summed and
     divided by the number of matched pairs (= number of valid GT when Q >= G; at least 1), as the
     released ``num_total_pos``. cls_weight 0.2 = 0.1 (per layer) x 2.0 (focal), reg_weight 0.025 =
-    0.1 x 0.25 (L1) of the released config (REFERENCE.md).
+    0.1 x 0.25 (L1) of the released config (docs/reference.md#paper-settings).
 
     Returned keys (all scalars, already weighted): ``d{i}.loss_cls3d`` / ``d{i}.loss_reg3d`` per layer,
     ``loss_cls3d`` / ``loss_reg3d`` their sums over layers, and ``loss_3d`` = the total to back-propagate.

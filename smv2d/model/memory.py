@@ -55,9 +55,8 @@ class FrameMemory:
 
 
 TRACK_ALPHA = 0.5
-"""alpha-beta filter gain of ``model.track_velocity``: the weight of the newest displacement (measured offline on a
-synth-cpu checkpoint's diagnostics: 1.0 / 0.7 / 0.5 / 0.3 give a median error of 2.81 / 2.36 / 2.09 / 2.12 m/s on
-static, 3.26 / 2.87 / 2.85 / 2.83 m/s on moving objects)."""
+"""alpha-beta filter gain of ``model.track_velocity``: the weight of the newest displacement, chosen offline on a
+checkpoint's diagnostics (docs/experiments/motion.md#the-velocity-link)."""
 
 
 def displacement_velocity(centres: torch.Tensor, matched_centres: torch.Tensor, dt: float) -> torch.Tensor:

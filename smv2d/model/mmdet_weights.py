@@ -4,7 +4,8 @@ Three kinds of file are recognised by their keys:
 
 - an mmdetection Faster / Mask R-CNN checkpoint (``backbone.*``, ``neck.*``, ``rpn_head.*``, ``roi_head.*``; e.g.
   the nuImages Mask R-CNN R50 the released configs start from): trunk, FPN and Faster R-CNN are converted
-  from mmdetection's module names (written from mmdetection's public model definitions, REFERENCE.md):
+  from mmdetection's module names (written from mmdetection's public model definitions,
+  docs/reference.md#mmdetection-checkpoints):
 
   ======================================  ==========================================================
   mmdetection                             ours

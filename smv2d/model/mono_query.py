@@ -2,7 +2,8 @@
 
 Per RoI: conv3x3 -> average pool -> FC, concatenated with the flattened 4x4 equivalent intrinsics
 (scaled by 0.1, zeroed for boxes under 4 px), an MLP, and a linear layer to (u, v, d): the RoI-frame
-pixel position and the depth of the object centre, lifted with the inverse of (K_eq x T) (REFERENCE.md).
+pixel position and the depth of the object centre, lifted with the inverse of (K_eq x T)
+(docs/reference.md#mv2d-mono-query-generator-doqg).
 """
 
 from __future__ import annotations

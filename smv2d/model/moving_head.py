@@ -1,16 +1,16 @@
 """Ours, beyond the paper (``model.moving_head_loss_weight``): which RoIs show a moving object.
 
 Eq. 14 warps with the ego motion alone, so the sweep of RTSM reads the depth of a static world: an object moving
-along the temporal baseline fakes a depth (an ideal velocity-free sweep errs by 5.6 m on this world's moving objects
-against 1.8-2.0 m for the mono prior; reports/two_view_bound.md), and the S-config's velocity head, trained with an
-L1 loss where most objects stand still, predicts about 0 for every object. Detectors of the field classify motion
-instead of regressing it (nuScenes' ``vehicle.moving`` / ``vehicle.parked`` attributes, FCOS3D / PGD's attribute
-branch): this head does so per RoI, from the mono query's embedding (what the object is), its mono position (where
-it is: a driving lane, a kerb) and its displacement from the matched previous centre over dt (what a tracker
-sees), all detached, so that it reads the 3D stage without moving it (with ``model.moving_head_roi_features`` also
-the RoI's features, whose gradient reaches the image stage, as the RoI heading's does). Trained with a binary cross-entropy on
-"the RoI's GT object is faster than ``MOVING_SPEED``". The gate reads its probability, and with
-``model.stereo_static_only`` RTSM gives the RoIs it calls moving no stereo history (eq. 20's mono fallback).
+along the temporal baseline fakes a depth, and the S-config's velocity head, trained with an L1 loss where most
+objects stand still, is drawn to predict 0 for every object (docs/experiments/two-view-bound.md, motion.md).
+Detectors of the field classify motion instead of regressing it (nuScenes' ``vehicle.moving`` / ``vehicle.parked``
+attributes, FCOS3D / PGD's attribute branch): this head does so per RoI, from the mono query's embedding (what the
+object is), its mono position (where it is: a driving lane, a kerb) and its displacement from the matched previous
+centre over dt (what a tracker sees), all detached, so that it reads the 3D stage without moving it (with
+``model.moving_head_roi_features`` also the RoI's features, whose gradient reaches the image stage, as the RoI
+heading's does). Trained with a binary cross-entropy on "the RoI's GT object is faster than ``MOVING_SPEED``". The
+gate reads its probability, and with ``model.stereo_static_only`` RTSM gives the RoIs it calls moving no stereo
+history (eq. 20's mono fallback).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Vectorised ray casting of the synthetic world: cameras (z-buffered, textured) and a spinning lidar.
 
 Each box part is intersected only with the pixels inside its projected 2D rectangle (cost ~ covered
-pixels, DESIGN.md). Textures are hashed on the surface (object frame for objects, world frame for
+pixels, docs/design.md#cost-facts). Textures are hashed on the surface (object frame for objects, world frame for
 the ground), so the same surface point has the same colour in every frame: temporal stereo has
 something to match.
 """
