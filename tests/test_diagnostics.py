@@ -135,15 +135,17 @@ def test_motion_velocity_picks_what_the_compensation_follows():
     from types import SimpleNamespace
 
     from smv2d.model.memory import FrameMemory
-    from smv2d.model.stereomv2d import StereoMV2D
+    from smv2d.model.stereomv2d import ModelOptions, StereoMV2D
+    from smv2d.model.supervision import RoITruth
 
     decoded = torch.tensor([[0.1, 0.0], [0.2, 0.0], [0.3, 0.0]])
     track, known = torch.tensor([[1.0, 0], [2, 0], [3, 0]]), torch.tensor([True, False, True])
-    truth, gt_index = {"velocities": torch.tensor([[5.0, 1.0], [6.0, 2.0]])}, torch.tensor([1, -1, 0])
+    gt_index = torch.tensor([1, -1, 0])
+    truth = RoITruth(gt_index, gt_index, velocities=torch.tensor([[5.0, 1.0], [6.0, 2.0]]))
 
     def pick(mode, noise=0.0):
-        model = SimpleNamespace(motion_velocity=mode, oracle_velocity_noise=noise)
-        return StereoMV2D._motion_velocities(model, decoded, track, known, truth, gt_index)
+        model = SimpleNamespace(options=ModelOptions(motion_velocity=mode, oracle_velocity_noise=noise))
+        return StereoMV2D._motion_velocities(model, decoded, track, known, truth)
 
     assert pick("predicted") is None
     torch.testing.assert_close(pick("track"), torch.tensor([[1.0, 0], [0.2, 0], [3, 0]]))
