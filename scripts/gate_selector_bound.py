@@ -1,4 +1,5 @@
-"""What a gate could make of the stereo and mono depths with more inputs (ours; README, "Where the gate looks").
+"""What a gate could make of the stereo and mono depths with more inputs (ours; docs/experiments/isolated-branch.md,
+"What a better gate could be worth").
 
 `smv2d eval` writes one diagnostics row per RoI matched to a GT box, with the mono prior's depth, the sweep's depth
 and what the gate read. Here a boosted-tree classifier (scikit-learn's HistGradientBoostingClassifier; scikit-learn
@@ -9,8 +10,8 @@ own fused reference, says how much an input set could be worth to the gate (an u
 is fit on the validation split's own distribution, the model's gate on the training split's during training).
 Input sets: `gate` what the gate of the CPU preset reads (as the diagnostics carry it: moving probability,
 stereo / mono log-disagreement, the window's log-width, the dummy mass), `+ camera`, `+ range` (the mono range),
-`+ parallax` (RTSM's sweep parallax), `context` (camera, range and parallax: what `model.gate_context` adds,
-with the camera's azimuth in place of its index).
+`+ parallax` (RTSM's sweep parallax), `context` (camera, range and parallax: what the retired `model.gate_context`
+added, with the camera's azimuth in place of its index).
 
     python scripts/gate_selector_bound.py --runs work_dirs/iso-mixed-0,work_dirs/iso-mixed-1 --out gate_selector_bound
 """
@@ -24,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from smv2d.engine.checkpoint import git_commit
 from smv2d.report.script_report import load_diagnostics, write_script_report
 
 GATE = ["moving_prob", "disagreement", "window_log_width", "dummy_mass"]
@@ -104,7 +106,7 @@ def main(argv: list[str] | None = None) -> None:
         "reference is the mono prior). `selector: X`: c from a boosted-tree classifier of \"stereo closer than "
         "mono\" on the inputs X, fit on the other half of the split's samples (see the script's docstring).",
         f"Dataset: synth, split {args.split}; runs: {', '.join(map(str, dirs))}", result, "gate_selector_bound.py",
-        argv if argv is not None else sys.argv[1:])
+        argv if argv is not None else sys.argv[1:], commit=git_commit())
     print(text)
 
 

@@ -1,5 +1,5 @@
-"""What a moving classifier could tell from one frame at best (ours; README, "Which objects move"): on the default
-synthetic world's objects (exact GT, within 50 m of the ego, every keyframe they are alive), a histogram classifier
+"""What a moving classifier could tell from one frame at best (ours; docs/experiments/motion.md, "Which objects
+move"): on the default synthetic world's objects (exact GT, within 50 m of the ego, every keyframe they are alive), a histogram classifier
 over (class, lateral offset in the ego frame in 0.75 m bins, facing with or against the ego) fit on the training
 scenes, its AUC for "moving" on the validation scenes, with Gaussian noise added to the lateral offset (the mono
 prior's error). No model, no network: `simulate_scene` only.

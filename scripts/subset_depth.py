@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from smv2d.engine.checkpoint import git_commit
 from smv2d.report.script_report import load_diagnostics, write_script_report
 
 ALIGN = ["sample", "camera", "identity", "gt_depth"]
@@ -105,7 +106,7 @@ def main(argv: list[str] | None = None) -> None:
         "are compared with the mono-query runs on the very same RoIs (mean of the per-run medians).",
         f"Dataset: synth, split {args.split}; mono-query runs: {', '.join(map(str, mono_dirs))}; "
         + "; ".join(f"{k}: {', '.join(map(str, v))}" for k, v in names.items()),
-        result, "subset_depth.py", argv if argv is not None else sys.argv[1:])
+        result, "subset_depth.py", argv if argv is not None else sys.argv[1:], commit=git_commit())
     print(text)
 
 

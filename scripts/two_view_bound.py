@@ -1,4 +1,4 @@
-"""Where two frames without velocities cap temporal stereo (ours; README, "Temporal stereo").
+"""Where two frames without velocities cap temporal stereo (ours; docs/experiments/two-view-bound.md).
 
 For the RoIs with a correct history (their top-1 match is their own previous RoI) of finished runs' diagnostics
 (``smv2d eval``'s diagnostics.csv), the depth an ideal static-world sweep would pick (exact GT centres in both

@@ -1,4 +1,4 @@
-"""How good a velocity does temporal stereo need? (ours; README, "Temporal stereo", the velocity link.)
+"""How good a velocity does temporal stereo need? (ours; docs/experiments/motion.md, "The velocity link".)
 
 One trained checkpoint (default: `make demo`'s, work_dirs/synth-cpu-stereo/latest.pth) evaluated with the velocity its
 motion compensation follows (`model.motion_velocity`) swapped at test time: the predicted one (as trained), a
@@ -56,7 +56,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.checkpoint}: no such checkpoint; train one first (make demo, or smv2d train synth-cpu-image, "
               "then smv2d train synth-cpu-stereo)", file=sys.stderr)
         return 2
-    from smv2d.report.test_time import run_variants, write_variants_report
+    from smv2d.ablation.variants import run_variants
+    from smv2d.report.variants import write_variants_report
 
     frame, provenance = run_variants(args.checkpoint, variants(), args.work_dir)
     title = "Temporal stereo against the velocity it follows (test-time oracle; ours)"

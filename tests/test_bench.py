@@ -117,7 +117,14 @@ def test_compare_accepts_presets_and_overrides_and_names_bad_ones():
         parse_compare(base, ["nope"])
 
 
-def test_a_tiny_bench_writes_every_section(tmp_path, capsys):
+def test_a_tiny_bench_writes_every_section(tmp_path, monkeypatch, capsys):
+    import smv2d.bench.run as run
+
+    # the scaling and cost-volume sections at small sizes (the same code; the benchmark's sizes are the constants')
+    monkeypatch.setattr(run, "SCALING_ROIS", (12, 24, 48))
+    monkeypatch.setattr(run, "SCALING_DEPTHS", (4, 8))
+    monkeypatch.setattr(run, "SWEEP_SIZES", ((256, 96),))
+    monkeypatch.setattr(run, "SWEEP_ROIS", (24, 60))
     cfg = apply_overrides(PRESETS["synth-cpu"], TINY)
     result = bench(cfg, "cpu", iters=2, warmup=1, rois=24, compare=["model.fusion=avg"], out_dir=tmp_path,
                    progress=False, log=lambda m: None)
@@ -129,10 +136,11 @@ def test_a_tiny_bench_writes_every_section(tmp_path, capsys):
     assert list(result["variants"]) == ["synth-cpu", "MV2D (query=mono)", "RoI-centre stereo", "model.fusion=avg"]
     mem = result["memory"]["synth-cpu"]
     assert mem["train_step_mb"] > mem["inference_mb"] > 0
-    assert [row["rois"] for row in result["scaling_rois"]] == [50, 100, 150, 300, 450]
-    assert [row["D"] for row in result["scaling_depths"]] == [4, 8, 16, 32]
+    assert [row["rois"] for row in result["scaling_rois"]] == [12, 24, 48]
+    assert [row["D"] for row in result["scaling_depths"]] == [4, 8]
     assert math.isnan(result["memory"]["MV2D (query=mono)"]["inference_mb"])
-    assert {(row["image_size"], row["stride"], row["rois"]) for row in result["sweep"]} >= {("704x256", 16, 450)}
+    assert {(row["image_size"], row["stride"], row["rois"]) for row in result["sweep"]} == {
+        ("256x96", s, m) for s in run.SWEEP_STRIDES for m in (24, 60)}
     md = (tmp_path / "bench.md").read_text()
     for section in ("## Provenance", "## Headline", "## Per-module latency", "## Peak memory",
                     "against the number of RoIs", "against D", "dense plane sweep", "80 depth planes"):

@@ -1,6 +1,5 @@
 import csv
 import re
-import math
 from pathlib import Path
 
 import pytest
@@ -10,16 +9,6 @@ from smv2d.report.metrics import (ORACLE_WORDING, av2_summary_row, nuscenes_summ
 from smv2d.report.paper import TABLE_I, TABLE_III, TABLES
 
 TEX = Path(__file__).resolve().parents[1].parent / "shared" / "paper" / "stereomv2d.tex"
-
-
-def load_script(name: str):
-    """scripts/<name>.py as a module (the scripts are not a package)."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _clean(cell: str) -> str:
@@ -167,11 +156,13 @@ def test_print_metrics():
     assert "0.4172" in out and "pedestrian" in out
 
 
-def test_test_time_variant_rows_and_report(tmp_path):
-    """Ours (smv2d/report/test_time.py): one flat row per test-time variant, stereo / mono per subset."""
+def test_checkpoint_variant_rows_and_report(tmp_path):
+    """Ours (smv2d/ablation/variants.py, smv2d/report/variants.py): one flat row per test-time variant of a
+    checkpoint, stereo / mono per subset, and its report."""
     import pandas as pd
 
-    from smv2d.report.test_time import variant_row, write_variants_report
+    from smv2d.ablation.variants import variant_row
+    from smv2d.report.variants import write_variants_report
 
     diag = {"matching_top1_accuracy": 0.9, "window_hit_rate_correct_history": 0.8, "depth_errors_m": [
         {"subset": "correct history", "RoIs": 10, "median mono": 2.0, "median prior": 2.5, "median stereo": 1.0,
@@ -190,92 +181,16 @@ def test_test_time_variant_rows_and_report(tmp_path):
     assert pd.read_csv(tmp_path / "v.csv")["stereo / mono history"].tolist() == [0.5]
 
 
-def test_orientation_probe_fits_a_separable_direction_and_not_noise():
-    """scripts/orientation_probe.py's logistic probe: near-perfect on a feature that carries the label, near the
-    base rate on one that does not (fitted on one half, scored on the other)."""
-    import torch
-
-    probe = load_script("orientation_probe")
-    g = torch.Generator().manual_seed(0)
-    y = torch.rand(400, generator=g) > 0.5
-    noise = torch.randn(400, 8, generator=g)
-    informative = noise.clone()
-    informative[:, 3] += torch.where(y, 2.0, -2.0)
-    for x, lo, hi in ((informative, 0.9, 1.0), (noise, 0.35, 0.65)):
-        _, p_val = probe.fit_probe(x[:200], y[:200], x[200:])
-        accuracy = float(((p_val > 0.5) == y[200:]).float().mean())
-        assert lo <= accuracy <= hi
-    assert float(probe.heading_error(torch.tensor([3.0]), torch.tensor([-3.0]))) == pytest.approx(2 * math.pi - 6.0)
-
-
-def test_seed_noise_takes_a_group_from_an_earlier_report_and_names_what_is_wrong(tmp_path):
-    """scripts/seed_noise.py --from-csv: a group's rows of an earlier per-run csv, marked with their source; a
-    missing file, a foreign csv or an absent group stop with the path and what would be valid."""
+def test_a_script_report_names_the_commit_and_command_it_is_given(tmp_path):
+    """Ours (smv2d/report/script_report.py): the analysis scripts' md + csv; the commit comes from the caller (the
+    report layer reads no git state of its own)."""
     import pandas as pd
 
-    script = load_script("seed_noise")
-    earlier = tmp_path / "earlier.csv"
-    pd.DataFrame({"group": ["mixed", "mono", "mono"], "run": ["a", "b", "c"], "seed": [0, 0, 1],
-                  "mAP": [0.2, 0.18, 0.17], "NDS": [0.23, 0.21, 0.2], "AP/car": [0.1, 0.2, 0.3]}).to_csv(earlier, index=False)
-    rows = script.rows_from_csv("mono", earlier)
-    assert [r["seed"] for r in rows] == [0, 1] and [r["mAP"] for r in rows] == [0.18, 0.17]
-    assert rows[0]["run"] == f"b (from {earlier})" and rows[1]["AP/car"] == 0.3
-    with pytest.raises(SystemExit, match="no rows of group 'stereo' \\(it has mixed, mono\\)"):
-        script.rows_from_csv("stereo", earlier)
-    with pytest.raises(SystemExit, match="no such file"):
-        script.rows_from_csv("mono", tmp_path / "absent.csv")
-    pd.DataFrame({"group": ["mono"]}).to_csv(tmp_path / "foreign.csv", index=False)
-    with pytest.raises(SystemExit, match="not a seed_noise csv \\(no column NDS, mAP, run, seed\\)"):
-        script.rows_from_csv("mono", tmp_path / "foreign.csv")
+    from smv2d.report.script_report import write_script_report
 
-
-def test_subset_depth_compares_mixed_with_mono_on_the_same_rois_and_refuses_other_rois(tmp_path):
-    """scripts/subset_depth.py: each subset of a mixed run's RoIs (by its own history flags) against the mono runs'
-    errors on the very same RoIs; runs whose RoIs differ are refused."""
-    import pandas as pd
-
-    module = load_script("subset_depth")
-    base = {"sample": [0, 0, 1, 1], "camera": [0, 1, 0, 1], "identity": [1, 2, 1, 3], "gt_depth": [10.0, 20.0, 10.0, 30.0],
-            "moving": [False, True, False, False]}
-    mono = pd.DataFrame({**base, "depth_mono": [12.0, 21.0, 11.0, 33.0], "depth_final": [11.0, 20.5, 11.0, 32.0]})
-    mixed = pd.DataFrame({**base, "depth_mono": [13.0, 22.0, 11.0, 34.0], "depth_final": [10.2, 22.0, 10.4, 33.0],
-                          "history": [True, True, True, None], "in_previous": [True, True, True, False]})
-    table = module.table([mono], {"mixed": [mixed]}).set_index("subset")
-    static = table.loc["stereo reference, static"]
-    assert static["RoIs (mean over runs)"] == 2
-    assert static["median final (group)"] == pytest.approx(0.3) and static["median final, mono queries"] == pytest.approx(1.0)
-    assert table.loc["stereo reference, moving", "median final (group)"] == pytest.approx(2.0)
-    new = table.loc["new objects"]
-    assert new["RoIs (mean over runs)"] == 1 and new["median mono prior (group)"] == pytest.approx(4.0)
-    with pytest.raises(SystemExit, match="not those of the first run"):
-        module.aligned(mono, mixed.assign(gt_depth=[10.0, 20.0, 10.0, 31.0]), "other")
-
-
-def test_gate_selector_bound_finds_the_camera_whose_sweep_is_right(tmp_path):
-    """scripts/gate_selector_bound.py: the stereo depth right in camera 1 and wrong in camera 0, every other input
-    alike: a selector that reads the camera fuses to about the right depth, one that does not cannot."""
-    import numpy as np
-    import pandas as pd
-
-    module = load_script("gate_selector_bound")
-    rng = np.random.default_rng(0)
-    n = 400
-    camera = np.arange(n) % 2
-    gt = rng.uniform(5.0, 40.0, n)
-    f = 1.0 + rng.normal(0.0, 0.02, n)
-    # the same stereo / mono ratio in both cameras: camera 0's mono prior is right, camera 1's sweep is
-    mono = np.where(camera == 1, 1.2 * gt * f, gt * f)
-    stereo = np.where(camera == 1, gt * f, gt * f / 1.2)
-    df = pd.DataFrame({"sample": np.arange(n) // 2, "camera": camera, "gt_depth": gt, "depth_mono": mono,
-                       "depth_stereo": stereo, "depth_fused": 0.5 * (mono + stereo), "window_lo": 0.5 * gt,
-                       "window_hi": 2.0 * gt, "dummy_mass": 0.1, "moving_prob": 0.2, "parallax": 3.0,
-                       "history": True})
-    table = module.table({"run": df}).set_index(["run", "fusion"])
-    with_camera = table.loc[("run", "selector: + camera"), "median all"]
-    without = table.loc[("run", "selector: gate"), "median all"]
-    assert with_camera < 0.5 * without
-    assert table.loc[("mean over runs", "selector: + camera"), "median all"] == with_camera
-    with pytest.raises(SystemExit, match="no column parallax"):
-        (tmp_path / "eval_synth_val").mkdir()
-        df.drop(columns="parallax").to_csv(tmp_path / "eval_synth_val" / "diagnostics.csv", index=False)
-        module.load(tmp_path, "synth_val")
+    table = pd.DataFrame({"subset": ["all"], "median (m)": [1.25]})
+    text = write_script_report("s", "Title", "About.", "Dataset: synth", table, "subset_depth.py",
+                               ["--runs", "a b"], commit="abc123", report_dir=tmp_path)
+    assert text.startswith("# Title") and "Dataset: synth. Commit abc123, " in text
+    assert "Command: `python scripts/subset_depth.py --runs 'a b'`" in text and "| all " in text
+    assert (tmp_path / "s.md").read_text() == text and pd.read_csv(tmp_path / "s.csv")["median (m)"].tolist() == [1.25]

@@ -1,1 +1,2 @@
-"""Ablations: specs (ablations/*.toml), profiles, the row runner and its cache."""
+"""Ablations: specs (ablations/*.toml), profiles, the row runner and its cache; a checkpoint's test-time variants
+(variants.py)."""

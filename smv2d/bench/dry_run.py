@@ -26,14 +26,18 @@ from smv2d.engine.checkpoint import git_commit
 from smv2d.utils.io import atomic_write_text
 
 WORLD_SIZE = (1600, 900)
+"""The rendered size of the dry run's world: nuScenes' own. The tests pass a small one (``world_size``) to run the
+same code in seconds; the benchmark (``smv2d bench PRESET --full-size``) always renders this."""
 
 
-def full_size_world(root: Path, progress: bool = False) -> Path:
-    """The 1600x900 world of the dry run (generated once, reused while its folder is there)."""
+def full_size_world(root: Path, progress: bool = False, size: tuple[int, int] | None = None) -> Path:
+    """The world of the dry run, ``size`` (default WORLD_SIZE) pixels per camera (generated once, reused while
+    its folder is there)."""
     from smv2d.data.synth.generate import generate
     from smv2d.data.synth.world import WorldConfig
 
-    cfg = WorldConfig(scenes=2, frames=2, image_size=WORLD_SIZE, objects_per_scene=16, val_fraction=0.5, seed=0)
+    cfg = WorldConfig(scenes=2, frames=2, image_size=tuple(size or WORLD_SIZE), objects_per_scene=16,
+                      val_fraction=0.5, seed=0)
     if (root / "v1.0-synth" / "scene.json").is_file():
         return root
     return generate("nuscenes", root, cfg, progress=progress)
@@ -44,13 +48,17 @@ def _peak_rss_mb() -> float:
 
 
 def full_size_dry_run(cfg: ExperimentConfig, work_dir: Path, device: str = "cpu", iters: int = 2,
-                      log: Callable[[str], None] = print) -> dict[str, Any]:
+                      log: Callable[[str], None] = print, world_size: tuple[int, int] | None = None) -> dict[str, Any]:
+    """Train ``iters`` iterations of ``cfg`` as it is and evaluate the validation scene on the dry run's world
+    (``world_size``, default WORLD_SIZE: the tests shrink it, with the preset's input size and queries, to run
+    this path in seconds). -> the JSON record ``write_dry_run`` writes."""
     from smv2d.engine.evaluate import evaluate
     from smv2d.engine.train import Trainer
 
     work_dir = Path(work_dir)
+    world_w, world_h = world_size or WORLD_SIZE
     start = time.perf_counter()
-    world = full_size_world(work_dir / "world_1600x900")
+    world = full_size_world(work_dir / f"world_{world_w}x{world_h}", size=(world_w, world_h))
     world_s = time.perf_counter() - start
     run = apply_overrides(cfg, [
         "data.dataset=nuscenes", f"data.dataroot={world}", "data.version=v1.0-synth", "data.train_split=synth_train",
@@ -79,7 +87,7 @@ def full_size_dry_run(cfg: ExperimentConfig, work_dir: Path, device: str = "cpu"
     m = run.model
     return {
         "preset": cfg.name, "input": f"{run.data.image_size[0]}x{run.data.image_size[1]}",
-        "world": f"{WORLD_SIZE[0]}x{WORLD_SIZE[1]}", "detector": m.detector, "backbone": m.backbone,
+        "world": f"{world_w}x{world_h}", "detector": m.detector, "backbone": m.backbone,
         "backbone_dcn": m.backbone_dcn, "decoder": f"{m.decoder_layers} layers, {m.embed_dims}-d, {m.decoder_frames}-config",
         "max_queries": 6 * m.max_proposals_per_view, "train_mode": run.train.mode, "iterations": result.iterations,
         "it_per_s": round(result.iterations / train_s, 3),

@@ -27,6 +27,7 @@ import warnings
 from contextlib import ExitStack
 from datetime import datetime, timezone
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any, Callable
 
 import torch
@@ -34,7 +35,7 @@ import torch
 import smv2d.model.roi_features as roi_features_module
 import smv2d.model.stereomv2d as stereomv2d_module
 from smv2d.bench.dense_stereo import DensePlaneSweep, dense_bins
-from smv2d.bench.timing import ModuleTimer, peak_allocated_mb, spread, synchronize, time_call
+from smv2d.bench.timing import ModuleTimer, peak_allocated_mb, time_call
 from smv2d.config import ExperimentConfig, apply_overrides, get_preset, to_dict
 from smv2d.data.factory import build_dataset, dataset_format
 from smv2d.data.loader import TorchDataset, collate
@@ -42,6 +43,7 @@ from smv2d.engine.checkpoint import git_commit
 from smv2d.errors import ConfigError
 from smv2d.model.build import build_model
 from smv2d.model.roi_features import equivalent_intrinsics
+from smv2d.model.rtsm import StereoInputs
 from smv2d.utils.memory import peak_memory_mb
 from smv2d.utils.tensors import to_device
 
@@ -186,7 +188,10 @@ def bench(cfg: ExperimentConfig, device: str = "cpu", iters: int = 20, warmup: i
         variants.append(Variant("RoI-centre stereo", apply_overrides(cfg, ["model.stereo_region=center"])))
     variants += [Variant(n, c) for n, c in parse_compare(cfg, compare or [])]
 
-    results: dict[str, Any] = {"variants": {}, "memory": {}, "scaling_rois": [], "scaling_depths": [], "sweep": []}
+    # "module_order": the rows of the per-module table, in pipeline order (the report formats, it does not know
+    # the pipeline)
+    results: dict[str, Any] = {"module_order": [*MODULES, "3D stage", "full pipeline"], "variants": {}, "memory": {},
+                               "scaling_rois": [], "scaling_depths": [], "sweep": []}
     with ExitStack() as stack:
         stack.callback(setattr, stereomv2d_module, "select_proposals", stereomv2d_module.select_proposals)
         stereomv2d_module.select_proposals = select
@@ -333,9 +338,11 @@ def cost_volume_sweep(model, batch, cfg: ExperimentConfig, dev: torch.device, it
         aligned = torch.einsum("mij,mj->mi", c2e[views], cam)[:, :3]  # the matched history points, ego frame
         A = torch.cat([torch.eye(M, device=dev), torch.zeros(M, 1, device=dev)], 1)
         prev = torch.randn(M, C, r, r, generator=g).to(dev)
-        crops = {"pixels": torch.randn(M, 3, r, r, generator=g).to(dev),  # model.stereo_pixels (ours): image crops
-                 "previous_pixels": torch.randn(M, 3, r, r, generator=g).to(dev)} if rtsm.pixels else {}
-        call = lambda: rtsm(A, aligned, current, prev, Keq, c2e[views], E, **crops)  # noqa: E731
+        pixels, previous_pixels = ((torch.randn(M, 3, r, r, generator=g).to(dev),  # model.stereo_pixels (ours): crops
+                                    torch.randn(M, 3, r, r, generator=g).to(dev)) if rtsm.pixels else (None, None))
+        memory = SimpleNamespace(features=prev, Keq=Keq, cam_to_ego=c2e[views], pixels=previous_pixels)
+        inputs = StereoInputs(A=A, aligned=aligned, current=current, previous=memory, E=E, pixels=pixels)
+        call = lambda x=inputs: rtsm(x)  # noqa: E731
         with torch.no_grad():
             t = time_call(call, dev, iters, 1)
             mem = peak_allocated_mb(call, dev)

@@ -8,14 +8,16 @@ import math
 import statistics
 import textwrap
 from pathlib import Path
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import pandas as pd
 
-from smv2d.ablation.runner import PlannedRow
-from smv2d.ablation.spec import AblationSpec, Claim
 from smv2d.report.metrics import ORACLE_WORDING, _fmt, _markdown
 from smv2d.utils.io import atomic_path, atomic_write_text
+
+if TYPE_CHECKING:  # annotations only: report/ formats what smv2d.ablation computed and never imports it
+    from smv2d.ablation.runner import PlannedRow
+    from smv2d.ablation.spec import AblationSpec, Claim
 
 PERCENT = ("mAP", "NDS")
 """Metrics the evaluator gives as fractions and the paper's ablation tables print as percentages."""

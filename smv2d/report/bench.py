@@ -33,13 +33,12 @@ def _ratio(x: float) -> str:
 
 
 def _module_frame(results: Mapping[str, Any]) -> pd.DataFrame:
-    from smv2d.bench.run import MODULES
-
+    """One row per module, in the order the bench gave (``results["module_order"]``: the pipeline's)."""
     names = list(results["variants"])
     main = results["variants"][names[0]]["modules"]
     total = main["full pipeline"]["median_ms"]
     rows = []
-    for module in (*MODULES, "3D stage", "full pipeline"):
+    for module in results.get("module_order") or list(main):
         rec = {"module": module}
         for n in names:
             m = results["variants"][n]["modules"].get(module)
@@ -55,7 +54,6 @@ def _module_frame(results: Mapping[str, Any]) -> pd.DataFrame:
 def write_bench_report(results: Mapping[str, Any], out_dir: Path) -> dict[str, Path]:
     out_dir = Path(out_dir)
     prov, ratios = results["provenance"], results["ratios"]
-    names = list(results["variants"])
     lines = [f"# Benchmark: {prov['preset']} at {prov['image_size']} on {prov['device']}", "",
              "Every number below was measured in one `smv2d bench` run (variants interleaved frame by frame); "
              "the paper's figures are quoted where marked.", "", "## Provenance", "",

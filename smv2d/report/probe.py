@@ -6,16 +6,18 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import pandas as pd
 
-from smv2d.ablation.runner import PlannedRow
-from smv2d.ablation.spec import ProbeSpec
 from smv2d.report.ablation import (PERCENT, VERDICT_NOISE_FACTOR, description_lines, measured_value, provenance_lines,
                                    save_figure, seed_noise, timing_lines)
 from smv2d.report.metrics import _markdown
 from smv2d.utils.io import atomic_write_text
+
+if TYPE_CHECKING:  # annotations only: report/ formats what smv2d.ablation computed and never imports it
+    from smv2d.ablation.runner import PlannedRow
+    from smv2d.ablation.spec import ProbeSpec
 
 DEPTH_ERRORS = {"stereo": "median_depth_err_stereo_correct_history", "mono": "median_depth_err_mono_correct_history"}
 """The diagnostics (``smv2d eval``) the probe reports beside the metrics: median depth errors (m) of the stereo

@@ -2,8 +2,9 @@
 weights (an oracle, an inference switch), side by side with the temporal-stereo diagnostics.
 
 An oracle applied at evaluation only asks "what would this network do if that link were right", without
-retraining; `smv2d ladder` answers the other question (trained with it). Used by
-``scripts/velocity_oracle.py``.
+retraining; `smv2d ladder` answers the other question (trained with it). This module evaluates and flattens the
+results into rows; ``smv2d.report.variants`` writes them. Used by ``scripts/velocity_oracle.py`` (and
+``stereo_mono_ratios`` by ``scripts/seed_noise.py``).
 """
 
 from __future__ import annotations
@@ -12,9 +13,6 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import pandas as pd
-
-from smv2d.report.metrics import _markdown
-from smv2d.utils.io import atomic_write_text
 
 SUBSETS = {"history": "correct history", "static": "correct history, static", "moving": "correct history, moving"}
 """The diagnostics' depth-error subsets a row reports: RoIs with a correct history (their top-1 match is their own
@@ -62,25 +60,3 @@ def run_variants(checkpoint: str | Path, variants: Mapping[str, Sequence[str]], 
         rows.append(variant_row(label, overrides, result))
         provenance = provenance or result["provenance"]
     return pd.DataFrame(rows), provenance
-
-
-def write_variants_report(frame: pd.DataFrame, provenance: Mapping[str, Any], path_md: Path, title: str,
-                          intro: Sequence[str], command: str, figure: str | None = None) -> Path:
-    """``path_md`` (+ the same name .csv): the intro, the provenance, the headline table and the full table."""
-    path_md.parent.mkdir(parents=True, exist_ok=True)
-    frame.to_csv(path_md.with_suffix(".csv"), index=False)
-    keys = ("dataset", "split", "preset", "detector", "checkpoint", "iteration", "trained_at_commit", "commit",
-            "device", "date", "samples")
-    prov = pd.DataFrame({"field": [*keys, "command"], "value": [provenance.get(k, "") for k in keys] + [command]})
-    headline = [c for c in frame.columns if c in ("variant", "mAP", "NDS", "mATE", "mAVE") or c.startswith("stereo / mono")
-                or c in ("median mono history (m)", "median stereo history (m)", "median fused history (m)", "median final history (m)")]
-    lines = [f"# {title}", "", *intro, "", "## Provenance", "", _markdown(prov), "", "## Headline", "",
-             _markdown(frame[headline]), ""]
-    if figure:
-        lines += [f"![{title}]({figure})", ""]
-    lines += ["## All columns", "", _markdown(frame), "",
-              "Depth errors: medians of |camera depth - GT| (m) over RoIs with a correct history (their top-1 match "
-              "is their own previous RoI), as in `smv2d eval`'s diagnostics; mAP / NDS / mATE / mAVE from the "
-              "nuScenes devkit on the split above.", ""]
-    atomic_write_text(path_md, "\n".join(lines))
-    return path_md
