@@ -83,7 +83,8 @@ def check(
     """Read a split through its adapter, count boxes per class and score the GT with the official evaluator."""
     from rich.table import Table
 
-    from smv2d.data.check import check_images, evaluate_items, read_split
+    from smv2d.data.check import check_images, read_split
+    from smv2d.engine.evaluate import official_scores
     from smv2d.errors import DataError
     from smv2d.data.factory import build_dataset, resolve_dataroot
 
@@ -112,7 +113,8 @@ def check(
                       f"(e.g. {rescaled[0]}): read as such, with the recorded intrinsics")
     else:
         console.print(f"all {n} camera images decode at their recorded sizes")
-    metrics = evaluate_items(fmt, ds, items, out / split)
+    (out / split).mkdir(parents=True, exist_ok=True)
+    metrics = official_scores(fmt, ds, items, out / split)[1]
     console.print("official evaluator on the ground truth itself: "
                   + ", ".join(f"{k} {v:.4f}" for k, v in metrics.items() if isinstance(v, float) and "/" not in k))
     console.print(f"evaluator output in {out / split}")

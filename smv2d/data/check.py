@@ -1,5 +1,6 @@
-"""`smv2d data check`: read a split through its adapter, count what is there, and score the ground
-truth itself with the official evaluator (a perfect score says loading, frames and writers agree)."""
+"""`smv2d data check`: read a split through its adapter and count what is there; the command then scores the ground
+truth itself with the official evaluator (``engine.evaluate.official_scores``; a perfect score says loading, frames
+and writers agree)."""
 
 from __future__ import annotations
 
@@ -59,11 +60,3 @@ def check_images(frames: list[Frame], progress: bool = True) -> tuple[list[tuple
             else:
                 rescaled.append(path)
     return bad, rescaled
-
-
-def evaluate_items(fmt: str, ds: SceneDataset, items, out_dir: Path) -> dict:
-    """Score detections with the official evaluator of the dataset's format; returns a flat metrics row."""
-    from smv2d.engine.evaluate import official_scores
-
-    out_dir.mkdir(parents=True, exist_ok=True)
-    return official_scores(fmt, ds, items, out_dir)[1]

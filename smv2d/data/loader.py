@@ -6,6 +6,7 @@ shuffled samples."""
 from __future__ import annotations
 
 import collections
+import hashlib
 
 from dataclasses import dataclass
 from typing import Any, Iterator, Sequence
@@ -166,10 +167,17 @@ def _boxes2d(transforms: list[ResizeCrop], gt) -> tuple[list, list, list]:
     return boxes2d, labels2d, index2d
 
 
+NO_IDENTITY = -1
+"""The track identity of a box or RoI without one."""
+
+
+def identity_hash(token: str) -> int:
+    """A stable non-negative int64 for a track identity string (the same in every process)."""
+    return int.from_bytes(hashlib.blake2b(token.encode(), digest_size=8).digest(), "little") >> 1
+
+
 def instance_tensor(gt) -> torch.Tensor:
     """(N,) int64 track identity per GT box (hashed instance token / track uuid; -1 where the dataset has none)."""
-    from smv2d.model.supervision import NO_IDENTITY, identity_hash
-
     ids = list(gt.instance_ids) if len(gt.instance_ids) == len(gt) else [None] * len(gt)
     return torch.tensor([identity_hash(t) if t else NO_IDENTITY for t in ids], dtype=torch.int64)
 

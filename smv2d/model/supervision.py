@@ -9,18 +9,13 @@ the oracle assignment (an upper bound) and the diagnostics of ``smv2d eval``.
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 
 import torch
 from torchvision.ops import box_iou
 
-NO_IDENTITY = -1
+from smv2d.data.loader import NO_IDENTITY, identity_hash  # noqa: F401  (re-exported: the model's identities)
 
-
-def identity_hash(token: str) -> int:
-    """A stable non-negative int64 for a track identity string (the same in every process)."""
-    return int.from_bytes(hashlib.blake2b(token.encode(), digest_size=8).digest(), "little") >> 1
 
 
 def roi_identities(boxes: torch.Tensor, views: torch.Tensor, gt_boxes2d: list[torch.Tensor],
