@@ -9,7 +9,15 @@ from typing import List, Optional
 
 import typer
 
-from smv2d.cli.common import DatarootOption, DatasetOption, SetOption, VersionOption, _data_overrides, console, resolve_config
+from smv2d.cli.common import (
+    DatarootOption,
+    DatasetOption,
+    SetOption,
+    VersionOption,
+    _data_overrides,
+    console,
+    resolve_config,
+)
 from smv2d.errors import ConfigError
 
 app = typer.Typer(help="Generate the synthetic world (nuScenes / AV2 format) and locate the embedded default.",
@@ -84,9 +92,9 @@ def check(
     from rich.table import Table
 
     from smv2d.data.check import check_images, read_split
+    from smv2d.data.factory import build_dataset, resolve_dataroot
     from smv2d.engine.evaluate import official_scores
     from smv2d.errors import DataError
-    from smv2d.data.factory import build_dataset, resolve_dataroot
 
     cfg = resolve_config(preset, [*_data_overrides(dataset, dataroot, version), *(overrides or [])])
     fmt, root, version = resolve_dataroot(cfg.data)

@@ -7,7 +7,16 @@ from typing import List, Optional
 
 import typer
 
-from smv2d.cli.common import DatarootOption, DatasetOption, SetOption, VersionOption, _data_overrides, console, resolve_config
+from smv2d.cli.common import (
+    DatarootOption,
+    DatasetOption,
+    SetOption,
+    VersionOption,
+    _data_overrides,
+    console,
+    resolve_config,
+)
+
 
 def check_writable(folder: Path, option: str) -> Path:
     from smv2d.utils.io import check_writable as check
@@ -58,8 +67,9 @@ def evaluate(
 ) -> None:
     """Evaluate a checkpoint (or score a results file) with the official nuScenes / AV2 evaluators."""
     from smv2d.config import apply_overrides, from_dict
-    from smv2d.engine.evaluate import evaluate as run, evaluate_results, load_checkpoint
     from smv2d.engine.diagnostics import print_summary
+    from smv2d.engine.evaluate import evaluate as run
+    from smv2d.engine.evaluate import evaluate_results, load_checkpoint
     from smv2d.report.metrics import print_metrics
 
     if (checkpoint is None) == (results is None):

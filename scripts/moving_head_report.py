@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> None:
     shown = df.copy()
     for c in shown.columns:
         if shown[c].dtype.kind == "f":
-            shown[c] = shown[c].map(lambda v: "-" if pd.isna(v) else f"{v:.2f}" if c in ("mAP", "NDS") else f"{v:.3f}")
+            shown[c] = shown[c].map(lambda v, c=c: "-" if pd.isna(v) else f"{v:.2f}" if c in ("mAP", "NDS") else f"{v:.3f}")
     command = "python scripts/moving_head_report.py " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
     lines = [f"# {args.title}", "",
              f"Dataset: the embedded synthetic world (nuScenes format), split synth_val (180 samples); profile: the "

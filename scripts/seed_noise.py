@@ -109,11 +109,11 @@ def main(argv: list[str] | None = None) -> int:
 
     import pandas as pd
 
+    from smv2d.ablation.variants import stereo_mono_ratios
     from smv2d.config import from_dict
     from smv2d.data.factory import build_dataset
     from smv2d.engine.checkpoint import git_commit, load_checkpoint
     from smv2d.report.metrics import _markdown
-    from smv2d.ablation.variants import stereo_mono_ratios
     from smv2d.report.val_noise import split_half_noise
     from smv2d.utils.io import atomic_write_text
 

@@ -124,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--report-dir", type=Path, default=Path("reports"))
     args = parser.parse_args(argv)
     runs = dict(r.rsplit("=", 1) for r in args.runs) if args.runs else default_runs()  # a label may hold "="
-    for label, run in runs.items():
+    for run in runs.values():
         if eval_dir(Path(run)) is None:
             print(f"{run}: no eval/ or eval_<split>/ with a diagnostics.csv (run `smv2d eval` on it first)", file=sys.stderr)
             return 2

@@ -92,7 +92,7 @@ def test_rows_load_the_profiles_warm_start_frozen_unless_their_spec_opts_out(tmp
     assert code == 0 and f"- warm start (ours: the rows' frozen image stage)  [{warm.key}]  iterations: 1260" in out
     assert "model.freeze_image_stage=true" in out
     own = _spec(tmp_path, 'warm_start = false\n[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n')
-    for rows, profile in ((plan([load_spec(own)], PROFILES["synthetic"], [], Path("w"))["mine"], "synthetic"),
+    for rows, _profile in ((plan([load_spec(own)], PROFILES["synthetic"], [], Path("w"))["mine"], "synthetic"),
                           (plan([load_spec("fusion")], PROFILES["paper"], [], Path("w"))["fusion"], "paper")):
         assert all(r.needs is None and not r.cfg.model.freeze_image_stage and not r.cfg.model.pretrained for r in rows)
 
@@ -376,7 +376,7 @@ def test_verdicts_compare_the_difference_with_twice_the_seed_noise():
 
 def test_reports_end_with_a_verdict_per_claim_and_the_index_summarises_them(tmp_path):
     from smv2d.ablation.runner import plan as make_plan
-    from smv2d.report.ablation import VERDICTS_BEGIN, update_index, verdict_lines, verdicts, seed_noise, write_report
+    from smv2d.report.ablation import VERDICTS_BEGIN, seed_noise, update_index, verdict_lines, verdicts, write_report
 
     spec = load_spec("fusion")
     profile = PROFILES["synthetic"]

@@ -9,7 +9,12 @@ import numpy as np
 import pytest
 
 from smv2d.data.av2 import (
-    REQUIRED_LOG_FILES, RING_CAMERAS, AV2Dataset, detections_to_av2_dataframe, evaluate_av2, write_av2_detections,
+    REQUIRED_LOG_FILES,
+    RING_CAMERAS,
+    AV2Dataset,
+    detections_to_av2_dataframe,
+    evaluate_av2,
+    write_av2_detections,
 )
 from smv2d.data.classes import AV2_CLASS_NAMES
 from smv2d.data.sample import Detections
@@ -127,8 +132,8 @@ def test_ground_truth_matches_av2_and_the_simulation(world, val, samples):
 
 
 def test_boxes2d_agree_with_av2s_camera_model(world, samples):
-    from av2.structures.cuboid import Cuboid
     from av2.geometry.se3 import SE3
+    from av2.structures.cuboid import Cuboid
 
     loader = _loader(world)
     compared = 0

@@ -4,8 +4,18 @@ import typing
 import pytest
 
 from smv2d.config import (
-    PRESETS, SECTIONS, ExperimentConfig, apply_overrides, dump, field_docs, from_toml, load, resolve,
-    set_fields, to_dict, to_toml,
+    PRESETS,
+    SECTIONS,
+    ExperimentConfig,
+    apply_overrides,
+    dump,
+    field_docs,
+    from_toml,
+    load,
+    resolve,
+    set_fields,
+    to_dict,
+    to_toml,
 )
 from smv2d.errors import ConfigError
 

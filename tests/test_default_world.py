@@ -121,7 +121,7 @@ def test_two_tone_orientation_cues_show_the_heading_from_the_side_and_keep_the_d
     from smv2d.config.schema import DataConfig
     from smv2d.data.classes import CLASS_NAMES
     from smv2d.data.factory import world_config
-    from smv2d.data.synth.render import _Solid, _shade
+    from smv2d.data.synth.render import _shade, _Solid
     from smv2d.data.synth.world import _CUES, simulate_scene, world_identity
     from smv2d.errors import ConfigError
 

@@ -249,8 +249,8 @@ def test_the_ideal_two_view_sweep_gets_static_objects_right_and_moving_ones_as_t
 def test_two_view_depth_joins_the_diagnostics_rois_to_the_world(nuscenes_world):
     """On the small synthetic world (exact GT): a static RoI's ideal two-view depth is its GT depth; the
     baseline alignment is NaN at rest and in [0, 1] for moving objects."""
-    from smv2d.engine.two_view import add_two_view_depth
     from smv2d.data.nuscenes_dataset import NuScenesDataset
+    from smv2d.engine.two_view import add_two_view_depth
     from smv2d.model.geometry import camera_depth
     from smv2d.model.supervision import identity_hash
 
@@ -259,7 +259,7 @@ def test_two_view_depth_joins_the_diagnostics_rois_to_the_world(nuscenes_world):
     for i in range(1, min(len(dataset), 4)):
         sample = dataset[i]
         gt = sample.gt
-        for v, (boxes, index) in enumerate(zip(gt.boxes2d, gt.boxes2d_index)):
+        for v, index in enumerate(gt.boxes2d_index):
             for g in index:
                 c2e = torch.as_tensor(sample.current.cameras[v].cam_to_ego, dtype=torch.float64)
                 depth = float(camera_depth(torch.as_tensor(gt.centers[g][None], dtype=torch.float64), c2e[None])[0])
@@ -311,7 +311,8 @@ def test_moving_targets_and_loss():
 
 def test_the_sweeps_motion_evidence_and_the_moving_head_reading_it():
     from smv2d.model.moving_head import SWEEP_EVIDENCE, MovingHead
-    from smv2d.model.rtsm import MOTION_EVIDENCE, RoITemporalStereo as RTSM
+    from smv2d.model.rtsm import MOTION_EVIDENCE
+    from smv2d.model.rtsm import RoITemporalStereo as RTSM
 
     depths = torch.tensor([[8.0, 9.0, 10.0, 11.0, 12.0], [8.0, 9.0, 10.0, 11.0, 12.0]])
     # RoI 0: the photometry peaks at the prior (a static object); RoI 1: 2 m beyond it (its own motion)

@@ -4,8 +4,16 @@ import numpy as np
 import pytest
 import torch
 
-from smv2d.model.head import (BoxCoder, DetectionHead, DetectionLoss, HungarianAssigner, allocentric_to_ego_yaw,
-                              apply_heading_flip, inverse_sigmoid, postprocess)
+from smv2d.model.head import (
+    BoxCoder,
+    DetectionHead,
+    DetectionLoss,
+    HungarianAssigner,
+    allocentric_to_ego_yaw,
+    apply_heading_flip,
+    inverse_sigmoid,
+    postprocess,
+)
 
 PCR = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 NUM_CLASSES = 10

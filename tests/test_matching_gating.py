@@ -1,6 +1,5 @@
 """MASM's Sinkhorn (eq. 8) and the confidence gate (eq. 16-20) on constructed cases."""
 
-import math
 
 import pytest
 import torch

@@ -405,7 +405,7 @@ def test_a_frozen_image_stage_gets_no_gradient_keeps_its_statistics_and_caches_i
         model = build_model(cfg).train()
     batches = _batches(str(source.dataroot), cfg.data.image_size)
     before = {k: v.clone() for k, v in model.backbone.state_dict().items()}
-    out = two_frames(model, batches)
+    two_frames(model, batches)
     assert not model.backbone.training and model.decoder.training
     assert all(p.grad is None for p in model.backbone.parameters())
     assert grad_norm(model.decoder) > 0 and grad_norm(model.mono_generator) > 0

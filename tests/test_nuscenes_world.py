@@ -11,7 +11,11 @@ from pyquaternion import Quaternion
 
 from smv2d.data.classes import CLASS_NAMES
 from smv2d.data.nuscenes_dataset import (
-    NuScenesDataset, detections_to_nuscenes, evaluate_nuscenes, open_nuscenes, write_nuscenes_results,
+    NuScenesDataset,
+    detections_to_nuscenes,
+    evaluate_nuscenes,
+    open_nuscenes,
+    write_nuscenes_results,
 )
 from smv2d.data.sample import Detections
 from smv2d.data.synth.generate import MANIFEST, generate

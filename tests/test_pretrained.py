@@ -197,8 +197,9 @@ def test_the_dcn_backbone_loads_its_offsets_and_trains_one_step(tmp_path, nuscen
     records = load_starting_weights(paper_model("model.backbone_dcn=true"), tmp_path / "plain.pth")
     assert len([r for r in records if r.status == "initialised" and ".conv_offset." in r.target]) == 2 * (6 + 3)
 
-    from smv2d.engine.train import Trainer
     from test_engine import tiny
+
+    from smv2d.engine.train import Trainer
 
     cfg = tiny(nuscenes_world, "nuscenes", "model.backbone=resnet50", "model.backbone_dcn=true", "train.max_iters=1",
                "model.fpn_strides=[8, 16, 32]")

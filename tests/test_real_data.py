@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 from PIL import Image
+from test_engine import run_cli, tiny
 
 from smv2d.config import apply_overrides, dump
 from smv2d.data.av2 import write_feather
@@ -19,7 +20,6 @@ from smv2d.data.nuscenes_dataset import NuScenesDataset
 from smv2d.engine.evaluate import evaluate, evaluate_results
 from smv2d.engine.train import Trainer
 from smv2d.errors import ConfigError, DataError
-from test_engine import run_cli, tiny
 
 
 def test_the_av2_class_set_is_av2s_26_evaluation_categories():
@@ -137,7 +137,10 @@ def test_a_copy_without_lidar_trains_and_its_eval_stops_before_inference(nuscene
         ds = NuScenesDataset(root, "v1.0-synth", "synth_val")
         sample = ds[1]
     full = NuScenesDataset(nuscenes_world, "v1.0-synth", "synth_val")[1]
-    world_centres = lambda s: s.gt.centers @ s.current.ego_to_global[:3, :3].T + s.current.ego_to_global[:3, 3]
+
+    def world_centres(s):
+        return s.gt.centers @ s.current.ego_to_global[:3, :3].T + s.current.ego_to_global[:3, 3]
+
     assert np.allclose(world_centres(sample), world_centres(full), atol=1e-6)  # the same boxes in the world
     assert len(sample.current.cameras) == 6
     cfg = tiny(root, "nuscenes", "train.max_iters=1")

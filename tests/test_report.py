@@ -4,8 +4,14 @@ from pathlib import Path
 
 import pytest
 
-from smv2d.report.metrics import (ORACLE_WORDING, av2_summary_row, nuscenes_summary_row, print_metrics,
-                                  write_main_table_report, write_metrics)
+from smv2d.report.metrics import (
+    ORACLE_WORDING,
+    av2_summary_row,
+    nuscenes_summary_row,
+    print_metrics,
+    write_main_table_report,
+    write_metrics,
+)
 from smv2d.report.paper import TABLE_I, TABLE_III, TABLES
 
 TEX = Path(__file__).resolve().parents[1].parent / "shared" / "paper" / "stereomv2d.tex"

@@ -14,14 +14,23 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from smv2d.ablation.profiles import get_profile
-from smv2d.utils.io import check_writable
-from smv2d.ablation.runner import (AblationError, all_runs, dry_run_lines, plan, read_result, recorded_wall_times, run,
-                                   time_fps_alone, write_row_configs)
+from smv2d.ablation.runner import (
+    AblationError,
+    all_runs,
+    dry_run_lines,
+    plan,
+    read_result,
+    recorded_wall_times,
+    run,
+    time_fps_alone,
+    write_row_configs,
+)
 from smv2d.ablation.spec import ProbeSpec, ablations_dir, load_specs
 from smv2d.engine.checkpoint import git_commit
 from smv2d.report.ablation import seed_noise, table_frame, update_index, verdicts, write_report
-from smv2d.report.probe import probe_frame, write_probe_report
 from smv2d.report.metrics import _fmt
+from smv2d.report.probe import probe_frame, write_probe_report
+from smv2d.utils.io import check_writable
 
 
 def ablate(name: str, profile_name: str = "synthetic", overrides: list[str] | None = None,

@@ -25,7 +25,13 @@ from typing import Any
 import pandas as pd
 
 from smv2d.ablation.runner import (
-    AblationError, PlannedRow, config_diff, config_key, read_result, run, write_row_configs,
+    AblationError,
+    PlannedRow,
+    config_diff,
+    config_key,
+    read_result,
+    run,
+    write_row_configs,
 )
 from smv2d.ablation.spec import SpecRow
 from smv2d.config import apply_overrides, get_preset
@@ -35,6 +41,7 @@ from smv2d.engine.checkpoint import git_commit
 from smv2d.errors import ConfigError
 from smv2d.report.metrics import ORACLE_WORDING, _fmt, _markdown
 from smv2d.utils.io import atomic_path, atomic_write_text, check_writable
+
 
 def _text(v: Any) -> str:
     return str(v).lower() if isinstance(v, bool) else str(v)

@@ -38,7 +38,6 @@ from smv2d.errors import SMV2DError
 from smv2d.utils.io import atomic_write_text
 from smv2d.utils.signals import sigterm_as_interrupt
 
-
 KNOWN_TRAIN_SAMPLES = {("nuscenes", "v1.0-trainval", "train"): 28130, ("nuscenes", "v1.0-mini", "mini_train"): 323}
 """Keyframes of the official training splits (nuScenes devkit), to count the iterations of epoch-based rows."""
 

@@ -20,10 +20,11 @@ row (ours) makes its seeds, not the base row's, measure the table's seed noise (
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
+
+import tomllib
 
 from smv2d.config import apply_overrides, get_preset
 from smv2d.errors import ConfigError

@@ -234,10 +234,10 @@ def bench(cfg: ExperimentConfig, device: str = "cpu", iters: int = 20, warmup: i
             infer = float("nan")
             if i == 0:  # the variants' inference differs by the 3D stage's few MiB; the training step is what counts
                 with torch.no_grad():
-                    infer = peak_allocated_mb(lambda: m(b1, memories[v.name]), dev)
+                    infer = peak_allocated_mb(lambda: m(b1, memories[v.name]), dev)  # noqa: B023 (called here)
             m.train()
 
-            def step():  # from a zero-grad state: the gradient buffers are part of the peak
+            def step(m=m, v=v):  # from a zero-grad state: the gradient buffers are part of the peak
                 out = m(b1, memories[v.name])
                 out["losses"]["loss"].backward()
 
@@ -358,7 +358,7 @@ def cost_volume_sweep(model, batch, cfg: ExperimentConfig, dev: torch.device, it
             dense = DensePlaneSweep(bins).to(dev).eval()
             cur = torch.randn(N, C, h, w, generator=g).to(dev)
             prv = torch.randn(N, C, h, w, generator=g).to(dev)
-            per_view = lambda: [dense(cur[v:v + 1], prv[v:v + 1], Kf[v:v + 1], c2e[v:v + 1], E) for v in range(N)]  # noqa: E731
+            per_view = lambda: [dense(cur[v:v + 1], prv[v:v + 1], Kf[v:v + 1], c2e[v:v + 1], E) for v in range(N)]  # noqa: E731, B023 (called here)
             with torch.no_grad():
                 mem = peak_allocated_mb(per_view, dev)  # also the warm-up
                 t = time_call(per_view, dev, iters, 0)

@@ -4,14 +4,13 @@ and writers agree)."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pandas as pd
 from rich.progress import track
 
 from smv2d.data.base import SceneDataset
 from smv2d.data.sample import Detections, Frame
+
 
 def read_split(ds: SceneDataset, progress: bool = True) -> tuple[pd.DataFrame, list[tuple[Frame, Detections]]]:
     """Per-class counts (boxes, observed boxes, 2D boxes; the dataset's class set) and the GT as perfect detections."""

@@ -8,7 +8,6 @@ from smv2d.config.schema import DataConfig
 from smv2d.data.base import SceneDataset
 from smv2d.errors import ConfigError, DataError
 
-
 SYNTHETIC = {"synth": "nuscenes", "synth-av2": "av2"}
 """The embedded synthetic world's dataset names and their on-disk formats."""
 

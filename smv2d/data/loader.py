@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import collections
 import hashlib
-
 from dataclasses import dataclass
 from typing import Any, Iterator, Sequence
 

@@ -15,8 +15,8 @@ from smv2d.data.base import DEFAULT_RANGE, SceneDataset
 from smv2d.data.classes import CLASS_INDEX, CLASS_NAMES, attribute_for
 from smv2d.data.sample import CameraView, Detections, Frame, GroundTruth
 from smv2d.errors import DataError
-from smv2d.utils.once import warn_once
 from smv2d.geometry import invert_se3, matrix_to_quat_wxyz, rot_z, se3_from_quat, yaw_of
+from smv2d.utils.once import warn_once
 
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
           "scene", "sample", "sample_data", "sample_annotation", "map")

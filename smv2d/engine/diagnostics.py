@@ -277,7 +277,7 @@ def _scalars(summary: dict[str, Any]) -> dict[str, Any]:
 
 def markdown(summary: dict[str, Any]) -> list[str]:
     """The diagnostics section of metrics.md."""
-    from smv2d.report.metrics import _markdown, _frame
+    from smv2d.report.metrics import _frame, _markdown
 
     lines = ["## Temporal-stereo diagnostics", "",
              "RoIs overlapping a GT box (IoU >= 0.5, same view); identities from the GT track ids. Depths are "

@@ -20,16 +20,16 @@ from rich.progress import track
 
 from smv2d.config import ExperimentConfig, apply_overrides, from_dict, to_dict
 from smv2d.config.schema import DataConfig
+from smv2d.data.classes import CLASS_NAMES
 from smv2d.data.factory import build_dataset, check_same_classes, resolve_dataroot
 from smv2d.data.loader import SceneOrderedSampler, TorchDataset, collate
 from smv2d.engine import diagnostics
 from smv2d.engine.checkpoint import git_commit, load_checkpoint
-from smv2d.data.classes import CLASS_NAMES
 from smv2d.errors import CheckpointError, ConfigError, DataError
-from smv2d.model.queries import query_strategy
 from smv2d.model.build import build_model
-from smv2d.utils.tensors import to_device
+from smv2d.model.queries import query_strategy
 from smv2d.utils.io import atomic_write_text
+from smv2d.utils.tensors import to_device
 
 
 def load_model(checkpoint: str | Path, requested: ExperimentConfig | None = None, device: str = "cpu",

@@ -27,16 +27,23 @@ from smv2d.config import ExperimentConfig, dump, to_dict
 from smv2d.data.factory import build_dataset
 from smv2d.data.loader import TorchDataset, collate, make_sampler
 from smv2d.engine.checkpoint import (
-    git_commit, link_checkpoint, load_checkpoint, memory_from_state, memory_to_state, prune_checkpoints,
-    remove_stale_temps, rng_state,
-    save_checkpoint, set_rng_state,
+    git_commit,
+    link_checkpoint,
+    load_checkpoint,
+    memory_from_state,
+    memory_to_state,
+    prune_checkpoints,
+    remove_stale_temps,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
 )
-from smv2d.utils.memory import peak_memory_mb
 from smv2d.engine.dist import DistInfo, all_reduce_mean, barrier, init_distributed, shutdown
 from smv2d.errors import CheckpointError, ConfigError, SMV2DError
 from smv2d.model.build import build_model
 from smv2d.model.memory import FrameMemory
 from smv2d.utils.io import atomic_write_text
+from smv2d.utils.memory import peak_memory_mb
 from smv2d.utils.signals import stop_requests
 from smv2d.utils.tensors import to_device
 

@@ -17,7 +17,6 @@ from torchvision.ops import box_iou
 from smv2d.data.loader import NO_IDENTITY, identity_hash  # noqa: F401  (re-exported: the model's identities)
 
 
-
 def roi_identities(boxes: torch.Tensor, views: torch.Tensor, gt_boxes2d: list[torch.Tensor],
                    gt_index2d: list[torch.Tensor], instances: torch.Tensor,
                    iou_thr: float = 0.5) -> tuple[torch.Tensor, torch.Tensor]:

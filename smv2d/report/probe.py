@@ -10,8 +10,16 @@ from typing import TYPE_CHECKING, Any, Mapping
 
 import pandas as pd
 
-from smv2d.report.ablation import (PERCENT, VERDICT_NOISE_FACTOR, description_lines, measured_value, provenance_lines,
-                                   save_figure, seed_noise, timing_lines)
+from smv2d.report.ablation import (
+    PERCENT,
+    VERDICT_NOISE_FACTOR,
+    description_lines,
+    measured_value,
+    provenance_lines,
+    save_figure,
+    seed_noise,
+    timing_lines,
+)
 from smv2d.report.metrics import _markdown
 from smv2d.utils.io import atomic_write_text
 

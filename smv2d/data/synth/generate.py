@@ -8,7 +8,6 @@ import dataclasses
 import json
 import os
 import shutil
-import time
 from pathlib import Path
 from typing import Protocol
 
@@ -88,7 +87,6 @@ def generate(fmt: str, out: str | Path, cfg: WorldConfig, overwrite: bool = Fals
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
-    start = time.perf_counter()
     try:
         writer = make_writer(fmt, tmp, cfg)
         splits = scene_splits(cfg)
