@@ -358,7 +358,8 @@ def cost_volume_sweep(model, batch, cfg: ExperimentConfig, dev: torch.device, it
             dense = DensePlaneSweep(bins).to(dev).eval()
             cur = torch.randn(N, C, h, w, generator=g).to(dev)
             prv = torch.randn(N, C, h, w, generator=g).to(dev)
-            per_view = lambda: [dense(cur[v:v + 1], prv[v:v + 1], Kf[v:v + 1], c2e[v:v + 1], E) for v in range(N)]  # noqa: E731, B023 (called here)
+            def per_view(dense=dense, cur=cur, prv=prv, Kf=Kf):
+                return [dense(cur[v:v + 1], prv[v:v + 1], Kf[v:v + 1], c2e[v:v + 1], E) for v in range(N)]
             with torch.no_grad():
                 mem = peak_allocated_mb(per_view, dev)  # also the warm-up
                 t = time_call(per_view, dev, iters, 0)
