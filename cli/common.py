@@ -16,7 +16,10 @@ console = Console()
 err_console = Console(stderr=True, soft_wrap=True)
 
 SetOption = typer.Option(
-    None, "--set", "-s", metavar="SECTION.FIELD=VALUE",
+    None,
+    "--set",
+    "-s",
+    metavar="SECTION.FIELD=VALUE",
     help="Override one config field, e.g. --set model.fusion=avg (repeatable; applied in order).",
 )
 
@@ -30,13 +33,20 @@ def not_built(command: str, issue: int, what: str) -> None:
     raise NotBuiltError(f"`smv2d {command}` is not built yet: {what} arrives with issue #{issue}")
 
 
-DatasetOption = typer.Option(None, "--dataset", help="synth / synth-av2 (the embedded world in nuScenes / AV2 format), or nuscenes / av2 with --dataroot (sets data.dataset).")
+DatasetOption = typer.Option(
+    None,
+    "--dataset",
+    help="synth / synth-av2 (the embedded world in nuScenes / AV2 format), or nuscenes / av2 with --dataroot (sets data.dataset).",
+)
 DatarootOption = typer.Option(None, "--dataroot", help="Dataset root folder (sets data.dataroot).")
 VersionOption = typer.Option(None, "--version", help="nuScenes version folder, e.g. v1.0-trainval (sets data.version).")
 
 
-SPLITS_OF = {"v1.0-trainval": ("train", "val"), "v1.0-mini": ("mini_train", "mini_val"),
-             "v1.0-synth": ("synth_train", "synth_val")}
+SPLITS_OF = {
+    "v1.0-trainval": ("train", "val"),
+    "v1.0-mini": ("mini_train", "mini_val"),
+    "v1.0-synth": ("synth_train", "synth_val"),
+}
 """The train / val splits the shortcuts select with a nuScenes version (AV2: the folders train / val)."""
 
 
@@ -55,9 +65,15 @@ def _data_overrides(dataset: Optional[str], dataroot: Optional[Path], version: O
         out.append(f"data.dataroot={dataroot}")
     if version:
         out.append(f"data.version={version}")
-    splits = (("train", "val") if dataset in ("av2", "synth-av2") else
-              SPLITS_OF["v1.0-synth"] if dataset == "synth" else
-              SPLITS_OF.get(version or "") if dataset in (None, "nuscenes") else None)
+    splits = (
+        ("train", "val")
+        if dataset in ("av2", "synth-av2")
+        else SPLITS_OF["v1.0-synth"]
+        if dataset == "synth"
+        else SPLITS_OF.get(version or "")
+        if dataset in (None, "nuscenes")
+        else None
+    )
     if splits:
         out += [f"data.train_split={splits[0]}", f"data.val_split={splits[1]}"]
     return out

@@ -20,8 +20,10 @@ from smv2d.cli.common import (
 )
 from smv2d.errors import ConfigError
 
-app = typer.Typer(help="Generate the synthetic world (nuScenes / AV2 format) and locate the embedded default.",
-                  no_args_is_help=True)
+app = typer.Typer(
+    help="Generate the synthetic world (nuScenes / AV2 format) and locate the embedded default.", no_args_is_help=True
+)
+
 
 def parse_size(text: str) -> tuple[int, int]:
     try:
@@ -38,7 +40,9 @@ def synth(
     scenes: int = typer.Option(10, help="Number of scenes."),
     frames: int = typer.Option(20, help="Annotated frames per scene (2 Hz nuScenes keyframes; 10 Hz AV2 sweeps)."),
     seed: int = typer.Option(0, help="Random seed; the same seed gives byte-identical output."),
-    image_size: str = typer.Option("800x450", help="Rendered camera image size WIDTHxHEIGHT (1600x900 is nuScenes' own)."),
+    image_size: str = typer.Option(
+        "800x450", help="Rendered camera image size WIDTHxHEIGHT (1600x900 is nuScenes' own)."
+    ),
     objects: int = typer.Option(40, help="Annotated objects per scene (the first ten: one of each class)."),
     ego_speed: float = typer.Option(8.0, help="Mean ego speed in m/s (the temporal-stereo baseline)."),
     ego_speed_spread: float = typer.Option(0.5, help="Relative spread of the per-scene ego speed."),
@@ -47,8 +51,11 @@ def synth(
     ground_grade: float = typer.Option(0.03, help="Largest ground slope (objects at varying heights)."),
     new_object_rate: float = typer.Option(0.15, help="Fraction of objects appearing mid-scene."),
     occluders: int = typer.Option(8, help="Static unannotated occluders per scene."),
-    orientation_cues: str = typer.Option("faces", help="What shows the heading: faces (marked front / back faces) or "
-                                         "two-tone (also the front half lighter, the back half darker; ours)."),
+    orientation_cues: str = typer.Option(
+        "faces",
+        help="What shows the heading: faces (marked front / back faces) or "
+        "two-tone (also the front half lighter, the back half darker; ours).",
+    ),
     val_fraction: float = typer.Option(0.25, help="Fraction of scenes in the validation split."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing folder (atomically)."),
 ) -> None:
@@ -56,17 +63,29 @@ def synth(
     from smv2d.data.synth.generate import generate
     from smv2d.data.synth.world import WorldConfig
 
-    cfg = WorldConfig(scenes=scenes, frames=frames, seed=seed, image_size=parse_size(image_size),
-                      objects_per_scene=objects, ego_speed=ego_speed, ego_speed_spread=ego_speed_spread,
-                      moving_fraction=moving_fraction, size_spread=size_spread, ground_grade=ground_grade,
-                      new_object_rate=new_object_rate, occluders_per_scene=occluders, val_fraction=val_fraction,
-                      orientation_cues=orientation_cues)
+    cfg = WorldConfig(
+        scenes=scenes,
+        frames=frames,
+        seed=seed,
+        image_size=parse_size(image_size),
+        objects_per_scene=objects,
+        ego_speed=ego_speed,
+        ego_speed_spread=ego_speed_spread,
+        moving_fraction=moving_fraction,
+        size_spread=size_spread,
+        ground_grade=ground_grade,
+        new_object_rate=new_object_rate,
+        occluders_per_scene=occluders,
+        val_fraction=val_fraction,
+        orientation_cues=orientation_cues,
+    )
     start = time.perf_counter()
     generate(fmt, out, cfg, overwrite=overwrite)
     seconds = time.perf_counter() - start
     n = scenes * frames
-    console.print(f"wrote {fmt} world to {out}: {scenes} scenes, {n} frames in {seconds:.1f} s "
-                  f"({n / seconds:.2f} frames/s)")
+    console.print(
+        f"wrote {fmt} world to {out}: {scenes} scenes, {n} frames in {seconds:.1f} s ({n / seconds:.2f} frames/s)"
+    )
 
 
 @app.command("default")
@@ -101,7 +120,9 @@ def check(
     split = split or cfg.data.val_split
     # every box the evaluator scores counts, whatever the model's reference-point range
     reach = 60.0 if fmt == "nuscenes" else cfg.eval.av2_max_range + 10.0
-    ds = build_dataset(dataclasses.replace(cfg.data, point_cloud_range=(-reach, -reach, -10.0, reach, reach, 10.0)), split)
+    ds = build_dataset(
+        dataclasses.replace(cfg.data, point_cloud_range=(-reach, -reach, -10.0, reach, reach, 10.0)), split
+    )
     console.print(f"[bold]{fmt}[/] {root} {version} split {split}: {len(ds.scenes)} scenes, {len(ds)} samples")
     counts, items = read_split(ds)
     table = Table(title="ground truth per class")
@@ -114,15 +135,21 @@ def check(
     if bad:
         for path, what in bad:
             console.print(f"[red]{path}[/]: {what}", highlight=False)
-        raise DataError(f"{len(bad)} of the split's images cannot be used (listed above); first: {bad[0][0]}: {bad[0][1]}")
+        raise DataError(
+            f"{len(bad)} of the split's images cannot be used (listed above); first: {bad[0][0]}: {bad[0][1]}"
+        )
     n = sum(len(frame.cameras) for frame, _ in items)
     if rescaled:
-        console.print(f"{len(rescaled)} of {n} camera images are uniformly rescaled copies of their recorded size "
-                      f"(e.g. {rescaled[0]}): read as such, with the recorded intrinsics")
+        console.print(
+            f"{len(rescaled)} of {n} camera images are uniformly rescaled copies of their recorded size "
+            f"(e.g. {rescaled[0]}): read as such, with the recorded intrinsics"
+        )
     else:
         console.print(f"all {n} camera images decode at their recorded sizes")
     (out / split).mkdir(parents=True, exist_ok=True)
     metrics = official_scores(fmt, ds, items, out / split)[1]
-    console.print("official evaluator on the ground truth itself: "
-                  + ", ".join(f"{k} {v:.4f}" for k, v in metrics.items() if isinstance(v, float) and "/" not in k))
+    console.print(
+        "official evaluator on the ground truth itself: "
+        + ", ".join(f"{k} {v:.4f}" for k, v in metrics.items() if isinstance(v, float) and "/" not in k)
+    )
     console.print(f"evaluator output in {out / split}")

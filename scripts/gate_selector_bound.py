@@ -29,17 +29,25 @@ from smv2d.engine.checkpoint import git_commit
 from smv2d.report.script_report import load_diagnostics, write_script_report
 
 GATE = ["moving_prob", "disagreement", "window_log_width", "dummy_mass"]
-INPUT_SETS = {"gate": GATE, "+ camera": GATE + ["camera"], "+ range": GATE + ["log_range"],
-              "+ parallax": GATE + ["log_parallax"], "context": GATE + ["camera", "log_range", "log_parallax"]}
+INPUT_SETS = {
+    "gate": GATE,
+    "+ camera": GATE + ["camera"],
+    "+ range": GATE + ["log_range"],
+    "+ parallax": GATE + ["log_parallax"],
+    "context": GATE + ["camera", "log_range", "log_parallax"],
+}
 
 
 def load(run: Path, split: str) -> pd.DataFrame:
     df = load_diagnostics(run, split)
-    missing = [c for c in ("depth_stereo", "depth_fused", "window_lo", "dummy_mass", "moving_prob", "parallax")
-               if c not in df]
+    missing = [
+        c for c in ("depth_stereo", "depth_fused", "window_lo", "dummy_mass", "moving_prob", "parallax") if c not in df
+    ]
     if missing:
-        raise SystemExit(f"{run / f'eval_{split}' / 'diagnostics.csv'}: no column {', '.join(missing)} (a mixed-query run with the moving head, evaluated "
-                         "at a commit whose diagnostics carry the sweep's parallax, is needed)")
+        raise SystemExit(
+            f"{run / f'eval_{split}' / 'diagnostics.csv'}: no column {', '.join(missing)} (a mixed-query run with the moving head, evaluated "
+            "at a commit whose diagnostics carry the sweep's parallax, is needed)"
+        )
     return df
 
 
@@ -57,8 +65,10 @@ def selector_errors(e: pd.DataFrame, inputs: list[str], seed: int = 0) -> np.nda
     """|c d_stereo + (1 - c) d_mono - GT| per RoI, c from a selector fit on the other parity of samples."""
     from sklearn.ensemble import HistGradientBoostingClassifier
 
-    x, y = e[inputs].fillna(0.0).to_numpy(float), (
-        (e["depth_stereo"] - e["gt_depth"]).abs() < (e["depth_mono"] - e["gt_depth"]).abs()).to_numpy()
+    x, y = (
+        e[inputs].fillna(0.0).to_numpy(float),
+        ((e["depth_stereo"] - e["gt_depth"]).abs() < (e["depth_mono"] - e["gt_depth"]).abs()).to_numpy(),
+    )
     even = (e["sample"] % 2 == 0).to_numpy()
     c = np.zeros(len(e))
     for train, test in [(even, ~even), (~even, even)]:
@@ -77,13 +87,23 @@ def table(runs: dict[str, pd.DataFrame]) -> pd.DataFrame:
         e = features(df)
         history = e["history"].fillna(False).to_numpy(bool)
         own = (e["depth_fused"] - e["gt_depth"]).abs().to_numpy()
-        rows = [("the run's own fused reference", own), ("mono prior", (e["depth_mono"] - e["gt_depth"]).abs().to_numpy()),
-                ("stereo depth", (e["depth_stereo"] - e["gt_depth"]).abs().to_numpy()),
-                *[(f"selector: {k}", selector_errors(e, v)) for k, v in INPUT_SETS.items()]]
+        rows = [
+            ("the run's own fused reference", own),
+            ("mono prior", (e["depth_mono"] - e["gt_depth"]).abs().to_numpy()),
+            ("stereo depth", (e["depth_stereo"] - e["gt_depth"]).abs().to_numpy()),
+            *[(f"selector: {k}", selector_errors(e, v)) for k, v in INPUT_SETS.items()],
+        ]
         for label, err in rows:
-            records.append({"run": name, "fusion": label, "RoIs": len(e), "median all": np.median(err),
-                            "median history": np.median(err[history]) if history.any() else np.nan,
-                            "median no history": np.median(err[~history]) if (~history).any() else np.nan})
+            records.append(
+                {
+                    "run": name,
+                    "fusion": label,
+                    "RoIs": len(e),
+                    "median all": np.median(err),
+                    "median history": np.median(err[history]) if history.any() else np.nan,
+                    "median no history": np.median(err[~history]) if (~history).any() else np.nan,
+                }
+            )
     per_run = pd.DataFrame(records)
     mean = per_run.groupby("fusion", sort=False)[["median all", "median history", "median no history"]].mean()
     mean = mean.reset_index().assign(run="mean over runs", RoIs=np.nan)
@@ -99,14 +119,19 @@ def main(argv: list[str] | None = None) -> None:
     dirs = [Path(d) for d in args.runs.split(",") if d.strip()]
     result = table({str(d): load(d, args.split) for d in dirs})
     text = write_script_report(
-        args.out, "What the gate could make of more inputs: an offline selector on the diagnostics (ours)",
+        args.out,
+        "What the gate could make of more inputs: an offline selector on the diagnostics (ours)",
         "Not a table of the paper. Median |camera depth - GT| (m) of the depth fused as eq. 16 does, over the RoIs "
         "matched to a GT box that have a memory (a sweep ran), on all of them and split by the run's own history "
         "flag (no history: the RoIs the moving head called moving and those without a valid prior, whose "
-        "reference is the mono prior). `selector: X`: c from a boosted-tree classifier of \"stereo closer than "
+        'reference is the mono prior). `selector: X`: c from a boosted-tree classifier of "stereo closer than '
         "mono\" on the inputs X, fit on the other half of the split's samples (see the script's docstring).",
-        f"Dataset: synth, split {args.split}; runs: {', '.join(map(str, dirs))}", result, "gate_selector_bound.py",
-        argv if argv is not None else sys.argv[1:], commit=git_commit())
+        f"Dataset: synth, split {args.split}; runs: {', '.join(map(str, dirs))}",
+        result,
+        "gate_selector_bound.py",
+        argv if argv is not None else sys.argv[1:],
+        commit=git_commit(),
+    )
     print(text)
 
 

@@ -46,7 +46,9 @@ def _type_checking_only(tree: ast.AST) -> set[int]:
     out = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
-            out |= {id(n) for child in node.body for n in ast.walk(child) if isinstance(n, (ast.Import, ast.ImportFrom))}
+            out |= {
+                id(n) for child in node.body for n in ast.walk(child) if isinstance(n, (ast.Import, ast.ImportFrom))
+            }
     return out
 
 
@@ -196,8 +198,12 @@ def describe(graph: dict[str, dict[str, str]], cycle: list[str]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--root", type=Path, default=Path(__file__).resolve().parents[1] / "smv2d",
-                        help="the package folder (default: this checkout's smv2d/)")
+    parser.add_argument(
+        "--root",
+        type=Path,
+        default=Path(__file__).resolve().parents[1] / "smv2d",
+        help="the package folder (default: this checkout's smv2d/)",
+    )
     parser.add_argument("--packages-only", action="store_true", help="only the cycles between sub-packages")
     args = parser.parse_args(argv)
     graph = build_graph(args.root, args.root.name)

@@ -6,6 +6,7 @@ prior's error). No model, no network: `simulate_scene` only.
 
     python scripts/moving_cue_ceiling.py
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -55,8 +56,10 @@ def main() -> None:
     rows = objects()
     splits = scene_splits(DEFAULT_WORLD)
     val = np.array([splits[int(k)] == "val" for k in rows[:, 0]])
-    print(f"default world, {int(val.sum())} validation object-frames within {RANGE_M:.0f} m, "
-          f"moving fraction {rows[val, 4].mean():.2f}")
+    print(
+        f"default world, {int(val.sum())} validation object-frames within {RANGE_M:.0f} m, "
+        f"moving fraction {rows[val, 4].mean():.2f}"
+    )
     for noise in (0.0, 0.5, 1.0, 2.0):
         print(f"lateral noise {noise} m: AUC {ceiling_auc(rows, val, noise):.3f}")
 

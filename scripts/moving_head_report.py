@@ -31,21 +31,33 @@ def row(label: str, folder: Path) -> dict:
 
     def ratio(subset: str) -> float | None:
         r = table.get(subset) or {}
-        return r["median stereo"] / r["median mono"] if r.get("median stereo") is not None and r.get("median mono") else None
+        return (
+            r["median stereo"] / r["median mono"]
+            if r.get("median stereo") is not None and r.get("median mono")
+            else None
+        )
 
-    out.update({
-        "correct-history RoIs": (table.get("correct history") or {}).get("RoIs"),
-        "stereo / mono, correct history": ratio("correct history"),
-        "static": ratio("correct history, static"),
-        "moving": ratio("correct history, moving"),
-        "static stereo (m)": (table.get("correct history, static") or {}).get("median stereo"),
-    })
+    out.update(
+        {
+            "correct-history RoIs": (table.get("correct history") or {}).get("RoIs"),
+            "stereo / mono, correct history": ratio("correct history"),
+            "static": ratio("correct history, static"),
+            "moving": ratio("correct history, moving"),
+            "static stereo (m)": (table.get("correct history, static") or {}).get("median stereo"),
+        }
+    )
     branch, head = diag.get("branch") or {}, diag.get("moving_head") or {}
-    out.update({"right matches with history": branch.get("correct_match_history_rate"),
-                "branch / mono, right matches": branch.get("branch_to_mono_correct_match"),
-                "head AUC": head.get("auc_moving"), "head recall": head.get("recall_moving"),
-                "head false-moving rate": head.get("false_moving_rate_static"),
-                "trained at": metrics.get("trained_at_commit"), "evaluated at": metrics.get("commit")})
+    out.update(
+        {
+            "right matches with history": branch.get("correct_match_history_rate"),
+            "branch / mono, right matches": branch.get("branch_to_mono_correct_match"),
+            "head AUC": head.get("auc_moving"),
+            "head recall": head.get("recall_moving"),
+            "head false-moving rate": head.get("false_moving_rate_static"),
+            "trained at": metrics.get("trained_at_commit"),
+            "evaluated at": metrics.get("commit"),
+        }
+    )
     return out
 
 
@@ -71,19 +83,27 @@ def main(argv: list[str] | None = None) -> None:
     shown = df.copy()
     for c in shown.columns:
         if shown[c].dtype.kind == "f":
-            shown[c] = shown[c].map(lambda v, c=c: "-" if pd.isna(v) else f"{v:.2f}" if c in ("mAP", "NDS") else f"{v:.3f}")
+            shown[c] = shown[c].map(
+                lambda v, c=c: "-" if pd.isna(v) else f"{v:.2f}" if c in ("mAP", "NDS") else f"{v:.3f}"
+            )
     command = "python scripts/moving_head_report.py " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
-    lines = [f"# {args.title}", "",
-             f"Dataset: the embedded synthetic world (nuScenes format), split synth_val (180 samples); profile: the "
-             f"`synth-cpu` schedule (1260 iterations), oracle 2D detector, CPU, seed 0 (one seed per row: the seed std "
-             f"of this preset's mAP is about 2 points, README). Report built at {git_commit()} on "
-             f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC by `{command}`.", "",
-             "Ratios are median depth errors (camera depth of the object centre) over the mono prior's on the same "
-             "RoIs. \"Correct history\": the object was among the previous RoIs, its top-1 match is right and the "
-             "branch gave it history (RoIs the moving head declines are left out). \"Branch, right matches\": every "
-             "RoI whose top-1 match is right, with the stereo depth where it has history and the mono prior where "
-             "the branch fell back (eq. 20). Issue 12's target: stereo / mono <= 0.7 on correct-history RoIs.", "",
-             _markdown(shown), ""]
+    lines = [
+        f"# {args.title}",
+        "",
+        f"Dataset: the embedded synthetic world (nuScenes format), split synth_val (180 samples); profile: the "
+        f"`synth-cpu` schedule (1260 iterations), oracle 2D detector, CPU, seed 0 (one seed per row: the seed std "
+        f"of this preset's mAP is about 2 points, README). Report built at {git_commit()} on "
+        f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC by `{command}`.",
+        "",
+        "Ratios are median depth errors (camera depth of the object centre) over the mono prior's on the same "
+        'RoIs. "Correct history": the object was among the previous RoIs, its top-1 match is right and the '
+        'branch gave it history (RoIs the moving head declines are left out). "Branch, right matches": every '
+        "RoI whose top-1 match is right, with the stereo depth where it has history and the mono prior where "
+        "the branch fell back (eq. 20). Issue 12's target: stereo / mono <= 0.7 on correct-history RoIs.",
+        "",
+        _markdown(shown),
+        "",
+    ]
     (args.report_dir / f"{args.out}.md").write_text("\n".join(lines))
     print(f"{args.report_dir / args.out}.md / .csv: {len(df)} rows")
 

@@ -60,17 +60,29 @@ def crops(cfg, split: str, size: int, min_px: float, max_frames: int | None, mod
             if len(boxes) == 0:
                 continue
             w, h = boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]
-            keep = (w >= min_px) & (h >= min_px) & torch.tensor(
-                [names[int(c)] not in SYMMETRIC for c in gt["labels"][index]], dtype=torch.bool)
+            keep = (
+                (w >= min_px)
+                & (h >= min_px)
+                & torch.tensor([names[int(c)] not in SYMMETRIC for c in gt["labels"][index]], dtype=torch.bool)
+            )
             if not keep.any():
                 continue
             b, g = boxes[keep], index[keep]
-            margin = 0.1 * torch.stack([b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]], 1).repeat(1, 2) * torch.tensor([-1, -1, 1, 1])
+            margin = (
+                0.1 * torch.stack([b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]], 1).repeat(1, 2) * torch.tensor([-1, -1, 1, 1])
+            )
             if model is None:
-                out["crop"].append(roi_align(images[cam:cam + 1], [b + margin], size, aligned=True))
+                out["crop"].append(roi_align(images[cam : cam + 1], [b + margin], size, aligned=True))
             else:  # the 3D stage's own RoI size and level (no margin: its RoIs are the boxes)
-                out["crop"].append(roi_align(level[cam:cam + 1], [b], model.roi_features.roi_size,
-                                             spatial_scale=level.shape[-1] / images.shape[-1], aligned=True))
+                out["crop"].append(
+                    roi_align(
+                        level[cam : cam + 1],
+                        [b],
+                        model.roi_features.roi_size,
+                        spatial_scale=level.shape[-1] / images.shape[-1],
+                        aligned=True,
+                    )
+                )
             ray = torch.atan2(gt["centers"][g, 1] - cam_xy[cam, 1], gt["centers"][g, 0] - cam_xy[cam, 0])
             out["alpha"].append(torch.remainder(gt["yaws"][g] - ray + math.pi, 2 * math.pi) - math.pi)
             out["label"].append(gt["labels"][g])
@@ -87,10 +99,19 @@ def small_cnn(in_channels: int = 3, pixels: bool = True):
     def block(i, o):
         return [nn.Conv2d(i, o, 3, padding=1, bias=False), nn.BatchNorm2d(o), nn.ReLU(inplace=True)]
 
-    trunk = ([*block(in_channels, 32), nn.MaxPool2d(2), *block(32, 64), nn.MaxPool2d(2), *block(64, 128)] if pixels
-             else [*block(in_channels, 128), *block(128, 128)])
-    return nn.Sequential(*trunk, nn.AdaptiveAvgPool2d(4), nn.Flatten(), nn.Linear(128 * 16, 128), nn.ReLU(inplace=True),
-                         nn.Linear(128, 2))
+    trunk = (
+        [*block(in_channels, 32), nn.MaxPool2d(2), *block(32, 64), nn.MaxPool2d(2), *block(64, 128)]
+        if pixels
+        else [*block(in_channels, 128), *block(128, 128)]
+    )
+    return nn.Sequential(
+        *trunk,
+        nn.AdaptiveAvgPool2d(4),
+        nn.Flatten(),
+        nn.Linear(128 * 16, 128),
+        nn.ReLU(inplace=True),
+        nn.Linear(128, 2),
+    )
 
 
 def train_probe(train: dict, epochs: int, seed: int):
@@ -132,33 +153,49 @@ def scores(alpha_hat, alpha) -> dict:
     side = alpha.sin().abs() > 0.5
 
     def accuracy(trig, mask):
-        return round(float((torch.sign(trig(alpha_hat[mask])) == torch.sign(trig(alpha[mask]))).float().mean()), 4) if mask.any() else float("nan")
+        return (
+            round(float((torch.sign(trig(alpha_hat[mask])) == torch.sign(trig(alpha[mask]))).float().mean()), 4)
+            if mask.any()
+            else float("nan")
+        )
 
     def base_rate(trig, mask):  # the accuracy of always answering the more frequent sign
         positive = (trig(alpha[mask]) > 0).float().mean()
         return round(float(max(positive, 1 - positive)), 4) if mask.any() else float("nan")
 
-    return {"crops": len(alpha), "median error (rad)": round(float(err.median()), 4),
-            "median error modulo pi (rad)": round(float(axis.median()), 4),
-            "front / back accuracy": accuracy(torch.cos, front_back),
-            "front / back base rate": base_rate(torch.cos, front_back),
-            "side direction accuracy": accuracy(torch.sin, side),
-            "side direction base rate": base_rate(torch.sin, side)}
+    return {
+        "crops": len(alpha),
+        "median error (rad)": round(float(err.median()), 4),
+        "median error modulo pi (rad)": round(float(axis.median()), 4),
+        "front / back accuracy": accuracy(torch.cos, front_back),
+        "front / back base rate": base_rate(torch.cos, front_back),
+        "side direction accuracy": accuracy(torch.sin, side),
+        "side direction base rate": base_rate(torch.sin, side),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--preset", default="synth-cpu")
-    parser.add_argument("--set", dest="overrides", action="append", default=[],
-                        help="config override (repeatable), e.g. data.image_size=704x256")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        help="config override (repeatable), e.g. data.image_size=704x256",
+    )
     parser.add_argument("--crop", type=int, default=32, help="crop side in pixels")
     parser.add_argument("--min-px", type=float, default=6.0, help="smallest box side kept, network-input pixels")
     parser.add_argument("--epochs", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-frames", type=int, default=None, help="frames per split (default: all)")
-    parser.add_argument("--features", type=Path, default=None,
-                        help="a checkpoint: probe its image stage's RoI features (the 3D stage's level and RoI size) "
-                             "instead of the pixels, on its own config's world and input size")
+    parser.add_argument(
+        "--features",
+        type=Path,
+        default=None,
+        help="a checkpoint: probe its image stage's RoI features (the 3D stage's level and RoI size) "
+        "instead of the pixels, on its own config's world and input size",
+    )
     parser.add_argument("--report-dir", type=Path, default=Path("reports"))
     args = parser.parse_args(argv)
     import pandas as pd
@@ -181,42 +218,81 @@ def main(argv: list[str] | None = None) -> int:
     train = crops(cfg, cfg.data.train_split, args.crop, args.min_px, args.max_frames, network)
     val = crops(cfg, cfg.data.val_split, args.crop, args.min_px, args.max_frames, network)
     model = train_probe(train, args.epochs, args.seed)
-    source = ("pixels" if network is None else
-              f"RoI features of {args.features} ({network.level}, {network.roi_features.roi_size}x{network.roi_features.roi_size}; "
-              f"{int(ckpt.get('iteration', 0))} iterations at {ckpt.get('commit', 'unknown')})")
-    setting = {"input": source, "image size": "x".join(map(str, cfg.data.image_size)),
-               "cues": cfg.data.world_orientation_cues,
-               "crop": args.crop if network is None else network.roi_features.roi_size, "min px": args.min_px,
-               "train crops": len(train["alpha"])}
+    source = (
+        "pixels"
+        if network is None
+        else f"RoI features of {args.features} ({network.level}, {network.roi_features.roi_size}x{network.roi_features.roi_size}; "
+        f"{int(ckpt.get('iteration', 0))} iterations at {ckpt.get('commit', 'unknown')})"
+    )
+    setting = {
+        "input": source,
+        "image size": "x".join(map(str, cfg.data.image_size)),
+        "cues": cfg.data.world_orientation_cues,
+        "crop": args.crop if network is None else network.roi_features.roi_size,
+        "min px": args.min_px,
+        "train crops": len(train["alpha"]),
+    }
     alpha_hat = predict(model, val)
-    rows = [{**setting, "split": split, "class": "all", **scores(predicted, data["alpha"])}
-            for split, data, predicted in (("train", train, predict(model, train)), ("val", val, alpha_hat))]
+    rows = [
+        {**setting, "split": split, "class": "all", **scores(predicted, data["alpha"])}
+        for split, data, predicted in (("train", train, predict(model, train)), ("val", val, alpha_hat))
+    ]
     for name in sorted(set(val["class"])):
         mask = torch.from_numpy(val["class"] == name)
         rows.append({**setting, "split": "val", "class": name, **scores(alpha_hat[mask], val["alpha"][mask])})
     frame = pd.DataFrame(rows)
-    tag = "_".join(f"{k.replace(' ', '')}{v}" for k, v in setting.items() if k in ("input", "crop", "image size", "cues"))
+    tag = "_".join(
+        f"{k.replace(' ', '')}{v}" for k, v in setting.items() if k in ("input", "crop", "image size", "cues")
+    )
     out = args.report_dir / "orientation_pixels.md"
     out.parent.mkdir(parents=True, exist_ok=True)
     csv = out.with_suffix(".csv")
     previous = pd.read_csv(csv) if csv.is_file() else pd.DataFrame()
     if len(previous):  # one report, a block per (input, crop, image size, cues): a rerun replaces its rows
-        same = ((previous["input"] == setting["input"]) & (previous["crop"] == setting["crop"])
-                & (previous["image size"].astype(str) == setting["image size"]) & (previous["cues"] == setting["cues"]))
+        same = (
+            (previous["input"] == setting["input"])
+            & (previous["crop"] == setting["crop"])
+            & (previous["image size"].astype(str) == setting["image size"])
+            & (previous["cues"] == setting["cues"])
+        )
         frame = pd.concat([previous[~same], frame], ignore_index=True)
     frame.to_csv(csv, index=False)
     command = "python scripts/orientation_pixel_probe.py " + " ".join(argv if argv is not None else sys.argv[1:])
     runs_log = out.with_name("orientation_pixels_runs.csv")
     runs = pd.read_csv(runs_log) if runs_log.is_file() else pd.DataFrame()
-    runs = pd.concat([runs[runs["setting"] != tag] if len(runs) else runs,
-                      pd.DataFrame([{"setting": tag, "dataset": f"{cfg.data.dataset} ({cfg.data.synth_world} world)",
-                                     "splits": f"fit on {cfg.data.train_split}, scored on {cfg.data.val_split}",
-                                     "commit": git_commit(), "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-                                     "command": command}])], ignore_index=True)
+    runs = pd.concat(
+        [
+            runs[runs["setting"] != tag] if len(runs) else runs,
+            pd.DataFrame(
+                [
+                    {
+                        "setting": tag,
+                        "dataset": f"{cfg.data.dataset} ({cfg.data.synth_world} world)",
+                        "splits": f"fit on {cfg.data.train_split}, scored on {cfg.data.val_split}",
+                        "commit": git_commit(),
+                        "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+                        "command": command,
+                    }
+                ]
+            ),
+        ],
+        ignore_index=True,
+    )
     runs.to_csv(runs_log, index=False)
-    lines = ["# Orientation: is the heading in the pixels? (ours, a probe on raw image crops)", "",
-             __doc__.split("\n\n", 1)[1].split("\n\n    python")[0].replace("\n", " "), "", "## Provenance", "",
-             _markdown(runs), "", "## Probe", "", _markdown(frame), ""]
+    lines = [
+        "# Orientation: is the heading in the pixels? (ours, a probe on raw image crops)",
+        "",
+        __doc__.split("\n\n", 1)[1].split("\n\n    python")[0].replace("\n", " "),
+        "",
+        "## Provenance",
+        "",
+        _markdown(runs),
+        "",
+        "## Probe",
+        "",
+        _markdown(frame),
+        "",
+    ]
     atomic_write_text(out, "\n".join(lines))
     print("\n".join(lines))
     return 0

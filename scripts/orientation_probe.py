@@ -40,12 +40,13 @@ def collect(model, cfg, split: str, max_frames: int | None):
 
     source = build_dataset(cfg.data, split, progress=False)
     dataset = TorchDataset(source, cfg.data.image_size, cfg.data.crop_bottom)
-    order = list(SceneOrderedSampler(source.scene_indices(), shuffle=False))[:max_frames or None]
+    order = list(SceneOrderedSampler(source.scene_indices(), shuffle=False))[: max_frames or None]
     names = class_names("nuscenes")
     captured = {}
     flip = (lambda out: None) if model.head.flip_branches is None else (lambda out: out.flip_logits[-1])
     hook = model.head.register_forward_hook(  # the heading as decoded (with model.heading_flip's classifier, flipped)
-        lambda m, inputs, out: captured.update(query=inputs[0][-1], boxes=apply_heading_flip(out.boxes[-1], flip(out))))
+        lambda m, inputs, out: captured.update(query=inputs[0][-1], boxes=apply_heading_flip(out.boxes[-1], flip(out)))
+    )
     rows = {"query": [], "roi": [], "roi_grid": [], "pred_yaw": [], "gt_yaw": []}
     torch.manual_seed(0)
     try:
@@ -53,8 +54,11 @@ def collect(model, cfg, split: str, max_frames: int | None):
             aux = out["aux"][0]
             gt_index = aux["gt_index"]
             keep = (gt_index >= 0).nonzero(as_tuple=True)[0]
-            keep = keep[torch.tensor([names[int(c)] not in SYMMETRIC for c in item["gt"]["labels"][gt_index[keep]]],
-                                     dtype=torch.bool)]
+            keep = keep[
+                torch.tensor(
+                    [names[int(c)] not in SYMMETRIC for c in item["gt"]["labels"][gt_index[keep]]], dtype=torch.bool
+                )
+            ]
             if len(keep) == 0:
                 continue
             g = gt_index[keep]
@@ -80,7 +84,10 @@ def fit_probe(x_train, y_train, x_val, weight_decay: float = 1e-3, steps: int = 
 
     def closure():
         opt.zero_grad()
-        loss = torch.nn.functional.binary_cross_entropy_with_logits(a @ w + bias, y_train.float()) + weight_decay * w.square().sum()
+        loss = (
+            torch.nn.functional.binary_cross_entropy_with_logits(a @ w + bias, y_train.float())
+            + weight_decay * w.square().sum()
+        )
         loss.backward()
         return loss
 
@@ -113,15 +120,22 @@ def probe_row(feature: str, subset: str, train: dict, val: dict) -> dict:
     y_va = error_va > math.pi / 2
     p_tr, p_va = fit_probe(train[feature].float(), y_tr, val[feature].float())
     flipped = torch.where(p_va > 0.5, val["pred_yaw"] + math.pi, val["pred_yaw"])
-    return {"RoIs": subset, "feature": feature, "dims": int(train[feature].shape[1]),
-            "train RoIs": len(y_tr), "val RoIs": len(y_va),
-            "backwards (val, base rate)": round(float(y_va.float().mean()), 4),
-            "majority accuracy (val)": round(float(max(y_va.float().mean(), 1 - y_va.float().mean())), 4),
-            "probe accuracy (train)": round(float(((p_tr > 0.5) == y_tr).float().mean()), 4),
-            "probe accuracy (val)": round(float(((p_va > 0.5) == y_va).float().mean()), 4),
-            "median heading error as predicted (val, rad)": round(float(error_va.median()), 4),
-            "mean heading error as predicted (val, rad)": round(float(error_va.mean()), 4),
-            "mean heading error with the probe's flips (val, rad)": round(float(heading_error(flipped, val["gt_yaw"]).mean()), 4)}
+    return {
+        "RoIs": subset,
+        "feature": feature,
+        "dims": int(train[feature].shape[1]),
+        "train RoIs": len(y_tr),
+        "val RoIs": len(y_va),
+        "backwards (val, base rate)": round(float(y_va.float().mean()), 4),
+        "majority accuracy (val)": round(float(max(y_va.float().mean(), 1 - y_va.float().mean())), 4),
+        "probe accuracy (train)": round(float(((p_tr > 0.5) == y_tr).float().mean()), 4),
+        "probe accuracy (val)": round(float(((p_va > 0.5) == y_va).float().mean()), 4),
+        "median heading error as predicted (val, rad)": round(float(error_va.median()), 4),
+        "mean heading error as predicted (val, rad)": round(float(error_va.mean()), 4),
+        "mean heading error with the probe's flips (val, rad)": round(
+            float(heading_error(flipped, val["gt_yaw"]).mean()), 4
+        ),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -144,28 +158,64 @@ def main(argv: list[str] | None = None) -> int:
         model.eval()
         train = collect(model, cfg, cfg.data.train_split, args.max_frames)
         val = collect(model, cfg, cfg.data.val_split, args.max_frames)
-        runs.append({"checkpoint": str(checkpoint), "trained at commit": ckpt.get("commit", "unknown"),
-                     "iterations": int(ckpt.get("iteration", 0)), "model.heading_flip": cfg.model.heading_flip,
-                     "seed": cfg.train.seed})
+        runs.append(
+            {
+                "checkpoint": str(checkpoint),
+                "trained at commit": ckpt.get("commit", "unknown"),
+                "iterations": int(ckpt.get("iteration", 0)),
+                "model.heading_flip": cfg.model.heading_flip,
+                "seed": cfg.train.seed,
+            }
+        )
         for subset in ("all", "axis within pi/4"):
-            tr, va = (torch.ones(len(d["gt_yaw"]), dtype=torch.bool) if subset == "all"
-                      else axis_error(d["pred_yaw"], d["gt_yaw"]) < math.pi / 4 for d in (train, val))
+            tr, va = (
+                torch.ones(len(d["gt_yaw"]), dtype=torch.bool)
+                if subset == "all"
+                else axis_error(d["pred_yaw"], d["gt_yaw"]) < math.pi / 4
+                for d in (train, val)
+            )
             for feature in ("query", "roi", "roi_grid"):
-                results.append({"checkpoint": checkpoint.parent.name,
-                                **probe_row(feature, subset, {k: v[tr] for k, v in train.items()},
-                                            {k: v[va] for k, v in val.items()})})
+                results.append(
+                    {
+                        "checkpoint": checkpoint.parent.name,
+                        **probe_row(
+                            feature, subset, {k: v[tr] for k, v in train.items()}, {k: v[va] for k, v in val.items()}
+                        ),
+                    }
+                )
     frame = pd.DataFrame(results)
     out = args.report_dir / "orientation_probe.md"
     out.parent.mkdir(parents=True, exist_ok=True)
     frame.to_csv(out.with_suffix(".csv"), index=False)
-    lines = ["# Orientation: does the network see which way an object faces? (ours, a linear probe)", "",
-             __doc__.split("\n\n", 1)[1].split("\n\n    python")[0].replace("\n", " "), "", "## Provenance", "",
-             _markdown(pd.DataFrame({"field": ["dataset", "splits", "commit", "date", "command"],
-                                     "value": [f"{cfg.data.dataset} ({cfg.data.synth_world} world)",
-                                               f"fit on {cfg.data.train_split}, scored on {cfg.data.val_split}",
-                                               git_commit(), datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-                                               "python scripts/orientation_probe.py " + " ".join(argv or sys.argv[1:])]})),
-             "", _markdown(pd.DataFrame(runs)), "", "## Probe", "", _markdown(frame), ""]
+    lines = [
+        "# Orientation: does the network see which way an object faces? (ours, a linear probe)",
+        "",
+        __doc__.split("\n\n", 1)[1].split("\n\n    python")[0].replace("\n", " "),
+        "",
+        "## Provenance",
+        "",
+        _markdown(
+            pd.DataFrame(
+                {
+                    "field": ["dataset", "splits", "commit", "date", "command"],
+                    "value": [
+                        f"{cfg.data.dataset} ({cfg.data.synth_world} world)",
+                        f"fit on {cfg.data.train_split}, scored on {cfg.data.val_split}",
+                        git_commit(),
+                        datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+                        "python scripts/orientation_probe.py " + " ".join(argv or sys.argv[1:]),
+                    ],
+                }
+            )
+        ),
+        "",
+        _markdown(pd.DataFrame(runs)),
+        "",
+        "## Probe",
+        "",
+        _markdown(frame),
+        "",
+    ]
     atomic_write_text(out, "\n".join(lines))
     print("\n".join(lines))
     return 0

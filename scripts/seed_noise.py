@@ -38,15 +38,19 @@ def rows_from_csv(label: str, path: Path) -> list[dict]:
     import pandas as pd
 
     if not path.is_file():
-        raise SystemExit(f"--from-csv {label}={path}: no such file (a seed_noise report's csv, e.g. reports/seed_noise.csv)")
+        raise SystemExit(
+            f"--from-csv {label}={path}: no such file (a seed_noise report's csv, e.g. reports/seed_noise.csv)"
+        )
     earlier = pd.read_csv(path)
     missing = {"group", "run", "seed", "mAP", "NDS"} - set(earlier.columns)
     if missing:
         raise SystemExit(f"--from-csv {label}={path}: not a seed_noise csv (no column {', '.join(sorted(missing))})")
     picked = earlier[earlier["group"] == label]
     if picked.empty:
-        raise SystemExit(f"--from-csv {label}={path}: no rows of group {label!r} (it has "
-                         f"{', '.join(map(str, earlier['group'].unique()))})")
+        raise SystemExit(
+            f"--from-csv {label}={path}: no rows of group {label!r} (it has "
+            f"{', '.join(map(str, earlier['group'].unique()))})"
+        )
     return [{**row, "run": f"{row['run']} (from {path})"} for row in picked.to_dict("records")]
 
 
@@ -64,8 +68,15 @@ def plot_pairs(summary, compares: list[list[str]], path: Path, title: str) -> No
     for side, colour in ((0, "tab:blue"), (1, "tab:orange")):
         means = [100 * by.loc[pair[side], "mean mAP"] for pair in compares]
         stds = [100 * (by.loc[pair[side], "seed std mAP"] or 0.0) for pair in compares]
-        ax.errorbar([i + (side - 0.5) * 0.1 for i in range(len(compares))], means, yerr=stds, fmt="o", capsize=4,
-                    color=colour, label="B (second)" if side else "A (first of each pair)")
+        ax.errorbar(
+            [i + (side - 0.5) * 0.1 for i in range(len(compares))],
+            means,
+            yerr=stds,
+            fmt="o",
+            capsize=4,
+            color=colour,
+            label="B (second)" if side else "A (first of each pair)",
+        )
     ax.set_xticks(range(len(compares)), [f"{a}\nvs {b}" for a, b in compares], fontsize=8)
     ax.set_ylabel("mAP (%), mean +- seed std")
     ax.legend(fontsize=8)
@@ -77,19 +88,32 @@ def plot_pairs(summary, compares: list[list[str]], path: Path, title: str) -> No
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--runs", action="append", required=True, help="LABEL=DIR,DIR,... (repeatable)")
-    parser.add_argument("--from-csv", action="append", default=[],
-                        help="LABEL=CSV (repeatable): group LABEL's rows of an earlier seed_noise report's csv, "
-                             "with the commits and numbers measured there")
-    parser.add_argument("--rounds", type=int, default=50,
-                        help="random halves per run (0: no split noise, the full-split scores from metrics.csv)")
-    parser.add_argument("--eval-dir", default=None,
-                        help="the folder of each run holding smv2d eval's files (default eval_<val split>)")
+    parser.add_argument(
+        "--from-csv",
+        action="append",
+        default=[],
+        help="LABEL=CSV (repeatable): group LABEL's rows of an earlier seed_noise report's csv, "
+        "with the commits and numbers measured there",
+    )
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=50,
+        help="random halves per run (0: no split noise, the full-split scores from metrics.csv)",
+    )
+    parser.add_argument(
+        "--eval-dir", default=None, help="the folder of each run holding smv2d eval's files (default eval_<val split>)"
+    )
     parser.add_argument("--out", default="seed_noise", help="report name under --report-dir (NAME.md / NAME.csv)")
     parser.add_argument("--title", default="Seed noise against the validation split's noise (ours)")
-    parser.add_argument("--compare", action="append", default=[],
-                        help="A,B (repeatable): group A's mean mAP against B's, with the two noise criteria (issue 12: "
-                             "above by >= 2x the larger seed std; issue 13: A's seed std <= a third of the gap); "
-                             "with several, also a plot of the pairs (figures/NAME.png)")
+    parser.add_argument(
+        "--compare",
+        action="append",
+        default=[],
+        help="A,B (repeatable): group A's mean mAP against B's, with the two noise criteria (issue 12: "
+        "above by >= 2x the larger seed std; issue 13: A's seed std <= a third of the gap); "
+        "with several, also a plot of the pairs (figures/NAME.png)",
+    )
     parser.add_argument("--report-dir", type=Path, default=Path("reports"))
     args = parser.parse_args(argv)
     groups = parse_groups(args.runs)
@@ -135,36 +159,71 @@ def main(argv: list[str] | None = None) -> int:
             if args.rounds:
                 noise = split_half_noise(results, source.nusc, source.split, rounds=args.rounds)
             else:
-                noise = {"samples": int(scored["samples"]), "rounds": 0, "mAP": float(scored["mAP"]),
-                         "NDS": float(scored["NDS"]), "split std mAP": float("nan"), "split std NDS": float("nan")}
+                noise = {
+                    "samples": int(scored["samples"]),
+                    "rounds": 0,
+                    "mAP": float(scored["mAP"]),
+                    "NDS": float(scored["NDS"]),
+                    "split std mAP": float("nan"),
+                    "split std NDS": float("nan"),
+                }
             diag = json.loads((results.parent / "metrics_summary.json").read_text()).get("diagnostics", {})
-            ratios = stereo_mono_ratios(diag, {"all": "correct history", "static": "correct history, static",
-                                               "moving": "correct history, moving"})
-            rows.append({"group": label, "run": str(d), "seed": cfg.train.seed, "iterations": int(ckpt.get("iteration", 0)),
-                         "trained_at_commit": ckpt.get("commit", "unknown"),
-                         "image stage": (f"frozen, from {cfg.model.pretrained}" if cfg.model.freeze_image_stage
-                                         else "trained" + (f", from {cfg.model.pretrained}" if cfg.model.pretrained else "")),
-                         **noise,
-                         "matching top-1": diag.get("matching_top1_accuracy"), **ratios,
-                         **{k: v for k, v in scored.items() if k.startswith("AP/")}})
+            ratios = stereo_mono_ratios(
+                diag,
+                {"all": "correct history", "static": "correct history, static", "moving": "correct history, moving"},
+            )
+            rows.append(
+                {
+                    "group": label,
+                    "run": str(d),
+                    "seed": cfg.train.seed,
+                    "iterations": int(ckpt.get("iteration", 0)),
+                    "trained_at_commit": ckpt.get("commit", "unknown"),
+                    "image stage": (
+                        f"frozen, from {cfg.model.pretrained}"
+                        if cfg.model.freeze_image_stage
+                        else "trained" + (f", from {cfg.model.pretrained}" if cfg.model.pretrained else "")
+                    ),
+                    **noise,
+                    "matching top-1": diag.get("matching_top1_accuracy"),
+                    **ratios,
+                    **{k: v for k, v in scored.items() if k.startswith("AP/")},
+                }
+            )
     for label, path in previous.items():
         rows += rows_from_csv(label, path)
     frame = pd.DataFrame(rows)
     ap_columns = [c for c in frame.columns if c.startswith("AP/")]
-    per_class = pd.DataFrame([{"group": label, "mean mAP": round(g["mAP"].mean(), 4),
-                               "seed std mAP": round(g["mAP"].std(), 4) if len(g) > 1 else None,
-                               **{f"{c[3:]} (mean +- std)": f"{g[c].mean():.3f} +- {g[c].std():.3f}" if len(g) > 1
-                                  else f"{g[c].mean():.3f}" for c in ap_columns}}
-                              for label, g in frame.groupby("group", sort=False)])
+    per_class = pd.DataFrame(
+        [
+            {
+                "group": label,
+                "mean mAP": round(g["mAP"].mean(), 4),
+                "seed std mAP": round(g["mAP"].std(), 4) if len(g) > 1 else None,
+                **{
+                    f"{c[3:]} (mean +- std)": f"{g[c].mean():.3f} +- {g[c].std():.3f}"
+                    if len(g) > 1
+                    else f"{g[c].mean():.3f}"
+                    for c in ap_columns
+                },
+            }
+            for label, g in frame.groupby("group", sort=False)
+        ]
+    )
     summary = []
     for label, g in frame.groupby("group", sort=False):
-        summary.append({"group": label, "seeds": ", ".join(map(str, g["seed"])),
-                        "mean mAP": round(g["mAP"].mean(), 4),
-                        "seed std mAP": round(statistics.stdev(g["mAP"]), 4) if len(g) > 1 else None,
-                        "split std mAP (mean over runs)": round(g["split std mAP"].mean(), 4),
-                        "mean NDS": round(g["NDS"].mean(), 4),
-                        "seed std NDS": round(statistics.stdev(g["NDS"]), 4) if len(g) > 1 else None,
-                        "split std NDS (mean over runs)": round(g["split std NDS"].mean(), 4)})
+        summary.append(
+            {
+                "group": label,
+                "seeds": ", ".join(map(str, g["seed"])),
+                "mean mAP": round(g["mAP"].mean(), 4),
+                "seed std mAP": round(statistics.stdev(g["mAP"]), 4) if len(g) > 1 else None,
+                "split std mAP (mean over runs)": round(g["split std mAP"].mean(), 4),
+                "mean NDS": round(g["NDS"].mean(), 4),
+                "seed std NDS": round(statistics.stdev(g["NDS"]), 4) if len(g) > 1 else None,
+                "split std NDS (mean over runs)": round(g["split std NDS"].mean(), 4),
+            }
+        )
     summary_frame = pd.DataFrame(summary)
     verdict, pairs = [], []
     for a_name, b_name in compares:
@@ -173,15 +232,28 @@ def main(argv: list[str] | None = None) -> int:
         gap = a["mean mAP"] - b["mean mAP"]
         met_12 = noise > 0 and gap >= 2 * noise
         met_13 = pd.notna(a["seed std mAP"]) and gap > 0 and float(a["seed std mAP"]) <= gap / 3
-        pairs.append({"A - B": f"{a_name} - {b_name}", "gap mAP": round(gap, 4), "seed std mAP A": a["seed std mAP"],
-                      "seed std mAP B": b["seed std mAP"], "twice the larger std": round(2 * noise, 4),
-                      "issue 12 (gap >= 2 x larger std)": "met" if met_12 else "not met",
-                      "a third of the gap": round(gap / 3, 4),
-                      "issue 13 (std A <= gap / 3)": "met" if met_13 else "not met"})
+        pairs.append(
+            {
+                "A - B": f"{a_name} - {b_name}",
+                "gap mAP": round(gap, 4),
+                "seed std mAP A": a["seed std mAP"],
+                "seed std mAP B": b["seed std mAP"],
+                "twice the larger std": round(2 * noise, 4),
+                "issue 12 (gap >= 2 x larger std)": "met" if met_12 else "not met",
+                "a third of the gap": round(gap / 3, 4),
+                "issue 13 (std A <= gap / 3)": "met" if met_13 else "not met",
+            }
+        )
     if pairs:
-        verdict = ["## Comparisons", "", "Issue 12's target: A above B by at least twice the larger seed std; issue "
-                   "13's: A's seed std at most a third of the gap A - B (A: the paper's default row).", "",
-                   _markdown(pd.DataFrame(pairs)), ""]
+        verdict = [
+            "## Comparisons",
+            "",
+            "Issue 12's target: A above B by at least twice the larger seed std; issue "
+            "13's: A's seed std at most a third of the gap A - B (A: the paper's default row).",
+            "",
+            _markdown(pd.DataFrame(pairs)),
+            "",
+        ]
         if len(pairs) > 1:
             figure = args.report_dir / "figures" / f"{args.out}.png"
             plot_pairs(summary_frame, compares, figure, args.title)
@@ -190,27 +262,64 @@ def main(argv: list[str] | None = None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     frame.to_csv(out.with_suffix(".csv"), index=False)
     (dataset, root, split) = next(iter(sources))
-    lines = [f"# {args.title}", "",
-             "Not a table of the paper: each group is one configuration trained with several seeds on the same "
-             "schedule; `stereo / mono` is the ratio of the median camera-depth errors of the stereo depth and the "
-             "mono prior on correct-history RoIs (`smv2d eval`'s diagnostics).", "",
-             *(["Per run, `split std` is the standard deviation of the devkit's scores on random halves of the split's "
+    lines = [
+        f"# {args.title}",
+        "",
+        "Not a table of the paper: each group is one configuration trained with several seeds on the same "
+        "schedule; `stereo / mono` is the ratio of the median camera-depth errors of the stereo depth and the "
+        "mono prior on correct-history RoIs (`smv2d eval`'s diagnostics).",
+        "",
+        *(
+            [
+                "Per run, `split std` is the standard deviation of the devkit's scores on random halves of the split's "
                 f"samples ({args.rounds} halves, seeded): for a per-sample average it equals the sampling spread of the "
                 "full-split score; frames of a scene share their objects, so it is a lower bound. `seed std` is the "
                 "standard deviation over the group's seeds (training and split noise together). Scores are fractions "
-                "(the devkit's), not percent.", ""] if args.rounds else
-               ["`split std` not computed (`--rounds 0`: the full-split scores of each run's metrics.csv). `seed std` is "
-                "the standard deviation over the group's seeds. Scores are fractions (the devkit's), not percent.", ""]),
-             "## Provenance", "",
-             _markdown(pd.DataFrame({"field": ["dataset", "split", "samples", "commit", "date", "command"],
-                                     "value": [f"{dataset} ({sources[(dataset, root, split)].dataroot})", split,
-                                               int(frame["samples"].iloc[0]), git_commit(),
-                                               datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-                                               "python scripts/seed_noise.py " + shlex.join(sys.argv[1:] if argv is None else argv)]})),
-             "", "## Per group", "", _markdown(summary_frame), "", *verdict,
-             "## Per class", "", "Each class's AP over the group's seeds (mean +- sample standard deviation): the mAP "
-             "is their mean, so a class whose AP swings between seeds carries the seed noise.", "",
-             _markdown(per_class), "", "## Per run", "", _markdown(frame.drop(columns=ap_columns)), ""]
+                "(the devkit's), not percent.",
+                "",
+            ]
+            if args.rounds
+            else [
+                "`split std` not computed (`--rounds 0`: the full-split scores of each run's metrics.csv). `seed std` is "
+                "the standard deviation over the group's seeds. Scores are fractions (the devkit's), not percent.",
+                "",
+            ]
+        ),
+        "## Provenance",
+        "",
+        _markdown(
+            pd.DataFrame(
+                {
+                    "field": ["dataset", "split", "samples", "commit", "date", "command"],
+                    "value": [
+                        f"{dataset} ({sources[(dataset, root, split)].dataroot})",
+                        split,
+                        int(frame["samples"].iloc[0]),
+                        git_commit(),
+                        datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+                        "python scripts/seed_noise.py " + shlex.join(sys.argv[1:] if argv is None else argv),
+                    ],
+                }
+            )
+        ),
+        "",
+        "## Per group",
+        "",
+        _markdown(summary_frame),
+        "",
+        *verdict,
+        "## Per class",
+        "",
+        "Each class's AP over the group's seeds (mean +- sample standard deviation): the mAP "
+        "is their mean, so a class whose AP swings between seeds carries the seed noise.",
+        "",
+        _markdown(per_class),
+        "",
+        "## Per run",
+        "",
+        _markdown(frame.drop(columns=ap_columns)),
+        "",
+    ]
     atomic_write_text(out, "\n".join(lines))
     print(f"{out} (+ .csv)")
     return 0

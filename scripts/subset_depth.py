@@ -28,8 +28,10 @@ ALIGN = ["sample", "camera", "identity", "gt_depth"]
 
 def aligned(reference: pd.DataFrame, other: pd.DataFrame, name: str) -> None:
     if len(reference) != len(other) or not np.allclose(reference[ALIGN].to_numpy(float), other[ALIGN].to_numpy(float)):
-        raise SystemExit(f"{name}: its RoIs are not those of the first run (a learnt 2D detector or another split?); "
-                         "this comparison needs the same RoIs in every run (model.detector = oracle)")
+        raise SystemExit(
+            f"{name}: its RoIs are not those of the first run (a learnt 2D detector or another split?); "
+            "this comparison needs the same RoIs in every run (model.detector = oracle)"
+        )
 
 
 def subsets(mixed: pd.DataFrame) -> dict[str, np.ndarray]:
@@ -38,9 +40,14 @@ def subsets(mixed: pd.DataFrame) -> dict[str, np.ndarray]:
     history = mixed["history"].fillna(False).to_numpy(bool)
     moving = mixed["moving"].to_numpy(bool)
     new = ~mixed["in_previous"].fillna(False).to_numpy(bool)
-    return {"all": np.ones(len(mixed), bool), "stereo reference, static": history & ~moving,
-            "stereo reference, moving": history & moving, "mono reference, static": ~history & ~moving,
-            "mono reference, moving": ~history & moving, "new objects": new}
+    return {
+        "all": np.ones(len(mixed), bool),
+        "stereo reference, static": history & ~moving,
+        "stereo reference, moving": history & moving,
+        "mono reference, static": ~history & ~moving,
+        "mono reference, moving": ~history & moving,
+        "new objects": new,
+    }
 
 
 def error(df: pd.DataFrame, estimate: str) -> np.ndarray:
@@ -63,16 +70,27 @@ def table(mono_runs: list[pd.DataFrame], groups: dict[str, list[pd.DataFrame]]) 
             per_run = []
             for run in runs:
                 mask = subsets(run)[name]
-                per_run.append({"RoIs": mask.sum(), "final": median(error(run, "final")[mask]),
-                                "mono final": median(mono_final[:, mask], axis=1).mean(),
-                                "prior": median(error(run, "mono")[mask]),
-                                "mono prior": median(mono_prior[:, mask], axis=1).mean()})
+                per_run.append(
+                    {
+                        "RoIs": mask.sum(),
+                        "final": median(error(run, "final")[mask]),
+                        "mono final": median(mono_final[:, mask], axis=1).mean(),
+                        "prior": median(error(run, "mono")[mask]),
+                        "mono prior": median(mono_prior[:, mask], axis=1).mean(),
+                    }
+                )
             mean = pd.DataFrame(per_run).mean()
-            records.append({"group": label, "subset": name, "RoIs (mean over runs)": round(mean["RoIs"]),
-                            "median final (group)": round(mean["final"], 3),
-                            "median final, mono queries": round(mean["mono final"], 3),
-                            "median mono prior (group)": round(mean["prior"], 3),
-                            "median mono prior, mono queries": round(mean["mono prior"], 3)})
+            records.append(
+                {
+                    "group": label,
+                    "subset": name,
+                    "RoIs (mean over runs)": round(mean["RoIs"]),
+                    "median final (group)": round(mean["final"], 3),
+                    "median final, mono queries": round(mean["mono final"], 3),
+                    "median mono prior (group)": round(mean["prior"], 3),
+                    "median mono prior, mono queries": round(mean["mono prior"], 3),
+                }
+            )
     return pd.DataFrame(records)
 
 
@@ -100,13 +118,18 @@ def main(argv: list[str] | None = None) -> None:
             aligned(mono_runs[0], run, str(d))
     result = table(mono_runs, groups)
     text = write_script_report(
-        args.out, args.title,
+        args.out,
+        args.title,
         "Not a table of the paper (ours). Median |camera depth - GT| (m) of the final boxes and of the mono prior "
         "on each subset of RoIs matched to a GT box; each mixed run's subsets come from its own history flags and "
         "are compared with the mono-query runs on the very same RoIs (mean of the per-run medians).",
         f"Dataset: synth, split {args.split}; mono-query runs: {', '.join(map(str, mono_dirs))}; "
         + "; ".join(f"{k}: {', '.join(map(str, v))}" for k, v in names.items()),
-        result, "subset_depth.py", argv if argv is not None else sys.argv[1:], commit=git_commit())
+        result,
+        "subset_depth.py",
+        argv if argv is not None else sys.argv[1:],
+        commit=git_commit(),
+    )
     print(text)
 
 

@@ -27,7 +27,9 @@ ALONG = 0.9
 temporal baseline (where its own motion reads as a depth change)."""
 
 
-def default_runs(csv: Path = Path("reports/query.csv"), root: Path = Path("work_dirs/ablate/synthetic")) -> dict[str, Path]:
+def default_runs(
+    csv: Path = Path("reports/query.csv"), root: Path = Path("work_dirs/ablate/synthetic")
+) -> dict[str, Path]:
     table = pd.read_csv(csv)
     mixed = table[table["row"] == "mixed"]
     return {f"Table IV mixed, seed {int(r.seed)} ({r.key})": root / r.key for r in mixed.itertuples()}
@@ -61,18 +63,28 @@ def run_row(label: str, run: Path) -> tuple[dict, pd.DataFrame]:
     along = moving & (rois["motion_along_baseline"] > ALONG)
     crossing = moving & (rois["motion_along_baseline"] <= ALONG)
     mono = _median(err["mono"])
-    row = {"run": label, "RoIs (correct history)": len(rois), "moving share": round(float(moving.mean()), 3),
-           "moving along the baseline": int(along.sum()), "moving across it": int(crossing.sum())}
+    row = {
+        "run": label,
+        "RoIs (correct history)": len(rois),
+        "moving share": round(float(moving.mean()), 3),
+        "moving along the baseline": int(along.sum()),
+        "moving across it": int(crossing.sum()),
+    }
     for name, subset in (("static", ~moving), ("moving", moving), ("moving along", along), ("moving across", crossing)):
         for source in ("mono", "stereo", "two_view"):
             row[f"median {source} {name} (m)"] = round(_median(err[source][subset]), 3)
     row["stereo / mono (as measured)"] = round(_median(err["stereo"]) / mono, 3)
-    row["stereo / mono, moving at their mono depth"] = round(_median(err["stereo"].where(~moving, err["mono"])) / mono, 3)
-    row["stereo / mono, moving at the ideal sweep"] = round(_median(err["stereo"].where(~moving, err["two_view"])) / mono, 3)
+    row["stereo / mono, moving at their mono depth"] = round(
+        _median(err["stereo"].where(~moving, err["mono"])) / mono, 3
+    )
+    row["stereo / mono, moving at the ideal sweep"] = round(
+        _median(err["stereo"].where(~moving, err["two_view"])) / mono, 3
+    )
     row["ideal sweep / mono (static exact)"] = round(_median(err["two_view"]) / mono, 3)
     row["moving: ideal sweep worse than mono"] = round(float((err["two_view"][moving] > err["mono"][moving]).mean()), 3)
     row["moving: rank corr. stereo vs ideal-sweep error"] = round(
-        float(err["stereo"][moving].rank().corr(err["two_view"][moving].rank())), 3)
+        float(err["stereo"][moving].rank().corr(err["two_view"][moving].rank())), 3
+    )
     # static objects: how closely the sweep's depth follows the GT inside the window (log-position in [0, 1])
     static = rois[~moving]
     lo, hi = np.log(static["window_lo"]), np.log(static["window_hi"])
@@ -82,7 +94,9 @@ def run_row(label: str, run: Path) -> tuple[dict, pd.DataFrame]:
     row["static: GT inside the window"] = round(float(inside.mean()), 3)
     row["static, GT inside: median stereo error (m)"] = round(_median(err["stereo"][~moving][inside]), 3)
     row["static, GT inside: slope of stereo on GT position"] = round(float(slope), 3)
-    row["static, GT inside: corr. stereo / GT position"] = round(float(np.corrcoef(gt_at[inside], stereo_at[inside])[0, 1]), 3)
+    row["static, GT inside: corr. stereo / GT position"] = round(
+        float(np.corrcoef(gt_at[inside], stereo_at[inside])[0, 1]), 3
+    )
     metrics = pd.read_csv(evaluation / "metrics.csv").iloc[0]
     row.update({k: metrics.get(k, "") for k in ("dataset", "split", "preset", "detector", "trained_at_commit")})
     rois = rois.assign(run=label, err_mono=err["mono"], err_stereo=err["stereo"], err_two_view=err["two_view"])
@@ -100,18 +114,34 @@ def plot(rois: pd.DataFrame, path: Path, title: str) -> Path:
     moving = rois[rois["moving"].astype(str) == "True"]
     fig, (left, right) = plt.subplots(1, 2, figsize=(9.6, 3.9))
     floor = 0.02
-    for subset, colour, name in ((moving[moving["motion_along_baseline"] > ALONG], "tab:red", "along the baseline"),
-                                 (moving[moving["motion_along_baseline"] <= ALONG], "tab:green", "across it")):
-        left.scatter(subset["err_two_view"].clip(lower=floor), subset["err_stereo"].clip(lower=floor), s=5, alpha=0.5,
-                     color=colour, label=f"moving, {name} ({len(subset)})")
+    for subset, colour, name in (
+        (moving[moving["motion_along_baseline"] > ALONG], "tab:red", "along the baseline"),
+        (moving[moving["motion_along_baseline"] <= ALONG], "tab:green", "across it"),
+    ):
+        left.scatter(
+            subset["err_two_view"].clip(lower=floor),
+            subset["err_stereo"].clip(lower=floor),
+            s=5,
+            alpha=0.5,
+            color=colour,
+            label=f"moving, {name} ({len(subset)})",
+        )
     left.axhline(moving["err_mono"].median(), color="k", ls="--", lw=0.8, label="median mono error, moving")
     left.plot([floor, 200], [floor, 200], color="grey", lw=0.6)
-    left.set(xscale="log", yscale="log", xlabel="ideal static-world sweep: |depth - GT| (m)",
-             ylabel="the network's stereo: |depth - GT| (m)", title="moving objects, correct history, the runs pooled")
+    left.set(
+        xscale="log",
+        yscale="log",
+        xlabel="ideal static-world sweep: |depth - GT| (m)",
+        ylabel="the network's stereo: |depth - GT| (m)",
+        title="moving objects, correct history, the runs pooled",
+    )
     left.legend(fontsize=6)
     bins = np.geomspace(floor, 200, 40)
-    for column, colour, name in (("err_mono", "tab:blue", "mono prior"), ("err_stereo", "tab:orange", "stereo (network)"),
-                                 ("err_two_view", "tab:red", "ideal static-world sweep")):
+    for column, colour, name in (
+        ("err_mono", "tab:blue", "mono prior"),
+        ("err_stereo", "tab:orange", "stereo (network)"),
+        ("err_two_view", "tab:red", "ideal static-world sweep"),
+    ):
         right.hist(moving[column].clip(lower=floor), bins=bins, histtype="step", color=colour, label=name)
     right.set(xscale="log", xlabel="|depth - GT| (m), moving objects, correct history", ylabel="RoIs (the runs pooled)")
     right.legend(fontsize=6)
@@ -120,13 +150,18 @@ def plot(rois: pd.DataFrame, path: Path, title: str) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--runs", action="append", default=[], help="LABEL=RUN_DIR (repeatable); default: Table IV's mixed seeds")
+    parser.add_argument(
+        "--runs", action="append", default=[], help="LABEL=RUN_DIR (repeatable); default: Table IV's mixed seeds"
+    )
     parser.add_argument("--report-dir", type=Path, default=Path("reports"))
     args = parser.parse_args(argv)
     runs = dict(r.rsplit("=", 1) for r in args.runs) if args.runs else default_runs()  # a label may hold "="
     for run in runs.values():
         if eval_dir(Path(run)) is None:
-            print(f"{run}: no eval/ or eval_<split>/ with a diagnostics.csv (run `smv2d eval` on it first)", file=sys.stderr)
+            print(
+                f"{run}: no eval/ or eval_<split>/ with a diagnostics.csv (run `smv2d eval` on it first)",
+                file=sys.stderr,
+            )
             return 2
     rows, frames = zip(*(run_row(label, Path(run)) for label, run in runs.items()))
     table = pd.DataFrame(rows)
@@ -140,36 +175,92 @@ def main(argv: list[str] | None = None) -> int:
     title = "Temporal stereo without velocities: the two-view bound (ours)"
     figure = plot(pd.concat(frames), out / "figures" / "two_view_bound.png", title)
     command = "python scripts/two_view_bound.py" + "".join(f" --runs {shlex.quote(r)}" for r in args.runs)
-    prov = pd.DataFrame({"field": ["dataset", "split", "preset", "detector", "runs", "trained_at_commit", "commit", "date", "command"],
-                         "value": [table["dataset"].iloc[0], table["split"].iloc[0], table["preset"].iloc[0],
-                                   table["detector"].iloc[0], ", ".join(str(r) for r in runs.values()),
-                                   ", ".join(sorted(set(map(str, table["trained_at_commit"])))),
-                                   git_commit(),
-                                   datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), command]})
-    headline = ["run", "RoIs (correct history)", "moving share", "median mono moving (m)", "median stereo moving (m)",
-                "median two_view moving (m)", "stereo / mono (as measured)", "stereo / mono, moving at their mono depth",
-                "stereo / mono, moving at the ideal sweep", "moving: ideal sweep worse than mono",
-                "moving: rank corr. stereo vs ideal-sweep error"]
-    static_columns = ["run", "median mono static (m)", "median stereo static (m)", "median two_view static (m)",
-                      "static: GT inside the window", "static, GT inside: median stereo error (m)",
-                      "static, GT inside: slope of stereo on GT position", "static, GT inside: corr. stereo / GT position"]
-    lines = [f"# {title}", "",
-             "Not a table of the paper. For each run's RoIs with a correct history, the depth an ideal static-world "
-             "temporal-stereo sweep picks: the GT centres in both frames (a perfect match and a perfect matching "
-             "cost), every depth along the current ray tried (0.5-150 m), the one seen from the previous camera in "
-             "the direction of the object's previous centre (`smv2d/engine/two_view.py`). It is exact for objects "
-             "at rest (tested) and, for moving ones, the depth their own motion fakes: what eq. 14's ego-only warp "
-             "measures, with any network. The counterfactual columns recompute the stereo / mono target of issue 12 "
-             "(median stereo error over median mono error, correct history, target <= 0.7) with the moving "
-             "objects' stereo error replaced by their mono error, or by the ideal sweep's.", "",
-             "## Provenance", "", _markdown(prov), "", "## Headline", "", _markdown(table[headline]), "",
-             "## Static objects: what limits the sweep", "", _markdown(table[static_columns]), "",
-             f"![{title}](figures/{figure.name})", "", "## All columns", "", _markdown(table), "",
-             f"Errors: medians of |camera depth - GT| (m). Moving: GT speed > 0.5 m/s; along the baseline: |cos| of "
-             f"the angle between the object's motion and the ego's displacement > {ALONG}. Static objects whose GT "
-             "depth lies inside the search window: the slope and correlation of the stereo depth's position in the "
-             "window (log depth, 0 = near end, 1 = far end) against the GT's (1 and 1 for a sweep that finds the GT; "
-             "0 for one that returns the window's centre).", ""]
+    prov = pd.DataFrame(
+        {
+            "field": [
+                "dataset",
+                "split",
+                "preset",
+                "detector",
+                "runs",
+                "trained_at_commit",
+                "commit",
+                "date",
+                "command",
+            ],
+            "value": [
+                table["dataset"].iloc[0],
+                table["split"].iloc[0],
+                table["preset"].iloc[0],
+                table["detector"].iloc[0],
+                ", ".join(str(r) for r in runs.values()),
+                ", ".join(sorted(set(map(str, table["trained_at_commit"])))),
+                git_commit(),
+                datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+                command,
+            ],
+        }
+    )
+    headline = [
+        "run",
+        "RoIs (correct history)",
+        "moving share",
+        "median mono moving (m)",
+        "median stereo moving (m)",
+        "median two_view moving (m)",
+        "stereo / mono (as measured)",
+        "stereo / mono, moving at their mono depth",
+        "stereo / mono, moving at the ideal sweep",
+        "moving: ideal sweep worse than mono",
+        "moving: rank corr. stereo vs ideal-sweep error",
+    ]
+    static_columns = [
+        "run",
+        "median mono static (m)",
+        "median stereo static (m)",
+        "median two_view static (m)",
+        "static: GT inside the window",
+        "static, GT inside: median stereo error (m)",
+        "static, GT inside: slope of stereo on GT position",
+        "static, GT inside: corr. stereo / GT position",
+    ]
+    lines = [
+        f"# {title}",
+        "",
+        "Not a table of the paper. For each run's RoIs with a correct history, the depth an ideal static-world "
+        "temporal-stereo sweep picks: the GT centres in both frames (a perfect match and a perfect matching "
+        "cost), every depth along the current ray tried (0.5-150 m), the one seen from the previous camera in "
+        "the direction of the object's previous centre (`smv2d/engine/two_view.py`). It is exact for objects "
+        "at rest (tested) and, for moving ones, the depth their own motion fakes: what eq. 14's ego-only warp "
+        "measures, with any network. The counterfactual columns recompute the stereo / mono target of issue 12 "
+        "(median stereo error over median mono error, correct history, target <= 0.7) with the moving "
+        "objects' stereo error replaced by their mono error, or by the ideal sweep's.",
+        "",
+        "## Provenance",
+        "",
+        _markdown(prov),
+        "",
+        "## Headline",
+        "",
+        _markdown(table[headline]),
+        "",
+        "## Static objects: what limits the sweep",
+        "",
+        _markdown(table[static_columns]),
+        "",
+        f"![{title}](figures/{figure.name})",
+        "",
+        "## All columns",
+        "",
+        _markdown(table),
+        "",
+        f"Errors: medians of |camera depth - GT| (m). Moving: GT speed > 0.5 m/s; along the baseline: |cos| of "
+        f"the angle between the object's motion and the ego's displacement > {ALONG}. Static objects whose GT "
+        "depth lies inside the search window: the slope and correlation of the stereo depth's position in the "
+        "window (log depth, 0 = near end, 1 = far end) against the GT's (1 and 1 for a sweep that finds the GT; "
+        "0 for one that returns the window's centre).",
+        "",
+    ]
     atomic_write_text(out / "two_view_bound.md", "\n".join(lines))
     print(f"{out / 'two_view_bound.md'} (+ .csv, {figure})")
     print(table[headline].to_string(index=False))

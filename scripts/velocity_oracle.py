@@ -19,14 +19,19 @@ NOISES = (0.25, 0.5, 1.0, 2.0)
 
 def variants() -> dict[str, list[str]]:
     oracle = ["model.motion_velocity=oracle"]
-    out = {"predicted velocity (as trained)": [], "static world (the paper's warp)": ["model.motion_compensation=false"],
-           "tracker's velocity": ["model.motion_velocity=track"], "GT velocity (oracle)": oracle}
+    out = {
+        "predicted velocity (as trained)": [],
+        "static world (the paper's warp)": ["model.motion_compensation=false"],
+        "tracker's velocity": ["model.motion_velocity=track"],
+        "GT velocity (oracle)": oracle,
+    }
     out.update({f"GT velocity + {n} m/s noise": [*oracle, f"model.oracle_velocity_noise={n}"] for n in NOISES})
     return out
 
 
 def plot(frame, path: Path, title: str) -> Path:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -34,8 +39,12 @@ def plot(frame, path: Path, title: str) -> Path:
 
     fig, ax = plt.subplots(figsize=(6.4, 3.8))
     noise = [0.0, *NOISES]
-    oracle_rows = frame.iloc[3:3 + len(noise)]
-    for subset, name, colour in (("history", "all", "k"), ("static", "static", "tab:blue"), ("moving", "moving", "tab:red")):
+    oracle_rows = frame.iloc[3 : 3 + len(noise)]
+    for subset, name, colour in (
+        ("history", "all", "k"),
+        ("static", "static", "tab:blue"),
+        ("moving", "moving", "tab:red"),
+    ):
         column = f"stereo / mono {subset}"
         ax.plot(noise, oracle_rows[column], "o-", color=colour, label=f"GT velocity + noise, {name}")
         ax.axhline(frame[column].iloc[0], color=colour, ls="--", lw=0.8, label=f"predicted velocity, {name}")
@@ -53,8 +62,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--report-dir", type=Path, default=Path("reports"))
     args = parser.parse_args(argv)
     if not args.checkpoint.is_file():
-        print(f"{args.checkpoint}: no such checkpoint; train one first (make demo, or smv2d train synth-cpu-image, "
-              "then smv2d train synth-cpu-stereo)", file=sys.stderr)
+        print(
+            f"{args.checkpoint}: no such checkpoint; train one first (make demo, or smv2d train synth-cpu-image, "
+            "then smv2d train synth-cpu-stereo)",
+            file=sys.stderr,
+        )
         return 2
     from smv2d.ablation.variants import run_variants
     from smv2d.report.variants import write_variants_report
@@ -70,8 +82,15 @@ def main(argv: list[str] | None = None) -> int:
         "velocity is that of each previous RoI's GT object (an upper bound: it reads the ground truth).",
     ]
     command = f"python scripts/velocity_oracle.py --checkpoint {args.checkpoint}"
-    path = write_variants_report(frame, provenance, args.report_dir / "velocity_oracle.md", title, intro, command,
-                                 figure=f"figures/{figure.name}")
+    path = write_variants_report(
+        frame,
+        provenance,
+        args.report_dir / "velocity_oracle.md",
+        title,
+        intro,
+        command,
+        figure=f"figures/{figure.name}",
+    )
     print(f"{path} (+ .csv, {figure})")
     return 0
 

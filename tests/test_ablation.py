@@ -92,8 +92,10 @@ def test_rows_load_the_profiles_warm_start_frozen_unless_their_spec_opts_out(tmp
     assert code == 0 and f"- warm start (ours: the rows' frozen image stage)  [{warm.key}]  iterations: 1260" in out
     assert "model.freeze_image_stage=true" in out
     own = _spec(tmp_path, 'warm_start = false\n[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n')
-    for rows, _profile in ((plan([load_spec(own)], PROFILES["synthetic"], [], Path("w"))["mine"], "synthetic"),
-                          (plan([load_spec("fusion")], PROFILES["paper"], [], Path("w"))["fusion"], "paper")):
+    for rows, _profile in (
+        (plan([load_spec(own)], PROFILES["synthetic"], [], Path("w"))["mine"], "synthetic"),
+        (plan([load_spec("fusion")], PROFILES["paper"], [], Path("w"))["fusion"], "paper"),
+    ):
         assert all(r.needs is None and not r.cfg.model.freeze_image_stage and not r.cfg.model.pretrained for r in rows)
 
 
@@ -136,8 +138,9 @@ def test_printed_commands_evaluate_where_the_runner_would(device, expected, caps
 
 def test_row_keys_ignore_the_name_the_bookkeeping_and_defaults():
     cfg = get_preset("synth-cpu")
-    same = apply_overrides(cfg, ["name=other", "train.log_interval=3", "data.num_workers=0",
-                                 f"model.fusion={cfg.model.fusion}"])
+    same = apply_overrides(
+        cfg, ["name=other", "train.log_interval=3", "data.num_workers=0", f"model.fusion={cfg.model.fusion}"]
+    )
     assert config_key(same) == config_key(cfg)
     assert config_key(apply_overrides(cfg, ["model.fusion=avg"])) != config_key(cfg)
     assert config_key(apply_overrides(cfg, ["train.seed=1"])) != config_key(cfg)
@@ -149,24 +152,50 @@ def _spec(tmp_path, body, name="mine"):
     return path
 
 
-@pytest.mark.parametrize("body, message", [
-    ('[[rows]]\nlabel = "a"\nset = ["model.nope=1"]\n', r"mine\.toml: row 1 \('a'\): .*model\.nope"),
-    ('[[rows]]\nlabel = "a"\nset = ["model.fusion=best"]\n', r"row 1 \('a'\): .*model\.fusion.*avg"),
-    ('[[rows]]\nlabel = "a"\nset = ["model.fusion=statistic"]\n', r"row 1 \('a'\): .*changes nothing"),
-    ('[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n[[rows]]\nlabel = "b"\nset = ["model.fusion=avg"]\n',
-     r"row 2 \('b'\): resolves to the same config as row 'a'"),
-    ('[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\npaper = { Speed = 1 }\n', r"row 1 .*Speed.*not columns of Table V"),
-    ('[[rows]]\nlabel = "a"\nsett = ["model.fusion=avg"]\n', r"row 1 .*unknown key.*sett"),
-    ('colour = 1\n', r"top level: unknown key.*colour"),
-    ('[[rows]]\nlabel = "a"\nset = "model.fusion=avg"\n', r"row 1 \('a'\): set = 'model.fusion=avg': expected a list"),
-    ('claims = ["mAP: a > b"]\n[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n', r"claims: .*no row labelled 'b'"),
-    ('claims = ["FPS: a > a"]\n[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n', r"claims: .*METRIC one of .*'mAP', 'NDS'"),
-    ('claims = ["mAP: a = a"]\n[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n', r"claims: .*valid operators"),
-    ('warm_start = "no"\n[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n', r"mine\.toml: warm_start: 'no': expected true"),
-    ('[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\nnoise = true\n[[rows]]\nlabel = "b"\nset = ["model.fusion=attn"]\n'
-     'noise = true\n', r"rows: noise = true on \['a', 'b'\]: at most one row"),
-    ('[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\nnoise = "yes"\n', r"row 1 \('a'\): base / noise must be true or false"),
-])
+@pytest.mark.parametrize(
+    "body, message",
+    [
+        ('[[rows]]\nlabel = "a"\nset = ["model.nope=1"]\n', r"mine\.toml: row 1 \('a'\): .*model\.nope"),
+        ('[[rows]]\nlabel = "a"\nset = ["model.fusion=best"]\n', r"row 1 \('a'\): .*model\.fusion.*avg"),
+        ('[[rows]]\nlabel = "a"\nset = ["model.fusion=statistic"]\n', r"row 1 \('a'\): .*changes nothing"),
+        (
+            '[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n[[rows]]\nlabel = "b"\nset = ["model.fusion=avg"]\n',
+            r"row 2 \('b'\): resolves to the same config as row 'a'",
+        ),
+        (
+            '[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\npaper = { Speed = 1 }\n',
+            r"row 1 .*Speed.*not columns of Table V",
+        ),
+        ('[[rows]]\nlabel = "a"\nsett = ["model.fusion=avg"]\n', r"row 1 .*unknown key.*sett"),
+        ("colour = 1\n", r"top level: unknown key.*colour"),
+        (
+            '[[rows]]\nlabel = "a"\nset = "model.fusion=avg"\n',
+            r"row 1 \('a'\): set = 'model.fusion=avg': expected a list",
+        ),
+        (
+            'claims = ["mAP: a > b"]\n[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n',
+            r"claims: .*no row labelled 'b'",
+        ),
+        (
+            'claims = ["FPS: a > a"]\n[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n',
+            r"claims: .*METRIC one of .*'mAP', 'NDS'",
+        ),
+        ('claims = ["mAP: a = a"]\n[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n', r"claims: .*valid operators"),
+        (
+            'warm_start = "no"\n[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n',
+            r"mine\.toml: warm_start: 'no': expected true",
+        ),
+        (
+            '[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\nnoise = true\n[[rows]]\nlabel = "b"\nset = ["model.fusion=attn"]\n'
+            "noise = true\n",
+            r"rows: noise = true on \['a', 'b'\]: at most one row",
+        ),
+        (
+            '[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\nnoise = "yes"\n',
+            r"row 1 \('a'\): base / noise must be true or false",
+        ),
+    ],
+)
 def test_bad_specs_name_the_file_and_row(tmp_path, body, message):
     with pytest.raises(ConfigError, match=message):
         load_spec(_spec(tmp_path, body))
@@ -221,8 +250,12 @@ def test_rows_start_longest_first_by_the_reports_measured_times(tmp_path):
     from smv2d.ablation.runner import longest_first, recorded_wall_times
 
     rows = plan([load_spec("region")], PROFILES["synthetic"], [], tmp_path)["region"]
-    centre, entire = (next(r for r in rows if r.row.label == label and not r.is_noise) for label in ("RoI center", "entire RoI"))
-    pd.DataFrame({"key": [centre.key, entire.key], "wall_s": [428.0, 384.0]}).to_csv(tmp_path / "region.csv", index=False)
+    centre, entire = (
+        next(r for r in rows if r.row.label == label and not r.is_noise) for label in ("RoI center", "entire RoI")
+    )
+    pd.DataFrame({"key": [centre.key, entire.key], "wall_s": [428.0, 384.0]}).to_csv(
+        tmp_path / "region.csv", index=False
+    )
     (tmp_path / "notes.csv").write_text("a,b\n1,2\n")  # a csv of something else is ignored
     expected = recorded_wall_times(tmp_path)
     assert expected == {centre.key: 428.0, entire.key: 384.0}
@@ -231,8 +264,15 @@ def test_rows_start_longest_first_by_the_reports_measured_times(tmp_path):
     assert longest_first(rows, {}) == rows  # nothing measured: the plan's order
 
     # A changed profile gives every row a new key: the same spec / row / seed's time orders it instead.
-    pd.DataFrame({"key": ["old1", "old2"], "wall_s": [100.0, 900.0], "ablation": ["region", "region"],
-                  "row": ["RoI center", "entire RoI"], "seed": [0, 0]}).to_csv(tmp_path / "region.csv", index=False)
+    pd.DataFrame(
+        {
+            "key": ["old1", "old2"],
+            "wall_s": [100.0, 900.0],
+            "ablation": ["region", "region"],
+            "row": ["RoI center", "entire RoI"],
+            "seed": [0, 0],
+        }
+    ).to_csv(tmp_path / "region.csv", index=False)
     by_label = recorded_wall_times(tmp_path)
     assert by_label["region/entire RoI/seed0"] == 900.0 and by_label["old1"] == 100.0
     order = longest_first(rows, by_label)
@@ -242,9 +282,13 @@ def test_rows_start_longest_first_by_the_reports_measured_times(tmp_path):
 def test_the_reports_index_is_ordered_by_the_papers_table_numbers(tmp_path):
     from smv2d.report.ablation import INDEX_BEGIN, INDEX_END, update_index
 
-    lines = [f"- [Table {n}: t]({name}.md) ([csv]({name}.csv)), profile smoke"
-             for n, name in (("VII", "region"), ("V", "fusion"), ("IV", "query"), ("VIII", "detector"), ("VI", "matching"))]
-    (tmp_path / "README.md").write_text(f"# Reports\n\ntext kept\n\n{INDEX_BEGIN}\n" + "\n".join(lines) + f"\n{INDEX_END}\ntail kept\n")
+    lines = [
+        f"- [Table {n}: t]({name}.md) ([csv]({name}.csv)), profile smoke"
+        for n, name in (("VII", "region"), ("V", "fusion"), ("IV", "query"), ("VIII", "detector"), ("VI", "matching"))
+    ]
+    (tmp_path / "README.md").write_text(
+        f"# Reports\n\ntext kept\n\n{INDEX_BEGIN}\n" + "\n".join(lines) + f"\n{INDEX_END}\ntail kept\n"
+    )
     text = update_index(tmp_path, []).read_text()
     names = [l.split("](", 1)[1].split(".md")[0] for l in text.splitlines() if l.startswith("- [Table")]
     assert names == ["query", "fusion", "matching", "region", "detector"]
@@ -258,16 +302,28 @@ def test_a_row_another_process_holds_is_waited_for_and_not_trained_again(tmp_pat
 
     from smv2d.ablation import runner
 
-    rows = [dataclasses.replace(plan([load_spec("query")], PROFILES["smoke"], [], tmp_path / "work")["query"][0],
-                                needs=None)]  # (the warm start has its own test)
+    rows = [
+        dataclasses.replace(
+            plan([load_spec("query")], PROFILES["smoke"], [], tmp_path / "work")["query"][0], needs=None
+        )
+    ]  # (the warm start has its own test)
     row = rows[0]
     row.work_dir.mkdir(parents=True)
-    holder = subprocess.Popen([sys.executable, "-c", (
-        "import fcntl, sys, time, pathlib\n"
-        "d = pathlib.Path(sys.argv[1]); f = open(d / '.row.lock', 'w'); fcntl.flock(f, fcntl.LOCK_EX)\n"
-        "print('locked', flush=True); time.sleep(1.5)\n"
-        "(d / 'eval').mkdir(); (d / 'eval' / 'metrics.csv').write_text('mAP\\n0.5\\n')\n"), str(row.work_dir)],
-        stdout=subprocess.PIPE, text=True)
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            (
+                "import fcntl, sys, time, pathlib\n"
+                "d = pathlib.Path(sys.argv[1]); f = open(d / '.row.lock', 'w'); fcntl.flock(f, fcntl.LOCK_EX)\n"
+                "print('locked', flush=True); time.sleep(1.5)\n"
+                "(d / 'eval').mkdir(); (d / 'eval' / 'metrics.csv').write_text('mAP\\n0.5\\n')\n"
+            ),
+            str(row.work_dir),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     assert holder.stdout.readline().strip() == "locked"
     trained, events = [], []
     monkeypatch.setattr(runner, "_run_row", lambda r, *a, **k: trained.append(r.key) or 0.0)
@@ -284,15 +340,25 @@ def test_a_rows_children_end_with_their_parent_even_on_kill_9(tmp_path):
     import sys
     import time
 
-    parent = subprocess.Popen([sys.executable, "-c", (
-        "import os, subprocess, sys, time\n"
-        "env = {**os.environ, 'SMV2D_PARENT_PID': str(os.getpid())}\n"
-        "child = subprocess.Popen([sys.executable, '-c', 'from smv2d.cli.app import _die_with_parent; "
-        "_die_with_parent(); print(1, flush=True); import time; time.sleep(60)'], env=env, stdout=subprocess.PIPE, text=True)\n"
-        "child.stdout.readline(); print(child.pid, flush=True); time.sleep(60)\n")], stdout=subprocess.PIPE, text=True)
+    parent = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            (
+                "import os, subprocess, sys, time\n"
+                "env = {**os.environ, 'SMV2D_PARENT_PID': str(os.getpid())}\n"
+                "child = subprocess.Popen([sys.executable, '-c', 'from smv2d.cli.app import _die_with_parent; "
+                "_die_with_parent(); print(1, flush=True); import time; time.sleep(60)'], env=env, stdout=subprocess.PIPE, text=True)\n"
+                "child.stdout.readline(); print(child.pid, flush=True); time.sleep(60)\n"
+            ),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     child = int(parent.stdout.readline())
     parent.send_signal(signal.SIGKILL)
     parent.wait()
+
     def alive(pid):  # a zombie (dead, not yet reaped by whoever adopted it) counts as ended
         try:
             return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"
@@ -317,9 +383,24 @@ def test_sigint_ends_an_ablation_with_how_to_resume(tmp_path, signum):
         pytest.skip("SIGINT is ignored in this process (a background job without job control): the child inherits that")
 
     work = tmp_path / "work"
-    proc = subprocess.Popen([sys.executable, "-m", "smv2d.cli.app", "ablate", "query", "--profile", "smoke",
-                             "--work-dir", str(work), "--report-dir", str(tmp_path / "r")],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "smv2d.cli.app",
+            "ablate",
+            "query",
+            "--profile",
+            "smoke",
+            "--work-dir",
+            str(work),
+            "--report-dir",
+            str(tmp_path / "r"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.time() + 120
     while not list(work.glob("*/ablate.log")) and time.time() < deadline and proc.poll() is None:
         time.sleep(0.05)
@@ -334,10 +415,23 @@ def test_sigint_ends_an_ablation_with_how_to_resume(tmp_path, signum):
 def test_unwritable_report_and_out_folders_fail_before_any_work(tmp_path, capsys):
     blocker = tmp_path / "a_file"
     blocker.write_text("not a folder")
-    for argv, option in ((["ablate", "query", "--profile", "smoke", "--work-dir", str(tmp_path / "w"),
-                           "--report-dir", str(blocker / "reports")], "--report-dir"),
-                         (["ladder", "--work-dir", str(tmp_path / "w"), "--report-dir", str(blocker / "r")], "--report-dir"),
-                         (["bench", "synth-cpu", "--out", str(blocker / "bench")], "--out")):
+    for argv, option in (
+        (
+            [
+                "ablate",
+                "query",
+                "--profile",
+                "smoke",
+                "--work-dir",
+                str(tmp_path / "w"),
+                "--report-dir",
+                str(blocker / "reports"),
+            ],
+            "--report-dir",
+        ),
+        (["ladder", "--work-dir", str(tmp_path / "w"), "--report-dir", str(blocker / "r")], "--report-dir"),
+        (["bench", "synth-cpu", "--out", str(blocker / "bench")], "--out"),
+    ):
         with pytest.raises(SystemExit) as e:
             main(argv)
         err = capsys.readouterr().err
@@ -384,7 +478,9 @@ def test_reports_end_with_a_verdict_per_claim_and_the_index_summarises_them(tmp_
     assert sorted(r.seed for r in rows if r.row.is_base) == [0, 1, 2]  # three seeds measure the noise
     values = {"avg-fusion": 10.0, "attn-fusion": 11.0, "statistic-gating": 13.0}
     seeds = {0: 13.0, 1: 12.0, 2: 14.0}  # std 1.0
-    results = {r.key: {"mAP": (seeds[r.seed] if r.row.is_base else values[r.row.label]) / 100, "NDS": 0.2} for r in rows}
+    results = {
+        r.key: {"mAP": (seeds[r.seed] if r.row.is_base else values[r.row.label]) / 100, "NDS": 0.2} for r in rows
+    }
     noise = seed_noise(rows, results, spec.metrics)
     assert noise["mAP"] == pytest.approx(1.0) and noise["NDS"] == pytest.approx(0.0)
     found = verdicts(spec, rows, results, noise)
@@ -473,23 +569,27 @@ def test_probe_gain_verdicts_decide_at_twice_the_noise_of_a_difference():
     assert by["- mAP, mixed - mono at world_moving_fraction = 0.75"] == "within the noise"
     assert by["- mAP, mixed - mono at world_moving_fraction = 1.0"] == "negative"
     assert by["- mAP, mixed - mono from world_moving_fraction = 0.0 to 1.0"] == "falls"
-    assert by["- mAP, mixed, ego-only warp - mono from world_moving_fraction = 0.0 to 1.0"] \
-        == "within the noise"
+    assert by["- mAP, mixed, ego-only warp - mono from world_moving_fraction = 0.0 to 1.0"] == "within the noise"
     assert "- NDS, mixed - mono: no seed noise measured, no verdict" in lines
 
 
-@pytest.mark.parametrize("values, gains, extra, message", [
-    ("[0.0, 4.0]", "mixed - mono", "", r"values: .*must include the base preset's data.world_ego_speed = 8.0"),
-    ("[8.0]", "mixed - mono", "", r"values: .*at least two values"),
-    ("[8.0, -1.0]", "mixed - mono", "", r"knob: .*world_ego_speed.*must be >= 0"),
-    ("[8.0, 4.0]", "mixed - fixed", "", r"gains: 'mixed - fixed'.*arms \['mixed', 'mono'\]"),
-    ("[8.0, 4.0]", "mixed - mono", "colour = 1\n", r"unknown key.*colour"),
-])
+@pytest.mark.parametrize(
+    "values, gains, extra, message",
+    [
+        ("[0.0, 4.0]", "mixed - mono", "", r"values: .*must include the base preset's data.world_ego_speed = 8.0"),
+        ("[8.0]", "mixed - mono", "", r"values: .*at least two values"),
+        ("[8.0, -1.0]", "mixed - mono", "", r"knob: .*world_ego_speed.*must be >= 0"),
+        ("[8.0, 4.0]", "mixed - fixed", "", r"gains: 'mixed - fixed'.*arms \['mixed', 'mono'\]"),
+        ("[8.0, 4.0]", "mixed - mono", "colour = 1\n", r"unknown key.*colour"),
+    ],
+)
 def test_bad_probes_name_the_file_and_field(tmp_path, values, gains, extra, message):
     path = tmp_path / "probe.toml"
-    path.write_text(f'probe = "p"\ntitle = "t"\nbase = "synth-cpu"\nmetrics = ["mAP"]\nknob = "data.world_ego_speed"\n'
-                    f'values = {values}\ngains = ["{gains}"]\n{extra}'
-                    'arms = [{ label = "mixed", set = [] }, { label = "mono", set = ["model.query=mono"] }]\n')
+    path.write_text(
+        f'probe = "p"\ntitle = "t"\nbase = "synth-cpu"\nmetrics = ["mAP"]\nknob = "data.world_ego_speed"\n'
+        f'values = {values}\ngains = ["{gains}"]\n{extra}'
+        'arms = [{ label = "mixed", set = [] }, { label = "mono", set = ["model.query=mono"] }]\n'
+    )
     with pytest.raises(ConfigError, match=message):
         load_spec(path)
 
@@ -511,7 +611,9 @@ def test_probe_ego_speed_smoke_writes_its_report(tmp_path, capsys):
     assert (csv[csv["value"] == 0.0]["NDS"] > 0).all()  # the parked ego still sees objects
     verdicts = md.split("## Verdicts on the gains", 1)[1].split("##", 1)[0]  # the smoke profile measures no noise
     assert [line for line in verdicts.splitlines() if line.startswith("- ")] == [
-        "- mAP, mixed - mono: no seed noise measured, no verdict", "- NDS, mixed - mono: no seed noise measured, no verdict"]
+        "- mAP, mixed - mono: no seed noise measured, no verdict",
+        "- NDS, mixed - mono: no seed noise measured, no verdict",
+    ]
     index = (reports / "README.md").read_text()
     assert "[Probe (ours): Stereo gain" in index
     ablate("probe_ego_speed", "smoke", work_dir=work, report_dir=reports, collect=True, progress=False)  # no training

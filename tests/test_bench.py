@@ -14,8 +14,15 @@ from smv2d.cli.app import main
 from smv2d.config import PRESETS, apply_overrides
 from smv2d.errors import ConfigError
 
-TINY = ["model.fpn_channels=32", "model.embed_dims=32", "model.num_heads=2", "model.ffn_dims=64",
-        "model.decoder_layers=1", "model.pe_depth_bins=8", "data.image_size=128x64"]
+TINY = [
+    "model.fpn_channels=32",
+    "model.embed_dims=32",
+    "model.num_heads=2",
+    "model.ffn_dims=64",
+    "model.decoder_layers=1",
+    "model.pe_depth_bins=8",
+    "data.image_size=128x64",
+]
 
 
 def test_cpu_peak_memory_sees_a_known_allocation():
@@ -126,11 +133,27 @@ def test_a_tiny_bench_writes_every_section(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(run, "SWEEP_SIZES", ((256, 96),))
     monkeypatch.setattr(run, "SWEEP_ROIS", (24, 60))
     cfg = apply_overrides(PRESETS["synth-cpu"], TINY)
-    result = bench(cfg, "cpu", iters=2, warmup=1, rois=24, compare=["model.fusion=avg"], out_dir=tmp_path,
-                   progress=False, log=lambda m: None)
+    result = bench(
+        cfg,
+        "cpu",
+        iters=2,
+        warmup=1,
+        rois=24,
+        compare=["model.fusion=avg"],
+        out_dir=tmp_path,
+        progress=False,
+        log=lambda m: None,
+    )
     r = result["ratios"]
-    for key in ("fps_full", "fps_3d", "stereo_overhead_3d", "stereo_share_3d", "stereo_share_train_memory",
-                "centre_vs_roi_time", "centre_vs_roi_train_memory"):
+    for key in (
+        "fps_full",
+        "fps_3d",
+        "stereo_overhead_3d",
+        "stereo_share_3d",
+        "stereo_share_train_memory",
+        "centre_vs_roi_time",
+        "centre_vs_roi_train_memory",
+    ):
         assert math.isfinite(r[key]), key
     assert r["fps_3d"] > r["fps_full"] > 0
     assert list(result["variants"]) == ["synth-cpu", "MV2D (query=mono)", "RoI-centre stereo", "model.fusion=avg"]
@@ -140,10 +163,19 @@ def test_a_tiny_bench_writes_every_section(tmp_path, monkeypatch, capsys):
     assert [row["D"] for row in result["scaling_depths"]] == [4, 8]
     assert math.isnan(result["memory"]["MV2D (query=mono)"]["inference_mb"])
     assert {(row["image_size"], row["stride"], row["rois"]) for row in result["sweep"]} == {
-        ("256x96", s, m) for s in run.SWEEP_STRIDES for m in (24, 60)}
+        ("256x96", s, m) for s in run.SWEEP_STRIDES for m in (24, 60)
+    }
     md = (tmp_path / "bench.md").read_text()
-    for section in ("## Provenance", "## Headline", "## Per-module latency", "## Peak memory",
-                    "against the number of RoIs", "against D", "dense plane sweep", "80 depth planes"):
+    for section in (
+        "## Provenance",
+        "## Headline",
+        "## Per-module latency",
+        "## Peak memory",
+        "against the number of RoIs",
+        "against D",
+        "dense plane sweep",
+        "80 depth planes",
+    ):
         assert section in md, section
     assert "stereo overhead" in md and "(paper, quoted)" in md
     csv = pd.read_csv(tmp_path / "bench.csv")
@@ -172,8 +204,16 @@ def test_train_step_profile_splits_the_iteration_and_compares(nuscenes_world, tm
 
     from smv2d.bench.train_step import PHASES, profile_train_step, write_train_profile
 
-    cfg = apply_overrides(PRESETS["synth-cpu"], [*TINY, "data.dataset=nuscenes", "data.version=v1.0-synth",
-                                                 f"data.dataroot={nuscenes_world}", "model.max_proposals_per_view=10"])
+    cfg = apply_overrides(
+        PRESETS["synth-cpu"],
+        [
+            *TINY,
+            "data.dataset=nuscenes",
+            "data.version=v1.0-synth",
+            f"data.dataroot={nuscenes_world}",
+            "model.max_proposals_per_view=10",
+        ],
+    )
     result = profile_train_step(cfg, iters=2, warmup=1, profile_iters=1, top=5, log=lambda m: None)
     phases = result["phases"]
     assert set(phases) == {*PHASES, "iteration"} and all(phases[p]["mean_ms"] > 0 for p in PHASES)
@@ -184,5 +224,7 @@ def test_train_step_profile_splits_the_iteration_and_compares(nuscenes_world, tm
     baseline["phases"] = {p: {k: 2 * v for k, v in m.items()} for p, m in baseline["phases"].items()}
     baseline["it_per_s"] /= 2
     md = write_train_profile(result, tmp_path / "b", baseline)["md"].read_text()
-    assert "speed-up (mean)" in md and "Speed-up of the whole iteration: 2.00x" in md and "Top operators, baseline" in md
+    assert (
+        "speed-up (mean)" in md and "Speed-up of the whole iteration: 2.00x" in md and "Top operators, baseline" in md
+    )
     assert (tmp_path / "b" / "train_profile_phases.csv").exists()

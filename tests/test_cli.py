@@ -34,7 +34,7 @@ def test_config_show_with_override(capsys):
     code, out, _ = run(["config", "show", "stereomv2d-s-r50", "--set", "model.fusion=avg"], capsys)
     assert code == 0
     assert 'fusion = "avg"' in out.splitlines()
-    assert 'image_size = [1408, 512]' in out.splitlines()
+    assert "image_size = [1408, 512]" in out.splitlines()
 
 
 def test_config_show_unknown_key_is_one_red_line_naming_valid_keys(capsys):
@@ -82,8 +82,6 @@ def test_config_diff(capsys):
     assert code == 0 and "model.decoder_frames" in out and "data.image_size" in out and "model.fusion" not in out
 
 
-
-
 def test_usage_error_exits_2(capsys):
     code, _, err = run(["config", "show"], capsys)
     assert code == 2 and "Missing argument" in err
@@ -92,7 +90,11 @@ def test_usage_error_exits_2(capsys):
 def test_console_script_is_installed():
     exe = Path(sys.executable).parent / "smv2d"
     assert exe.exists(), f"console script not found beside {sys.executable}; install with pip install -e ."
-    proc = subprocess.run([str(exe), "config", "show", "stereomv2d-s-r50", "--set", "model.nope=1"],
-                          capture_output=True, text=True, env={**os.environ, "COLUMNS": "80"})
+    proc = subprocess.run(
+        [str(exe), "config", "show", "stereomv2d-s-r50", "--set", "model.nope=1"],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "COLUMNS": "80"},
+    )
     assert proc.returncode == 1
     assert len(proc.stderr.strip().splitlines()) == 1 and "valid keys of [model]" in proc.stderr

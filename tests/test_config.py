@@ -45,7 +45,7 @@ def test_every_field_has_a_docstring():
 
 def test_unknown_key_lists_valid_keys_of_its_section():
     with pytest.raises(ConfigError) as e:
-        from_toml('[model]\nnope = 1\n', "x.toml")
+        from_toml("[model]\nnope = 1\n", "x.toml")
     msg = str(e.value)
     assert msg.startswith("x.toml: unknown key model.nope")
     for key in ("fusion", "matching", "stereo_region", "query", "backbone"):
@@ -54,21 +54,24 @@ def test_unknown_key_lists_valid_keys_of_its_section():
 
 def test_unknown_top_level_key_and_section_not_a_table():
     with pytest.raises(ConfigError, match="valid keys: name, data, model, train, eval"):
-        from_toml('modle = 1\n')
+        from_toml("modle = 1\n")
     with pytest.raises(ConfigError, match=r"\[model\] must be a table"):
-        from_toml('model = 1\n')
+        from_toml("model = 1\n")
 
 
-@pytest.mark.parametrize("text, expected", [
-    ('[model]\nstereo_depths = "eight"\n', r"model.stereo_depths: expected int, got 'eight' \(str\)"),
-    ('[model]\nstereo_depths = 8.0\n', r"model.stereo_depths: expected int"),
-    ('[model]\nfusion = "max"\n', r'model.fusion: expected one of "statistic", "avg", "attn"'),
-    ('[model]\ndetach_matching = 1\n', r"model.detach_matching: expected bool"),
-    ('[data]\nimage_size = [704]\n', r"data.image_size: expected list of 2 int"),
-    ('[data]\nimage_size = [704, "256"]\n', r"data.image_size\[1\]: expected int"),
-    ('[train]\nlr = "fast"\n', r"train.lr: expected float"),
-    ('name = 3\n', r"name: expected str"),
-])
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ('[model]\nstereo_depths = "eight"\n', r"model.stereo_depths: expected int, got 'eight' \(str\)"),
+        ("[model]\nstereo_depths = 8.0\n", r"model.stereo_depths: expected int"),
+        ('[model]\nfusion = "max"\n', r'model.fusion: expected one of "statistic", "avg", "attn"'),
+        ("[model]\ndetach_matching = 1\n", r"model.detach_matching: expected bool"),
+        ("[data]\nimage_size = [704]\n", r"data.image_size: expected list of 2 int"),
+        ('[data]\nimage_size = [704, "256"]\n', r"data.image_size\[1\]: expected int"),
+        ('[train]\nlr = "fast"\n', r"train.lr: expected float"),
+        ("name = 3\n", r"name: expected str"),
+    ],
+)
 def test_wrong_type_names_field_and_expected_type(text, expected):
     with pytest.raises(ConfigError, match=expected):
         from_toml(text)
@@ -90,22 +93,25 @@ def test_missing_file():
         load("/nonexistent/cfg.toml")
 
 
-@pytest.mark.parametrize("override, field, value", [
-    ("model.fusion=avg", "model.fusion", "avg"),
-    ("model.stereo_depths=16", "model.stereo_depths", 16),
-    ("model.stereo_alpha=1.5", "model.stereo_alpha", 1.5),
-    ("train.lr=1e-3", "train.lr", 1e-3),
-    ("train.lr=1", "train.lr", 1.0),
-    ("model.detach_matching=true", "model.detach_matching", True),
-    ("model.frozen_bn=no", "model.frozen_bn", False),
-    ("data.image_size=704x256", "data.image_size", (704, 256)),
-    ("data.image_size=[1600, 640]", "data.image_size", (1600, 640)),
-    ("model.pe_depth_range=1,60", "model.pe_depth_range", (1.0, 60.0)),
-    ("data.version='v1.0-mini'", "data.version", "v1.0-mini"),
-    ("data.version=1.0", "data.version", "1.0"),
-    ("data.dataroot=/data/nuscenes", "data.dataroot", "/data/nuscenes"),
-    ("name=my-run", "name", "my-run"),
-])
+@pytest.mark.parametrize(
+    "override, field, value",
+    [
+        ("model.fusion=avg", "model.fusion", "avg"),
+        ("model.stereo_depths=16", "model.stereo_depths", 16),
+        ("model.stereo_alpha=1.5", "model.stereo_alpha", 1.5),
+        ("train.lr=1e-3", "train.lr", 1e-3),
+        ("train.lr=1", "train.lr", 1.0),
+        ("model.detach_matching=true", "model.detach_matching", True),
+        ("model.frozen_bn=no", "model.frozen_bn", False),
+        ("data.image_size=704x256", "data.image_size", (704, 256)),
+        ("data.image_size=[1600, 640]", "data.image_size", (1600, 640)),
+        ("model.pe_depth_range=1,60", "model.pe_depth_range", (1.0, 60.0)),
+        ("data.version='v1.0-mini'", "data.version", "v1.0-mini"),
+        ("data.version=1.0", "data.version", "1.0"),
+        ("data.dataroot=/data/nuscenes", "data.dataroot", "/data/nuscenes"),
+        ("name=my-run", "name", "my-run"),
+    ],
+)
 def test_override_coercion(override, field, value):
     cfg = apply_overrides(PRESETS["stereomv2d-s-r50"], [override])
     obj = cfg
@@ -114,22 +120,25 @@ def test_override_coercion(override, field, value):
     assert obj == value and type(obj) is type(value)
 
 
-@pytest.mark.parametrize("override, expected", [
-    ("model.fusion", "must look like section.field=value"),
-    ("modle.fusion=avg", "unknown section 'modle'.*valid sections: data, model, train, eval"),
-    ("model.nope=1", "unknown key model.nope; valid keys of \\[model\\]: backbone"),
-    ("fusion=avg", "must be section.field"),
-    ("model.fusion=max", 'expected one of "statistic", "avg", "attn"'),
-    ("model.stereo_depths=many", "cannot read 'many' as int"),
-    ("model.detach_matching=maybe", "cannot read 'maybe' as bool"),
-    ("data.image_size=700x256", "positive multiples of 32"),
-    ("model.stereo_alpha=1.0", "must be > 1"),
-    ("model.num_heads=3", "not divisible by num_heads"),
-    ("train.epochs=0", "set epochs > 0 or train.max_iters > 0"),
-    ("name=a b", "only letters, digits"),
-    ("model.fpn_strides=8,32", "must contain model.feature_stride \\(16\\)"),
-    ("model.fpn_strides=16,64", "must be distinct FPN strides"),
-])
+@pytest.mark.parametrize(
+    "override, expected",
+    [
+        ("model.fusion", "must look like section.field=value"),
+        ("modle.fusion=avg", "unknown section 'modle'.*valid sections: data, model, train, eval"),
+        ("model.nope=1", "unknown key model.nope; valid keys of \\[model\\]: backbone"),
+        ("fusion=avg", "must be section.field"),
+        ("model.fusion=max", 'expected one of "statistic", "avg", "attn"'),
+        ("model.stereo_depths=many", "cannot read 'many' as int"),
+        ("model.detach_matching=maybe", "cannot read 'maybe' as bool"),
+        ("data.image_size=700x256", "positive multiples of 32"),
+        ("model.stereo_alpha=1.0", "must be > 1"),
+        ("model.num_heads=3", "not divisible by num_heads"),
+        ("train.epochs=0", "set epochs > 0 or train.max_iters > 0"),
+        ("name=a b", "only letters, digits"),
+        ("model.fpn_strides=8,32", "must contain model.feature_stride \\(16\\)"),
+        ("model.fpn_strides=16,64", "must be distinct FPN strides"),
+    ],
+)
 def test_override_errors(override, expected):
     with pytest.raises(ConfigError, match=expected):
         apply_overrides(PRESETS["stereomv2d-s-r50"], [override])
@@ -183,8 +192,20 @@ def test_paper_defaults():
     m = cfg.model
     assert (m.backbone, m.roi_size, m.decoder_layers, m.eps) == ("resnet50", 7, 6, 1e-6)
     assert (m.loss_cls3d_weight, m.loss_reg3d_weight) == (0.2, 0.025)
-    assert (m.query, m.fusion, m.matching, m.stereo_region, m.decoder_frames) == ("mixed", "statistic", "motion3d", "roi", "S")
-    assert (m.proposal_score_thr, m.max_proposals_per_view, m.proposal_nms_iou, m.min_proposal_size, m.gt_complement_iou) == (0.05, 75, 0.6, 8.0, 0.4)
+    assert (m.query, m.fusion, m.matching, m.stereo_region, m.decoder_frames) == (
+        "mixed",
+        "statistic",
+        "motion3d",
+        "roi",
+        "S",
+    )
+    assert (
+        m.proposal_score_thr,
+        m.max_proposals_per_view,
+        m.proposal_nms_iou,
+        m.min_proposal_size,
+        m.gt_complement_iou,
+    ) == (0.05, 75, 0.6, 8.0, 0.4)
     assert (cfg.train.lr, cfg.train.weight_decay) == (2e-4, 0.01)
     assert cfg.data.image_size == (1408, 512)
     assert not any([m.detach_matching, m.gate_clamp]) and m.sinkhorn_mode == "entropic"
@@ -216,10 +237,18 @@ def test_the_stereo_preset_is_its_image_stage_plus_the_3d_stage_on_those_weights
     from smv2d.ablation.runner import config_diff
 
     image, stereo = PRESETS["synth-cpu-image"], PRESETS["synth-cpu-stereo"]
-    assert sorted(config_diff(image, stereo)) == sorted([
-        "name=synth-cpu-stereo", "model.query=mixed", "model.pretrained=work_dirs/synth-cpu-image/latest.pth",
-        "model.freeze_image_stage=true", "model.feature_cache_mb=1024"])
+    assert sorted(config_diff(image, stereo)) == sorted(
+        [
+            "name=synth-cpu-stereo",
+            "model.query=mixed",
+            "model.pretrained=work_dirs/synth-cpu-image/latest.pth",
+            "model.freeze_image_stage=true",
+            "model.feature_cache_mb=1024",
+        ]
+    )
     assert image.model.stereo_isolated and image.model.stereo_static_only and image.model.moving_head_loss_weight > 0
     # apart from the branch's switches, stage 1 is synth-cpu with mono queries
-    assert all(o.startswith(("name=", "model.query=", "model.moving_head", "model.stereo_"))
-               for o in config_diff(PRESETS["synth-cpu"], image))
+    assert all(
+        o.startswith(("name=", "model.query=", "model.moving_head", "model.stereo_"))
+        for o in config_diff(PRESETS["synth-cpu"], image)
+    )

@@ -17,8 +17,24 @@ TINY = WorldConfig(scenes=2, frames=2, image_size=(96, 64), objects_per_scene=10
 def test_cli_synth_writes_a_world(tmp_path, capsys):
     out = tmp_path / "w"
     with pytest.raises(SystemExit) as e:
-        main(["data", "synth", "--out", str(out), "--scenes", "2", "--frames", "2", "--image-size", "96x64",
-              "--objects", "10", "--seed", "5"])
+        main(
+            [
+                "data",
+                "synth",
+                "--out",
+                str(out),
+                "--scenes",
+                "2",
+                "--frames",
+                "2",
+                "--image-size",
+                "96x64",
+                "--objects",
+                "10",
+                "--seed",
+                "5",
+            ]
+        )
     assert e.value.code in (0, None)
     manifest = json.loads((out / gen.MANIFEST).read_text())
     assert manifest["world"]["seed"] == 5 and manifest["world"]["image_size"] == [96, 64]
@@ -84,7 +100,9 @@ def test_world_knobs_are_config_fields_and_each_world_is_cached_by_them(tmp_path
         assert config_key(PRESETS["synth-cpu"]) != current
     assert config_key(PRESETS["synth-cpu"]) == current
     with pytest.raises(ConfigError, match=r"data.world_ego_speed set with data.dataset = nuscenes.*synth"):
-        resolve_dataroot(DataConfig(dataset="nuscenes", dataroot=str(tmp_path), version="v1.0-mini", world_ego_speed=0.0))
+        resolve_dataroot(
+            DataConfig(dataset="nuscenes", dataroot=str(tmp_path), version="v1.0-mini", world_ego_speed=0.0)
+        )
     with pytest.raises(ConfigError, match=r"data.world_moving_fraction.*1.5 must be in \[0, 1\]"):
         apply_overrides(PRESETS["synth-cpu"], ["data.world_moving_fraction=1.5"])
 
@@ -105,8 +123,11 @@ def test_a_larger_world_keeps_the_training_scenes_and_grows_validation():
     for index in (0, 8):
         a, b = simulate_scene(before, index), simulate_scene(dw.DEFAULT_WORLD, index)
         assert np.array_equal(a.ego_to_world, b.ego_to_world) and np.array_equal(a.timestamps_us, b.timestamps_us)
-        assert len(a.objects) == len(b.objects) > 0 and repr(a.occluders) == repr(b.occluders) and all(
-            repr(x) == repr(y) for x, y in zip(a.objects, b.objects))  # SimObject holds arrays: compared by repr
+        assert (
+            len(a.objects) == len(b.objects) > 0
+            and repr(a.occluders) == repr(b.occluders)
+            and all(repr(x) == repr(y) for x, y in zip(a.objects, b.objects))
+        )  # SimObject holds arrays: compared by repr
 
 
 def test_two_tone_orientation_cues_show_the_heading_from_the_side_and_keep_the_default_world():
@@ -139,8 +160,19 @@ def test_two_tone_orientation_cues_show_the_heading_from_the_side_and_keep_the_d
     side = np.column_stack([x, np.full(400, 0.9), rng.uniform(-0.5, 0.5, 400)])  # hits on the +y side face
     half = np.array([2.0, 0.9, 0.75])
     for two_tone, lo, hi in ((True, 1.8, 10.0), (False, 0.8, 1.25)):
-        solid = _Solid(np.zeros(3), np.eye(3), half, 0, np.zeros(3), np.array([0.5, 0.3, 0.3]), 1, "noise", half,
-                       "vehicle", two_tone)
+        solid = _Solid(
+            np.zeros(3),
+            np.eye(3),
+            half,
+            0,
+            np.zeros(3),
+            np.array([0.5, 0.3, 0.3]),
+            1,
+            "noise",
+            half,
+            "vehicle",
+            two_tone,
+        )
         colour = _shade(solid, np.full(400, 1), side, np.tile([0.0, -1.0, 0.0], (400, 1))).mean(axis=1)
         assert lo < colour[:200].mean() / colour[200:].mean() < hi
     with pytest.raises(ConfigError, match="world_orientation_cues"):

@@ -15,8 +15,17 @@ from smv2d.model.backbone import ImageBackbone, build_backbone, feature_name, no
 from smv2d.model.detector2d import OracleDetector, build_detector2d, select_proposals
 
 W, H, N = 128, 64, 6
-CFG = ModelConfig(backbone="resnet18", fpn_channels=32, embed_dims=32, frozen_stages=1, frozen_bn=False,
-                  rpn_post_nms_top_n=50, box_batch_size_per_image=32, box_head_dims=64, proposal_score_thr=0.0)
+CFG = ModelConfig(
+    backbone="resnet18",
+    fpn_channels=32,
+    embed_dims=32,
+    frozen_stages=1,
+    frozen_bn=False,
+    rpn_post_nms_top_n=50,
+    box_batch_size_per_image=32,
+    box_head_dims=64,
+    proposal_score_thr=0.0,
+)
 
 
 @pytest.fixture(autouse=True)
@@ -50,6 +59,7 @@ def images(n=N):
 
 
 # ---------------------------------------------------------------- backbone
+
 
 def test_backbone_levels_and_normalisation():
     bb = build_backbone(CFG)
@@ -122,6 +132,7 @@ def test_pretrained_loading(tmp_path):
 
 # ---------------------------------------------------------------- detectors
 
+
 @pytest.mark.parametrize("kind", ["faster_rcnn", "yolox", "oracle"])
 def test_detector_train_and_eval(kind):
     cfg = replace(CFG, detector=kind)
@@ -177,14 +188,29 @@ def test_oracle_jitter_drop_and_determinism():
 
 # ---------------------------------------------------------------- proposals
 
+
 def test_select_proposals_rules():
-    cfg = replace(CFG, proposal_score_thr=0.1, proposal_nms_iou=0.5, max_proposals_per_view=3,
-                  min_proposal_size=8.0, gt_complement_iou=0.4)
-    boxes = torch.tensor([[0, 0, 20, 20], [1, 1, 21, 21],    # overlap (IoU ~0.82): the lower score is suppressed
-                          [40, 0, 60, 20], [70, 0, 90, 20],  # kept
-                          [100, 0, 105, 30],                  # too narrow (5 px)
-                          [0, 30, 20, 50],                    # score below threshold
-                          [100, 30, 120, 50]], dtype=torch.float, requires_grad=True)
+    cfg = replace(
+        CFG,
+        proposal_score_thr=0.1,
+        proposal_nms_iou=0.5,
+        max_proposals_per_view=3,
+        min_proposal_size=8.0,
+        gt_complement_iou=0.4,
+    )
+    boxes = torch.tensor(
+        [
+            [0, 0, 20, 20],
+            [1, 1, 21, 21],  # overlap (IoU ~0.82): the lower score is suppressed
+            [40, 0, 60, 20],
+            [70, 0, 90, 20],  # kept
+            [100, 0, 105, 30],  # too narrow (5 px)
+            [0, 30, 20, 50],  # score below threshold
+            [100, 30, 120, 50],
+        ],
+        dtype=torch.float,
+        requires_grad=True,
+    )
     scores = torch.tensor([0.9, 0.8, 0.7, 0.6, 0.95, 0.05, 0.5])
     det = [dict(boxes=boxes * 1, scores=scores, labels=torch.arange(7))]
     out = select_proposals(det, None, cfg)[0]
@@ -193,12 +219,18 @@ def test_select_proposals_rules():
     assert torch.equal(out["scores"], torch.tensor([0.9, 0.7, 0.6]))
     assert not out["is_gt"].any() and not out["boxes"].requires_grad
 
-    gt = dict(boxes=torch.tensor([[0, 0, 20, 21],           # IoU 0.95 with a kept detection: not added
-                                  [100, 30, 120, 50],        # matched only a capped detection: added
-                                  [40, 0, 60, 40],           # IoU 0.5 >= 0.4: not added
-                                  [40, 0, 60, 60],           # IoU 0.33 < 0.4: added
-                                  [0, 60, 4, 64]]),          # unmatched but under the min size: not added
-              labels=torch.tensor([1, 2, 3, 4, 5]))
+    gt = dict(
+        boxes=torch.tensor(
+            [
+                [0, 0, 20, 21],  # IoU 0.95 with a kept detection: not added
+                [100, 30, 120, 50],  # matched only a capped detection: added
+                [40, 0, 60, 40],  # IoU 0.5 >= 0.4: not added
+                [40, 0, 60, 60],  # IoU 0.33 < 0.4: added
+                [0, 60, 4, 64],
+            ]
+        ),  # unmatched but under the min size: not added
+        labels=torch.tensor([1, 2, 3, 4, 5]),
+    )
     out = select_proposals(det, [gt], cfg)[0]
     assert torch.equal(out["is_gt"], torch.tensor([False, False, False, True, True]))
     assert torch.equal(out["boxes"][3:], gt["boxes"][[1, 3]]) and torch.equal(out["labels"][3:], torch.tensor([2, 4]))
@@ -211,6 +243,7 @@ def test_select_proposals_rules():
 
 
 # ---------------------------------------------------------------- overfitting
+
 
 def test_faster_rcnn_overfits_one_image():
     cfg = replace(CFG, detector="faster_rcnn", frozen_stages=0)

@@ -16,28 +16,41 @@ def _frame():
     at depths 10, 20, 30, 40 m; objects 0-2 were in the previous frame, object 3 is new; object 2 moves."""
     c2e = torch.tensor([[0.0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]])
     centres = torch.tensor([[10.0, 0, 0], [20, 0, 0], [30, 0, 0], [40, 0, 0]])
-    item = {"current": {"cam_to_ego": c2e[None]},
-            "gt": {"centers": centres, "velocities": torch.tensor([[0.0, 0], [0, 0], [3, 0], [0, 0]])}}
+    item = {
+        "current": {"cam_to_ego": c2e[None]},
+        "gt": {"centers": centres, "velocities": torch.tensor([[0.0, 0], [0, 0], [3, 0], [0, 0]])},
+    }
     # RoIs: one per object plus a false positive (no GT); identities 100..103; previous RoIs: 100, 101, 102
-    A = torch.tensor([[0.9, 0.0, 0.0, 0.1],    # object 0: right match
-                      [0.0, 0.2, 0.7, 0.1],    # object 1: matched to object 2's RoI (wrong)
-                      [0.0, 0.0, 0.8, 0.2],    # object 2: right
-                      [0.1, 0.1, 0.0, 0.8],    # object 3: new, mostly dummy
-                      [0.3, 0.3, 0.3, 0.1]])   # false positive
+    A = torch.tensor(
+        [
+            [0.9, 0.0, 0.0, 0.1],  # object 0: right match
+            [0.0, 0.2, 0.7, 0.1],  # object 1: matched to object 2's RoI (wrong)
+            [0.0, 0.0, 0.8, 0.2],  # object 2: right
+            [0.1, 0.1, 0.0, 0.8],  # object 3: new, mostly dummy
+            [0.3, 0.3, 0.3, 0.1],
+        ]
+    )  # false positive
     previous = torch.tensor([100, 101, 102])
     identity = torch.tensor([100, 101, 102, 103, -1])
     gt_index = torch.tensor([0, 1, 2, 3, -1])
     matched = A[:, :-1].argmax(1)
     ego = lambda d: torch.stack([d, torch.zeros_like(d), torch.zeros_like(d)], 1)  # noqa: E731
-    aux = {"views": torch.zeros(5, dtype=torch.long), "identity": identity, "gt_index": gt_index,
-           "p_mono": ego(torch.tensor([12.0, 25, 27, 44, 5])), "p_ref": ego(torch.tensor([10.5, 24, 29, 44, 5])),
-           "A": A, "matched_identity": previous[matched],
-           "identity_in_memory": (identity[:, None] == previous[None]).any(1),
-           "history": torch.tensor([True, True, True, False, True]),
-           "confidence": torch.tensor([0.9, 0.6, 0.8, 0.0, 0.5]),
-           "matched_speed": torch.tensor([0.0, 3.0, 3.0, 0.0, 1.0]),  # predicted speed of the matched previous RoI
-           "prior_depth": torch.tensor([11.0, 30, 31, 40, 9]), "stereo_depth": torch.tensor([10.2, 29, 30.5, 40, 9]),
-           "window": torch.tensor([[9.0, 13], [25, 36], [26, 37], [33, 48], [7, 11]])}
+    aux = {
+        "views": torch.zeros(5, dtype=torch.long),
+        "identity": identity,
+        "gt_index": gt_index,
+        "p_mono": ego(torch.tensor([12.0, 25, 27, 44, 5])),
+        "p_ref": ego(torch.tensor([10.5, 24, 29, 44, 5])),
+        "A": A,
+        "matched_identity": previous[matched],
+        "identity_in_memory": (identity[:, None] == previous[None]).any(1),
+        "history": torch.tensor([True, True, True, False, True]),
+        "confidence": torch.tensor([0.9, 0.6, 0.8, 0.0, 0.5]),
+        "matched_speed": torch.tensor([0.0, 3.0, 3.0, 0.0, 1.0]),  # predicted speed of the matched previous RoI
+        "prior_depth": torch.tensor([11.0, 30, 31, 40, 9]),
+        "stereo_depth": torch.tensor([10.2, 29, 30.5, 40, 9]),
+        "window": torch.tensor([[9.0, 13], [25, 36], [26, 37], [33, 48], [7, 11]]),
+    }
     return aux, item
 
 
@@ -123,8 +136,15 @@ def test_track_velocity_follows_the_matched_chain():
     centres = torch.tensor([[13.0, 0, 0], [20, 1, 0], [5, 5, 0]])
     matched = torch.tensor([[10.0, 0, 0], [20, 0, 0], [0, 0, 0]])
     previous = torch.tensor([[0.0, 0], [2, 0], [9, 9]])
-    v, known = track_velocity(centres, matched, previous, torch.tensor([False, True, True]),
-                              torch.tensor([True, True, False]), dt=0.5, alpha=0.5)
+    v, known = track_velocity(
+        centres,
+        matched,
+        previous,
+        torch.tensor([False, True, True]),
+        torch.tensor([True, True, False]),
+        dt=0.5,
+        alpha=0.5,
+    )
     torch.testing.assert_close(v, torch.tensor([[6.0, 0], [1, 1], [0, 0]]))
     assert known.tolist() == [True, True, False]
 
@@ -223,8 +243,13 @@ def test_the_proposal_link_on_a_hand_made_frame():
     assert counts == dict(views=2, proposals=2, proposals_on_gt=1, gt=4, gt_found=1, gt_min_size=3, gt_min_size_found=1)
     moved = {"boxes": torch.tensor([[0.0, 0, 9, 9]]) + 3, "views": torch.tensor([0])}  # IoU 0.29: not found
     summary = proposal_summary([counts, proposal_counts(moved, {"boxes2d": gt}, min_size=2.0)])
-    assert summary == {"per_view_mean": 0.75, "gt_boxes": 8, "recall_iou50": 0.125, "recall_iou50_min_size": 0.1667,
-                       "precision_iou50": 0.3333}
+    assert summary == {
+        "per_view_mean": 0.75,
+        "gt_boxes": 8,
+        "recall_iou50": 0.125,
+        "recall_iou50_min_size": 0.1667,
+        "precision_iou50": 0.3333,
+    }
     assert headline({"proposals": summary})["proposal_recall"] == 0.125
     assert proposal_summary([]) == {}
 
@@ -263,8 +288,16 @@ def test_two_view_depth_joins_the_diagnostics_rois_to_the_world(nuscenes_world):
             for g in index:
                 c2e = torch.as_tensor(sample.current.cameras[v].cam_to_ego, dtype=torch.float64)
                 depth = float(camera_depth(torch.as_tensor(gt.centers[g][None], dtype=torch.float64), c2e[None])[0])
-                rows.append({"sample": i, "camera": v, "identity": identity_hash(gt.instance_ids[g]),
-                             "gt_depth": depth, "moving": bool(np.hypot(*gt.velocities[g]) > 0.5), "history": True})
+                rows.append(
+                    {
+                        "sample": i,
+                        "camera": v,
+                        "identity": identity_hash(gt.instance_ids[g]),
+                        "gt_depth": depth,
+                        "moving": bool(np.hypot(*gt.velocities[g]) > 0.5),
+                        "history": True,
+                    }
+                )
     out = add_two_view_depth(pd.DataFrame(rows), dataset)
     known = out.dropna(subset=["depth_two_view"])
     static = known[~known["moving"]]
@@ -303,7 +336,9 @@ def test_moving_targets_and_loss():
     assert target[:3].tolist() == [0.0, 1.0, 1.0] and known.tolist() == [True, True, True, False, False]
     logits = torch.tensor([-10.0, 10.0, 10.0, 0.0, 0.0], requires_grad=True)
     loss = moving_loss(logits, velocities, torch.tensor([0, 1, 2, 3, -1]))
-    assert loss.item() < 1e-3  # right and confident on the three known; the NaN velocity and the RoI without GT left out
+    assert (
+        loss.item() < 1e-3
+    )  # right and confident on the three known; the NaN velocity and the RoI without GT left out
     loss.backward()
     assert logits.grad[3:].abs().sum() == 0
     assert moving_loss(logits, torch.zeros(0, 2), torch.tensor([-1, -1, -1, -1, -1])).item() == 0.0
@@ -320,8 +355,10 @@ def test_the_sweeps_motion_evidence_and_the_moving_head_reading_it():
     d_prior, d_mono, d_stereo = torch.tensor([10.2, 10.0]), torch.tensor([10.0, 12.0]), torch.tensor([10.0, 11.0])
     e = RTSM.motion_evidence(zncc, depths, d_prior, d_mono, d_stereo)
     assert e.shape == (2, MOTION_EVIDENCE)
-    expected = [[0.9, 0.9, math.log(10.0 / 10.2), math.log(10.2 / 10.0), 0.0],
-                [0.2, 0.8, math.log(12.0 / 10.0), math.log(10.0 / 12.0), math.log(11.0 / 12.0)]]
+    expected = [
+        [0.9, 0.9, math.log(10.0 / 10.2), math.log(10.2 / 10.0), 0.0],
+        [0.2, 0.8, math.log(12.0 / 10.0), math.log(10.0 / 12.0), math.log(11.0 / 12.0)],
+    ]
     assert torch.allclose(e, torch.tensor(expected), atol=1e-6)
     assert RTSM.motion_evidence(None, depths, d_prior, None, d_stereo).abs().sum() == 0  # nothing to say: zeros
     head = MovingHead(8, sweep=True)

@@ -20,16 +20,34 @@ from smv2d.engine.evaluate import evaluate, load_model
 from smv2d.engine.train import Trainer, TrainingError
 from smv2d.errors import CheckpointError, ConfigError, DataError
 
-TINY = ["model.fpn_channels=32", "model.embed_dims=32", "model.num_heads=2", "model.ffn_dims=64",
-        "model.decoder_layers=1", "model.pe_depth_bins=8", "data.image_size=128x64", "model.max_proposals_per_view=10",
-        "train.log_interval=1", "train.warmup_iters=2", "model.oracle_drop=0.0"]
+TINY = [
+    "model.fpn_channels=32",
+    "model.embed_dims=32",
+    "model.num_heads=2",
+    "model.ffn_dims=64",
+    "model.decoder_layers=1",
+    "model.pe_depth_bins=8",
+    "data.image_size=128x64",
+    "model.max_proposals_per_view=10",
+    "train.log_interval=1",
+    "train.warmup_iters=2",
+    "model.oracle_drop=0.0",
+]
 SMV2D = [str(Path(sys.executable).parent / "smv2d")]
 
 
 def tiny(world, fmt="nuscenes", *extra):
-    data = (["data.dataset=nuscenes", "data.version=v1.0-synth"] if fmt == "nuscenes"
-            else ["data.dataset=av2", "data.version=", "data.train_split=train", "data.val_split=val",
-                  "data.point_cloud_range=[-152.4, -152.4, -5.0, 152.4, 152.4, 3.0]"])
+    data = (
+        ["data.dataset=nuscenes", "data.version=v1.0-synth"]
+        if fmt == "nuscenes"
+        else [
+            "data.dataset=av2",
+            "data.version=",
+            "data.train_split=train",
+            "data.val_split=val",
+            "data.point_cloud_range=[-152.4, -152.4, -5.0, 152.4, 152.4, 3.0]",
+        ]
+    )
     return apply_overrides(PRESETS["synth-cpu"], [*TINY, *data, f"data.dataroot={world}", *extra])
 
 
@@ -47,7 +65,9 @@ def test_smoke_train_and_eval_through_the_official_evaluator(fmt, nuscenes_world
     work = tmp_path / "work"
     code, out, err = run_cli(["train", str(cfg_path), "--work-dir", str(work)], capsys)
     assert code == 0, err
-    assert {"latest.pth", "iter_0000002.pth", "iter_0000004.pth", "config.toml", "metrics.jsonl"} <= {p.name for p in work.iterdir()}
+    assert {"latest.pth", "iter_0000002.pth", "iter_0000004.pth", "config.toml", "metrics.jsonl"} <= {
+        p.name for p in work.iterdir()
+    }
     lines = [json.loads(l) for l in (work / "metrics.jsonl").read_text().splitlines()]
     assert [l["iteration"] for l in lines] == [1, 2, 3, 4] and all(l["loss"] > 0 for l in lines)
     code, out, err = run_cli(["eval", "--checkpoint", str(work / "latest.pth"), "--report"], capsys)
@@ -80,7 +100,9 @@ def test_killed_training_resumes_to_the_same_weights(nuscenes_world, tmp_path):
     subprocess.run([*base, "--work-dir", str(tmp_path / "straight")], check=True, env=env, capture_output=True)
 
     killed = tmp_path / "killed"
-    proc = subprocess.Popen([*base, "--work-dir", str(killed)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [*base, "--work-dir", str(killed)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     deadline = time.time() + 120
     while not (killed / "latest.pth").exists() and time.time() < deadline and proc.poll() is None:
         time.sleep(0.02)
@@ -105,18 +127,22 @@ def test_sigterm_stops_training_with_a_checkpoint_that_resumes(nuscenes_world, t
     """SIGTERM (a cluster's preemption) part-way: the iteration in progress finishes, its checkpoint is written
     (none was due: checkpoint_interval is past the end), the exit status is 143; --resume ends with the weights
     of an uninterrupted run."""
-    cfg = tiny(nuscenes_world, "nuscenes", "train.max_iters=16", "train.checkpoint_interval=100",
-               "train.log_interval=1")
+    cfg = tiny(
+        nuscenes_world, "nuscenes", "train.max_iters=16", "train.checkpoint_interval=100", "train.log_interval=1"
+    )
     cfg_path = dump(cfg, tmp_path / "cfg.toml")
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     base = [*SMV2D, "train", str(cfg_path)]
     subprocess.run([*base, "--work-dir", str(tmp_path / "straight")], check=True, env=env, capture_output=True)
 
     stopped = tmp_path / "stopped"
-    proc = subprocess.Popen([*base, "--work-dir", str(stopped)], env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [*base, "--work-dir", str(stopped)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+    )
     log, deadline = stopped / "metrics.jsonl", time.time() + 120
-    while time.time() < deadline and proc.poll() is None and not (log.exists() and len(log.read_text().splitlines()) >= 3):
+    while (
+        time.time() < deadline and proc.poll() is None and not (log.exists() and len(log.read_text().splitlines()) >= 3)
+    ):
         time.sleep(0.02)
     proc.send_signal(signal.SIGTERM)
     err = proc.communicate(timeout=120)[1]
@@ -162,8 +188,11 @@ def test_identical_runs_write_byte_identical_checkpoints(nuscenes_world, tmp_pat
 
     digests = []
     for run in ("a", "b"):
-        Trainer(tiny(nuscenes_world, "nuscenes", "train.max_iters=2", "train.checkpoint_interval=2"),
-                tmp_path / run, progress=False).run()
+        Trainer(
+            tiny(nuscenes_world, "nuscenes", "train.max_iters=2", "train.checkpoint_interval=2"),
+            tmp_path / run,
+            progress=False,
+        ).run()
         digests.append(hashlib.sha256((tmp_path / run / "latest.pth").read_bytes()).hexdigest())
     assert digests[0] == digests[1]
 
@@ -188,9 +217,21 @@ def test_data_check_decodes_every_image_and_names_the_bad_ones(nuscenes_world, t
     assert "1 of the split's images cannot be used" in err
 
 
-def test_an_official_split_name_on_a_copy_with_its_own_scenes_is_refused_before_training(nuscenes_world, tmp_path, capsys):
-    code, _, err = run_cli(["train", "synth-cpu", *_copy_of(nuscenes_world), "--set", "data.train_split=train",
-                            "--work-dir", str(tmp_path / "w")], capsys)
+def test_an_official_split_name_on_a_copy_with_its_own_scenes_is_refused_before_training(
+    nuscenes_world, tmp_path, capsys
+):
+    code, _, err = run_cli(
+        [
+            "train",
+            "synth-cpu",
+            *_copy_of(nuscenes_world),
+            "--set",
+            "data.train_split=train",
+            "--work-dir",
+            str(tmp_path / "w"),
+        ],
+        capsys,
+    )
     assert code == 1 and "split 'train' is an official nuScenes split, but" in err and "not an official version" in err
     assert "valid here: synth_train, synth_val" in err and "Traceback" not in err
     assert not (tmp_path / "w").exists()
@@ -203,31 +244,60 @@ def test_an_official_split_name_on_a_copy_with_its_own_scenes_is_refused_before_
 
 
 def test_devices_are_checked_up_front(nuscenes_world, tmp_path, capsys):
-    code, _, err = run_cli(["train", "synth-cpu", *_copy_of(nuscenes_world), "--device", "tpu",
-                            "--work-dir", str(tmp_path / "w")], capsys)
+    code, _, err = run_cli(
+        ["train", "synth-cpu", *_copy_of(nuscenes_world), "--device", "tpu", "--work-dir", str(tmp_path / "w")], capsys
+    )
     assert code == 1 and "--device 'tpu' is not a device" in err and "valid: auto, cpu, cuda or cuda:N" in err
     assert not (tmp_path / "w").exists()
     if not torch.cuda.is_available():
-        code, _, err = run_cli(["train", "synth-cpu", *_copy_of(nuscenes_world), "--device", "cuda",
-                                "--work-dir", str(tmp_path / "w")], capsys)
+        code, _, err = run_cli(
+            ["train", "synth-cpu", *_copy_of(nuscenes_world), "--device", "cuda", "--work-dir", str(tmp_path / "w")],
+            capsys,
+        )
         assert code == 1 and "no CUDA device is available on this machine" in err
     code, _, err = run_cli(["viz", "-c", str(tmp_path / "x.pth"), "--first", "0"], capsys)
     assert code == 2 and "--first" in err
-    for argv in (["bench", "synth-cpu", "--device", "gpu"], ["ladder", "--device", "tpu", "--dry-run"],
-                 ["ablate", "query", "--device", "tpu", "--dry-run"]):
+    for argv in (
+        ["bench", "synth-cpu", "--device", "gpu"],
+        ["ladder", "--device", "tpu", "--dry-run"],
+        ["ablate", "query", "--device", "tpu", "--dry-run"],
+    ):
         code, _, err = run_cli(argv, capsys)
         assert code == 1 and "is not a device" in err, argv
 
 
 def test_torchrun_two_cpu_processes(nuscenes_world, tmp_path):
-    cfg = tiny(nuscenes_world, "nuscenes", "train.max_iters=3", "train.checkpoint_interval=3", "train.mode=pair",
-                "train.stream_scenes=1")
+    cfg = tiny(
+        nuscenes_world,
+        "nuscenes",
+        "train.max_iters=3",
+        "train.checkpoint_interval=3",
+        "train.mode=pair",
+        "train.stream_scenes=1",
+    )
     cfg_path = dump(cfg, tmp_path / "cfg.toml")
     work = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-                           "-m", "smv2d.cli.app", "train", str(cfg_path), "--work-dir", str(work)],
-                          env=env, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nproc_per_node",
+            "2",
+            "-m",
+            "smv2d.cli.app",
+            "train",
+            str(cfg_path),
+            "--work-dir",
+            str(work),
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     ckpt = load_checkpoint(work / "latest.pth")
     assert ckpt["world_size"] == 2 and ckpt["iteration"] == 3
@@ -258,10 +328,17 @@ def test_nan_loss_stops_with_a_clear_error_and_keeps_the_last_good_checkpoint(nu
 
 
 @pytest.mark.parametrize("query, reads_history", [("mono", False), ("mixed", True)])
-def test_pair_mode_runs_the_previous_frame_only_for_a_model_that_reads_it(query, reads_history, nuscenes_world, tmp_path,
-                                                                          monkeypatch):
-    cfg = tiny(nuscenes_world, "nuscenes", "train.mode=pair", "train.stream_scenes=1", f"model.query={query}",
-               "train.max_iters=3")
+def test_pair_mode_runs_the_previous_frame_only_for_a_model_that_reads_it(
+    query, reads_history, nuscenes_world, tmp_path, monkeypatch
+):
+    cfg = tiny(
+        nuscenes_world,
+        "nuscenes",
+        "train.mode=pair",
+        "train.stream_scenes=1",
+        f"model.query={query}",
+        "train.max_iters=3",
+    )
     trainer = Trainer(cfg, tmp_path / "w", progress=False)
     calls = []
     previous = trainer.model.memory_from_previous
@@ -286,15 +363,28 @@ def test_bad_checkpoints(nuscenes_world, tmp_path, capsys):
     cfg = tiny(nuscenes_world, "nuscenes", "train.max_iters=1")
     Trainer(cfg, tmp_path / "w", progress=False).run()
     ckpt = tmp_path / "w" / "latest.pth"
-    with pytest.raises(CheckpointError, match=r"differs from the requested one in model.fusion \(checkpoint 'statistic', requested 'avg'\)"):
+    with pytest.raises(
+        CheckpointError,
+        match=r"differs from the requested one in model.fusion \(checkpoint 'statistic', requested 'avg'\)",
+    ):
         load_model(ckpt, apply_overrides(cfg, ["model.fusion=avg"]))
     code, _, err = run_cli(["eval", "--checkpoint", str(ckpt), "--config", "synth-cpu"], capsys)
     assert code == 1 and "differs from the requested one" in err
     # without --config, --set changes the checkpoint's own config, but only where the weights still fit
     code, _, err = run_cli(["eval", "--checkpoint", str(ckpt), "--set", "model.track_velocity=true"], capsys)
     assert code == 1 and "with the overrides ['model.track_velocity=true']" in err and "only settings that keep" in err
-    code, _, err = run_cli(["eval", "--checkpoint", str(ckpt), "--set", "model.motion_velocity=oracle",
-                            "--set", "model.motion_compensation=false"], capsys)
+    code, _, err = run_cli(
+        [
+            "eval",
+            "--checkpoint",
+            str(ckpt),
+            "--set",
+            "model.motion_velocity=oracle",
+            "--set",
+            "model.motion_compensation=false",
+        ],
+        capsys,
+    )
     assert code == 1 and "model.motion_velocity" in err and "set model.motion_compensation = true" in err
     # resuming with another experiment, or starting over an existing run, is refused
     with pytest.raises(CheckpointError, match="cannot resume, the config differs in model.stereo_depths"):
@@ -306,7 +396,9 @@ def test_bad_checkpoints(nuscenes_world, tmp_path, capsys):
 def test_bad_datasets(nuscenes_world, tmp_path, capsys):
     code, _, err = run_cli(["train", "synth-cpu", "--dataset", "kitti"], capsys)
     assert code == 1 and 'data.dataset: expected one of "synth", "synth-av2", "nuscenes", "av2"' in err
-    code, _, err = run_cli(["train", "synth-cpu", "--dataset", "nuscenes", "--dataroot", str(tmp_path / "none")], capsys)
+    code, _, err = run_cli(
+        ["train", "synth-cpu", "--dataset", "nuscenes", "--dataroot", str(tmp_path / "none")], capsys
+    )
     assert code == 1 and "nuScenes dataroot does not exist" in err
     world = tmp_path / "world"
     shutil.copytree(nuscenes_world, world)
@@ -330,8 +422,12 @@ def test_eval_streams_scenes_and_reports_prior_depth_errors(nuscenes_world, tmp_
     assert proposals["recall_iou50_min_size"] >= 0.9 and row["proposal_recall"] == proposals["recall_iou50"]
     assert result["provenance"]["samples"] == 8 and result["provenance"]["detector"] == "oracle"
     # a test-time oracle (ours) on the same weights: --set reaches the model, and the provenance says so
-    oracle = evaluate(tmp_path / "w" / "latest.pth", out_dir=tmp_path / "oracle", progress=False,
-                      overrides=["model.motion_velocity=oracle"])
+    oracle = evaluate(
+        tmp_path / "w" / "latest.pth",
+        out_dir=tmp_path / "oracle",
+        progress=False,
+        overrides=["model.motion_velocity=oracle"],
+    )
     assert oracle["provenance"]["overrides"] == "model.motion_velocity=oracle"
     assert "overrides" not in result["provenance"]
 
@@ -342,8 +438,14 @@ def test_eval_with_stored_features_gives_the_same_detections_without_fps(nuscene
     Trainer(cfg, tmp_path / "plain", progress=False).run()
     with pytest.raises(ConfigError, match="--stored-features .*model.freeze_image_stage=False"):
         evaluate(tmp_path / "plain" / "latest.pth", out_dir=tmp_path / "x", progress=False, stored_features=True)
-    frozen = apply_overrides(cfg, [f"model.pretrained={tmp_path / 'plain' / 'latest.pth'}", "model.freeze_image_stage=true",
-                                   f"model.feature_cache_dir={tmp_path / 'features'}"])
+    frozen = apply_overrides(
+        cfg,
+        [
+            f"model.pretrained={tmp_path / 'plain' / 'latest.pth'}",
+            "model.freeze_image_stage=true",
+            f"model.feature_cache_dir={tmp_path / 'features'}",
+        ],
+    )
     Trainer(frozen, tmp_path / "w", progress=False).run()
     full = evaluate(tmp_path / "w" / "latest.pth", out_dir=tmp_path / "full", progress=False)
     trained = len(list((tmp_path / "features").rglob("*.pt")))  # the training samples the two iterations saw
@@ -351,14 +453,18 @@ def test_eval_with_stored_features_gives_the_same_detections_without_fps(nuscene
     added = len(list((tmp_path / "features").rglob("*.pt"))) - trained
     assert trained > 0 and added == full["provenance"]["samples"]  # every validation sample, once
     again = evaluate(tmp_path / "w" / "latest.pth", out_dir=tmp_path / "again", progress=False, stored_features=True)
-    results = [json.loads((tmp_path / d / "results_nusc.json").read_text())["results"] for d in ("full", "first", "again")]
+    results = [
+        json.loads((tmp_path / d / "results_nusc.json").read_text())["results"] for d in ("full", "first", "again")
+    ]
     assert results[0] == results[1] == results[2]  # written, then read back: the same detections as the full pass
     assert full["row"]["FPS"] > 0 and all(r["row"]["FPS"] != r["row"]["FPS"] for r in (first, again))  # nan
     assert "FPS not measured" in again["provenance"]["image_stage"] and "image_stage" not in full["provenance"]
 
 
 def test_checkpoints_are_written_once_pruned_and_a_full_disk_is_a_clear_error(nuscenes_world, tmp_path, monkeypatch):
-    cfg = tiny(nuscenes_world, "nuscenes", "train.max_iters=5", "train.checkpoint_interval=1", "train.keep_checkpoints=2")
+    cfg = tiny(
+        nuscenes_world, "nuscenes", "train.max_iters=5", "train.checkpoint_interval=1", "train.keep_checkpoints=2"
+    )
     work = tmp_path / "w"
     trainer = Trainer(cfg, work, progress=False)
     trainer.run()
@@ -383,8 +489,12 @@ def test_interleaved_streams_read_the_memory_their_own_scene_left(tmp_path, monk
     from smv2d.data.synth.generate import generate
     from smv2d.data.synth.world import WorldConfig
 
-    world = generate("nuscenes", tmp_path / "world", WorldConfig(scenes=4, frames=4, image_size=(192, 96),
-                                                                   objects_per_scene=12, val_fraction=0.25), progress=False)
+    world = generate(
+        "nuscenes",
+        tmp_path / "world",
+        WorldConfig(scenes=4, frames=4, image_size=(192, 96), objects_per_scene=12, val_fraction=0.25),
+        progress=False,
+    )
     cfg = tiny(world, "nuscenes", "train.mode=stream", "train.stream_scenes=3", "train.max_iters=24")
     trainer = Trainer(cfg, tmp_path / "w", progress=False)
     assert not trainer.needs_previous, "streaming runs no previous frame again"
@@ -392,8 +502,15 @@ def test_interleaved_streams_read_the_memory_their_own_scene_left(tmp_path, monk
 
     def spy(batch):
         memory = choose(batch)
-        seen.append((trainer.iteration // trainer.iters_per_epoch, batch["current"]["scene"][0],
-                     int(batch["index_in_scene"][0]), float(batch["current"]["timestamp"][0]), memory[0]))
+        seen.append(
+            (
+                trainer.iteration // trainer.iters_per_epoch,
+                batch["current"]["scene"][0],
+                int(batch["index_in_scene"][0]),
+                float(batch["current"]["timestamp"][0]),
+                memory[0],
+            )
+        )
         return memory
 
     monkeypatch.setattr(trainer, "_memory_for", spy)

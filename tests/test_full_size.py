@@ -15,20 +15,40 @@ from smv2d.cli.app import main
 
 SMALL_WORLD = (400, 225)  # 16:9 as nuScenes' 1600x900
 QUERIES_PER_VIEW = 8
-SMALL = [f"model.max_proposals_per_view={QUERIES_PER_VIEW}",  # 48 queries instead of 450
-         "model.rpn_post_nms_top_n=64", "model.box_batch_size_per_image=32",  # Faster R-CNN's samples (1000, 512)
-         "model.box_head_dims=256"]  # its box head's width (1024)
+SMALL = [
+    f"model.max_proposals_per_view={QUERIES_PER_VIEW}",  # 48 queries instead of 450
+    "model.rpn_post_nms_top_n=64",
+    "model.box_batch_size_per_image=32",  # Faster R-CNN's samples (1000, 512)
+    "model.box_head_dims=256",
+]  # its box head's width (1024)
 """Sizes only: the presets keep their detector, backbone, decoder (6 layers, 256-d, S / T) and every switch."""
 
 
-@pytest.mark.parametrize("preset,size,frames", [("stereomv2d-s-r50", "256x96", "S"),  # the paper's 1408x512 / 5.5
-                                                ("stereomv2d-t-r50", "320x128", "T")])  # 1600x640 / 5
+@pytest.mark.parametrize(
+    "preset,size,frames",
+    [
+        ("stereomv2d-s-r50", "256x96", "S"),  # the paper's 1408x512 / 5.5
+        ("stereomv2d-t-r50", "320x128", "T"),
+    ],
+)  # 1600x640 / 5
 def test_the_full_size_dry_run_at_a_small_size(preset, size, frames, tmp_path_factory, monkeypatch, capsys):
     root = tmp_path_factory.getbasetemp() / "dry_run"  # the world is shared by both presets
     monkeypatch.setattr(dry_run, "WORLD_SIZE", SMALL_WORLD)  # what the CLI renders (the benchmark: 1600x900)
     with pytest.raises(SystemExit) as exit_:
-        main(["bench", preset, "--full-size", "--image-size", size, *(a for s in SMALL for a in ("--set", s)),
-              "--out", str(root / "reports"), "--work-dir", str(root / "work")])
+        main(
+            [
+                "bench",
+                preset,
+                "--full-size",
+                "--image-size",
+                size,
+                *(a for s in SMALL for a in ("--set", s)),
+                "--out",
+                str(root / "reports"),
+                "--work-dir",
+                str(root / "work"),
+            ]
+        )
     out, err = capsys.readouterr()
     assert (exit_.value.code or 0) == 0, out[-2000:] + err[-2000:]
     assert "s per training iteration" in out and "dry_run.md" in out

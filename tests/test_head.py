@@ -27,8 +27,14 @@ def make_gt(n=5, seed=0, valid=None):
     velocities = torch.randn(n, 2, generator=g) * 3
     labels = torch.arange(n) % NUM_CLASSES
     valid = torch.ones(n, dtype=torch.bool) if valid is None else torch.as_tensor(valid)
-    return {"centers": centers, "sizes": sizes, "yaws": yaws, "velocities": velocities, "labels": labels,
-            "valid": valid}
+    return {
+        "centers": centers,
+        "sizes": sizes,
+        "yaws": yaws,
+        "velocities": velocities,
+        "labels": labels,
+        "valid": valid,
+    }
 
 
 def perfect_outputs(gt, num_queries=12, num_layers=2, matched=None):
@@ -156,13 +162,17 @@ def test_heading_flip_targets_backwards_headings_and_turns_them_by_pi():
 
     decoded = apply_heading_flip(backwards.detach()[-1], right[-1])
     yaws = BoxCoder.to_boxes(decoded[matched])["yaws"]
-    torch.testing.assert_close(torch.remainder(yaws - gt["yaws"] + math.pi, 2 * math.pi) - math.pi, torch.zeros(5),
-                               atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        torch.remainder(yaws - gt["yaws"] + math.pi, 2 * math.pi) - math.pi, torch.zeros(5), atol=1e-5, rtol=0
+    )
     last = boxes[-1]
     assert apply_heading_flip(last, None) is last
     head = DetectionHead(16, NUM_CLASSES, num_layers=2, heading_flip=True)
     out = head(torch.randn(2, 4, 16), torch.rand(4, 3))
-    assert out.flip_logits.shape == (2, 4) and DetectionHead(16, NUM_CLASSES, 2)(torch.randn(2, 4, 16), torch.rand(4, 3)).flip_logits is None
+    assert (
+        out.flip_logits.shape == (2, 4)
+        and DetectionHead(16, NUM_CLASSES, 2)(torch.randn(2, 4, 16), torch.rand(4, 3)).flip_logits is None
+    )
 
 
 def test_allocentric_yaw_adds_the_azimuth_of_the_box_centre():
@@ -173,8 +183,9 @@ def test_allocentric_yaw_adds_the_azimuth_of_the_box_centre():
     code[:, 6], code[:, 7] = alpha.sin(), alpha.cos()
     yaws = BoxCoder.to_boxes(allocentric_to_ego_yaw(code))["yaws"]
     expected = alpha + torch.tensor([0.0, math.pi / 2, math.pi, -math.pi / 4])
-    torch.testing.assert_close(torch.remainder(yaws - expected + math.pi, 2 * math.pi) - math.pi, torch.zeros(4),
-                               atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        torch.remainder(yaws - expected + math.pi, 2 * math.pi) - math.pi, torch.zeros(4), atol=1e-5, rtol=0
+    )
     head = DetectionHead(16, NUM_CLASSES, num_layers=2, allocentric_yaw=True)
     feats, ref = torch.randn(2, 4, 16), torch.rand(4, 3)
     out = head(feats, ref)

@@ -39,11 +39,17 @@ def test_the_rungs_are_the_presets_and_each_states_every_switch(tmp_path):
 def _finish(row, mAP, top1):
     """A finished run as the runner leaves it: the eval's metrics.csv and metrics_summary.json."""
     (row.work_dir / "eval").mkdir(parents=True)
-    pd.DataFrame([{"mAP": mAP, "NDS": mAP + 0.05, "dataset": "synth (/w)", "detector": "oracle",
-                   "device": "cpu"}]).to_csv(row.work_dir / "eval" / "metrics.csv", index=False)
-    diag = {"matching_top1_accuracy": top1, "gate": {"mean_c_stereo_closer": 0.6},
-            "depth_errors_m": [{"subset": "correct history", "median mono": 2.0, "median prior": 1.5,
-                                "median stereo": 1.0}, {"subset": "all RoIs", "median fused": 1.2}]}
+    pd.DataFrame(
+        [{"mAP": mAP, "NDS": mAP + 0.05, "dataset": "synth (/w)", "detector": "oracle", "device": "cpu"}]
+    ).to_csv(row.work_dir / "eval" / "metrics.csv", index=False)
+    diag = {
+        "matching_top1_accuracy": top1,
+        "gate": {"mean_c_stereo_closer": 0.6},
+        "depth_errors_m": [
+            {"subset": "correct history", "median mono": 2.0, "median prior": 1.5, "median stereo": 1.0},
+            {"subset": "all RoIs", "median fused": 1.2},
+        ],
+    }
     (row.work_dir / "eval" / "metrics_summary.json").write_text(json.dumps({"diagnostics": diag}))
 
 

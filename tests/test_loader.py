@@ -15,8 +15,10 @@ def train(nuscenes_world):
     return NuScenesDataset(nuscenes_world, VERSION, "synth_train")
 
 
-@pytest.mark.parametrize("src, dst, bottom", [((1600, 900), (704, 256), True), ((160, 96), (64, 64), False),
-                                              ((1550, 2048), (960, 640), True)])
+@pytest.mark.parametrize(
+    "src, dst, bottom",
+    [((1600, 900), (704, 256), True), ((160, 96), (64, 64), False), ((1550, 2048), (960, 640), True)],
+)
 def test_resize_crop_intrinsics_match_transforming_the_projection(src, dst, bottom):
     rc = ResizeCrop.fit(src, dst, bottom)
     K = np.array([[1266.0, 0, 816.0], [0, 1266.0, 491.0], [0, 0, 1]])
@@ -65,8 +67,9 @@ def test_collate_stacks_images_and_keeps_gt_lists(train):
     assert batch["current"]["intrinsics"].shape == (2, 6, 3, 3)
     assert len(batch["gt"]) == 2 and batch["previous"][0] is None and batch["previous"][1] is not None
     assert "images" not in batch["previous"][1]  # streaming mode: poses only
-    loader = torch.utils.data.DataLoader(ds, batch_size=1, sampler=make_sampler(train, "stream", shuffle=False),
-                                         collate_fn=collate)
+    loader = torch.utils.data.DataLoader(
+        ds, batch_size=1, sampler=make_sampler(train, "stream", shuffle=False), collate_fn=collate
+    )
     assert sum(1 for _ in loader) == len(train)
 
 
@@ -76,7 +79,7 @@ def test_scene_ordered_sampler_streams_whole_scenes_and_shards_them():
     order = list(sampler)
     assert sorted(order) == sorted(sum(scenes.values(), []))
     for k in range(0, len(order), 3):
-        assert order[k:k + 3] == list(range(order[k], order[k] + 3)), "frames of a scene stay contiguous, in order"
+        assert order[k : k + 3] == list(range(order[k], order[k] + 3)), "frames of a scene stay contiguous, in order"
     sampler.set_epoch(1)
     assert list(sampler) != order and list(SceneOrderedSampler(scenes, True, 1)) == order
     shards = [list(SceneOrderedSampler(scenes, True, 1, rank=r, world_size=2)) for r in range(2)]
@@ -130,7 +133,9 @@ def test_the_image_cache_returns_what_decoding_gives_within_its_budget(train):
     for i in (1, 2, 1):
         a, b, c = plain[i], cached[i], small[i]
         for frame in ("current", "previous"):
-            assert torch.equal(a[frame]["images"], b[frame]["images"]) and torch.equal(a[frame]["images"], c[frame]["images"])
+            assert torch.equal(a[frame]["images"], b[frame]["images"]) and torch.equal(
+                a[frame]["images"], c[frame]["images"]
+            )
     views = len(a["current"]["images"])
     # item 1: its frame and the previous one decoded; item 2: its previous frame is item 1's; item 1 again: all hits
     assert (cached.cache.misses, cached.cache.hits) == (3 * views, 3 * views)

@@ -1,6 +1,5 @@
 """MASM's Sinkhorn (eq. 8) and the confidence gate (eq. 16-20) on constructed cases."""
 
-
 import pytest
 import torch
 
@@ -79,7 +78,9 @@ def test_the_gate_reads_the_matched_objects_speed_only_when_asked():
     feats, prev = torch.randn(1, 8, 7, 7).expand(2, 8, 7, 7), torch.randn(1, 8, 7, 7).expand(2, 8, 7, 7)
     emb, prev_emb = torch.randn(1, 8).expand(2, 8), torch.randn(1, 8).expand(2, 8)
     velocities = torch.tensor([[0.0, 0.0], [6.0, 8.0]])  # the first previous object parked, the second at 10 m/s
-    paper = ConfidenceGate(8, 8, "statistic")(A, feats, prev, emb, prev_emb, previous_velocities=velocities)["confidence"]
+    paper = ConfidenceGate(8, 8, "statistic")(A, feats, prev, emb, prev_emb, previous_velocities=velocities)[
+        "confidence"
+    ]
     assert torch.allclose(paper[0], paper[1])
     ours = ConfidenceGate(8, 8, "statistic", motion=True)
     assert ours.mlp[0].in_features == 6
@@ -96,9 +97,20 @@ def test_the_distance_term_matches_identical_looking_objects_by_where_they_are()
     torch.manual_seed(0)
     centres = torch.tensor([[10.0, 0.0, 0.5], [14.0, 3.0, 0.5], [20.0, -4.0, 0.5]])
     n = len(centres)
-    memory = FrameMemory(centres, torch.zeros(n, 2), torch.ones(n, 16), torch.zeros(n, 8, 7, 7),
-                         torch.eye(4).repeat(n, 1, 1), torch.eye(4).repeat(n, 1, 1), torch.zeros(n, 4),
-                         torch.zeros(n, dtype=torch.long), (64, 32), torch.eye(4), 0.0, "s")
+    memory = FrameMemory(
+        centres,
+        torch.zeros(n, 2),
+        torch.ones(n, 16),
+        torch.zeros(n, 8, 7, 7),
+        torch.eye(4).repeat(n, 1, 1),
+        torch.eye(4).repeat(n, 1, 1),
+        torch.zeros(n, 4),
+        torch.zeros(n, dtype=torch.long),
+        (64, 32),
+        torch.eye(4),
+        0.0,
+        "s",
+    )
     current = centres[[2, 0, 1]] + torch.tensor([0.8, -0.6, 0.0])  # shuffled, each off by 1 m
     embeddings = torch.ones(3, 16)
     top1 = {}

@@ -15,10 +15,19 @@ from smv2d.data.synth.nuscenes_writer import VERSION
 from smv2d.errors import ConfigError
 from smv2d.model.build import build_model
 
-TINY = ["model.detector=oracle", "model.fpn_channels=32", "model.embed_dims=32", "model.num_heads=2",
-        "model.ffn_dims=64", "model.decoder_layers=1", "model.pe_depth_bins=8", "data.image_size=128x64",
-        "model.max_proposals_per_view=10", "model.num_fixed_queries=30",
-        *(f"{k}={v}" for k, v in OFF.items())]  # our stereo switches off: each is one axis value below
+TINY = [
+    "model.detector=oracle",
+    "model.fpn_channels=32",
+    "model.embed_dims=32",
+    "model.num_heads=2",
+    "model.ffn_dims=64",
+    "model.decoder_layers=1",
+    "model.pe_depth_bins=8",
+    "data.image_size=128x64",
+    "model.max_proposals_per_view=10",
+    "model.num_fixed_queries=30",
+    *(f"{k}={v}" for k, v in OFF.items()),
+]  # our stereo switches off: each is one axis value below
 
 AXES = [
     *[("model.query", v) for v in ("fixed", "mono", "stereo", "mixed")],
@@ -41,17 +50,37 @@ AXES = [
     *[("model.gate_clamp", v) for v in (False, True)],
     *[("model.prior_validity", v) for v in (False, True)],
     # ours, beyond the paper
-    ("model.matching_loss_weight", 1.0), ("model.stereo_depth_loss_weight", 1.0),
-    ("model.motion_compensation", True), ("model.stereo_min_window", 4.0), ("model.stereo_lift", "mono"),
-    ("model.oracle_matching", True), ("model.oracle_prior_noise", 0.1), ("model.stereo_pixels", True),
-    ("model.matching_position", True), ("model.gate_loss_weight", 1.0), ("model.stereo_roi_pooling", True),
-    ("model.stereo_window", "prior+mono"), ("model.gate_stereo_confidence", True), ("model.matching_distance", True),
-    ("model.stereo_cosine_cost", True), ("model.stereo_zncc_logits", True), ("model.gate_motion", True),
-    ("model.track_velocity", True), ("model.motion_velocity", "track"), ("model.motion_velocity", "oracle"),
-    ("model.heading_flip", True), ("model.allocentric_yaw", True), ("model.roi_heading_loss_weight", 1.0),
-    ("model.moving_head_loss_weight", 1.0), ("model.stereo_static_only", True), ("model.stereo_prior_weight", 50.0),
-    ("model.oracle_moving", True), ("model.moving_head_roi_features", True), ("model.stereo_isolated", True),
-    ("model.moving_threshold", 0.3), ("model.moving_head_sweep", True),
+    ("model.matching_loss_weight", 1.0),
+    ("model.stereo_depth_loss_weight", 1.0),
+    ("model.motion_compensation", True),
+    ("model.stereo_min_window", 4.0),
+    ("model.stereo_lift", "mono"),
+    ("model.oracle_matching", True),
+    ("model.oracle_prior_noise", 0.1),
+    ("model.stereo_pixels", True),
+    ("model.matching_position", True),
+    ("model.gate_loss_weight", 1.0),
+    ("model.stereo_roi_pooling", True),
+    ("model.stereo_window", "prior+mono"),
+    ("model.gate_stereo_confidence", True),
+    ("model.matching_distance", True),
+    ("model.stereo_cosine_cost", True),
+    ("model.stereo_zncc_logits", True),
+    ("model.gate_motion", True),
+    ("model.track_velocity", True),
+    ("model.motion_velocity", "track"),
+    ("model.motion_velocity", "oracle"),
+    ("model.heading_flip", True),
+    ("model.allocentric_yaw", True),
+    ("model.roi_heading_loss_weight", 1.0),
+    ("model.moving_head_loss_weight", 1.0),
+    ("model.stereo_static_only", True),
+    ("model.stereo_prior_weight", 50.0),
+    ("model.oracle_moving", True),
+    ("model.moving_head_roi_features", True),
+    ("model.stereo_isolated", True),
+    ("model.moving_threshold", 0.3),
+    ("model.moving_head_sweep", True),
 ]
 
 
@@ -87,12 +116,20 @@ def two_frames(model, batches):
 @pytest.mark.parametrize("key, value", AXES, ids=[f"{k}={v}" for k, v in AXES])
 def test_every_axis_value_trains_one_step(key, value, source):
     torch.manual_seed(0)
-    needs = {"model.motion_velocity": {"model.motion_compensation": True},  # read by the compensation only
-             **{k: {"model.moving_head_loss_weight": 1.0}  # the moving head's own switches
-                for k in ("model.stereo_static_only", "model.oracle_moving", "model.moving_head_roi_features",
-                          "model.moving_head_sweep")},
-             "model.moving_threshold": {"model.moving_head_loss_weight": 1.0, "model.stereo_static_only": True},
-             "model.stereo_isolated": {"model.gate_loss_weight": 1.0}}.get(key, {})
+    needs = {
+        "model.motion_velocity": {"model.motion_compensation": True},  # read by the compensation only
+        **{
+            k: {"model.moving_head_loss_weight": 1.0}  # the moving head's own switches
+            for k in (
+                "model.stereo_static_only",
+                "model.oracle_moving",
+                "model.moving_head_roi_features",
+                "model.moving_head_sweep",
+            )
+        },
+        "model.moving_threshold": {"model.moving_head_loss_weight": 1.0, "model.stereo_static_only": True},
+        "model.stereo_isolated": {"model.gate_loss_weight": 1.0},
+    }.get(key, {})
     cfg = tiny_config(**{key: value, **needs})
     if key == "model.detector" and value != "oracle":
         cfg = set_fields(cfg, {"model.proposal_score_thr": 0.0})  # untrained detectors score low
@@ -236,8 +273,13 @@ def test_the_gate_loss_trains_the_gate_towards_the_closer_prior(source):
 def test_an_isolated_stereo_branch_trains_on_its_own_losses_and_leaves_the_image_stage_to_detection(source):
     """stereo_isolated (ours): the branch's losses reach no parameter of the image stage or the mono generator;
     the detection loss reaches the mono generator but not the gate; the reference keeps eq. 16's value."""
-    stereo = {"model.oracle_matching": True, "model.gate_loss_weight": 1.0, "model.stereo_depth_loss_weight": 1.0,
-              "model.matching_loss_weight": 1.0, "model.stereo_pixels": True}
+    stereo = {
+        "model.oracle_matching": True,
+        "model.gate_loss_weight": 1.0,
+        "model.stereo_depth_loss_weight": 1.0,
+        "model.matching_loss_weight": 1.0,
+        "model.stereo_pixels": True,
+    }
     model, out = _second_frame(source, **stereo, **{"model.stereo_isolated": True})
     _, end_to_end = _second_frame(source, **stereo)
     assert torch.equal(out["aux"][0]["reference"], end_to_end["aux"][0]["reference"])
@@ -283,8 +325,16 @@ def test_pair_mode_can_run_the_previous_frame_with_its_own_history(source):
     """train.previous_history (ours): the previous frame reads the memory of the frame before it, as when
     streaming, so the memory it leaves differs from a history-free pass."""
     torch.manual_seed(0)
-    model = build_model(tiny_config(**{"model.oracle_matching": True, "model.dropout": 0.0, "model.oracle_jitter": 0.0,
-                                       "model.oracle_drop": 0.0})).eval()
+    model = build_model(
+        tiny_config(
+            **{
+                "model.oracle_matching": True,
+                "model.dropout": 0.0,
+                "model.oracle_jitter": 0.0,
+                "model.oracle_drop": 0.0,
+            }
+        )
+    ).eval()
     size = (128, 64)
     plain = TorchDataset(source, size, previous_images=True)
     chained = TorchDataset(source, size, previous_images=True, previous_history=True)
@@ -315,8 +365,16 @@ def test_a_tiny_model_overfits_synthetic_samples(source):
     (2 decoder layers, oracle proposals, frozen random trunk) falls at least 10x."""
     torch.manual_seed(0)
     steps = 500
-    cfg = tiny_config(**{"model.decoder_layers": 2, "model.oracle_jitter": 0.0, "model.oracle_drop": 0.0,
-                         "model.dropout": 0.0, "model.frozen_stages": 4, "model.frozen_bn": True})
+    cfg = tiny_config(
+        **{
+            "model.decoder_layers": 2,
+            "model.oracle_jitter": 0.0,
+            "model.oracle_drop": 0.0,
+            "model.dropout": 0.0,
+            "model.frozen_stages": 4,
+            "model.frozen_bn": True,
+        }
+    )
     model = build_model(cfg).train()
     b0, b1 = _batches(str(source.dataroot), cfg.data.image_size)
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=3e-3, weight_decay=0.0)
@@ -338,8 +396,10 @@ def test_a_tiny_model_overfits_synthetic_samples(source):
 def test_the_cpu_preset_with_its_stereo_switches_trains_a_real_detector(detector, source):
     """synth-cpu as shipped (our switches on) with --set model.detector=...: one step trains the 2D and 3D stages."""
     torch.manual_seed(0)
-    cfg = set_fields(apply_overrides(PRESETS["synth-cpu"], TINY[:-len(OFF)]),
-                     {"model.detector": detector, "model.proposal_score_thr": 0.0})
+    cfg = set_fields(
+        apply_overrides(PRESETS["synth-cpu"], TINY[: -len(OFF)]),
+        {"model.detector": detector, "model.proposal_score_thr": 0.0},
+    )
     model = build_model(cfg).train()
     out = two_frames(model, _batches(str(source.dataroot), cfg.data.image_size))
     assert math.isfinite(out["losses"]["loss"].item())
@@ -348,8 +408,15 @@ def test_the_cpu_preset_with_its_stereo_switches_trains_a_real_detector(detector
 
 def test_the_full_image_zncc_trains_one_step_and_keeps_the_images_in_memory(source):
     torch.manual_seed(0)
-    cfg = tiny_config(**{"model.stereo_pixels": True, "model.stereo_zncc_logits": True, "model.stereo_zncc_only": True,
-                         "model.stereo_zncc_image": 6, "model.oracle_matching": True})
+    cfg = tiny_config(
+        **{
+            "model.stereo_pixels": True,
+            "model.stereo_zncc_logits": True,
+            "model.stereo_zncc_only": True,
+            "model.stereo_zncc_image": 6,
+            "model.oracle_matching": True,
+        }
+    )
     model = build_model(cfg).train()
     batches = _batches(str(source.dataroot), cfg.data.image_size)
     with torch.no_grad():
@@ -424,8 +491,13 @@ def test_a_feature_store_on_disk_is_shared_by_runs_of_the_same_frozen_weights_an
     same frozen weights reads them (the same loss as computing them); other weights or inputs get another folder,
     and evaluation computes its own."""
     torch.manual_seed(0)
-    cfg = tiny_config(**{"model.freeze_image_stage": True, "model.frozen_bn": False,
-                         "model.feature_cache_dir": str(tmp_path / "features")})
+    cfg = tiny_config(
+        **{
+            "model.freeze_image_stage": True,
+            "model.frozen_bn": False,
+            "model.feature_cache_dir": str(tmp_path / "features"),
+        }
+    )
     with pytest.warns(UserWarning, match="freeze_image_stage = true without model.pretrained"):
         first, second, other = (build_model(cfg).train() for _ in range(3))
         plain = build_model(set_fields(cfg, {"model.feature_cache_dir": ""})).train()
@@ -444,6 +516,7 @@ def test_a_feature_store_on_disk_is_shared_by_runs_of_the_same_frozen_weights_an
     assert sorted(p.stem for p in folder.glob("*.pt")) == sorted(b["current"]["token"][0] for b in batches)
     assert other.feature_store.bind(other.backbone) != folder  # other weights
     from smv2d.model.build import feature_store
+
     smaller = set_fields(cfg, {"data.image_size": (cfg.data.image_size[0] - 32, cfg.data.image_size[1])})
     assert feature_store(smaller).bind(first.backbone) != folder  # other inputs
     second.eval()

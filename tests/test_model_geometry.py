@@ -16,7 +16,9 @@ W, H = 704, 256
 
 def camera(name):
     spec = next(c for c in NUSCENES_RIG if c.name == name)
-    return torch.tensor(spec.intrinsics(W, H), dtype=torch.float64), torch.tensor(spec.cam_to_ego(), dtype=torch.float64)
+    return torch.tensor(spec.intrinsics(W, H), dtype=torch.float64), torch.tensor(
+        spec.cam_to_ego(), dtype=torch.float64
+    )
 
 
 def full_projection(K, X_cam):
@@ -27,12 +29,18 @@ def full_projection(K, X_cam):
 def test_equivalent_intrinsics_equal_projecting_then_cropping_and_rescaling():
     g = torch.Generator().manual_seed(0)
     K = torch.tensor([[800.0, 0.0, 352.5], [0.0, 790.0, 128.25], [0.0, 0.0, 1.0]], dtype=torch.float64)
-    boxes = torch.tensor([[100.0, 50.0, 180.0, 130.0], [300.5, 10.25, 420.0, 250.0], [5.0, 5.0, 13.0, 21.0]],
-                         dtype=torch.float64)
+    boxes = torch.tensor(
+        [[100.0, 50.0, 180.0, 130.0], [300.5, 10.25, 420.0, 250.0], [5.0, 5.0, 13.0, 21.0]], dtype=torch.float64
+    )
     Keq = equivalent_intrinsics(K.expand(3, 3, 3), boxes, 7)
     for m in range(3):
         for _ in range(5):
-            X = torch.cat([torch.rand(2, generator=g, dtype=torch.float64) * 6 - 3, 5 + 20 * torch.rand(1, generator=g, dtype=torch.float64)])
+            X = torch.cat(
+                [
+                    torch.rand(2, generator=g, dtype=torch.float64) * 6 - 3,
+                    5 + 20 * torch.rand(1, generator=g, dtype=torch.float64),
+                ]
+            )
             u, v = full_projection(K, X)
             x1, y1, x2, y2 = boxes[m]
             expected = torch.stack([(u - x1) * 7 / (x2 - x1), (v - y1) * 7 / (y2 - y1)])
@@ -71,14 +79,19 @@ def test_the_prior_plus_mono_window_spans_both_depths_with_the_papers_margins():
     assert float(far - near) == pytest.approx(4.0, rel=1e-5)
 
 
-@pytest.mark.parametrize("ref_cam, src_cam, X_ego_t", [
-    ("CAM_FRONT", "CAM_FRONT", [14.0, 1.0, 0.8]),
-    ("CAM_FRONT_LEFT", "CAM_FRONT", [5.0, 6.0, 0.5]),  # the object changes camera between the frames
-    ("CAM_BACK", "CAM_BACK_LEFT", [-10.0, 5.0, 1.3]),
-])
+@pytest.mark.parametrize(
+    "ref_cam, src_cam, X_ego_t",
+    [
+        ("CAM_FRONT", "CAM_FRONT", [14.0, 1.0, 0.8]),
+        ("CAM_FRONT_LEFT", "CAM_FRONT", [5.0, 6.0, 0.5]),  # the object changes camera between the frames
+        ("CAM_BACK", "CAM_BACK_LEFT", [-10.0, 5.0, 1.3]),
+    ],
+)
 def test_eq14_warp_sends_a_point_to_its_true_pixel_in_the_previous_roi(ref_cam, src_cam, X_ego_t):
     ego_prev = torch.tensor(se3(rot_z(0.3), [100.0, 50.0, 1.0]), dtype=torch.float64)
-    ego_now = torch.tensor(se3(rot_z(0.38), [100.0 + 8 * np.cos(0.34), 50.0 + 8 * np.sin(0.34), 1.1]), dtype=torch.float64)
+    ego_now = torch.tensor(
+        se3(rot_z(0.38), [100.0 + 8 * np.cos(0.34), 50.0 + 8 * np.sin(0.34), 1.1]), dtype=torch.float64
+    )
     E = torch.linalg.inv(ego_now) @ ego_prev  # eq. 2: t-1 ego -> t ego
     X_t = torch.tensor(X_ego_t, dtype=torch.float64)
     X_prev = (torch.linalg.inv(E) @ torch.cat([X_t, torch.ones(1, dtype=torch.float64)]))[:3]
@@ -106,7 +119,9 @@ def test_the_argmax_prior_is_the_matched_centre_where_eq9_mixes_the_row():
     mass-normalised mixture, the released top-k keeps both, argmax gives object 0's centre exactly."""
     A = torch.tensor([[0.6, 0.3, 0.1]])
     aligned = torch.tensor([[10.0, 0.0, 0.0], [0.0, 10.0, 0.0]])
-    prior = {p: RoITemporalStereo(7, StereoConfig(prior=p)).prior_centres(A, aligned) for p in ("weighted", "topk", "argmax")}
+    prior = {
+        p: RoITemporalStereo(7, StereoConfig(prior=p)).prior_centres(A, aligned) for p in ("weighted", "topk", "argmax")
+    }
     assert torch.allclose(prior["weighted"], torch.tensor([[20 / 3, 10 / 3, 0.0]]))
     assert torch.allclose(prior["topk"], prior["weighted"])
     assert torch.equal(prior["argmax"], aligned[:1])

@@ -33,8 +33,15 @@ def val(nuscenes_world):
 def test_loads_with_the_devkit(nuscenes_world):
     nusc = open_nuscenes(nuscenes_world, VERSION)
     assert len(nusc.scene) == 3 and len(nusc.sample) == 12
-    assert {s["channel"] for s in nusc.sensor} == {"CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK",
-                                                   "CAM_BACK_LEFT", "CAM_BACK_RIGHT", "LIDAR_TOP"}
+    assert {s["channel"] for s in nusc.sensor} == {
+        "CAM_FRONT",
+        "CAM_FRONT_RIGHT",
+        "CAM_FRONT_LEFT",
+        "CAM_BACK",
+        "CAM_BACK_LEFT",
+        "CAM_BACK_RIGHT",
+        "LIDAR_TOP",
+    }
     for table in TABLES:
         assert getattr(nusc, table), f"table {table} is empty"
     sample = nusc.sample[5]
@@ -106,8 +113,10 @@ def test_split_half_noise_is_zero_for_perfect_results_and_not_for_half_right_one
     assert noise["samples"] == len(val) and noise["mAP"] == pytest.approx(1.0)
     assert noise["split std mAP"] == pytest.approx(0.0, abs=1e-9)
     # every other sample's boxes 3 m off: which samples a half holds now moves its score
-    shifted = [(f, dataclasses.replace(d, centers=d.centers + np.array([3.0, 0.0, 0.0])) if i % 2 else d)
-               for i, (f, d) in enumerate(items)]
+    shifted = [
+        (f, dataclasses.replace(d, centers=d.centers + np.array([3.0, 0.0, 0.0])) if i % 2 else d)
+        for i, (f, d) in enumerate(items)
+    ]
     half_right = write_nuscenes_results(tmp_path / "half.json", detections_to_nuscenes(shifted))
     noise = split_half_noise(half_right, val.nusc, "synth_val", rounds=4)
     assert 0.2 < noise["mAP"] < 0.9 and noise["split std mAP"] > 0.01
@@ -210,8 +219,12 @@ def test_a_crash_leaves_no_dataset(tmp_path, monkeypatch):
 
     monkeypatch.setattr(nuscenes_writer.NuScenesWriter, "write_frame", crash)
     with pytest.raises(RuntimeError, match="simulated crash"):
-        generate("nuscenes", tmp_path / "w", WorldConfig(scenes=2, frames=2, image_size=(64, 64), objects_per_scene=10),
-                 progress=False)
+        generate(
+            "nuscenes",
+            tmp_path / "w",
+            WorldConfig(scenes=2, frames=2, image_size=(64, 64), objects_per_scene=10),
+            progress=False,
+        )
     assert list(tmp_path.iterdir()) == []
 
 
@@ -289,5 +302,8 @@ def test_a_table_of_the_wrong_structure_is_named(nuscenes_world, tmp_path):
     records = json.loads((copy / VERSION / "sample_data.json").read_text())
     records[3]["calibrated_sensor_token"] = "nope"
     (copy / VERSION / "sample_data.json").write_text(json.dumps(records))
-    with pytest.raises(DataError, match=r"sample_data\.json: record .* has calibrated_sensor_token = 'nope', which is not a token of calibrated_sensor\.json"):
+    with pytest.raises(
+        DataError,
+        match=r"sample_data\.json: record .* has calibrated_sensor_token = 'nope', which is not a token of calibrated_sensor\.json",
+    ):
         NuScenesDataset(copy, VERSION, "synth_val")

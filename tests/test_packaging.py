@@ -13,9 +13,13 @@ def test_every_package_folder_is_listed_in_pyproject():
     setuptools_cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
     listed = set(setuptools_cfg["packages"])
     found = {".".join(p.parent.relative_to(ROOT).parts) for p in (ROOT / "smv2d").rglob("__init__.py")}
-    found |= {"smv2d.cli." + ".".join(p.parent.relative_to(ROOT / "cli").parts) if p.parent != ROOT / "cli"
-              else "smv2d.cli" for p in (ROOT / "cli").rglob("__init__.py")}
-    assert found == listed, f"pyproject.toml [tool.setuptools] packages differ: missing {found - listed}, stale {listed - found}"
+    found |= {
+        "smv2d.cli." + ".".join(p.parent.relative_to(ROOT / "cli").parts) if p.parent != ROOT / "cli" else "smv2d.cli"
+        for p in (ROOT / "cli").rglob("__init__.py")
+    }
+    assert found == listed, (
+        f"pyproject.toml [tool.setuptools] packages differ: missing {found - listed}, stale {listed - found}"
+    )
     assert setuptools_cfg["package-dir"]["smv2d.cli"] == "cli"
 
 

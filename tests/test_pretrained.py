@@ -32,11 +32,14 @@ def mmdet_mask_rcnn_r50(dcn: bool = False, num_classes: int = NUM_CLASSES) -> di
     for k, v in torchvision.models.resnet50(weights=None).state_dict().items():  # mmdet's ResNet names are these
         if k.startswith("fc."):
             continue
-        sd[f"backbone.{k}"] = t(*v.shape, positive=k.endswith(("running_var", "bn1.weight", "bn2.weight", "bn3.weight"))) \
-            if v.dtype.is_floating_point else v
+        sd[f"backbone.{k}"] = (
+            t(*v.shape, positive=k.endswith(("running_var", "bn1.weight", "bn2.weight", "bn3.weight")))
+            if v.dtype.is_floating_point
+            else v
+        )
         if dcn and k.endswith("conv2.weight") and k.startswith(("layer3.", "layer4.")):
-            sd[f"backbone.{k[:-len('weight')]}conv_offset.weight"] = t(27, v.shape[1], 3, 3)
-            sd[f"backbone.{k[:-len('weight')]}conv_offset.bias"] = t(27)
+            sd[f"backbone.{k[: -len('weight')]}conv_offset.weight"] = t(27, v.shape[1], 3, 3)
+            sd[f"backbone.{k[: -len('weight')]}conv_offset.bias"] = t(27)
     for i, c in enumerate((256, 512, 1024, 2048)):
         sd[f"neck.lateral_convs.{i}.conv.weight"], sd[f"neck.lateral_convs.{i}.conv.bias"] = t(256, c, 1, 1), t(256)
         sd[f"neck.fpn_convs.{i}.conv.weight"], sd[f"neck.fpn_convs.{i}.conv.bias"] = t(256, 256, 3, 3), t(256)
@@ -82,10 +85,16 @@ def test_an_mmdet_mask_rcnn_loads_with_every_key_accounted_for(checkpoint, tmp_p
     assert status["roi_head.bbox_head.fc_reg.weight"].status == "converted"
     assert status["backbone.layer3.5.conv3.weight"].target == "backbone.body.layer3.5.conv3.weight"
     assert status["neck.fpn_convs.2.conv.weight"].target == "backbone.fpn.layer_blocks.1.0.weight"  # stage 3 = our 2nd
-    assert {r.status for r in records if r.source.startswith(("backbone.", "rpn_head.", "neck.fpn", "neck.lat"))
-            and not r.source.endswith("num_batches_tracked") and r.source != "neck.lateral_convs.0.conv.weight"
-            and r.source != "neck.lateral_convs.0.conv.bias" and r.source != "neck.fpn_convs.0.conv.weight"
-            and r.source != "neck.fpn_convs.0.conv.bias"} == {"loaded"}
+    assert {
+        r.status
+        for r in records
+        if r.source.startswith(("backbone.", "rpn_head.", "neck.fpn", "neck.lat"))
+        and not r.source.endswith("num_batches_tracked")
+        and r.source != "neck.lateral_convs.0.conv.weight"
+        and r.source != "neck.lateral_convs.0.conv.bias"
+        and r.source != "neck.fpn_convs.0.conv.weight"
+        and r.source != "neck.fpn_convs.0.conv.bias"
+    } == {"loaded"}
     assert torch.equal(model.backbone.body.layer4[2].conv2.weight, sd["backbone.layer4.2.conv2.weight"])
     assert torch.equal(model.backbone.body.layer2[0].bn1.running_var, sd["backbone.layer2.0.bn1.running_var"])
     assert torch.equal(model.detector2d.rpn.head.cls_logits.weight, sd["rpn_head.rpn_cls.weight"])
@@ -119,7 +128,9 @@ def test_the_converted_box_head_scores_and_decodes_as_mmdetections(checkpoint):
     h = F.relu(F.linear(x.flatten(1), sd[f"{b}.shared_fcs.0.weight"], sd[f"{b}.shared_fcs.0.bias"]))
     h = F.relu(F.linear(h, sd[f"{b}.shared_fcs.1.weight"], sd[f"{b}.shared_fcs.1.bias"]))
     scores_mm = F.linear(h, sd[f"{b}.fc_cls.weight"], sd[f"{b}.fc_cls.bias"]).softmax(-1)[:, :NUM_CLASSES]  # bg last
-    boxes_mm = _mmdet_delta2bbox(rois, F.linear(h, sd[f"{b}.fc_reg.weight"], sd[f"{b}.fc_reg.bias"]).view(12, NUM_CLASSES, 4))
+    boxes_mm = _mmdet_delta2bbox(
+        rois, F.linear(h, sd[f"{b}.fc_reg.weight"], sd[f"{b}.fc_reg.bias"]).view(12, NUM_CLASSES, 4)
+    )
 
     rh = model.detector2d.roi_heads
     with torch.no_grad():
@@ -134,14 +145,22 @@ def test_the_converted_fpn_computes_mmdetections_fpn(checkpoint):
     model = paper_model()
     load_starting_weights(model, path)
     g = torch.Generator().manual_seed(2)
-    inputs = {f"layer{i}": torch.randn(1, c, 64 // 2 ** i, 128 // 2 ** i, generator=g)
-              for i, c in ((2, 512), (3, 1024), (4, 2048))}
-    lat = [F.conv2d(inputs[f"layer{i + 1}"], sd[f"neck.lateral_convs.{i}.conv.weight"], sd[f"neck.lateral_convs.{i}.conv.bias"])
-           for i in (1, 2, 3)]
+    inputs = {
+        f"layer{i}": torch.randn(1, c, 64 // 2**i, 128 // 2**i, generator=g)
+        for i, c in ((2, 512), (3, 1024), (4, 2048))
+    }
+    lat = [
+        F.conv2d(
+            inputs[f"layer{i + 1}"], sd[f"neck.lateral_convs.{i}.conv.weight"], sd[f"neck.lateral_convs.{i}.conv.bias"]
+        )
+        for i in (1, 2, 3)
+    ]
     for i in (2, 1):  # mmdetection's top-down path: nearest upsampling to the finer size, added
         lat[i - 1] = lat[i - 1] + F.interpolate(lat[i], size=lat[i - 1].shape[2:], mode="nearest")
-    ref = [F.conv2d(lat[j], sd[f"neck.fpn_convs.{j + 1}.conv.weight"], sd[f"neck.fpn_convs.{j + 1}.conv.bias"], padding=1)
-           for j in range(3)]
+    ref = [
+        F.conv2d(lat[j], sd[f"neck.fpn_convs.{j + 1}.conv.weight"], sd[f"neck.fpn_convs.{j + 1}.conv.bias"], padding=1)
+        for j in range(3)
+    ]
     with torch.no_grad():
         ours = model.backbone.fpn({f"p{i + 1}": inputs[f"layer{i}"] for i in (2, 3, 4)})
     for a, b in zip(ours.values(), ref):
@@ -150,13 +169,27 @@ def test_the_converted_fpn_computes_mmdetections_fpn(checkpoint):
 
 def test_what_does_not_fit_is_named(checkpoint, tmp_path):
     path, sd = checkpoint
-    with pytest.raises(CheckpointError, match=r"rpn_head.rpn_cls.weight: file \(3, 256, 1, 1\) vs .*model.rpn_anchor_scales=\[8\]"):
+    with pytest.raises(
+        CheckpointError, match=r"rpn_head.rpn_cls.weight: file \(3, 256, 1, 1\) vs .*model.rpn_anchor_scales=\[8\]"
+    ):
         load_starting_weights(paper_model("model.rpn_anchor_scales=[2, 4, 8]"), path)
     for name, change, message in (
-            ("missing", lambda d: d.pop("backbone.layer3.1.conv2.weight"), "not in the file, e.g. \\['backbone.body.layer3.1.conv2.weight'\\]"),
-            ("extra", lambda d: d.update({"roi_head.bbox_head.fc_extra.weight": torch.zeros(2)}), "fc_extra.weight: no counterpart"),
-            ("dcn", lambda d: d.update({"backbone.layer3.0.conv2.conv_offset.weight": torch.zeros(27, 256, 3, 3)}),
-             "a DCN offset, but this backbone has none \\(set model.backbone_dcn=true\\)")):
+        (
+            "missing",
+            lambda d: d.pop("backbone.layer3.1.conv2.weight"),
+            "not in the file, e.g. \\['backbone.body.layer3.1.conv2.weight'\\]",
+        ),
+        (
+            "extra",
+            lambda d: d.update({"roi_head.bbox_head.fc_extra.weight": torch.zeros(2)}),
+            "fc_extra.weight: no counterpart",
+        ),
+        (
+            "dcn",
+            lambda d: d.update({"backbone.layer3.0.conv2.conv_offset.weight": torch.zeros(27, 256, 3, 3)}),
+            "a DCN offset, but this backbone has none \\(set model.backbone_dcn=true\\)",
+        ),
+    ):
         bad = dict(sd)
         change(bad)
         torch.save({"state_dict": bad}, tmp_path / f"{name}.pth")
@@ -166,7 +199,8 @@ def test_what_does_not_fit_is_named(checkpoint, tmp_path):
     av2 = paper_model("data.dataset=av2", "data.version=")
     records = load_starting_weights(av2, path)
     assert {r.source for r in records if "class layer of 10 classes; this model has 26" in r.note} == {
-        f"roi_head.bbox_head.{layer}.{p}" for layer in ("fc_cls", "fc_reg") for p in ("weight", "bias")}
+        f"roi_head.bbox_head.{layer}.{p}" for layer in ("fc_cls", "fc_reg") for p in ("weight", "bias")
+    }
 
 
 def test_dcnv2_is_a_plain_conv_at_zero_offsets_and_follows_its_offsets():
@@ -190,7 +224,9 @@ def test_the_dcn_backbone_loads_its_offsets_and_trains_one_step(tmp_path, nuscen
     records = load_starting_weights(model, tmp_path / "dcn.pth")
     offsets = [r for r in records if ".conv_offset." in r.source]
     assert len(offsets) == 2 * (6 + 3) and {r.status for r in offsets} == {"loaded"}  # every block of stages 3-4
-    assert torch.equal(model.backbone.body.layer4[1].conv2.conv_offset.weight, sd["backbone.layer4.1.conv2.conv_offset.weight"])
+    assert torch.equal(
+        model.backbone.body.layer4[1].conv2.conv_offset.weight, sd["backbone.layer4.1.conv2.conv_offset.weight"]
+    )
 
     # the plain nuImages checkpoint (no offsets) into the DCN backbone: offsets start at zero, as mmcv's
     torch.save({"state_dict": mmdet_mask_rcnn_r50()}, tmp_path / "plain.pth")
@@ -201,8 +237,14 @@ def test_the_dcn_backbone_loads_its_offsets_and_trains_one_step(tmp_path, nuscen
 
     from smv2d.engine.train import Trainer
 
-    cfg = tiny(nuscenes_world, "nuscenes", "model.backbone=resnet50", "model.backbone_dcn=true", "train.max_iters=1",
-               "model.fpn_strides=[8, 16, 32]")
+    cfg = tiny(
+        nuscenes_world,
+        "nuscenes",
+        "model.backbone=resnet50",
+        "model.backbone_dcn=true",
+        "train.max_iters=1",
+        "model.fpn_strides=[8, 16, 32]",
+    )
     trainer = Trainer(cfg, tmp_path / "w", progress=False)
     before = trainer.model.backbone.body.layer3[0].conv2.conv_offset.weight.detach().clone()
     trainer.run()
@@ -214,16 +256,25 @@ def test_a_missing_checkpoint_of_another_run_names_the_command_that_writes_it(tm
     from smv2d.model.mmdet_weights import read_state_dict
 
     missing = tmp_path / "work_dirs" / "synth-cpu-image" / "latest.pth"
-    with pytest.raises(CheckpointError, match=r"latest.pth: starting weights not found \(model.pretrained\); "
-                                              r"`smv2d train synth-cpu-image` writes it"):
+    with pytest.raises(
+        CheckpointError,
+        match=r"latest.pth: starting weights not found \(model.pretrained\); "
+        r"`smv2d train synth-cpu-image` writes it",
+    ):
         read_state_dict(missing)
     with pytest.raises(CheckpointError, match=r"weights.pth: starting weights not found \(model.pretrained\)$"):
         read_state_dict(tmp_path / "weights.pth")
 
 
 def test_one_of_our_checkpoints_gives_its_image_stage_and_says_what_it_left(tmp_path):
-    tiny = ["model.fpn_channels=32", "model.embed_dims=32", "model.num_heads=2", "model.ffn_dims=64",
-            "model.decoder_layers=1", "model.pe_depth_bins=8"]
+    tiny = [
+        "model.fpn_channels=32",
+        "model.embed_dims=32",
+        "model.num_heads=2",
+        "model.ffn_dims=64",
+        "model.decoder_layers=1",
+        "model.pe_depth_bins=8",
+    ]
     torch.manual_seed(0)
     trained = build_model(apply_overrides(PRESETS["synth-cpu"], tiny))
     torch.save({"model": trained.state_dict(), "iteration": 3}, tmp_path / "latest.pth")

@@ -53,8 +53,9 @@ def _av2_copy_with_other_categories(av2_world, tmp_path) -> tuple[Path, set[str]
 def test_data_check_scores_av2_ground_truth_1_over_every_category_present(av2_world, tmp_path, capsys):
     root, relabelled = _av2_copy_with_other_categories(av2_world, tmp_path)
     out = tmp_path / "check"
-    code, stdout, err = run_cli(["data", "check", "--dataset", "av2", "--dataroot", str(root), "--out", str(out)],
-                                capsys)  # the shortcut selects AV2's val folder
+    code, stdout, err = run_cli(
+        ["data", "check", "--dataset", "av2", "--dataroot", str(root), "--out", str(out)], capsys
+    )  # the shortcut selects AV2's val folder
     assert code == 0, err
     summary = json.loads((out / "val" / "metrics_summary.json").read_text())
     present = set(pd.concat([pd.read_feather(p) for p in (root / "val").glob("*/annotations.feather")])["category"])
@@ -74,8 +75,19 @@ def test_eval_results_reproduces_the_checkpoint_eval(fmt, nuscenes_world, av2_wo
     external = tmp_path / "theirs" / name
     external.parent.mkdir()
     shutil.copy(by_checkpoint["out_dir"] / name, external)
-    code, _, err = run_cli(["eval", "--results", str(external), "--config", str(dump(cfg, tmp_path / "cfg.toml")),
-                            "--out", str(tmp_path / "scored"), "--report"], capsys)
+    code, _, err = run_cli(
+        [
+            "eval",
+            "--results",
+            str(external),
+            "--config",
+            str(dump(cfg, tmp_path / "cfg.toml")),
+            "--out",
+            str(tmp_path / "scored"),
+            "--report",
+        ],
+        capsys,
+    )
     assert code == 0, err
     a = json.loads((by_checkpoint["out_dir"] / "metrics_summary.json").read_text())
     b = json.loads((tmp_path / "scored" / "metrics_summary.json").read_text())
@@ -93,8 +105,11 @@ def test_eval_results_reproduces_the_checkpoint_eval(fmt, nuscenes_world, av2_wo
         results = json.loads(external.read_text())
         results["results"].pop(next(iter(results["results"])))
         external.write_text(json.dumps(results))
-        with pytest.raises(DataError, match=rf"{external}: the results must cover exactly the \d+ samples of split "
-                                            f"'{split}' \\(1 missing"):
+        with pytest.raises(
+            DataError,
+            match=rf"{external}: the results must cover exactly the \d+ samples of split "
+            f"'{split}' \\(1 missing",
+        ):
             evaluate_results(external, cfg, progress=False)
     code, _, err = run_cli(["eval", "--config", "synth-cpu"], capsys)
     assert code == 2 and "exactly one of --checkpoint and --results" in err
@@ -102,16 +117,24 @@ def test_eval_results_reproduces_the_checkpoint_eval(fmt, nuscenes_world, av2_wo
 
 def test_real_formats_need_their_dataroot_and_synthetic_ones_refuse_one(nuscenes_world, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    for argv in (["train", "stereomv2d-s-r50", "--dataset", "nuscenes"], ["train", "synth-cpu", "--dataset", "av2"],
-                 ["data", "check", "--dataset", "nuscenes", "--version", "v1.0-mini"]):
+    for argv in (
+        ["train", "stereomv2d-s-r50", "--dataset", "nuscenes"],
+        ["train", "synth-cpu", "--dataset", "av2"],
+        ["data", "check", "--dataset", "nuscenes", "--version", "v1.0-mini"],
+    ):
         code, out, err = run_cli(argv, capsys)
-        assert code == 1 and "data.dataroot is empty with data.dataset = " in err and "embedded synthetic world" in err, err
+        assert (
+            code == 1 and "data.dataroot is empty with data.dataset = " in err and "embedded synthetic world" in err
+        ), err
         assert len(err.strip().splitlines()) == 1, err
     code, _, err = run_cli(["train", "synth-cpu", "--set", f"data.dataroot={nuscenes_world}"], capsys)
     assert code == 1 and "the synthetic names open the embedded world and take no dataroot" in err
     assert "--dataset nuscenes --dataroot DIR --version v1.0-synth" in err
     code, _, err = run_cli(["train", "synth-cpu", "--dataset", "synth", "--version", "v1.0-mini"], capsys)
-    assert code == 1 and "data.version = 'v1.0-mini' with data.dataset = synth: the embedded world's version is v1.0-synth" in err
+    assert (
+        code == 1
+        and "data.version = 'v1.0-mini' with data.dataset = synth: the embedded world's version is v1.0-synth" in err
+    )
     assert not (tmp_path / "work_dirs").exists(), "nothing is written for a run that cannot start"
 
 
@@ -165,8 +188,21 @@ def test_a_record_without_a_required_field_is_one_line_naming_table_field_and_re
     scenes = json.loads(path.read_text())
     del scenes[1]["first_sample_token"]
     path.write_text(json.dumps(scenes))
-    code, _, err = run_cli(["data", "check", "--dataset", "nuscenes", "--dataroot", str(root), "--version", "v1.0-synth",
-                            "--out", str(tmp_path / "out")], capsys)
+    code, _, err = run_cli(
+        [
+            "data",
+            "check",
+            "--dataset",
+            "nuscenes",
+            "--dataroot",
+            str(root),
+            "--version",
+            "v1.0-synth",
+            "--out",
+            str(tmp_path / "out"),
+        ],
+        capsys,
+    )
     assert code == 1 and len(err.strip().splitlines()) == 1, err
     assert str(path) in err and repr(scenes[1]["token"]) in err and "lacks the field(s) first_sample_token" in err
 
@@ -210,9 +246,13 @@ def test_split_clashes_and_missing_maps_fail_before_any_model_work(nuscenes_worl
     splits = json.loads((mini / "v1.0-mini" / "splits.json").read_text())
     (mini / "v1.0-mini" / "splits.json").write_text(json.dumps({**splits, "val": splits["synth_val"]}))
     cfg = tiny(mini, "nuscenes", "data.version=v1.0-mini")
-    with pytest.raises(DataError, match="defines split 'val', which is also an official nuScenes split name.*rename it"):
+    with pytest.raises(
+        DataError, match="defines split 'val', which is also an official nuScenes split name.*rename it"
+    ):
         Trainer(apply_overrides(cfg, ["data.train_split=val"]), tmp_path / "w0", progress=False)
-    with pytest.raises(DataError, match="split 'train' is an official nuScenes split of another version than v1.0-mini"):
+    with pytest.raises(
+        DataError, match="split 'train' is an official nuScenes split of another version than v1.0-mini"
+    ):
         Trainer(apply_overrides(cfg, ["data.train_split=train"]), tmp_path / "w1", progress=False)
     assert not (tmp_path / "w0").exists() and not (tmp_path / "w1").exists()
 
@@ -236,15 +276,20 @@ def test_split_clashes_and_missing_maps_fail_before_any_model_work(nuscenes_worl
 def test_a_checkpoint_scores_only_on_its_own_class_set(nuscenes_world, av2_world, tmp_path):
     Trainer(tiny(nuscenes_world, "nuscenes", "train.max_iters=1"), tmp_path / "w", progress=False).run()
     data = tiny(av2_world, "av2").data
-    with pytest.raises(ConfigError, match="trained on data.dataset = nuscenes \\(10 nuscenes classes\\).*av2 \\(26 av2"):
+    with pytest.raises(
+        ConfigError, match="trained on data.dataset = nuscenes \\(10 nuscenes classes\\).*av2 \\(26 av2"
+    ):
         evaluate(tmp_path / "w" / "latest.pth", data, progress=False)
 
 
 def test_printed_metrics_have_4_decimals_and_files_keep_full_precision(tmp_path):
     from smv2d.report.metrics import write_metrics
 
-    md, csv = write_metrics(tmp_path, {"mAP": 0.12807602883142405, "NDS": 0.5, "AP/car": 0.333333333333},
-                            {"dataset": "synth", "preset": "synth-cpu"})
+    md, csv = write_metrics(
+        tmp_path,
+        {"mAP": 0.12807602883142405, "NDS": 0.5, "AP/car": 0.333333333333},
+        {"dataset": "synth", "preset": "synth-cpu"},
+    )
     text = md.read_text()
     assert "0.1281" in text and "0.3333" in text and "0.12807602883" not in text
     assert "0.12807602883142405" in csv.read_text()

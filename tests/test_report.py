@@ -67,15 +67,34 @@ def test_paper_tables_match_the_tex(number):
 
 
 NUS_SUMMARY = {
-    "mean_ap": 0.4172, "nd_score": 0.46, "mean_dist_aps": {"car": 0.61, "pedestrian": 0.5},
+    "mean_ap": 0.4172,
+    "nd_score": 0.46,
+    "mean_dist_aps": {"car": 0.61, "pedestrian": 0.5},
     "tp_errors": {"trans_err": 0.64, "scale_err": 0.268, "orient_err": 0.463, "vel_err": 0.742},  # no attr_err
     "label_tp_errors": {},
 }
-AV2_SUMMARY = {"mAP": 0.194, "CDS": 0.138, "mATE": 0.811, "mASE": 0.325, "mAOE": 0.723,
-               "per_category_AP": {"REGULAR_VEHICLE": 0.5, "PEDESTRIAN": 0.25},
-               "categories": ["REGULAR_VEHICLE", "PEDESTRIAN"], "categories_source": "given", "max_range_m": 150.0}
-PROV = {"dataset": "synth", "split": "synth_val", "preset": "synth-cpu", "detector": "oracle", "checkpoint": "ck.pt",
-        "commit": "abc1234", "device": "cpu", "date": "2025-01-01", "fps": None}
+AV2_SUMMARY = {
+    "mAP": 0.194,
+    "CDS": 0.138,
+    "mATE": 0.811,
+    "mASE": 0.325,
+    "mAOE": 0.723,
+    "per_category_AP": {"REGULAR_VEHICLE": 0.5, "PEDESTRIAN": 0.25},
+    "categories": ["REGULAR_VEHICLE", "PEDESTRIAN"],
+    "categories_source": "given",
+    "max_range_m": 150.0,
+}
+PROV = {
+    "dataset": "synth",
+    "split": "synth_val",
+    "preset": "synth-cpu",
+    "detector": "oracle",
+    "checkpoint": "ck.pt",
+    "commit": "abc1234",
+    "device": "cpu",
+    "date": "2025-01-01",
+    "fps": None,
+}
 
 
 def _csv(path):
@@ -85,10 +104,26 @@ def _csv(path):
 
 def test_summary_rows():
     row = nuscenes_summary_row(NUS_SUMMARY)
-    assert row == {"mAP": 0.4172, "NDS": 0.46, "mATE": 0.64, "mASE": 0.268, "mAOE": 0.463, "mAVE": 0.742,
-                   "mAAE": None, "AP/car": 0.61, "AP/pedestrian": 0.5}
-    assert av2_summary_row(AV2_SUMMARY) == {"mAP": 0.194, "CDS": 0.138, "mATE": 0.811, "mASE": 0.325, "mAOE": 0.723,
-                                            "AP/REGULAR_VEHICLE": 0.5, "AP/PEDESTRIAN": 0.25}
+    assert row == {
+        "mAP": 0.4172,
+        "NDS": 0.46,
+        "mATE": 0.64,
+        "mASE": 0.268,
+        "mAOE": 0.463,
+        "mAVE": 0.742,
+        "mAAE": None,
+        "AP/car": 0.61,
+        "AP/pedestrian": 0.5,
+    }
+    assert av2_summary_row(AV2_SUMMARY) == {
+        "mAP": 0.194,
+        "CDS": 0.138,
+        "mATE": 0.811,
+        "mASE": 0.325,
+        "mAOE": 0.723,
+        "AP/REGULAR_VEHICLE": 0.5,
+        "AP/PEDESTRIAN": 0.25,
+    }
 
 
 def test_write_metrics_nuscenes(tmp_path):
@@ -102,12 +137,24 @@ def test_write_metrics_nuscenes(tmp_path):
     assert rec["mAP"] == "0.4172" and rec["NDS"] == "0.46" and rec["AP/car"] == "0.61"
     assert rec["mAAE"] == "" and rec["fps"] == ""  # missing: empty, not 0
     assert {k: rec[k] for k in ("dataset", "split", "preset", "detector", "commit")} == {
-        "dataset": "synth", "split": "synth_val", "preset": "synth-cpu", "detector": "oracle", "commit": "abc1234"}
+        "dataset": "synth",
+        "split": "synth_val",
+        "preset": "synth-cpu",
+        "detector": "oracle",
+        "commit": "abc1234",
+    }
     header = next(line for line in text.splitlines() if line.startswith("| mAP"))
     values = next(line for line in text.splitlines() if line.startswith("| 0.4172"))
     cells = dict(zip([c.strip() for c in header.split("|")[1:-1]], [c.strip() for c in values.split("|")[1:-1]]))
-    assert cells == {"mAP": "0.4172", "NDS": "0.46", "mATE": "0.64", "mASE": "0.268", "mAOE": "0.463",
-                     "mAVE": "0.742", "mAAE": ""}
+    assert cells == {
+        "mAP": "0.4172",
+        "NDS": "0.46",
+        "mATE": "0.64",
+        "mASE": "0.268",
+        "mAOE": "0.463",
+        "mAVE": "0.742",
+        "mAAE": "",
+    }
 
 
 def test_write_metrics_av2_not_oracle(tmp_path):
@@ -120,12 +167,30 @@ def test_write_metrics_av2_not_oracle(tmp_path):
 
 
 def test_main_table_report_nuscenes(tmp_path):
-    md, path = write_main_table_report(tmp_path, "nuscenes", nuscenes_summary_row(NUS_SUMMARY),
-                                       {**PROV, "img_size": "352x128", "backbone": "ResNet-18", "frames": "2"})
+    md, path = write_main_table_report(
+        tmp_path,
+        "nuscenes",
+        nuscenes_summary_row(NUS_SUMMARY),
+        {**PROV, "img_size": "352x128", "backbone": "ResNet-18", "frames": "2"},
+    )
     assert (md.name, path.name) == ("table1_main.md", "table1_main.csv")
     recs = _csv(path)
-    assert list(recs[0]) == ["Source", "Method", "Img Size", "Backbone", "Frames", "mAP", "NDS", "mATE", "mASE",
-                             "mAOE", "mAVE", "mAAE", "FPS", "Ours (paper)"]
+    assert list(recs[0]) == [
+        "Source",
+        "Method",
+        "Img Size",
+        "Backbone",
+        "Frames",
+        "mAP",
+        "NDS",
+        "mATE",
+        "mASE",
+        "mAOE",
+        "mAVE",
+        "mAAE",
+        "FPS",
+        "Ours (paper)",
+    ]
     assert len(recs) == len(TABLE_I.rows) + 1
     assert all(r["Source"] == "paper (Table I)" for r in recs[:-1])
     assert recs[5]["Method"] == "StereoMV2D-S*" and recs[5]["FPS"] == "3.9/19.4" and recs[5]["Ours (paper)"] == "yes"
@@ -145,7 +210,12 @@ def test_main_table_report_av2(tmp_path):
     assert md.name == "table3_av2.md"
     recs = _csv(path)
     assert [c for c in recs[0] if c in ("mAP", "CDS", "mATE", "mASE", "mAOE", "NDS")] == [
-        "mAP", "CDS", "mATE", "mASE", "mAOE"]
+        "mAP",
+        "CDS",
+        "mATE",
+        "mASE",
+        "mAOE",
+    ]
     assert len(recs) == len(TABLE_III.rows) + 1 and recs[0]["Source"] == "paper (Table III)"
     assert recs[-1]["CDS"] == "0.138" and recs[-1]["Source"].startswith("measured: av2, synth-cpu, faster_rcnn")
     assert "not comparable" not in md.read_text() and "AV2 val" in md.read_text()
@@ -170,18 +240,40 @@ def test_checkpoint_variant_rows_and_report(tmp_path):
     from smv2d.ablation.variants import variant_row
     from smv2d.report.variants import write_variants_report
 
-    diag = {"matching_top1_accuracy": 0.9, "window_hit_rate_correct_history": 0.8, "depth_errors_m": [
-        {"subset": "correct history", "RoIs": 10, "median mono": 2.0, "median prior": 2.5, "median stereo": 1.0,
-         "median fused": 1.5},
-        {"subset": "correct history, moving", "RoIs": 3, "median mono": 2.0, "median prior": 3.0,
-         "median stereo": 3.0, "median fused": 2.0, "median final": 2.2}]}
-    row = variant_row("oracle", ["model.motion_velocity=oracle"],
-                      {"row": {"mAP": 0.1, "NDS": 0.2, "mATE": 1.0, "mAVE": 2.0}, "diagnostics": diag})
+    diag = {
+        "matching_top1_accuracy": 0.9,
+        "window_hit_rate_correct_history": 0.8,
+        "depth_errors_m": [
+            {
+                "subset": "correct history",
+                "RoIs": 10,
+                "median mono": 2.0,
+                "median prior": 2.5,
+                "median stereo": 1.0,
+                "median fused": 1.5,
+            },
+            {
+                "subset": "correct history, moving",
+                "RoIs": 3,
+                "median mono": 2.0,
+                "median prior": 3.0,
+                "median stereo": 3.0,
+                "median fused": 2.0,
+                "median final": 2.2,
+            },
+        ],
+    }
+    row = variant_row(
+        "oracle",
+        ["model.motion_velocity=oracle"],
+        {"row": {"mAP": 0.1, "NDS": 0.2, "mATE": 1.0, "mAVE": 2.0}, "diagnostics": diag},
+    )
     assert row["stereo / mono history"] == 0.5 and row["stereo / mono moving"] == 1.5
     assert row["median final history (m)"] is None and row["median final moving (m)"] == 2.2
     assert "RoIs static" not in row and row["overrides"] == "model.motion_velocity=oracle"
-    path = write_variants_report(pd.DataFrame([row]), {"commit": "abc", "dataset": "synth"}, tmp_path / "v.md",
-                                 "T", ["intro"], "python x.py")
+    path = write_variants_report(
+        pd.DataFrame([row]), {"commit": "abc", "dataset": "synth"}, tmp_path / "v.md", "T", ["intro"], "python x.py"
+    )
     text = path.read_text()
     assert "| commit " in text and "abc" in text and "python x.py" in text and "| oracle " in text
     assert pd.read_csv(tmp_path / "v.csv")["stereo / mono history"].tolist() == [0.5]
@@ -195,8 +287,17 @@ def test_a_script_report_names_the_commit_and_command_it_is_given(tmp_path):
     from smv2d.report.script_report import write_script_report
 
     table = pd.DataFrame({"subset": ["all"], "median (m)": [1.25]})
-    text = write_script_report("s", "Title", "About.", "Dataset: synth", table, "subset_depth.py",
-                               ["--runs", "a b"], commit="abc123", report_dir=tmp_path)
+    text = write_script_report(
+        "s",
+        "Title",
+        "About.",
+        "Dataset: synth",
+        table,
+        "subset_depth.py",
+        ["--runs", "a b"],
+        commit="abc123",
+        report_dir=tmp_path,
+    )
     assert text.startswith("# Title") and "Dataset: synth. Commit abc123, " in text
     assert "Command: `python scripts/subset_depth.py --runs 'a b'`" in text and "| all " in text
     assert (tmp_path / "s.md").read_text() == text and pd.read_csv(tmp_path / "s.csv")["median (m)"].tolist() == [1.25]

@@ -24,7 +24,9 @@ def test_loss_is_zero_for_the_true_allocentric_heading_and_two_for_the_reverse()
     assert heading_loss(true, yaws, centres, cams, mask).item() < 1e-6
     assert abs(heading_loss(-true, yaws, centres, cams, mask).item() - 2.0) < 1e-5
     # masked rows (no GT, a symmetric class) do not count, and no row at all gives a zero with a graph
-    assert heading_loss(torch.stack([true[0], -true[1]]), yaws, centres, cams, torch.tensor([True, False])).item() < 1e-6
+    assert (
+        heading_loss(torch.stack([true[0], -true[1]]), yaws, centres, cams, torch.tensor([True, False])).item() < 1e-6
+    )
     empty = heading_loss(true.requires_grad_(), yaws, centres, cams, torch.tensor([False, False]))
     assert empty.item() == 0.0 and empty.requires_grad
 

@@ -58,8 +58,16 @@ def test_seed_noise_takes_a_group_from_an_earlier_report_and_names_what_is_wrong
 
     script = load_script("seed_noise")
     earlier = tmp_path / "earlier.csv"
-    pd.DataFrame({"group": ["mixed", "mono", "mono"], "run": ["a", "b", "c"], "seed": [0, 0, 1],
-                  "mAP": [0.2, 0.18, 0.17], "NDS": [0.23, 0.21, 0.2], "AP/car": [0.1, 0.2, 0.3]}).to_csv(earlier, index=False)
+    pd.DataFrame(
+        {
+            "group": ["mixed", "mono", "mono"],
+            "run": ["a", "b", "c"],
+            "seed": [0, 0, 1],
+            "mAP": [0.2, 0.18, 0.17],
+            "NDS": [0.23, 0.21, 0.2],
+            "AP/car": [0.1, 0.2, 0.3],
+        }
+    ).to_csv(earlier, index=False)
     rows = script.rows_from_csv("mono", earlier)
     assert [r["seed"] for r in rows] == [0, 1] and [r["mAP"] for r in rows] == [0.18, 0.17]
     assert rows[0]["run"] == f"b (from {earlier})" and rows[1]["AP/car"] == 0.3
@@ -78,15 +86,29 @@ def test_subset_depth_compares_mixed_with_mono_on_the_same_rois_and_refuses_othe
     import pandas as pd
 
     module = load_script("subset_depth")
-    base = {"sample": [0, 0, 1, 1], "camera": [0, 1, 0, 1], "identity": [1, 2, 1, 3], "gt_depth": [10.0, 20.0, 10.0, 30.0],
-            "moving": [False, True, False, False]}
+    base = {
+        "sample": [0, 0, 1, 1],
+        "camera": [0, 1, 0, 1],
+        "identity": [1, 2, 1, 3],
+        "gt_depth": [10.0, 20.0, 10.0, 30.0],
+        "moving": [False, True, False, False],
+    }
     mono = pd.DataFrame({**base, "depth_mono": [12.0, 21.0, 11.0, 33.0], "depth_final": [11.0, 20.5, 11.0, 32.0]})
-    mixed = pd.DataFrame({**base, "depth_mono": [13.0, 22.0, 11.0, 34.0], "depth_final": [10.2, 22.0, 10.4, 33.0],
-                          "history": [True, True, True, None], "in_previous": [True, True, True, False]})
+    mixed = pd.DataFrame(
+        {
+            **base,
+            "depth_mono": [13.0, 22.0, 11.0, 34.0],
+            "depth_final": [10.2, 22.0, 10.4, 33.0],
+            "history": [True, True, True, None],
+            "in_previous": [True, True, True, False],
+        }
+    )
     table = module.table([mono], {"mixed": [mixed]}).set_index("subset")
     static = table.loc["stereo reference, static"]
     assert static["RoIs (mean over runs)"] == 2
-    assert static["median final (group)"] == pytest.approx(0.3) and static["median final, mono queries"] == pytest.approx(1.0)
+    assert static["median final (group)"] == pytest.approx(0.3) and static[
+        "median final, mono queries"
+    ] == pytest.approx(1.0)
     assert table.loc["stereo reference, moving", "median final (group)"] == pytest.approx(2.0)
     new = table.loc["new objects"]
     assert new["RoIs (mean over runs)"] == 1 and new["median mono prior (group)"] == pytest.approx(4.0)
@@ -109,10 +131,22 @@ def test_gate_selector_bound_finds_the_camera_whose_sweep_is_right(tmp_path):
     # the same stereo / mono ratio in both cameras: camera 0's mono prior is right, camera 1's sweep is
     mono = np.where(camera == 1, 1.2 * gt * f, gt * f)
     stereo = np.where(camera == 1, gt * f, gt * f / 1.2)
-    df = pd.DataFrame({"sample": np.arange(n) // 2, "camera": camera, "gt_depth": gt, "depth_mono": mono,
-                       "depth_stereo": stereo, "depth_fused": 0.5 * (mono + stereo), "window_lo": 0.5 * gt,
-                       "window_hi": 2.0 * gt, "dummy_mass": 0.1, "moving_prob": 0.2, "parallax": 3.0,
-                       "history": True})
+    df = pd.DataFrame(
+        {
+            "sample": np.arange(n) // 2,
+            "camera": camera,
+            "gt_depth": gt,
+            "depth_mono": mono,
+            "depth_stereo": stereo,
+            "depth_fused": 0.5 * (mono + stereo),
+            "window_lo": 0.5 * gt,
+            "window_hi": 2.0 * gt,
+            "dummy_mass": 0.1,
+            "moving_prob": 0.2,
+            "parallax": 3.0,
+            "history": True,
+        }
+    )
     table = module.table({"run": df}).set_index(["run", "fusion"])
     with_camera = table.loc[("run", "selector: + camera"), "median all"]
     without = table.loc[("run", "selector: gate"), "median all"]
@@ -126,6 +160,7 @@ def test_gate_selector_bound_finds_the_camera_whose_sweep_is_right(tmp_path):
 
 # -- import_graph.py -----------------------------------------------------------------------------------------------
 
+
 def _package(root: Path, files: dict[str, str]) -> Path:
     for name, text in files.items():
         path = root / "pkg" / name
@@ -136,12 +171,19 @@ def _package(root: Path, files: dict[str, str]) -> Path:
 
 def test_import_graph_finds_a_cycle_through_a_function_level_import_and_skips_type_checking(tmp_path, capsys):
     module = load_script("import_graph")
-    pkg = _package(tmp_path, {
-        "__init__.py": "", "a/__init__.py": "", "b/__init__.py": "", "c/__init__.py": "",
-        "a/run.py": "from pkg.b.fmt import write\n",
-        "b/fmt.py": "def write():\n    from ..a.run import MODULES  # lazy, relative: still an edge\n",
-        "c/types.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from pkg.a.run import X\n",
-        "a/uses_c.py": "import pkg.c.types\n"})
+    pkg = _package(
+        tmp_path,
+        {
+            "__init__.py": "",
+            "a/__init__.py": "",
+            "b/__init__.py": "",
+            "c/__init__.py": "",
+            "a/run.py": "from pkg.b.fmt import write\n",
+            "b/fmt.py": "def write():\n    from ..a.run import MODULES  # lazy, relative: still an edge\n",
+            "c/types.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from pkg.a.run import X\n",
+            "a/uses_c.py": "import pkg.c.types\n",
+        },
+    )
     graph = module.build_graph(pkg, "pkg")
     assert graph["pkg.a.run"] == {"pkg.b.fmt": "pkg/a/run.py:1"} and "pkg.a.run" in graph["pkg.b.fmt"]
     assert graph["pkg.c.types"] == {}  # annotations only: no runtime edge, so a -> c is no cycle
@@ -157,14 +199,19 @@ def test_smv2d_has_no_module_cycle_and_its_report_layer_imports_no_computing_lay
     module = load_script("import_graph")
     graph = module.build_graph(ROOT / "smv2d", "smv2d")
     assert module.cycles(graph) == []
-    report = {dst: where for src, edges in graph.items() if src.startswith("smv2d.report")
-              for dst, where in edges.items()}
-    computing = {dst: where for dst, where in report.items()
-                 if dst.startswith(("smv2d.bench", "smv2d.engine", "smv2d.ablation", "smv2d.model", "smv2d.data"))}
+    report = {
+        dst: where for src, edges in graph.items() if src.startswith("smv2d.report") for dst, where in edges.items()
+    }
+    computing = {
+        dst: where
+        for dst, where in report.items()
+        if dst.startswith(("smv2d.bench", "smv2d.engine", "smv2d.ablation", "smv2d.model", "smv2d.data"))
+    }
     assert computing == {}
 
 
 # -- moving_cue_ceiling.py -----------------------------------------------------------------------------------------
+
 
 def test_moving_cue_ceiling_reads_a_cue_that_decides_and_none_that_does_not():
     module = load_script("moving_cue_ceiling")
@@ -185,15 +232,21 @@ def test_moving_cue_ceiling_reads_a_cue_that_decides_and_none_that_does_not():
 
 # -- moving_head_report.py -----------------------------------------------------------------------------------------
 
+
 def _eval_folder(path: Path, map_: float, stereo: float, moving_stereo: float) -> Path:
     path.mkdir(parents=True)
-    pd.DataFrame([{"mAP": map_, "NDS": 0.3, "trained_at_commit": "abc", "commit": "def"}]).to_csv(path / "metrics.csv",
-                                                                                                 index=False)
-    diag = {"depth_errors_m": [
-        {"subset": "correct history", "RoIs": 40, "median stereo": stereo, "median mono": 2.0},
-        {"subset": "correct history, static", "RoIs": 30, "median stereo": stereo, "median mono": 2.0},
-        {"subset": "correct history, moving", "RoIs": 10, "median stereo": moving_stereo, "median mono": 2.0}],
-        "moving_head": {"auc_moving": 0.9}, "branch": {"correct_match_history_rate": 0.8}}
+    pd.DataFrame([{"mAP": map_, "NDS": 0.3, "trained_at_commit": "abc", "commit": "def"}]).to_csv(
+        path / "metrics.csv", index=False
+    )
+    diag = {
+        "depth_errors_m": [
+            {"subset": "correct history", "RoIs": 40, "median stereo": stereo, "median mono": 2.0},
+            {"subset": "correct history, static", "RoIs": 30, "median stereo": stereo, "median mono": 2.0},
+            {"subset": "correct history, moving", "RoIs": 10, "median stereo": moving_stereo, "median mono": 2.0},
+        ],
+        "moving_head": {"auc_moving": 0.9},
+        "branch": {"correct_match_history_rate": 0.8},
+    }
     (path / "metrics_summary.json").write_text(json.dumps({"diagnostics": diag}))
     return path
 
@@ -217,14 +270,31 @@ def test_moving_head_report_tabulates_the_ratios_and_names_its_command(tmp_path,
 
 # -- orientation_pixel_probe.py ------------------------------------------------------------------------------------
 
-def test_orientation_pixel_probe_runs_on_the_tiny_world_and_replaces_its_own_block(nuscenes_world, tmp_path,
-                                                                                   monkeypatch):
+
+def test_orientation_pixel_probe_runs_on_the_tiny_world_and_replaces_its_own_block(
+    nuscenes_world, tmp_path, monkeypatch
+):
     monkeypatch.syspath_prepend(str(SCRIPTS))  # it imports its sibling orientation_probe
     module = load_script("orientation_pixel_probe")
-    sets = ["data.dataset=nuscenes", "data.version=v1.0-synth", f"data.dataroot={nuscenes_world}",
-            "data.image_size=192x96"]
-    argv = [*(a for s in sets for a in ("--set", s)), "--crop", "8", "--min-px", "4", "--epochs", "1",
-            "--max-frames", "2", "--report-dir", str(tmp_path)]
+    sets = [
+        "data.dataset=nuscenes",
+        "data.version=v1.0-synth",
+        f"data.dataroot={nuscenes_world}",
+        "data.image_size=192x96",
+    ]
+    argv = [
+        *(a for s in sets for a in ("--set", s)),
+        "--crop",
+        "8",
+        "--min-px",
+        "4",
+        "--epochs",
+        "1",
+        "--max-frames",
+        "2",
+        "--report-dir",
+        str(tmp_path),
+    ]
     assert module.main(argv) == 0
     assert module.main(argv) == 0  # a rerun of the same setting replaces its rows
     frame = pd.read_csv(tmp_path / "orientation_pixels.csv")
@@ -238,6 +308,7 @@ def test_orientation_pixel_probe_runs_on_the_tiny_world_and_replaces_its_own_blo
 
 # -- two_view_bound.py ---------------------------------------------------------------------------------------------
 
+
 def _two_view_run(world: Path, run: Path) -> None:
     """A run folder as `smv2d eval` leaves it, with diagnostics made from the GT: every GT object in front of
     camera 0 of every non-first frame, with a history, the mono prior 20 % long, the stereo depth exact at rest
@@ -247,8 +318,9 @@ def _two_view_run(world: Path, run: Path) -> None:
     from smv2d.geometry import invert_se3, transform_points
     from smv2d.model.supervision import identity_hash
 
-    cfg = apply_overrides(PRESETS["synth-cpu"], ["data.dataset=nuscenes", "data.version=v1.0-synth",
-                                                 f"data.dataroot={world}"])
+    cfg = apply_overrides(
+        PRESETS["synth-cpu"], ["data.dataset=nuscenes", "data.version=v1.0-synth", f"data.dataroot={world}"]
+    )
     (run / "eval").mkdir(parents=True)
     (run / "config.toml").write_text(to_toml(cfg))
     ds = build_dataset(cfg.data, cfg.data.val_split, progress=False)
@@ -263,13 +335,33 @@ def _two_view_run(world: Path, run: Path) -> None:
         for token, xyz, v in zip(gt.instance_ids, cam, np.asarray(gt.velocities)):
             if xyz[2] > 1.0:
                 d, moving = float(xyz[2]), bool(np.hypot(*v) > 0.5)
-                rows.append({"sample": i, "camera": 0, "identity": identity_hash(token), "gt_depth": d,
-                             "depth_mono": 1.2 * d, "depth_stereo": d * rng.uniform(0.7, 1.4) if moving else d,
-                             "history": True, "correct_match": True, "moving": moving, "window_lo": d * rng.uniform(0.4, 0.9),
-                             "window_hi": d * rng.uniform(1.2, 2.5)})
+                rows.append(
+                    {
+                        "sample": i,
+                        "camera": 0,
+                        "identity": identity_hash(token),
+                        "gt_depth": d,
+                        "depth_mono": 1.2 * d,
+                        "depth_stereo": d * rng.uniform(0.7, 1.4) if moving else d,
+                        "history": True,
+                        "correct_match": True,
+                        "moving": moving,
+                        "window_lo": d * rng.uniform(0.4, 0.9),
+                        "window_hi": d * rng.uniform(1.2, 2.5),
+                    }
+                )
     pd.DataFrame(rows).to_csv(run / "eval" / "diagnostics.csv", index=False)
-    pd.DataFrame([{"dataset": "synth", "split": "synth_val", "preset": "synth-cpu", "detector": "oracle",
-                   "trained_at_commit": "abc"}]).to_csv(run / "eval" / "metrics.csv", index=False)
+    pd.DataFrame(
+        [
+            {
+                "dataset": "synth",
+                "split": "synth_val",
+                "preset": "synth-cpu",
+                "detector": "oracle",
+                "trained_at_commit": "abc",
+            }
+        ]
+    ).to_csv(run / "eval" / "metrics.csv", index=False)
 
 
 def test_two_view_bound_is_exact_on_static_objects_and_writes_its_report(nuscenes_world, tmp_path):
@@ -290,14 +382,22 @@ def test_two_view_bound_is_exact_on_static_objects_and_writes_its_report(nuscene
 
 # -- velocity_oracle.py --------------------------------------------------------------------------------------------
 
+
 def test_velocity_oracle_swaps_only_the_velocity_and_writes_its_report(tmp_path, monkeypatch, capsys):
     module = load_script("velocity_oracle")
     variants = module.variants()
-    assert list(variants)[:4] == ["predicted velocity (as trained)", "static world (the paper's warp)",
-                                  "tracker's velocity", "GT velocity (oracle)"]
+    assert list(variants)[:4] == [
+        "predicted velocity (as trained)",
+        "static world (the paper's warp)",
+        "tracker's velocity",
+        "GT velocity (oracle)",
+    ]
     assert variants["predicted velocity (as trained)"] == [] and len(variants) == 4 + len(module.NOISES)
-    assert all(o.startswith(("model.motion_velocity=", "model.motion_compensation=", "model.oracle_velocity_noise="))
-               for ov in variants.values() for o in ov)
+    assert all(
+        o.startswith(("model.motion_velocity=", "model.motion_compensation=", "model.oracle_velocity_noise="))
+        for ov in variants.values()
+        for o in ov
+    )
     from smv2d.config import PRESETS, apply_overrides
 
     for overrides in variants.values():  # every variant is a valid test-time config
@@ -309,9 +409,19 @@ def test_velocity_oracle_swaps_only_the_velocity_and_writes_its_report(tmp_path,
     def fake_run_variants(checkpoint, given, work_dir, progress=True):  # the evaluations are smv2d eval's
         calls.append((checkpoint, dict(given)))
         ratios = [0.9, 1.1, 1.0, 0.6, 0.62, 0.65, 0.7, 0.8]
-        frame = pd.DataFrame([{"variant": k, "mAP": 0.2, "NDS": 0.3, "stereo / mono history": r,
-                               "stereo / mono static": r, "stereo / mono moving": r + 0.2}
-                              for k, r in zip(given, ratios)])
+        frame = pd.DataFrame(
+            [
+                {
+                    "variant": k,
+                    "mAP": 0.2,
+                    "NDS": 0.3,
+                    "stereo / mono history": r,
+                    "stereo / mono static": r,
+                    "stereo / mono moving": r + 0.2,
+                }
+                for k, r in zip(given, ratios)
+            ]
+        )
         return frame, {"commit": "abc", "dataset": "synth", "preset": "synth-cpu-stereo"}
 
     import smv2d.ablation.variants

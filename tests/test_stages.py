@@ -19,9 +19,18 @@ from smv2d.model.queries import QUERY_STRATEGIES, FixedQueries, RoIQueries, quer
 from smv2d.model.rtsm import RoITemporalStereo
 from smv2d.model.supervision import RoITruth
 
-TINY = ["model.detector=oracle", "model.fpn_channels=32", "model.embed_dims=32", "model.num_heads=2",
-        "model.ffn_dims=64", "model.decoder_layers=1", "model.pe_depth_bins=8", "data.image_size=128x64",
-        "model.max_proposals_per_view=10", "model.num_fixed_queries=30"]
+TINY = [
+    "model.detector=oracle",
+    "model.fpn_channels=32",
+    "model.embed_dims=32",
+    "model.num_heads=2",
+    "model.ffn_dims=64",
+    "model.decoder_layers=1",
+    "model.pe_depth_bins=8",
+    "data.image_size=128x64",
+    "model.max_proposals_per_view=10",
+    "model.num_fixed_queries=30",
+]
 
 
 def tiny(**overrides):
@@ -41,10 +50,15 @@ def test_the_query_strategy_is_chosen_once_as_a_module(query):
 
 
 def test_roi_queries_place_each_reference_where_their_strategy_says():
-    p_mono, p_stereo = torch.tensor([[10.0, 0.0, 0.0], [20.0, 5.0, 0.0]]), torch.tensor([[12.0, 0.0, 0.0], [20.0, 5.0, 0.0]])
+    p_mono, p_stereo = (
+        torch.tensor([[10.0, 0.0, 0.0], [20.0, 5.0, 0.0]]),
+        torch.tensor([[12.0, 0.0, 0.0], [20.0, 5.0, 0.0]]),
+    )
     confidence = torch.tensor([0.25, 0.0])
-    ref = {s: RoIQueries(s, 8, (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)).reference_point(p_mono, p_stereo, confidence)
-           for s in ("mono", "stereo", "mixed")}
+    ref = {
+        s: RoIQueries(s, 8, (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)).reference_point(p_mono, p_stereo, confidence)
+        for s in ("mono", "stereo", "mixed")
+    }
     assert torch.equal(ref["mono"], p_mono) and torch.equal(ref["stereo"], p_stereo)
     torch.testing.assert_close(ref["mixed"], torch.tensor([[10.5, 0.0, 0.0], [20.0, 5.0, 0.0]]))  # eq. 16
 
@@ -60,10 +74,14 @@ def test_an_isolated_mixed_reference_passes_the_detection_gradient_to_the_mono_p
     assert p_mono.grad.abs().sum() > 0 and p_stereo.grad is None and confidence.grad is None
 
 
-@pytest.mark.parametrize("switch, expected, replaced", [
-    ("model.oracle_matching", OracleMatching, MotionAwareSoftMatching),
-    ("model.oracle_prior_noise", OraclePriorStereo, RoITemporalStereo),
-    ("model.oracle_moving", OracleMovingHead, MovingHead)])
+@pytest.mark.parametrize(
+    "switch, expected, replaced",
+    [
+        ("model.oracle_matching", OracleMatching, MotionAwareSoftMatching),
+        ("model.oracle_prior_noise", OraclePriorStereo, RoITemporalStereo),
+        ("model.oracle_moving", OracleMovingHead, MovingHead),
+    ],
+)
 def test_oracles_are_modules_swapped_in_with_the_parameters_of_the_module_they_replace(switch, expected, replaced):
     extra = {"model.moving_head_loss_weight": 1.0} if switch == "model.oracle_moving" else {}
     value = 0.1 if switch == "model.oracle_prior_noise" else True
@@ -86,19 +104,36 @@ def test_the_oracle_detector_says_it_reads_the_ground_truth_and_the_learned_ones
 def test_oracle_matching_assigns_by_identity_and_is_not_trained():
     masm = OracleMatching(8, 8)
     n = 3
-    memory = FrameMemory(torch.zeros(n, 3), torch.zeros(n, 2), torch.zeros(n, 8), torch.zeros(n, 8, 7, 7),
-                         torch.eye(4).repeat(n, 1, 1), torch.eye(4).repeat(n, 1, 1), torch.zeros(n, 4),
-                         torch.zeros(n, dtype=torch.long), (64, 32), torch.eye(4), 0.0, "s",
-                         identities=torch.tensor([7, 8, 9]))
+    memory = FrameMemory(
+        torch.zeros(n, 3),
+        torch.zeros(n, 2),
+        torch.zeros(n, 8),
+        torch.zeros(n, 8, 7, 7),
+        torch.eye(4).repeat(n, 1, 1),
+        torch.eye(4).repeat(n, 1, 1),
+        torch.zeros(n, 4),
+        torch.zeros(n, dtype=torch.long),
+        (64, 32),
+        torch.eye(4),
+        0.0,
+        "s",
+        identities=torch.tensor([7, 8, 9]),
+    )
     truth = RoITruth(torch.tensor([0, 1]), torch.tensor([9, 5]))
     A = masm(torch.zeros(2, 8), memory, torch.eye(4), 0.5, truth=truth)["A"]
     assert torch.equal(A, torch.tensor([[0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]))  # 9 matched, 5 is new
     assert not masm.trainable and MotionAwareSoftMatching(8, 8).trainable
 
 
-@pytest.mark.parametrize("key, value", [("model.gate_context", True), ("model.reference_dropout", 0.3),
-                                        ("model.query_reference_source", True),
-                                        ("model.isolated_mono_gradient", "mono_rois")])
+@pytest.mark.parametrize(
+    "key, value",
+    [
+        ("model.gate_context", True),
+        ("model.reference_dropout", 0.3),
+        ("model.query_reference_source", True),
+        ("model.isolated_mono_gradient", "mono_rois"),
+    ],
+)
 def test_a_retired_switch_is_one_line_naming_it_and_its_negative_result(key, value):
     name = key.split(".")[1]
     with pytest.raises(ConfigError, match=f"{key} was retired .*negative-results.md#{name}$"):
@@ -129,8 +164,9 @@ def test_a_checkpoint_of_the_earlier_layout_loads_through_the_key_map():
         if query == "fixed":  # fixed models carried an unused query-content layer too
             legacy["query_content.weight"], legacy["query_content.bias"] = torch.zeros(32, 32), torch.zeros(32)
         config = to_dict(model_cfg := tiny(**{"model.query": query}))
-        config["model"].update(gate_context=False, reference_dropout=0.0, query_reference_source=False,
-                               isolated_mono_gradient="all")
+        config["model"].update(
+            gate_context=False, reference_dropout=0.0, query_reference_source=False, isolated_mono_gradient="all"
+        )
         upgraded = upgrade_checkpoint({"model": legacy, "config": config})
         assert from_dict(upgraded["config"]) == model_cfg
         fresh = build_model(model_cfg)
@@ -140,10 +176,22 @@ def test_a_checkpoint_of_the_earlier_layout_loads_through_the_key_map():
 
 def test_the_paper_hyperparameters_reach_the_modules_they_set():
     """The fields no preset or ablation sets: each reaches its module."""
-    cfg = tiny(**{"model.query": "mixed", "model.fusion": "attn", "model.attn_top_k": 2, "model.gate_hidden_dims": 16,
-                  "model.decoder_frames": "T", "model.decoder_prev_rois": 2, "model.code_weights": tuple([0.5] * 10),
-                  "model.loss_cls3d_weight": 3.0, "model.loss_reg3d_weight": 0.5, "model.max_boxes_per_sample": 50,
-                  "model.pe_depth_range": (2.0, 40.0), "model.eps": 1e-5})
+    cfg = tiny(
+        **{
+            "model.query": "mixed",
+            "model.fusion": "attn",
+            "model.attn_top_k": 2,
+            "model.gate_hidden_dims": 16,
+            "model.decoder_frames": "T",
+            "model.decoder_prev_rois": 2,
+            "model.code_weights": tuple([0.5] * 10),
+            "model.loss_cls3d_weight": 3.0,
+            "model.loss_reg3d_weight": 0.5,
+            "model.max_boxes_per_sample": 50,
+            "model.pe_depth_range": (2.0, 40.0),
+            "model.eps": 1e-5,
+        }
+    )
     model = build_model(cfg)
     assert model.gate.top_k == 2 and model.gate.mlp[0].out_features == 16
     assert model.options.decoder_prev_rois == 2 and model.options.max_boxes == 50

@@ -29,27 +29,42 @@ class NoCost(torch.nn.Module):
     def forward(self, cost):  # only the ZNCC skip speaks
         return cost.new_zeros(cost.shape[0], cost.shape[2], cost.shape[3])
 
+
 def _previous(features, Keq, cam_to_ego, pixels=None, images=None, intrinsics=None, views=None):
     """The fields of a FrameMemory that RTSM reads of the previous RoIs."""
-    return SimpleNamespace(features=features, Keq=Keq, cam_to_ego=cam_to_ego, pixels=pixels, images=images,
-                           intrinsics=intrinsics, views=views)
+    return SimpleNamespace(
+        features=features,
+        Keq=Keq,
+        cam_to_ego=cam_to_ego,
+        pixels=pixels,
+        images=images,
+        intrinsics=intrinsics,
+        views=views,
+    )
 
 
 SIDE = (1, 2, 4, 5)  # CAM_FRONT_RIGHT, CAM_BACK_RIGHT, CAM_BACK_LEFT, CAM_FRONT_LEFT
 
 
 def _pixels(item, v):
-    im = item["current"]["images"][v:v + 1].float() / 255
+    im = item["current"]["images"][v : v + 1].float() / 255
     return im - im.mean(dim=(2, 3), keepdim=True)
 
 
-def _relative_errors(ds, shuffle_source: bool, prior_error: float = 0.0, zncc: bool = False, zncc_image: int = 0,
-                     wrong_image: bool = False):
+def _relative_errors(
+    ds,
+    shuffle_source: bool,
+    prior_error: float = 0.0,
+    zncc: bool = False,
+    zncc_image: int = 0,
+    wrong_image: bool = False,
+):
     """Relative depth errors of RTSM for static objects with the true (or a shuffled) source RoI; the prior is
     the true depth times 1 -/+ ``prior_error`` (alternating); ``zncc``: side cameras, the ZNCC skip alone;
     ``zncc_image``: its full-image variant (``wrong_image``: the previous image of another frame)."""
-    rtsm = RoITemporalStereo(7, StereoConfig(depths=8, alpha=1.2, pixels=zncc, zncc_logits=zncc, roi_pooling=zncc,
-                                             zncc_image=zncc_image))
+    rtsm = RoITemporalStereo(
+        7, StereoConfig(depths=8, alpha=1.2, pixels=zncc, zncc_logits=zncc, roi_pooling=zncc, zncc_image=zncc_image)
+    )
     rtsm.regularizer = NoCost() if zncc else RawCost()
     errors = []
     for i in range(1, len(ds)):
@@ -65,26 +80,40 @@ def _relative_errors(ds, shuffle_source: bool, prior_error: float = 0.0, zncc: b
                 if len(same) == 0 or speed > 0.5 or (gb[k, 2:] - gb[k, :2]).min() < 4:
                     continue
                 j = int(same[0]) if not shuffle_source else (int(same[0]) + 1) % len(pb)
-                c2e = cur["current"]["cam_to_ego"][v:v + 1]
+                c2e = cur["current"]["cam_to_ego"][v : v + 1]
                 depth = apply_transform(torch.linalg.inv(c2e), cur["gt"]["centers"][gi[k]][None, None])[0, 0, 2:3]
                 if depth < 2:
                     continue
-                rois = [roi_align(_pixels(x, v), torch.cat([torch.zeros(1, 1), b[None]], 1), 7, 1.0, 2, True)
-                        for x, b in ((cur, gb[k]), (prev, pb[j]))]
-                Keq = [equivalent_intrinsics(x["current"]["intrinsics"][v:v + 1], b[None], 7) for x, b in ((cur, gb[k]), (prev, pb[j]))]
+                rois = [
+                    roi_align(_pixels(x, v), torch.cat([torch.zeros(1, 1), b[None]], 1), 7, 1.0, 2, True)
+                    for x, b in ((cur, gb[k]), (prev, pb[j]))
+                ]
+                Keq = [
+                    equivalent_intrinsics(x["current"]["intrinsics"][v : v + 1], b[None], 7)
+                    for x, b in ((cur, gb[k]), (prev, pb[j]))
+                ]
                 prior = depth * (1 + prior_error * (-1) ** len(errors))
                 previous = _previous(rois[1], Keq[1], c2e, normalise_crops(rois[1]) if zncc else None)
                 photo = None
                 if zncc_image:
                     source = ds[(i + len(ds) // 2) % len(ds)] if wrong_image else prev
                     views = torch.zeros(1, dtype=torch.long)
-                    photo = {"images": cur["current"]["images"][v:v + 1].float() / 255, "views": views,
-                             "intrinsics": cur["current"]["intrinsics"][v:v + 1]}
-                    previous.images, previous.views = source["current"]["images"][v:v + 1], views
-                    previous.intrinsics = source["current"]["intrinsics"][v:v + 1]
-                inputs = StereoInputs(torch.tensor([[1.0, 0.0]]), apply_transform(E, prev["gt"]["centers"][pi[j]][None]),
-                                      {"features": rois[0], "Keq": Keq[0], "cam_to_ego": c2e}, previous, E,
-                                      pixels=normalise_crops(rois[0]) if zncc else None, photo=photo)
+                    photo = {
+                        "images": cur["current"]["images"][v : v + 1].float() / 255,
+                        "views": views,
+                        "intrinsics": cur["current"]["intrinsics"][v : v + 1],
+                    }
+                    previous.images, previous.views = source["current"]["images"][v : v + 1], views
+                    previous.intrinsics = source["current"]["intrinsics"][v : v + 1]
+                inputs = StereoInputs(
+                    torch.tensor([[1.0, 0.0]]),
+                    apply_transform(E, prev["gt"]["centers"][pi[j]][None]),
+                    {"features": rois[0], "Keq": Keq[0], "cam_to_ego": c2e},
+                    previous,
+                    E,
+                    pixels=normalise_crops(rois[0]) if zncc else None,
+                    photo=photo,
+                )
                 out = rtsm(inputs, prior_depth=prior)
                 errors.append(float((out["depth"][0].detach() - depth).abs() / depth))
     return torch.tensor(errors)
@@ -106,13 +135,23 @@ def test_the_raw_cost_volume_finds_the_true_depth_of_static_objects(nuscenes_wor
 def test_the_zncc_refines_a_prior_that_is_ten_percent_off_in_the_side_cameras(nuscenes_world):
     errors = {}
     for shuffle in (False, True):
-        errors[shuffle] = torch.cat([_relative_errors(TorchDataset(NuScenesDataset(nuscenes_world, VERSION, split), (192, 96)),
-                                                      shuffle, prior_error=0.1, zncc=True)
-                                     for split in ("synth_train", "synth_val")])
+        errors[shuffle] = torch.cat(
+            [
+                _relative_errors(
+                    TorchDataset(NuScenesDataset(nuscenes_world, VERSION, split), (192, 96)),
+                    shuffle,
+                    prior_error=0.1,
+                    zncc=True,
+                )
+                for split in ("synth_train", "synth_val")
+            ]
+        )
     right, wrong = errors[False], errors[True]
     assert len(right) >= 10
-    print(f"ZNCC, prior 10 % off, side cameras: median relative error {right.median():.3f} (shuffled source "
-          f"{wrong.median():.3f}, n = {len(right)})")
+    print(
+        f"ZNCC, prior 10 % off, side cameras: median relative error {right.median():.3f} (shuffled source "
+        f"{wrong.median():.3f}, n = {len(right)})"
+    )
     assert right.median() < 0.07, right.median()  # the prior alone is off by 10 %
     assert right.median() < wrong.median(), (right.median(), wrong.median())
 
@@ -121,14 +160,35 @@ def test_the_full_image_zncc_refines_the_prior_at_least_as_well_as_the_crops(nus
     """Ours (``stereo_zncc_image``): a 14 x 14 grid sampled in the full images instead of the 7x7 crops."""
     errors = {}
     for wrong in (False, True):
-        errors[wrong] = torch.cat([_relative_errors(TorchDataset(NuScenesDataset(nuscenes_world, VERSION, split), (192, 96)),
-                                                    False, prior_error=0.1, zncc=True, zncc_image=14, wrong_image=wrong)
-                                   for split in ("synth_train", "synth_val")])
-    crops = torch.cat([_relative_errors(TorchDataset(NuScenesDataset(nuscenes_world, VERSION, split), (192, 96)),
-                                        False, prior_error=0.1, zncc=True) for split in ("synth_train", "synth_val")])
+        errors[wrong] = torch.cat(
+            [
+                _relative_errors(
+                    TorchDataset(NuScenesDataset(nuscenes_world, VERSION, split), (192, 96)),
+                    False,
+                    prior_error=0.1,
+                    zncc=True,
+                    zncc_image=14,
+                    wrong_image=wrong,
+                )
+                for split in ("synth_train", "synth_val")
+            ]
+        )
+    crops = torch.cat(
+        [
+            _relative_errors(
+                TorchDataset(NuScenesDataset(nuscenes_world, VERSION, split), (192, 96)),
+                False,
+                prior_error=0.1,
+                zncc=True,
+            )
+            for split in ("synth_train", "synth_val")
+        ]
+    )
     right, wrong = errors[False], errors[True]
-    print(f"full-image ZNCC, prior 10 % off, side cameras: median relative error {right.median():.3f} (crops "
-          f"{crops.median():.3f}; another frame's image {wrong.median():.3f}, n = {len(right)})")
+    print(
+        f"full-image ZNCC, prior 10 % off, side cameras: median relative error {right.median():.3f} (crops "
+        f"{crops.median():.3f}; another frame's image {wrong.median():.3f}, n = {len(right)})"
+    )
     assert len(right) == len(crops) >= 10
     assert right.median() < 0.07 and right.median() <= crops.median() + 0.005, (right.median(), crops.median())
     assert right.median() < wrong.median(), (right.median(), wrong.median())
@@ -136,6 +196,7 @@ def test_the_full_image_zncc_refines_the_prior_at_least_as_well_as_the_crops(nus
 
 def _random_rtsm_inputs(M=12, Mp=9, C=16, r=7):
     g = torch.Generator().manual_seed(0)
+
     def cams(n):
         K = torch.eye(4).repeat(n, 1, 1)
         K[:, 0, 0] = K[:, 1, 1] = 5.0
@@ -143,6 +204,7 @@ def _random_rtsm_inputs(M=12, Mp=9, C=16, r=7):
         T = torch.eye(4).repeat(n, 1, 1)
         T[:, :3, 3] = torch.randn(n, 3, generator=g) * 0.3
         return K, T
+
     (K, T), (Kp, Tp) = cams(M), cams(Mp)
     A = torch.randn(M, Mp + 1, generator=g).softmax(1)
     aligned = torch.randn(Mp, 3, generator=g) + torch.tensor([0.0, 0.0, 12.0])
@@ -161,8 +223,10 @@ def test_correlating_first_computes_the_cost_volume_that_sampling_first_computes
         results = []
         for first in (True, False):
             torch.manual_seed(0)
-            rtsm = RoITemporalStereo(7, StereoConfig(depths=8, region=region, cosine_cost=cosine, readout="expectation",
-                                                     correlate_first=first))
+            rtsm = RoITemporalStereo(
+                7,
+                StereoConfig(depths=8, region=region, cosine_cost=cosine, readout="expectation", correlate_first=first),
+            )
             rtsm.regularizer = RawCost()  # the cost itself reaches the softmax
             inputs = _random_rtsm_inputs()
             out = rtsm(inputs)
@@ -180,7 +244,9 @@ def test_the_depth_readouts_on_a_two_mode_distribution():
     depths = torch.tensor([[10.0, 11, 12, 13, 14, 15, 16, 17]])
     logits = torch.tensor([[[0.0], [4.0], [3.0], [0.0], [0.0], [0.0], [3.5], [0.0]]], requires_grad=True)
     argmax, soft = read_depth(logits, depths, "argmax")
-    assert argmax.item() == pytest.approx(11.0) and 12.0 < soft.item() < 14.0  # the second mode at 16 m pulls the expectation
+    assert (
+        argmax.item() == pytest.approx(11.0) and 12.0 < soft.item() < 14.0
+    )  # the second mode at 16 m pulls the expectation
     argmax.backward()
     assert logits.grad.abs().sum() > 0  # straight-through: the expectation's gradient
     assert read_depth(logits, depths, "expectation")[0].item() == pytest.approx(soft.item())

@@ -11,10 +11,21 @@ from smv2d.engine.evaluate import evaluate
 from smv2d.engine.train import Trainer
 from smv2d.viz import figures
 
-TINY = ["model.fpn_channels=32", "model.embed_dims=32", "model.num_heads=2", "model.ffn_dims=64",
-        "model.decoder_layers=1", "model.pe_depth_bins=8", "data.image_size=128x64", "model.max_proposals_per_view=10",
-        "train.log_interval=1", "train.max_iters=3", "train.warmup_iters=1", "data.dataset=nuscenes",
-        "data.version=v1.0-synth"]
+TINY = [
+    "model.fpn_channels=32",
+    "model.embed_dims=32",
+    "model.num_heads=2",
+    "model.ffn_dims=64",
+    "model.decoder_layers=1",
+    "model.pe_depth_bins=8",
+    "data.image_size=128x64",
+    "model.max_proposals_per_view=10",
+    "train.log_interval=1",
+    "train.max_iters=3",
+    "train.warmup_iters=1",
+    "data.dataset=nuscenes",
+    "data.version=v1.0-synth",
+]
 
 
 @pytest.fixture(scope="module")
@@ -31,8 +42,14 @@ def test_every_figure_renders_as_a_png_of_the_expected_size(checkpoint, tmp_path
         main(["viz", "--checkpoint", str(checkpoint), "--sample", "1", "--out", str(tmp_path)])
     assert e.value.code in (0, None)
     names = sorted(p.name for p in tmp_path.glob("*.png"))
-    assert names == ["ap_eval_synth_val.png", "bev_0001.png", "cameras_0001.png", "queries_0001.png",
-                     "stereo_eval_synth_val.png", "training_curves.png"]
+    assert names == [
+        "ap_eval_synth_val.png",
+        "bev_0001.png",
+        "cameras_0001.png",
+        "queries_0001.png",
+        "stereo_eval_synth_val.png",
+        "training_curves.png",
+    ]
     for name in names:
         path = tmp_path / name
         assert path.stat().st_size > 10_000, name

@@ -33,10 +33,20 @@ from smv2d.report.probe import probe_frame, write_probe_report
 from smv2d.utils.io import check_writable
 
 
-def ablate(name: str, profile_name: str = "synthetic", overrides: list[str] | None = None,
-           work_dir: Path | None = None, report_dir: Path = Path("reports"), jobs: int = 1, device: str = "auto",
-           dry_run: bool = False, print_commands: bool = False, collect: bool = False,
-           console: Console | None = None, progress: bool = True) -> dict[str, Any]:
+def ablate(
+    name: str,
+    profile_name: str = "synthetic",
+    overrides: list[str] | None = None,
+    work_dir: Path | None = None,
+    report_dir: Path = Path("reports"),
+    jobs: int = 1,
+    device: str = "auto",
+    dry_run: bool = False,
+    print_commands: bool = False,
+    collect: bool = False,
+    console: Console | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
     console = console or Console()
     profile = get_profile(profile_name)
     specs = load_specs(name)
@@ -59,8 +69,13 @@ def ablate(name: str, profile_name: str = "synthetic", overrides: list[str] | No
     if not collect:
         write_row_configs(plans)
         unique = all_runs(plans)
-        columns = [TextColumn("[bold]ablate {task.fields[what]}"), BarColumn(), MofNCompleteColumn(),
-                   TimeElapsedColumn(), TextColumn("{task.fields[status]}")]
+        columns = [
+            TextColumn("[bold]ablate {task.fields[what]}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TextColumn("{task.fields[status]}"),
+        ]
         with Progress(*columns, console=console, disable=not progress) as bar:
             task = bar.add_task("rows", total=len(unique), what=f"{name} ({profile.name})", status="")
 
@@ -75,16 +90,31 @@ def ablate(name: str, profile_name: str = "synthetic", overrides: list[str] | No
             # the rows' times as the committed reports measured them (then this invocation's report dir's)
             expected = {**recorded_wall_times(ablations_dir().parent / "reports"), **recorded_wall_times(report_dir)}
             failures = run(plans, jobs, device, on_update, expected)
-            time_fps_alone([r for s in specs if "FPS" in getattr(s, "metrics", ()) for r in plans[s.name]],
-                           profile.fps_frames, device, on_update)
+            time_fps_alone(
+                [r for s in specs if "FPS" in getattr(s, "metrics", ()) for r in plans[s.name]],
+                profile.fps_frames,
+                device,
+                on_update,
+            )
 
     results = {r.key: read_result(r) for rows in plans.values() for r in rows}
-    command = "smv2d " + shlex.join(sys.argv[1:]) if Path(sys.argv[0]).name == "smv2d" else f"smv2d ablate {name} --profile {profile.name}"
-    provenance = {"commit": git_commit(), "command": command, "profile": f"{profile.name}: {profile.description}",
-                  "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-                  "wall time of this invocation (min)": ("- (--collect: rebuilt from finished rows; their times below)"
-                                                         if collect else round((time.perf_counter() - start) / 60, 2)),
-                  "work dir": str(work_root)}
+    command = (
+        "smv2d " + shlex.join(sys.argv[1:])
+        if Path(sys.argv[0]).name == "smv2d"
+        else f"smv2d ablate {name} --profile {profile.name}"
+    )
+    provenance = {
+        "commit": git_commit(),
+        "command": command,
+        "profile": f"{profile.name}: {profile.description}",
+        "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "wall time of this invocation (min)": (
+            "- (--collect: rebuilt from finished rows; their times below)"
+            if collect
+            else round((time.perf_counter() - start) / 60, 2)
+        ),
+        "work dir": str(work_root),
+    }
     written = []
     for spec in specs:
         rows = plans[spec.name]
@@ -96,15 +126,18 @@ def ablate(name: str, profile_name: str = "synthetic", overrides: list[str] | No
         else:
             paths = write_report(spec, rows, results, provenance, report_dir)
             written.append((spec, profile.name, verdicts(spec, rows, results, seed_noise(rows, results, spec.metrics))))
-            _print_table(console, f"{spec.paper_table.title}: {spec.title}", table_frame(spec, rows, results),
-                         spec.label_columns)
+            _print_table(
+                console, f"{spec.paper_table.title}: {spec.title}", table_frame(spec, rows, results), spec.label_columns
+            )
         console.print(f"wrote {paths[0]}, {paths[1]}, {paths[2]}", highlight=False)
     update_index(report_dir, written)
     missing = [f"{r.spec}: {r.row.label}" for rows in plans.values() for r in rows if results[r.key] is None]
     if failures or missing:
         detail = "; ".join(str(f) for f in failures) or f"not finished: {', '.join(missing)}"
-        raise AblationError(f"{len(missing)} row(s) have no results ({detail}); the report shows them as nan. "
-                            "Run the same command again to retry them (finished rows are cached).")
+        raise AblationError(
+            f"{len(missing)} row(s) have no results ({detail}); the report shows them as nan. "
+            "Run the same command again to retry them (finished rows are cached)."
+        )
     return {"plans": plans, "results": results}
 
 
@@ -113,11 +146,16 @@ def image_stage(warm) -> str:
     if warm is None:
         return "trained by every row (from scratch or the row's model.pretrained)"
     measured = read_result(warm)
-    score = (f"; that run itself: mAP {measured['mAP']:.4f}, NDS {measured['NDS']:.4f}"
-             if measured and "mAP" in measured and "NDS" in measured else "")
-    return (f"ours: frozen, loaded from one shared run (warm start {warm.key}: the profile's config with "
-            f"{' '.join(warm.row_diff) or 'no change'}, seed {warm.seed}){score}; the rows train the 2D detector "
-            "and the 3D stage")
+    score = (
+        f"; that run itself: mAP {measured['mAP']:.4f}, NDS {measured['NDS']:.4f}"
+        if measured and "mAP" in measured and "NDS" in measured
+        else ""
+    )
+    return (
+        f"ours: frozen, loaded from one shared run (warm start {warm.key}: the profile's config with "
+        f"{' '.join(warm.row_diff) or 'no change'}, seed {warm.seed}){score}; the rows train the 2D detector "
+        "and the 3D stage"
+    )
 
 
 def _print_table(console: Console, title: str, frame, label_columns) -> None:

@@ -40,9 +40,18 @@ profile's 352x128 take about 490 MB of FPN features (stride 8 and 16, 128 channe
 
 
 # The small network of the smoke profile (seconds per row); the same sizes as the engine's tests.
-_TINY = ("model.fpn_channels=32", "model.embed_dims=32", "model.num_heads=2", "model.ffn_dims=64",
-         "model.decoder_layers=1", "model.pe_depth_bins=8", "model.max_proposals_per_view=10",
-         "model.rpn_post_nms_top_n=50", "model.box_batch_size_per_image=32", "model.box_head_dims=64")
+_TINY = (
+    "model.fpn_channels=32",
+    "model.embed_dims=32",
+    "model.num_heads=2",
+    "model.ffn_dims=64",
+    "model.decoder_layers=1",
+    "model.pe_depth_bins=8",
+    "model.max_proposals_per_view=10",
+    "model.rpn_post_nms_top_n=50",
+    "model.box_batch_size_per_image=32",
+    "model.box_head_dims=64",
+)
 
 # Every row builds the FPN levels the trained 2D detectors read (stride 32, ResNet stage 4: also in the top-down
 # path of the levels the 3D stage reads), so that one warm start's image stage loads into the rows of all five
@@ -55,23 +64,57 @@ _ALL_LEVELS = "model.fpn_strides=[8, 16, 32]"
 # the warm start's too; the paper's 0.1 stays the default of `model.dropout`.
 _NO_DROPOUT = "model.dropout=0.0"
 
-PROFILES: dict[str, Profile] = {p.name: p for p in (
-    Profile("paper", "the paper's ablation protocol: nuScenes, R50, 1408x512, S-config, 24 epochs (GPUs)",
-            None, ("train.epochs=24",)),
-    Profile("synthetic", "CPU: the default synthetic world, the synth-cpu network at 1/4 of the paper's sizes; one "
-                         "shared warm start (1260 iterations) whose image stage every row loads frozen, then 720 "
-                         "iterations per row, no attention dropout (speed); three seeds of the base row (or of a spec's noise = true row) measure the noise",
-            "synth-cpu", ("data.dataset=synth", "train.max_iters=720", "train.warmup_iters=100",
-                          "train.log_interval=20", "train.checkpoint_interval=200", "train.keep_checkpoints=1",
-                          _ALL_LEVELS, _NO_DROPOUT),
-            image_scale=0.25, noise_seeds=(0, 1, 2),
-            warm_start=("train.max_iters=1260", "train.warmup_iters=100", "train.checkpoint_interval=500")),
-    Profile("smoke", "CI: the small synthetic world, a tiny network, a few iterations per row (numbers mean nothing)",
-            "synth-cpu", ("data.dataset=synth", "data.synth_world=small", *_TINY, _ALL_LEVELS, "train.max_iters=4",
-                          "train.warmup_iters=2", "train.log_interval=1", "train.checkpoint_interval=4",
-                          "train.keep_checkpoints=1", "data.num_workers=0"),
-            image_scale=0.25, warm_start=("train.max_iters=4",), fps_frames=2),
-)}
+PROFILES: dict[str, Profile] = {
+    p.name: p
+    for p in (
+        Profile(
+            "paper",
+            "the paper's ablation protocol: nuScenes, R50, 1408x512, S-config, 24 epochs (GPUs)",
+            None,
+            ("train.epochs=24",),
+        ),
+        Profile(
+            "synthetic",
+            "CPU: the default synthetic world, the synth-cpu network at 1/4 of the paper's sizes; one "
+            "shared warm start (1260 iterations) whose image stage every row loads frozen, then 720 "
+            "iterations per row, no attention dropout (speed); three seeds of the base row (or of a spec's noise = true row) measure the noise",
+            "synth-cpu",
+            (
+                "data.dataset=synth",
+                "train.max_iters=720",
+                "train.warmup_iters=100",
+                "train.log_interval=20",
+                "train.checkpoint_interval=200",
+                "train.keep_checkpoints=1",
+                _ALL_LEVELS,
+                _NO_DROPOUT,
+            ),
+            image_scale=0.25,
+            noise_seeds=(0, 1, 2),
+            warm_start=("train.max_iters=1260", "train.warmup_iters=100", "train.checkpoint_interval=500"),
+        ),
+        Profile(
+            "smoke",
+            "CI: the small synthetic world, a tiny network, a few iterations per row (numbers mean nothing)",
+            "synth-cpu",
+            (
+                "data.dataset=synth",
+                "data.synth_world=small",
+                *_TINY,
+                _ALL_LEVELS,
+                "train.max_iters=4",
+                "train.warmup_iters=2",
+                "train.log_interval=1",
+                "train.checkpoint_interval=4",
+                "train.keep_checkpoints=1",
+                "data.num_workers=0",
+            ),
+            image_scale=0.25,
+            warm_start=("train.max_iters=4",),
+            fps_frames=2,
+        ),
+    )
+}
 
 
 def get_profile(name: str) -> Profile:

@@ -81,12 +81,30 @@ class PlannedRow:
     on the warm start whose tables have no FPS column."""
 
     def train_command(self, device: str = "auto") -> list[str]:
-        return ["smv2d", "train", self.preset, *sum((["--set", o] for o in self.overrides), []),
-                "--work-dir", str(self.work_dir), "--resume", "--device", device]
+        return [
+            "smv2d",
+            "train",
+            self.preset,
+            *sum((["--set", o] for o in self.overrides), []),
+            "--work-dir",
+            str(self.work_dir),
+            "--resume",
+            "--device",
+            device,
+        ]
 
     def eval_command(self, device: str = "cpu") -> list[str]:
-        return ["smv2d", "eval", "--checkpoint", str(self.work_dir / "latest.pth"),
-                "--out", str(self.work_dir / "eval"), "--device", device, *(["--stored-features"] if self.stored_features else [])]
+        return [
+            "smv2d",
+            "eval",
+            "--checkpoint",
+            str(self.work_dir / "latest.pth"),
+            "--out",
+            str(self.work_dir / "eval"),
+            "--device",
+            device,
+            *(["--stored-features"] if self.stored_features else []),
+        ]
 
     def shell(self, train_device: str = "auto") -> str:
         """The row's train && eval command line; the eval's device follows ``eval_device`` (as the runner's)."""
@@ -99,8 +117,12 @@ def config_key(cfg: ExperimentConfig) -> str:
     for the synthetic datasets the world they open (a changed default world, e.g. a larger validation split,
     gives other keys: cached rows of the earlier world are not reused)."""
     default, d = to_dict(ExperimentConfig()), to_dict(cfg)
-    changed = {f"{section}.{k}": v for section in ("data", "model", "train", "eval") for k, v in d[section].items()
-               if (section, k) not in BOOKKEEPING and default[section][k] != v}
+    changed = {
+        f"{section}.{k}": v
+        for section in ("data", "model", "train", "eval")
+        for k, v in d[section].items()
+        if (section, k) not in BOOKKEEPING and default[section][k] != v
+    }
     from smv2d.data.factory import SYNTHETIC, world_config
     from smv2d.data.synth.world import GENERATOR_VERSION, world_identity
 
@@ -144,11 +166,22 @@ def warm_start_row(profile: Profile, preset: str, start: ExperimentConfig, work_
     key = config_key(cfg)
     cfg = dataclasses.replace(cfg, name=f"ablate-{profile.name}-{key}")
     row = SpecRow("shared image stage", tuple(profile.warm_start or ()))
-    return PlannedRow(WARM_START, row, cfg.train.seed, cfg, preset, tuple(config_diff(get_preset(preset), cfg)), key,
-                      work_root / key, tuple(o for o in config_diff(start, cfg) if not o.startswith("name=")))
+    return PlannedRow(
+        WARM_START,
+        row,
+        cfg.train.seed,
+        cfg,
+        preset,
+        tuple(config_diff(get_preset(preset), cfg)),
+        key,
+        work_root / key,
+        tuple(o for o in config_diff(start, cfg) if not o.startswith("name=")),
+    )
 
 
-def plan(specs: list[AblationSpec], profile: Profile, overrides: list[str], work_root: Path) -> dict[str, list[PlannedRow]]:
+def plan(
+    specs: list[AblationSpec], profile: Profile, overrides: list[str], work_root: Path
+) -> dict[str, list[PlannedRow]]:
     """Every spec's rows resolved (plus the base row's noise seeds), by spec name. Where the profile has a warm
     start and the spec uses it, every row loads that run's image stage frozen (``PlannedRow.needs``)."""
     out: dict[str, list[PlannedRow]] = {}
@@ -158,22 +191,42 @@ def plan(specs: list[AblationSpec], profile: Profile, overrides: list[str], work
         warm = None
         if profile.warm_start is not None and spec.warm_start:
             warm = warm_start_row(profile, preset, start, work_root)
-            start = apply_overrides(start, [f"model.pretrained={warm.work_dir / 'latest.pth'}",
-                                            "model.freeze_image_stage=true", f"model.feature_cache_mb={WARM_START_CACHE_MB}",
-                                            f"model.feature_cache_dir={warm.work_dir / 'features'}"])
+            start = apply_overrides(
+                start,
+                [
+                    f"model.pretrained={warm.work_dir / 'latest.pth'}",
+                    "model.freeze_image_stage=true",
+                    f"model.feature_cache_mb={WARM_START_CACHE_MB}",
+                    f"model.feature_cache_dir={warm.work_dir / 'features'}",
+                ],
+            )
         rows = []
         for row in spec.rows:
             cfg = apply_overrides(start, _scaled(row.overrides, profile.image_scale))
-            seeds = [cfg.train.seed] + ([s for s in profile.noise_seeds if s != cfg.train.seed] if row.measures_noise else [])
+            seeds = [cfg.train.seed] + (
+                [s for s in profile.noise_seeds if s != cfg.train.seed] if row.measures_noise else []
+            )
             for n, seed in enumerate(seeds):
                 seeded = apply_overrides(cfg, [f"train.seed={seed}"])
                 key = config_key(seeded)
                 seeded = dataclasses.replace(seeded, name=f"ablate-{profile.name}-{key}")
                 row_diff = tuple(o for o in config_diff(start, seeded) if not o.startswith("name="))
-                rows.append(PlannedRow(spec.name, row, seed, seeded, preset,
-                                       tuple(config_diff(get_preset(preset), seeded)), key, work_root / key, row_diff,
-                                       is_noise=n > 0, needs=warm,
-                                       stored_features=warm is not None and "FPS" not in spec.metrics))
+                rows.append(
+                    PlannedRow(
+                        spec.name,
+                        row,
+                        seed,
+                        seeded,
+                        preset,
+                        tuple(config_diff(get_preset(preset), seeded)),
+                        key,
+                        work_root / key,
+                        row_diff,
+                        is_noise=n > 0,
+                        needs=warm,
+                        stored_features=warm is not None and "FPS" not in spec.metrics,
+                    )
+                )
         out[spec.name] = rows
     return out
 
@@ -208,14 +261,18 @@ def dry_run_lines(plans: dict[str, list[PlannedRow]], profile: Profile) -> list[
     lines, warm_listed = [], set()
     for spec, rows in plans.items():
         shared = [o for o in rows[0].overrides if o not in rows[0].row_diff and not o.startswith("name=")]
-        lines.append(f"# {spec}: {len(rows)} runs, profile {profile.name} = {rows[0].preset} + "
-                     + (" ".join(shared) or "(no change)"))
+        lines.append(
+            f"# {spec}: {len(rows)} runs, profile {profile.name} = {rows[0].preset} + "
+            + (" ".join(shared) or "(no change)")
+        )
         warm = rows[0].needs
         if warm is not None:
             first = warm.key not in warm_listed
             warm_listed.add(warm.key)
-            lines.append(f"- {WARM_START} (ours: the rows' frozen image stage){'' if first else ', listed above'}  "
-                         f"[{warm.key}]  iterations: {iterations(warm.cfg)}")
+            lines.append(
+                f"- {WARM_START} (ours: the rows' frozen image stage){'' if first else ', listed above'}  "
+                f"[{warm.key}]  iterations: {iterations(warm.cfg)}"
+            )
             lines.append("    from the profile's config: " + (" ".join(warm.row_diff) or "(itself)"))
         for r in rows:
             noise = f", seed {r.seed} (noise)" if r.is_noise else ""
@@ -257,8 +314,12 @@ def eval_device(device: str) -> str:
     return "cuda" if device == "cuda" else "cpu"
 
 
-def time_fps_alone(rows: Iterable[PlannedRow], frames: int, device: str = "auto",
-                   notify: Callable[[str, PlannedRow, str], None] | None = None) -> None:
+def time_fps_alone(
+    rows: Iterable[PlannedRow],
+    frames: int,
+    device: str = "auto",
+    notify: Callable[[str, PlannedRow, str], None] | None = None,
+) -> None:
     """Ours (measurement): once every row has run, the FPS of each finished row given here (those of tables with an
     FPS column) measured again with nothing else running, over ``frames`` validation frames (``time_frames``),
     into ``<row>/fps_alone.json``: with ``--jobs N`` a row's own evaluation shares the machine with N - 1 other rows.
@@ -300,8 +361,12 @@ def row_lock(row: PlannedRow) -> Iterator[bool]:
 def _run_row(row: PlannedRow, device: str, threads: int, gpu: int | None = None) -> float:
     """Train + evaluate one row in child processes (the same command lines as --print-commands); returns seconds."""
     row.work_dir.mkdir(parents=True, exist_ok=True)
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads),
-           "SMV2D_PARENT_PID": str(os.getpid())}  # the children end with this process (smv2d.cli.app)
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": str(threads),
+        "MKL_NUM_THREADS": str(threads),
+        "SMV2D_PARENT_PID": str(os.getpid()),
+    }  # the children end with this process (smv2d.cli.app)
     if gpu is not None:
         env["CUDA_VISIBLE_DEVICES"] = str(gpu)
     log = row.work_dir / "ablate.log"
@@ -323,8 +388,10 @@ def _run_row(row: PlannedRow, device: str, threads: int, gpu: int | None = None)
                 _CHILDREN.discard(proc)
             if rc != 0:
                 tail = log.read_text().strip().splitlines()[-1:] or [""]
-                raise AblationError(f"row {row.row.label!r} of {row.spec} failed ({cmd[1]} exited {rc}): "
-                                    f"{tail[0][:200]} (full log: {log})")
+                raise AblationError(
+                    f"row {row.row.label!r} of {row.spec} failed ({cmd[1]} exited {rc}): "
+                    f"{tail[0][:200]} (full log: {log})"
+                )
     seconds = time.perf_counter() - start
     atomic_write_text(row.work_dir / "ablate_row.json", json.dumps({"wall_s": round(seconds, 1), "threads": threads}))
     return seconds
@@ -361,15 +428,20 @@ def longest_first(rows: list[PlannedRow], expected: dict[str, float]) -> list[Pl
     """The rows in the order they start: those whose time is unknown first (in plan order), then the longest
     measured first, so that with several jobs no long row starts last and runs alone at the end. A row's time is
     its key's, else that of the same spec, row label and seed (``row_label_key``)."""
+
     def expected_s(r: PlannedRow) -> float:
         return expected.get(r.key, expected.get(row_label_key(r.spec, r.row.label, r.seed), math.inf))
 
     return sorted(rows, key=lambda r: -expected_s(r))
 
 
-def run(plans: dict[str, list[PlannedRow]], jobs: int = 1, device: str = "auto",
-        on_update: Callable[[str, PlannedRow, str], None] | None = None,
-        expected: dict[str, float] | None = None) -> list[AblationError]:
+def run(
+    plans: dict[str, list[PlannedRow]],
+    jobs: int = 1,
+    device: str = "auto",
+    on_update: Callable[[str, PlannedRow, str], None] | None = None,
+    expected: dict[str, float] | None = None,
+) -> list[AblationError]:
     """Run every unfinished row once (rows shared between specs run once), ``jobs`` at a time, longest first by
     ``expected`` (row key -> seconds, e.g. ``recorded_wall_times``); returns the failures (the other rows still
     run)."""
@@ -399,8 +471,9 @@ def run(plans: dict[str, list[PlannedRow]], jobs: int = 1, device: str = "auto",
                 if waited:
                     notify("resumed", r, "after another smv2d process released it")
                 notify("start", r, "")
-                seconds = _run_row(r, device, warm_threads if r.spec == WARM_START else threads,
-                                   slot % gpus if gpus > 1 else None)
+                seconds = _run_row(
+                    r, device, warm_threads if r.spec == WARM_START else threads, slot % gpus if gpus > 1 else None
+                )
                 notify("done", r, f"{seconds / 60:.1f} min")
         except AblationError as e:
             failures.append(e)
@@ -411,8 +484,9 @@ def run(plans: dict[str, list[PlannedRow]], jobs: int = 1, device: str = "auto",
     def blocked(r: PlannedRow) -> bool:  # its warm start failed: it cannot start
         if r.needs is None or is_finished(r.needs):
             return False
-        failures.append(AblationError(f"row {r.row.label!r} of {r.spec} not run: its warm start "
-                                      f"{r.needs.work_dir} did not finish"))
+        failures.append(
+            AblationError(f"row {r.row.label!r} of {r.spec} not run: its warm start {r.needs.work_dir} did not finish")
+        )
         notify("failed", r, "its warm start did not finish")
         return True
 
@@ -429,9 +503,11 @@ def run(plans: dict[str, list[PlannedRow]], jobs: int = 1, device: str = "auto",
             proc.terminate()
         pool.shutdown(wait=True, cancel_futures=True)
         done = sum(is_finished(r) for r in unique.values())
-        raise Interrupted(f"interrupted: {done} of {len(unique)} row(s) finished and kept; run the same command "
-                          "again to resume (finished rows are cached, an interrupted row resumes from its last "
-                          "checkpoint)") from None
+        raise Interrupted(
+            f"interrupted: {done} of {len(unique)} row(s) finished and kept; run the same command "
+            "again to resume (finished rows are cached, an interrupted row resumes from its last "
+            "checkpoint)"
+        ) from None
     pool.shutdown()
     return failures
 

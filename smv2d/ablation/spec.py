@@ -80,8 +80,9 @@ def parse_claim(text: str, labels: list[str], metrics: tuple[str, ...]) -> Claim
     metric, sep, rest = text.partition(":")
     metric = metric.strip()
     if not sep or metric not in metrics:
-        raise ConfigError(f"claim {text!r}: expected \"METRIC: ROW OP ROW\" with METRIC one of the spec's metrics "
-                          f"{list(metrics)}")
+        raise ConfigError(
+            f'claim {text!r}: expected "METRIC: ROW OP ROW" with METRIC one of the spec\'s metrics {list(metrics)}'
+        )
     for op in CLAIM_OPERATORS:
         if op in rest:
             a, b = (x.strip() for x in rest.split(op, 1))
@@ -132,8 +133,12 @@ def _required_and_base(path: Path, raw: dict[str, Any], required: tuple[str, ...
         if key not in raw:
             _fail(path, "top level", f"missing key {key!r}")
     if not isinstance(raw.get("warm_start", True), bool):
-        _fail(path, "warm_start", f"{raw['warm_start']!r}: expected true (the rows start from the profile's shared "
-                                  "image stage) or false (each row trains its own)")
+        _fail(
+            path,
+            "warm_start",
+            f"{raw['warm_start']!r}: expected true (the rows start from the profile's shared "
+            "image stage) or false (each row trains its own)",
+        )
     bad = [m for m in raw["metrics"] if m not in METRICS]
     if bad or not raw["metrics"]:
         _fail(path, "metrics", f"{bad or 'empty'}: valid metrics are {list(METRICS)}")
@@ -149,7 +154,9 @@ def load_spec(name_or_path: str | Path) -> "AblationSpec | ProbeSpec":
     path = Path(text) if text.endswith(".toml") else ablations_dir() / f"{text}.toml"
     if not path.is_file():
         valid = ", ".join(available()) or "(none found)"
-        raise ConfigError(f"unknown ablation {text!r} (no file {path}); valid ablations: {valid}, all, probes, or a .toml spec path")
+        raise ConfigError(
+            f"unknown ablation {text!r} (no file {path}); valid ablations: {valid}, all, probes, or a .toml spec path"
+        )
     try:
         raw = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
@@ -173,12 +180,20 @@ def load_spec(name_or_path: str | Path) -> "AblationSpec | ProbeSpec":
         if "label" not in r or "set" not in r:
             _fail(path, where, "a row needs a label and a set list (the overrides)")
         if not isinstance(r["set"], list) or not all(isinstance(o, str) for o in r["set"]):
-            _fail(path, where, f"set = {r['set']!r}: expected a list of \"section.field=value\" strings, "
-                               'e.g. set = ["model.fusion=avg"] (or [] for the base row)')
+            _fail(
+                path,
+                where,
+                f'set = {r["set"]!r}: expected a list of "section.field=value" strings, '
+                'e.g. set = ["model.fusion=avg"] (or [] for the base row)',
+            )
         paper = dict(r.get("paper", {}))
         if set(paper) - paper_columns:
-            _fail(path, where, f"paper cell(s) {sorted(set(paper) - paper_columns)} are not columns of "
-                               f"Table {TABLES[raw['table']].roman}: {list(TABLES[raw['table']].columns)}")
+            _fail(
+                path,
+                where,
+                f"paper cell(s) {sorted(set(paper) - paper_columns)} are not columns of "
+                f"Table {TABLES[raw['table']].roman}: {list(TABLES[raw['table']].columns)}",
+            )
         try:
             cfg = apply_overrides(base_cfg, r["set"])
         except ConfigError as e:
@@ -187,8 +202,12 @@ def load_spec(name_or_path: str | Path) -> "AblationSpec | ProbeSpec":
             _fail(path, where, "base / noise must be true or false")
         row = SpecRow(r["label"], tuple(r["set"]), paper, bool(r.get("base", False)), bool(r.get("noise", False)))
         if cfg == base_cfg and not row.is_base:
-            _fail(path, where, f"{list(row.overrides)} changes nothing from the base preset {raw['base']!r} "
-                               "(mark the paper's default row with base = true)")
+            _fail(
+                path,
+                where,
+                f"{list(row.overrides)} changes nothing from the base preset {raw['base']!r} "
+                "(mark the paper's default row with base = true)",
+            )
         if cfg in resolved:
             _fail(path, where, f"resolves to the same config as row {resolved[cfg]!r}")
         resolved[cfg] = row.label
@@ -202,13 +221,23 @@ def load_spec(name_or_path: str | Path) -> "AblationSpec | ProbeSpec":
         rows = [replace(r, measures_noise=r.is_base) for r in rows]
     claims = raw.get("claims", [])
     if not isinstance(claims, list) or not all(isinstance(c, str) for c in claims):
-        _fail(path, "claims", f"{claims!r}: expected a list of \"METRIC: ROW OP ROW\" strings")
+        _fail(path, "claims", f'{claims!r}: expected a list of "METRIC: ROW OP ROW" strings')
     try:
         parsed = tuple(parse_claim(c, [r.label for r in rows], tuple(raw["metrics"])) for c in claims)
     except ConfigError as e:
         _fail(path, "claims", str(e))
-    return AblationSpec(path.stem, path, raw["table"], raw["title"], raw["base"], tuple(raw["metrics"]), tuple(rows),
-                        raw.get("description", ""), parsed, raw.get("warm_start", True))
+    return AblationSpec(
+        path.stem,
+        path,
+        raw["table"],
+        raw["title"],
+        raw["base"],
+        tuple(raw["metrics"]),
+        tuple(rows),
+        raw.get("description", ""),
+        parsed,
+        raw.get("warm_start", True),
+    )
 
 
 PROBE_KEYS = {"probe", "title", "base", "metrics", "knob", "values", "arms", "gains", "description", "warm_start"}
@@ -253,7 +282,11 @@ def _load_probe(path: Path, raw: dict[str, Any]) -> ProbeSpec:
     except (ConfigError, AttributeError) as e:
         _fail(path, "knob", f"{knob} = {values}: {e}")
     if default not in values:
-        _fail(path, "values", f"{values} must include the base preset's {knob} = {default} (its row measures the seed noise)")
+        _fail(
+            path,
+            "values",
+            f"{values} must include the base preset's {knob} = {default} (its row measures the seed noise)",
+        )
     arms = []
     for i, a in enumerate(raw["arms"], 1):
         if set(a) - {"label", "set"} or "label" not in a or not isinstance(a.get("set"), list):
@@ -264,7 +297,7 @@ def _load_probe(path: Path, raw: dict[str, Any]) -> ProbeSpec:
     for g in raw["gains"]:
         a, sep, b = str(g).partition(" - ")
         if not sep or a.strip() not in labels or b.strip() not in labels:
-            _fail(path, "gains", f"{g!r}: expected \"ARM - ARM\" with arms {labels}")
+            _fail(path, "gains", f'{g!r}: expected "ARM - ARM" with arms {labels}')
         gains.append((a.strip(), b.strip()))
     rows = []
     seen: dict[Any, str] = {}
@@ -280,9 +313,20 @@ def _load_probe(path: Path, raw: dict[str, Any]) -> ProbeSpec:
                 _fail(path, f"arm {arm.label!r} at {knob} = {v}", f"resolves to the same config as {seen[cfg]!r}")
             seen[cfg] = label
             rows.append(SpecRow(label, overrides, {}, v == default and i == 0, v == default and i == 0))
-    return ProbeSpec(path.stem, path, raw["title"], raw["base"], tuple(raw["metrics"]), knob, tuple(values),
-                     tuple(arms), tuple(gains), tuple(rows), raw.get("description", ""),
-                     warm_start=raw.get("warm_start", True))
+    return ProbeSpec(
+        path.stem,
+        path,
+        raw["title"],
+        raw["base"],
+        tuple(raw["metrics"]),
+        knob,
+        tuple(values),
+        tuple(arms),
+        tuple(gains),
+        tuple(rows),
+        raw.get("description", ""),
+        warm_start=raw.get("warm_start", True),
+    )
 
 
 def load_specs(name: str) -> list[AblationSpec | ProbeSpec]:

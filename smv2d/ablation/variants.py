@@ -22,17 +22,26 @@ previous RoI), all of them / static / moving objects."""
 def stereo_mono_ratios(diagnostics: Mapping[str, Any], subsets: Mapping[str, str] = SUBSETS) -> dict[str, float]:
     """``stereo / mono <short>``: median stereo over median mono depth error of each subset (short -> subset name)."""
     table = {r["subset"]: r for r in diagnostics.get("depth_errors_m", [])}
-    return {f"stereo / mono {short}": round(r["median stereo"] / r["median mono"], 3)
-            for short, name in subsets.items() if (r := table.get(name)) and r.get("median mono")}
+    return {
+        f"stereo / mono {short}": round(r["median stereo"] / r["median mono"], 3)
+        for short, name in subsets.items()
+        if (r := table.get(name)) and r.get("median mono")
+    }
 
 
 def variant_row(label: str, overrides: Sequence[str], result: Mapping[str, Any]) -> dict[str, Any]:
     """One flat row: the detection metrics, matching, and per subset the median depth errors and stereo / mono."""
     row, diag = result["row"], result["diagnostics"]
-    out: dict[str, Any] = {"variant": label, "overrides": " ".join(overrides) or "-",
-                           "mAP": row.get("mAP"), "NDS": row.get("NDS"), "mATE": row.get("mATE"),
-                           "mAVE": row.get("mAVE"), "matching top-1": diag.get("matching_top1_accuracy"),
-                           "window hit": diag.get("window_hit_rate_correct_history")}
+    out: dict[str, Any] = {
+        "variant": label,
+        "overrides": " ".join(overrides) or "-",
+        "mAP": row.get("mAP"),
+        "NDS": row.get("NDS"),
+        "mATE": row.get("mATE"),
+        "mAVE": row.get("mAVE"),
+        "matching top-1": diag.get("matching_top1_accuracy"),
+        "window hit": diag.get("window_hit_rate_correct_history"),
+    }
     subsets = {r["subset"]: r for r in diag.get("depth_errors_m", [])}
     for short, name in SUBSETS.items():
         r = subsets.get(name)
@@ -45,8 +54,9 @@ def variant_row(label: str, overrides: Sequence[str], result: Mapping[str, Any])
     return out
 
 
-def run_variants(checkpoint: str | Path, variants: Mapping[str, Sequence[str]], work_dir: Path,
-                 progress: bool = True) -> tuple[pd.DataFrame, dict[str, Any]]:
+def run_variants(
+    checkpoint: str | Path, variants: Mapping[str, Sequence[str]], work_dir: Path, progress: bool = True
+) -> tuple[pd.DataFrame, dict[str, Any]]:
     """Evaluate ``checkpoint`` once per variant (label -> ``section.field=value`` overrides, applied to the
     checkpoint's own config) into ``work_dir/<i>/``. -> (one row per variant, the first variant's provenance)."""
     from rich.progress import track
@@ -54,8 +64,7 @@ def run_variants(checkpoint: str | Path, variants: Mapping[str, Sequence[str]], 
     from smv2d.engine.evaluate import evaluate
 
     rows, provenance = [], None
-    for i, (label, overrides) in enumerate(track(list(variants.items()), description="variants",
-                                                 disable=not progress)):
+    for i, (label, overrides) in enumerate(track(list(variants.items()), description="variants", disable=not progress)):
         result = evaluate(checkpoint, out_dir=work_dir / f"{i:02d}", progress=False, overrides=list(overrides))
         rows.append(variant_row(label, overrides, result))
         provenance = provenance or result["provenance"]

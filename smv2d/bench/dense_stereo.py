@@ -38,27 +38,40 @@ class DensePlaneSweep(torch.nn.Module):
     def depths(self, device=None) -> torch.Tensor:
         return plane_depths(self.bins, self.d_min, self.d_max, device)
 
-    def forward(self, current: torch.Tensor, previous: torch.Tensor, K_feat: torch.Tensor, cam_to_ego: torch.Tensor,
-                E: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self,
+        current: torch.Tensor,
+        previous: torch.Tensor,
+        K_feat: torch.Tensor,
+        cam_to_ego: torch.Tensor,
+        E: torch.Tensor,
+    ) -> torch.Tensor:
         """current / previous (N, C, h, w) features of N views; K_feat (N, 4, 4) feature-map intrinsics;
         cam_to_ego (N, 4, 4); E (4, 4) previous ego -> current ego. Returns per-pixel depths (N, h, w)."""
         cost = self.cost_volume(current, previous, K_feat, cam_to_ego, E)
         prob = self.regularizer.net(cost[:, None]).squeeze(1).softmax(dim=1)  # (N, D, h, w)
         return (prob * self.depths(current.device).view(1, -1, 1, 1)).sum(dim=1)
 
-    def cost_volume(self, current: torch.Tensor, previous: torch.Tensor, K_feat: torch.Tensor, cam_to_ego: torch.Tensor,
-                    E: torch.Tensor) -> torch.Tensor:
+    def cost_volume(
+        self,
+        current: torch.Tensor,
+        previous: torch.Tensor,
+        K_feat: torch.Tensor,
+        cam_to_ego: torch.Tensor,
+        E: torch.Tensor,
+    ) -> torch.Tensor:
         """(N, D, h, w) inner products of each current pixel with the previous frame sampled at every plane."""
         N, C, h, w = current.shape
         D = self.bins
         depths = self.depths(current.device)
-        v, u = torch.meshgrid(torch.arange(h, device=current.device) + 0.5, torch.arange(w, device=current.device) + 0.5,
-                              indexing="ij")
+        v, u = torch.meshgrid(
+            torch.arange(h, device=current.device) + 0.5, torch.arange(w, device=current.device) + 0.5, indexing="ij"
+        )
         uv = torch.stack([u, v], dim=-1).reshape(1, h * w, 1, 2).expand(N, h * w, D, 2).reshape(N, -1, 2)
         d = depths.view(1, 1, D).expand(N, h * w, D).reshape(N, -1)
         uv_src, d_src = warp_to_source(uv, d, K_feat, cam_to_ego, K_feat, cam_to_ego, E.expand(N, 4, 4))
         grid = torch.stack([uv_src[..., 0] / w, uv_src[..., 1] / h], dim=-1) * 2 - 1
         grid = torch.where((d_src > 1e-3)[..., None], grid, grid.new_full((), 2.0))
         src = F.grid_sample(previous, grid.view(N, h * w, D, 2), align_corners=False)  # (N, C, h*w, D)
-        cost = (current.flatten(2)[..., None] * src).sum(dim=1) / C ** 0.5  # (N, h*w, D)
+        cost = (current.flatten(2)[..., None] * src).sum(dim=1) / C**0.5  # (N, h*w, D)
         return cost.transpose(1, 2).reshape(N, D, h, w)

@@ -36,8 +36,9 @@ def full_size_world(root: Path, progress: bool = False, size: tuple[int, int] | 
     from smv2d.data.synth.generate import generate
     from smv2d.data.synth.world import WorldConfig
 
-    cfg = WorldConfig(scenes=2, frames=2, image_size=tuple(size or WORLD_SIZE), objects_per_scene=16,
-                      val_fraction=0.5, seed=0)
+    cfg = WorldConfig(
+        scenes=2, frames=2, image_size=tuple(size or WORLD_SIZE), objects_per_scene=16, val_fraction=0.5, seed=0
+    )
     if (root / "v1.0-synth" / "scene.json").is_file():
         return root
     return generate("nuscenes", root, cfg, progress=progress)
@@ -47,8 +48,14 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
 
 
-def full_size_dry_run(cfg: ExperimentConfig, work_dir: Path, device: str = "cpu", iters: int = 2,
-                      log: Callable[[str], None] = print, world_size: tuple[int, int] | None = None) -> dict[str, Any]:
+def full_size_dry_run(
+    cfg: ExperimentConfig,
+    work_dir: Path,
+    device: str = "cpu",
+    iters: int = 2,
+    log: Callable[[str], None] = print,
+    world_size: tuple[int, int] | None = None,
+) -> dict[str, Any]:
     """Train ``iters`` iterations of ``cfg`` as it is and evaluate the validation scene on the dry run's world
     (``world_size``, default WORLD_SIZE: the tests shrink it, with the preset's input size and queries, to run
     this path in seconds). -> the JSON record ``write_dry_run`` writes."""
@@ -60,10 +67,22 @@ def full_size_dry_run(cfg: ExperimentConfig, work_dir: Path, device: str = "cpu"
     start = time.perf_counter()
     world = full_size_world(work_dir / f"world_{world_w}x{world_h}", size=(world_w, world_h))
     world_s = time.perf_counter() - start
-    run = apply_overrides(cfg, [
-        "data.dataset=nuscenes", f"data.dataroot={world}", "data.version=v1.0-synth", "data.train_split=synth_train",
-        "data.val_split=synth_val", "data.num_workers=0", f"train.max_iters={iters}", "train.warmup_iters=1",
-        f"train.checkpoint_interval={iters}", "train.log_interval=1", "model.pretrained="])
+    run = apply_overrides(
+        cfg,
+        [
+            "data.dataset=nuscenes",
+            f"data.dataroot={world}",
+            "data.version=v1.0-synth",
+            "data.train_split=synth_train",
+            "data.val_split=synth_val",
+            "data.num_workers=0",
+            f"train.max_iters={iters}",
+            "train.warmup_iters=1",
+            f"train.checkpoint_interval={iters}",
+            "train.log_interval=1",
+            "model.pretrained=",
+        ],
+    )
     train_dir = work_dir / f"train_{cfg.name}"
     if train_dir.exists():
         import shutil
@@ -78,7 +97,7 @@ def full_size_dry_run(cfg: ExperimentConfig, work_dir: Path, device: str = "cpu"
         result = Trainer(run, train_dir, device=device, progress=False).run()
         train_s = time.perf_counter() - t0
         train_rss = _peak_rss_mb()
-        train_cuda = torch.cuda.max_memory_allocated() / 2 ** 20 if device.startswith("cuda") else None
+        train_cuda = torch.cuda.max_memory_allocated() / 2**20 if device.startswith("cuda") else None
         log(f"{cfg.name}: evaluating the validation scene")
         t0 = time.perf_counter()
         ev = evaluate(result.checkpoint, device="cpu" if device == "auto" else device, progress=False)
@@ -86,19 +105,32 @@ def full_size_dry_run(cfg: ExperimentConfig, work_dir: Path, device: str = "cpu"
     log_lines = [json.loads(line) for line in (train_dir / "metrics.jsonl").read_text().splitlines()]
     m = run.model
     return {
-        "preset": cfg.name, "input": f"{run.data.image_size[0]}x{run.data.image_size[1]}",
-        "world": f"{world_w}x{world_h}", "detector": m.detector, "backbone": m.backbone,
-        "backbone_dcn": m.backbone_dcn, "decoder": f"{m.decoder_layers} layers, {m.embed_dims}-d, {m.decoder_frames}-config",
-        "max_queries": 6 * m.max_proposals_per_view, "train_mode": run.train.mode, "iterations": result.iterations,
+        "preset": cfg.name,
+        "input": f"{run.data.image_size[0]}x{run.data.image_size[1]}",
+        "world": f"{world_w}x{world_h}",
+        "detector": m.detector,
+        "backbone": m.backbone,
+        "backbone_dcn": m.backbone_dcn,
+        "decoder": f"{m.decoder_layers} layers, {m.embed_dims}-d, {m.decoder_frames}-config",
+        "max_queries": 6 * m.max_proposals_per_view,
+        "train_mode": run.train.mode,
+        "iterations": result.iterations,
         "it_per_s": round(result.iterations / train_s, 3),
-        "world_s": round(world_s, 1), "train_s": round(train_s, 1), "s_per_iteration": round(train_s / result.iterations, 1),
-        "eval_samples": ev["provenance"]["samples"], "eval_s": round(eval_s, 1),
-        "peak_rss_train_mb": round(train_rss), "peak_rss_mb": round(_peak_rss_mb()),
+        "world_s": round(world_s, 1),
+        "train_s": round(train_s, 1),
+        "s_per_iteration": round(train_s / result.iterations, 1),
+        "eval_samples": ev["provenance"]["samples"],
+        "eval_s": round(eval_s, 1),
+        "peak_rss_train_mb": round(train_rss),
+        "peak_rss_mb": round(_peak_rss_mb()),
         "peak_cuda_train_mb": None if train_cuda is None else round(train_cuda),
-        "final_loss": log_lines[-1]["loss"], "mAP (2 iterations: meaningless)": ev["row"].get("mAP"),
-        "device": device if device != "cpu" else f"cpu ({platform.processor() or platform.machine()}, "
-                                                  f"{torch.get_num_threads()} threads)",
-        "torch": torch.__version__, "commit": git_commit(),
+        "final_loss": log_lines[-1]["loss"],
+        "mAP (2 iterations: meaningless)": ev["row"].get("mAP"),
+        "device": device
+        if device != "cpu"
+        else f"cpu ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)",
+        "torch": torch.__version__,
+        "commit": git_commit(),
         "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
     }
 
@@ -110,12 +142,17 @@ def write_dry_run(result: dict[str, Any], out_dir: Path) -> dict[str, Path]:
     js = atomic_write_text(out_dir / f"dry_run_{result['preset']}.json", json.dumps(result, indent=2))
     rows = [json.loads(p.read_text()) for p in sorted(out_dir.glob("dry_run_*.json"))]
     table = pd.DataFrame(rows).set_index("preset").T.reset_index().rename(columns={"index": "field"})
-    lines = ["# Full-size dry run (`smv2d bench PRESET --full-size`)", "",
-             f"Each preset as it is (input size, detector, queries, decoder; random initial weights) trains "
-             f"{rows[0]['iterations']} iterations and evaluates {rows[0]['eval_samples']} samples on a synthetic world "
-             f"rendered at {rows[0]['world']} (smv2d/bench/dry_run.py). Measured values; peak memory is the "
-             "process's resident set (on CUDA also the peak allocated during training). The mAP after 2 "
-             "iterations means nothing: the run shows that the full-size path works and what it costs.", "",
-             table.astype(str).to_markdown(index=False), ""]
+    lines = [
+        "# Full-size dry run (`smv2d bench PRESET --full-size`)",
+        "",
+        f"Each preset as it is (input size, detector, queries, decoder; random initial weights) trains "
+        f"{rows[0]['iterations']} iterations and evaluates {rows[0]['eval_samples']} samples on a synthetic world "
+        f"rendered at {rows[0]['world']} (smv2d/bench/dry_run.py). Measured values; peak memory is the "
+        "process's resident set (on CUDA also the peak allocated during training). The mAP after 2 "
+        "iterations means nothing: the run shows that the full-size path works and what it costs.",
+        "",
+        table.astype(str).to_markdown(index=False),
+        "",
+    ]
     md = atomic_write_text(out_dir / "dry_run.md", "\n".join(lines))
     return {"json": js, "md": md}

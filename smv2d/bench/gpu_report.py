@@ -17,16 +17,20 @@ def card(device: str) -> str:
     if device.startswith("cuda") and torch.cuda.is_available():
         index = torch.device(device).index or 0
         props = torch.cuda.get_device_properties(index)
-        return f"{props.name} ({props.total_memory / 2 ** 30:.0f} GiB), CUDA {torch.version.cuda}"
+        return f"{props.name} ({props.total_memory / 2**30:.0f} GiB), CUDA {torch.version.cuda}"
     return f"{device} (no GPU: the script's CPU path, sizes shrunk for the test)"
 
 
 def write_gpu_report(folder: Path, out: Path, device: str, seconds: float) -> Path:
     folder = Path(folder)
-    parts = [f"# GPU check (`scripts/gpu_check.sh`): {card(device)}", "",
-             f"Measured by one run of the script: commit {git_commit()}, "
-             f"{datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}, {seconds:.0f} s in all, torch {torch.__version__}. "
-             "The sections are the reports the script's two commands wrote, unchanged.", ""]
+    parts = [
+        f"# GPU check (`scripts/gpu_check.sh`): {card(device)}",
+        "",
+        f"Measured by one run of the script: commit {git_commit()}, "
+        f"{datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}, {seconds:.0f} s in all, torch {torch.__version__}. "
+        "The sections are the reports the script's two commands wrote, unchanged.",
+        "",
+    ]
     for name in ("bench.md", "dry_run.md"):
         text = (folder / name).read_text()
         parts += ["---", "", text.replace("\n# ", "\n## ").replace("# ", "## ", 1), ""]

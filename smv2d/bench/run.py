@@ -47,8 +47,20 @@ from smv2d.model.rtsm import StereoInputs
 from smv2d.utils.memory import peak_memory_mb
 from smv2d.utils.tensors import to_device
 
-MODULES = ("backbone", "FPN", "2D detector", "RoIAlign", "RoI features + PE", "mono generator", "MASM", "RTSM",
-           "gating", "decoder", "heads", "post-processing")
+MODULES = (
+    "backbone",
+    "FPN",
+    "2D detector",
+    "RoIAlign",
+    "RoI features + PE",
+    "mono generator",
+    "MASM",
+    "RTSM",
+    "gating",
+    "decoder",
+    "heads",
+    "post-processing",
+)
 STEREO_MODULES = ("MASM", "RTSM", "gating")
 SCALING_ROIS = (50, 100, 150, 300, 450)
 SCALING_DEPTHS = (4, 8, 16, 32)
@@ -98,8 +110,15 @@ def fixed_proposals(image_size: tuple[int, int], views: int, total: int, seed: i
 
     def select(detections, targets, cfg):
         device = detections[0]["boxes"].device if detections else torch.device("cpu")
-        return [dict(boxes=b.to(device), scores=torch.ones(len(b), device=device), labels=l.to(device),
-                     is_gt=torch.zeros(len(b), dtype=torch.bool, device=device)) for b, l in zip(boxes, labels)]
+        return [
+            dict(
+                boxes=b.to(device),
+                scores=torch.ones(len(b), device=device),
+                labels=l.to(device),
+                is_gt=torch.zeros(len(b), dtype=torch.bool, device=device),
+            )
+            for b, l in zip(boxes, labels)
+        ]
 
     return select
 
@@ -126,6 +145,7 @@ def memoise_image_stage(model) -> Callable[[], None]:
             if key not in cache:
                 cache[key] = forward(x, *args, **kwargs)
             return cache[key]
+
         module.forward = call
 
     memo(model.backbone, "backbone")
@@ -134,6 +154,7 @@ def memoise_image_stage(model) -> Callable[[], None]:
     def undo():
         del model.backbone.forward, model.detector2d.forward
         cache.clear()
+
     return undo
 
 
@@ -158,16 +179,26 @@ def _instrument(model, device: torch.device) -> ModuleTimer:
 def _frames(cfg: ExperimentConfig, progress: bool) -> tuple[dict, dict]:
     """Two consecutive frames of one scene of the small synthetic world, at the preset's image size."""
     fmt = dataset_format(cfg.data.dataset)
-    data = dataclasses.replace(cfg.data, dataset="synth" if fmt == "nuscenes" else "synth-av2", dataroot="",
-                               version="", synth_world="small")
+    data = dataclasses.replace(
+        cfg.data, dataset="synth" if fmt == "nuscenes" else "synth-av2", dataroot="", version="", synth_world="small"
+    )
     source = build_dataset(data, "synth_train" if fmt == "nuscenes" else "train", progress)
     ds = TorchDataset(source, cfg.data.image_size, cfg.data.crop_bottom)
     return collate([ds[0]]), collate([ds[1]])
 
 
-def bench(cfg: ExperimentConfig, device: str = "cpu", iters: int = 20, warmup: int = 1, rois: int = 300,
-          compare: list[str] | None = None, sweep: bool = True, out_dir: Path | None = Path("reports"),
-          progress: bool = True, log: Callable[[str], None] = print) -> dict[str, Any]:
+def bench(
+    cfg: ExperimentConfig,
+    device: str = "cpu",
+    iters: int = 20,
+    warmup: int = 1,
+    rois: int = 300,
+    compare: list[str] | None = None,
+    sweep: bool = True,
+    out_dir: Path | None = Path("reports"),
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
     if iters < 1 or warmup < 0 or rois < 1:
         raise ConfigError(f"--iters must be >= 1, --warmup >= 0 and --rois >= 1 (got {iters}, {warmup}, {rois})")
     dev = torch.device(device)
@@ -175,7 +206,9 @@ def bench(cfg: ExperimentConfig, device: str = "cpu", iters: int = 20, warmup: i
         raise ConfigError("--device cuda: no CUDA device is visible; use --device cpu")
     started = time.perf_counter()
     clock = lambda: f"{time.perf_counter() - started:.0f} s"  # noqa: E731
-    warnings.filterwarnings("ignore", message="model.frozen_bn = true without model.pretrained")  # weights are irrelevant here
+    warnings.filterwarnings(
+        "ignore", message="model.frozen_bn = true without model.pretrained"
+    )  # weights are irrelevant here
     torch.manual_seed(0)
     b0, b1 = (to_device(b, dev) for b in _frames(cfg, progress))
     views = b1["current"]["images"].shape[1]
@@ -190,8 +223,14 @@ def bench(cfg: ExperimentConfig, device: str = "cpu", iters: int = 20, warmup: i
 
     # "module_order": the rows of the per-module table, in pipeline order (the report formats, it does not know
     # the pipeline)
-    results: dict[str, Any] = {"module_order": [*MODULES, "3D stage", "full pipeline"], "variants": {}, "memory": {},
-                               "scaling_rois": [], "scaling_depths": [], "sweep": []}
+    results: dict[str, Any] = {
+        "module_order": [*MODULES, "3D stage", "full pipeline"],
+        "variants": {},
+        "memory": {},
+        "scaling_rois": [],
+        "scaling_depths": [],
+        "sweep": [],
+    }
     with ExitStack() as stack:
         stack.callback(setattr, stereomv2d_module, "select_proposals", stereomv2d_module.select_proposals)
         stereomv2d_module.select_proposals = select
@@ -204,8 +243,10 @@ def bench(cfg: ExperimentConfig, device: str = "cpu", iters: int = 20, warmup: i
                 memories[v.name] = v.model(b0, None)["memory"]
 
         # -- latency: the main model's full pipeline and every variant's 3D stage, interleaved -------
-        log(f"latency: {warmup} warm-up + {iters} frames of the full pipeline and of the 3D stage of "
-            f"{len(variants) - 1} variant(s), {rois} RoIs per frame ({clock()})")
+        log(
+            f"latency: {warmup} warm-up + {iters} frames of the full pipeline and of the 3D stage of "
+            f"{len(variants) - 1} variant(s), {rois} RoIs per frame ({clock()})"
+        )
         with ExitStack() as timing, torch.no_grad():
             for i, v in enumerate(variants):
                 if i > 0:  # the variants differ in the 3D stage only: time that, on memoised image features
@@ -255,8 +296,12 @@ def bench(cfg: ExperimentConfig, device: str = "cpu", iters: int = 20, warmup: i
             fresh(b0, None), fresh(b1, None)  # fill the memo with both frames' image features
         n_iters, n_warm = min(iters, 2), 0  # computing the previous frame's memory is the warm-up
         results["scaling_rois"] = [
-            {"rois": n, **_three_d_stage(fresh, b0, b1, fixed_proposals(cfg.data.image_size, views, n), dev, n_iters, n_warm)}
-            for n in SCALING_ROIS]
+            {
+                "rois": n,
+                **_three_d_stage(fresh, b0, b1, fixed_proposals(cfg.data.image_size, views, n), dev, n_iters, n_warm),
+            }
+            for n in SCALING_ROIS
+        ]
         if base_stereo:
             for D in SCALING_DEPTHS:
                 if cfg.model.stereo_regularizer == "cnn3d":  # D-independent weights: the same model, D hypotheses
@@ -264,9 +309,14 @@ def bench(cfg: ExperimentConfig, device: str = "cpu", iters: int = 20, warmup: i
                     fresh.rtsm.depths = D
                 else:
                     torch.manual_seed(0)
-                    model, restore = build_model(apply_overrides(cfg, [f"model.stereo_depths={D}"])).to(dev).eval(), None
+                    model, restore = (
+                        build_model(apply_overrides(cfg, [f"model.stereo_depths={D}"])).to(dev).eval(),
+                        None,
+                    )
                     stack.callback(memoise_image_stage(model))
-                results["scaling_depths"].append({"D": D, **_three_d_stage(model, b0, b1, select, dev, n_iters, n_warm)})
+                results["scaling_depths"].append(
+                    {"D": D, **_three_d_stage(model, b0, b1, select, dev, n_iters, n_warm)}
+                )
                 if restore is not None:
                     fresh.rtsm.depths = restore
 
@@ -277,11 +327,22 @@ def bench(cfg: ExperimentConfig, device: str = "cpu", iters: int = 20, warmup: i
     results["ratios"] = _ratios(results, variants)
     log(f"measured in {clock()}")
     results["provenance"] = {
-        "preset": cfg.name, "image_size": "x".join(map(str, cfg.data.image_size)), "backbone": cfg.model.backbone,
-        "detector": cfg.model.detector, "stereo_depths": cfg.model.stereo_depths,
-        "stereo_alpha": cfg.model.stereo_alpha, "rois_per_frame": rois, "views": views, "iters": iters, "warmup": warmup,
-        "device": _device_name(dev), "threads": torch.get_num_threads(), "torch": torch.__version__,
-        "torchvision": _version("torchvision"), "python": platform.python_version(), "commit": git_commit(),
+        "preset": cfg.name,
+        "image_size": "x".join(map(str, cfg.data.image_size)),
+        "backbone": cfg.model.backbone,
+        "detector": cfg.model.detector,
+        "stereo_depths": cfg.model.stereo_depths,
+        "stereo_alpha": cfg.model.stereo_alpha,
+        "rois_per_frame": rois,
+        "views": views,
+        "iters": iters,
+        "warmup": warmup,
+        "device": _device_name(dev),
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "torchvision": _version("torchvision"),
+        "python": platform.python_version(),
+        "commit": git_commit(),
         "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "process_peak_rss_mb": round(peak_memory_mb("cpu"), 1),
     }
@@ -333,13 +394,21 @@ def cost_volume_sweep(model, batch, cfg: ExperimentConfig, dev: torch.device, it
         current = {"features": torch.randn(M, C, r, r, generator=g).to(dev), "Keq": Keq, "cam_to_ego": c2e[views]}
         depth = 5 + 45 * torch.rand(M, generator=g).to(dev)
         centre = torch.stack([(boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2], 1)
-        rays = torch.einsum("mij,mj->mi", torch.linalg.inv(K0[views]), torch.cat([centre, torch.ones(M, 1, device=dev)], 1))
+        rays = torch.einsum(
+            "mij,mj->mi", torch.linalg.inv(K0[views]), torch.cat([centre, torch.ones(M, 1, device=dev)], 1)
+        )
         cam = torch.cat([rays * depth[:, None], torch.ones(M, 1, device=dev)], 1)
         aligned = torch.einsum("mij,mj->mi", c2e[views], cam)[:, :3]  # the matched history points, ego frame
         A = torch.cat([torch.eye(M, device=dev), torch.zeros(M, 1, device=dev)], 1)
         prev = torch.randn(M, C, r, r, generator=g).to(dev)
-        pixels, previous_pixels = ((torch.randn(M, 3, r, r, generator=g).to(dev),  # model.stereo_pixels (ours): crops
-                                    torch.randn(M, 3, r, r, generator=g).to(dev)) if rtsm.pixels else (None, None))
+        pixels, previous_pixels = (
+            (
+                torch.randn(M, 3, r, r, generator=g).to(dev),  # model.stereo_pixels (ours): crops
+                torch.randn(M, 3, r, r, generator=g).to(dev),
+            )
+            if rtsm.pixels
+            else (None, None)
+        )
         memory = SimpleNamespace(features=prev, Keq=Keq, cam_to_ego=c2e[views], pixels=previous_pixels)
         inputs = StereoInputs(A=A, aligned=aligned, current=current, previous=memory, E=E, pixels=pixels)
         call = lambda x=inputs: rtsm(x)  # noqa: E731
@@ -347,7 +416,7 @@ def cost_volume_sweep(model, batch, cfg: ExperimentConfig, dev: torch.device, it
             t = time_call(call, dev, iters, 1)
             mem = peak_allocated_mb(call, dev)
         roi_cost[M] = {"ms": t["median_ms"], "mb": mem, "pixel_depths": M * r * r * D}
-    for (W, H) in SWEEP_SIZES:
+    for W, H in SWEEP_SIZES:
         for s in SWEEP_STRIDES:
             h, w = H // s, W // s
             K = K0.clone()
@@ -358,17 +427,31 @@ def cost_volume_sweep(model, batch, cfg: ExperimentConfig, dev: torch.device, it
             dense = DensePlaneSweep(bins).to(dev).eval()
             cur = torch.randn(N, C, h, w, generator=g).to(dev)
             prv = torch.randn(N, C, h, w, generator=g).to(dev)
+
             def per_view(dense=dense, cur=cur, prv=prv, Kf=Kf):
-                return [dense(cur[v:v + 1], prv[v:v + 1], Kf[v:v + 1], c2e[v:v + 1], E) for v in range(N)]
+                return [dense(cur[v : v + 1], prv[v : v + 1], Kf[v : v + 1], c2e[v : v + 1], E) for v in range(N)]
+
             with torch.no_grad():
                 mem = peak_allocated_mb(per_view, dev)  # also the warm-up
                 t = time_call(per_view, dev, iters, 0)
             for M in SWEEP_ROIS:
                 rc = roi_cost[M]
-                rows.append({"image_size": f"{W}x{H}", "stride": s, "rois": M, "dense_bins": bins,
-                             "dense_pixel_depths": N * h * w * bins, "roi_pixel_depths": rc["pixel_depths"],
-                             "dense_ms": t["median_ms"], "roi_ms": rc["ms"], "dense_mb": mem, "roi_mb": rc["mb"],
-                             "time_ratio": t["median_ms"] / rc["ms"], "memory_ratio": mem / rc["mb"] if rc["mb"] else float("nan")})
+                rows.append(
+                    {
+                        "image_size": f"{W}x{H}",
+                        "stride": s,
+                        "rois": M,
+                        "dense_bins": bins,
+                        "dense_pixel_depths": N * h * w * bins,
+                        "roi_pixel_depths": rc["pixel_depths"],
+                        "dense_ms": t["median_ms"],
+                        "roi_ms": rc["ms"],
+                        "dense_mb": mem,
+                        "roi_mb": rc["mb"],
+                        "time_ratio": t["median_ms"] / rc["ms"],
+                        "memory_ratio": mem / rc["mb"] if rc["mb"] else float("nan"),
+                    }
+                )
     return rows
 
 
@@ -377,7 +460,8 @@ def _ratios(results: dict[str, Any], variants: list[Variant]) -> dict[str, Any]:
     mods = results["variants"][main]["modules"]
     med = lambda name, v=main: results["variants"][v]["modules"].get(name, {}).get("median_ms", float("nan"))  # noqa: E731
     out: dict[str, Any] = {
-        "fps_full": 1000 / med("full pipeline"), "fps_3d": 1000 / med("3D stage"),
+        "fps_full": 1000 / med("full pipeline"),
+        "fps_3d": 1000 / med("3D stage"),
         "stereo_share_3d": sum(mods.get(n, {}).get("median_ms", 0.0) for n in STEREO_MODULES) / med("3D stage"),
     }
     names = [v.name for v in variants]
@@ -390,7 +474,9 @@ def _ratios(results: dict[str, Any], variants: list[Variant]) -> dict[str, Any]:
     if "RoI-centre stereo" in names:
         c = "RoI-centre stereo"
         out["centre_vs_roi_time"] = med("RTSM", c) / med("RTSM")
-        out["centre_vs_roi_train_memory"] = results["memory"][c]["train_step_mb"] / results["memory"][main]["train_step_mb"]
+        out["centre_vs_roi_train_memory"] = (
+            results["memory"][c]["train_step_mb"] / results["memory"][main]["train_step_mb"]
+        )
     return out
 
 

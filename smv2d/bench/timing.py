@@ -29,6 +29,7 @@ class ModuleTimer:
 
     def timed(self, fn: Callable, name: str) -> Callable:
         """``fn`` with its wall time added to ``name`` while a frame is open (a pass-through otherwise)."""
+
         def call(*args, **kwargs):
             if self._current is None:
                 return fn(*args, **kwargs)
@@ -39,6 +40,7 @@ class ModuleTimer:
             finally:
                 synchronize(self.device)
                 self._current[name] = self._current.get(name, 0.0) + time.perf_counter() - start
+
         return call
 
     def wrap(self, owner: Any, attr: str, name: str) -> None:
@@ -70,8 +72,14 @@ class ModuleTimer:
 def spread(seconds: list[float]) -> dict[str, float]:
     ms = sorted(1000 * s for s in seconds)
     q = (lambda p: ms[min(len(ms) - 1, max(0, round(p * (len(ms) - 1))))]) if ms else (lambda p: float("nan"))
-    return {"median_ms": statistics.median(ms) if ms else float("nan"), "p10_ms": q(0.1), "p90_ms": q(0.9),
-            "min_ms": ms[0] if ms else float("nan"), "max_ms": ms[-1] if ms else float("nan"), "n": len(ms)}
+    return {
+        "median_ms": statistics.median(ms) if ms else float("nan"),
+        "p10_ms": q(0.1),
+        "p90_ms": q(0.9),
+        "min_ms": ms[0] if ms else float("nan"),
+        "max_ms": ms[-1] if ms else float("nan"),
+        "n": len(ms),
+    }
 
 
 def peak_allocated_mb(fn: Callable[[], Any], device: torch.device) -> float:

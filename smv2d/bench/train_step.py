@@ -30,8 +30,14 @@ from smv2d.utils.io import atomic_write_text
 PHASES = ("data", "previous frame", "forward", "backward", "optimizer")
 
 
-def profile_train_step(cfg: ExperimentConfig, iters: int = 30, warmup: int = 5, profile_iters: int = 10,
-                       top: int = 20, log: Callable[[str], None] = print) -> dict[str, Any]:
+def profile_train_step(
+    cfg: ExperimentConfig,
+    iters: int = 30,
+    warmup: int = 5,
+    profile_iters: int = 10,
+    top: int = 20,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
     """Phase times (ms per iteration: median, mean) and the profiler's top operators of ``cfg``'s training."""
     with tempfile.TemporaryDirectory() as tmp:
         trainer = Trainer(cfg, work_dir=tmp, progress=False, device="cpu")
@@ -53,29 +59,52 @@ def profile_train_step(cfg: ExperimentConfig, iters: int = 30, warmup: int = 5, 
         with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
             for _ in range(profile_iters):
                 step()
-    phases = {p: {"median_ms": float(np.median([s[p] for s in timed])), "mean_ms": float(np.mean([s[p] for s in timed]))}
-              for p in PHASES}
+    phases = {
+        p: {"median_ms": float(np.median([s[p] for s in timed])), "mean_ms": float(np.mean([s[p] for s in timed]))}
+        for p in PHASES
+    }
     totals = [sum(s.values()) for s in timed]
     phases["iteration"] = {"median_ms": float(np.median(totals)), "mean_ms": float(np.mean(totals))}
     events = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
     total_self = sum(e.self_cpu_time_total for e in events) or 1.0
-    operators = [{"operator": e.key, "self CPU ms / it": e.self_cpu_time_total / 1000 / profile_iters,
-                  "share": e.self_cpu_time_total / total_self, "calls / it": e.count / profile_iters}
-                 for e in events[:top]]
-    return {"phases": phases, "operators": operators, "it_per_s": 1000 / phases["iteration"]["mean_ms"],
-            "provenance": {"preset": cfg.name, "commit": git_commit(), "iters": iters, "warmup": warmup,
-                           "profile_iters": profile_iters, "image_size": "x".join(map(str, cfg.data.image_size)),
-                           "backbone": cfg.model.backbone, "detector": cfg.model.detector,
-                           "image_bf16": getattr(cfg.model, "image_bf16", False), "train_mode": cfg.train.mode,
-                           "device": f"cpu ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)",
-                           "torch": torch.__version__, "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}}
+    operators = [
+        {
+            "operator": e.key,
+            "self CPU ms / it": e.self_cpu_time_total / 1000 / profile_iters,
+            "share": e.self_cpu_time_total / total_self,
+            "calls / it": e.count / profile_iters,
+        }
+        for e in events[:top]
+    ]
+    return {
+        "phases": phases,
+        "operators": operators,
+        "it_per_s": 1000 / phases["iteration"]["mean_ms"],
+        "provenance": {
+            "preset": cfg.name,
+            "commit": git_commit(),
+            "iters": iters,
+            "warmup": warmup,
+            "profile_iters": profile_iters,
+            "image_size": "x".join(map(str, cfg.data.image_size)),
+            "backbone": cfg.model.backbone,
+            "detector": cfg.model.detector,
+            "image_bf16": getattr(cfg.model, "image_bf16", False),
+            "train_mode": cfg.train.mode,
+            "device": f"cpu ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)",
+            "torch": torch.__version__,
+            "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        },
+    }
 
 
 def _table(frame: pd.DataFrame) -> str:
     return frame.to_markdown(index=False, floatfmt=".1f")
 
 
-def write_train_profile(result: dict[str, Any], out_dir: Path, baseline: dict[str, Any] | None = None) -> dict[str, Path]:
+def write_train_profile(
+    result: dict[str, Any], out_dir: Path, baseline: dict[str, Any] | None = None
+) -> dict[str, Path]:
     """``train_profile.md`` / ``.json`` (+ ``train_profile_phases.csv``) in ``out_dir``."""
     out_dir = Path(out_dir)
     prov = result["provenance"]
@@ -89,24 +118,45 @@ def write_train_profile(result: dict[str, Any], out_dir: Path, baseline: dict[st
             row["speed-up (mean)"] = b["mean_ms"] / m["mean_ms"] if m["mean_ms"] > 0 else float("nan")
         rows.append(row)
     phases = pd.DataFrame(rows)
-    lines = [f"# Training-step profile: {prov['preset']} on {prov['device']}", "",
-             "Measured by `smv2d bench PRESET --train-step` (smv2d/bench/train_step.py): the iteration of `smv2d train`, "
-             "timed phase by phase after warm-up, alone on the machine; then the profiler's operator table.", "",
-             "## Provenance", "", _table(pd.DataFrame([{"field": k, "value": v} for k, v in prov.items()])), "",
-             f"## Phases (ms per iteration, {prov['iters']} iterations; {result['it_per_s']:.2f} it/s from the mean)", "",
-             _table(phases), ""]
+    lines = [
+        f"# Training-step profile: {prov['preset']} on {prov['device']}",
+        "",
+        "Measured by `smv2d bench PRESET --train-step` (smv2d/bench/train_step.py): the iteration of `smv2d train`, "
+        "timed phase by phase after warm-up, alone on the machine; then the profiler's operator table.",
+        "",
+        "## Provenance",
+        "",
+        _table(pd.DataFrame([{"field": k, "value": v} for k, v in prov.items()])),
+        "",
+        f"## Phases (ms per iteration, {prov['iters']} iterations; {result['it_per_s']:.2f} it/s from the mean)",
+        "",
+        _table(phases),
+        "",
+    ]
     if baseline:
         bp = baseline["provenance"]
-        lines += [f"Baseline: commit {bp['commit']}, measured {bp['date']} on {bp['device']} with the same script "
-                  f"({baseline['it_per_s']:.2f} it/s). Speed-up of the whole iteration: "
-                  f"{result['it_per_s'] / baseline['it_per_s']:.2f}x.", ""]
+        lines += [
+            f"Baseline: commit {bp['commit']}, measured {bp['date']} on {bp['device']} with the same script "
+            f"({baseline['it_per_s']:.2f} it/s). Speed-up of the whole iteration: "
+            f"{result['it_per_s'] / baseline['it_per_s']:.2f}x.",
+            "",
+        ]
     for name, res in [("this run", result)] + ([("baseline", baseline)] if baseline else []):
         ops = pd.DataFrame(res["operators"])
         ops["share"] = [f"{100 * s:.1f} %" for s in ops["share"]]
-        lines += [f"## Top operators, {name} (commit {res['provenance']['commit']}; torch.profiler, self CPU time, "
-                  f"{res['provenance']['profile_iters']} iterations)", "", _table(ops), ""]
+        lines += [
+            f"## Top operators, {name} (commit {res['provenance']['commit']}; torch.profiler, self CPU time, "
+            f"{res['provenance']['profile_iters']} iterations)",
+            "",
+            _table(ops),
+            "",
+        ]
     out_dir.mkdir(parents=True, exist_ok=True)
-    files = {"md": atomic_write_text(out_dir / "train_profile.md", "\n".join(lines)),
-             "json": atomic_write_text(out_dir / "train_profile.json", json.dumps({**result, "baseline": baseline}, indent=1)),
-             "csv": atomic_write_text(out_dir / "train_profile_phases.csv", phases.to_csv(index=False))}
+    files = {
+        "md": atomic_write_text(out_dir / "train_profile.md", "\n".join(lines)),
+        "json": atomic_write_text(
+            out_dir / "train_profile.json", json.dumps({**result, "baseline": baseline}, indent=1)
+        ),
+        "csv": atomic_write_text(out_dir / "train_profile_phases.csv", phases.to_csv(index=False)),
+    }
     return files

@@ -13,7 +13,23 @@ from smv2d.config.schema import (
 )
 
 __all__ = [
-    "SECTIONS", "DataConfig", "EvalConfig", "ExperimentConfig", "ModelConfig", "TrainConfig", "PRESETS",
-    "PRESET_SUMMARIES", "apply_overrides", "dump", "field_docs", "from_dict", "from_toml", "get_preset",
-    "load", "resolve", "set_fields", "to_dict", "to_toml",
+    "SECTIONS",
+    "DataConfig",
+    "EvalConfig",
+    "ExperimentConfig",
+    "ModelConfig",
+    "TrainConfig",
+    "PRESETS",
+    "PRESET_SUMMARIES",
+    "apply_overrides",
+    "dump",
+    "field_docs",
+    "from_dict",
+    "from_toml",
+    "get_preset",
+    "load",
+    "resolve",
+    "set_fields",
+    "to_dict",
+    "to_toml",
 ]

@@ -147,7 +147,7 @@ def _toml_value(value: Any) -> str:
     """One TOML value; arrays stay on one line (tomli_w splits them one element per line)."""
     if isinstance(value, list):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    return tomli_w.dumps({"v": value})[len("v = "):].rstrip("\n")
+    return tomli_w.dumps({"v": value})[len("v = ") :].rstrip("\n")
 
 
 def to_toml(cfg: ExperimentConfig, comments: bool = True) -> str:

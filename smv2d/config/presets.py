@@ -13,7 +13,9 @@ from smv2d.config.io import set_fields
 from smv2d.config.schema import ExperimentConfig
 from smv2d.errors import ConfigError
 
-PAPER_S_R50 = set_fields(ExperimentConfig(name="stereomv2d-s-r50"), {"model.rpn_anchor_scales": (8,)})  # mmdet's anchors
+PAPER_S_R50 = set_fields(
+    ExperimentConfig(name="stereomv2d-s-r50"), {"model.rpn_anchor_scales": (8,)}
+)  # mmdet's anchors
 
 
 def _derive(base: ExperimentConfig, name: str, diff: dict[str, Any]) -> ExperimentConfig:
@@ -24,36 +26,36 @@ _T_CONFIG = {"model.decoder_frames": "T", "data.image_size": (1600, 640)}
 
 # The released code's behaviours (docs/reference.md#released-code-vs-paper; the numbers are its differences).
 RELEASED_CODE = {
-    "model.matching": "appearance",        # 1. motion-aware LN switched off
-    "model.detach_matching": True,          # 2. similarity / Sinkhorn / gate statistics detached
-    "model.sinkhorn_mode": "released",      # 3. softmax-with-temperature Sinkhorn
-    "model.stereo_regularizer": "mlp",      # 5. RoI-averaged cost, MLP D -> 64 -> D
+    "model.matching": "appearance",  # 1. motion-aware LN switched off
+    "model.detach_matching": True,  # 2. similarity / Sinkhorn / gate statistics detached
+    "model.sinkhorn_mode": "released",  # 3. softmax-with-temperature Sinkhorn
+    "model.stereo_regularizer": "mlp",  # 5. RoI-averaged cost, MLP D -> 64 -> D
     "model.stereo_depth_readout": "expectation",
-    "model.stereo_prior": "topk",           # 6. top-k matches covering 90 % of the mass
-    "model.gate_clamp": True,               # 7. gate clamped to [1e-3, 1 - 1e-3]
+    "model.stereo_prior": "topk",  # 6. top-k matches covering 90 % of the mass
+    "model.gate_clamp": True,  # 7. gate clamped to [1e-3, 1 - 1e-3]
 }
 
 # Our temporal-stereo switches (beyond the paper; docs/user-guide.md#fields-beyond-the-paper-ours, how each was
 # found: docs/experiments/stereo-ladder.md): the CPU presets set them, the paper presets leave them at the
 # defaults, which are the paper's behaviour.
 OUR_STEREO = {
-    "model.matching_loss_weight": 1.0,      # supervised matching (SuperGlue NLL on A_t, GT track identities)
-    "model.matching_position": True,        # the current side of eq. 7 carries the mono position
+    "model.matching_loss_weight": 1.0,  # supervised matching (SuperGlue NLL on A_t, GT track identities)
+    "model.matching_position": True,  # the current side of eq. 7 carries the mono position
     "model.stereo_depth_loss_weight": 1.0,  # direct loss on the stereo depth
-    "model.motion_compensation": True,      # prior and warp follow the matched object's velocity
-    "model.stereo_min_window": 4.0,         # the search window is at least 4 m deep
-    "model.stereo_lift": "mono",            # eq. 15 lifts at the mono branch's (u, v)
-    "model.stereo_pixels": True,            # a photometric cost channel beside the learned one
-    "model.stereo_window": "prior+mono",    # the sweep spans the temporal prior and the mono depth
-    "model.stereo_prior": "argmax",         # the prior centre of the top-1 match, not eq. 9's weighted sum
-    "model.stereo_roi_pooling": True,       # one depth distribution per RoI
+    "model.motion_compensation": True,  # prior and warp follow the matched object's velocity
+    "model.stereo_min_window": 4.0,  # the search window is at least 4 m deep
+    "model.stereo_lift": "mono",  # eq. 15 lifts at the mono branch's (u, v)
+    "model.stereo_pixels": True,  # a photometric cost channel beside the learned one
+    "model.stereo_window": "prior+mono",  # the sweep spans the temporal prior and the mono depth
+    "model.stereo_prior": "argmax",  # the prior centre of the top-1 match, not eq. 9's weighted sum
+    "model.stereo_roi_pooling": True,  # one depth distribution per RoI
     "model.stereo_depth_readout": "expectation",  # the softmax expectation (the released code's readout)
-    "model.gate_loss_weight": 1.0,          # the gate learns whether stereo beats mono ...
-    "model.gate_stereo_confidence": True,   # ... from the sweep's distribution as well as the match
-    "model.stereo_cosine_cost": True,       # the learned cost compares feature directions, not magnitudes
-    "model.stereo_zncc_logits": True,       # the photometric ZNCC reaches the depth logits directly ...
-    "model.stereo_zncc_only": True,         # ... and alone: the learnt regulariser saturates (a plane sweep)
-    "model.matching_distance": True,        # a tracker's centre-distance term in the association score
+    "model.gate_loss_weight": 1.0,  # the gate learns whether stereo beats mono ...
+    "model.gate_stereo_confidence": True,  # ... from the sweep's distribution as well as the match
+    "model.stereo_cosine_cost": True,  # the learned cost compares feature directions, not magnitudes
+    "model.stereo_zncc_logits": True,  # the photometric ZNCC reaches the depth logits directly ...
+    "model.stereo_zncc_only": True,  # ... and alone: the learnt regulariser saturates (a plane sweep)
+    "model.matching_distance": True,  # a tracker's centre-distance term in the association score
 }
 
 # A small CPU configuration for the synthetic world: ResNet-18 trained from scratch, 352x128, a narrow 3D stage
@@ -120,11 +122,11 @@ PAPER_STEREO = {"model.detach_matching": False, "model.prior_validity": False}
 # weights; trained jointly from scratch, the image stage's seed noise swamps the branch's gain. The numbers,
 # with and without STEREO_CPU: docs/experiments/stereo-preset.md (seed noise: docs/experiments/seed-noise.md).
 STEREO_CPU = {
-    "model.moving_head_loss_weight": 1.0,   # a head classifies which RoIs move ...
+    "model.moving_head_loss_weight": 1.0,  # a head classifies which RoIs move ...
     "model.moving_head_roi_features": True,  # ... from their RoI features too ...
-    "model.stereo_static_only": True,        # ... and those it calls moving get no sweep (eq. 20's mono case)
-    "model.stereo_prior_weight": 50.0,       # the sweep's posterior: a Gaussian prior in log depth around eq. 12's
-    "model.stereo_isolated": True,           # the branch trains on its own losses (the image stage as with mono)
+    "model.stereo_static_only": True,  # ... and those it calls moving get no sweep (eq. 20's mono case)
+    "model.stereo_prior_weight": 50.0,  # the sweep's posterior: a Gaussian prior in log depth around eq. 12's
+    "model.stereo_isolated": True,  # the branch trains on its own losses (the image stage as with mono)
 }
 IMAGE_STAGE_CHECKPOINT = "work_dirs/synth-cpu-image/latest.pth"
 """Where `synth-cpu-stereo` reads its frozen image stage: the latest checkpoint of `smv2d train synth-cpu-image`."""
@@ -136,7 +138,10 @@ _FROZEN_IMAGE_STAGE = {
 
 # Argoverse 2: 150 m evaluation range (paper Sec. IV-A), so the reference-point range covers it.
 _AV2 = {
-    "data.dataset": "av2", "data.version": "", "data.train_split": "train", "data.val_split": "val",
+    "data.dataset": "av2",
+    "data.version": "",
+    "data.train_split": "train",
+    "data.val_split": "val",
     "data.point_cloud_range": (-152.4, -152.4, -5.0, 152.4, 152.4, 3.0),
 }
 
@@ -148,8 +153,11 @@ PRESETS: dict[str, ExperimentConfig] = {
         _derive(PAPER_S_R50, "stereomv2d-s-r101", {"model.backbone": "resnet101", "data.image_size": (1600, 640)}),
         _derive(PAPER_S_R50, "stereomv2d-t-r101", {"model.backbone": "resnet101", **_T_CONFIG}),
         _derive(PAPER_S_R50, "stereomv2d-s-r50-released", {**RELEASED_CODE, "model.backbone_dcn": True}),  # + DCNv2
-        _derive(PAPER_S_R50, "stereomv2d-t-r50-av2", {**_AV2, "data.image_size": (960, 640),
-                                                      "model.decoder_frames": "T", "train.epochs": 6}),
+        _derive(
+            PAPER_S_R50,
+            "stereomv2d-t-r50-av2",
+            {**_AV2, "data.image_size": (960, 640), "model.decoder_frames": "T", "train.epochs": 6},
+        ),
         _derive(PAPER_S_R50, "synth-cpu", {**_SYNTH_CPU, **OUR_STEREO}),
         _derive(PAPER_S_R50, "synth-cpu-paper", {**_SYNTH_CPU, **PAPER_STEREO}),
         _derive(PAPER_S_R50, "synth-cpu-image", {**_SYNTH_CPU, **OUR_STEREO, **STEREO_CPU, "model.query": "mono"}),

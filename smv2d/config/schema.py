@@ -84,8 +84,11 @@ class DataConfig:
 
     def __post_init__(self):
         w, h = self.image_size
-        _require(w > 0 and h > 0 and w % 32 == 0 and h % 32 == 0, "data.image_size",
-                 f"{w}x{h} is not valid: width and height must be positive multiples of 32 (e.g. 704x256)")
+        _require(
+            w > 0 and h > 0 and w % 32 == 0 and h % 32 == 0,
+            "data.image_size",
+            f"{w}x{h} is not valid: width and height must be positive multiples of 32 (e.g. 704x256)",
+        )
         _require(self.num_workers >= 0, "data.num_workers", f"{self.num_workers} must be >= 0")
         _require(self.image_cache_mb >= 0, "data.image_cache_mb", f"{self.image_cache_mb} must be >= 0 (0 = off)")
         _require(self.world_ego_speed >= 0, "data.world_ego_speed", f"{self.world_ego_speed} must be >= 0 (m/s)")
@@ -93,8 +96,11 @@ class DataConfig:
             _require(0.0 <= getattr(self, name) <= 1.0, f"data.{name}", f"{getattr(self, name)} must be in [0, 1]")
         _require(self.world_occluders >= 0, "data.world_occluders", f"{self.world_occluders} must be >= 0")
         lo, hi = self.point_cloud_range[:3], self.point_cloud_range[3:]
-        _require(all(a < b for a, b in zip(lo, hi)), "data.point_cloud_range",
-                 f"{list(self.point_cloud_range)}: each minimum must be below its maximum")
+        _require(
+            all(a < b for a, b in zip(lo, hi)),
+            "data.point_cloud_range",
+            f"{list(self.point_cloud_range)}: each minimum must be below its maximum",
+        )
 
 
 @dataclass(frozen=True)
@@ -373,75 +379,182 @@ class ModelConfig:
     noise x N(0, 1)); < 0 = off."""
 
     def __post_init__(self):
-        positive = ("fpn_channels", "embed_dims", "max_proposals_per_view", "rpn_post_nms_top_n",
-                    "box_batch_size_per_image", "box_head_dims", "roi_size", "num_fixed_queries",
-                    "attn_top_k", "sinkhorn_iters", "decoder_prev_rois", "gate_hidden_dims", "decoder_layers", "num_heads",
-                    "ffn_dims", "pe_depth_bins", "max_boxes_per_sample")
+        positive = (
+            "fpn_channels",
+            "embed_dims",
+            "max_proposals_per_view",
+            "rpn_post_nms_top_n",
+            "box_batch_size_per_image",
+            "box_head_dims",
+            "roi_size",
+            "num_fixed_queries",
+            "attn_top_k",
+            "sinkhorn_iters",
+            "decoder_prev_rois",
+            "gate_hidden_dims",
+            "decoder_layers",
+            "num_heads",
+            "ffn_dims",
+            "pe_depth_bins",
+            "max_boxes_per_sample",
+        )
         for name in positive:
             _require(getattr(self, name) > 0, f"model.{name}", f"{getattr(self, name)} must be > 0")
-        _require(self.feature_stride in (4, 8, 16, 32), "model.feature_stride",
-                 f"{self.feature_stride} is not an FPN stride; valid: 4, 8, 16, 32")
-        _require(set(self.fpn_strides) <= {4, 8, 16, 32} and len(set(self.fpn_strides)) == len(self.fpn_strides),
-                 "model.fpn_strides", f"{list(self.fpn_strides)} must be distinct FPN strides out of 4, 8, 16, 32")
-        _require(self.feature_stride in self.fpn_strides, "model.fpn_strides",
-                 f"{list(self.fpn_strides)} must contain model.feature_stride ({self.feature_stride})")
+        _require(
+            self.feature_stride in (4, 8, 16, 32),
+            "model.feature_stride",
+            f"{self.feature_stride} is not an FPN stride; valid: 4, 8, 16, 32",
+        )
+        _require(
+            set(self.fpn_strides) <= {4, 8, 16, 32} and len(set(self.fpn_strides)) == len(self.fpn_strides),
+            "model.fpn_strides",
+            f"{list(self.fpn_strides)} must be distinct FPN strides out of 4, 8, 16, 32",
+        )
+        _require(
+            self.feature_stride in self.fpn_strides,
+            "model.fpn_strides",
+            f"{list(self.fpn_strides)} must contain model.feature_stride ({self.feature_stride})",
+        )
         _require(0 <= self.frozen_stages <= 4, "model.frozen_stages", f"{self.frozen_stages} must be in 0..4")
-        _require(self.feature_cache_mb >= 0, "model.feature_cache_mb", f"{self.feature_cache_mb} must be >= 0 (0 = off)")
-        _require(self.feature_cache_mb == 0 or self.freeze_image_stage, "model.feature_cache_mb",
-                 f"{self.feature_cache_mb} needs model.freeze_image_stage = true (a training image stage changes its "
-                 "features every step); set it to 0")
-        _require(not self.feature_cache_dir or self.freeze_image_stage, "model.feature_cache_dir",
-                 f"{self.feature_cache_dir!r} needs model.freeze_image_stage = true (a training image stage changes its "
-                 "features every step); set it to \"\"")
-        _require(len(self.rpn_anchor_scales) > 0 and all(k > 0 for k in self.rpn_anchor_scales), "model.rpn_anchor_scales",
-                 f"{list(self.rpn_anchor_scales)} must be one or more positive multiples of the stride, e.g. [8]")
-        _require(not self.backbone_dcn or self.backbone in ("resnet50", "resnet101"), "model.backbone_dcn",
-                 f"needs a Bottleneck ResNet (resnet50 / resnet101), not {self.backbone}")
-        _require(self.stereo_depths >= 2, "model.stereo_depths", f"{self.stereo_depths} must be >= 2 (eq. 13 divides by D-1)")
-        for name in ("matching_loss_weight", "stereo_depth_loss_weight", "gate_loss_weight", "stereo_min_window",
-                     "stereo_prior_weight"):
+        _require(
+            self.feature_cache_mb >= 0, "model.feature_cache_mb", f"{self.feature_cache_mb} must be >= 0 (0 = off)"
+        )
+        _require(
+            self.feature_cache_mb == 0 or self.freeze_image_stage,
+            "model.feature_cache_mb",
+            f"{self.feature_cache_mb} needs model.freeze_image_stage = true (a training image stage changes its "
+            "features every step); set it to 0",
+        )
+        _require(
+            not self.feature_cache_dir or self.freeze_image_stage,
+            "model.feature_cache_dir",
+            f"{self.feature_cache_dir!r} needs model.freeze_image_stage = true (a training image stage changes its "
+            'features every step); set it to ""',
+        )
+        _require(
+            len(self.rpn_anchor_scales) > 0 and all(k > 0 for k in self.rpn_anchor_scales),
+            "model.rpn_anchor_scales",
+            f"{list(self.rpn_anchor_scales)} must be one or more positive multiples of the stride, e.g. [8]",
+        )
+        _require(
+            not self.backbone_dcn or self.backbone in ("resnet50", "resnet101"),
+            "model.backbone_dcn",
+            f"needs a Bottleneck ResNet (resnet50 / resnet101), not {self.backbone}",
+        )
+        _require(
+            self.stereo_depths >= 2, "model.stereo_depths", f"{self.stereo_depths} must be >= 2 (eq. 13 divides by D-1)"
+        )
+        for name in (
+            "matching_loss_weight",
+            "stereo_depth_loss_weight",
+            "gate_loss_weight",
+            "stereo_min_window",
+            "stereo_prior_weight",
+        ):
             _require(getattr(self, name) >= 0.0, f"model.{name}", f"{getattr(self, name)} must be >= 0")
-        _require(self.oracle_prior_noise < 0.0 or self.oracle_prior_noise <= 0.5, "model.oracle_prior_noise",
-                 f"{self.oracle_prior_noise}: use a relative noise in [0, 0.5], or < 0 to switch the oracle off")
-        _require(not self.stereo_zncc_only or (self.stereo_pixels and self.stereo_zncc_logits), "model.stereo_zncc_only",
-                 "true needs model.stereo_pixels = true and model.stereo_zncc_logits = true (the ZNCC is then the only cost)")
-        _require(self.motion_velocity == "predicted" or self.motion_compensation, "model.motion_velocity",
-                 f"{self.motion_velocity!r} is read by the motion compensation only: set model.motion_compensation = true "
-                 "(or leave motion_velocity = 'predicted')")
-        _require(self.roi_heading_loss_weight >= 0.0, "model.roi_heading_loss_weight",
-                 f"{self.roi_heading_loss_weight} must be >= 0 (0 switches the RoI heading head off)")
-        _require(self.moving_head_loss_weight >= 0.0, "model.moving_head_loss_weight",
-                 f"{self.moving_head_loss_weight} must be >= 0 (0 switches the moving head off)")
-        _require(not self.moving_head_roi_features or self.moving_head_loss_weight > 0, "model.moving_head_roi_features",
-                 "true needs model.moving_head_loss_weight > 0 (it is an input of the moving head)")
-        _require(not self.moving_head_sweep or self.moving_head_loss_weight > 0, "model.moving_head_sweep",
-                 "true needs model.moving_head_loss_weight > 0 (it is an input of the moving head)")
-        _require(not self.oracle_moving or self.moving_head_loss_weight > 0, "model.oracle_moving",
-                 "true needs model.moving_head_loss_weight > 0 (the oracle replaces the moving head's call)")
-        _require(not self.stereo_isolated or self.gate_loss_weight > 0, "model.stereo_isolated",
-                 "true needs model.gate_loss_weight > 0 (nothing else would train the gate's c)")
-        _require(0.0 < self.moving_threshold < 1.0, "model.moving_threshold",
-                 f"{self.moving_threshold} must be a probability strictly between 0 and 1")
-        _require(not self.stereo_static_only or self.moving_head_loss_weight > 0, "model.stereo_static_only",
-                 "true needs model.moving_head_loss_weight > 0 (the moving head says which RoIs move)")
-        _require(self.oracle_velocity_noise >= 0.0, "model.oracle_velocity_noise",
-                 f"{self.oracle_velocity_noise} must be >= 0 (m/s)")
-        _require(self.stereo_zncc_image >= 0, "model.stereo_zncc_image", f"{self.stereo_zncc_image} must be >= 0 (0 = off)")
-        _require(not self.stereo_zncc_image or (self.stereo_pixels and self.stereo_zncc_logits), "model.stereo_zncc_image",
-                 f"{self.stereo_zncc_image} needs model.stereo_pixels = true and model.stereo_zncc_logits = true "
-                 "(it replaces the crops' ZNCC)")
-        _require(self.stereo_alpha > 1.0, "model.stereo_alpha", f"{self.stereo_alpha} must be > 1 so that d/alpha < alpha*d")
-        _require(self.embed_dims == self.fpn_channels, "model.embed_dims",
-                 f"{self.embed_dims} must equal model.fpn_channels ({self.fpn_channels}): RoI tokens feed the decoder directly")
-        _require(self.embed_dims % self.num_heads == 0, "model.num_heads",
-                 f"embed_dims {self.embed_dims} is not divisible by num_heads {self.num_heads}")
-        for name in ("oracle_jitter", "oracle_drop", "proposal_score_thr", "proposal_nms_iou", "gt_complement_iou", "dropout"):
+        _require(
+            self.oracle_prior_noise < 0.0 or self.oracle_prior_noise <= 0.5,
+            "model.oracle_prior_noise",
+            f"{self.oracle_prior_noise}: use a relative noise in [0, 0.5], or < 0 to switch the oracle off",
+        )
+        _require(
+            not self.stereo_zncc_only or (self.stereo_pixels and self.stereo_zncc_logits),
+            "model.stereo_zncc_only",
+            "true needs model.stereo_pixels = true and model.stereo_zncc_logits = true (the ZNCC is then the only cost)",
+        )
+        _require(
+            self.motion_velocity == "predicted" or self.motion_compensation,
+            "model.motion_velocity",
+            f"{self.motion_velocity!r} is read by the motion compensation only: set model.motion_compensation = true "
+            "(or leave motion_velocity = 'predicted')",
+        )
+        _require(
+            self.roi_heading_loss_weight >= 0.0,
+            "model.roi_heading_loss_weight",
+            f"{self.roi_heading_loss_weight} must be >= 0 (0 switches the RoI heading head off)",
+        )
+        _require(
+            self.moving_head_loss_weight >= 0.0,
+            "model.moving_head_loss_weight",
+            f"{self.moving_head_loss_weight} must be >= 0 (0 switches the moving head off)",
+        )
+        _require(
+            not self.moving_head_roi_features or self.moving_head_loss_weight > 0,
+            "model.moving_head_roi_features",
+            "true needs model.moving_head_loss_weight > 0 (it is an input of the moving head)",
+        )
+        _require(
+            not self.moving_head_sweep or self.moving_head_loss_weight > 0,
+            "model.moving_head_sweep",
+            "true needs model.moving_head_loss_weight > 0 (it is an input of the moving head)",
+        )
+        _require(
+            not self.oracle_moving or self.moving_head_loss_weight > 0,
+            "model.oracle_moving",
+            "true needs model.moving_head_loss_weight > 0 (the oracle replaces the moving head's call)",
+        )
+        _require(
+            not self.stereo_isolated or self.gate_loss_weight > 0,
+            "model.stereo_isolated",
+            "true needs model.gate_loss_weight > 0 (nothing else would train the gate's c)",
+        )
+        _require(
+            0.0 < self.moving_threshold < 1.0,
+            "model.moving_threshold",
+            f"{self.moving_threshold} must be a probability strictly between 0 and 1",
+        )
+        _require(
+            not self.stereo_static_only or self.moving_head_loss_weight > 0,
+            "model.stereo_static_only",
+            "true needs model.moving_head_loss_weight > 0 (the moving head says which RoIs move)",
+        )
+        _require(
+            self.oracle_velocity_noise >= 0.0,
+            "model.oracle_velocity_noise",
+            f"{self.oracle_velocity_noise} must be >= 0 (m/s)",
+        )
+        _require(
+            self.stereo_zncc_image >= 0, "model.stereo_zncc_image", f"{self.stereo_zncc_image} must be >= 0 (0 = off)"
+        )
+        _require(
+            not self.stereo_zncc_image or (self.stereo_pixels and self.stereo_zncc_logits),
+            "model.stereo_zncc_image",
+            f"{self.stereo_zncc_image} needs model.stereo_pixels = true and model.stereo_zncc_logits = true "
+            "(it replaces the crops' ZNCC)",
+        )
+        _require(
+            self.stereo_alpha > 1.0, "model.stereo_alpha", f"{self.stereo_alpha} must be > 1 so that d/alpha < alpha*d"
+        )
+        _require(
+            self.embed_dims == self.fpn_channels,
+            "model.embed_dims",
+            f"{self.embed_dims} must equal model.fpn_channels ({self.fpn_channels}): RoI tokens feed the decoder directly",
+        )
+        _require(
+            self.embed_dims % self.num_heads == 0,
+            "model.num_heads",
+            f"embed_dims {self.embed_dims} is not divisible by num_heads {self.num_heads}",
+        )
+        for name in (
+            "oracle_jitter",
+            "oracle_drop",
+            "proposal_score_thr",
+            "proposal_nms_iou",
+            "gt_complement_iou",
+            "dropout",
+        ):
             _require(0.0 <= getattr(self, name) <= 1.0, f"model.{name}", f"{getattr(self, name)} must be in [0, 1]")
         _require(0.0 < self.eps < 1.0, "model.eps", f"{self.eps} must be in (0, 1)")
-        _require(0.0 < self.pe_depth_range[0] < self.pe_depth_range[1], "model.pe_depth_range",
-                 f"{list(self.pe_depth_range)} must be increasing and positive")
-        _require(len(self.code_weights) == 10, "model.code_weights",
-                 f"has {len(self.code_weights)} values; the box code has 10 (cx, cy, log w, log l, cz, log h, sin, cos, vx, vy)")
+        _require(
+            0.0 < self.pe_depth_range[0] < self.pe_depth_range[1],
+            "model.pe_depth_range",
+            f"{list(self.pe_depth_range)} must be increasing and positive",
+        )
+        _require(
+            len(self.code_weights) == 10,
+            "model.code_weights",
+            f"has {len(self.code_weights)} values; the box code has 10 (cx, cy, log w, log l, cz, log h, sin, cos, vx, vy)",
+        )
 
 
 @dataclass(frozen=True)
@@ -493,14 +606,29 @@ class TrainConfig:
         _require(self.epochs > 0 or self.max_iters > 0, "train.epochs", "set epochs > 0 or train.max_iters > 0")
         for name in ("batch_size", "checkpoint_interval", "log_interval"):
             _require(getattr(self, name) > 0, f"train.{name}", f"{getattr(self, name)} must be > 0")
-        for name in ("keep_checkpoints", "epochs", "max_iters", "warmup_iters", "lr", "weight_decay", "backbone_lr_mult", "grad_clip"):
+        for name in (
+            "keep_checkpoints",
+            "epochs",
+            "max_iters",
+            "warmup_iters",
+            "lr",
+            "weight_decay",
+            "backbone_lr_mult",
+            "grad_clip",
+        ):
             _require(getattr(self, name) >= 0, f"train.{name}", f"{getattr(self, name)} must be >= 0")
         _require(self.stream_scenes >= 1, "train.stream_scenes", f"{self.stream_scenes} must be >= 1")
-        _require(self.stream_scenes == 1 or self.mode == "stream", "train.stream_scenes",
-                 f"{self.stream_scenes} applies to train.mode = stream only (pair mode shuffles single samples): "
-                 "set train.stream_scenes = 1 with train.mode = pair")
-        _require(not self.previous_history or self.mode == "pair", "train.previous_history",
-                 "only applies to train.mode = pair (streaming already carries the memory of the frame before)")
+        _require(
+            self.stream_scenes == 1 or self.mode == "stream",
+            "train.stream_scenes",
+            f"{self.stream_scenes} applies to train.mode = stream only (pair mode shuffles single samples): "
+            "set train.stream_scenes = 1 with train.mode = pair",
+        )
+        _require(
+            not self.previous_history or self.mode == "pair",
+            "train.previous_history",
+            "only applies to train.mode = pair (streaming already carries the memory of the frame before)",
+        )
         for name in ("warmup_ratio", "min_lr_ratio"):
             _require(0.0 <= getattr(self, name) <= 1.0, f"train.{name}", f"{getattr(self, name)} must be in [0, 1]")
 
@@ -535,14 +663,24 @@ class ExperimentConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)
 
     def __post_init__(self):
-        _require(bool(self.name) and all(c.isalnum() or c in "-_." for c in self.name), "name",
-                 f"{self.name!r} must be non-empty and use only letters, digits, '-', '_' and '.' (it names the work dir)")
+        _require(
+            bool(self.name) and all(c.isalnum() or c in "-_." for c in self.name),
+            "name",
+            f"{self.name!r} must be non-empty and use only letters, digits, '-', '_' and '.' (it names the work dir)",
+        )
 
 
-BOOKKEEPING: frozenset[tuple[str, str]] = frozenset({
-    ("train", "log_interval"), ("train", "checkpoint_interval"), ("train", "keep_checkpoints"),
-    ("data", "num_workers"), ("data", "image_cache_mb"), ("model", "feature_cache_mb"),
-    ("model", "feature_cache_dir")})
+BOOKKEEPING: frozenset[tuple[str, str]] = frozenset(
+    {
+        ("train", "log_interval"),
+        ("train", "checkpoint_interval"),
+        ("train", "keep_checkpoints"),
+        ("data", "num_workers"),
+        ("data", "image_cache_mb"),
+        ("model", "feature_cache_mb"),
+        ("model", "feature_cache_dir"),
+    }
+)
 """(section, field)s that do not change what is trained: free to differ on a resume, left out of a run's hash."""
 
 SECTIONS: dict[str, type] = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig, "eval": EvalConfig}
@@ -561,7 +699,9 @@ measured). A config or checkpoint that sets one to that value loads (the key is 
 error that names the field and its entry in docs/experiments/negative-results.md."""
 
 RETIRED_VALUES: dict[str, dict[object, str]] = {
-    "model.stereo_depth_readout": {"peak": "a local soft-argmax over the argmax hypothesis: worse than the expectation"},
+    "model.stereo_depth_readout": {
+        "peak": "a local soft-argmax over the argmax hypothesis: worse than the expectation"
+    },
 }
 """Values of a kept field retired the same way: key -> {value: what was measured}."""
 
@@ -570,10 +710,12 @@ def retired_message(key: str, value: object = None) -> str:
     """The one-line error for a retired field (or a retired value of a field)."""
     if key in RETIRED_VALUES and value in RETIRED_VALUES[key]:
         anchor = f"{key.split('.')[-1]}-{value}"
-        return (f"{key} = {value!r} was retired ({RETIRED_VALUES[key][value]}); see {NEGATIVE_RESULTS}#{anchor}")
+        return f"{key} = {value!r} was retired ({RETIRED_VALUES[key][value]}); see {NEGATIVE_RESULTS}#{anchor}"
     keep, what = RETIRED_FIELDS[key]
-    return (f"{key} was retired ({what}); remove it (today's behaviour is {keep!r}); see "
-            f"{NEGATIVE_RESULTS}#{key.split('.')[-1]}")
+    return (
+        f"{key} was retired ({what}); remove it (today's behaviour is {keep!r}); see "
+        f"{NEGATIVE_RESULTS}#{key.split('.')[-1]}"
+    )
 
 
 @functools.cache
@@ -586,8 +728,12 @@ def field_docs(cls: type) -> dict[str, str]:
     body = tree.body[0].body
     docs = {}
     for node, nxt in zip(body, body[1:]):
-        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
-                and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
-                and isinstance(nxt.value.value, str)):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(nxt, ast.Expr)
+            and isinstance(nxt.value, ast.Constant)
+            and isinstance(nxt.value.value, str)
+        ):
             docs[node.target.id] = " ".join(nxt.value.value.split())
     return docs

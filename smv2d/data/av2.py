@@ -19,13 +19,29 @@ from smv2d.data.sample import CameraView, Detections, Frame, GroundTruth
 from smv2d.errors import DataError
 from smv2d.geometry import invert_se3
 
-RING_CAMERAS = ("ring_front_center", "ring_front_left", "ring_front_right", "ring_side_left", "ring_side_right",
-                "ring_rear_left", "ring_rear_right")
-REQUIRED_LOG_FILES = ("annotations.feather", "city_SE3_egovehicle.feather",
-                      "calibration/egovehicle_SE3_sensor.feather", "calibration/intrinsics.feather")
+RING_CAMERAS = (
+    "ring_front_center",
+    "ring_front_left",
+    "ring_front_right",
+    "ring_side_left",
+    "ring_side_right",
+    "ring_rear_left",
+    "ring_rear_right",
+)
+REQUIRED_LOG_FILES = (
+    "annotations.feather",
+    "city_SE3_egovehicle.feather",
+    "calibration/egovehicle_SE3_sensor.feather",
+    "calibration/intrinsics.feather",
+)
 CUBOID_COLUMNS = ("tx_m", "ty_m", "tz_m", "length_m", "width_m", "height_m", "qw", "qx", "qy", "qz")
-DETECTION_DTYPES = {**{c: np.float32 for c in CUBOID_COLUMNS}, "score": np.float32, "log_id": str,
-                    "timestamp_ns": np.int64, "category": str}
+DETECTION_DTYPES = {
+    **{c: np.float32 for c in CUBOID_COLUMNS},
+    "score": np.float32,
+    "log_id": str,
+    "timestamp_ns": np.int64,
+    "category": str,
+}
 
 
 def write_feather(df: pd.DataFrame, path: str | Path) -> None:
@@ -63,8 +79,9 @@ def track_velocities(annotations: pd.DataFrame, poses: dict[int, np.ndarray]) ->
     xyz = annotations[["tx_m", "ty_m", "tz_m"]].to_numpy(np.float64)
     city = np.einsum("nij,nj->ni", T[:, :3, :3], xyz) + T[:, :3, 3]
     t = (ts - ts.min()) * 1e-9 if len(ts) else np.zeros(0)  # seconds since the log's start: exact in float64
-    track = pd.DataFrame({"track": annotations["track_uuid"].to_numpy(), "t": t,
-                          "x": city[:, 0], "y": city[:, 1], "z": city[:, 2]}).sort_values(["track", "t"])
+    track = pd.DataFrame(
+        {"track": annotations["track_uuid"].to_numpy(), "t": t, "x": city[:, 0], "y": city[:, 1], "z": city[:, 2]}
+    ).sort_values(["track", "t"])
     cols = ["t", "x", "y", "z"]
     grouped = track.groupby("track", sort=False)[cols]
     prev = grouped.shift(1).fillna(track[cols])
@@ -111,8 +128,13 @@ class AV2Dataset(SceneDataset):
 
     format = "av2"
 
-    def __init__(self, dataroot: str | Path, split: str, point_cloud_range: Sequence[float] = DEFAULT_RANGE,
-                 frame_stride: int = 1):
+    def __init__(
+        self,
+        dataroot: str | Path,
+        split: str,
+        point_cloud_range: Sequence[float] = DEFAULT_RANGE,
+        frame_stride: int = 1,
+    ):
         from av2.datasets.sensor.av2_sensor_dataloader import AV2SensorDataLoader
 
         if frame_stride < 1:
@@ -175,7 +197,8 @@ class AV2Dataset(SceneDataset):
             velocities=rows[["vx_ego", "vy_ego"]].to_numpy(np.float64),
             labels=rows["category"].map(AV2_CLASS_INDEX).to_numpy(np.int64),
             valid=rows["num_interior_pts"].to_numpy() > 0,
-            instance_ids=rows["track_uuid"].astype(str).tolist())
+            instance_ids=rows["track_uuid"].astype(str).tolist(),
+        )
 
 
 def _sweep_of(frame: Frame) -> tuple[str, int]:
@@ -191,12 +214,27 @@ def detections_to_av2_dataframe(items: Sequence[tuple[Frame, Detections]]) -> pd
     for frame, det in items:
         log_id, ts = _sweep_of(frame)
         half_yaw = np.asarray(det.yaws, dtype=np.float64) / 2
-        tables.append(pd.DataFrame({
-            "tx_m": det.centers[:, 0], "ty_m": det.centers[:, 1], "tz_m": det.centers[:, 2],
-            "length_m": det.sizes[:, 1], "width_m": det.sizes[:, 0], "height_m": det.sizes[:, 2],
-            "qw": np.cos(half_yaw), "qx": 0.0, "qy": 0.0, "qz": np.sin(half_yaw), "score": det.scores,
-            "log_id": log_id, "timestamp_ns": ts,
-            "category": [AV2_CLASS_NAMES[int(label)] for label in det.labels]}, columns=list(DETECTION_DTYPES)))
+        tables.append(
+            pd.DataFrame(
+                {
+                    "tx_m": det.centers[:, 0],
+                    "ty_m": det.centers[:, 1],
+                    "tz_m": det.centers[:, 2],
+                    "length_m": det.sizes[:, 1],
+                    "width_m": det.sizes[:, 0],
+                    "height_m": det.sizes[:, 2],
+                    "qw": np.cos(half_yaw),
+                    "qx": 0.0,
+                    "qy": 0.0,
+                    "qz": np.sin(half_yaw),
+                    "score": det.scores,
+                    "log_id": log_id,
+                    "timestamp_ns": ts,
+                    "category": [AV2_CLASS_NAMES[int(label)] for label in det.labels],
+                },
+                columns=list(DETECTION_DTYPES),
+            )
+        )
     if not tables:
         return pd.DataFrame({c: pd.Series(dtype=t) for c, t in DETECTION_DTYPES.items()})
     return pd.concat(tables, ignore_index=True).astype(DETECTION_DTYPES)
@@ -221,13 +259,22 @@ def _evaluated_categories(gts: pd.DataFrame, max_range: float, competition: tupl
 def check_maps(split_folder: Path, log_ids: Iterable[str]) -> None:
     for log_id in log_ids:
         if not any((split_folder / log_id / "map").glob("log_map_archive_*.json")):
-            raise DataError(f"{split_folder / log_id / 'map'}: no vector map (log_map_archive_*.json); "
-                            "av2's ROI filter needs one per log")
+            raise DataError(
+                f"{split_folder / log_id / 'map'}: no vector map (log_map_archive_*.json); "
+                "av2's ROI filter needs one per log"
+            )
 
 
-def evaluate_av2(dts: pd.DataFrame | str | Path, dataroot: str | Path, split: str,
-                 categories: Sequence[str] | None = None, max_range: float = 150.0, n_jobs: int = 1,
-                 *, sweeps: Iterable[tuple[str, int]] | None = None) -> tuple[pd.DataFrame, dict]:
+def evaluate_av2(
+    dts: pd.DataFrame | str | Path,
+    dataroot: str | Path,
+    split: str,
+    categories: Sequence[str] | None = None,
+    max_range: float = 150.0,
+    n_jobs: int = 1,
+    *,
+    sweeps: Iterable[tuple[str, int]] | None = None,
+) -> tuple[pd.DataFrame, dict]:
     """Score detections (a DataFrame or a feather path) with ``av2.evaluation.detection.eval.evaluate``
     against the split's annotations, ROI filter on. ``categories=None`` evaluates the categories that have a
     scorable GT box (the default 26 would give AP 0 to every absent one). ``sweeps`` restricts the GT to
@@ -270,10 +317,15 @@ def evaluate_av2(dts: pd.DataFrame | str | Path, dataroot: str | Path, split: st
     _, _, metrics = evaluate(dts.reset_index(drop=True), gts.reset_index(drop=True), cfg, n_jobs=n_jobs)
     mean = metrics.loc["AVERAGE_METRICS"]
     summary = {
-        "mAP": float(mean["AP"]), "CDS": float(mean["CDS"]), "mATE": float(mean["ATE"]),
-        "mASE": float(mean["ASE"]), "mAOE": float(mean["AOE"]),
+        "mAP": float(mean["AP"]),
+        "CDS": float(mean["CDS"]),
+        "mATE": float(mean["ATE"]),
+        "mASE": float(mean["ASE"]),
+        "mAOE": float(mean["AOE"]),
         "per_category_AP": {c: float(metrics.loc[c, "AP"]) for c in categories},
-        "categories": list(categories), "categories_source": source, "max_range_m": max_range,
+        "categories": list(categories),
+        "categories_source": source,
+        "max_range_m": max_range,
         "gt_sweeps": int(gts.groupby(["log_id", "timestamp_ns"]).ngroups),
         "detected_sweeps": int(dts.groupby(["log_id", "timestamp_ns"]).ngroups) if len(dts) else 0,
     }

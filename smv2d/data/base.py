@@ -26,8 +26,12 @@ class SceneDataset(abc.ABC):
     format: str = "nuscenes"
     """The dataset format, whose class set (``smv2d.data.classes.class_names``) the labels index."""
 
-    def __init__(self, dataroot: str | Path, entries: Sequence[tuple[str, Any]],
-                 point_cloud_range: Sequence[float] = DEFAULT_RANGE):
+    def __init__(
+        self,
+        dataroot: str | Path,
+        entries: Sequence[tuple[str, Any]],
+        point_cloud_range: Sequence[float] = DEFAULT_RANGE,
+    ):
         self.dataroot = Path(dataroot)
         self.entries = list(entries)
         self.point_cloud_range = tuple(point_cloud_range)
@@ -72,7 +76,7 @@ class SceneDataset(abc.ABC):
 
     def in_range(self, centers: np.ndarray) -> np.ndarray:
         r = self.point_cloud_range
-        return ((centers[:, 0] >= r[0]) & (centers[:, 0] <= r[3]) & (centers[:, 1] >= r[1]) & (centers[:, 1] <= r[4]))
+        return (centers[:, 0] >= r[0]) & (centers[:, 0] <= r[3]) & (centers[:, 1] >= r[1]) & (centers[:, 1] <= r[4])
 
     def __getitem__(self, i: int) -> Sample:
         if not 0 <= i < len(self.entries):

@@ -30,11 +30,20 @@ CLASSES: tuple[ClassInfo, ...] = (
     ClassInfo("truck", "vehicle.truck", "TRUCK", (2.5, 7.0, 3.0), (3.0, 10.0), (160, 89, 255)),
     ClassInfo("trailer", "vehicle.trailer", "VEHICULAR_TRAILER", (2.6, 11.0, 3.7), (3.0, 9.0), (109, 58, 0)),
     ClassInfo("bus", "vehicle.bus.rigid", "BUS", (2.9, 11.5, 3.4), (3.0, 9.0), (255, 255, 79)),
-    ClassInfo("construction_vehicle", "vehicle.construction", "LARGE_VEHICLE", (2.8, 6.5, 3.2), (0.0, 0.0), (0, 222, 222)),
+    ClassInfo(
+        "construction_vehicle", "vehicle.construction", "LARGE_VEHICLE", (2.8, 6.5, 3.2), (0.0, 0.0), (0, 222, 222)
+    ),
     ClassInfo("bicycle", "vehicle.bicycle", "BICYCLE", (0.6, 1.75, 1.3), (2.0, 6.0), (237, 186, 191)),
     ClassInfo("motorcycle", "vehicle.motorcycle", "MOTORCYCLE", (0.8, 2.1, 1.5), (3.0, 10.0), (161, 141, 0)),
     ClassInfo("pedestrian", "human.pedestrian.adult", "PEDESTRIAN", (0.65, 0.7, 1.75), (0.8, 1.8), (230, 32, 20)),
-    ClassInfo("traffic_cone", "movable_object.trafficcone", "CONSTRUCTION_CONE", (0.45, 0.45, 0.8), (0.0, 0.0), (218, 207, 125)),
+    ClassInfo(
+        "traffic_cone",
+        "movable_object.trafficcone",
+        "CONSTRUCTION_CONE",
+        (0.45, 0.45, 0.8),
+        (0.0, 0.0),
+        (218, 207, 125),
+    ),
     ClassInfo("barrier", "movable_object.barrier", "CONSTRUCTION_BARREL", (2.4, 0.5, 1.0), (0.0, 0.0), (242, 122, 52)),
 )
 
@@ -44,10 +53,32 @@ CATEGORY_TO_CLASS: dict[str, int] = {c.category: i for i, c in enumerate(CLASSES
 
 # av2.evaluation.SensorCompetitionCategories, in av2's order (a test checks it against the installed av2).
 AV2_CLASS_NAMES: tuple[str, ...] = (
-    "ARTICULATED_BUS", "BICYCLE", "BICYCLIST", "BOLLARD", "BOX_TRUCK", "BUS", "CONSTRUCTION_BARREL",
-    "CONSTRUCTION_CONE", "DOG", "LARGE_VEHICLE", "MESSAGE_BOARD_TRAILER", "MOBILE_PEDESTRIAN_CROSSING_SIGN",
-    "MOTORCYCLE", "MOTORCYCLIST", "PEDESTRIAN", "REGULAR_VEHICLE", "SCHOOL_BUS", "SIGN", "STOP_SIGN", "STROLLER",
-    "TRUCK", "TRUCK_CAB", "VEHICULAR_TRAILER", "WHEELCHAIR", "WHEELED_DEVICE", "WHEELED_RIDER",
+    "ARTICULATED_BUS",
+    "BICYCLE",
+    "BICYCLIST",
+    "BOLLARD",
+    "BOX_TRUCK",
+    "BUS",
+    "CONSTRUCTION_BARREL",
+    "CONSTRUCTION_CONE",
+    "DOG",
+    "LARGE_VEHICLE",
+    "MESSAGE_BOARD_TRAILER",
+    "MOBILE_PEDESTRIAN_CROSSING_SIGN",
+    "MOTORCYCLE",
+    "MOTORCYCLIST",
+    "PEDESTRIAN",
+    "REGULAR_VEHICLE",
+    "SCHOOL_BUS",
+    "SIGN",
+    "STOP_SIGN",
+    "STROLLER",
+    "TRUCK",
+    "TRUCK_CAB",
+    "VEHICULAR_TRAILER",
+    "WHEELCHAIR",
+    "WHEELED_DEVICE",
+    "WHEELED_RIDER",
 )
 AV2_CLASS_INDEX: dict[str, int] = {name: i for i, name in enumerate(AV2_CLASS_NAMES)}
 FORMATS = ("nuscenes", "av2")
@@ -78,8 +109,14 @@ def palette(fmt: str) -> dict[str, tuple[float, float, float]]:
 
 # nuScenes attributes, and the default attribute of a detection given its speed (m/s).
 ATTRIBUTES = (
-    "vehicle.moving", "vehicle.stopped", "vehicle.parked", "cycle.with_rider", "cycle.without_rider",
-    "pedestrian.sitting_lying_down", "pedestrian.standing", "pedestrian.moving",
+    "vehicle.moving",
+    "vehicle.stopped",
+    "vehicle.parked",
+    "cycle.with_rider",
+    "cycle.without_rider",
+    "pedestrian.sitting_lying_down",
+    "pedestrian.standing",
+    "pedestrian.moving",
 )
 VEHICLES = {"car", "truck", "trailer", "bus", "construction_vehicle"}
 CYCLES = {"bicycle", "motorcycle"}

@@ -32,8 +32,9 @@ class ResizeCrop:
     source: tuple[int, int] | None = None  # the recorded image size (width, height) that scale applies to
 
     @staticmethod
-    def fit(src_wh: tuple[int, int], dst_wh: tuple[int, int], crop_bottom: bool = True,
-            principal_y: float | None = None) -> "ResizeCrop":
+    def fit(
+        src_wh: tuple[int, int], dst_wh: tuple[int, int], crop_bottom: bool = True, principal_y: float | None = None
+    ) -> "ResizeCrop":
         """``crop_bottom`` keeps the bottom rows (the road), unless that would leave the principal point
         (about the horizon) in the top eighth of the crop or above it, as for AV2's portrait front camera:
         then the crop is centred on it."""
@@ -83,11 +84,15 @@ def size_mismatch(decoded: tuple[int, int], recorded: tuple[int, int]) -> str | 
     (dw, dh), (rw, rh) = decoded, recorded
     if (dw, dh) == (rw, rh) or abs(round(rh * dw / rw) - dh) <= 1:
         return None
-    return (f"decoded {dw}x{dh}, but its record says {rw}x{rh}: not a uniform rescale of it (width x{dw / rw:.3f}, "
-            f"height x{dh / rh:.3f}), so the recorded intrinsics do not apply")
+    return (
+        f"decoded {dw}x{dh}, but its record says {rw}x{rh}: not a uniform rescale of it (width x{dw / rw:.3f}, "
+        f"height x{dh / rh:.3f}), so the recorded intrinsics do not apply"
+    )
 
 
-def load_image(path: str, scale: float = 1.0, recorded: tuple[int, int] | None = None) -> tuple[Image.Image, tuple[int, int]]:
+def load_image(
+    path: str, scale: float = 1.0, recorded: tuple[int, int] | None = None
+) -> tuple[Image.Image, tuple[int, int]]:
     """RGB image and its decoded full size. ``scale`` applies to the ``recorded`` size (the calibration's; by
     default the decoded one). An image decoded at another size than its record is read as a uniformly
     rescaled copy (e.g. nuScenes JPEGs downsampled to 800x450 with records of 1600x900), said once per pair
@@ -102,10 +107,12 @@ def load_image(path: str, scale: float = 1.0, recorded: tuple[int, int] | None =
                 problem = size_mismatch(full_size, recorded)
                 if problem:
                     raise DataError(f"{path}: {problem} (`smv2d data check` lists every such image)")
-                warn_once(("rescaled", recorded, full_size),
-                          f"{path}: decoded {full_size[0]}x{full_size[1]}, recorded {recorded[0]}x{recorded[1]}: read as "
-                          "a uniformly rescaled copy (intrinsics and boxes as recorded); said once for every image "
-                          "of these sizes")
+                warn_once(
+                    ("rescaled", recorded, full_size),
+                    f"{path}: decoded {full_size[0]}x{full_size[1]}, recorded {recorded[0]}x{recorded[1]}: read as "
+                    "a uniformly rescaled copy (intrinsics and boxes as recorded); said once for every image "
+                    "of these sizes",
+                )
             target = (int(round(recorded[0] * scale)), int(round(recorded[1] * scale)))
             if im.format == "JPEG" and target[0] <= full_size[0] / 2:
                 im.draft("RGB", target)
@@ -129,8 +136,9 @@ class ImageCache(ByteBudgetLRU):
         return super().get((path, rc), lambda: torch.from_numpy(np.array(rc.load(path))).permute(2, 0, 1).contiguous())
 
 
-def frame_tensors(frame: Frame, size: tuple[int, int], crop_bottom: bool, with_images: bool = True,
-                  cache: ImageCache | None = None) -> dict[str, Any]:
+def frame_tensors(
+    frame: Frame, size: tuple[int, int], crop_bottom: bool, with_images: bool = True, cache: ImageCache | None = None
+) -> dict[str, Any]:
     """Images (N, 3, H, W) uint8, intrinsics (N, 3, 3), camera->ego (N, 4, 4) and the frame's pose and time."""
     images, Ks, transforms = [], [], []
     for cam in frame.cameras:
@@ -143,7 +151,9 @@ def frame_tensors(frame: Frame, size: tuple[int, int], crop_bottom: bool, with_i
             im = rc.load(cam.image_path)
             images.append(torch.from_numpy(np.array(im)).permute(2, 0, 1))
     out = {
-        "token": frame.token, "scene": frame.scene, "timestamp": frame.timestamp,
+        "token": frame.token,
+        "scene": frame.scene,
+        "timestamp": frame.timestamp,
         "ego_to_global": torch.from_numpy(frame.ego_to_global).float(),
         "intrinsics": torch.from_numpy(np.stack(Ks)).float(),
         "cam_to_ego": torch.from_numpy(np.stack([c.cam_to_ego for c in frame.cameras])).float(),
@@ -187,8 +197,15 @@ class TorchDataset(torch.utils.data.Dataset):
     ``previous_images``: also load the previous frame's images (pair mode); its poses and
     calibration are always included (streaming mode only needs those)."""
 
-    def __init__(self, source: SceneDataset, image_size: tuple[int, int], crop_bottom: bool = True,
-                 previous_images: bool = False, previous_history: bool = False, image_cache_mb: int = 0):
+    def __init__(
+        self,
+        source: SceneDataset,
+        image_size: tuple[int, int],
+        crop_bottom: bool = True,
+        previous_images: bool = False,
+        previous_history: bool = False,
+        image_cache_mb: int = 0,
+    ):
         self.source = source
         self.cache = ImageCache(image_cache_mb) if image_cache_mb > 0 else None
         self.image_size = tuple(image_size)
@@ -208,15 +225,24 @@ class TorchDataset(torch.utils.data.Dataset):
             prev["previous"] = self._run_frame(i - 2, self.source[i - 1].previous, True)
         g = sample.gt
         return {
-            "index": i, "index_in_scene": sample.index_in_scene, "scene_start": sample.is_scene_start,
-            "current": cur, "previous": prev,
-            "gt": {"centers": torch.tensor(g.centers, dtype=torch.float32), "sizes": torch.tensor(g.sizes, dtype=torch.float32),
-                   "yaws": torch.tensor(g.yaws, dtype=torch.float32), "velocities": torch.tensor(g.velocities, dtype=torch.float32),
-                   "labels": torch.tensor(g.labels, dtype=torch.int64), "valid": torch.tensor(g.valid, dtype=torch.bool),
-                   "instance": instance_tensor(g)},
-            "boxes2d": boxes2d, "labels2d": labels2d, "boxes2d_index": index2d,
+            "index": i,
+            "index_in_scene": sample.index_in_scene,
+            "scene_start": sample.is_scene_start,
+            "current": cur,
+            "previous": prev,
+            "gt": {
+                "centers": torch.tensor(g.centers, dtype=torch.float32),
+                "sizes": torch.tensor(g.sizes, dtype=torch.float32),
+                "yaws": torch.tensor(g.yaws, dtype=torch.float32),
+                "velocities": torch.tensor(g.velocities, dtype=torch.float32),
+                "labels": torch.tensor(g.labels, dtype=torch.int64),
+                "valid": torch.tensor(g.valid, dtype=torch.bool),
+                "instance": instance_tensor(g),
+            },
+            "boxes2d": boxes2d,
+            "labels2d": labels2d,
+            "boxes2d_index": index2d,
         }
-
 
     def _run_frame(self, i: int, frame: Frame | None, with_images: bool) -> dict[str, Any] | None:
         """Sample ``i``'s frame as the previous frame of a later one: poses and calibration; with images (pair
@@ -228,13 +254,16 @@ class TorchDataset(torch.utils.data.Dataset):
         if with_images:
             gt = self.source[i].gt
             out["boxes2d"], out["labels2d"], out["boxes2d_index"] = _boxes2d(transforms, gt)
-            out["gt"] = {"centers": torch.tensor(gt.centers, dtype=torch.float32).reshape(-1, 3),
-                         "instance": instance_tensor(gt)}
+            out["gt"] = {
+                "centers": torch.tensor(gt.centers, dtype=torch.float32).reshape(-1, 3),
+                "instance": instance_tensor(gt),
+            }
         return out
 
 
 def collate(items: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Stack what has a common shape (images, calibration); keep per-sample lists for the rest."""
+
     def stack_frames(frames):
         out = {k: [f[k] for f in frames] for k in frames[0]}
         for k in ("images", "intrinsics", "cam_to_ego", "ego_to_global"):
@@ -243,12 +272,15 @@ def collate(items: Sequence[dict[str, Any]]) -> dict[str, Any]:
         return out
 
     batch = {
-        "index": [it["index"] for it in items], "index_in_scene": [it["index_in_scene"] for it in items],
+        "index": [it["index"] for it in items],
+        "index_in_scene": [it["index_in_scene"] for it in items],
         "scene_start": torch.tensor([it["scene_start"] for it in items]),
         "current": stack_frames([it["current"] for it in items]),
         "previous": [it["previous"] for it in items],
-        "gt": [it["gt"] for it in items], "boxes2d": [it["boxes2d"] for it in items],
-        "labels2d": [it["labels2d"] for it in items], "boxes2d_index": [it["boxes2d_index"] for it in items],
+        "gt": [it["gt"] for it in items],
+        "boxes2d": [it["boxes2d"] for it in items],
+        "labels2d": [it["labels2d"] for it in items],
+        "boxes2d_index": [it["boxes2d_index"] for it in items],
     }
     return batch
 
@@ -263,8 +295,15 @@ class SceneOrderedSampler(torch.utils.data.Sampler[int]):
     per epoch and its earlier frames follow its last one (from a scene start), so the streams are not all at
     the same frame of their scenes."""
 
-    def __init__(self, scene_indices: dict[str, list[int]], shuffle: bool = True, seed: int = 0,
-                 rank: int = 0, world_size: int = 1, streams: int = 1):
+    def __init__(
+        self,
+        scene_indices: dict[str, list[int]],
+        shuffle: bool = True,
+        seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+        streams: int = 1,
+    ):
         if world_size > len(scene_indices):
             raise DataError(f"{len(scene_indices)} scenes cannot be sharded across {world_size} ranks")
         if streams < 1:
@@ -282,7 +321,7 @@ class SceneOrderedSampler(torch.utils.data.Sampler[int]):
         if self.shuffle:
             g = np.random.default_rng([self.seed, self.epoch])
             scenes = [scenes[i] for i in g.permutation(len(scenes))]
-        return scenes[self.rank::self.world_size]
+        return scenes[self.rank :: self.world_size]
 
     def __iter__(self) -> Iterator[int]:
         if self.streams == 1:
@@ -310,15 +349,23 @@ class SceneOrderedSampler(torch.utils.data.Sampler[int]):
         return sum(len(self.scene_indices[s]) for s in self._scenes())
 
 
-def make_sampler(source: SceneDataset, mode: str, seed: int = 0, rank: int = 0, world_size: int = 1,
-                 shuffle: bool = True, streams: int = 1) -> torch.utils.data.Sampler[int]:
+def make_sampler(
+    source: SceneDataset,
+    mode: str,
+    seed: int = 0,
+    rank: int = 0,
+    world_size: int = 1,
+    shuffle: bool = True,
+    streams: int = 1,
+) -> torch.utils.data.Sampler[int]:
     """``stream``: SceneOrderedSampler (``streams`` scenes at once); ``pair``: shuffled samples
     (DistributedSampler across ranks)."""
     if mode == "stream":
         return SceneOrderedSampler(source.scene_indices(), shuffle, seed, rank, world_size, streams)
     if mode == "pair":
-        return torch.utils.data.DistributedSampler(source, num_replicas=world_size, rank=rank, shuffle=shuffle,
-                                                   seed=seed, drop_last=False)
+        return torch.utils.data.DistributedSampler(
+            source, num_replicas=world_size, rank=rank, shuffle=shuffle, seed=seed, drop_last=False
+        )
     raise DataError(f"unknown sampling mode {mode!r}; valid: stream, pair")
 
 

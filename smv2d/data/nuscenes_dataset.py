@@ -18,19 +18,56 @@ from smv2d.errors import DataError
 from smv2d.geometry import invert_se3, matrix_to_quat_wxyz, rot_z, se3_from_quat, yaw_of
 from smv2d.utils.once import warn_once
 
-TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
-          "scene", "sample", "sample_data", "sample_annotation", "map")
+TABLES = (
+    "category",
+    "attribute",
+    "visibility",
+    "instance",
+    "sensor",
+    "calibrated_sensor",
+    "ego_pose",
+    "log",
+    "scene",
+    "sample",
+    "sample_data",
+    "sample_annotation",
+    "map",
+)
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT")
 MAX_BOXES_PER_SAMPLE = 500  # the devkit's limit
 REQUIRED_FIELDS = {
-    "category": ("name",), "attribute": ("name",), "instance": ("category_token",),
-    "sensor": ("channel", "modality"), "calibrated_sensor": ("sensor_token", "translation", "rotation", "camera_intrinsic"),
-    "ego_pose": ("translation", "rotation", "timestamp"), "scene": ("name", "first_sample_token", "log_token"),
+    "category": ("name",),
+    "attribute": ("name",),
+    "instance": ("category_token",),
+    "sensor": ("channel", "modality"),
+    "calibrated_sensor": ("sensor_token", "translation", "rotation", "camera_intrinsic"),
+    "ego_pose": ("translation", "rotation", "timestamp"),
+    "scene": ("name", "first_sample_token", "log_token"),
     "sample": ("timestamp", "scene_token", "prev", "next"),
-    "sample_data": ("sample_token", "ego_pose_token", "calibrated_sensor_token", "filename", "width", "height",
-                    "is_key_frame", "timestamp", "prev", "next"),
-    "sample_annotation": ("sample_token", "instance_token", "translation", "size", "rotation", "num_lidar_pts",
-                          "num_radar_pts", "attribute_tokens", "prev", "next"),
+    "sample_data": (
+        "sample_token",
+        "ego_pose_token",
+        "calibrated_sensor_token",
+        "filename",
+        "width",
+        "height",
+        "is_key_frame",
+        "timestamp",
+        "prev",
+        "next",
+    ),
+    "sample_annotation": (
+        "sample_token",
+        "instance_token",
+        "translation",
+        "size",
+        "rotation",
+        "num_lidar_pts",
+        "num_radar_pts",
+        "attribute_tokens",
+        "prev",
+        "next",
+    ),
 }
 """Fields of each table that the devkit's indexing, our loader or DetectionEval read (besides 'token')."""
 
@@ -99,13 +136,18 @@ def _malformed_table(folder: Path) -> str | None:
             for key, value in r.items():
                 other = key[: -len("_token")] if key.endswith("_token") else None
                 if other in tokens and value and value not in tokens[other]:
-                    return (f"{folder / (table + '.json')}: record {r['token']!r} has {key} = {value!r}, "
-                            f"which is not a token of {other}.json")
+                    return (
+                        f"{folder / (table + '.json')}: record {r['token']!r} has {key} = {value!r}, "
+                        f"which is not a token of {other}.json"
+                    )
     return None
 
 
-OFFICIAL_SPLITS_OF_VERSION = {"v1.0-trainval": ("train", "val", "train_detect", "train_track"),
-                              "v1.0-mini": ("mini_train", "mini_val"), "v1.0-test": ("test",)}
+OFFICIAL_SPLITS_OF_VERSION = {
+    "v1.0-trainval": ("train", "val", "train_detect", "train_track"),
+    "v1.0-mini": ("mini_train", "mini_val"),
+    "v1.0-test": ("test",),
+}
 """The devkit's official splits that select scenes of each official version (nuscenes.utils.splits)."""
 
 
@@ -128,19 +170,25 @@ def split_scenes(nusc, split: str) -> list[str]:
     where = f"{nusc.dataroot}/{nusc.version}"
     valid = ", ".join([*(n for n in names if n not in official), *usable]) or "none"
     if split in names and split in official:  # the devkit's evaluator reads official names first
-        raise DataError(f"{custom}: defines split {split!r}, which is also an official nuScenes split name; the "
-                        f"devkit's evaluator would take the official scenes instead of these; rename it "
-                        f"(e.g. {'my_' + split!r}); valid here: {valid}")
+        raise DataError(
+            f"{custom}: defines split {split!r}, which is also an official nuScenes split name; the "
+            f"devkit's evaluator would take the official scenes instead of these; rename it "
+            f"(e.g. {'my_' + split!r}); valid here: {valid}"
+        )
     if split in names:
         return list(names[split])
     if split in usable:
         return list(official[split])
     if split in official:
         if nusc.version in OFFICIAL_SPLITS_OF_VERSION:
-            raise DataError(f"split {split!r} is an official nuScenes split of another version than {nusc.version} "
-                            f"({where}); valid here: {valid}")
-        raise DataError(f"split {split!r} is an official nuScenes split, but {where} is not an official version "
-                        f"(its scenes are its own, even where named like official ones); valid here: {valid}")
+            raise DataError(
+                f"split {split!r} is an official nuScenes split of another version than {nusc.version} "
+                f"({where}); valid here: {valid}"
+            )
+        raise DataError(
+            f"split {split!r} is an official nuScenes split, but {where} is not an official version "
+            f"(its scenes are its own, even where named like official ones); valid here: {valid}"
+        )
     raise DataError(f"unknown split {split!r} for {where}; valid: {valid}")
 
 
@@ -152,8 +200,11 @@ def ego_frame_data(sample: dict, where: Path) -> str:
     channel = next((c for c in CAMERAS if c in sample["data"]), None)
     if channel is None:
         raise DataError(f"{where}: sample {sample['token']!r} has neither a LIDAR_TOP nor a camera sample_data record")
-    warn_once(("no lidar", str(where)), f"{where}: sample {sample['token']!r} has no LIDAR_TOP sample_data; its ego "
-              f"frame is the ego pose of {channel} (said once for this copy)")
+    warn_once(
+        ("no lidar", str(where)),
+        f"{where}: sample {sample['token']!r} has no LIDAR_TOP sample_data; its ego "
+        f"frame is the ego pose of {channel} (said once for this copy)",
+    )
     return sample["data"][channel]
 
 
@@ -161,8 +212,14 @@ class NuScenesDataset(SceneDataset):
     """Samples of a nuScenes split in scene order; the ego frame is the LIDAR_TOP ego pose (as mmdet3d), or
     the first camera's on a copy without lidar records (``ego_frame_data``). No lidar file is read."""
 
-    def __init__(self, dataroot: str | Path, version: str, split: str,
-                 point_cloud_range: Sequence[float] = DEFAULT_RANGE, nusc=None):
+    def __init__(
+        self,
+        dataroot: str | Path,
+        version: str,
+        split: str,
+        point_cloud_range: Sequence[float] = DEFAULT_RANGE,
+        nusc=None,
+    ):
         self.nusc = nusc or open_nuscenes(dataroot, version)
         self.version, self.split = version, split
         wanted = set(split_scenes(self.nusc, split))
@@ -198,8 +255,15 @@ class NuScenesDataset(SceneDataset):
             path = self.dataroot / sd["filename"]
             if not path.is_file():
                 raise DataError(f"{path}: image missing (sample {key}, {channel})")
-            cameras.append(CameraView(channel, str(path), np.asarray(calib["camera_intrinsic"], dtype=np.float64),
-                                      cam_to_ego, (int(sd["width"]), int(sd["height"]))))
+            cameras.append(
+                CameraView(
+                    channel,
+                    str(path),
+                    np.asarray(calib["camera_intrinsic"], dtype=np.float64),
+                    cam_to_ego,
+                    (int(sd["width"]), int(sd["height"])),
+                )
+            )
         scene = self.nusc.get("scene", sample["scene_token"])["name"]
         return Frame(key, scene, sample["timestamp"] / 1e6, ego_to_global, cameras)
 
@@ -219,14 +283,30 @@ class NuScenesDataset(SceneDataset):
             box_to_ego = global_to_ego @ box_to_global
             velocity = self.nusc.box_velocity(ann_token)[:2]
             velocity = np.nan_to_num(velocity, nan=0.0)
-            v_ego = (R_inv[:2, :2] @ velocity)
-            rows.append((box_to_ego[:3, 3], ann["size"], yaw_of(box_to_ego[:3, :3]), v_ego, CLASS_INDEX[name],
-                         ann["num_lidar_pts"] + ann["num_radar_pts"] > 0, ann["instance_token"]))
+            v_ego = R_inv[:2, :2] @ velocity
+            rows.append(
+                (
+                    box_to_ego[:3, 3],
+                    ann["size"],
+                    yaw_of(box_to_ego[:3, :3]),
+                    v_ego,
+                    CLASS_INDEX[name],
+                    ann["num_lidar_pts"] + ann["num_radar_pts"] > 0,
+                    ann["instance_token"],
+                )
+            )
         if not rows:
             return GroundTruth.empty()
         centers, sizes, yaws, vels, labels, valid, ids = zip(*rows)
-        return GroundTruth(np.array(centers), np.array(sizes, dtype=np.float64), np.array(yaws), np.array(vels),
-                           np.array(labels, dtype=np.int64), np.array(valid, dtype=bool), list(ids))
+        return GroundTruth(
+            np.array(centers),
+            np.array(sizes, dtype=np.float64),
+            np.array(yaws),
+            np.array(vels),
+            np.array(labels, dtype=np.int64),
+            np.array(valid, dtype=bool),
+            list(ids),
+        )
 
 
 def detections_to_nuscenes(items: Sequence[tuple[Frame, Detections]], meta: dict[str, Any] | None = None) -> dict:
@@ -245,13 +325,27 @@ def detections_to_nuscenes(items: Sequence[tuple[Frame, Detections]], meta: dict
         for k, i in enumerate(order):
             v = velocities[k]
             name = CLASS_NAMES[int(det.labels[i])]
-            boxes.append({
-                "sample_token": frame.token, "translation": centers[k].tolist(), "size": det.sizes[i].tolist(),
-                "rotation": quats[k].tolist(), "velocity": v.tolist(), "detection_name": name,
-                "detection_score": float(det.scores[i]), "attribute_name": attribute_for(name, float(np.hypot(*v)))})
+            boxes.append(
+                {
+                    "sample_token": frame.token,
+                    "translation": centers[k].tolist(),
+                    "size": det.sizes[i].tolist(),
+                    "rotation": quats[k].tolist(),
+                    "velocity": v.tolist(),
+                    "detection_name": name,
+                    "detection_score": float(det.scores[i]),
+                    "attribute_name": attribute_for(name, float(np.hypot(*v))),
+                }
+            )
         results[frame.token] = boxes
-    meta = {"use_camera": True, "use_lidar": False, "use_radar": False, "use_map": False, "use_external": False,
-            **(meta or {})}
+    meta = {
+        "use_camera": True,
+        "use_lidar": False,
+        "use_radar": False,
+        "use_map": False,
+        "use_external": False,
+        **(meta or {}),
+    }
     return {"meta": meta, "results": results}
 
 
@@ -272,17 +366,24 @@ def orientation_error_mod_pi(evaluator) -> float | None:
     cfg, original = evaluator.cfg, algo.yaw_diff
     algo.yaw_diff = lambda gt, pred, period=2 * np.pi: original(gt, pred, period=np.pi)
     try:
-        errors = [algo.calc_tp(algo.accumulate(evaluator.gt_boxes, evaluator.pred_boxes, name, cfg.dist_fcn_callable,
-                                               cfg.dist_th_tp), cfg.min_recall, "orient_err")
-                  for name in cfg.class_names if name != "traffic_cone"]
+        errors = [
+            algo.calc_tp(
+                algo.accumulate(evaluator.gt_boxes, evaluator.pred_boxes, name, cfg.dist_fcn_callable, cfg.dist_th_tp),
+                cfg.min_recall,
+                "orient_err",
+            )
+            for name in cfg.class_names
+            if name != "traffic_cone"
+        ]
     finally:
         algo.yaw_diff = original
     errors = [e for e in errors if not np.isnan(e)]
     return float(np.mean(errors)) if errors else None
 
 
-def evaluate_nuscenes(results_path: str | Path, nusc, eval_set: str, output_dir: str | Path,
-                      config_name: str = "detection_cvpr_2019") -> dict:
+def evaluate_nuscenes(
+    results_path: str | Path, nusc, eval_set: str, output_dir: str | Path, config_name: str = "detection_cvpr_2019"
+) -> dict:
     """Run the devkit's DetectionEval (no example plots, no curves); returns metrics_summary.json's dict."""
     from nuscenes.eval.common.config import config_factory
     from nuscenes.eval.detection.evaluate import DetectionEval
@@ -300,16 +401,31 @@ def evaluate_nuscenes(results_path: str | Path, nusc, eval_set: str, output_dir:
         # placeholder box 100 km away: its class-range filter drops it, so the scores are the devkit's own for
         # an empty submission (mAP 0, every TP error 1). The user's results file is left as written.
         token = next(iter(results["results"]))
-        ego = nusc.get("ego_pose", nusc.get("sample_data", nusc.get("sample", token)["data"]["LIDAR_TOP"])["ego_pose_token"])
-        box = {"sample_token": token, "translation": [ego["translation"][0] + 1e5, ego["translation"][1], 0.0],
-               "size": [1.0, 1.0, 1.0], "rotation": [1.0, 0.0, 0.0, 0.0], "velocity": [0.0, 0.0],
-               "detection_name": "car", "detection_score": 0.0, "attribute_name": "vehicle.parked"}
+        ego = nusc.get(
+            "ego_pose", nusc.get("sample_data", nusc.get("sample", token)["data"]["LIDAR_TOP"])["ego_pose_token"]
+        )
+        box = {
+            "sample_token": token,
+            "translation": [ego["translation"][0] + 1e5, ego["translation"][1], 0.0],
+            "size": [1.0, 1.0, 1.0],
+            "rotation": [1.0, 0.0, 0.0, 0.0],
+            "velocity": [0.0, 0.0],
+            "detection_name": "car",
+            "detection_score": 0.0,
+            "attribute_name": "vehicle.parked",
+        }
         placeholder = output_dir / ".results_nusc.placeholder.json"
         placeholder.write_text(json.dumps({**results, "results": {**results["results"], token: [box]}}))
     try:
         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-            evaluator = DetectionEval(nusc, config=config, result_path=str(placeholder or results_path),
-                                      eval_set=eval_set, output_dir=str(output_dir), verbose=False)
+            evaluator = DetectionEval(
+                nusc,
+                config=config,
+                result_path=str(placeholder or results_path),
+                eval_set=eval_set,
+                output_dir=str(output_dir),
+                verbose=False,
+            )
             summary = evaluator.main(plot_examples=0, render_curves=False)
             summary["mAOE_mod_pi"] = orientation_error_mod_pi(evaluator)
             return summary

@@ -47,8 +47,14 @@ class GroundTruth:
 
     @staticmethod
     def empty() -> "GroundTruth":
-        return GroundTruth(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2)),
-                           np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool))
+        return GroundTruth(
+            np.zeros((0, 3)),
+            np.zeros((0, 3)),
+            np.zeros(0),
+            np.zeros((0, 2)),
+            np.zeros(0, dtype=np.int64),
+            np.zeros(0, dtype=bool),
+        )
 
     def __len__(self) -> int:
         return len(self.labels)
@@ -84,5 +90,11 @@ class Detections:
     def from_ground_truth(gt: "GroundTruth", only_valid: bool = True) -> "Detections":
         """Perfect detections (score 1), e.g. to check an evaluator end to end."""
         keep = gt.valid if only_valid else np.ones(len(gt), dtype=bool)
-        return Detections(gt.centers[keep], gt.sizes[keep], gt.yaws[keep], gt.velocities[keep],
-                          np.ones(int(keep.sum())), gt.labels[keep])
+        return Detections(
+            gt.centers[keep],
+            gt.sizes[keep],
+            gt.yaws[keep],
+            gt.velocities[keep],
+            np.ones(int(keep.sum())),
+            gt.labels[keep],
+        )

@@ -26,10 +26,16 @@ def git_commit(cwd: str | Path | None = None) -> str:
     outputs), or 'unknown'."""
     here = Path(cwd or Path(__file__).resolve().parent)
     try:
-        sha = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=here, capture_output=True, text=True,
-                             timeout=5, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ":/", ":(top,exclude)reports"], cwd=here,
-                               capture_output=True, text=True, timeout=5).stdout.strip()
+        sha = subprocess.run(
+            ["git", "rev-parse", "--short=12", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", ":/", ":(top,exclude)reports"],
+            cwd=here,
+            capture_output=True,
+            text=True,
+            timeout=5,
+        ).stdout.strip()
         return sha + ("+dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
@@ -80,8 +86,10 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
         atomic_write_bytes(path, buffer.getbuffer())
     except (OSError, RuntimeError) as e:  # torch reports a full disk as a RuntimeError from its zip writer
         free = shutil.disk_usage(path.parent).free / 2**20 if path.parent.exists() else float("nan")
-        raise CheckpointError(f"{path}: could not write the checkpoint ({type(e).__name__}: {str(e)[:160]}); "
-                              f"{free:.0f} MiB free on that disk. The previous checkpoint is untouched.") from None
+        raise CheckpointError(
+            f"{path}: could not write the checkpoint ({type(e).__name__}: {str(e)[:160]}); "
+            f"{free:.0f} MiB free on that disk. The previous checkpoint is untouched."
+        ) from None
     return path
 
 
@@ -128,8 +136,11 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     return upgrade_checkpoint(ckpt)
 
 
-LEGACY_KEYS = {"query_content.": "queries.content.", "fixed_reference": "queries.reference",
-               "fixed_content": "queries.content"}
+LEGACY_KEYS = {
+    "query_content.": "queries.content.",
+    "fixed_reference": "queries.reference",
+    "fixed_content": "queries.content",
+}
 """State-dict keys of the layout before the query generator became a module (up to 44de846) -> today's."""
 
 
@@ -145,7 +156,7 @@ def upgrade_checkpoint(ckpt: dict[str, Any]) -> dict[str, Any]:
     for key, value in state.items():
         if fixed and key.startswith("query_content."):
             continue
-        new = next((new + key[len(old):] for old, new in LEGACY_KEYS.items() if key.startswith(old)), key)
+        new = next((new + key[len(old) :] for old, new in LEGACY_KEYS.items() if key.startswith(old)), key)
         renamed[new] = value
     model_cfg = ckpt["config"].get("model", {}) if isinstance(ckpt["config"], dict) else {}
     for key, (keep, _) in RETIRED_FIELDS.items():

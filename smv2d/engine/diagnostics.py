@@ -41,24 +41,33 @@ def roi_records(aux: dict[str, Any], item: dict[str, Any], sample: int) -> pd.Da
     c2e = item["current"]["cam_to_ego"][aux["views"][rows]]
     g = gt_index[rows]
     centres, velocities = item["gt"]["centers"][g], item["gt"]["velocities"][g]
-    out = {"sample": sample, "camera": aux["views"][rows].numpy(), "identity": aux["identity"][rows].numpy(),
-           "gt_depth": _camera_depth(centres, c2e),
-           "moving": (torch.nan_to_num(velocities).norm(dim=1) > MOVING_SPEED).numpy(),
-           "depth_mono": _camera_depth(aux["p_mono"][rows], c2e)}
+    out = {
+        "sample": sample,
+        "camera": aux["views"][rows].numpy(),
+        "identity": aux["identity"][rows].numpy(),
+        "gt_depth": _camera_depth(centres, c2e),
+        "moving": (torch.nan_to_num(velocities).norm(dim=1) > MOVING_SPEED).numpy(),
+        "depth_mono": _camera_depth(aux["p_mono"][rows], c2e),
+    }
     if "p_ref" in aux:
         out["depth_fused"] = _camera_depth(aux["p_ref"][rows], c2e)
     if "centre" in aux:
         out["depth_final"] = _camera_depth(aux["centre"][rows], c2e)
     if "A" in aux:
         A = aux["A"][rows]
-        out.update(in_previous=aux["identity_in_memory"][rows].numpy(),
-                   correct_match=(aux["matched_identity"][rows] == aux["identity"][rows]).numpy(),
-                   dummy_mass=A[:, -1].numpy(), history=aux["history"][rows].numpy(),
-                   confidence=aux["confidence"][rows].numpy(), depth_prior=aux["prior_depth"][rows].numpy(),
-                   gt_speed=torch.nan_to_num(velocities).norm(dim=1).numpy(),
-                   matched_speed=aux["matched_speed"][rows].numpy(),
-                   depth_stereo=aux["stereo_depth"][rows].numpy(),
-                   window_lo=aux["window"][rows, 0].numpy(), window_hi=aux["window"][rows, 1].numpy())
+        out.update(
+            in_previous=aux["identity_in_memory"][rows].numpy(),
+            correct_match=(aux["matched_identity"][rows] == aux["identity"][rows]).numpy(),
+            dummy_mass=A[:, -1].numpy(),
+            history=aux["history"][rows].numpy(),
+            confidence=aux["confidence"][rows].numpy(),
+            depth_prior=aux["prior_depth"][rows].numpy(),
+            gt_speed=torch.nan_to_num(velocities).norm(dim=1).numpy(),
+            matched_speed=aux["matched_speed"][rows].numpy(),
+            depth_stereo=aux["stereo_depth"][rows].numpy(),
+            window_lo=aux["window"][rows, 0].numpy(),
+            window_hi=aux["window"][rows, 1].numpy(),
+        )
         if "parallax" in aux:  # the source-RoI cells between the window's ends (what the sweep can resolve)
             out["parallax"] = aux["parallax"][rows].numpy()
     if "moving_prob" in aux:  # ours (model.moving_head_loss_weight)
@@ -69,8 +78,12 @@ def roi_records(aux: dict[str, Any], item: dict[str, Any], sample: int) -> pd.Da
         out.update(roi_heading_cos=torch.where(aux["heading_directed"][rows], cos, torch.nan).numpy())
     if "velocity" in aux:  # the velocity link: the query's predicted velocity, and the matched displacement
         v_gt = torch.nan_to_num(velocities).double()
-        out.update(gt_vx=v_gt[:, 0].numpy(), gt_vy=v_gt[:, 1].numpy(),
-                   pred_vx=aux["velocity"][rows, 0].double().numpy(), pred_vy=aux["velocity"][rows, 1].double().numpy())
+        out.update(
+            gt_vx=v_gt[:, 0].numpy(),
+            gt_vy=v_gt[:, 1].numpy(),
+            pred_vx=aux["velocity"][rows, 0].double().numpy(),
+            pred_vy=aux["velocity"][rows, 1].double().numpy(),
+        )
         if "matched_centre" in aux:
             disp = (aux["centre"][rows, :2] - aux["matched_centre"][rows, :2]).double() / aux["dt"][rows, None].double()
             out.update(disp_vx=disp[:, 0].numpy(), disp_vy=disp[:, 1].numpy())
@@ -114,9 +127,13 @@ def proposal_summary(counts: list[dict[str, int]]) -> dict[str, Any]:
     if not total or not total["views"]:
         return {}
     ratio = lambda a, b: float(total[a] / total[b]) if total[b] else None  # noqa: E731
-    out = {"per_view_mean": total["proposals"] / total["views"], "gt_boxes": total["gt"],
-           "recall_iou50": ratio("gt_found", "gt"), "recall_iou50_min_size": ratio("gt_min_size_found", "gt_min_size"),
-           "precision_iou50": ratio("proposals_on_gt", "proposals")}
+    out = {
+        "per_view_mean": total["proposals"] / total["views"],
+        "gt_boxes": total["gt"],
+        "recall_iou50": ratio("gt_found", "gt"),
+        "recall_iou50_min_size": ratio("gt_min_size_found", "gt_min_size"),
+        "precision_iou50": ratio("proposals_on_gt", "proposals"),
+    }
     return {k: _round(v) for k, v in out.items()}
 
 
@@ -178,17 +195,19 @@ def summarise(df: pd.DataFrame) -> dict[str, Any]:
         good = present & correct & hist
         gt, lo, hi = df["gt_depth"].to_numpy(), df["window_lo"].to_numpy(), df["window_hi"].to_numpy()
         inside = (gt >= lo) & (gt <= hi)
-        out.update({
-            "rois_with_memory": int(len(df)),
-            "objects_in_both_frames": int(present.sum()),
-            "matching_top1_accuracy": float(correct[present].mean()) if present.any() else None,
-            "new_object_dummy_auc": auc(df["dummy_mass"].to_numpy(), ~present),
-            "history_rate": float(hist.mean()),
-            "history_rate_new_objects": float(hist[~present].mean()) if (~present).any() else None,
-            "history_rate_objects_in_both_frames": float(hist[present].mean()) if present.any() else None,
-            "window_hit_rate_correct_history": float(inside[good].mean()) if good.any() else None,
-            "window_hit_rate_history": float(inside[hist].mean()) if hist.any() else None,
-        })
+        out.update(
+            {
+                "rois_with_memory": int(len(df)),
+                "objects_in_both_frames": int(present.sum()),
+                "matching_top1_accuracy": float(correct[present].mean()) if present.any() else None,
+                "new_object_dummy_auc": auc(df["dummy_mass"].to_numpy(), ~present),
+                "history_rate": float(hist.mean()),
+                "history_rate_new_objects": float(hist[~present].mean()) if (~present).any() else None,
+                "history_rate_objects_in_both_frames": float(hist[present].mean()) if present.any() else None,
+                "window_hit_rate_correct_history": float(inside[good].mean()) if good.any() else None,
+                "window_hit_rate_history": float(inside[hist].mean()) if hist.any() else None,
+            }
+        )
         stereo_err = np.abs(df["depth_stereo"].to_numpy() - gt)
         mono_err = np.abs(df["depth_mono"].to_numpy() - gt)
         out["branch"] = branch_summary(present & correct, hist, stereo_err, mono_err)
@@ -202,22 +221,29 @@ def summarise(df: pd.DataFrame) -> dict[str, Any]:
             "auc_c_stereo_closer": auc(c[hist], closer[hist]) if hist.any() else None,
             # what a motion-aware gate could read: does a speed tell "mono closer" apart (0.5: no)?
             "auc_gt_speed_mono_closer": auc(df["gt_speed"].to_numpy()[hist], ~closer[hist]) if hist.any() else None,
-            "auc_matched_speed_mono_closer":
-                auc(df["matched_speed"].to_numpy()[hist], ~closer[hist]) if hist.any() else None,
+            "auc_matched_speed_mono_closer": auc(df["matched_speed"].to_numpy()[hist], ~closer[hist])
+            if hist.any()
+            else None,
         }
         df = full
     if "pred_vx" in df:
         out["velocity"] = velocity_summary(df)
     if "moving_prob" in df:  # ours: the moving head
         p, moving = df["moving_prob"].to_numpy(), df["moving"].to_numpy(bool)
-        out["moving_head"] = {"auc_moving": auc(p, moving), "called_moving_rate": float((p > 0.5).mean()),
-                              "accuracy": float(((p > 0.5) == moving).mean()),
-                              "recall_moving": float((p[moving] > 0.5).mean()) if moving.any() else None,
-                              "false_moving_rate_static": float((p[~moving] > 0.5).mean()) if (~moving).any() else None}
+        out["moving_head"] = {
+            "auc_moving": auc(p, moving),
+            "called_moving_rate": float((p > 0.5).mean()),
+            "accuracy": float(((p > 0.5) == moving).mean()),
+            "recall_moving": float((p[moving] > 0.5).mean()) if moving.any() else None,
+            "false_moving_rate_static": float((p[~moving] > 0.5).mean()) if (~moving).any() else None,
+        }
     if "roi_heading_cos" in df and df["roi_heading_cos"].notna().any():  # the RoI heading head (ours)
         cos = df["roi_heading_cos"].dropna().to_numpy()
-        out["roi_heading"] = {"rois": int(len(cos)), "front_back_accuracy": float((cos > 0).mean()),
-                              "median_error_rad": float(np.median(np.arccos(np.clip(cos, -1.0, 1.0))))}
+        out["roi_heading"] = {
+            "rois": int(len(cos)),
+            "front_back_accuracy": float((cos > 0).mean()),
+            "median_error_rad": float(np.median(np.arccos(np.clip(cos, -1.0, 1.0)))),
+        }
     out["depth_errors_m"] = depth_error_table(df).to_dict(orient="records")
     return {k: ({kk: _round(vv) for kk, vv in v.items()} if isinstance(v, dict) else _round(v)) for k, v in out.items()}
 
@@ -230,10 +256,13 @@ def branch_summary(matched: np.ndarray, history: np.ndarray, stereo_err: np.ndar
         return {}
     branch = np.where(history, stereo_err, mono_err)[matched]
     mono = float(np.median(mono_err[matched]))
-    return {"correct_match_rois": int(matched.sum()), "correct_match_history_rate": float(history[matched].mean()),
-            "median_depth_err_branch_correct_match": float(np.median(branch)),
-            "median_depth_err_mono_correct_match": mono,
-            "branch_to_mono_correct_match": float(np.median(branch) / mono) if mono > 0 else None}
+    return {
+        "correct_match_rois": int(matched.sum()),
+        "correct_match_history_rate": float(history[matched].mean()),
+        "median_depth_err_branch_correct_match": float(np.median(branch)),
+        "median_depth_err_mono_correct_match": mono,
+        "branch_to_mono_correct_match": float(np.median(branch) / mono) if mono > 0 else None,
+    }
 
 
 def velocity_summary(df: pd.DataFrame) -> dict[str, Any]:
@@ -279,12 +308,16 @@ def markdown(summary: dict[str, Any]) -> list[str]:
     """The diagnostics section of metrics.md."""
     from smv2d.report.metrics import _frame, _markdown
 
-    lines = ["## Temporal-stereo diagnostics", "",
-             "RoIs overlapping a GT box (IoU >= 0.5, same view); identities from the GT track ids. Depths are "
-             "camera depths of the object centre; errors in metres. \"Correct history\": the object was among "
-             "the previous RoIs, the top-1 match is that object and the RoI was given history. `proposals.*`: the 2D "
-             "proposals the 3D stage received against all GT 2D boxes of the frame (found: IoU >= 0.5 in the same "
-             "view; `min_size`: the boxes the proposal size rule allows).", ""]
+    lines = [
+        "## Temporal-stereo diagnostics",
+        "",
+        "RoIs overlapping a GT box (IoU >= 0.5, same view); identities from the GT track ids. Depths are "
+        'camera depths of the object centre; errors in metres. "Correct history": the object was among '
+        "the previous RoIs, the top-1 match is that object and the RoI was given history. `proposals.*`: the 2D "
+        "proposals the 3D stage received against all GT 2D boxes of the frame (found: IoU >= 0.5 in the same "
+        "view; `min_size`: the boxes the proposal size rule allows).",
+        "",
+    ]
     scalars = _scalars(summary)
     lines += [_markdown(_frame({"Diagnostic": list(scalars), "Value": list(scalars.values())})), ""]
     if summary.get("depth_errors_m"):
@@ -332,14 +365,17 @@ def headline(summary: dict[str, Any]) -> dict[str, Any]:
     """The few diagnostics that go into the flat metrics row (metrics.csv, ablation tables)."""
     table = {r["subset"]: r for r in summary.get("depth_errors_m", [])}
     allr, good = table.get("all RoIs", {}), table.get("correct history", {})
-    return {"proposal_recall": (summary.get("proposals") or {}).get("recall_iou50"),
-            "matching_top1": summary.get("matching_top1_accuracy"),
-            "median_depth_err_mono": allr.get("median mono"), "median_depth_err_fused": allr.get("median fused"),
-            "median_depth_err_final": allr.get("median final"),
-            "median_depth_err_mono_correct_history": good.get("median mono"),
-            "median_depth_err_stereo_correct_history": good.get("median stereo"),
-            "mean_depth_err_mono": allr.get("mean mono"),
-            "mean_depth_err_stereo_correct_history": good.get("mean stereo"),
-            "mAOE_mod_pi": summary.get("mAOE_mod_pi"),
-            "median_vel_err_moving": (summary.get("velocity") or {}).get("median_err_predicted_moving"),
-            "roi_heading_front_back": (summary.get("roi_heading") or {}).get("front_back_accuracy")}
+    return {
+        "proposal_recall": (summary.get("proposals") or {}).get("recall_iou50"),
+        "matching_top1": summary.get("matching_top1_accuracy"),
+        "median_depth_err_mono": allr.get("median mono"),
+        "median_depth_err_fused": allr.get("median fused"),
+        "median_depth_err_final": allr.get("median final"),
+        "median_depth_err_mono_correct_history": good.get("median mono"),
+        "median_depth_err_stereo_correct_history": good.get("median stereo"),
+        "mean_depth_err_mono": allr.get("mean mono"),
+        "mean_depth_err_stereo_correct_history": good.get("mean stereo"),
+        "mAOE_mod_pi": summary.get("mAOE_mod_pi"),
+        "median_vel_err_moving": (summary.get("velocity") or {}).get("median_err_predicted_moving"),
+        "roi_heading_front_back": (summary.get("roi_heading") or {}).get("front_back_accuracy"),
+    }

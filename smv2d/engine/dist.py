@@ -41,11 +41,15 @@ def check_device(device: str, allow_auto: bool = True, here: bool = True) -> str
     if not here:
         return name
     if not torch.cuda.is_available():
-        raise ConfigError(f"--device {device}: no CUDA device is available on this machine "
-                          f"(torch {torch.__version__}, torch.cuda.is_available() is False); use --device cpu")
+        raise ConfigError(
+            f"--device {device}: no CUDA device is available on this machine "
+            f"(torch {torch.__version__}, torch.cuda.is_available() is False); use --device cpu"
+        )
     if match.group(1) is not None and int(match.group(1)) >= torch.cuda.device_count():
-        raise ConfigError(f"--device {device}: this machine has {torch.cuda.device_count()} CUDA device(s), "
-                          f"cuda:0 to cuda:{torch.cuda.device_count() - 1}")
+        raise ConfigError(
+            f"--device {device}: this machine has {torch.cuda.device_count()} CUDA device(s), "
+            f"cuda:0 to cuda:{torch.cuda.device_count() - 1}"
+        )
     return name
 
 

@@ -32,8 +32,12 @@ from smv2d.utils.io import atomic_write_text
 from smv2d.utils.tensors import to_device
 
 
-def load_model(checkpoint: str | Path, requested: ExperimentConfig | None = None, device: str = "cpu",
-               overrides: Sequence[str] = ()):
+def load_model(
+    checkpoint: str | Path,
+    requested: ExperimentConfig | None = None,
+    device: str = "cpu",
+    overrides: Sequence[str] = (),
+):
     """The model of a checkpoint (its own config); ``requested`` must describe the same model. ``overrides``
     (``section.field=value``) change the checkpoint's config before the model is built, e.g. an inference-time
     switch such as ``model.motion_velocity=oracle``; the weights must still fit the changed model."""
@@ -48,14 +52,22 @@ def load_model(checkpoint: str | Path, requested: ExperimentConfig | None = None
         a, b = to_dict(cfg)["model"], to_dict(requested)["model"]
         diff = [f"model.{k} (checkpoint {a[k]!r}, requested {b[k]!r})" for k in a if k != "pretrained" and a[k] != b[k]]
         if diff:
-            raise CheckpointError(f"{checkpoint}: the checkpoint's model differs from the requested one in " + "; ".join(diff[:5]))
+            raise CheckpointError(
+                f"{checkpoint}: the checkpoint's model differs from the requested one in " + "; ".join(diff[:5])
+            )
     model = build_model(cfg)
     missing, unexpected = model.load_state_dict(ckpt["model"], strict=False)
     if missing or unexpected:
-        changed = f" with the overrides {list(overrides)} (they change the model's parameters; only settings that " \
-                  "keep the weights can be changed at evaluation)" if overrides else ""
-        raise CheckpointError(f"{checkpoint}: weights do not match the model of its config{changed} "
-                              f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
+        changed = (
+            f" with the overrides {list(overrides)} (they change the model's parameters; only settings that "
+            "keep the weights can be changed at evaluation)"
+            if overrides
+            else ""
+        )
+        raise CheckpointError(
+            f"{checkpoint}: weights do not match the model of its config{changed} "
+            f"(missing {missing[:3]}, unexpected {unexpected[:3]})"
+        )
     return model.to(device).eval(), cfg, ckpt
 
 
@@ -86,8 +98,14 @@ def score_results(fmt: str, source, path: Path, out_dir: Path, eval_cfg=None) ->
     from smv2d.data.av2 import evaluate_av2
     from smv2d.report.metrics import av2_summary_row
 
-    _, summary = evaluate_av2(path, source.dataroot, source.split, max_range=eval_cfg.av2_max_range,
-                              n_jobs=eval_cfg.av2_n_jobs, sweeps=[key for _, key in source.entries])
+    _, summary = evaluate_av2(
+        path,
+        source.dataroot,
+        source.split,
+        max_range=eval_cfg.av2_max_range,
+        n_jobs=eval_cfg.av2_n_jobs,
+        sweeps=[key for _, key in source.entries],
+    )
     atomic_write_text(out_dir / "metrics_summary.json", json.dumps(summary, indent=2))
     return summary, av2_summary_row(summary)
 
@@ -98,8 +116,10 @@ def evaluated_classes(fmt: str, summary: dict) -> dict[str, str]:
         return {}
     from smv2d.data.classes import AV2_CLASS_NAMES
 
-    return {"categories": f"{len(summary['categories'])} of the {len(AV2_CLASS_NAMES)} AV2 evaluation categories "
-                          f"({summary['categories_source']})"}
+    return {
+        "categories": f"{len(summary['categories'])} of the {len(AV2_CLASS_NAMES)} AV2 evaluation categories "
+        f"({summary['categories_source']})"
+    }
 
 
 def check_evaluable(fmt: str, source) -> None:
@@ -109,18 +129,21 @@ def check_evaluable(fmt: str, source) -> None:
     if fmt == "nuscenes":
         lacking = [key for _, key in source.entries if "LIDAR_TOP" not in source.nusc.get("sample", key)["data"]]
         if lacking:
-            raise DataError(f"{source.dataroot / source.version}: {len(lacking)} of the {len(source)} samples of split "
-                            f"{source.split!r} have no LIDAR_TOP sample_data record (e.g. sample {lacking[0]!r}); the "
-                            "devkit's DetectionEval takes each sample's ego pose from it (lidar files are not read); "
-                            "training works without it")
+            raise DataError(
+                f"{source.dataroot / source.version}: {len(lacking)} of the {len(source)} samples of split "
+                f"{source.split!r} have no LIDAR_TOP sample_data record (e.g. sample {lacking[0]!r}); the "
+                "devkit's DetectionEval takes each sample's ego pose from it (lidar files are not read); "
+                "training works without it"
+            )
         return
     from smv2d.data.av2 import check_maps
 
     check_maps(source.split_dir, source.scenes)  # an AV2 scene is a log
 
 
-def write_reports(out_dir: Path, fmt: str, row: dict, provenance: dict, report: bool,
-                  extra: list[str] | None = None) -> dict[str, float]:
+def write_reports(
+    out_dir: Path, fmt: str, row: dict, provenance: dict, report: bool, extra: list[str] | None = None
+) -> dict[str, float]:
     """metrics.md / metrics.csv (and, with ``report``, the Table I / III layout); returns the per-class AP."""
     from smv2d.report.metrics import write_main_table_report, write_metrics
 
@@ -136,8 +159,14 @@ def official_scores(fmt: str, source, items, out_dir: Path, eval_cfg=None) -> tu
     return score_results(fmt, source, write_official_results(fmt, items, out_dir), out_dir, eval_cfg)
 
 
-def stream(model, dataset: TorchDataset, order: Sequence[int], device: str = "cpu", description: str = "eval",
-           progress: bool = True) -> Iterator[tuple[int, dict[str, Any], dict[str, Any], float]]:
+def stream(
+    model,
+    dataset: TorchDataset,
+    order: Sequence[int],
+    device: str = "cpu",
+    description: str = "eval",
+    progress: bool = True,
+) -> Iterator[tuple[int, dict[str, Any], dict[str, Any], float]]:
     """The frames ``order`` (scene by scene, in time order) through the model as at evaluation: each frame reads
     the previous frame's memory, reset at every scene start. Yields (index, loader item, model output, seconds
     of the forward pass)."""
@@ -156,19 +185,29 @@ def stream(model, dataset: TorchDataset, order: Sequence[int], device: str = "cp
         yield i, item, out, seconds
 
 
-def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str | None = None,
-             out_dir: str | Path | None = None, requested: ExperimentConfig | None = None, device: str = "cpu",
-             progress: bool = True, report: bool = False, overrides: Sequence[str] = (),
-             stored_features: bool = False) -> dict[str, Any]:
+def evaluate(
+    checkpoint: str | Path,
+    data: DataConfig | None = None,
+    split: str | None = None,
+    out_dir: str | Path | None = None,
+    requested: ExperimentConfig | None = None,
+    device: str = "cpu",
+    progress: bool = True,
+    report: bool = False,
+    overrides: Sequence[str] = (),
+    stored_features: bool = False,
+) -> dict[str, Any]:
     """``stored_features`` (ours, speed): a frozen image stage's features are read from (and written to) its
     ``model.feature_cache_dir`` store, as in training: the same detections, several times faster where many runs
     evaluate one frozen image stage (the ablations' warm start); FPS is then not measured (nan)."""
     model, cfg, ckpt = load_model(checkpoint, requested, device, overrides)
     if stored_features:
         if not (cfg.model.freeze_image_stage and cfg.model.feature_cache_dir):
-            raise ConfigError(f"{checkpoint}: --stored-features reads a frozen image stage's features from its store, "
-                              f"but this checkpoint has model.freeze_image_stage={cfg.model.freeze_image_stage}, "
-                              f"model.feature_cache_dir={cfg.model.feature_cache_dir!r} (both needed: true and a folder)")
+            raise ConfigError(
+                f"{checkpoint}: --stored-features reads a frozen image stage's features from its store, "
+                f"but this checkpoint has model.freeze_image_stage={cfg.model.freeze_image_stage}, "
+                f"model.feature_cache_dir={cfg.model.feature_cache_dir!r} (both needed: true and a folder)"
+            )
         model.stored_features_at_eval = True
     data = data or cfg.data
     check_same_classes(cfg.data.dataset, data.dataset, checkpoint)
@@ -198,8 +237,11 @@ def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str 
 
     summary, row = official_scores(fmt, source, items, out_dir, cfg.eval)
     row["FPS"] = fps
-    table = pd.concat([r for r in records if not r.empty], ignore_index=True) if any(not r.empty for r in records) \
+    table = (
+        pd.concat([r for r in records if not r.empty], ignore_index=True)
+        if any(not r.empty for r in records)
         else pd.DataFrame()
+    )
     diag = {**diagnostics.summarise(table), "proposals": diagnostics.proposal_summary(proposals)}
     if summary.get("mAOE_mod_pi") is not None:  # ours, nuScenes: beside the devkit's mAOE
         diag["mAOE_mod_pi"] = round(float(summary["mAOE_mod_pi"]), 4)
@@ -209,23 +251,41 @@ def evaluate(checkpoint: str | Path, data: DataConfig | None = None, split: str 
     written = json.loads(summary_path.read_text()) if summary_path.exists() else {}
     atomic_write_text(summary_path, json.dumps({**written, "diagnostics": diag}, indent=2))
     provenance = {
-        "dataset": f"{data.dataset} ({root})", "split": split, "preset": cfg.name, "detector": cfg.model.detector,
-        "checkpoint": str(checkpoint), "iteration": int(ckpt.get("iteration", 0)),
+        "dataset": f"{data.dataset} ({root})",
+        "split": split,
+        "preset": cfg.name,
+        "detector": cfg.model.detector,
+        "checkpoint": str(checkpoint),
+        "iteration": int(ckpt.get("iteration", 0)),
         **({"overrides": ", ".join(overrides)} if overrides else {}),
-        "commit": git_commit(), "trained_at_commit": ckpt.get("commit", "unknown"),
-        "device": device if device != "cpu" else f"cpu ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)",
-        "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "samples": len(order), "fps": round(fps, 2),
-        **({"image_stage": "features read from model.feature_cache_dir (--stored-features): FPS not measured"}
-           if stored_features else {}),
+        "commit": git_commit(),
+        "trained_at_commit": ckpt.get("commit", "unknown"),
+        "device": device
+        if device != "cpu"
+        else f"cpu ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)",
+        "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "samples": len(order),
+        "fps": round(fps, 2),
+        **(
+            {"image_stage": "features read from model.feature_cache_dir (--stored-features): FPS not measured"}
+            if stored_features
+            else {}
+        ),
         "method": f"StereoMV2D-{cfg.model.decoder_frames} ({cfg.model.query} queries)",
-        "img_size": "x".join(map(str, cfg.data.image_size)), "backbone": cfg.model.backbone,
+        "img_size": "x".join(map(str, cfg.data.image_size)),
+        "backbone": cfg.model.backbone,
         "frames": "2" if query_strategy(cfg.model.query).reads_history or cfg.model.decoder_frames == "T" else "1",
         **evaluated_classes(fmt, summary),
     }
     per_class = write_reports(out_dir, fmt, row, provenance, report, extra=diagnostics.markdown(diag))
-    return {"row": row, "per_class": per_class, "provenance": provenance, "out_dir": out_dir, "summary": summary,
-            "diagnostics": diag}
-
+    return {
+        "row": row,
+        "per_class": per_class,
+        "provenance": provenance,
+        "out_dir": out_dir,
+        "summary": summary,
+        "diagnostics": diag,
+    }
 
 
 def time_frames(checkpoint: str | Path, frames: int = 30, warmup: int = 3, device: str = "cpu") -> dict[str, Any]:
@@ -234,18 +294,35 @@ def time_frames(checkpoint: str | Path, frames: int = 30, warmup: int = 3, devic
     not timed: meant to run with nothing else on the machine (ours: the ablations' FPS pass)."""
     model, cfg, _ = load_model(checkpoint, None, device, ())
     source = build_dataset(cfg.data, cfg.data.val_split, False)
-    order = list(SceneOrderedSampler(source.scene_indices(), shuffle=False))[:warmup + frames]
+    order = list(SceneOrderedSampler(source.scene_indices(), shuffle=False))[: warmup + frames]
     if len(order) <= warmup:
-        raise ConfigError(f"{checkpoint}: split {cfg.data.val_split!r} has {len(order)} samples, fewer than "
-                          f"warmup + 1 = {warmup + 1}; lower the warm-up")
-    seconds = [dt for _, _, _, dt in stream(model, TorchDataset(source, cfg.data.image_size, cfg.data.crop_bottom),
-                                            order, device, "time frames", False)][warmup:]
-    return {"fps": len(seconds) / sum(seconds), "frames": len(seconds), "warmup": warmup, "device": device,
-            "threads": torch.get_num_threads()}
+        raise ConfigError(
+            f"{checkpoint}: split {cfg.data.val_split!r} has {len(order)} samples, fewer than "
+            f"warmup + 1 = {warmup + 1}; lower the warm-up"
+        )
+    seconds = [
+        dt
+        for _, _, _, dt in stream(
+            model, TorchDataset(source, cfg.data.image_size, cfg.data.crop_bottom), order, device, "time frames", False
+        )
+    ][warmup:]
+    return {
+        "fps": len(seconds) / sum(seconds),
+        "frames": len(seconds),
+        "warmup": warmup,
+        "device": device,
+        "threads": torch.get_num_threads(),
+    }
 
 
-def evaluate_results(results: str | Path, cfg: ExperimentConfig, split: str | None = None,
-                     out_dir: str | Path | None = None, progress: bool = True, report: bool = False) -> dict[str, Any]:
+def evaluate_results(
+    results: str | Path,
+    cfg: ExperimentConfig,
+    split: str | None = None,
+    out_dir: str | Path | None = None,
+    progress: bool = True,
+    report: bool = False,
+) -> dict[str, Any]:
     """Score an external results file (a nuScenes results JSON or an AV2 detections feather, e.g. another
     model's) on ``cfg.data``'s split with the official evaluator, into the same files as ``evaluate``:
     metrics_summary.json, metrics.md, metrics.csv and, with ``report``, the Table I / III layout."""
@@ -257,8 +334,10 @@ def evaluate_results(results: str | Path, cfg: ExperimentConfig, split: str | No
     if not results.is_file():
         raise DataError(f"{results}: results file not found")
     if results.suffix != expected:
-        raise DataError(f"{results}: a {fmt} results file is {'a results JSON' if fmt == 'nuscenes' else 'a detections feather'} "
-                        f"(*{expected}); data.dataset = {data.dataset}")
+        raise DataError(
+            f"{results}: a {fmt} results file is {'a results JSON' if fmt == 'nuscenes' else 'a detections feather'} "
+            f"(*{expected}); data.dataset = {data.dataset}"
+        )
     source = build_dataset(data, split, progress)
     check_evaluable(fmt, source)
     out_dir = Path(out_dir or results.parent / f"eval_{split}")
@@ -267,9 +346,14 @@ def evaluate_results(results: str | Path, cfg: ExperimentConfig, split: str | No
         check_nuscenes_results(results, source)
     summary, row = score_results(fmt, source, results, out_dir, cfg.eval)
     provenance = {
-        "dataset": f"{data.dataset} ({root})", "split": split, "results": str(results), "commit": git_commit(),
-        "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"), "samples": len(source),
-        "method": "external results file", **evaluated_classes(fmt, summary),
+        "dataset": f"{data.dataset} ({root})",
+        "split": split,
+        "results": str(results),
+        "commit": git_commit(),
+        "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "samples": len(source),
+        "method": "external results file",
+        **evaluated_classes(fmt, summary),
     }
     per_class = write_reports(out_dir, fmt, row, provenance, report)
     return {"row": row, "per_class": per_class, "provenance": provenance, "out_dir": out_dir, "summary": summary}
@@ -283,15 +367,27 @@ def check_nuscenes_results(path: Path, source) -> None:
     except ValueError as e:
         raise DataError(f"{path}: not valid JSON ({e})") from None
     if not isinstance(results, dict) or not isinstance(results.get("results"), dict) or "meta" not in results:
-        raise DataError(f"{path}: not a nuScenes results file (a JSON object with 'meta' and 'results': "
-                        "{sample_token: [box, ...]})")
+        raise DataError(
+            f"{path}: not a nuScenes results file (a JSON object with 'meta' and 'results': "
+            "{sample_token: [box, ...]})"
+        )
     tokens = {key for _, key in source.entries}
     missing, extra = sorted(tokens - results["results"].keys()), sorted(results["results"].keys() - tokens)
     if missing or extra:
-        raise DataError(f"{path}: the results must cover exactly the {len(tokens)} samples of split {source.split!r} "
-                        f"({len(missing)} missing, e.g. {missing[:1]}; {len(extra)} not in the split, e.g. {extra[:1]})")
-    fields = ("sample_token", "translation", "size", "rotation", "velocity", "detection_name", "detection_score",
-              "attribute_name")
+        raise DataError(
+            f"{path}: the results must cover exactly the {len(tokens)} samples of split {source.split!r} "
+            f"({len(missing)} missing, e.g. {missing[:1]}; {len(extra)} not in the split, e.g. {extra[:1]})"
+        )
+    fields = (
+        "sample_token",
+        "translation",
+        "size",
+        "rotation",
+        "velocity",
+        "detection_name",
+        "detection_score",
+        "attribute_name",
+    )
     for token, boxes in results["results"].items():
         if not isinstance(boxes, list):
             raise DataError(f"{path}: results[{token!r}] is a {type(boxes).__name__}, not a list of boxes")
@@ -300,5 +396,7 @@ def check_nuscenes_results(path: Path, source) -> None:
             if lacking:
                 raise DataError(f"{path}: box {i} of sample {token!r} lacks {', '.join(lacking)}")
             if box["detection_name"] not in CLASS_NAMES:
-                raise DataError(f"{path}: box {i} of sample {token!r} has detection_name {box['detection_name']!r}; "
-                                f"valid: {', '.join(CLASS_NAMES)}")
+                raise DataError(
+                    f"{path}: box {i} of sample {token!r} has detection_name {box['detection_name']!r}; "
+                    f"valid: {', '.join(CLASS_NAMES)}"
+                )

@@ -79,8 +79,10 @@ def param_groups(model: torch.nn.Module, cfg) -> list[dict[str, Any]]:
     backbone = [p for p in model.backbone.parameters() if p.requires_grad]
     ids = {id(p) for p in backbone}
     rest = [p for p in model.parameters() if p.requires_grad and id(p) not in ids]
-    return [{"params": backbone, "lr": cfg.lr * cfg.backbone_lr_mult, "name": "backbone"},
-            {"params": rest, "lr": cfg.lr, "name": "rest"}]
+    return [
+        {"params": backbone, "lr": cfg.lr * cfg.backbone_lr_mult, "name": "backbone"},
+        {"params": rest, "lr": cfg.lr, "name": "rest"},
+    ]
 
 
 def lr_factor(it: int, total: int, warmup: int, warmup_ratio: float, min_ratio: float) -> float:
@@ -110,7 +112,12 @@ def _same_experiment(a: dict, b: dict) -> list[str]:
     """Fields that differ between two config dicts, except bookkeeping that may change on resume."""
     from smv2d.config.schema import BOOKKEEPING
 
-    return [f"{s}.{k}" for s in ("data", "model", "train") for k in a[s] if (s, k) not in BOOKKEEPING and a[s][k] != b[s].get(k)]
+    return [
+        f"{s}.{k}"
+        for s in ("data", "model", "train")
+        for k in a[s]
+        if (s, k) not in BOOKKEEPING and a[s][k] != b[s].get(k)
+    ]
 
 
 def trim_log(path: Path, iteration: int) -> None:
@@ -131,26 +138,43 @@ def trim_log(path: Path, iteration: int) -> None:
 
 
 class Trainer:
-    def __init__(self, cfg: ExperimentConfig, work_dir: str | Path | None = None, resume: bool = False,
-                 device: str = "auto", progress: bool = True):
+    def __init__(
+        self,
+        cfg: ExperimentConfig,
+        work_dir: str | Path | None = None,
+        resume: bool = False,
+        device: str = "auto",
+        progress: bool = True,
+    ):
         self.cfg, self.resume, self.show_progress = cfg, resume, progress
         self.work_dir = Path(work_dir or Path("work_dirs") / cfg.name)
         self.info: DistInfo = init_distributed(device)
         t = cfg.train
         if t.mode == "stream" and t.batch_size != 1:
-            raise ConfigError(f"train.batch_size = {t.batch_size}: the streaming mode carries one scene per process; "
-                              "use batch_size = 1 (the released code's setting) or train.mode = pair")
+            raise ConfigError(
+                f"train.batch_size = {t.batch_size}: the streaming mode carries one scene per process; "
+                "use batch_size = 1 (the released code's setting) or train.mode = pair"
+            )
         seed_everything(t.seed + self.info.rank)
         self.source = build_dataset(cfg.data, cfg.data.train_split, progress=self.info.is_main and progress)
         if self.info.world_size > len(self.source.scenes) and t.mode == "stream":
-            raise ConfigError(f"{len(self.source.scenes)} training scenes cannot be streamed by {self.info.world_size} ranks")
-        self.sampler = make_sampler(self.source, t.mode, t.seed, self.info.rank, self.info.world_size,
-                                    streams=t.stream_scenes)
+            raise ConfigError(
+                f"{len(self.source.scenes)} training scenes cannot be streamed by {self.info.world_size} ranks"
+            )
+        self.sampler = make_sampler(
+            self.source, t.mode, t.seed, self.info.rank, self.info.world_size, streams=t.stream_scenes
+        )
         self.model = build_model(cfg).to(self.info.device)
         # pair mode runs the previous frame only for a model that reads history (not query = mono, S-config)
         self.needs_previous = t.mode == "pair" and self.model.uses_history
-        self.dataset = TorchDataset(self.source, cfg.data.image_size, cfg.data.crop_bottom, previous_images=self.needs_previous,
-                                    previous_history=t.previous_history, image_cache_mb=cfg.data.image_cache_mb)
+        self.dataset = TorchDataset(
+            self.source,
+            cfg.data.image_size,
+            cfg.data.crop_bottom,
+            previous_images=self.needs_previous,
+            previous_history=t.previous_history,
+            image_cache_mb=cfg.data.image_cache_mb,
+        )
         self.pretrained_records = []
         if cfg.model.pretrained:  # (a resumed run's weights then come from its checkpoint)
             from smv2d.model.mmdet_weights import load_starting_weights
@@ -159,10 +183,13 @@ class Trainer:
         self.net = self.model
         if self.info.enabled:
             self.net = torch.nn.parallel.DistributedDataParallel(
-                self.model, device_ids=[self.info.local_rank] if self.info.device.type == "cuda" else None,
-                find_unused_parameters=True)
-        self.optimizer = torch.optim.AdamW(param_groups(self.model, t), lr=t.lr, weight_decay=t.weight_decay,
-                                           fused=True)
+                self.model,
+                device_ids=[self.info.local_rank] if self.info.device.type == "cuda" else None,
+                find_unused_parameters=True,
+            )
+        self.optimizer = torch.optim.AdamW(
+            param_groups(self.model, t), lr=t.lr, weight_decay=t.weight_decay, fused=True
+        )
         self.iters_per_epoch = math.ceil(len(self.sampler) / t.batch_size)
         if self.info.enabled:  # ranks stream shards of unequal length: all stop at the shortest (no hang)
             n = torch.tensor([self.iters_per_epoch], device=self.info.device)
@@ -170,7 +197,8 @@ class Trainer:
             self.iters_per_epoch = int(n)
         self.total = t.max_iters or t.epochs * self.iters_per_epoch
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
-            self.optimizer, lambda it: lr_factor(it, self.total, t.warmup_iters, t.warmup_ratio, t.min_lr_ratio))
+            self.optimizer, lambda it: lr_factor(it, self.total, t.warmup_iters, t.warmup_ratio, t.min_lr_ratio)
+        )
         self.amp = t.amp and self.info.device.type == "cuda"
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp)
         self.iteration = 0
@@ -180,12 +208,21 @@ class Trainer:
 
     # -- checkpoints ----------------------------------------------------------------------
     def state(self) -> dict[str, Any]:
-        return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
-                "scheduler": self.scheduler.state_dict(), "scaler": self.scaler.state_dict(),
-                "rng": rng_state(), "iteration": self.iteration,
-                "memory": {scene: {"epoch": e, "index": i, "state": memory_to_state([m])[0]}
-                           for scene, (e, i, m) in self.memory.items()},
-                "config": to_dict(self.cfg), "commit": self.commit, "world_size": self.info.world_size}
+        return {
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "scaler": self.scaler.state_dict(),
+            "rng": rng_state(),
+            "iteration": self.iteration,
+            "memory": {
+                scene: {"epoch": e, "index": i, "state": memory_to_state([m])[0]}
+                for scene, (e, i, m) in self.memory.items()
+            },
+            "config": to_dict(self.cfg),
+            "commit": self.commit,
+            "world_size": self.info.world_size,
+        }
 
     def save(self, periodic: bool) -> Path:
         """Write the state once: as iter_XXXXXXX.pth (periodic) with latest.pth linked to it, else as latest.pth."""
@@ -203,10 +240,14 @@ class Trainer:
         ckpt = load_checkpoint(path)
         diff = _same_experiment(ckpt["config"], to_dict(self.cfg))
         if diff:
-            raise CheckpointError(f"{path}: cannot resume, the config differs in {', '.join(diff[:8])}"
-                                  f"{' ...' if len(diff) > 8 else ''} (use another --work-dir for a new run)")
+            raise CheckpointError(
+                f"{path}: cannot resume, the config differs in {', '.join(diff[:8])}"
+                f"{' ...' if len(diff) > 8 else ''} (use another --work-dir for a new run)"
+            )
         if ckpt.get("world_size", 1) != self.info.world_size:
-            raise CheckpointError(f"{path}: written by {ckpt.get('world_size')} processes, resumed by {self.info.world_size}")
+            raise CheckpointError(
+                f"{path}: written by {ckpt.get('world_size')} processes, resumed by {self.info.world_size}"
+            )
         self.model.load_state_dict(ckpt["model"])
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.scheduler.load_state_dict(ckpt["scheduler"])
@@ -214,8 +255,10 @@ class Trainer:
         set_rng_state(ckpt["rng"])
         self.iteration = int(ckpt["iteration"])
         stored = ckpt["memory"] if isinstance(ckpt["memory"], dict) else {}  # (a list: an older format, dropped)
-        self.memory = {scene: (int(v["epoch"]), int(v["index"]), memory_from_state([v["state"]])[0].to(self.info.device))
-                       for scene, v in stored.items()}
+        self.memory = {
+            scene: (int(v["epoch"]), int(v["index"]), memory_from_state([v["state"]])[0].to(self.info.device))
+            for scene, v in stored.items()
+        }
 
     # -- the loop -------------------------------------------------------------------------
     def batches(self) -> Iterator[dict[str, Any]]:
@@ -225,9 +268,13 @@ class Trainer:
             epoch, offset = divmod(self.iteration, self.iters_per_epoch)
             self.sampler.set_epoch(epoch)
             loader = torch.utils.data.DataLoader(
-                self.dataset, batch_size=t.batch_size, sampler=_Skip(self.sampler, offset * t.batch_size),
-                collate_fn=collate, num_workers=self.cfg.data.num_workers,
-                generator=torch.Generator().manual_seed(t.seed + epoch))  # keeps the global RNG untouched
+                self.dataset,
+                batch_size=t.batch_size,
+                sampler=_Skip(self.sampler, offset * t.batch_size),
+                collate_fn=collate,
+                num_workers=self.cfg.data.num_workers,
+                generator=torch.Generator().manual_seed(t.seed + epoch),
+            )  # keeps the global RNG untouched
             for k, batch in enumerate(loader):
                 if offset + k >= self.iters_per_epoch:
                     break
@@ -239,7 +286,9 @@ class Trainer:
                 return [None] * len(batch["scene_start"])
             return self.model.memory_from_previous(to_device(batch, self.info.device))
         memory = []
-        for start, scene, index in zip(batch["scene_start"].tolist(), batch["current"]["scene"], batch["index_in_scene"]):
+        for start, scene, index in zip(
+            batch["scene_start"].tolist(), batch["current"]["scene"], batch["index_in_scene"]
+        ):
             kept = self.memory.get(scene)  # only the memory of this scene's previous frame, left in this epoch
             memory.append(kept[2] if kept and not start and kept[0] == self.epoch and kept[1] == index - 1 else None)
         return memory
@@ -267,9 +316,11 @@ class Trainer:
         loss = out["losses"]["loss"]
         if not torch.isfinite(loss):
             latest = self.work_dir / "latest.pth"
-            raise TrainingError(f"non-finite loss ({loss.item()}) at iteration {self.iteration + 1}; stopped. "
-                                f"The last good checkpoint stays at {latest}"
-                                f"{'' if latest.exists() else ' (none was written yet)'}")
+            raise TrainingError(
+                f"non-finite loss ({loss.item()}) at iteration {self.iteration + 1}; stopped. "
+                f"The last good checkpoint stays at {latest}"
+                f"{'' if latest.exists() else ' (none was written yet)'}"
+            )
         mark("forward")
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
@@ -302,21 +353,39 @@ class Trainer:
 
                 report = write_load_report(self.pretrained_records, self.work_dir / "pretrained_load.csv")
                 if self.show_progress:
-                    print(f"starting weights {self.cfg.model.pretrained}: {summary(self.pretrained_records)}; "
-                          f"every key in {report}", flush=True)
+                    print(
+                        f"starting weights {self.cfg.model.pretrained}: {summary(self.pretrained_records)}; "
+                        f"every key in {report}",
+                        flush=True,
+                    )
         start, window = time.perf_counter(), time.perf_counter()
-        columns = [TextColumn("[bold]train {task.fields[name]}"), BarColumn(), MofNCompleteColumn(),
-                   TextColumn("loss {task.fields[loss]:.4f} lr {task.fields[lr]:.2e} {task.fields[speed]:.2f} it/s"),
-                   TimeElapsedColumn(), TimeRemainingColumn()]
+        columns = [
+            TextColumn("[bold]train {task.fields[name]}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("loss {task.fields[loss]:.4f} lr {task.fields[lr]:.2e} {task.fields[speed]:.2f} it/s"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+        ]
         self.net.train()
         show = self.show_progress and self.info.is_main
         console = Console()
         bar_visible = show and console.is_terminal  # rich hides its bar off a terminal: print log lines there
-        stopping = stop_requests("{signal}: training stops after this iteration and writes its checkpoint (again: "
-                                 "at once)" if self.info.is_main else "")
+        stopping = stop_requests(
+            "{signal}: training stops after this iteration and writes its checkpoint (again: at once)"
+            if self.info.is_main
+            else ""
+        )
         with Progress(*columns, console=console, disable=not bar_visible) as bar, stopping as stop:
-            task = bar.add_task("train", total=self.total, completed=self.iteration, name=self.cfg.name, loss=0.0,
-                                lr=self.optimizer.param_groups[-1]["lr"], speed=0.0)
+            task = bar.add_task(
+                "train",
+                total=self.total,
+                completed=self.iteration,
+                name=self.cfg.name,
+                loss=0.0,
+                lr=self.optimizer.param_groups[-1]["lr"],
+                speed=0.0,
+            )
             saved_at = self.iteration
             for batch in _until_stopped(self.batches(), stop):
                 if self.iteration >= self.total:
@@ -326,10 +395,14 @@ class Trainer:
                 if self.iteration % t.log_interval == 0 or self.iteration == self.total:
                     speed = t.log_interval / max(1e-9, time.perf_counter() - window)
                     window = time.perf_counter()
-                    record = {"iteration": self.iteration, "epoch": (self.iteration - 1) // self.iters_per_epoch,
-                              "lr": self.optimizer.param_groups[-1]["lr"], "it_per_s": round(speed, 4),
-                              "grad_norm": None if grad_norm is None else float(grad_norm),
-                              "memory_mb": round(peak_memory_mb(self.info.device), 1)}
+                    record = {
+                        "iteration": self.iteration,
+                        "epoch": (self.iteration - 1) // self.iters_per_epoch,
+                        "lr": self.optimizer.param_groups[-1]["lr"],
+                        "it_per_s": round(speed, 4),
+                        "grad_norm": None if grad_norm is None else float(grad_norm),
+                        "memory_mb": round(peak_memory_mb(self.info.device), 1),
+                    }
                     record.update({k: float(all_reduce_mean(v.detach(), self.info)) for k, v in losses.items()})
                     if self.info.is_main:
                         with open(log_path, "a") as f:
@@ -337,9 +410,12 @@ class Trainer:
                     bar.update(task, loss=record["loss"], lr=record["lr"], speed=speed)
                     if show and not bar_visible:
                         eta = (self.total - self.iteration) / max(speed, 1e-9)
-                        print(f"train {self.cfg.name}: iteration {self.iteration}/{self.total} loss {record['loss']:.4f} "
-                              f"lr {record['lr']:.2e} {speed:.2f} it/s elapsed {_clock(time.perf_counter() - start)} "
-                              f"ETA {_clock(eta)}", flush=True)
+                        print(
+                            f"train {self.cfg.name}: iteration {self.iteration}/{self.total} loss {record['loss']:.4f} "
+                            f"lr {record['lr']:.2e} {speed:.2f} it/s elapsed {_clock(time.perf_counter() - start)} "
+                            f"ETA {_clock(eta)}",
+                            flush=True,
+                        )
                 bar.update(task, completed=self.iteration)
                 if self.iteration % t.checkpoint_interval == 0 or self.iteration == self.total:
                     self.save(periodic=self.iteration % t.checkpoint_interval == 0)
@@ -353,8 +429,11 @@ class Trainer:
             if saved_at != self.iteration:
                 self.save(periodic=False)
                 barrier(self.info)
-            raise TrainingStopped(f"stopped by {stop.name} after iteration {self.iteration} of {self.total}; "
-                                  f"checkpoint {latest}; continue with the same command and --resume", stop.signum)
+            raise TrainingStopped(
+                f"stopped by {stop.name} after iteration {self.iteration} of {self.total}; "
+                f"checkpoint {latest}; continue with the same command and --resume",
+                stop.signum,
+            )
         return TrainResult(self.work_dir, self.iteration, latest, time.perf_counter() - start)
 
     def _stop_signal(self, stop) -> int:
@@ -390,8 +469,13 @@ def _clock(seconds: float) -> str:
     return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
 
 
-def train(cfg: ExperimentConfig, work_dir: str | Path | None = None, resume: bool = False, device: str = "auto",
-          progress: bool = True) -> TrainResult:
+def train(
+    cfg: ExperimentConfig,
+    work_dir: str | Path | None = None,
+    resume: bool = False,
+    device: str = "auto",
+    progress: bool = True,
+) -> TrainResult:
     trainer = Trainer(cfg, work_dir, resume, device, progress)
     try:
         return trainer.run()

@@ -25,8 +25,14 @@ DEPTHS = np.geomspace(0.5, 150.0, 2400)
 """Depth hypotheses (m) of the ideal sweep: 0.24 % apart, so the grid adds about 0.1 % of depth error."""
 
 
-def static_world_depth(origin: np.ndarray, axis: np.ndarray, target: np.ndarray, previous_origin: np.ndarray,
-                       previous_target: np.ndarray, depths: np.ndarray = DEPTHS) -> np.ndarray:
+def static_world_depth(
+    origin: np.ndarray,
+    axis: np.ndarray,
+    target: np.ndarray,
+    previous_origin: np.ndarray,
+    previous_target: np.ndarray,
+    depths: np.ndarray = DEPTHS,
+) -> np.ndarray:
     """(N,) the camera depth that an ideal static-world sweep picks.
 
     origin / previous_origin (N, 3): the camera centre now and one frame before, target / previous_target (N, 3):
@@ -74,8 +80,15 @@ def add_two_view_depth(diagnostics: pd.DataFrame, dataset) -> pd.DataFrame:
                 continue
             cam_now = frame.cameras[view].cam_to_ego
             cam_before = previous_to_current @ before.cameras[view].cam_to_ego
-            args.append((cam_now[:3, 3], cam_now[:3, 2], now[identity], cam_before[:3, 3],
-                         transform_points(previous_to_current, then[identity][None])[0]))
+            args.append(
+                (
+                    cam_now[:3, 3],
+                    cam_now[:3, 2],
+                    now[identity],
+                    cam_before[:3, 3],
+                    transform_points(previous_to_current, then[identity][None])[0],
+                )
+            )
             picked.append(index)
         if not picked:
             continue

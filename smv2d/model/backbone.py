@@ -58,16 +58,18 @@ class ModulatedDeformConv2d(nn.Module):
         k = conv.kernel_size
         self.weight = nn.Parameter(conv.weight.detach().clone())
         self.bias = None if conv.bias is None else nn.Parameter(conv.bias.detach().clone())
-        self.conv_offset = nn.Conv2d(conv.in_channels, 3 * k[0] * k[1], k, conv.stride, conv.padding, conv.dilation,
-                                     bias=True)
+        self.conv_offset = nn.Conv2d(
+            conv.in_channels, 3 * k[0] * k[1], k, conv.stride, conv.padding, conv.dilation, bias=True
+        )
         nn.init.zeros_(self.conv_offset.weight)
         nn.init.zeros_(self.conv_offset.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         o1, o2, mask = torch.chunk(self.conv_offset(x), 3, dim=1)
         offset = torch.cat((o1, o2), dim=1)
-        return deform_conv2d(x, offset, self.weight, self.bias, self.stride, self.padding, self.dilation,
-                             mask.sigmoid())
+        return deform_conv2d(
+            x, offset, self.weight, self.bias, self.stride, self.padding, self.dilation, mask.sigmoid()
+        )
 
 
 def _deformable(resnet: nn.Module, stages: Sequence[str] = ("layer3", "layer4")) -> None:
@@ -88,9 +90,17 @@ class ImageBackbone(nn.Module):
     trunk is a ``FrozenBatchNorm2d`` (fixed statistics and affine). The FPN is never frozen.
     """
 
-    def __init__(self, depth: str = "resnet50", out_channels: int = 256, strides: Sequence[int] = (4, 8, 16, 32),
-                 frozen_stages: int = 1, frozen_bn: bool = True, pretrained: str = "", bf16: bool = False,
-                 dcn: bool = False):
+    def __init__(
+        self,
+        depth: str = "resnet50",
+        out_channels: int = 256,
+        strides: Sequence[int] = (4, 8, 16, 32),
+        frozen_stages: int = 1,
+        frozen_bn: bool = True,
+        pretrained: str = "",
+        bf16: bool = False,
+        dcn: bool = False,
+    ):
         super().__init__()
         self.bf16 = bf16
         if depth not in _RESNETS:
@@ -105,8 +115,9 @@ class ImageBackbone(nn.Module):
         resnet = getattr(torchvision.models, depth)(weights=None, norm_layer=norm)
         if dcn:
             _deformable(resnet)
-        self.strides: OrderedDict[str, int] = OrderedDict((feature_name(_STAGE_STRIDES[k]), _STAGE_STRIDES[k])
-                                                          for k in stages)
+        self.strides: OrderedDict[str, int] = OrderedDict(
+            (feature_name(_STAGE_STRIDES[k]), _STAGE_STRIDES[k]) for k in stages
+        )
         self.out_channels = out_channels
         # IntermediateLayerGetter keeps the trunk up to the last returned stage (drops avgpool / fc), so its
         # parameter names are the ResNet's own ('conv1.weight', 'layer1.0.bn1.weight', ...).
@@ -156,8 +167,8 @@ class ImageBackbone(nn.Module):
         module it was loaded into (the file's other keys were tolerated and skipped)."""
         original = {k: k for k in state}
         if any(k.startswith("backbone.") for k in state):
-            original = {k[len("backbone."):]: k for k in state if k.startswith("backbone.")}
-            state = {k[len("backbone."):]: v for k, v in state.items() if k.startswith("backbone.")}
+            original = {k[len("backbone.") :]: k for k in state if k.startswith("backbone.")}
+            state = {k[len("backbone.") :]: v for k, v in state.items() if k.startswith("backbone.")}
         whole = any(k.startswith(("body.", "fpn.")) for k in state)
         target = self if whole else self.body
         own = target.state_dict()
@@ -165,18 +176,26 @@ class ImageBackbone(nn.Module):
         ignorable = ("fc.",) + tuple(f"layer{i}." for i in range(1, 5) if f"layer{i}" not in built)
         if whole:
             ignorable = tuple("body." + p for p in ignorable)
-        state = {k: v for k, v in state.items()
-                 if not k.startswith(ignorable) and not k.endswith("num_batches_tracked")}
+        state = {
+            k: v for k, v in state.items() if not k.startswith(ignorable) and not k.endswith("num_batches_tracked")
+        }
         own_keys = {k for k in own if not k.endswith("num_batches_tracked")}
         missing, unexpected = sorted(own_keys - set(state)), sorted(set(state) - own_keys)
-        wrong = [f"{k}: file {tuple(v.shape)} vs model {tuple(own[k].shape)}"
-                 for k, v in state.items() if k in own and v.shape != own[k].shape]
-        problems = ([f"missing {len(missing)} keys, e.g. {missing[:3]}"] if missing else []) + \
-                   ([f"unexpected {len(unexpected)} keys, e.g. {unexpected[:3]}"] if unexpected else []) + \
-                   ([f"{len(wrong)} shape mismatches, e.g. {wrong[:2]}"] if wrong else [])
+        wrong = [
+            f"{k}: file {tuple(v.shape)} vs model {tuple(own[k].shape)}"
+            for k, v in state.items()
+            if k in own and v.shape != own[k].shape
+        ]
+        problems = (
+            ([f"missing {len(missing)} keys, e.g. {missing[:3]}"] if missing else [])
+            + ([f"unexpected {len(unexpected)} keys, e.g. {unexpected[:3]}"] if unexpected else [])
+            + ([f"{len(wrong)} shape mismatches, e.g. {wrong[:2]}"] if wrong else [])
+        )
         if problems:
-            raise CheckpointError(f"{path}: weights do not match {type(self).__name__} "
-                                  f"({'whole backbone' if whole else 'ResNet trunk'}): " + "; ".join(problems))
+            raise CheckpointError(
+                f"{path}: weights do not match {type(self).__name__} "
+                f"({'whole backbone' if whole else 'ResNet trunk'}): " + "; ".join(problems)
+            )
         target.load_state_dict(state, strict=False)  # num_batches_tracked may be absent either way
         return {original[k]: ("" if whole else "body.") + k for k in state}
 
@@ -184,5 +203,6 @@ class ImageBackbone(nn.Module):
 def build_backbone(cfg, strides: Sequence[int] = (4, 8, 16, 32)) -> ImageBackbone:
     """ImageBackbone from a ``ModelConfig`` (backbone, fpn_channels, frozen_stages, frozen_bn, bf16, dcn); the
     starting weights (``model.pretrained``) are loaded by the trainer (``smv2d.model.mmdet_weights``)."""
-    return ImageBackbone(cfg.backbone, cfg.fpn_channels, strides, cfg.frozen_stages, cfg.frozen_bn, "",
-                         cfg.image_bf16, cfg.backbone_dcn)
+    return ImageBackbone(
+        cfg.backbone, cfg.fpn_channels, strides, cfg.frozen_stages, cfg.frozen_bn, "", cfg.image_bf16, cfg.backbone_dcn
+    )

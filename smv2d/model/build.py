@@ -32,63 +32,136 @@ def build_model(cfg: ExperimentConfig) -> StereoMV2D:
     names = class_names(dataset_format(cfg.data.dataset))
     num_classes = len(names)
     if m.frozen_bn and not m.pretrained:
-        warnings.warn("model.frozen_bn = true without model.pretrained: frozen BatchNorm with default statistics is "
-                      "an identity, so the backbone trains without normalisation; set model.frozen_bn = false "
-                      "to train from scratch", stacklevel=2)
+        warnings.warn(
+            "model.frozen_bn = true without model.pretrained: frozen BatchNorm with default statistics is "
+            "an identity, so the backbone trains without normalisation; set model.frozen_bn = false "
+            "to train from scratch",
+            stacklevel=2,
+        )
     if m.freeze_image_stage and not m.pretrained:
-        warnings.warn("model.freeze_image_stage = true without model.pretrained: the 3D stage trains on the features of "
-                      "a randomly initialised backbone", stacklevel=2)
+        warnings.warn(
+            "model.freeze_image_stage = true without model.pretrained: the 3D stage trains on the features of "
+            "a randomly initialised backbone",
+            stacklevel=2,
+        )
     C, D = m.fpn_channels, m.embed_dims
     # built in this order: each module's initialisation draws from the RNG in turn
     backbone = build_backbone(m, strides=sorted(set(m.fpn_strides) | set(DETECTOR_STRIDES[m.detector])))
     detector2d = build_detector2d(m, num_classes, cfg.data.image_size)
-    roi_features = RoIFeatures(m.roi_size, m.feature_stride,
-                               RoIPositionEmbedding(C, m.pe_depth_bins, m.pe_depth_range, pcr, m.roi_size))
+    roi_features = RoIFeatures(
+        m.roi_size, m.feature_stride, RoIPositionEmbedding(C, m.pe_depth_bins, m.pe_depth_range, pcr, m.roi_size)
+    )
     mono_generator = MonoQueryGenerator(C, m.roi_size, hidden_dims=4 * D, embed_dims=D)
     masm = (OracleMatching if m.oracle_matching else MotionAwareSoftMatching)(
-        C, D, m.matching, m.sinkhorn_iters, m.sinkhorn_mode, m.motion_compensation, pcr, m.matching_position,
-        m.matching_distance)
+        C,
+        D,
+        m.matching,
+        m.sinkhorn_iters,
+        m.sinkhorn_mode,
+        m.motion_compensation,
+        pcr,
+        m.matching_position,
+        m.matching_distance,
+    )
     stereo = stereo_config(m)
-    rtsm = OraclePriorStereo(m.roi_size, stereo, m.oracle_prior_noise) if m.oracle_prior_noise >= 0 else \
-        RoITemporalStereo(m.roi_size, stereo)
-    gate = ConfidenceGate(C, D, m.fusion, m.gate_hidden_dims, m.attn_top_k, m.eps, m.gate_clamp, m.detach_matching,
-                          m.gate_stereo_confidence, m.gate_motion, moving=m.moving_head_loss_weight > 0)
+    rtsm = (
+        OraclePriorStereo(m.roi_size, stereo, m.oracle_prior_noise)
+        if m.oracle_prior_noise >= 0
+        else RoITemporalStereo(m.roi_size, stereo)
+    )
+    gate = ConfidenceGate(
+        C,
+        D,
+        m.fusion,
+        m.gate_hidden_dims,
+        m.attn_top_k,
+        m.eps,
+        m.gate_clamp,
+        m.detach_matching,
+        m.gate_stereo_confidence,
+        m.gate_motion,
+        moving=m.moving_head_loss_weight > 0,
+    )
     decoder = SparseDecoder(D, m.decoder_layers, m.num_heads, m.ffn_dims, m.dropout, m.decoder_project_once)
-    head = DetectionHead(D, num_classes, m.decoder_layers, pcr, heading_flip=m.heading_flip,
-                         allocentric_yaw=m.allocentric_yaw)
+    head = DetectionHead(
+        D, num_classes, m.decoder_layers, pcr, heading_flip=m.heading_flip, allocentric_yaw=m.allocentric_yaw
+    )
     loss = DetectionLoss(num_classes, m.code_weights, m.loss_cls3d_weight, m.loss_reg3d_weight, pcr)
     store = feature_store(cfg) if m.feature_cache_dir else None
     roi_heading = RoIHeading(C, m.roi_size) if m.roi_heading_loss_weight > 0 else None
     moving_head = None
     if m.moving_head_loss_weight > 0:
         moving_head = (OracleMovingHead if m.oracle_moving else MovingHead)(
-            D, roi_channels=C if m.moving_head_roi_features else 0, roi_size=m.roi_size, sweep=m.moving_head_sweep)
+            D, roi_channels=C if m.moving_head_roi_features else 0, roi_size=m.roi_size, sweep=m.moving_head_sweep
+        )
     queries = build_query_generator(m.query, D, m.num_fixed_queries, pcr, isolated=m.stereo_isolated)
     options = ModelOptions(
-        proposal_cfg=m, decoder_frames=m.decoder_frames, decoder_prev_rois=m.decoder_prev_rois,
-        feature_stride=m.feature_stride, max_boxes=m.max_boxes_per_sample, point_cloud_range=tuple(pcr),
+        proposal_cfg=m,
+        decoder_frames=m.decoder_frames,
+        decoder_prev_rois=m.decoder_prev_rois,
+        feature_stride=m.feature_stride,
+        max_boxes=m.max_boxes_per_sample,
+        point_cloud_range=tuple(pcr),
         detach_matching=m.detach_matching,
-        losses=LossWeights(matching=m.matching_loss_weight, stereo_depth=m.stereo_depth_loss_weight,
-                           gate=m.gate_loss_weight, roi_heading=m.roi_heading_loss_weight,
-                           moving=m.moving_head_loss_weight),
-        stereo_isolated=m.stereo_isolated, stereo_static_only=m.stereo_static_only,
-        moving_threshold=m.moving_threshold, track_velocity=m.track_velocity, motion_velocity=m.motion_velocity,
-        oracle_velocity_noise=m.oracle_velocity_noise, freeze_image_stage=m.freeze_image_stage,
+        losses=LossWeights(
+            matching=m.matching_loss_weight,
+            stereo_depth=m.stereo_depth_loss_weight,
+            gate=m.gate_loss_weight,
+            roi_heading=m.roi_heading_loss_weight,
+            moving=m.moving_head_loss_weight,
+        ),
+        stereo_isolated=m.stereo_isolated,
+        stereo_static_only=m.stereo_static_only,
+        moving_threshold=m.moving_threshold,
+        track_velocity=m.track_velocity,
+        motion_velocity=m.motion_velocity,
+        oracle_velocity_noise=m.oracle_velocity_noise,
+        freeze_image_stage=m.freeze_image_stage,
         feature_cache_mb=m.feature_cache_mb,
-        symmetric_labels=tuple(i for i, n in enumerate(names) if n.lower() in SYMMETRIC_CLASSES))
-    return StereoMV2D(backbone, detector2d, roi_features, mono_generator, masm, rtsm, gate, queries, decoder, head, loss,
-                      options, roi_heading=roi_heading, moving_head=moving_head, feature_store=store)
+        symmetric_labels=tuple(i for i, n in enumerate(names) if n.lower() in SYMMETRIC_CLASSES),
+    )
+    return StereoMV2D(
+        backbone,
+        detector2d,
+        roi_features,
+        mono_generator,
+        masm,
+        rtsm,
+        gate,
+        queries,
+        decoder,
+        head,
+        loss,
+        options,
+        roi_heading=roi_heading,
+        moving_head=moving_head,
+        feature_store=store,
+    )
 
 
 def stereo_config(m) -> StereoConfig:
     """RTSM's settings from a ``ModelConfig``."""
     return StereoConfig(
-        depths=m.stereo_depths, alpha=m.stereo_alpha, region=m.stereo_region, regularizer=m.stereo_regularizer,
-        readout=m.stereo_depth_readout, prior=m.stereo_prior, eps=m.eps, prior_validity=m.prior_validity,
-        min_window=m.stereo_min_window, lift=m.stereo_lift, pixels=m.stereo_pixels, roi_pooling=m.stereo_roi_pooling,
-        window=m.stereo_window, zncc_logits=m.stereo_zncc_logits, cosine_cost=m.stereo_cosine_cost,
-        zncc_only=m.stereo_zncc_only, zncc_image=m.stereo_zncc_image, correlate_first=m.stereo_correlate_first,
-        prior_weight=m.stereo_prior_weight)
+        depths=m.stereo_depths,
+        alpha=m.stereo_alpha,
+        region=m.stereo_region,
+        regularizer=m.stereo_regularizer,
+        readout=m.stereo_depth_readout,
+        prior=m.stereo_prior,
+        eps=m.eps,
+        prior_validity=m.prior_validity,
+        min_window=m.stereo_min_window,
+        lift=m.stereo_lift,
+        pixels=m.stereo_pixels,
+        roi_pooling=m.stereo_roi_pooling,
+        window=m.stereo_window,
+        zncc_logits=m.stereo_zncc_logits,
+        cosine_cost=m.stereo_cosine_cost,
+        zncc_only=m.stereo_zncc_only,
+        zncc_image=m.stereo_zncc_image,
+        correlate_first=m.stereo_correlate_first,
+        prior_weight=m.stereo_prior_weight,
+    )
 
 
 def feature_store(cfg: ExperimentConfig) -> FeatureStore:
@@ -103,6 +176,11 @@ def feature_store(cfg: ExperimentConfig) -> FeatureStore:
         images["world"] = {"generator_version": GENERATOR_VERSION, **world_identity(world_config(d))}
     else:
         images.update(dataroot=str(Path(d.dataroot).resolve()), version=d.version)
-    network = {"backbone": m.backbone, "backbone_dcn": m.backbone_dcn, "fpn_channels": m.fpn_channels,
-               "strides": sorted(set(m.fpn_strides) | set(DETECTOR_STRIDES[m.detector])), "image_bf16": m.image_bf16}
+    network = {
+        "backbone": m.backbone,
+        "backbone_dcn": m.backbone_dcn,
+        "fpn_channels": m.fpn_channels,
+        "strides": sorted(set(m.fpn_strides) | set(DETECTOR_STRIDES[m.detector])),
+        "image_bf16": m.image_bf16,
+    }
     return FeatureStore(m.feature_cache_dir, {"images": images, "network": network})

@@ -32,8 +32,11 @@ class KeySet:
     def gathered(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The per-query copies (Q, n*T, C) keys, key positions and the (Q, n*T) padding mask."""
         T = self.tokens.shape[1]
-        return (self.tokens[self.index].flatten(1, 2), self.pos[self.index].flatten(1, 2),
-                self.mask[:, :, None].expand(-1, -1, T).flatten(1))
+        return (
+            self.tokens[self.index].flatten(1, 2),
+            self.pos[self.index].flatten(1, 2),
+            self.mask[:, :, None].expand(-1, -1, T).flatten(1),
+        )
 
 
 class SparseDecoderLayer(nn.Module):
@@ -42,8 +45,9 @@ class SparseDecoderLayer(nn.Module):
         self.project_once = project_once
         self.self_attn = nn.MultiheadAttention(dims, heads, dropout=dropout, batch_first=True)
         self.cross_attn = nn.MultiheadAttention(dims, heads, dropout=dropout, batch_first=True)
-        self.ffn = nn.Sequential(nn.Linear(dims, ffn_dims), nn.ReLU(inplace=True), nn.Dropout(dropout),
-                                 nn.Linear(ffn_dims, dims))
+        self.ffn = nn.Sequential(
+            nn.Linear(dims, ffn_dims), nn.ReLU(inplace=True), nn.Dropout(dropout), nn.Linear(ffn_dims, dims)
+        )
         self.norms = nn.ModuleList([nn.LayerNorm(dims) for _ in range(3)])
         self.dropout = nn.Dropout(dropout)
 
@@ -53,16 +57,20 @@ class SparseDecoderLayer(nn.Module):
         q = query + query_pos
         x = self.self_attn(q[None], q[None], query[None], need_weights=False)[0][0]
         query = self.norms[0](query + self.dropout(x))
-        q = (query + query_pos)
+        q = query + query_pos
         if isinstance(keys, KeySet) and self.project_once:
             x = self._cross_attention_projected_once(q, keys)
         elif isinstance(keys, KeySet):  # the per-query path (kept to measure against: model.decoder_project_once)
             keys, key_pos, key_mask = keys.gathered()
-            x = self.cross_attn(q[:, None], keys + key_pos, keys, key_padding_mask=key_mask, need_weights=False)[0][:, 0]
+            x = self.cross_attn(q[:, None], keys + key_pos, keys, key_padding_mask=key_mask, need_weights=False)[0][
+                :, 0
+            ]
         elif keys.shape[0] == 1 and query.shape[0] != 1:  # shared key set (fixed queries)
             x = self.cross_attn(q[None], keys + key_pos, keys, key_padding_mask=key_mask, need_weights=False)[0][0]
         else:
-            x = self.cross_attn(q[:, None], keys + key_pos, keys, key_padding_mask=key_mask, need_weights=False)[0][:, 0]
+            x = self.cross_attn(q[:, None], keys + key_pos, keys, key_padding_mask=key_mask, need_weights=False)[0][
+                :, 0
+            ]
         query = self.norms[1](query + self.dropout(x))
         return self.norms[2](query + self.dropout(self.ffn(query)))
 
@@ -83,16 +91,22 @@ class SparseDecoderLayer(nn.Module):
         k = k_pool.index_select(0, rows).view(Q, n * T, H, C // H).transpose(1, 2)  # (Q, H, n*T, d)
         v = v_pool.index_select(0, rows).view(Q, n * T, H, C // H).transpose(1, 2)
         allowed = ~keys.mask[:, None, None, :, None].expand(Q, 1, 1, n, T).reshape(Q, 1, 1, n * T)
-        out = F.scaled_dot_product_attention(F.linear(q, w_q, b_q).view(Q, H, 1, C // H), k, v, attn_mask=allowed,
-                                             dropout_p=attn.dropout if self.training else 0.0)
+        out = F.scaled_dot_product_attention(
+            F.linear(q, w_q, b_q).view(Q, H, 1, C // H),
+            k,
+            v,
+            attn_mask=allowed,
+            dropout_p=attn.dropout if self.training else 0.0,
+        )
         return attn.out_proj(out.reshape(Q, C))
 
 
 class SparseDecoder(nn.Module):
     def __init__(self, dims: int, layers: int, heads: int, ffn_dims: int, dropout: float, project_once: bool = True):
         super().__init__()
-        self.layers = nn.ModuleList([SparseDecoderLayer(dims, heads, ffn_dims, dropout, project_once)
-                                     for _ in range(layers)])
+        self.layers = nn.ModuleList(
+            [SparseDecoderLayer(dims, heads, ffn_dims, dropout, project_once) for _ in range(layers)]
+        )
         self.query_pos = nn.Sequential(nn.Linear(3 * (dims // 2), dims), nn.ReLU(inplace=True), nn.Linear(dims, dims))
         self.dims = dims
 
@@ -110,9 +124,18 @@ class SparseDecoder(nn.Module):
         return torch.stack(outs)
 
 
-def correlated_rois(boxes: torch.Tensor, views: torch.Tensor, Keq: torch.Tensor, cam_to_ego: torch.Tensor,
-                    K: torch.Tensor, all_cam_to_ego: torch.Tensor, image_size: tuple[int, int],
-                    roi_size: int, grid: int = 4, depths: tuple[float, float, int] = (0.5, 70.0, 8)) -> torch.Tensor:
+def correlated_rois(
+    boxes: torch.Tensor,
+    views: torch.Tensor,
+    Keq: torch.Tensor,
+    cam_to_ego: torch.Tensor,
+    K: torch.Tensor,
+    all_cam_to_ego: torch.Tensor,
+    image_size: tuple[int, int],
+    roi_size: int,
+    grid: int = 4,
+    depths: tuple[float, float, int] = (0.5, 70.0, 8),
+) -> torch.Tensor:
     """MV2D's correlated RoIs: for each RoI, 16 points of its box x 8 depths in [0.5, 70] m are projected
     into every other view; the RoI there containing most of them is its correlate. -> (M, N_views) index
     of the correlated RoI per view (-1 for none and for the RoI's own view)."""
@@ -137,8 +160,13 @@ def correlated_rois(boxes: torch.Tensor, views: torch.Tensor, Keq: torch.Tensor,
         pix, depth = project(P_views[j], points)  # (M, S, 2)
         ok = (depth > 0.1) & (pix[..., 0] >= 0) & (pix[..., 0] < W) & (pix[..., 1] >= 0) & (pix[..., 1] < H)
         b = boxes[others]  # (R, 4)
-        inside = ((pix[:, :, None, 0] >= b[:, 0]) & (pix[:, :, None, 0] <= b[:, 2]) &
-                  (pix[:, :, None, 1] >= b[:, 1]) & (pix[:, :, None, 1] <= b[:, 3]) & ok[:, :, None])
+        inside = (
+            (pix[:, :, None, 0] >= b[:, 0])
+            & (pix[:, :, None, 0] <= b[:, 2])
+            & (pix[:, :, None, 1] >= b[:, 1])
+            & (pix[:, :, None, 1] <= b[:, 3])
+            & ok[:, :, None]
+        )
         counts = inside.sum(dim=1)  # (M, R)
         best, arg = counts.max(dim=1)
         hit = (best > 0) & (views != j)

@@ -57,29 +57,52 @@ class FasterRCNNDetector(nn.Module):
 
     reads_ground_truth = False
 
-    def __init__(self, in_channels: int, num_classes: int, strides: tuple[int, ...] = DETECTOR_LEVELS,
-                 rpn_pre_nms_top_n: int | None = None, rpn_post_nms_top_n: int = 1000,
-                 box_batch_size_per_image: int = 512, box_head_dims: int = 1024, box_score_thresh: float = 0.05,
-                 box_nms_thresh: float = 0.5, box_detections_per_img: int = 100, roi_output_size: int = 7,
-                 anchor_scales: tuple[int, ...] = (2, 4, 8)):
+    def __init__(
+        self,
+        in_channels: int,
+        num_classes: int,
+        strides: tuple[int, ...] = DETECTOR_LEVELS,
+        rpn_pre_nms_top_n: int | None = None,
+        rpn_post_nms_top_n: int = 1000,
+        box_batch_size_per_image: int = 512,
+        box_head_dims: int = 1024,
+        box_score_thresh: float = 0.05,
+        box_nms_thresh: float = 0.5,
+        box_detections_per_img: int = 100,
+        roi_output_size: int = 7,
+        anchor_scales: tuple[int, ...] = (2, 4, 8),
+    ):
         super().__init__()
         self.num_classes = num_classes
         self.featmap_names = [feature_name(s) for s in strides]
-        anchors = AnchorGenerator(tuple(tuple(k * s for k in anchor_scales) for s in strides),
-                                  ((0.5, 1.0, 2.0),) * len(strides))
+        anchors = AnchorGenerator(
+            tuple(tuple(k * s for k in anchor_scales) for s in strides), ((0.5, 1.0, 2.0),) * len(strides)
+        )
         pre = rpn_pre_nms_top_n or rpn_post_nms_top_n
         self.rpn = RegionProposalNetwork(
-            anchors, RPNHead(in_channels, anchors.num_anchors_per_location()[0]),
-            fg_iou_thresh=0.7, bg_iou_thresh=0.3, batch_size_per_image=256, positive_fraction=0.5,
+            anchors,
+            RPNHead(in_channels, anchors.num_anchors_per_location()[0]),
+            fg_iou_thresh=0.7,
+            bg_iou_thresh=0.3,
+            batch_size_per_image=256,
+            positive_fraction=0.5,
             pre_nms_top_n=dict(training=pre, testing=pre),
-            post_nms_top_n=dict(training=rpn_post_nms_top_n, testing=rpn_post_nms_top_n), nms_thresh=0.7)
+            post_nms_top_n=dict(training=rpn_post_nms_top_n, testing=rpn_post_nms_top_n),
+            nms_thresh=0.7,
+        )
         self.roi_heads = RoIHeads(
             MultiScaleRoIAlign(self.featmap_names, roi_output_size, sampling_ratio=2),
-            TwoMLPHead(in_channels * roi_output_size ** 2, box_head_dims),
+            TwoMLPHead(in_channels * roi_output_size**2, box_head_dims),
             FastRCNNPredictor(box_head_dims, num_classes + 1),  # + background (index 0)
-            fg_iou_thresh=0.5, bg_iou_thresh=0.5, batch_size_per_image=box_batch_size_per_image,
-            positive_fraction=0.25, bbox_reg_weights=None, score_thresh=box_score_thresh,
-            nms_thresh=box_nms_thresh, detections_per_img=box_detections_per_img)
+            fg_iou_thresh=0.5,
+            bg_iou_thresh=0.5,
+            batch_size_per_image=box_batch_size_per_image,
+            positive_fraction=0.25,
+            bbox_reg_weights=None,
+            score_thresh=box_score_thresh,
+            nms_thresh=box_nms_thresh,
+            detections_per_img=box_detections_per_img,
+        )
 
     def forward(self, features, image_size: tuple[int, int], targets: list[dict[str, Tensor]] | None = None):
         feats = OrderedDict((k, features[k]) for k in self.featmap_names)  # the RPN uses every level it gets
@@ -97,12 +120,17 @@ class FasterRCNNDetector(nn.Module):
                 x = rh.box_head(rh.box_roi_pool(feats, proposals, images.image_sizes))
                 boxes, scores, labels = rh.postprocess_detections(*rh.box_predictor(x), proposals, images.image_sizes)
                 dets = [dict(boxes=b, scores=s, labels=l) for b, s, l in zip(boxes, scores, labels)]
-        detections = [dict(boxes=d["boxes"].detach(), scores=d["scores"].detach(), labels=d["labels"] - 1)
-                      for d in dets]
+        detections = [
+            dict(boxes=d["boxes"].detach(), scores=d["scores"].detach(), labels=d["labels"] - 1) for d in dets
+        ]
         losses = {}
         if targets is not None:
-            losses = {"loss_cls2d": roi_losses["loss_classifier"], "loss_reg2d": roi_losses["loss_box_reg"],
-                      "loss_rpn_cls2d": rpn_losses["loss_objectness"], "loss_rpn_reg2d": rpn_losses["loss_rpn_box_reg"]}
+            losses = {
+                "loss_cls2d": roi_losses["loss_classifier"],
+                "loss_reg2d": roi_losses["loss_box_reg"],
+                "loss_rpn_cls2d": rpn_losses["loss_objectness"],
+                "loss_rpn_reg2d": rpn_losses["loss_rpn_box_reg"],
+            }
         return detections, losses
 
 
@@ -118,15 +146,27 @@ class YOLOXDetector(nn.Module):
 
     strides = DETECTOR_LEVELS
 
-    def __init__(self, in_channels: int, num_classes: int, score_thresh: float = 0.05, nms_thresh: float = 0.65,
-                 detections_per_img: int = 100, pre_nms_top_n: int = 1000):
+    def __init__(
+        self,
+        in_channels: int,
+        num_classes: int,
+        score_thresh: float = 0.05,
+        nms_thresh: float = 0.65,
+        detections_per_img: int = 100,
+        pre_nms_top_n: int = 1000,
+    ):
         super().__init__()
         from yolox.models.yolo_head import YoloxHead  # imported here: pulls in cv2 and loguru
 
         self.num_classes = num_classes
         self.featmap_names = [feature_name(s) for s in self.strides]
-        self.head = YoloxHead(num_classes, width=in_channels / 256, strides=list(self.strides),
-                              in_channels=[256] * len(self.strides), act="silu")
+        self.head = YoloxHead(
+            num_classes,
+            width=in_channels / 256,
+            strides=list(self.strides),
+            in_channels=[256] * len(self.strides),
+            act="silu",
+        )
         for m in self.head.modules():  # YOLOX's own initialisation (yolox.config: init_yolo + initialize_biases)
             if isinstance(m, nn.BatchNorm2d):
                 m.eps, m.momentum = 1e-3, 0.03
@@ -154,8 +194,9 @@ class YOLOXDetector(nn.Module):
             with warnings.catch_warnings():  # the head's assignment calls the deprecated torch.cuda.amp.autocast
                 warnings.filterwarnings("ignore", message=".*torch.cuda.amp.autocast", category=FutureWarning)
                 labels = self._labels(targets, outputs)
-                _, iou, obj, cls, _, _ = hd.get_losses(None, x_shifts, y_shifts, strides, labels, outputs, [],
-                                                       dtype=outputs.dtype)
+                _, iou, obj, cls, _, _ = hd.get_losses(
+                    None, x_shifts, y_shifts, strides, labels, outputs, [], dtype=outputs.dtype
+                )
             losses = {"loss_cls2d": cls, "loss_reg2d": iou, "loss_obj2d": obj}
         return self._postprocess(outputs.detach(), image_size), losses
 
@@ -166,7 +207,7 @@ class YOLOXDetector(nn.Module):
         for i, t in enumerate(targets):
             b = t["boxes"]
             cxcywh = torch.cat([(b[:, :2] + b[:, 2:]) / 2, b[:, 2:] - b[:, :2]], 1)
-            labels[i, :len(b)] = torch.cat([t["labels"][:, None].to(b), cxcywh], 1)
+            labels[i, : len(b)] = torch.cat([t["labels"][:, None].to(b), cxcywh], 1)
         return labels
 
     def _postprocess(self, outputs: Tensor, image_size: tuple[int, int]) -> Detections:
@@ -200,11 +241,18 @@ class OracleDetector(nn.Module):
         # a buffer, so that the jitter stream is saved in checkpoints and resumes exactly
         self.register_buffer("calls", torch.zeros((), dtype=torch.long))
 
-    def forward(self, features, image_size: tuple[int, int], targets: list[dict[str, Tensor]] | None = None,
-                seed: int | None = None):
+    def forward(
+        self,
+        features,
+        image_size: tuple[int, int],
+        targets: list[dict[str, Tensor]] | None = None,
+        seed: int | None = None,
+    ):
         if targets is None:
-            raise DataError("the oracle 2D detector (model.detector = oracle) needs the GT 2D boxes of every view, "
-                            "also at inference; pass them as targets")
+            raise DataError(
+                "the oracle 2D detector (model.detector = oracle) needs the GT 2D boxes of every view, "
+                "also at inference; pass them as targets"
+            )
         g = torch.Generator().manual_seed(self.seed + int(self.calls) if seed is None else seed)
         self.calls += 1
         w, h = image_size
@@ -229,10 +277,16 @@ def build_detector2d(cfg, num_classes: int, image_size: tuple[int, int]) -> nn.M
     keep_thr = cfg.proposal_score_thr  # emit everything select_proposals could keep
     per_img = max(100, 2 * cfg.max_proposals_per_view)
     if cfg.detector == "faster_rcnn":
-        det = FasterRCNNDetector(cfg.fpn_channels, num_classes, rpn_post_nms_top_n=cfg.rpn_post_nms_top_n,
-                                 box_batch_size_per_image=cfg.box_batch_size_per_image, box_head_dims=cfg.box_head_dims,
-                                 box_score_thresh=keep_thr, box_detections_per_img=per_img,
-                                 anchor_scales=tuple(cfg.rpn_anchor_scales))
+        det = FasterRCNNDetector(
+            cfg.fpn_channels,
+            num_classes,
+            rpn_post_nms_top_n=cfg.rpn_post_nms_top_n,
+            box_batch_size_per_image=cfg.box_batch_size_per_image,
+            box_head_dims=cfg.box_head_dims,
+            box_score_thresh=keep_thr,
+            box_detections_per_img=per_img,
+            anchor_scales=tuple(cfg.rpn_anchor_scales),
+        )
     elif cfg.detector == "yolox":
         det = YOLOXDetector(cfg.fpn_channels, num_classes, score_thresh=keep_thr, detections_per_img=per_img)
     elif cfg.detector == "oracle":

@@ -36,9 +36,20 @@ SWEEP_STATISTICS = 4  # RTSM's peak probability, normalised entropy, window log-
 
 
 class ConfidenceGate(nn.Module):
-    def __init__(self, channels: int, embed_dims: int, fusion: str = "statistic", hidden: int = 32,
-                 top_k: int = 4, eps: float = 1e-6, clamp: bool = False, detach: bool = False,
-                 sweep_statistics: bool = False, motion: bool = False, moving: bool = False):
+    def __init__(
+        self,
+        channels: int,
+        embed_dims: int,
+        fusion: str = "statistic",
+        hidden: int = 32,
+        top_k: int = 4,
+        eps: float = 1e-6,
+        clamp: bool = False,
+        detach: bool = False,
+        sweep_statistics: bool = False,
+        motion: bool = False,
+        moving: bool = False,
+    ):
         super().__init__()
         self.fusion, self.eps, self.clamp, self.detach, self.top_k = fusion, eps, clamp, detach, top_k
         self.sweep_statistics = sweep_statistics and fusion == "statistic"
@@ -46,8 +57,9 @@ class ConfidenceGate(nn.Module):
         self.moving = moving and fusion == "statistic"
         if fusion == "statistic":
             # psi: global average pooling, a linear projection and layer normalisation (eq. 19)
-            self.psi = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(channels, embed_dims),
-                                     nn.LayerNorm(embed_dims))
+            self.psi = nn.Sequential(
+                nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(channels, embed_dims), nn.LayerNorm(embed_dims)
+            )
             inputs = 5 + (SWEEP_STATISTICS if self.sweep_statistics else 0) + int(self.motion) + int(self.moving)
             self.mlp = nn.Sequential(nn.Linear(inputs, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 1))  # f_theta
         elif fusion == "attn":
@@ -56,11 +68,18 @@ class ConfidenceGate(nn.Module):
             self.v = nn.Linear(embed_dims, embed_dims)
             self.mlp = nn.Sequential(nn.Linear(2 * embed_dims, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 1))
 
-    def forward(self, A: torch.Tensor, roi_features: torch.Tensor, previous_features: torch.Tensor,
-                embeddings: torch.Tensor, previous_embeddings: torch.Tensor,
-                history: torch.Tensor | None = None, sweep: torch.Tensor | None = None,
-                previous_velocities: torch.Tensor | None = None,
-                moving_prob: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    def forward(
+        self,
+        A: torch.Tensor,
+        roi_features: torch.Tensor,
+        previous_features: torch.Tensor,
+        embeddings: torch.Tensor,
+        previous_embeddings: torch.Tensor,
+        history: torch.Tensor | None = None,
+        sweep: torch.Tensor | None = None,
+        previous_velocities: torch.Tensor | None = None,
+        moving_prob: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
         """Returns the confidence c (M,) of the stereo prior and the statistics behind it. ``history`` (M,)
         bool: the RoIs with a usable history (RTSM's mask); default eq. 20's rho_real > eps. ``sweep`` (M, 4):
         RTSM's sweep statistics, read when built with ``sweep_statistics`` (ours); ``previous_velocities`` (M', 2)
@@ -80,10 +99,15 @@ class ConfidenceGate(nn.Module):
                 phi = torch.zeros_like(stats["rho_real"])
             z = torch.stack([1 - stats["rho_dum"], stats["rho_max"], stats["gap"], -stats["entropy"], phi], dim=1)
             if self.sweep_statistics:  # ours: whether the sweep found a depth, not only whether the match holds
-                z = torch.cat([z, sweep.detach() if sweep is not None else z.new_zeros(len(z), SWEEP_STATISTICS)], dim=1)
+                z = torch.cat(
+                    [z, sweep.detach() if sweep is not None else z.new_zeros(len(z), SWEEP_STATISTICS)], dim=1
+                )
             if self.motion:  # ours: the matched object's speed (a moving object's stereo depth is ambiguous)
-                speed = previous_velocities.detach()[n_star].norm(dim=1) if previous_velocities is not None and \
-                    len(previous_velocities) else z.new_zeros(len(z))
+                speed = (
+                    previous_velocities.detach()[n_star].norm(dim=1)
+                    if previous_velocities is not None and len(previous_velocities)
+                    else z.new_zeros(len(z))
+                )
                 z = torch.cat([z, speed.log1p()[:, None]], dim=1)
             if self.moving:  # ours: whether the RoI's object moves, classified (model.moving_head_loss_weight)
                 p = moving_prob.detach() if moving_prob is not None else z.new_zeros(len(z))

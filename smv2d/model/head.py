@@ -59,14 +59,25 @@ class BoxCoder:
         lo, span = self._lo_span(points)
         return points * span + lo
 
-    def encode(self, centers: torch.Tensor, sizes: torch.Tensor, yaws: torch.Tensor,
-               velocities: torch.Tensor | None = None) -> torch.Tensor:
+    def encode(
+        self, centers: torch.Tensor, sizes: torch.Tensor, yaws: torch.Tensor, velocities: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Ego-frame boxes (K,3) centres, (K,3) sizes (w, l, h), (K,) yaws, (K,2) velocities -> (K, 10) targets."""
         if velocities is None:
             velocities = centers.new_zeros(*centers.shape[:-1], 2)
         log_wlh = sizes.clamp(min=self.min_size).log()
-        return torch.cat([centers[..., 0:2], log_wlh[..., 0:2], centers[..., 2:3], log_wlh[..., 2:3],
-                          yaws.sin().unsqueeze(-1), yaws.cos().unsqueeze(-1), velocities[..., 0:2]], dim=-1)
+        return torch.cat(
+            [
+                centers[..., 0:2],
+                log_wlh[..., 0:2],
+                centers[..., 2:3],
+                log_wlh[..., 2:3],
+                yaws.sin().unsqueeze(-1),
+                yaws.cos().unsqueeze(-1),
+                velocities[..., 0:2],
+            ],
+            dim=-1,
+        )
 
     def encode_gt(self, gt: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """``encode`` of a loader GT dict (all rows; filter by ``valid`` yourself)."""
@@ -84,8 +95,12 @@ class BoxCoder:
     @staticmethod
     def to_boxes(code: torch.Tensor) -> dict[str, torch.Tensor]:
         """Decoded code (..., 10) -> centres (m), sizes (w, l, h) (m), yaws (atan2(sin, cos)), velocities."""
-        return {"centers": code[..., [0, 1, 4]], "sizes": code[..., [2, 3, 5]].exp(),
-                "yaws": torch.atan2(code[..., 6], code[..., 7]), "velocities": code[..., 8:10]}
+        return {
+            "centers": code[..., [0, 1, 4]],
+            "sizes": code[..., [2, 3, 5]].exp(),
+            "yaws": torch.atan2(code[..., 6], code[..., 7]),
+            "velocities": code[..., 8:10],
+        }
 
 
 def _mlp(embed_dims: int, out_dims: int, num_fcs: int, layer_norm: bool) -> nn.Sequential:
@@ -99,7 +114,9 @@ class HeadOutput(NamedTuple):
     cls_logits: torch.Tensor  # (L, ..., Q, num_classes)
     boxes: torch.Tensor  # (L, ..., Q, 10) decoded code, centres in metres
     reg: torch.Tensor  # (L, ..., Q, 10) raw regression (centre dims are logit-space offsets)
-    flip_logits: torch.Tensor | None = None  # (L, ..., Q) "the regressed heading is backwards" (ours: model.heading_flip)
+    flip_logits: torch.Tensor | None = (
+        None  # (L, ..., Q) "the regressed heading is backwards" (ours: model.heading_flip)
+    )
 
 
 class DetectionHead(nn.Module):
@@ -109,10 +126,18 @@ class DetectionHead(nn.Module):
     (deep copies); ``True`` uses one pair for all layers (PETR/DETR3D without box refinement).
     """
 
-    def __init__(self, embed_dims: int, num_classes: int, num_layers: int,
-                 point_cloud_range: Sequence[float] = DEFAULT_PC_RANGE, num_fcs: int = 2,
-                 share_layers: bool = False, prior_prob: float = 0.01, heading_flip: bool = False,
-                 allocentric_yaw: bool = False):
+    def __init__(
+        self,
+        embed_dims: int,
+        num_classes: int,
+        num_layers: int,
+        point_cloud_range: Sequence[float] = DEFAULT_PC_RANGE,
+        num_fcs: int = 2,
+        share_layers: bool = False,
+        prior_prob: float = 0.01,
+        heading_flip: bool = False,
+        allocentric_yaw: bool = False,
+    ):
         super().__init__()
         self.num_classes, self.num_layers, self.share_layers = num_classes, num_layers, share_layers
         self.allocentric_yaw = allocentric_yaw
@@ -125,8 +150,9 @@ class DetectionHead(nn.Module):
             nn.init.constant_(branch[-1].bias, bias)
         # ours (model.heading_flip): a direction classifier beside the sin / cos regression, as the field's
         # camera detectors resolve the front / back ambiguity (FCOS3D / PGD's dir_cls, SECOND's direction bins)
-        self.flip_branches = nn.ModuleList(_mlp(embed_dims, 1, num_fcs, layer_norm=True) for _ in range(n)) \
-            if heading_flip else None
+        self.flip_branches = (
+            nn.ModuleList(_mlp(embed_dims, 1, num_fcs, layer_norm=True) for _ in range(n)) if heading_flip else None
+        )
 
     def forward(self, layer_outputs: torch.Tensor, reference_points: torch.Tensor) -> HeadOutput:
         """layer_outputs (L, ..., Q, C), reference_points (..., Q, 3) in [0, 1] -> HeadOutput stacked over L."""
@@ -184,25 +210,34 @@ class HungarianAssigner:
     log sizes, sin/cos yaw (velocities excluded) - solved with scipy's linear_sum_assignment.
     """
 
-    def __init__(self, cls_weight: float = 2.0, reg_weight: float = 0.25, alpha: float = 0.25,
-                 gamma: float = 2.0, reg_dims: int = 8, eps: float = 1e-12):
+    def __init__(
+        self,
+        cls_weight: float = 2.0,
+        reg_weight: float = 0.25,
+        alpha: float = 0.25,
+        gamma: float = 2.0,
+        reg_dims: int = 8,
+        eps: float = 1e-12,
+    ):
         self.cls_weight, self.reg_weight, self.alpha, self.gamma = cls_weight, reg_weight, alpha, gamma
         self.reg_dims, self.eps = reg_dims, eps
 
-    def cost(self, cls_logits: torch.Tensor, boxes: torch.Tensor, gt_labels: torch.Tensor,
-             gt_code: torch.Tensor) -> torch.Tensor:
+    def cost(
+        self, cls_logits: torch.Tensor, boxes: torch.Tensor, gt_labels: torch.Tensor, gt_code: torch.Tensor
+    ) -> torch.Tensor:
         """(Q, K) logits, (Q, 10) decoded code, (G,) labels, (G, 10) targets -> (Q, G) cost."""
         p = cls_logits.sigmoid()
         # FocalLossCost: pos - neg focal terms of the GT class.
         neg = -(1 - p + self.eps).log() * (1 - self.alpha) * p.pow(self.gamma)
         pos = -(p + self.eps).log() * self.alpha * (1 - p).pow(self.gamma)
         cls_cost = (pos - neg)[:, gt_labels]
-        reg_cost = torch.cdist(boxes[:, :self.reg_dims], gt_code[:, :self.reg_dims], p=1)  # BBox3DL1Cost
+        reg_cost = torch.cdist(boxes[:, : self.reg_dims], gt_code[:, : self.reg_dims], p=1)  # BBox3DL1Cost
         return self.cls_weight * cls_cost + self.reg_weight * reg_cost
 
     @torch.no_grad()
-    def assign(self, cls_logits: torch.Tensor, boxes: torch.Tensor, gt_labels: torch.Tensor,
-               gt_code: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def assign(
+        self, cls_logits: torch.Tensor, boxes: torch.Tensor, gt_labels: torch.Tensor, gt_code: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """-> (query indices, gt indices) of the matched pairs, both (min(Q, G),) long tensors."""
         device = cls_logits.device
         if cls_logits.shape[0] == 0 or gt_labels.shape[0] == 0:
@@ -211,8 +246,10 @@ class HungarianAssigner:
         cost = self.cost(cls_logits.float(), boxes.float(), gt_labels, gt_code.float())
         cost = torch.nan_to_num(cost, nan=100.0, posinf=100.0, neginf=-100.0).cpu().numpy()  # as released
         rows, cols = linear_sum_assignment(cost)
-        return (torch.as_tensor(rows, dtype=torch.long, device=device),
-                torch.as_tensor(cols, dtype=torch.long, device=device))
+        return (
+            torch.as_tensor(rows, dtype=torch.long, device=device),
+            torch.as_tensor(cols, dtype=torch.long, device=device),
+        )
 
 
 class DetectionLoss(nn.Module):
@@ -230,10 +267,17 @@ class DetectionLoss(nn.Module):
     Do not sum all values of the dict (that would count each term twice).
     """
 
-    def __init__(self, num_classes: int, code_weights: Sequence[float] = DEFAULT_CODE_WEIGHTS,
-                 cls_weight: float = 0.2, reg_weight: float = 0.025,
-                 point_cloud_range: Sequence[float] = DEFAULT_PC_RANGE, alpha: float = 0.25, gamma: float = 2.0,
-                 assigner: HungarianAssigner | None = None):
+    def __init__(
+        self,
+        num_classes: int,
+        code_weights: Sequence[float] = DEFAULT_CODE_WEIGHTS,
+        cls_weight: float = 0.2,
+        reg_weight: float = 0.025,
+        point_cloud_range: Sequence[float] = DEFAULT_PC_RANGE,
+        alpha: float = 0.25,
+        gamma: float = 2.0,
+        assigner: HungarianAssigner | None = None,
+    ):
         super().__init__()
         if len(code_weights) != CODE_SIZE:
             raise ValueError(f"code_weights has {len(code_weights)} values; the box code has {CODE_SIZE}")
@@ -243,8 +287,14 @@ class DetectionLoss(nn.Module):
         self.assigner = assigner or HungarianAssigner(alpha=alpha, gamma=gamma)
         self.register_buffer("code_weights", torch.tensor(code_weights, dtype=torch.float32), persistent=False)
 
-    def forward(self, cls_logits: torch.Tensor, boxes: torch.Tensor, gt: Mapping[str, torch.Tensor],
-                avg_factor: float | None = None, flip_logits: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    def forward(
+        self,
+        cls_logits: torch.Tensor,
+        boxes: torch.Tensor,
+        gt: Mapping[str, torch.Tensor],
+        avg_factor: float | None = None,
+        flip_logits: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
         """cls_logits (L, Q, K) and decoded boxes (L, Q, 10) of one sample; gt a loader GT dict.
 
         ``avg_factor`` overrides the normaliser (e.g. the GT count of a whole batch / all ranks). ``flip_logits``
@@ -267,8 +317,9 @@ class DetectionLoss(nn.Module):
             norm = max(float(avg_factor if avg_factor is not None else len(q_idx)), 1.0)
             target = torch.zeros_like(cls_logits[i])
             target[q_idx, labels[g_idx]] = 1.0  # unmatched queries: background = all-zero targets
-            focal = sigmoid_focal_loss(cls_logits[i], target, alpha=self.alpha, gamma=self.gamma,
-                                       reduction="sum") / norm
+            focal = (
+                sigmoid_focal_loss(cls_logits[i], target, alpha=self.alpha, gamma=self.gamma, reduction="sum") / norm
+            )
             l1 = (weights[g_idx] * (boxes[i][q_idx] - gt_code[g_idx]).abs()).sum() / norm
             losses[f"d{i}.loss_cls3d"] = self.cls_weight * torch.nan_to_num(focal)  # lambda1 * L_cls3d
             losses[f"d{i}.loss_reg3d"] = self.reg_weight * torch.nan_to_num(l1)  # lambda2 * L_reg3d
@@ -276,8 +327,15 @@ class DetectionLoss(nn.Module):
             reg_total = reg_total + losses[f"d{i}.loss_reg3d"]
             if flip_logits is not None:
                 pred, true = boxes[i][q_idx, 6:8].detach(), gt_code[g_idx, 6:8]
-                backwards = ((pred * true).sum(-1) < 0).to(boxes)  # sign of cos(a - b) = (sin a, cos a) . (sin b, cos b)
-                bce = nn.functional.binary_cross_entropy_with_logits(flip_logits[i][q_idx].float(), backwards, reduction="sum") / norm
+                backwards = ((pred * true).sum(-1) < 0).to(
+                    boxes
+                )  # sign of cos(a - b) = (sin a, cos a) . (sin b, cos b)
+                bce = (
+                    nn.functional.binary_cross_entropy_with_logits(
+                        flip_logits[i][q_idx].float(), backwards, reduction="sum"
+                    )
+                    / norm
+                )
                 losses[f"d{i}.loss_flip3d"] = self.cls_weight * torch.nan_to_num(bce)
                 flip_total = flip_total + losses[f"d{i}.loss_flip3d"]
         losses["loss_cls3d"], losses["loss_reg3d"] = cls_total, reg_total
@@ -289,8 +347,13 @@ class DetectionLoss(nn.Module):
 
 
 @torch.no_grad()
-def postprocess(cls_logits: torch.Tensor, boxes: torch.Tensor, max_boxes: int = 300,
-                score_threshold: float = 0.0, post_center_range: Sequence[float] | None = None) -> Detections:
+def postprocess(
+    cls_logits: torch.Tensor,
+    boxes: torch.Tensor,
+    max_boxes: int = 300,
+    score_threshold: float = 0.0,
+    post_center_range: Sequence[float] | None = None,
+) -> Detections:
     """NMS-free decoding (released NMSFreeCoder) of one sample's last decoder layer.
 
     cls_logits (Q, K), boxes (Q, 10) decoded code -> Detections sorted by descending score: sigmoid
@@ -310,6 +373,11 @@ def postprocess(cls_logits: torch.Tensor, boxes: torch.Tensor, max_boxes: int = 
     def np64(t: torch.Tensor) -> np.ndarray:
         return t[keep].cpu().double().numpy()
 
-    return Detections(centers=np64(b["centers"]), sizes=np64(b["sizes"]), yaws=np64(b["yaws"]),
-                      velocities=np64(b["velocities"]), scores=np64(scores),
-                      labels=labels[keep].cpu().numpy().astype(np.int64))
+    return Detections(
+        centers=np64(b["centers"]),
+        sizes=np64(b["sizes"]),
+        yaws=np64(b["yaws"]),
+        velocities=np64(b["velocities"]),
+        scores=np64(scores),
+        labels=labels[keep].cpu().numpy().astype(np.int64),
+    )

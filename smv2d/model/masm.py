@@ -73,10 +73,18 @@ def released_sinkhorn(scores: torch.Tensor, temperature: float, iters: int = 5, 
 
 
 class MotionAwareSoftMatching(nn.Module):
-    def __init__(self, channels: int, embed_dims: int, matching: str = "motion3d", sinkhorn_iters: int = 20,
-                 sinkhorn_mode: str = "entropic", motion_compensation: bool = False,
-                 point_cloud_range: tuple[float, ...] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0),
-                 current_position: bool = False, distance_cost: bool = False):
+    def __init__(
+        self,
+        channels: int,
+        embed_dims: int,
+        matching: str = "motion3d",
+        sinkhorn_iters: int = 20,
+        sinkhorn_mode: str = "entropic",
+        motion_compensation: bool = False,
+        point_cloud_range: tuple[float, ...] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0),
+        current_position: bool = False,
+        distance_cost: bool = False,
+    ):
         super().__init__()
         self.matching, self.sinkhorn_iters, self.sinkhorn_mode = matching, sinkhorn_iters, sinkhorn_mode
         self.motion_compensation = motion_compensation
@@ -85,11 +93,13 @@ class MotionAwareSoftMatching(nn.Module):
         if distance_cost:  # ours: a learnt weight per metre of BEV distance, softplus(-0.43) = 0.5 at the start
             self.distance_weight = nn.Parameter(torch.tensor(-0.43))
         self.register_buffer("pc_min", torch.tensor(point_cloud_range[:3]), persistent=False)
-        self.register_buffer("pc_size", torch.tensor(point_cloud_range[3:]) - torch.tensor(point_cloud_range[:3]),
-                             persistent=False)
+        self.register_buffer(
+            "pc_size", torch.tensor(point_cloud_range[3:]) - torch.tensor(point_cloud_range[:3]), persistent=False
+        )
         # O_j: a lightweight conv + average-pool appearance embedding
-        self.appearance = nn.Sequential(nn.Conv2d(channels, embed_dims, 3, padding=1), nn.ReLU(inplace=True),
-                                        nn.AdaptiveAvgPool2d(1), nn.Flatten())
+        self.appearance = nn.Sequential(
+            nn.Conv2d(channels, embed_dims, 3, padding=1), nn.ReLU(inplace=True), nn.AdaptiveAvgPool2d(1), nn.Flatten()
+        )
         if matching == "motion3d":
             code_dims = 2 * 6 * (2 + 1 + 12)  # PE[v, dt, E_{t-1}^t (3x4)] = 180 dims
             pos_dims = 3
@@ -99,8 +109,9 @@ class MotionAwareSoftMatching(nn.Module):
         else:
             code_dims = pos_dims = 0
         if code_dims:
-            self.pos_mlp = nn.Sequential(nn.Linear(pos_dims, embed_dims), nn.ReLU(inplace=True),
-                                         nn.Linear(embed_dims, embed_dims))
+            self.pos_mlp = nn.Sequential(
+                nn.Linear(pos_dims, embed_dims), nn.ReLU(inplace=True), nn.Linear(embed_dims, embed_dims)
+            )
             self.mln = MotionLayerNorm(embed_dims, code_dims)
         else:
             self.norm = nn.LayerNorm(embed_dims)
@@ -131,15 +142,22 @@ class MotionAwareSoftMatching(nn.Module):
         if self.matching == "motion3d":
             dt_col = memory.centers.new_full((n, 1), dt)
             code = sine_encoding(torch.cat([memory.velocities, dt_col, E[:3, :4].reshape(1, 12).expand(n, 12)], 1))
-            pos = ((aligned - self.pc_min) / self.pc_size)
+            pos = (aligned - self.pc_min) / self.pc_size
             q_pe = self.mln(self.pos_mlp(pos), code)  # eq. 5 (first line)
             o_hat = self.mln(memory.embeddings, code)  # eq. 5 (second line)
             return aligned, q_pe + o_hat  # eq. 6
         if self.matching == "motion2d":
             W, H = memory.image_size
             b = memory.boxes
-            box = torch.stack([(b[:, 0] + b[:, 2]) / (2 * W), (b[:, 1] + b[:, 3]) / (2 * H),
-                               (b[:, 2] - b[:, 0]) / W, (b[:, 3] - b[:, 1]) / H], dim=1)
+            box = torch.stack(
+                [
+                    (b[:, 0] + b[:, 2]) / (2 * W),
+                    (b[:, 1] + b[:, 3]) / (2 * H),
+                    (b[:, 2] - b[:, 0]) / W,
+                    (b[:, 3] - b[:, 1]) / H,
+                ],
+                dim=1,
+            )
             code = sine_encoding(torch.cat([box, box.new_full((n, 1), dt)], 1))
             return aligned, self.mln(self.pos_mlp(box), code) + self.mln(memory.embeddings, code)
         return aligned, self.norm(memory.embeddings)
@@ -147,8 +165,15 @@ class MotionAwareSoftMatching(nn.Module):
     trainable = True
     """Whether the matching loss trains it (``OracleMatching``: no)."""
 
-    def forward(self, embeddings: torch.Tensor, memory: FrameMemory, E: torch.Tensor, dt: float,
-                positions: torch.Tensor | None = None, truth=None) -> dict[str, torch.Tensor]:
+    def forward(
+        self,
+        embeddings: torch.Tensor,
+        memory: FrameMemory,
+        E: torch.Tensor,
+        dt: float,
+        positions: torch.Tensor | None = None,
+        truth=None,
+    ) -> dict[str, torch.Tensor]:
         """embeddings O_t (M, C) of the current RoIs -> A_t (M, M'+1), aligned history points (M', 3).
         A_t keeps its gradient; the model detaches it for the rest of the network (``detach_matching``).
         ``truth`` is read by the oracle only (``OracleMatching``)."""

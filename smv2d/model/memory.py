@@ -28,9 +28,13 @@ class FrameMemory:
     pixels: torch.Tensor | None = None  # (M', 3, r, r) normalised image crops of the RoIs (ours: model.stereo_pixels)
     images: torch.Tensor | None = None  # (N, 3, H, W) uint8 network-input images (ours: model.stereo_zncc_image)
     intrinsics: torch.Tensor | None = None  # (N, 3, 3) their camera intrinsics (ours: model.stereo_zncc_image)
-    track_velocities: torch.Tensor | None = None  # (M', 2) smoothed matched displacement / dt (ours: model.track_velocity)
+    track_velocities: torch.Tensor | None = (
+        None  # (M', 2) smoothed matched displacement / dt (ours: model.track_velocity)
+    )
     track_known: torch.Tensor | None = None  # (M',) bool: the RoI had history, its track velocity is measured
-    motion_velocities: torch.Tensor | None = None  # (M', 2) what motion compensation follows (ours: model.motion_velocity)
+    motion_velocities: torch.Tensor | None = (
+        None  # (M', 2) what motion compensation follows (ours: model.motion_velocity)
+    )
 
     @property
     def compensation_velocities(self) -> torch.Tensor:
@@ -53,7 +57,6 @@ class FrameMemory:
         return FrameMemory(**moved)
 
 
-
 TRACK_ALPHA = 0.5
 """alpha-beta filter gain of ``model.track_velocity``: the weight of the newest displacement, chosen offline on a
 checkpoint's diagnostics (docs/experiments/motion.md#the-velocity-link)."""
@@ -64,9 +67,15 @@ def displacement_velocity(centres: torch.Tensor, matched_centres: torch.Tensor, 
     return (centres[:, :2] - matched_centres[:, :2]) / max(dt, 1e-3)
 
 
-def track_velocity(centres: torch.Tensor, matched_centres: torch.Tensor, previous: torch.Tensor,
-                   previous_known: torch.Tensor, history: torch.Tensor, dt: float,
-                   alpha: float = TRACK_ALPHA) -> tuple[torch.Tensor, torch.Tensor]:
+def track_velocity(
+    centres: torch.Tensor,
+    matched_centres: torch.Tensor,
+    previous: torch.Tensor,
+    previous_known: torch.Tensor,
+    history: torch.Tensor,
+    dt: float,
+    alpha: float = TRACK_ALPHA,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Ours (``model.track_velocity``): the velocity a tracker estimates from matched positions. centres (M, 3)
     at t, matched_centres (M, 3) the matched previous centres moved into the t ego frame by the ego motion alone,
     previous (M, 2) / previous_known (M,) the matched RoI's own track velocity, history (M,) whether the match

@@ -68,8 +68,10 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # pickle / zip errors, truncated files, non-tensor payloads
         first = next((line.strip() for line in str(e).splitlines() if line.strip()), type(e).__name__)
-        raise CheckpointError(f"{path}: not a readable weights file (expected a torch state dict of tensors, "
-                              f"e.g. torchvision's resnet50-*.pth; torch says: {first[:160]})") from None
+        raise CheckpointError(
+            f"{path}: not a readable weights file (expected a torch state dict of tensors, "
+            f"e.g. torchvision's resnet50-*.pth; torch says: {first[:160]})"
+        ) from None
     for key in ("state_dict", "model"):
         if isinstance(state, dict) and isinstance(state.get(key), dict):
             state = state[key]
@@ -88,8 +90,10 @@ def load_starting_weights(model: nn.Module, path: str | Path) -> list[LoadRecord
     if is_mmdet_detector(state):
         return load_mmdet_detector(model, state, path)
     loaded = model.backbone.load_state(state, path)
-    return [LoadRecord(k, f"backbone.{loaded[k]}", "loaded") if k in loaded else LoadRecord(k, "", "skipped", _skip_note(k))
-            for k in state]
+    return [
+        LoadRecord(k, f"backbone.{loaded[k]}", "loaded") if k in loaded else LoadRecord(k, "", "skipped", _skip_note(k))
+        for k in state
+    ]
 
 
 def _skip_note(key: str) -> str:
@@ -105,10 +109,12 @@ def _fpn_targets(model: nn.Module) -> dict[int, int]:
     return {int(name[-1]) - 1: j for j, name in enumerate(stages)}
 
 
-_SHAPE_HINTS = {"rpn_head.rpn_cls": " (mmdetection has 3 anchors per location: set model.rpn_anchor_scales=[8])",
-                "rpn_head.rpn_reg": " (mmdetection has 3 anchors per location: set model.rpn_anchor_scales=[8])",
-                "neck.": " (set model.fpn_channels to the checkpoint's width)",
-                "roi_head.bbox_head.shared_fcs": " (set model.box_head_dims to the checkpoint's, 1024)"}
+_SHAPE_HINTS = {
+    "rpn_head.rpn_cls": " (mmdetection has 3 anchors per location: set model.rpn_anchor_scales=[8])",
+    "rpn_head.rpn_reg": " (mmdetection has 3 anchors per location: set model.rpn_anchor_scales=[8])",
+    "neck.": " (set model.fpn_channels to the checkpoint's width)",
+    "roi_head.bbox_head.shared_fcs": " (set model.box_head_dims to the checkpoint's, 1024)",
+}
 _RPN_NAMES = {"rpn_conv": "conv.0.0", "rpn_cls": "cls_logits", "rpn_reg": "bbox_pred"}
 
 
@@ -130,7 +136,9 @@ class _Conversion:
             return
         if value.shape != self.own[target].shape:
             extra = next((h for p, h in _SHAPE_HINTS.items() if source.startswith(p)), "")
-            self.problems.append(f"{source}: file {tuple(value.shape)} vs {target} {tuple(self.own[target].shape)}{extra}")
+            self.problems.append(
+                f"{source}: file {tuple(value.shape)} vs {target} {tuple(self.own[target].shape)}{extra}"
+            )
             return
         self.new[target] = value
         self.records.append(LoadRecord(source, target, "converted" if note else "loaded", note))
@@ -163,7 +171,7 @@ class _Conversion:
             self.problems.append(f"{key}: no counterpart in this model")
 
     def backbone(self, key: str, value: torch.Tensor) -> None:
-        name = key[len("backbone."):]
+        name = key[len("backbone.") :]
         stage = name.split(".")[0]
         if stage.startswith("layer") and stage not in self.built:
             self.skip(key, f"ResNet {stage} is not built (no FPN level reads it)")
@@ -185,30 +193,58 @@ class _Conversion:
         classes = self.model.detector2d.num_classes
         file_classes = value.shape[0] - 1 if layer == "fc_cls" else value.shape[0] // 4
         if layer == "fc_reg" and value.shape[0] == 4:  # reg_class_agnostic: one box for every class
-            self.put(key, f"{head}.box_predictor.bbox_pred.{param}", value.repeat(classes + 1, *([1] * (value.dim() - 1))),
-                     "class-agnostic deltas repeated for every class (and the background slot)")
+            self.put(
+                key,
+                f"{head}.box_predictor.bbox_pred.{param}",
+                value.repeat(classes + 1, *([1] * (value.dim() - 1))),
+                "class-agnostic deltas repeated for every class (and the background slot)",
+            )
         elif file_classes != classes:
-            self.skip(key, f"class layer of {file_classes} classes; this model has {classes}: left at its initialisation")
+            self.skip(
+                key, f"class layer of {file_classes} classes; this model has {classes}: left at its initialisation"
+            )
         elif layer == "fc_cls":
-            self.put(key, f"{head}.box_predictor.cls_score.{param}", torch.cat([value[-1:], value[:-1]]),
-                     "background class moved from last (mmdetection) to first (torchvision)")
+            self.put(
+                key,
+                f"{head}.box_predictor.cls_score.{param}",
+                torch.cat([value[-1:], value[:-1]]),
+                "background class moved from last (mmdetection) to first (torchvision)",
+            )
         else:
-            self.put(key, f"{head}.box_predictor.bbox_pred.{param}", torch.cat([value.new_zeros(4, *value.shape[1:]), value]),
-                     "4 zero rows prepended for torchvision's background slot")
+            self.put(
+                key,
+                f"{head}.box_predictor.bbox_pred.{param}",
+                torch.cat([value.new_zeros(4, *value.shape[1:]), value]),
+                "4 zero rows prepended for torchvision's background slot",
+            )
 
     def check_coverage(self, state: dict[str, torch.Tensor]) -> None:
         """Every parameter of the parts the file loads must come from the file (DCN offsets may start at zero)."""
-        covered = ["backbone.body.", "backbone.fpn."] + (["detector2d.rpn.", "detector2d.roi_heads."] if self.has_frcnn else [])
-        class_layers = {r.source.rsplit(".", 1)[0] for r in self.records if r.status == "skipped" and "class layer" in r.note}
-        uncovered = [k for k in self.own if k.startswith(tuple(covered)) and k not in self.new
-                     and not k.endswith("num_batches_tracked") and not (class_layers and ".box_predictor." in k)]
+        covered = ["backbone.body.", "backbone.fpn."] + (
+            ["detector2d.rpn.", "detector2d.roi_heads."] if self.has_frcnn else []
+        )
+        class_layers = {
+            r.source.rsplit(".", 1)[0] for r in self.records if r.status == "skipped" and "class layer" in r.note
+        }
+        uncovered = [
+            k
+            for k in self.own
+            if k.startswith(tuple(covered))
+            and k not in self.new
+            and not k.endswith("num_batches_tracked")
+            and not (class_layers and ".box_predictor." in k)
+        ]
         if not any(".conv_offset." in k for k in state):  # a plain ResNet checkpoint into the DCN backbone (as mmdet)
             offsets = [k for k in uncovered if ".conv_offset." in k]
-            self.records += [LoadRecord("", k, "initialised", "DCN offsets not in the file: zero (offsets 0, mask 0.5), as mmcv")
-                             for k in offsets]
+            self.records += [
+                LoadRecord("", k, "initialised", "DCN offsets not in the file: zero (offsets 0, mask 0.5), as mmcv")
+                for k in offsets
+            ]
             uncovered = [k for k in uncovered if ".conv_offset." not in k]
         if uncovered:
-            self.problems.append(f"{len(uncovered)} parameters of the loaded parts are not in the file, e.g. {uncovered[:3]}")
+            self.problems.append(
+                f"{len(uncovered)} parameters of the loaded parts are not in the file, e.g. {uncovered[:3]}"
+            )
 
 
 def load_mmdet_detector(model: nn.Module, state: dict[str, torch.Tensor], path: str | Path) -> list[LoadRecord]:
@@ -218,8 +254,11 @@ def load_mmdet_detector(model: nn.Module, state: dict[str, torch.Tensor], path: 
     conversion.check_coverage(state)
     problems = conversion.problems
     if problems:
-        raise CheckpointError(f"{path}: mmdetection checkpoint does not fit this model: " + "; ".join(problems[:4])
-                              + (f" (and {len(problems) - 4} more)" if len(problems) > 4 else ""))
+        raise CheckpointError(
+            f"{path}: mmdetection checkpoint does not fit this model: "
+            + "; ".join(problems[:4])
+            + (f" (and {len(problems) - 4} more)" if len(problems) > 4 else "")
+        )
     model.load_state_dict(conversion.new, strict=False)
     return conversion.records
 
@@ -237,6 +276,8 @@ def write_load_report(records: list[LoadRecord], path: str | Path) -> Path:
 def summary(records: list[LoadRecord]) -> str:
     counts = {s: sum(r.status == s for r in records) for s in ("loaded", "converted", "skipped", "initialised")}
     notes = sorted({r.note for r in records if r.status in ("skipped", "initialised")})
-    return (f"{counts['loaded']} keys loaded, {counts['converted']} converted, {counts['skipped']} skipped"
-            + (f", {counts['initialised']} initialised" if counts["initialised"] else "")
-            + (f" ({'; '.join(notes)})" if notes else ""))
+    return (
+        f"{counts['loaded']} keys loaded, {counts['converted']} converted, {counts['skipped']} skipped"
+        + (f", {counts['initialised']} initialised" if counts["initialised"] else "")
+        + (f" ({'; '.join(notes)})" if notes else "")
+    )

@@ -30,25 +30,45 @@ class MovingHead(nn.Module):
     """(M, D) embeddings, (M, 3) ego-frame positions (m), (M, 2) displacement velocities (m/s), (M,) bool matched ->
     (M,) logits of "the RoI's object moves"."""
 
-    def __init__(self, embed_dims: int, hidden_dims: int = 64, roi_channels: int = 0, roi_size: int = 7,
-                 sweep: bool = False):
+    def __init__(
+        self, embed_dims: int, hidden_dims: int = 64, roi_channels: int = 0, roi_size: int = 7, sweep: bool = False
+    ):
         super().__init__()
         self.sweep = sweep  # ours (model.moving_head_sweep): what the static-world sweep says, see forward's evidence
         inputs = embed_dims + 6 + (SWEEP_EVIDENCE if sweep else 0)
-        self.net = nn.Sequential(nn.Linear(inputs, hidden_dims), nn.ReLU(inplace=True),
-                                 nn.Linear(hidden_dims, hidden_dims), nn.ReLU(inplace=True), nn.Linear(hidden_dims, 1))
+        self.net = nn.Sequential(
+            nn.Linear(inputs, hidden_dims),
+            nn.ReLU(inplace=True),
+            nn.Linear(hidden_dims, hidden_dims),
+            nn.ReLU(inplace=True),
+            nn.Linear(hidden_dims, 1),
+        )
         # ``model.moving_head_roi_features``: a branch on the RoI's own features, trained into the image stage (which
         # way the object faces against its lane: an oncoming car in a lane, a parked one at the kerb)
-        self.roi_branch = nn.Sequential(
-            nn.Conv2d(roi_channels, max(roi_channels // 2, 16), 3, padding=1), nn.ReLU(inplace=True), nn.Flatten(),
-            nn.Linear(max(roi_channels // 2, 16) * roi_size * roi_size, hidden_dims)) if roi_channels else None
+        self.roi_branch = (
+            nn.Sequential(
+                nn.Conv2d(roi_channels, max(roi_channels // 2, 16), 3, padding=1),
+                nn.ReLU(inplace=True),
+                nn.Flatten(),
+                nn.Linear(max(roi_channels // 2, 16) * roi_size * roi_size, hidden_dims),
+            )
+            if roi_channels
+            else None
+        )
 
     trainable = True
     """Whether its loss trains it (``OracleMovingHead``: no)."""
 
-    def forward(self, embedding: torch.Tensor, position: torch.Tensor, displacement: torch.Tensor,
-                matched: torch.Tensor, roi_features: torch.Tensor | None = None,
-                evidence: torch.Tensor | None = None, truth=None) -> torch.Tensor:
+    def forward(
+        self,
+        embedding: torch.Tensor,
+        position: torch.Tensor,
+        displacement: torch.Tensor,
+        matched: torch.Tensor,
+        roi_features: torch.Tensor | None = None,
+        evidence: torch.Tensor | None = None,
+        truth=None,
+    ) -> torch.Tensor:
         """``evidence`` (with ``sweep``): (M, SWEEP_EVIDENCE) RTSM's ``motion_evidence`` and sin / cos of the ray
         azimuth; None (no memory) reads as zeros, and unmatched RoIs' evidence is zeroed as their displacement.
         ``truth`` is read by the oracle only (``OracleMovingHead``)."""

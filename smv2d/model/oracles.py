@@ -25,12 +25,25 @@ class OracleMatching(MotionAwareSoftMatching):
 
     trainable = False
 
-    def forward(self, embeddings: torch.Tensor, memory: FrameMemory, E: torch.Tensor, dt: float,
-                positions: torch.Tensor | None = None, truth: RoITruth | None = None) -> dict[str, torch.Tensor]:
-        previous = memory.identities if memory.identities is not None else \
-            torch.full((len(memory),), NO_IDENTITY, dtype=torch.long, device=embeddings.device)
-        current = truth.identity if truth is not None else \
-            torch.full((len(embeddings),), NO_IDENTITY, dtype=torch.long, device=embeddings.device)
+    def forward(
+        self,
+        embeddings: torch.Tensor,
+        memory: FrameMemory,
+        E: torch.Tensor,
+        dt: float,
+        positions: torch.Tensor | None = None,
+        truth: RoITruth | None = None,
+    ) -> dict[str, torch.Tensor]:
+        previous = (
+            memory.identities
+            if memory.identities is not None
+            else torch.full((len(memory),), NO_IDENTITY, dtype=torch.long, device=embeddings.device)
+        )
+        current = (
+            truth.identity
+            if truth is not None
+            else torch.full((len(embeddings),), NO_IDENTITY, dtype=torch.long, device=embeddings.device)
+        )
         return {"A": oracle_assignment(current, previous), "aligned": self.align(memory, E, dt)}
 
 
@@ -43,8 +56,11 @@ class OraclePriorStereo(RoITemporalStereo):
         self.noise = noise
 
     def forward(self, x: StereoInputs, truth: RoITruth | None = None, prior_depth=None) -> dict[str, torch.Tensor]:
-        depth = truth.depth if truth is not None and truth.depth is not None else \
-            torch.full((len(x.A),), float("nan"), device=x.A.device)
+        depth = (
+            truth.depth
+            if truth is not None and truth.depth is not None
+            else torch.full((len(x.A),), float("nan"), device=x.A.device)
+        )
         return super().forward(x, prior_depth=depth * (1 + self.noise * torch.randn_like(depth)))
 
 
@@ -54,8 +70,16 @@ class OracleMovingHead(MovingHead):
 
     trainable = False
 
-    def forward(self, embedding, position, displacement, matched, roi_features=None, evidence=None,
-                truth: RoITruth | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        embedding,
+        position,
+        displacement,
+        matched,
+        roi_features=None,
+        evidence=None,
+        truth: RoITruth | None = None,
+    ) -> torch.Tensor:
         logits = super().forward(embedding, position, displacement, matched, roi_features, evidence)
         if truth is None or truth.velocities is None:
             return logits

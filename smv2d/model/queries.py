@@ -109,8 +109,15 @@ class RoIQueries(nn.Module):
             p_ref = p_ref.detach() + (p_mono - p_mono.detach())
         return p_ref
 
-    def forward(self, embedding: torch.Tensor, p_mono: torch.Tensor, p_stereo: torch.Tensor, confidence: torch.Tensor,
-                keys: Callable[[], KeySet], content_cue: Callable[[torch.Tensor], torch.Tensor] | None = None) -> Queries:
+    def forward(
+        self,
+        embedding: torch.Tensor,
+        p_mono: torch.Tensor,
+        p_stereo: torch.Tensor,
+        confidence: torch.Tensor,
+        keys: Callable[[], KeySet],
+        content_cue: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    ) -> Queries:
         """embedding (M, D) the mono generator's; keys builds the RoIs' key set; content_cue (ours, motion) maps the
         detached reference points to an addition to the content. Called in this order so that the autograd graph,
         hence every gradient's summation order, is the one the model always had."""
@@ -122,8 +129,9 @@ class RoIQueries(nn.Module):
         return Queries(content, reference, keys(), p_ref=p_ref)
 
 
-def build_query_generator(strategy: str, dims: int, num_fixed: int, point_cloud_range,
-                          isolated: bool = False) -> nn.Module:
+def build_query_generator(
+    strategy: str, dims: int, num_fixed: int, point_cloud_range, isolated: bool = False
+) -> nn.Module:
     """The module of ``model.query``: ``FixedQueries`` or ``RoIQueries``."""
     if not query_strategy(strategy).per_roi:
         return FixedQueries(num_fixed, dims)

@@ -53,16 +53,24 @@ def lid_depths(num_bins: int, depth_range: tuple[float, float], device=None) -> 
 class RoIPositionEmbedding(nn.Module):
     """3D position embedding of every RoI sample point (PETR style)."""
 
-    def __init__(self, embed_dims: int, depth_bins: int, depth_range: tuple[float, float],
-                 point_cloud_range: tuple[float, ...], roi_size: int):
+    def __init__(
+        self,
+        embed_dims: int,
+        depth_bins: int,
+        depth_range: tuple[float, float],
+        point_cloud_range: tuple[float, ...],
+        roi_size: int,
+    ):
         super().__init__()
         self.roi_size = roi_size
         self.register_buffer("depths", lid_depths(depth_bins, depth_range), persistent=False)
         self.register_buffer("pc_min", torch.tensor(point_cloud_range[:3], dtype=torch.float32), persistent=False)
-        self.register_buffer("pc_size", torch.tensor(point_cloud_range[3:], dtype=torch.float32) - self.pc_min,
-                             persistent=False)
-        self.encoder = nn.Sequential(nn.Linear(3 * depth_bins, 4 * embed_dims), nn.ReLU(inplace=True),
-                                     nn.Linear(4 * embed_dims, embed_dims))
+        self.register_buffer(
+            "pc_size", torch.tensor(point_cloud_range[3:], dtype=torch.float32) - self.pc_min, persistent=False
+        )
+        self.encoder = nn.Sequential(
+            nn.Linear(3 * depth_bins, 4 * embed_dims), nn.ReLU(inplace=True), nn.Linear(4 * embed_dims, embed_dims)
+        )
 
     def forward(self, Keq: torch.Tensor, cam_to_ego: torch.Tensor) -> torch.Tensor:
         """(M, 4, 4) RoI intrinsics and camera->ego -> (M, C, roi, roi)."""
@@ -89,12 +97,19 @@ class RoIFeatures(nn.Module):
         self.roi_size, self.stride = roi_size, stride
         self.position_embedding = position_embedding
 
-    def forward(self, features: torch.Tensor, boxes: torch.Tensor, views: torch.Tensor, K: torch.Tensor,
-                cam_to_ego: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(
+        self,
+        features: torch.Tensor,
+        boxes: torch.Tensor,
+        views: torch.Tensor,
+        K: torch.Tensor,
+        cam_to_ego: torch.Tensor,
+    ) -> dict[str, torch.Tensor]:
         """features (N, C, h, w); boxes (M, 4) input pixels; views (M,) camera index; K (N, 3, 3); cam_to_ego (N, 4, 4)."""
         rois = torch.cat([views[:, None].to(boxes.dtype), boxes], dim=1)
-        feats = roi_align(features, rois, output_size=self.roi_size, spatial_scale=1.0 / self.stride,
-                          sampling_ratio=2, aligned=True)  # (M, C, 7, 7)
+        feats = roi_align(
+            features, rois, output_size=self.roi_size, spatial_scale=1.0 / self.stride, sampling_ratio=2, aligned=True
+        )  # (M, C, 7, 7)
         Keq = equivalent_intrinsics(K[views], boxes, self.roi_size)  # eq. 11
         c2e = cam_to_ego[views]
         pe = self.position_embedding(Keq, c2e)

@@ -30,8 +30,13 @@ class RoIHeading(nn.Module):
         super().__init__()
         reduced = max(channels // 2, 16)
         self.net = nn.Sequential(
-            nn.Conv2d(channels, reduced, 3, padding=1), nn.ReLU(inplace=True), nn.Flatten(),
-            nn.Linear(reduced * roi_size * roi_size, hidden_dims), nn.ReLU(inplace=True), nn.Linear(hidden_dims, 2))
+            nn.Conv2d(channels, reduced, 3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.Flatten(),
+            nn.Linear(reduced * roi_size * roi_size, hidden_dims),
+            nn.ReLU(inplace=True),
+            nn.Linear(hidden_dims, 2),
+        )
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         return F.normalize(self.net(features), dim=-1, eps=1e-6)
@@ -43,8 +48,9 @@ def ray_azimuth(centres: torch.Tensor, cam_to_ego: torch.Tensor) -> torch.Tensor
     return torch.atan2(d[:, 1], d[:, 0])
 
 
-def heading_loss(pred: torch.Tensor, yaws: torch.Tensor, centres: torch.Tensor, cam_to_ego: torch.Tensor,
-                 mask: torch.Tensor) -> torch.Tensor:
+def heading_loss(
+    pred: torch.Tensor, yaws: torch.Tensor, centres: torch.Tensor, cam_to_ego: torch.Tensor, mask: torch.Tensor
+) -> torch.Tensor:
     """Mean 1 - cos(alpha_hat - alpha) over the RoIs in ``mask``: pred (M, 2) unit (sin, cos); the GT yaws (M,) and
     centres (M, 3) of the RoIs' objects (anything where ``mask`` is false), the RoIs' cameras (M, 4, 4)."""
     if not mask.any():

@@ -67,9 +67,16 @@ def search_window(prior: torch.Tensor, alpha: float, min_width: float, mono: tor
     return near / window_alpha(near, alpha, min_width), far * window_alpha(far, alpha, min_width)
 
 
-def warp_to_source(uv: torch.Tensor, depth: torch.Tensor, Keq: torch.Tensor, cam_to_ego: torch.Tensor,
-                   Keq_src: torch.Tensor, cam_to_ego_src: torch.Tensor, E: torch.Tensor,
-                   object_shift: torch.Tensor | None = None):
+def warp_to_source(
+    uv: torch.Tensor,
+    depth: torch.Tensor,
+    Keq: torch.Tensor,
+    cam_to_ego: torch.Tensor,
+    Keq_src: torch.Tensor,
+    cam_to_ego_src: torch.Tensor,
+    E: torch.Tensor,
+    object_shift: torch.Tensor | None = None,
+):
     """Eq. 14: reference-RoI pixels uv (M, P, 2) at depths (M, P) -> source-RoI pixels (M, P, 2) and depths.
 
     p_src = K_src M_ref2src K_ref^-1 [u d, v d, d, 1], with M_ref2src = T_src E^-1 T_ref^-1 (camera t ->
@@ -110,13 +117,17 @@ class CostRegularizer3D(nn.Module):
 
     def __init__(self, hidden: int = 8, channels: int = 1):
         super().__init__()
-        self.net = nn.Sequential(nn.Conv3d(channels, hidden, 3, padding=1), nn.ReLU(inplace=True),
-                                 nn.Conv3d(hidden, hidden, 3, padding=1), nn.ReLU(inplace=True),
-                                 nn.Conv3d(hidden, 1, 3, padding=1))
+        self.net = nn.Sequential(
+            nn.Conv3d(channels, hidden, 3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.Conv3d(hidden, hidden, 3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.Conv3d(hidden, 1, 3, padding=1),
+        )
 
     def forward(self, cost: torch.Tensor) -> torch.Tensor:  # (M, K, D, P) -> (M, D, P)
         M, K, D, P = cost.shape
-        r = int(round(P ** 0.5))
+        r = int(round(P**0.5))
         return self.net(cost.view(M, K, D, r, P // r)).view(M, D, P)
 
 
@@ -157,8 +168,11 @@ def sample_views(images: torch.Tensor, views: torch.Tensor, pixels: torch.Tensor
     grid = pixels / pixels.new_tensor([W, H]) * 2 - 1
     for v in views.unique().tolist():
         sel = views == v
-        out[sel] = F.grid_sample(images[v:v + 1], grid[sel].reshape(1, -1, 1, 2), align_corners=False) \
-            .view(images.shape[1], int(sel.sum()), -1).transpose(0, 1)
+        out[sel] = (
+            F.grid_sample(images[v : v + 1], grid[sel].reshape(1, -1, 1, 2), align_corners=False)
+            .view(images.shape[1], int(sel.sum()), -1)
+            .transpose(0, 1)
+        )
     return out
 
 
@@ -257,8 +271,13 @@ class RoITemporalStereo(nn.Module):
         return has & real_match(A) & (raw_depth > self.min_depth) & near
 
     @staticmethod
-    def motion_evidence(zncc: torch.Tensor | None, depths: torch.Tensor, d_prior: torch.Tensor,
-                        d_mono: torch.Tensor | None, depth: torch.Tensor) -> torch.Tensor:
+    def motion_evidence(
+        zncc: torch.Tensor | None,
+        depths: torch.Tensor,
+        d_prior: torch.Tensor,
+        d_mono: torch.Tensor | None,
+        depth: torch.Tensor,
+    ) -> torch.Tensor:
         """Ours (``model.moving_head_sweep``; from forward's ``zncc``, ``hypotheses``, ``prior_depth`` and ``depth``, only
         when the moving head reads it): (M, MOTION_EVIDENCE), detached, what the sweep says about a static
         world: the ZNCC (M, D; None: zeros) at the hypothesis nearest the eq. 12 prior, where a static object's
@@ -270,10 +289,14 @@ class RoITemporalStereo(nn.Module):
             z = zncc.detach()
             at_prior = (depths.log() - d_prior.log()[:, None]).abs().argmin(dim=1, keepdim=True)
             best, peak = z.max(dim=1, keepdim=True)
-            photometric = torch.cat([z.gather(1, at_prior), best, (depths.gather(1, peak) / d_prior[:, None]).log()], dim=1)
+            photometric = torch.cat(
+                [z.gather(1, at_prior), best, (depths.gather(1, peak) / d_prior[:, None]).log()], dim=1
+            )
         if d_mono is None:
             return torch.cat([photometric, depths.new_zeros(M, 2)], dim=1).detach()
-        return torch.cat([photometric, (d_prior / d_mono).log()[:, None], (depth / d_mono).log()[:, None]], dim=1).detach()
+        return torch.cat(
+            [photometric, (d_prior / d_mono).log()[:, None], (depth / d_mono).log()[:, None]], dim=1
+        ).detach()
 
     @staticmethod
     def zncc(pixels: torch.Tensor, source: torch.Tensor, grid: torch.Tensor, centre_of) -> torch.Tensor:
@@ -281,8 +304,17 @@ class RoITemporalStereo(nn.Module):
         sampled at every hypothesis (normalised per hypothesis over channels and RoI pixels)."""
         return correlate(centre_of(pixels), F.grid_sample(source, grid, align_corners=False))
 
-    def image_zncc(self, Keq: torch.Tensor, c2e: torch.Tensor, depths: torch.Tensor, n_star: torch.Tensor,
-                   E: torch.Tensor, shift: torch.Tensor | None, photo: dict, previous_photo: dict) -> torch.Tensor:
+    def image_zncc(
+        self,
+        Keq: torch.Tensor,
+        c2e: torch.Tensor,
+        depths: torch.Tensor,
+        n_star: torch.Tensor,
+        E: torch.Tensor,
+        shift: torch.Tensor | None,
+        photo: dict,
+        previous_photo: dict,
+    ) -> torch.Tensor:
         """Ours (``zncc_image``): (M, D) ZNCC of a g x g grid over each RoI, sampled in the full current image, with
         the previous image sampled where each grid point lands at each hypothesis (eq. 14 into the matched
         RoI's camera image). photo / previous_photo: images (N, 3, H, W) in [0, 1], intrinsics (N, 3, 3) and the
@@ -291,8 +323,15 @@ class RoITemporalStereo(nn.Module):
         uv = roi_grid(g, Keq.device, Keq.dtype) * (self.roi_size / g)  # RoI-frame coordinates, (Q, 2)
         Q = uv.shape[0]
         K_ref = pad_intrinsics(photo["intrinsics"])[photo["views"]]
-        ref_pix, _ = warp_to_source(uv[None].expand(M, Q, 2), torch.ones(M, Q, device=Keq.device), Keq, c2e,
-                                    K_ref, c2e, torch.eye(4, device=Keq.device))  # same camera, same time
+        ref_pix, _ = warp_to_source(
+            uv[None].expand(M, Q, 2),
+            torch.ones(M, Q, device=Keq.device),
+            Keq,
+            c2e,
+            K_ref,
+            c2e,
+            torch.eye(4, device=Keq.device),
+        )  # same camera, same time
         src_views = previous_photo["views"][n_star]
         K_src = pad_intrinsics(previous_photo["intrinsics"])[src_views]
         uv_d = uv[None, :, None, :].expand(M, Q, D, 2).reshape(M, Q * D, 2)
@@ -333,11 +372,22 @@ class RoITemporalStereo(nn.Module):
         else:
             centre = uv.new_tensor([[r / 2.0, r / 2.0]]).expand(M, 1, 2)
         p_stereo = unproject(torch.linalg.inv(P_ref), centre, depth[:, None])[:, 0]  # eq. 15
-        return {"p_stereo": p_stereo, "depth": depth, "soft_depth": soft, "prior_depth": d_prior, "p_prior": p_prior,
-                "matched": n_star, "real_match": real_match(x.A), "depth_prob": prob, "history": history,
-                "window": torch.stack([depths[:, 0], depths[:, -1]], dim=1),
-                "sweep_statistics": self._sweep_statistics(prob, depth, d_mono, self.depths, near, far),
-                "parallax": parallax, "hypotheses": depths, "zncc": zncc}
+        return {
+            "p_stereo": p_stereo,
+            "depth": depth,
+            "soft_depth": soft,
+            "prior_depth": d_prior,
+            "p_prior": p_prior,
+            "matched": n_star,
+            "real_match": real_match(x.A),
+            "depth_prob": prob,
+            "history": history,
+            "window": torch.stack([depths[:, 0], depths[:, -1]], dim=1),
+            "sweep_statistics": self._sweep_statistics(prob, depth, d_mono, self.depths, near, far),
+            "parallax": parallax,
+            "hypotheses": depths,
+            "zncc": zncc,
+        }
 
     def _region(self, feats: torch.Tensor):
         """The reference pixels (P, 2) of ``region`` and the function that reads their features (M, C, P)."""
@@ -347,47 +397,71 @@ class RoITemporalStereo(nn.Module):
             return uv, lambda x: F.grid_sample(x, x.new_zeros(M, 1, 1, 2), align_corners=False).flatten(2)
         return roi_grid(r, feats.device, feats.dtype), lambda x: x.flatten(2)
 
-    def _warp(self, uv: torch.Tensor, depths: torch.Tensor, x: StereoInputs, n_star: torch.Tensor,
-              shift: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    def _warp(
+        self, uv: torch.Tensor, depths: torch.Tensor, x: StereoInputs, n_star: torch.Tensor, shift: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Eq. 14 for every reference pixel at every hypothesis -> the sampling grid (M, P, D, 2) in the matched
         source RoI and the parallax (M,): how many source-RoI cells the window's ends lie apart (a diagnostic)."""
         M, P, D, r = depths.shape[0], uv.shape[0], self.depths, self.roi_size
         uv_d = uv[None, :, None, :].expand(M, P, D, 2).reshape(M, P * D, 2)
         d = depths[:, None, :].expand(M, P, D).reshape(M, P * D)
         previous = x.previous
-        uv_src, depth_src = warp_to_source(uv_d, d, x.current["Keq"], x.current["cam_to_ego"], previous.Keq[n_star],
-                                           previous.cam_to_ego[n_star], x.E, shift)
+        uv_src, depth_src = warp_to_source(
+            uv_d,
+            d,
+            x.current["Keq"],
+            x.current["cam_to_ego"],
+            previous.Keq[n_star],
+            previous.cam_to_ego[n_star],
+            x.E,
+            shift,
+        )
         ends = uv_src.detach().view(M, P, D, 2)[:, :, [0, -1]]
         parallax = (ends[:, :, 1] - ends[:, :, 0]).norm(dim=-1).mean(dim=1).clamp(max=PARALLAX_CAP)
         grid = (uv_src / r) * 2 - 1  # RoI pixel -> [-1, 1] (align_corners=False)
         grid = torch.where((depth_src > 1e-3)[..., None], grid, grid.new_full((), 2.0))  # behind: outside
         return grid.view(M, P, D, 2), parallax
 
-    def _inner_product(self, ref: torch.Tensor, source: torch.Tensor, grid: torch.Tensor, centre_of,
-                       scale: float | None = None) -> torch.Tensor:
+    def _inner_product(
+        self, ref: torch.Tensor, source: torch.Tensor, grid: torch.Tensor, centre_of, scale: float | None = None
+    ) -> torch.Tensor:
         """(M, D, P) scaled inner products of the reference features with the source sampled at the grid."""
         M, P, D, _ = grid.shape
         r = self.roi_size
         scale = ref.shape[1] ** -0.5 if scale is None else scale
         if self.correlate_first:  # same values: bilinear sampling is linear, so <f, sample(g, q)> = sample(<f, g>, q)
             gram = centre_of(ref).transpose(1, 2) @ source.flatten(2)  # (M, P, r*r): every reference x source pixel
-            cost = F.grid_sample(gram.reshape(M * P, 1, r, r), grid.reshape(M * P, 1, D, 2),
-                                 align_corners=False)  # (M*P, 1, 1, D)
+            cost = F.grid_sample(
+                gram.reshape(M * P, 1, r, r), grid.reshape(M * P, 1, D, 2), align_corners=False
+            )  # (M*P, 1, 1, D)
             return (cost.view(M, P, D) * scale).transpose(1, 2)  # (M, D, P)
         sampled = F.grid_sample(source, grid, align_corners=False)  # (M, C', P, D)
         return ((centre_of(ref)[:, :, :, None] * sampled).sum(dim=1) * scale).transpose(1, 2)  # (M, D, P)
 
-    def _depth_logits(self, x: StereoInputs, grid: torch.Tensor, centre_of, depths: torch.Tensor,
-                      d_prior: torch.Tensor, n_star: torch.Tensor, shift: torch.Tensor | None):
+    def _depth_logits(
+        self,
+        x: StereoInputs,
+        grid: torch.Tensor,
+        centre_of,
+        depths: torch.Tensor,
+        d_prior: torch.Tensor,
+        n_star: torch.Tensor,
+        shift: torch.Tensor | None,
+    ):
         """The cost volume, regularised -> depth logits (M, D, P or 1), and the ZNCC per hypothesis (ours, or None)."""
         feats, previous = x.current["features"], x.previous
         M = feats.shape[0]
         if self.regularizer is None:
             logits = feats.new_zeros(M, self.depths, 1)
         else:
-            if self.cosine_cost:  # ours: unit-length feature vectors, so that the cost measures similarity, not magnitude
-                costs = [self._inner_product(F.normalize(feats, dim=1), F.normalize(previous.features[n_star], dim=1),
-                                             grid, centre_of, 1.0)]
+            if (
+                self.cosine_cost
+            ):  # ours: unit-length feature vectors, so that the cost measures similarity, not magnitude
+                costs = [
+                    self._inner_product(
+                        F.normalize(feats, dim=1), F.normalize(previous.features[n_star], dim=1), grid, centre_of, 1.0
+                    )
+                ]
             else:
                 costs = [self._inner_product(feats, previous.features[n_star], grid, centre_of)]
             if self.pixels:  # ours: the photometric cost of the image crops
@@ -396,8 +470,16 @@ class RoITemporalStereo(nn.Module):
         zncc = None
         if self.zncc_logits:  # ours: the RoI's photometric ZNCC per hypothesis, a skip around the regulariser
             if self.zncc_image:
-                zncc = self.image_zncc(x.current["Keq"], x.current["cam_to_ego"], depths, n_star, x.E, shift, x.photo,
-                                       previous_photo(previous))
+                zncc = self.image_zncc(
+                    x.current["Keq"],
+                    x.current["cam_to_ego"],
+                    depths,
+                    n_star,
+                    x.E,
+                    shift,
+                    x.photo,
+                    previous_photo(previous),
+                )
             else:
                 zncc = self.zncc(x.pixels, previous.pixels[n_star], grid, centre_of)
             logits = logits + F.softplus(self.zncc_temperature) * zncc[:, :, None]
@@ -408,8 +490,14 @@ class RoITemporalStereo(nn.Module):
         return logits, zncc
 
     @staticmethod
-    def _sweep_statistics(prob: torch.Tensor, depth: torch.Tensor, d_mono: torch.Tensor | None, num: int,
-                          near: torch.Tensor, far: torch.Tensor) -> torch.Tensor:
+    def _sweep_statistics(
+        prob: torch.Tensor,
+        depth: torch.Tensor,
+        d_mono: torch.Tensor | None,
+        num: int,
+        near: torch.Tensor,
+        far: torch.Tensor,
+    ) -> torch.Tensor:
         """Ours (the gate's inputs): (M, SWEEP_STATISTICS) peak probability, normalised entropy, window log-width and
         |log(stereo / mono)| of the sweep's RoI-pooled depth distribution."""
         pooled = prob.detach().mean(dim=2)  # (M, D)
@@ -420,5 +508,9 @@ class RoITemporalStereo(nn.Module):
 
 def previous_photo(memory) -> dict:
     """Ours (``zncc_image``): the memory's images in [0, 1], intrinsics, RoI views and cameras."""
-    return {"images": memory.images.float() / 255.0, "intrinsics": memory.intrinsics, "views": memory.views,
-            "cam_to_ego": memory.cam_to_ego}
+    return {
+        "images": memory.images.float() / 255.0,
+        "intrinsics": memory.intrinsics,
+        "views": memory.views,
+        "cam_to_ego": memory.cam_to_ego,
+    }

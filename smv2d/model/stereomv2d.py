@@ -60,8 +60,13 @@ class LossWeights:
     moving: float = 0.0
 
     def of(self, name: str) -> float:
-        return {"loss_match": self.matching, "loss_stereo_depth": self.stereo_depth, "loss_gate": self.gate,
-                "loss_roi_heading": self.roi_heading, "loss_moving": self.moving}[name]
+        return {
+            "loss_match": self.matching,
+            "loss_stereo_depth": self.stereo_depth,
+            "loss_gate": self.gate,
+            "loss_roi_heading": self.roi_heading,
+            "loss_moving": self.moving,
+        }[name]
 
 
 @dataclass(frozen=True)
@@ -123,9 +128,24 @@ class TemporalBranch:
 
 
 class StereoMV2D(nn.Module):
-    def __init__(self, backbone, detector2d, roi_features, mono_generator, masm, rtsm, gate, queries, decoder, head,
-                 loss, options: ModelOptions, roi_heading: nn.Module | None = None,
-                 moving_head: nn.Module | None = None, feature_store: FeatureStore | None = None):
+    def __init__(
+        self,
+        backbone,
+        detector2d,
+        roi_features,
+        mono_generator,
+        masm,
+        rtsm,
+        gate,
+        queries,
+        decoder,
+        head,
+        loss,
+        options: ModelOptions,
+        roi_heading: nn.Module | None = None,
+        moving_head: nn.Module | None = None,
+        feature_store: FeatureStore | None = None,
+    ):
         super().__init__()
         o = self.options = options
         self.backbone, self.detector2d, self.roi_features = backbone, detector2d, roi_features
@@ -146,8 +166,11 @@ class StereoMV2D(nn.Module):
         if o.freeze_image_stage:
             self.backbone.requires_grad_(False)
             self.backbone.eval()
-        self.feature_cache = ByteBudgetLRU(o.feature_cache_mb, lambda f: sum(t.nbytes for t in f.values())) \
-            if o.feature_cache_mb > 0 else None
+        self.feature_cache = (
+            ByteBudgetLRU(o.feature_cache_mb, lambda f: sum(t.nbytes for t in f.values()))
+            if o.feature_cache_mb > 0
+            else None
+        )
         self.feature_store = feature_store  # ours (speed): a FeatureStore shared between runs, or None
         self.stored_features_at_eval = False  # ours (speed): evaluation reads / writes the store too (no FPS then)
 
@@ -170,8 +193,9 @@ class StereoMV2D(nn.Module):
         if not self.freeze_image_stage:
             return run()
         with torch.no_grad():
-            if (not self.training and not self.stored_features_at_eval) or \
-                    (self.feature_cache is None and self.feature_store is None):
+            if (not self.training and not self.stored_features_at_eval) or (
+                self.feature_cache is None and self.feature_store is None
+            ):
                 return run()  # evaluation sees each sample once, and its FPS counts the image stage
             if self.feature_store is not None:
                 self.feature_store.bind(self.backbone)  # once: the frozen weights name the store's folder
@@ -182,7 +206,9 @@ class StereoMV2D(nn.Module):
                 N = images.shape[1]
                 for b, (key, f) in enumerate(zip(keys, found)):
                     if f is None:
-                        self._keep_features(key, {name: level[b * N:(b + 1) * N].clone() for name, level in features.items()})
+                        self._keep_features(
+                            key, {name: level[b * N : (b + 1) * N].clone() for name, level in features.items()}
+                        )
                 return features
             return OrderedDict((name, torch.cat([f[name] for f in found]).to(images.device)) for name in found[0])
 
@@ -201,8 +227,9 @@ class StereoMV2D(nn.Module):
             self.feature_store.put(key[0], features)
 
     # -- the whole batch ------------------------------------------------------------------
-    def forward(self, batch: dict[str, Any], memory: list[FrameMemory | None] | None = None,
-                compute_loss: bool | None = None) -> dict[str, Any]:
+    def forward(
+        self, batch: dict[str, Any], memory: list[FrameMemory | None] | None = None, compute_loss: bool | None = None
+    ) -> dict[str, Any]:
         """batch: ``smv2d.data.loader.collate`` output; memory: per sample the previous frame's memory
         (None at a scene start). Returns losses (when training), detections, the new memory and per-RoI
         diagnostics (p_mono, p_stereo, confidence)."""
@@ -216,10 +243,22 @@ class StereoMV2D(nn.Module):
         outputs = {"detections": [], "memory": [], "aux": []}
         loss_3d = []
         for b in range(B):
-            sample = self._sample(Sample(
-                features[self.level][b * N:(b + 1) * N], proposals[b * N:(b + 1) * N], cur["intrinsics"][b],
-                cur["cam_to_ego"][b], cur["ego_to_global"][b], float(cur["timestamp"][b]), cur["scene"][b], (W, H),
-                cur["images"][b], memory[b], batch["gt"][b] if compute_loss else None, self._truth(batch, b)))
+            sample = self._sample(
+                Sample(
+                    features[self.level][b * N : (b + 1) * N],
+                    proposals[b * N : (b + 1) * N],
+                    cur["intrinsics"][b],
+                    cur["cam_to_ego"][b],
+                    cur["ego_to_global"][b],
+                    float(cur["timestamp"][b]),
+                    cur["scene"][b],
+                    (W, H),
+                    cur["images"][b],
+                    memory[b],
+                    batch["gt"][b] if compute_loss else None,
+                    self._truth(batch, b),
+                )
+            )
             outputs["detections"].append(sample["detections"])
             outputs["memory"].append(sample["memory"])
             outputs["aux"].append(sample["aux"])
@@ -232,13 +271,16 @@ class StereoMV2D(nn.Module):
         outputs["losses"] = losses
         return outputs
 
-    def _proposals(self, features: dict[str, torch.Tensor], batch: dict[str, Any], image_size: tuple[int, int],
-                   compute_loss: bool) -> tuple[list[dict[str, torch.Tensor]], dict[str, torch.Tensor]]:
+    def _proposals(
+        self, features: dict[str, torch.Tensor], batch: dict[str, Any], image_size: tuple[int, int], compute_loss: bool
+    ) -> tuple[list[dict[str, torch.Tensor]], dict[str, torch.Tensor]]:
         """The 2D detector on every view and the proposal rules -> per view the proposals, and its 2D losses. An
         oracle detector (``reads_ground_truth``) reads the GT 2D boxes at inference too."""
         B, N = batch["current"]["images"].shape[:2]
         oracle = getattr(self.detector2d, "reads_ground_truth", False)
-        targets = [{"boxes": batch["boxes2d"][b][v], "labels": batch["labels2d"][b][v]} for b in range(B) for v in range(N)]
+        targets = [
+            {"boxes": batch["boxes2d"][b][v], "labels": batch["labels2d"][b][v]} for b in range(B) for v in range(N)
+        ]
         if compute_loss or not self.detector2d.training:
             detections, losses = self.detector2d(features, image_size, targets if (compute_loss or oracle) else None)
         else:  # e.g. the previous frame of pair mode: the detector's inference path, no loss
@@ -264,10 +306,19 @@ class StereoMV2D(nn.Module):
         earlier = [f.get("previous") for f in frames]
         earlier_memory = self._memory_of(earlier) if any(e is not None for e in earlier) else None
         skip = ("boxes2d", "labels2d", "boxes2d_index", "gt", "previous")
-        sub = {"current": {k: ([f[k] for f in frames] if not torch.is_tensor(frames[0][k]) else torch.stack([f[k] for f in frames]))
-                           for k in frames[0] if k not in skip},
-               "boxes2d": [f["boxes2d"] for f in frames], "labels2d": [f["labels2d"] for f in frames],
-               "boxes2d_index": [f.get("boxes2d_index") for f in frames], "gt": [f.get("gt") for f in frames]}
+        sub = {
+            "current": {
+                k: (
+                    [f[k] for f in frames] if not torch.is_tensor(frames[0][k]) else torch.stack([f[k] for f in frames])
+                )
+                for k in frames[0]
+                if k not in skip
+            },
+            "boxes2d": [f["boxes2d"] for f in frames],
+            "labels2d": [f["labels2d"] for f in frames],
+            "boxes2d_index": [f.get("boxes2d_index") for f in frames],
+            "gt": [f.get("gt") for f in frames],
+        }
         sub["current"]["timestamp"] = [f["timestamp"] for f in frames]
         out = self(sub, earlier_memory, compute_loss=False)
         for b, m in zip(present, out["memory"]):
@@ -283,8 +334,14 @@ class StereoMV2D(nn.Module):
         index = batch.get("boxes2d_index", [None] * (b + 1))[b]
         if gt is None or index is None or "instance" not in gt:
             return None
-        return {"boxes2d": batch["boxes2d"][b], "index2d": index, "instance": gt["instance"], "centers": gt["centers"],
-                "velocities": gt.get("velocities"), "labels": gt.get("labels")}
+        return {
+            "boxes2d": batch["boxes2d"][b],
+            "index2d": index,
+            "instance": gt["instance"],
+            "centers": gt["centers"],
+            "velocities": gt.get("velocities"),
+            "labels": gt.get("labels"),
+        }
 
     # -- one sample's 3D stage --------------------------------------------------------------
     def _sample(self, s: Sample) -> dict[str, Any]:
@@ -295,8 +352,13 @@ class StereoMV2D(nn.Module):
         embeddings = self.masm.embed(stereo_rois["features"])  # O_t
         mono = self.mono_generator(rois["features"], rois["Keq"], rois["cam_to_ego"], rois["boxes"])
         truth: RoITruth = rois["truth"]
-        aux: dict[str, torch.Tensor] = {"boxes": rois["boxes"], "views": rois["views"], "p_mono": mono["p_mono"].detach(),
-                                        "gt_index": truth.gt_index, "identity": truth.identity}
+        aux: dict[str, torch.Tensor] = {
+            "boxes": rois["boxes"],
+            "views": rois["views"],
+            "p_mono": mono["p_mono"].detach(),
+            "gt_index": truth.gt_index,
+            "identity": truth.identity,
+        }
         losses: dict[str, torch.Tensor] = {}
         roi_heading = self._roi_heading(s, rois, truth, aux, losses)
         has_memory = s.memory is not None and len(s.memory) > 0 and s.memory.scene == s.scene
@@ -323,13 +385,23 @@ class StereoMV2D(nn.Module):
         """RoIAlign + K_eq + PE of the proposals (eq. 1, 10-11); ours: their normalised image crops
         (``model.stereo_pixels``) and what the ground truth says of them (``RoITruth``)."""
         boxes = torch.cat([p["boxes"] for p in s.proposals])
-        views = torch.cat([torch.full((len(p["boxes"]),), v, dtype=torch.long, device=boxes.device)
-                           for v, p in enumerate(s.proposals)])
+        views = torch.cat(
+            [
+                torch.full((len(p["boxes"]),), v, dtype=torch.long, device=boxes.device)
+                for v, p in enumerate(s.proposals)
+            ]
+        )
         rois = self.roi_features(s.features, boxes, views, s.intrinsics, s.cam_to_ego)
         rois["pixels"] = None
         if self.rtsm.pixels:  # ours: normalised image crops of the RoIs for the photometric cost
-            crops = roi_align(s.images.float() / 255.0, torch.cat([views[:, None].to(boxes.dtype), boxes], dim=1),
-                              output_size=self.rtsm.roi_size, spatial_scale=1.0, sampling_ratio=2, aligned=True)
+            crops = roi_align(
+                s.images.float() / 255.0,
+                torch.cat([views[:, None].to(boxes.dtype), boxes], dim=1),
+                output_size=self.rtsm.roi_size,
+                spatial_scale=1.0,
+                sampling_ratio=2,
+                aligned=True,
+            )
             rois["pixels"] = normalise_crops(crops) if len(boxes) else crops
         rois["truth"] = self._roi_truth(s.truth, rois)
         return rois
@@ -358,14 +430,21 @@ class StereoMV2D(nn.Module):
         labels = s.gt["labels"] if s.gt is not None else (s.truth or {}).get("labels")
         g = gt_index.clamp(min=0)
         if labels is not None:  # the RoIs of an object with a front and a back (diagnostics, the loss)
-            directed = (gt_index >= 0) & ~torch.isin(labels.to(boxes.device)[g], self.symmetric_labels) \
-                if len(labels) else gt_index >= 0
+            directed = (
+                (gt_index >= 0) & ~torch.isin(labels.to(boxes.device)[g], self.symmetric_labels)
+                if len(labels)
+                else gt_index >= 0
+            )
             aux["heading_directed"] = directed
         if s.gt is not None:
             gt = s.gt
             losses["loss_roi_heading"] = self.options.losses.roi_heading * heading_loss(
-                roi_heading, gt["yaws"].to(boxes)[g] if len(gt["yaws"]) else boxes.new_zeros(M),
-                gt["centers"].to(boxes)[g] if len(gt["centers"]) else boxes.new_zeros(M, 3), rois["cam_to_ego"], directed)
+                roi_heading,
+                gt["yaws"].to(boxes)[g] if len(gt["yaws"]) else boxes.new_zeros(M),
+                gt["centers"].to(boxes)[g] if len(gt["centers"]) else boxes.new_zeros(M, 3),
+                rois["cam_to_ego"],
+                directed,
+            )
         return roi_heading
 
     @staticmethod
@@ -373,12 +452,19 @@ class StereoMV2D(nn.Module):
         """No history: every RoI keeps the mono prior."""
         M = p_mono.shape[0]
         history = torch.zeros(M, dtype=torch.bool, device=p_mono.device)
-        return TemporalBranch(p_mono, torch.zeros(M, device=p_mono.device), history, p_mono.new_zeros(M, 3),
-                              p_mono.new_zeros(M, 2), history.clone())
+        return TemporalBranch(
+            p_mono,
+            torch.zeros(M, device=p_mono.device),
+            history,
+            p_mono.new_zeros(M, 3),
+            p_mono.new_zeros(M, 2),
+            history.clone(),
+        )
 
     # -- the temporal-stereo branch: MASM -> RTSM -> gate -----------------------------------------
-    def _temporal_branch(self, s: Sample, rois, stereo_rois, embeddings, mono, truth: RoITruth, aux,
-                         losses) -> TemporalBranch:
+    def _temporal_branch(
+        self, s: Sample, rois, stereo_rois, embeddings, mono, truth: RoITruth, aux, losses
+    ) -> TemporalBranch:
         memory, p_mono = s.memory, mono["p_mono"]
         E, dt = memory.ego_motion(s.ego_to_global), s.timestamp - memory.timestamp
         A, aligned = self._match(embeddings, memory, E, dt, p_mono, truth, s.gt, losses)  # eq. 2-8
@@ -396,29 +482,58 @@ class StereoMV2D(nn.Module):
         if memory.track_velocities is not None:
             previous_track = memory.track_velocities[stereo["matched"]]
             previous_known = memory.track_known[stereo["matched"]] & history
-        gate = self.gate(A, stereo_rois["features"], memory.features, embeddings, memory.embeddings, history,
-                         stereo["sweep_statistics"], memory.velocities,
-                         moving_logits.sigmoid() if moving_logits is not None else None)  # eq. 17-20
-        branch = TemporalBranch(torch.where(history[:, None], stereo["p_stereo"], p_mono), gate["confidence"], history,
-                                matched_centre, previous_track, previous_known, dt, A, E, moving_logits)
+        gate = self.gate(
+            A,
+            stereo_rois["features"],
+            memory.features,
+            embeddings,
+            memory.embeddings,
+            history,
+            stereo["sweep_statistics"],
+            memory.velocities,
+            moving_logits.sigmoid() if moving_logits is not None else None,
+        )  # eq. 17-20
+        branch = TemporalBranch(
+            torch.where(history[:, None], stereo["p_stereo"], p_mono),
+            gate["confidence"],
+            history,
+            matched_centre,
+            previous_track,
+            previous_known,
+            dt,
+            A,
+            E,
+            moving_logits,
+        )
         if s.gt is not None:
             self._branch_losses(stereo, branch, memory, mono, rois, truth, losses)
         previous_ids = self._previous_identities(memory, p_mono.device)
-        aux.update(p_stereo=branch.p_stereo.detach(), confidence=branch.confidence.detach(),
-                   stereo_depth=stereo["depth"].detach(), matched=stereo["matched"], A=A.detach(), history=history,
-                   prior_depth=stereo["prior_depth"].detach(), p_prior=stereo["p_prior"].detach(),
-                   window=stereo["window"].detach(), parallax=stereo["parallax"],
-                   matched_identity=previous_ids[stereo["matched"]],
-                   matched_speed=memory.velocities[stereo["matched"]].detach().norm(dim=1),
-                   matched_centre=matched_centre, dt=torch.full((len(p_mono),), dt, device=p_mono.device),
-                   identity_in_memory=(truth.identity >= 0)
-                   & (truth.identity[:, None] == previous_ids[None, :]).any(dim=1))
+        aux.update(
+            p_stereo=branch.p_stereo.detach(),
+            confidence=branch.confidence.detach(),
+            stereo_depth=stereo["depth"].detach(),
+            matched=stereo["matched"],
+            A=A.detach(),
+            history=history,
+            prior_depth=stereo["prior_depth"].detach(),
+            p_prior=stereo["p_prior"].detach(),
+            window=stereo["window"].detach(),
+            parallax=stereo["parallax"],
+            matched_identity=previous_ids[stereo["matched"]],
+            matched_speed=memory.velocities[stereo["matched"]].detach().norm(dim=1),
+            matched_centre=matched_centre,
+            dt=torch.full((len(p_mono),), dt, device=p_mono.device),
+            identity_in_memory=(truth.identity >= 0) & (truth.identity[:, None] == previous_ids[None, :]).any(dim=1),
+        )
         return branch
 
     @staticmethod
     def _previous_identities(memory: FrameMemory, device) -> torch.Tensor:
-        return memory.identities if memory.identities is not None else \
-            torch.full((len(memory),), NO_IDENTITY, dtype=torch.long, device=device)
+        return (
+            memory.identities
+            if memory.identities is not None
+            else torch.full((len(memory),), NO_IDENTITY, dtype=torch.long, device=device)
+        )
 
     def _match(self, embeddings, memory, E, dt, p_mono, truth: RoITruth, gt, losses):
         """MASM (eq. 2-8; or the oracle) -> A_t and the aligned history points; ours: its supervised loss."""
@@ -438,10 +553,18 @@ class StereoMV2D(nn.Module):
         photo = None
         if self.rtsm.zncc_image:  # ours: the ZNCC samples the full images
             photo = {"images": s.images.float() / 255.0, "intrinsics": s.intrinsics, "views": rois["views"]}
-        inputs = StereoInputs(A=A, aligned=aligned, current=stereo_rois, previous=memory, E=E, object_shift=shift,
-                              mono_uv=mono["uv"].detach() if self.options.stereo_isolated else mono["uv"],
-                              pixels=rois["pixels"], mono_depth=camera_depth(mono["p_mono"].detach(), rois["cam_to_ego"]),
-                              photo=photo)
+        inputs = StereoInputs(
+            A=A,
+            aligned=aligned,
+            current=stereo_rois,
+            previous=memory,
+            E=E,
+            object_shift=shift,
+            mono_uv=mono["uv"].detach() if self.options.stereo_isolated else mono["uv"],
+            pixels=rois["pixels"],
+            mono_depth=camera_depth(mono["p_mono"].detach(), rois["cam_to_ego"]),
+            photo=photo,
+        )
         return self.rtsm(inputs, truth=truth)
 
     def _moving_logits(self, mono, rois, matched_centre, dt, stereo, truth: RoITruth) -> torch.Tensor:
@@ -453,44 +576,67 @@ class StereoMV2D(nn.Module):
         if self.moving_head.sweep:  # ours (model.moving_head_sweep): the static-world sweep's verdict
             azimuth = ray_azimuth(p_mono.detach(), rois["cam_to_ego"])
             mono_depth = camera_depth(p_mono.detach(), rois["cam_to_ego"])
-            motion = self.rtsm.motion_evidence(stereo["zncc"], stereo["hypotheses"], stereo["prior_depth"],
-                                               mono_depth.clamp(min=self.rtsm.min_depth), stereo["depth"])
+            motion = self.rtsm.motion_evidence(
+                stereo["zncc"],
+                stereo["hypotheses"],
+                stereo["prior_depth"],
+                mono_depth.clamp(min=self.rtsm.min_depth),
+                stereo["depth"],
+            )
             evidence = torch.cat([motion, azimuth.sin()[:, None], azimuth.cos()[:, None]], dim=1)
-        return self.moving_head(mono["embedding"], p_mono, displacement, stereo["real_match"], rois["features"],
-                                evidence, truth=truth)
+        return self.moving_head(
+            mono["embedding"], p_mono, displacement, stereo["real_match"], rois["features"], evidence, truth=truth
+        )
 
     def _branch_losses(self, stereo, branch: TemporalBranch, memory, mono, rois, truth: RoITruth, losses) -> None:
         """Ours: the sweep's depth against the GT depth, and the gate against "stereo is closer than mono"."""
         w, history, gt_depth = self.options.losses, branch.history, truth.depth
         if w.stereo_depth > 0:  # ours: direct depth supervision
             previous_ids = self._previous_identities(memory, history.device)
-            right = history & (truth.identity >= 0) & (previous_ids[stereo["matched"]] == truth.identity) \
+            right = (
+                history
+                & (truth.identity >= 0)
+                & (previous_ids[stereo["matched"]] == truth.identity)
                 & torch.isfinite(gt_depth)
+            )
             # select before the arithmetic: a NaN depth (no GT box) would give NaN gradients even masked
             d, target = stereo["soft_depth"][right], gt_depth[right]
-            err = ((d - target).abs() / target.clamp(min=1.0)).mean() if right.any() else stereo["soft_depth"].sum() * 0.0
+            err = (
+                ((d - target).abs() / target.clamp(min=1.0)).mean() if right.any() else stereo["soft_depth"].sum() * 0.0
+            )
             losses["loss_stereo_depth"] = w.stereo_depth * err
         if w.gate > 0:  # ours: c learns whether stereo beats mono
             confidence = branch.confidence
             mono_depth = camera_depth(mono["p_mono"].detach(), rois["cam_to_ego"])
             known = history & torch.isfinite(gt_depth)
             closer = ((stereo["depth"] - gt_depth).abs() < (mono_depth - gt_depth).abs()).to(confidence)
-            bce = F.binary_cross_entropy(confidence[known].clamp(1e-4, 1 - 1e-4), closer[known].detach()) \
-                if known.any() else confidence.sum() * 0.0
+            bce = (
+                F.binary_cross_entropy(confidence[known].clamp(1e-4, 1 - 1e-4), closer[known].detach())
+                if known.any()
+                else confidence.sum() * 0.0
+            )
             losses["loss_gate"] = w.gate * bce
 
-    def _moving_without_memory(self, s: Sample, rois, mono, truth: RoITruth, branch: TemporalBranch, aux,
-                               losses) -> None:
+    def _moving_without_memory(
+        self, s: Sample, rois, mono, truth: RoITruth, branch: TemporalBranch, aux, losses
+    ) -> None:
         """Ours: the moving head where the branch did not run (position and appearance only), and its loss."""
         p_mono = mono["p_mono"]
         if branch.moving_logits is None:  # no memory: position and appearance only
-            branch.moving_logits = self.moving_head(mono["embedding"], p_mono, p_mono.new_zeros(len(p_mono), 2),
-                                                    branch.history, rois["features"], truth=truth)
+            branch.moving_logits = self.moving_head(
+                mono["embedding"],
+                p_mono,
+                p_mono.new_zeros(len(p_mono), 2),
+                branch.history,
+                rois["features"],
+                truth=truth,
+            )
         aux["moving_prob"] = branch.moving_logits.sigmoid().detach()
         if s.gt is not None and self.moving_head.trainable:
             gt = s.gt
             losses["loss_moving"] = self.options.losses.moving * moving_loss(
-                branch.moving_logits, gt["velocities"] if "velocities" in gt else p_mono.new_zeros(0, 2), truth.gt_index)
+                branch.moving_logits, gt["velocities"] if "velocities" in gt else p_mono.new_zeros(0, 2), truth.gt_index
+            )
 
     # -- queries, decoder, heads ------------------------------------------------------------------
     def _queries(self, s: Sample, rois, mono, branch: TemporalBranch, has_memory: bool, aux):
@@ -500,10 +646,15 @@ class StereoMV2D(nn.Module):
         else:
             cue = self._track_cue(branch) if self.options.track_velocity else None
             queries = self.queries(
-                mono["embedding"], mono["p_mono"], branch.p_stereo, branch.confidence,
-                keys=lambda: self._keys(rois, s.intrinsics, s.cam_to_ego, s.image_size,
-                                        s.memory if has_memory else None, branch.A, branch.E),
-                content_cue=cue)
+                mono["embedding"],
+                mono["p_mono"],
+                branch.p_stereo,
+                branch.confidence,
+                keys=lambda: self._keys(
+                    rois, s.intrinsics, s.cam_to_ego, s.image_size, s.memory if has_memory else None, branch.A, branch.E
+                ),
+                content_cue=cue,
+            )
             aux["p_ref"] = queries.p_ref.detach()
         aux["reference"] = queries.reference.detach()
         return queries
@@ -514,9 +665,17 @@ class StereoMV2D(nn.Module):
 
         def cue(p_ref: torch.Tensor) -> torch.Tensor:
             moved = displacement_velocity(p_ref, branch.matched_centre, branch.dt)
-            x = torch.cat([moved / 10.0, branch.previous_track / 10.0, branch.previous_known[:, None].to(moved),
-                           history[:, None].to(moved)], dim=1) * history[:, None].to(moved)
+            x = torch.cat(
+                [
+                    moved / 10.0,
+                    branch.previous_track / 10.0,
+                    branch.previous_known[:, None].to(moved),
+                    history[:, None].to(moved),
+                ],
+                dim=1,
+            ) * history[:, None].to(moved)
             return self.track_input(x)
+
         return cue
 
     def _keys(self, rois, K, c2e, image_size, memory, A, E) -> KeySet:
@@ -533,7 +692,9 @@ class StereoMV2D(nn.Module):
             k = min(self.options.decoder_prev_rois, len(memory))
             weight, idx = A[:, :-1].topk(k, dim=1)
             prev_tok = memory.features.flatten(2).transpose(1, 2)
-            prev_pos = self.roi_features.position_embedding(memory.Keq, E @ memory.cam_to_ego).flatten(2).transpose(1, 2)
+            prev_pos = (
+                self.roi_features.position_embedding(memory.Keq, E @ memory.cam_to_ego).flatten(2).transpose(1, 2)
+            )
             tok, tok_pos = torch.cat([tok, prev_tok]), torch.cat([tok_pos, prev_pos])
             index, mask = torch.cat([index, M + idx], dim=1), torch.cat([mask, weight < 1e-3], dim=1)
         return KeySet(tok, tok_pos, index, mask)
@@ -558,8 +719,9 @@ class StereoMV2D(nn.Module):
         """The last layer's boxes (heading resolved, ours) -> the sample's detections, and per query its centre
         and velocity (per-RoI queries; the mono prior and 0 for fixed queries) for the memory."""
         per_roi = self.queries.strategy.per_roi
-        final = apply_heading_flip(out.boxes[-1].detach(),
-                                   None if out.flip_logits is None else out.flip_logits[-1].detach())
+        final = apply_heading_flip(
+            out.boxes[-1].detach(), None if out.flip_logits is None else out.flip_logits[-1].detach()
+        )
         if roi_heading is not None and per_roi:  # one query per RoI
             final = resolve_direction(final, roi_heading.detach(), rois["cam_to_ego"])
         detections = postprocess(out.cls_logits[-1].detach(), final, self.options.max_boxes)
@@ -571,22 +733,40 @@ class StereoMV2D(nn.Module):
             aux.update(centre=centres, velocity=velocities)
         return detections, centres, velocities
 
-    def _frame_memory(self, s: Sample, rois, embeddings, branch: TemporalBranch, truth: RoITruth, centres,
-                      velocities) -> FrameMemory:
+    def _frame_memory(
+        self, s: Sample, rois, embeddings, branch: TemporalBranch, truth: RoITruth, centres, velocities
+    ) -> FrameMemory:
         """What this frame leaves for the next (all detached)."""
         o = self.options
-        track, known = track_velocity(centres, branch.matched_centre, branch.previous_track, branch.previous_known,
-                                      branch.history, branch.dt) \
-            if o.track_velocity or o.motion_velocity == "track" else (None, None)
+        track, known = (
+            track_velocity(
+                centres, branch.matched_centre, branch.previous_track, branch.previous_known, branch.history, branch.dt
+            )
+            if o.track_velocity or o.motion_velocity == "track"
+            else (None, None)
+        )
         full_images = self.rtsm.zncc_image
         return FrameMemory(
-            centers=centres, velocities=velocities, embeddings=embeddings.detach(), features=rois["features"].detach(),
-            Keq=rois["Keq"].detach(), cam_to_ego=rois["cam_to_ego"].detach(), boxes=rois["boxes"].detach(),
-            views=rois["views"], image_size=s.image_size, ego_to_global=s.ego_to_global.detach(),
-            timestamp=s.timestamp, scene=s.scene, identities=truth.identity, pixels=rois["pixels"],
-            images=s.images if full_images else None, intrinsics=s.intrinsics if full_images else None,
-            track_velocities=track, track_known=known,
-            motion_velocities=self._motion_velocities(velocities, track, known, truth))
+            centers=centres,
+            velocities=velocities,
+            embeddings=embeddings.detach(),
+            features=rois["features"].detach(),
+            Keq=rois["Keq"].detach(),
+            cam_to_ego=rois["cam_to_ego"].detach(),
+            boxes=rois["boxes"].detach(),
+            views=rois["views"],
+            image_size=s.image_size,
+            ego_to_global=s.ego_to_global.detach(),
+            timestamp=s.timestamp,
+            scene=s.scene,
+            identities=truth.identity,
+            pixels=rois["pixels"],
+            images=s.images if full_images else None,
+            intrinsics=s.intrinsics if full_images else None,
+            track_velocities=track,
+            track_known=known,
+            motion_velocities=self._motion_velocities(velocities, track, known, truth),
+        )
 
     def _motion_velocities(self, velocities, track, known, truth: RoITruth) -> torch.Tensor | None:
         """Ours (``model.motion_velocity``): the velocities the next frame's motion compensation follows, None =

@@ -17,9 +17,14 @@ from torchvision.ops import box_iou
 from smv2d.data.loader import NO_IDENTITY, identity_hash  # noqa: F401  (re-exported: the model's identities)
 
 
-def roi_identities(boxes: torch.Tensor, views: torch.Tensor, gt_boxes2d: list[torch.Tensor],
-                   gt_index2d: list[torch.Tensor], instances: torch.Tensor,
-                   iou_thr: float = 0.5) -> tuple[torch.Tensor, torch.Tensor]:
+def roi_identities(
+    boxes: torch.Tensor,
+    views: torch.Tensor,
+    gt_boxes2d: list[torch.Tensor],
+    gt_index2d: list[torch.Tensor],
+    instances: torch.Tensor,
+    iou_thr: float = 0.5,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """boxes (M, 4), views (M,); per view the GT 2D boxes (K_v, 4) and their GT indices (K_v,);
     instances (G,) identity per GT box -> (gt index (M,), identity (M,)), -1 where no GT box overlaps."""
     M = boxes.shape[0]
@@ -31,8 +36,13 @@ def roi_identities(boxes: torch.Tensor, views: torch.Tensor, gt_boxes2d: list[to
         best, arg = box_iou(boxes[sel], gb.to(boxes)).max(dim=1)
         ok = best >= iou_thr
         gt_index[sel[ok]] = gi.to(boxes.device)[arg[ok]].long()
-    identity = torch.where(gt_index >= 0, instances.to(boxes.device)[gt_index.clamp(min=0)],
-                           torch.full_like(gt_index, NO_IDENTITY)) if len(instances) else gt_index.clone()
+    identity = (
+        torch.where(
+            gt_index >= 0, instances.to(boxes.device)[gt_index.clamp(min=0)], torch.full_like(gt_index, NO_IDENTITY)
+        )
+        if len(instances)
+        else gt_index.clone()
+    )
     return gt_index, identity
 
 

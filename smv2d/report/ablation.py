@@ -24,11 +24,11 @@ PERCENT = ("mAP", "NDS")
 UNITS = {"Memory": " MiB", "FPS": ""}
 MEASURED_HOW = {
     "Memory": "Memory (ours) is the peak memory of the row's training process in MiB: CUDA max allocated on a GPU, "
-              "the process's peak RSS on a CPU (so it includes the data pipeline and the weights).",
+    "the process's peak RSS on a CPU (so it includes the data pipeline and the weights).",
     "FPS": "FPS (ours) is the evaluation's frames per second of the full pipeline (batch 1, the eval device); where "
-           "the csv has `FPS_concurrent`, FPS was measured again once every row had run, alone on the machine, over "
-           "the profile's `fps_frames` validation frames, and `FPS_concurrent` is the evaluation's own (other rows "
-           "running).",
+    "the csv has `FPS_concurrent`, FPS was measured again once every row had run, alone on the machine, over "
+    "the profile's `fps_frames` validation frames, and `FPS_concurrent` is the evaluation's own (other rows "
+    "running).",
 }
 INDEX_BEGIN, INDEX_END = "<!-- ablations:begin -->", "<!-- ablations:end -->"
 
@@ -74,12 +74,20 @@ def verdict(claim: Claim, values: Mapping[str, float], noise: float | None) -> d
         outcome = "undecided"
     else:
         outcome = "reproduced" if margin > 0 else "reversed"
-    return {"claim": str(claim), "metric": claim.metric, "a": a, "b": b, "difference": a - b, "noise": noise,
-            "verdict": outcome}
+    return {
+        "claim": str(claim),
+        "metric": claim.metric,
+        "a": a,
+        "b": b,
+        "difference": a - b,
+        "noise": noise,
+        "verdict": outcome,
+    }
 
 
-def verdicts(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[str, Mapping | None],
-             noise: Mapping[str, float]) -> list[dict[str, Any]]:
+def verdicts(
+    spec: AblationSpec, rows: list[PlannedRow], results: Mapping[str, Mapping | None], noise: Mapping[str, float]
+) -> list[dict[str, Any]]:
     """One verdict per claim of the spec, from the rows' measured values and the seed noise. A row's value is its
     run's (seed 0, as in the table); the noise row's is the mean of its seeds where several were trained (one
     seed's luck would otherwise decide every claim that involves it)."""
@@ -116,14 +124,23 @@ def table_frame(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[str
     return pd.DataFrame(records)
 
 
-def csv_frame(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[str, Mapping | None],
-              profile: str) -> pd.DataFrame:
+def csv_frame(
+    spec: AblationSpec, rows: list[PlannedRow], results: Mapping[str, Mapping | None], profile: str
+) -> pd.DataFrame:
     records = []
     for r in rows:
         res = dict(results.get(r.key) or {})
-        rec = {"table": spec.paper_table.title, "ablation": spec.name, "row": r.row.label, "default": r.row.is_base,
-               "seed": r.seed, "noise_run": r.is_noise, "profile": profile, "key": r.key,
-               "status": "finished" if results.get(r.key) else "missing"}
+        rec = {
+            "table": spec.paper_table.title,
+            "ablation": spec.name,
+            "row": r.row.label,
+            "default": r.row.is_base,
+            "seed": r.seed,
+            "noise_run": r.is_noise,
+            "profile": profile,
+            "key": r.key,
+            "status": "finished" if results.get(r.key) else "missing",
+        }
         rec.update({f"paper_{m}": r.row.paper.get(m) for m in spec.metrics})
         rec.update({f"ours_{m}": measured_value(results.get(r.key), m) for m in spec.metrics})
         rec.update({k: v for k, v in res.items() if k not in rec})
@@ -132,7 +149,9 @@ def csv_frame(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[str, 
     return pd.DataFrame(records)
 
 
-def plot(spec: AblationSpec, frame: pd.DataFrame, path: Path, title: str, noise: Mapping[str, float] | None = None) -> Path:
+def plot(
+    spec: AblationSpec, frame: pd.DataFrame, path: Path, title: str, noise: Mapping[str, float] | None = None
+) -> Path:
     """Bars = ours (with the seed noise as error bars where measured), one panel per metric; the paper's values
     as diamonds on a second axis (other data, other scale)."""
     import matplotlib
@@ -140,8 +159,13 @@ def plot(spec: AblationSpec, frame: pd.DataFrame, path: Path, title: str, noise:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    labels = [" / ".join(str(frame.iloc[i][c]) for c in spec.label_columns if str(frame.iloc[i][c])) for i in range(len(frame))]
-    fig, axes = plt.subplots(1, len(spec.metrics), figsize=(3.2 + 1.1 * len(frame) * len(spec.metrics), 3.6), squeeze=False)
+    labels = [
+        " / ".join(str(frame.iloc[i][c]) for c in spec.label_columns if str(frame.iloc[i][c]))
+        for i in range(len(frame))
+    ]
+    fig, axes = plt.subplots(
+        1, len(spec.metrics), figsize=(3.2 + 1.1 * len(frame) * len(spec.metrics), 3.6), squeeze=False
+    )
     for ax, m in zip(axes[0], spec.metrics):
         ours = frame[ours_column(m)].astype(float).fillna(0.0)
         err = (noise or {}).get(m)
@@ -169,20 +193,35 @@ def save_figure(fig, path: Path, title: str) -> Path:
     return path
 
 
-def provenance_lines(rows: list[PlannedRow], results: Mapping[str, Mapping | None], provenance: Mapping[str, Any]) -> list[str]:
+def provenance_lines(
+    rows: list[PlannedRow], results: Mapping[str, Mapping | None], provenance: Mapping[str, Any]
+) -> list[str]:
     """The Provenance section (commit, command, profile, date, and the dataset / detector / device the rows
     measured on), with the oracle and synthetic-world warnings where they apply."""
     measured = [results.get(r.key) for r in rows if results.get(r.key)]
     # the rows' own training commits too: a report rebuilt with --collect at a later commit still names them
-    fields = {"dataset": "dataset", "detector": "detector", "device": "device", "trained_at_commit": "rows trained at commit"}
+    fields = {
+        "dataset": "dataset",
+        "detector": "detector",
+        "device": "device",
+        "trained_at_commit": "rows trained at commit",
+    }
     found = {label: sorted({str(m.get(k)) for m in measured if m.get(k) is not None}) for k, label in fields.items()}
     prov = {**provenance, **{k: ", ".join(v) or "-" for k, v in found.items()}}
-    lines = ["## Provenance", "", _markdown(pd.DataFrame({"Field": list(prov), "Value": [_fmt(v) for v in prov.values()]})), ""]
+    lines = [
+        "## Provenance",
+        "",
+        _markdown(pd.DataFrame({"Field": list(prov), "Value": [_fmt(v) for v in prov.values()]})),
+        "",
+    ]
     if "oracle" in found["detector"]:
         lines += [f"Rows with detector `oracle` use {ORACLE_WORDING}: 3D-only numbers.", ""]
     if any("synth" in d.lower() for d in found["dataset"]):
-        lines += ["**Measured on the synthetic world: our numbers are not comparable with the paper's; only the "
-                  "ordering of rows can be compared, and only where it exceeds the seed noise.**", ""]
+        lines += [
+            "**Measured on the synthetic world: our numbers are not comparable with the paper's; only the "
+            "ordering of rows can be compared, and only where it exceeds the seed noise.**",
+            "",
+        ]
     return lines
 
 
@@ -193,46 +232,82 @@ def description_lines(spec) -> list[str]:
 
 
 def timing_lines(rows: list[PlannedRow], results: Mapping[str, Mapping | None]) -> list[str]:
-    timing = [(r.row.label + (f" (seed {r.seed})" if r.is_noise else ""), (results.get(r.key) or {}).get("wall_s"))
-              for r in rows]
-    return ["## Wall time per row", "",
-            _markdown(pd.DataFrame({"Row": [t[0] for t in timing],
-                                    "Wall time (min)": ["-" if t[1] is None else f"{t[1] / 60:.1f}" for t in timing]})),
-            "", "Rows shared with another spec (the same resolved config) ran once; their time appears in each.", ""]
+    timing = [
+        (r.row.label + (f" (seed {r.seed})" if r.is_noise else ""), (results.get(r.key) or {}).get("wall_s"))
+        for r in rows
+    ]
+    return [
+        "## Wall time per row",
+        "",
+        _markdown(
+            pd.DataFrame(
+                {
+                    "Row": [t[0] for t in timing],
+                    "Wall time (min)": ["-" if t[1] is None else f"{t[1] / 60:.1f}" for t in timing],
+                }
+            )
+        ),
+        "",
+        "Rows shared with another spec (the same resolved config) ran once; their time appears in each.",
+        "",
+    ]
 
 
-def write_report(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[str, Mapping | None],
-                 provenance: Mapping[str, Any], out_dir: Path) -> tuple[Path, Path, Path]:
+def write_report(
+    spec: AblationSpec,
+    rows: list[PlannedRow],
+    results: Mapping[str, Mapping | None],
+    provenance: Mapping[str, Any],
+    out_dir: Path,
+) -> tuple[Path, Path, Path]:
     """``<out_dir>/<name>.md``, ``.csv`` and ``figures/ablation_<name>.png``; returns their paths."""
     out_dir = Path(out_dir)
     table = spec.paper_table
     frame = table_frame(spec, rows, results)
     noise = seed_noise(rows, results, spec.metrics)
-    lines = [f"# {table.title} ({spec.name}): {spec.title}", "",
-             f"Paper caption: {table.caption}", "",
-             "Columns marked **(paper)** are the paper's published numbers (nuScenes val, their hardware), transcribed "
-             "from the tex, not measured here. Columns marked **(ours)** were measured by this project in the run "
-             "described below. \"default\" marks the paper's own configuration.", ""]
+    lines = [
+        f"# {table.title} ({spec.name}): {spec.title}",
+        "",
+        f"Paper caption: {table.caption}",
+        "",
+        "Columns marked **(paper)** are the paper's published numbers (nuScenes val, their hardware), transcribed "
+        "from the tex, not measured here. Columns marked **(ours)** were measured by this project in the run "
+        'described below. "default" marks the paper\'s own configuration.',
+        "",
+    ]
     lines += description_lines(spec)
     lines += provenance_lines(rows, results, provenance)
     lines += ["## Table", "", _markdown(frame), ""]
-    lines += [MEASURED_HOW[m] for m in spec.metrics if m in MEASURED_HOW] + ([""] if set(spec.metrics) & set(MEASURED_HOW) else [])
+    lines += [MEASURED_HOW[m] for m in spec.metrics if m in MEASURED_HOW] + (
+        [""] if set(spec.metrics) & set(MEASURED_HOW) else []
+    )
     if noise:
         seeds = sorted({r.seed for r in rows if r.row.measures_noise})
-        lines += [f"Seed noise (the {noise_row_name(rows)} trained with seeds {', '.join(map(str, seeds))}; sample standard "
-                  "deviation): " + ", ".join(f"{m} +-{v:.2f}" for m, v in noise.items())
-                  + ". Differences between rows smaller than twice this are not meaningful.", ""]
+        lines += [
+            f"Seed noise (the {noise_row_name(rows)} trained with seeds {', '.join(map(str, seeds))}; sample standard "
+            "deviation): "
+            + ", ".join(f"{m} +-{v:.2f}" for m, v in noise.items())
+            + ". Differences between rows smaller than twice this are not meaningful.",
+            "",
+        ]
     else:
         lines += ["Seed noise: not measured in this profile.", ""]
     lines += timing_lines(rows, results)
     profile = str(provenance.get("profile", "")).split(":")[0]
-    figure = plot(spec, frame, out_dir / "figures" / f"ablation_{spec.name}.png",
-                  f"{table.title} ({spec.name}), profile {profile}: bars = ours (seed noise as error bars), "
-                  "diamonds = paper (nuScenes val)", noise)
+    figure = plot(
+        spec,
+        frame,
+        out_dir / "figures" / f"ablation_{spec.name}.png",
+        f"{table.title} ({spec.name}), profile {profile}: bars = ours (seed noise as error bars), "
+        "diamonds = paper (nuScenes val)",
+        noise,
+    )
     lines += [f"![{table.title}](figures/{figure.name})", ""]
     lines += verdict_lines(verdicts(spec, rows, results, noise), noise_row_name(rows))
     md = atomic_write_text(out_dir / f"{spec.name}.md", "\n".join(lines))
-    csv = atomic_write_text(out_dir / f"{spec.name}.csv", csv_frame(spec, rows, results, str(provenance.get("profile"))).to_csv(index=False))
+    csv = atomic_write_text(
+        out_dir / f"{spec.name}.csv", csv_frame(spec, rows, results, str(provenance.get("profile"))).to_csv(index=False)
+    )
     return md, csv, figure
 
 
@@ -246,15 +321,21 @@ def verdict_lines(found: list[dict[str, Any]], noise_row: str = "default row") -
     """The report's closing section: one line per claimed ordering, with the numbers it was decided on."""
     if not found:
         return []
-    lines = ["## Verdicts on the paper's orderings", "",
-             f"reproduced / reversed: the two rows differ by at least {VERDICT_NOISE_FACTOR:g}x the seed noise (standard "
-             f"deviation of the {noise_row}) in the claimed / the opposite direction; undecided: by less. The "
-             f"{noise_row}'s value is the mean of its seeds (marked), the other rows' their one run.", ""]
+    lines = [
+        "## Verdicts on the paper's orderings",
+        "",
+        f"reproduced / reversed: the two rows differ by at least {VERDICT_NOISE_FACTOR:g}x the seed noise (standard "
+        f"deviation of the {noise_row}) in the claimed / the opposite direction; undecided: by less. The "
+        f"{noise_row}'s value is the mean of its seeds (marked), the other rows' their one run.",
+        "",
+    ]
     for v in found:
         noise = "not measured" if v["noise"] is None else f"{v['noise']:.2f}"
         mean = f"; the {noise_row}: mean of {v['base_seeds']} seeds" if v.get("base_seeds", 1) > 1 else ""
-        lines.append(f"- {v['claim']}: **{v['verdict']}** ({v['a']:.2f} vs {v['b']:.2f}, difference {v['difference']:.2f}, "
-                     f"noise {noise}{mean})")
+        lines.append(
+            f"- {v['claim']}: **{v['verdict']}** ({v['a']:.2f} vs {v['b']:.2f}, difference {v['difference']:.2f}, "
+            f"noise {noise}{mean})"
+        )
     return lines + [""]
 
 
@@ -293,11 +374,15 @@ def update_index(out_dir: Path, entries: list[tuple]) -> Path:
             existing[line.split("](", 1)[1].split(".md", 1)[0]] = line
     for spec, profile, *_ in entries:
         if spec.table is None:  # a probe (ours): listed after the paper's tables
-            existing[spec.name] = (f"- [Probe (ours): {spec.title}]({spec.name}.md) "
-                                   f"([csv]({spec.name}.csv), [plot](figures/{spec.name}.png)), profile {profile}")
+            existing[spec.name] = (
+                f"- [Probe (ours): {spec.title}]({spec.name}.md) "
+                f"([csv]({spec.name}.csv), [plot](figures/{spec.name}.png)), profile {profile}"
+            )
             continue
-        existing[spec.name] = (f"- [{spec.paper_table.title}: {spec.title}]({spec.name}.md) "
-                               f"([csv]({spec.name}.csv), [plot](figures/ablation_{spec.name}.png)), profile {profile}")
+        existing[spec.name] = (
+            f"- [{spec.paper_table.title}: {spec.title}]({spec.name}.md) "
+            f"([csv]({spec.name}.csv), [plot](figures/ablation_{spec.name}.png)), profile {profile}"
+        )
     order = sorted(existing, key=lambda n: (_roman(existing[n].split("[Table ", 1)[-1].split(":", 1)[0]), n))
     text = f"{head}{INDEX_BEGIN}\n" + "\n".join(existing[n] for n in order) + f"\n{INDEX_END}{tail}"
     found = [e for e in entries if len(e) > 2 and e[2]]
@@ -315,9 +400,13 @@ def update_index(out_dir: Path, entries: list[tuple]) -> Path:
             del rows[key]
         for v in claims:
             noise = "-" if v["noise"] is None else f"{v['noise']:.2f}"
-            rows[(table, v["claim"])] = (f"| {table} | {v['claim']} | {v['a']:.2f} | {v['b']:.2f} | "
-                                         f"{noise} | **{v['verdict']}** | {profile} |")
+            rows[(table, v["claim"])] = (
+                f"| {table} | {v['claim']} | {v['a']:.2f} | {v['b']:.2f} | {noise} | **{v['verdict']}** | {profile} |"
+            )
     order = sorted(rows, key=lambda k: (_roman(k[0].split("[Table ", 1)[-1].split("]", 1)[0]), k[0]))
-    lines = ["| table | claimed ordering (paper) | ours: first row | ours: second row | seed noise (std) | verdict | profile |",
-             "|---|---|---|---|---|---|---|", *(rows[k] for k in order)]
+    lines = [
+        "| table | claimed ordering (paper) | ours: first row | ours: second row | seed noise (std) | verdict | profile |",
+        "|---|---|---|---|---|---|---|",
+        *(rows[k] for k in order),
+    ]
     return atomic_write_text(path, f"{head}{VERDICTS_BEGIN}\n" + "\n".join(lines) + f"\n{VERDICTS_END}{tail}")

@@ -83,22 +83,39 @@ def _provenance_table(provenance: Mapping[str, Any]) -> pd.DataFrame:
     return _frame({"Field": ["preset/profile" if f == "preset" else f for f in fields], "Value": values})
 
 
-def write_metrics(out_dir: str | Path, row: Mapping[str, Any], provenance: Mapping[str, Any],
-                  per_class: Mapping[str, float] | None = None, extra: list[str] | None = None) -> tuple[Path, Path]:
+def write_metrics(
+    out_dir: str | Path,
+    row: Mapping[str, Any],
+    provenance: Mapping[str, Any],
+    per_class: Mapping[str, float] | None = None,
+    extra: list[str] | None = None,
+) -> tuple[Path, Path]:
     """Write ``metrics.md`` (provenance, main metrics, per-class AP, then the ``extra`` markdown lines) and a
     one-row ``metrics.csv``."""
     out_dir = Path(out_dir)
     main, per_class = _split_row(row, per_class)
     lines = ["# Metrics", ""]
     if _prov(provenance, "detector") == "oracle":
-        lines += [f"Detector: **{ORACLE_WORDING}**: the 2D stage is given the ground truth; "
-                  "these are 3D-only numbers.", ""]
+        lines += [
+            f"Detector: **{ORACLE_WORDING}**: the 2D stage is given the ground truth; these are 3D-only numbers.",
+            "",
+        ]
     if _is_synthetic(provenance):
         lines += ["Measured on the synthetic world: not comparable with the paper's nuScenes / AV2 numbers.", ""]
-    lines += ["## Provenance", "", _markdown(_provenance_table(provenance)), "",
-              "## Main metrics", "", _markdown(_frame([main])), "",
-              "## Per-class AP", "", _markdown(_frame({"Class": list(per_class), "AP": list(per_class.values())})),
-              ""] + list(extra or [])
+    lines += [
+        "## Provenance",
+        "",
+        _markdown(_provenance_table(provenance)),
+        "",
+        "## Main metrics",
+        "",
+        _markdown(_frame([main])),
+        "",
+        "## Per-class AP",
+        "",
+        _markdown(_frame({"Class": list(per_class), "AP": list(per_class.values())})),
+        "",
+    ] + list(extra or [])
     flat = {**main, **{f"AP/{c}": v for c, v in per_class.items()}}
     flat.update({f: _prov(provenance, f) for f in PROVENANCE_FIELDS})
     flat.update({k: v for k, v in provenance.items() if k not in flat and k != "profile"})
@@ -124,12 +141,15 @@ def print_metrics(row: Mapping[str, Any], per_class: Mapping[str, float] | None 
 
 
 def _measured_source(provenance: Mapping[str, Any]) -> str:
-    return (f"measured: {_fmt(_prov(provenance, 'dataset'))}, {_fmt(_prov(provenance, 'preset'))}, "
-            f"{detector_description(_prov(provenance, 'detector'))}, commit {_fmt(_prov(provenance, 'commit'))}")
+    return (
+        f"measured: {_fmt(_prov(provenance, 'dataset'))}, {_fmt(_prov(provenance, 'preset'))}, "
+        f"{detector_description(_prov(provenance, 'detector'))}, commit {_fmt(_prov(provenance, 'commit'))}"
+    )
 
 
-def write_main_table_report(out_dir: str | Path, dataset: Literal["nuscenes", "av2"], row: Mapping[str, Any],
-                            provenance: Mapping[str, Any]) -> tuple[Path, Path]:
+def write_main_table_report(
+    out_dir: str | Path, dataset: Literal["nuscenes", "av2"], row: Mapping[str, Any], provenance: Mapping[str, Any]
+) -> tuple[Path, Path]:
     """Our row under the paper's Table I (nuScenes) or Table III (AV2): ``table1_main.md`` / ``table3_av2.md``
     and their CSV twins. The paper's rows carry source "paper (Table I)"; ours says what it was measured on."""
     if dataset not in ("nuscenes", "av2"):
@@ -138,31 +158,44 @@ def write_main_table_report(out_dir: str | Path, dataset: Literal["nuscenes", "a
     stem = "table1_main" if dataset == "nuscenes" else "table3_av2"
     columns = [c for c in table.columns if c != "FPS"] + ["FPS"]
     source = f"paper ({table.title})"
+
     def printed(v):  # the paper prints Tables I-III's metrics with 3 decimals (0.830, not 0.83)
         return f"{v:.3f}" if isinstance(v, float) else v
 
-    records = [{"Source": source, **{c: printed(rec.get(c)) for c in columns},
-                "Ours (paper)": "yes" if rec["ours"] else ""} for rec in table.records()]
-    ours = {"Method": provenance.get("method", "StereoMV2D (this reproduction)"),
-            "Img Size": provenance.get("img_size"), "Backbone": provenance.get("backbone"),
-            "Frames": provenance.get("frames"), "FPS": _prov(provenance, "fps")}
+    records = [
+        {"Source": source, **{c: printed(rec.get(c)) for c in columns}, "Ours (paper)": "yes" if rec["ours"] else ""}
+        for rec in table.records()
+    ]
+    ours = {
+        "Method": provenance.get("method", "StereoMV2D (this reproduction)"),
+        "Img Size": provenance.get("img_size"),
+        "Backbone": provenance.get("backbone"),
+        "Frames": provenance.get("frames"),
+        "FPS": _prov(provenance, "fps"),
+    }
     ours.update({c: row.get(c) for c in columns if c not in ours})
     records.append({"Source": _measured_source(provenance), **{c: ours[c] for c in columns}, "Ours (paper)": ""})
     df = _frame(records, columns=["Source"] + columns + ["Ours (paper)"])
 
     data_name = f"{_fmt(_prov(provenance, 'dataset'))} {_fmt(_prov(provenance, 'split'))}".strip()
-    lines = [f"# {table.title}: {table.split}, paper vs. measured", "",
-             f"Rows with source \"{source}\" are the paper's published numbers on {table.split} "
-             f"(their hardware; {'FPS on an RTX3090, fp32' if table is TABLE_I else 'the paper reports no FPS here'}), "
-             "transcribed from the tex, not measured here. \"Ours (paper)\" marks the paper's own method (gray rows).",
-             "",
-             f"The last row is measured by this project on {data_name or 'an unnamed dataset'} "
-             f"(preset {_fmt(_prov(provenance, 'preset'))}, detector {detector_description(_prov(provenance, 'detector'))}, "
-             f"commit {_fmt(_prov(provenance, 'commit'))}, device {_fmt(_prov(provenance, 'device'))}, "
-             f"date {_fmt(_prov(provenance, 'date'))}).", ""]
+    lines = [
+        f"# {table.title}: {table.split}, paper vs. measured",
+        "",
+        f'Rows with source "{source}" are the paper\'s published numbers on {table.split} '
+        f"(their hardware; {'FPS on an RTX3090, fp32' if table is TABLE_I else 'the paper reports no FPS here'}), "
+        'transcribed from the tex, not measured here. "Ours (paper)" marks the paper\'s own method (gray rows).',
+        "",
+        f"The last row is measured by this project on {data_name or 'an unnamed dataset'} "
+        f"(preset {_fmt(_prov(provenance, 'preset'))}, detector {detector_description(_prov(provenance, 'detector'))}, "
+        f"commit {_fmt(_prov(provenance, 'commit'))}, device {_fmt(_prov(provenance, 'device'))}, "
+        f"date {_fmt(_prov(provenance, 'date'))}).",
+        "",
+    ]
     if _is_synthetic(provenance):
-        lines += ["**The measured row comes from the synthetic world: its numbers are not comparable with the "
-                  "paper's.**", ""]
+        lines += [
+            "**The measured row comes from the synthetic world: its numbers are not comparable with the paper's.**",
+            "",
+        ]
     if _prov(provenance, "detector") == "oracle":
         lines += [f"**The measured row uses {ORACLE_WORDING}: a 3D-only upper bound, not the paper's pipeline.**", ""]
     lines += [f"Caption ({table.title}): {table.caption}", "", _markdown(df), ""]

@@ -62,7 +62,8 @@ _NUS_COLS = ("Method", "Img Size", "Backbone", "Frames", "mAP", "NDS", "mATE", "
 _ABL = "mAP", "NDS"
 
 TABLE_I = PaperTable(
-    1, "tab:1",
+    1,
+    "tab:1",
     "3D object detection results on nuScenes val set. †: Pre-trained from FCOS3D. *: Pre-trained on nuImages. "
     "FPS is measured on RTX3090 with fp32. Our model is marked in gray . Bold indicates the best performance.",
     _NUS_COLS + ("FPS",),
@@ -72,10 +73,36 @@ TABLE_I = PaperTable(
         _r("PETRv2", "1600x640", "ResNet-50", "2", 0.398, 0.494, 0.690, 0.273, 0.467, 0.424, 0.195, None),
         _r("MV2D-S*", "1408x512", "ResNet-50", "1", 0.398, 0.440, 0.665, 0.269, 0.507, 0.946, 0.203, "6.2/25.3"),
         _r("MV2D-T*", "1600x640", "ResNet-50", "2", 0.459, 0.546, 0.613, 0.265, 0.388, 0.385, 0.179, "3.1/14.9"),
-        _r("StereoMV2D-S*", "1408x512", "ResNet-50", "2", 0.417, 0.461, 0.640, 0.268, 0.463, 0.742, 0.187, "3.9/19.4",
-           ours=True),
-        _r("StereoMV2D-T*", "1600x640", "ResNet-50", "2", 0.481, 0.569, 0.591, 0.261, 0.352, 0.308, 0.153, "2.2/11.3",
-           ours=True),
+        _r(
+            "StereoMV2D-S*",
+            "1408x512",
+            "ResNet-50",
+            "2",
+            0.417,
+            0.461,
+            0.640,
+            0.268,
+            0.463,
+            0.742,
+            0.187,
+            "3.9/19.4",
+            ours=True,
+        ),
+        _r(
+            "StereoMV2D-T*",
+            "1600x640",
+            "ResNet-50",
+            "2",
+            0.481,
+            0.569,
+            0.591,
+            0.261,
+            0.352,
+            0.308,
+            0.153,
+            "2.2/11.3",
+            ours=True,
+        ),
         _r("DETR3D†", "1600x900", "ResNet-101", "1", 0.349, 0.434, 0.716, 0.268, 0.379, 0.842, 0.200, "3.7"),
         _r("BEVFormer†", "1600x900", "ResNet-101", "4", 0.416, 0.517, 0.673, 0.274, 0.372, 0.394, 0.198, "3.0"),
         _r("OA-BEVFormer†", "1600x900", "ResNet-101", "4", 0.431, 0.528, 0.664, 0.272, 0.388, 0.345, 0.205, None),
@@ -89,15 +116,42 @@ TABLE_I = PaperTable(
         _r("SOLOFusion", "1408x512", "ResNet-101", "16+1", 0.483, 0.582, 0.503, 0.264, 0.381, 0.246, 0.207, None),
         _r("MV2D-S*", "1600x640", "ResNet-101", "1", 0.424, 0.470, 0.654, 0.267, 0.416, 0.888, 0.200, "4.5/17.7"),
         _r("MV2D-T*", "1600x640", "ResNet-101", "2", 0.471, 0.561, 0.593, 0.262, 0.340, 0.368, 0.184, "2.3/10.7"),
-        _r("StereoMV2D-S*", "1600x640", "ResNet-101", "2", 0.442, 0.497, 0.621, 0.264, 0.368, 0.524, 0.195, "3.0/13.8",
-           ours=True),
-        _r("StereoMV2D-T*", "1600x640", "ResNet-101", "2", 0.499, 0.592, 0.535, 0.258, 0.317, 0.239, 0.171, "1.6/8.4",
-           ours=True),
+        _r(
+            "StereoMV2D-S*",
+            "1600x640",
+            "ResNet-101",
+            "2",
+            0.442,
+            0.497,
+            0.621,
+            0.264,
+            0.368,
+            0.524,
+            0.195,
+            "3.0/13.8",
+            ours=True,
+        ),
+        _r(
+            "StereoMV2D-T*",
+            "1600x640",
+            "ResNet-101",
+            "2",
+            0.499,
+            0.592,
+            0.535,
+            0.258,
+            0.317,
+            0.239,
+            0.171,
+            "1.6/8.4",
+            ours=True,
+        ),
     ),
 )
 
 TABLE_II = PaperTable(
-    2, "tab:2",
+    2,
+    "tab:2",
     "3D detection results on nuScenes test set. †: Pre-trained from FCOS3D. ‡: Pre-trained from DD3D. "
     "*: Pre-trained on nuImages. Our model is marked in gray . Bold indicates the best performance.",
     _NUS_COLS,
@@ -123,7 +177,8 @@ TABLE_II = PaperTable(
 )
 
 TABLE_III = PaperTable(
-    3, "tab:3",
+    3,
+    "tab:3",
     "3D detection results on Argoverse 2 val set. We evaluate 26 object categories with a range of 150 meters. "
     "Our model is marked in gray . Bold indicates the best performance.",
     ("Method", "Img Size", "Backbone", "Frames", "mAP", "CDS", "mATE", "mASE", "mAOE"),
@@ -139,7 +194,10 @@ TABLE_III = PaperTable(
 )
 
 TABLE_IV = PaperTable(
-    4, "tab:4", "Comparison of different query generation strategies.", ("Strategy", "Query Num") + _ABL,
+    4,
+    "tab:4",
+    "Comparison of different query generation strategies.",
+    ("Strategy", "Query Num") + _ABL,
     (
         _r("fixed", "300", 36.1, 39.4),
         _r("fixed", "900", 36.2, 39.9),
@@ -151,7 +209,10 @@ TABLE_IV = PaperTable(
 )
 
 TABLE_V = PaperTable(
-    5, "tab:5", "Comparison of three fusion methods.", ("Fusion Methods",) + _ABL,
+    5,
+    "tab:5",
+    "Comparison of three fusion methods.",
+    ("Fusion Methods",) + _ABL,
     (
         _r("avg-fusion", 38.2, 41.1),
         _r("attn-fusion", 39.1, 42.0),
@@ -160,7 +221,10 @@ TABLE_V = PaperTable(
 )
 
 TABLE_VI = PaperTable(
-    6, "tab:6", "Comparison of three RoI matching schemes.", ("Matching Methods",) + _ABL,
+    6,
+    "tab:6",
+    "Comparison of three RoI matching schemes.",
+    ("Matching Methods",) + _ABL,
     (
         _r("appearance-only", 38.4, 41.5),
         _r("2D motion modeling", 38.7, 41.9),
@@ -169,7 +233,10 @@ TABLE_VI = PaperTable(
 )
 
 TABLE_VII = PaperTable(
-    7, "tab:7", "Comparison of different depth-matching execution regions.", ("Execution Region",) + _ABL + ("Memory",),
+    7,
+    "tab:7",
+    "Comparison of different depth-matching execution regions.",
+    ("Execution Region",) + _ABL + ("Memory",),
     (
         _r("RoI center", 38.8, 42.0, "~12000M"),
         _r("entire RoI", 39.5, 42.9, "~15500M", ours=True),
@@ -177,7 +244,10 @@ TABLE_VII = PaperTable(
 )
 
 TABLE_VIII = PaperTable(
-    8, "tab:8", "Comparison of different 2D detectors.", ("Resolution", "backbone", "detector") + _ABL + ("FPS",),
+    8,
+    "tab:8",
+    "Comparison of different 2D detectors.",
+    ("Resolution", "backbone", "detector") + _ABL + ("FPS",),
     (
         _r("704x256", "ResNet-50", "YOLOX", 37.6, 40.7, 27.6),
         _r("1600x640", "ResNet-50", "YOLOX", 39.2, 42.8, 8.2),
@@ -185,5 +255,6 @@ TABLE_VIII = PaperTable(
     ),
 )
 
-TABLES: dict[int, PaperTable] = {t.number: t for t in (
-    TABLE_I, TABLE_II, TABLE_III, TABLE_IV, TABLE_V, TABLE_VI, TABLE_VII, TABLE_VIII)}
+TABLES: dict[int, PaperTable] = {
+    t.number: t for t in (TABLE_I, TABLE_II, TABLE_III, TABLE_IV, TABLE_V, TABLE_VI, TABLE_VII, TABLE_VIII)
+}

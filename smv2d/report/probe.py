@@ -44,7 +44,7 @@ def grouped(spec: ProbeSpec, rows: list[PlannedRow]) -> list[tuple[Any, dict[str
     """(knob value, {arm label: its seed-0 run}) in the spec's order."""
     main = [r for r in rows if not r.is_noise]
     n = len(spec.arms)
-    return [(v, {a.label: r for a, r in zip(spec.arms, main[i * n:(i + 1) * n])}) for i, v in enumerate(spec.values)]
+    return [(v, {a.label: r for a, r in zip(spec.arms, main[i * n : (i + 1) * n])}) for i, v in enumerate(spec.values)]
 
 
 def probe_frame(spec: ProbeSpec, rows: list[PlannedRow], results: Mapping[str, Mapping | None]) -> pd.DataFrame:
@@ -56,8 +56,9 @@ def probe_frame(spec: ProbeSpec, rows: list[PlannedRow], results: Mapping[str, M
             for label, r in arms.items():
                 rec[f"{m} {label}"] = round(measured_value(results.get(r.key), m), 2)
             for a, b in spec.gains:
-                rec[f"{m} gain {a} - {b}"] = round(measured_value(results.get(arms[a].key), m)
-                                                   - measured_value(results.get(arms[b].key), m), 2)
+                rec[f"{m} gain {a} - {b}"] = round(
+                    measured_value(results.get(arms[a].key), m) - measured_value(results.get(arms[b].key), m), 2
+                )
         for label, r in arms.items():
             stereo, mono = (_number(results.get(r.key), DEPTH_ERRORS[k]) for k in ("stereo", "mono"))
             if not math.isnan(stereo):
@@ -70,6 +71,7 @@ def gain_verdicts(spec: ProbeSpec, frame: pd.DataFrame, noise: Mapping[str, floa
     """One line per knob value and gain: above / below zero, or within the noise (a gain is a difference of two
     runs: its noise is sqrt(2) x the seed std, decided at VERDICT_NOISE_FACTOR times that); and per gain the trend
     from the knob's first value to its last (a difference of two gains: 2 x the seed std)."""
+
     def decided(x: float, bar: float, up: str, down: str) -> str:
         return "within the noise" if math.isnan(x) or abs(x) < bar else (up if x > 0 else down)
 
@@ -84,18 +86,28 @@ def gain_verdicts(spec: ProbeSpec, frame: pd.DataFrame, noise: Mapping[str, floa
                 continue
             bar = VERDICT_NOISE_FACTOR * math.sqrt(2) * std
             for value, gain in zip(frame[knob], frame[column]):
-                lines.append(f"- {m}, {a} - {b} at {knob} = {value}: **{decided(gain, bar, 'positive', 'negative')}** "
-                             f"({gain:+.2f}, twice its noise {bar:.2f})")
+                lines.append(
+                    f"- {m}, {a} - {b} at {knob} = {value}: **{decided(gain, bar, 'positive', 'negative')}** "
+                    f"({gain:+.2f}, twice its noise {bar:.2f})"
+                )
             first, last = frame[column].iloc[0], frame[column].iloc[-1]
             bar = VERDICT_NOISE_FACTOR * 2 * std
-            lines.append(f"- {m}, {a} - {b} from {knob} = {frame[knob].iloc[0]} to {frame[knob].iloc[-1]}: "
-                         f"**{decided(last - first, bar, 'rises', 'falls')}** ({first:+.2f} -> {last:+.2f}, change "
-                         f"{last - first:+.2f}, twice its noise {bar:.2f})")
+            lines.append(
+                f"- {m}, {a} - {b} from {knob} = {frame[knob].iloc[0]} to {frame[knob].iloc[-1]}: "
+                f"**{decided(last - first, bar, 'rises', 'falls')}** ({first:+.2f} -> {last:+.2f}, change "
+                f"{last - first:+.2f}, twice its noise {bar:.2f})"
+            )
     return lines
 
 
-def plot_probe(spec: ProbeSpec, rows: list[PlannedRow], results: Mapping[str, Mapping | None], path: Path, title: str,
-               noise: Mapping[str, float]) -> Path:
+def plot_probe(
+    spec: ProbeSpec,
+    rows: list[PlannedRow],
+    results: Mapping[str, Mapping | None],
+    path: Path,
+    title: str,
+    noise: Mapping[str, float],
+) -> Path:
     """One panel per metric: each gain against the knob (error bars: the seed noise of a difference of two runs,
     sqrt(2) x the base row's standard deviation); a last panel: the stereo and mono median depth errors."""
     import matplotlib
@@ -105,15 +117,20 @@ def plot_probe(spec: ProbeSpec, rows: list[PlannedRow], results: Mapping[str, Ma
 
     groups = grouped(spec, rows)
     x = [float(v) for v, _ in groups]
-    depth_arms = [a.label for a in spec.arms
-                  if any(not math.isnan(_number(results.get(g[a.label].key), DEPTH_ERRORS["stereo"])) for _, g in groups)]
+    depth_arms = [
+        a.label
+        for a in spec.arms
+        if any(not math.isnan(_number(results.get(g[a.label].key), DEPTH_ERRORS["stereo"])) for _, g in groups)
+    ]
     panels = len(spec.metrics) + (1 if depth_arms else 0)
     fig, axes = plt.subplots(1, panels, figsize=(4.2 * panels, 3.6), squeeze=False)
     for ax, m in zip(axes[0], spec.metrics):
         err = noise.get(m)
         for a, b in spec.gains:
             y = [measured_value(results.get(g[a].key), m) - measured_value(results.get(g[b].key), m) for _, g in groups]
-            ax.errorbar(x, y, yerr=None if err is None else err * math.sqrt(2), marker="o", capsize=4, label=f"{a} - {b}")
+            ax.errorbar(
+                x, y, yerr=None if err is None else err * math.sqrt(2), marker="o", capsize=4, label=f"{a} - {b}"
+            )
         ax.axhline(0.0, color="grey", lw=0.8)
         ax.set_xlabel(spec.knob)
         ax.set_ylabel(f"{m} gain" + (" (points)" if m in PERCENT else ""))
@@ -122,53 +139,90 @@ def plot_probe(spec: ProbeSpec, rows: list[PlannedRow], results: Mapping[str, Ma
         ax = axes[0][-1]
         for label in depth_arms:
             for kind, style in (("stereo", "-o"), ("mono", "--s")):
-                ax.plot(x, [_number(results.get(g[label].key), DEPTH_ERRORS[kind]) for _, g in groups], style,
-                        label=f"{kind} depth ({label} arm)")
+                ax.plot(
+                    x,
+                    [_number(results.get(g[label].key), DEPTH_ERRORS[kind]) for _, g in groups],
+                    style,
+                    label=f"{kind} depth ({label} arm)",
+                )
         ax.set_xlabel(spec.knob)
         ax.set_ylabel("median depth error (m), correct history")
         ax.legend(fontsize=7)
     return save_figure(fig, path, title)
 
 
-def write_probe_report(spec: ProbeSpec, rows: list[PlannedRow], results: Mapping[str, Mapping | None],
-                       provenance: Mapping[str, Any], out_dir: Path) -> tuple[Path, Path, Path]:
+def write_probe_report(
+    spec: ProbeSpec,
+    rows: list[PlannedRow],
+    results: Mapping[str, Mapping | None],
+    provenance: Mapping[str, Any],
+    out_dir: Path,
+) -> tuple[Path, Path, Path]:
     out_dir = Path(out_dir)
     frame = probe_frame(spec, rows, results)
     noise = seed_noise(rows, results, spec.metrics)
     lines = [f"# Probe (ours, beyond the paper) {spec.name}: {spec.title}", ""]
     comment = [line.lstrip("# ").rstrip() for line in spec.path.read_text().splitlines() if line.startswith("#")]
     lines += [" ".join(comment), ""] if comment else []
-    lines += [f"Each row of the table trains every arm ({', '.join(a.label for a in spec.arms)}) with `{spec.knob}` "
-              f"at that value; gains are arm minus arm on the same world. Spec: `ablations/{spec.path.name}`.", ""]
+    lines += [
+        f"Each row of the table trains every arm ({', '.join(a.label for a in spec.arms)}) with `{spec.knob}` "
+        f"at that value; gains are arm minus arm on the same world. Spec: `ablations/{spec.path.name}`.",
+        "",
+    ]
     lines += description_lines(spec)
     lines += provenance_lines(rows, results, provenance)
     lines += ["## Table", "", _markdown(frame), ""]
     if noise:
         seeds = sorted({r.seed for r in rows if r.row.is_base})
         base = next(r.row.label for r in rows if r.row.is_base)
-        lines += [f"Seed noise ({base} trained with seeds {', '.join(map(str, seeds))}; sample standard deviation): "
-                  + ", ".join(f"{m} +-{v:.2f}" for m, v in noise.items())
-                  + "; a gain is a difference of two runs, so its noise is about sqrt(2) times that (the plot's error "
-                  "bars). Gains under twice that are not meaningful.", ""]
+        lines += [
+            f"Seed noise ({base} trained with seeds {', '.join(map(str, seeds))}; sample standard deviation): "
+            + ", ".join(f"{m} +-{v:.2f}" for m, v in noise.items())
+            + "; a gain is a difference of two runs, so its noise is about sqrt(2) times that (the plot's error "
+            "bars). Gains under twice that are not meaningful.",
+            "",
+        ]
     else:
         lines += ["Seed noise: not measured in this profile.", ""]
     profile = str(provenance.get("profile", "")).split(":")[0]
-    figure = plot_probe(spec, rows, results, out_dir / "figures" / f"{spec.name}.png",
-                        f"{spec.name}, profile {profile}: gains against {spec.knob}", noise)
+    figure = plot_probe(
+        spec,
+        rows,
+        results,
+        out_dir / "figures" / f"{spec.name}.png",
+        f"{spec.name}, profile {profile}: gains against {spec.knob}",
+        noise,
+    )
     lines += [f"![{spec.name}](figures/{figure.name})", ""]
-    lines += ["## Verdicts on the gains", "",
-              "Ours (no claim of the paper): each gain against zero, and its change across the knob, decided where it "
-              "exceeds twice its noise.", "", *gain_verdicts(spec, frame, noise), ""]
+    lines += [
+        "## Verdicts on the gains",
+        "",
+        "Ours (no claim of the paper): each gain against zero, and its change across the knob, decided where it "
+        "exceeds twice its noise.",
+        "",
+        *gain_verdicts(spec, frame, noise),
+        "",
+    ]
     lines += timing_lines(rows, results)
     records = []
     for r in rows:
         res = dict(results.get(r.key) or {})
         value, _, arm = r.row.label.partition(" / ")
-        records.append({"probe": spec.name, "knob": spec.knob, "value": value.split("=", 1)[1], "arm": arm,
-                        "seed": r.seed, "noise_run": r.is_noise, "key": r.key,
-                        "status": "finished" if res else "missing", **{f"ours_{m}": measured_value(res or None, m)
-                                                                        for m in spec.metrics},
-                        **{k: v for k, v in res.items()}, "overrides": " ".join(r.row.overrides)})
+        records.append(
+            {
+                "probe": spec.name,
+                "knob": spec.knob,
+                "value": value.split("=", 1)[1],
+                "arm": arm,
+                "seed": r.seed,
+                "noise_run": r.is_noise,
+                "key": r.key,
+                "status": "finished" if res else "missing",
+                **{f"ours_{m}": measured_value(res or None, m) for m in spec.metrics},
+                **{k: v for k, v in res.items()},
+                "overrides": " ".join(r.row.overrides),
+            }
+        )
     md = atomic_write_text(out_dir / f"{spec.name}.md", "\n".join(lines))
     csv = atomic_write_text(out_dir / f"{spec.name}.csv", pd.DataFrame(records).to_csv(index=False))
     return md, csv, figure

@@ -18,15 +18,32 @@ def load_diagnostics(run: Path, split: str) -> pd.DataFrame:
     return pd.read_csv(path)
 
 
-def write_script_report(name: str, title: str, about: str, provenance: str, table: pd.DataFrame, script: str,
-                        argv: list[str], *, commit: str, report_dir: Path = Path("reports")) -> str:
+def write_script_report(
+    name: str,
+    title: str,
+    about: str,
+    provenance: str,
+    table: pd.DataFrame,
+    script: str,
+    argv: list[str],
+    *,
+    commit: str,
+    report_dir: Path = Path("reports"),
+) -> str:
     """Writes ``report_dir/name.md`` and ``.csv`` and returns the markdown. ``provenance`` names the dataset and the
     runs; the commit (the caller's ``git_commit()``), the UTC date and the command (``python scripts/<script>
     <argv>``) are appended to it."""
     command = f"python scripts/{script} " + " ".join(shlex.quote(a) for a in argv)
-    lines = [f"# {title}", "", about, "",
-             f"{provenance}. Commit {commit}, {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC. Command: `{command}`",
-             "", table.to_markdown(index=False), ""]
+    lines = [
+        f"# {title}",
+        "",
+        about,
+        "",
+        f"{provenance}. Commit {commit}, {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC. Command: `{command}`",
+        "",
+        table.to_markdown(index=False),
+        "",
+    ]
     out = report_dir / name
     out.parent.mkdir(parents=True, exist_ok=True)
     text = "\n".join(lines)

@@ -22,8 +22,14 @@ from typing import Any
 import numpy as np
 
 
-def split_half_noise(results_path: str | Path, nusc, eval_set: str, rounds: int = 50, seed: int = 0,
-                     config_name: str = "detection_cvpr_2019") -> dict[str, Any]:
+def split_half_noise(
+    results_path: str | Path,
+    nusc,
+    eval_set: str,
+    rounds: int = 50,
+    seed: int = 0,
+    config_name: str = "detection_cvpr_2019",
+) -> dict[str, Any]:
     """nuScenes: mAP / NDS of ``rounds`` random halves of ``eval_set``'s samples (seeded). -> the full-split
     scores, the halves' standard deviations (the split's noise estimate) and the number of samples."""
     from nuscenes.eval.common.config import config_factory
@@ -32,10 +38,19 @@ def split_half_noise(results_path: str | Path, nusc, eval_set: str, rounds: int 
 
     if rounds < 2:
         raise ValueError(f"rounds = {rounds}: at least 2 halves are needed for a standard deviation")
-    with tempfile.TemporaryDirectory() as out, contextlib.redirect_stdout(io.StringIO()), \
-            contextlib.redirect_stderr(io.StringIO()):
-        evaluator = DetectionEval(nusc, config=config_factory(config_name), result_path=str(results_path),
-                                  eval_set=eval_set, output_dir=out, verbose=False)
+    with (
+        tempfile.TemporaryDirectory() as out,
+        contextlib.redirect_stdout(io.StringIO()),
+        contextlib.redirect_stderr(io.StringIO()),
+    ):
+        evaluator = DetectionEval(
+            nusc,
+            config=config_factory(config_name),
+            result_path=str(results_path),
+            eval_set=eval_set,
+            output_dir=out,
+            verbose=False,
+        )
         full, _ = evaluator.evaluate()
         gt_all, pred_all = evaluator.gt_boxes, evaluator.pred_boxes
         tokens = sorted(gt_all.sample_tokens)
@@ -51,5 +66,11 @@ def split_half_noise(results_path: str | Path, nusc, eval_set: str, rounds: int 
             metrics, _ = evaluator.evaluate()
             maps.append(metrics.mean_ap)
             ndss.append(metrics.nd_score)
-    return {"samples": len(tokens), "rounds": rounds, "mAP": full.mean_ap, "NDS": full.nd_score,
-            "split std mAP": statistics.stdev(maps), "split std NDS": statistics.stdev(ndss)}
+    return {
+        "samples": len(tokens),
+        "rounds": rounds,
+        "mAP": full.mean_ap,
+        "NDS": full.nd_score,
+        "split std mAP": statistics.stdev(maps),
+        "split std NDS": statistics.stdev(ndss),
+    }

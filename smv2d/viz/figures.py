@@ -45,8 +45,9 @@ def _draw_box(ax, corners_cam: np.ndarray, K: np.ndarray, size, color, dashed: b
         ax.plot(uv[[a, b], 0], uv[[a, b], 1], color=color, lw=1.2, ls="--" if dashed else "-")
 
 
-def camera_views(item: dict[str, Any], det: Detections, path: str | Path, score_threshold: float = 0.3,
-                 fmt: str = "nuscenes") -> Path:
+def camera_views(
+    item: dict[str, Any], det: Detections, path: str | Path, score_threshold: float = 0.3, fmt: str = "nuscenes"
+) -> Path:
     """All cameras of a sample with projected predictions (solid) and GT (dashed), coloured by the class of the
     dataset format's class set."""
     names = class_names(fmt)
@@ -66,8 +67,9 @@ def camera_views(item: dict[str, Any], det: Detections, path: str | Path, score_
         ax.imshow(images[c])
         K = cur["intrinsics"][c].double().numpy()
         T = invert_se3(cur["cam_to_ego"][c].double().numpy())
-        for centre, size, yaw, label, valid in zip(gt["centers"].numpy(), gt["sizes"].numpy(), gt["yaws"].numpy(),
-                                                  gt["labels"].numpy(), gt["valid"].numpy()):
+        for centre, size, yaw, label, valid in zip(
+            gt["centers"].numpy(), gt["sizes"].numpy(), gt["yaws"].numpy(), gt["labels"].numpy(), gt["valid"].numpy()
+        ):
             if valid:
                 corners = box_corners(centre, size, yaw) @ T[:3, :3].T + T[:3, 3]
                 _draw_box(ax, corners, K, (w, h), PALETTE[names[label]], dashed=True)
@@ -87,12 +89,15 @@ def _bev_box(ax, centre, size, yaw, color, ls="-", lw=1.2):
     ax.plot(c[:, 0], c[:, 1], color=color, ls=ls, lw=lw)
 
 
-def bird_eye_view(item: dict[str, Any], det: Detections, path: str | Path, score_threshold: float = 0.3,
-                  extent: float = 55.0) -> Path:
+def bird_eye_view(
+    item: dict[str, Any], det: Detections, path: str | Path, score_threshold: float = 0.3, extent: float = 55.0
+) -> Path:
     """Top view of the ego frame: GT green, predictions blue (Fig. 4's colours)."""
     fig, ax = plt.subplots(figsize=FIG_SIZE)
     gt = item["gt"]
-    for centre, size, yaw, valid in zip(gt["centers"].numpy(), gt["sizes"].numpy(), gt["yaws"].numpy(), gt["valid"].numpy()):
+    for centre, size, yaw, valid in zip(
+        gt["centers"].numpy(), gt["sizes"].numpy(), gt["yaws"].numpy(), gt["valid"].numpy()
+    ):
         if valid:
             _bev_box(ax, centre, size, yaw, "green", lw=1.6)
     keep = det.scores >= score_threshold
@@ -111,13 +116,17 @@ def bird_eye_view(item: dict[str, Any], det: Detections, path: str | Path, score
     return _save(fig, path)
 
 
-def query_locations(item: dict[str, Any], points: dict[str, np.ndarray], path: str | Path, extent: float = 55.0) -> Path:
+def query_locations(
+    item: dict[str, Any], points: dict[str, np.ndarray], path: str | Path, extent: float = 55.0
+) -> Path:
     """Fig. 3: BEV positions of the queries of each strategy (e.g. fixed / mono / stereo) beside the GT."""
     names = list(points)
     fig, axes = plt.subplots(1, len(names), figsize=FIG_SIZE)
     gt = item["gt"]
     for ax, name in zip(np.atleast_1d(axes), names):
-        for centre, size, yaw, valid in zip(gt["centers"].numpy(), gt["sizes"].numpy(), gt["yaws"].numpy(), gt["valid"].numpy()):
+        for centre, size, yaw, valid in zip(
+            gt["centers"].numpy(), gt["sizes"].numpy(), gt["yaws"].numpy(), gt["valid"].numpy()
+        ):
             if valid:
                 _bev_box(ax, centre, size, yaw, "green", lw=1.4)
         p = points[name]
@@ -153,8 +162,9 @@ def per_class_ap(per_class: dict[str, float], path: str | Path, title: str = "pe
     """Bars of the per-class AP (from metrics_summary.json), in the paper's class colours."""
     names = list(per_class)
     fig, ax = plt.subplots(figsize=FIG_SIZE)
-    ax.bar(names, [per_class[n] for n in names], color=[PALETTE.get(n, (0.5, 0.5, 0.5)) for n in names],
-           edgecolor="black")
+    ax.bar(
+        names, [per_class[n] for n in names], color=[PALETTE.get(n, (0.5, 0.5, 0.5)) for n in names], edgecolor="black"
+    )
     ax.set_ylabel("AP")
     ax.set_ylim(0, max(1e-3, max(per_class.values(), default=0)) * 1.15)
     ax.tick_params(axis="x", rotation=30)
@@ -185,8 +195,12 @@ def stereo_diagnostics(table_path: str | Path, path: str | Path, title: str = "t
     for name, colour in (("mono", "#dd8452"), ("prior", "#8172b3"), ("stereo", "#4c72b0")):
         err = np.sort((df.loc[good, f"depth_{name}"] - df.loc[good, "gt_depth"]).abs().to_numpy())
         if len(err):
-            axes[0].plot(err, np.arange(1, len(err) + 1) / len(err), color=colour,
-                         label=f"{name} (median {np.median(err):.2f} m)")
+            axes[0].plot(
+                err,
+                np.arange(1, len(err) + 1) / len(err),
+                color=colour,
+                label=f"{name} (median {np.median(err):.2f} m)",
+            )
     axes[0].set_xlim(0, 15)
     axes[0].set_xlabel("|depth - GT depth| (m)")
     axes[0].set_ylabel("fraction of RoIs")
@@ -195,8 +209,9 @@ def stereo_diagnostics(table_path: str | Path, path: str | Path, title: str = "t
         axes[0].legend()
     hist = df["history"].astype(bool)
     gain = (df["depth_mono"] - df["gt_depth"]).abs() - (df["depth_stereo"] - df["gt_depth"]).abs()
-    axes[1].scatter(gain[hist], df.loc[hist, "confidence"], s=6, alpha=0.5,
-                    c=np.where(good[hist], "#4c72b0", "#c44e52"))
+    axes[1].scatter(
+        gain[hist], df.loc[hist, "confidence"], s=6, alpha=0.5, c=np.where(good[hist], "#4c72b0", "#c44e52")
+    )
     axes[1].axvline(0, color="gray", lw=0.8)
     axes[1].set_xlabel("mono error - stereo error (m; > 0: stereo closer)")
     axes[1].set_ylabel("gate confidence c")
@@ -227,16 +242,23 @@ def _velocity_panel(ax, df, good) -> None:
         return
     moving = df["moving"].astype(bool)
     gt = df[["gt_vx", "gt_vy"]].to_numpy()
-    curves = [("predicted, moving", "pred", good & moving, "#c44e52", "-"),
-              ("predicted, static", "pred", good & ~moving, "#c44e52", "--")]
+    curves = [
+        ("predicted, moving", "pred", good & moving, "#c44e52", "-"),
+        ("predicted, static", "pred", good & ~moving, "#c44e52", "--"),
+    ]
     if "disp_vx" in df:
         curves.append(("matched displacement, moving", "disp", good & moving, "#4c72b0", "-"))
     for label, kind, mask, colour, style in curves:
         v = df.loc[mask, [f"{kind}_vx", f"{kind}_vy"]].to_numpy()
         err = np.sort(np.linalg.norm(v - gt[mask.to_numpy()], axis=1))
         if len(err):
-            ax.plot(err, np.arange(1, len(err) + 1) / len(err), color=colour, ls=style,
-                    label=f"{label} (median {np.median(err):.1f})")
+            ax.plot(
+                err,
+                np.arange(1, len(err) + 1) / len(err),
+                color=colour,
+                ls=style,
+                label=f"{label} (median {np.median(err):.1f})",
+            )
     ax.set_xlim(0, 12)
     ax.set_xlabel("|v - v_GT| (m/s)")
     ax.set_title("velocity error CDF, correct history")
@@ -250,6 +272,14 @@ def per_class_from_summary(summary_path: str | Path) -> dict[str, float]:
     return {k: float(v) for k, v in s["per_category_AP"].items()}  # AV2
 
 
-__all__: Sequence[str] = ["camera_views", "bird_eye_view", "query_locations", "training_curves", "per_class_ap",
-                          "stereo_diagnostics",
-                          "per_class_from_summary", "DPI", "FIG_SIZE"]
+__all__: Sequence[str] = [
+    "camera_views",
+    "bird_eye_view",
+    "query_locations",
+    "training_curves",
+    "per_class_ap",
+    "stereo_diagnostics",
+    "per_class_from_summary",
+    "DPI",
+    "FIG_SIZE",
+]

@@ -36,12 +36,19 @@ def query_points(model, cfg, aux: dict[str, Any]) -> dict[str, np.ndarray]:
         fixed = np.random.default_rng(0).random((cfg.model.num_fixed_queries, 3))
         label = "fixed (uniform init)"
     points = {label: lo + fixed * (hi - lo), "mono": aux["p_mono"].numpy()}
-    points["stereo" if "p_stereo" in aux else "stereo (no history: = mono)"] = aux.get("p_stereo", aux["p_mono"]).numpy()
+    points["stereo" if "p_stereo" in aux else "stereo (no history: = mono)"] = aux.get(
+        "p_stereo", aux["p_mono"]
+    ).numpy()
     return points
 
 
-def render(checkpoint: str | Path, out_dir: str | Path | None = None, samples: list[int] | None = None,
-           split: str | None = None, data: DataConfig | None = None) -> list[Path]:
+def render(
+    checkpoint: str | Path,
+    out_dir: str | Path | None = None,
+    samples: list[int] | None = None,
+    split: str | None = None,
+    data: DataConfig | None = None,
+) -> list[Path]:
     checkpoint = Path(checkpoint)
     model, cfg, _ = load_model(checkpoint)
     out_dir = Path(out_dir or checkpoint.parent / "figures")
@@ -52,15 +59,16 @@ def render(checkpoint: str | Path, out_dir: str | Path | None = None, samples: l
     samples = samples if samples is not None else [0]
     bad = [i for i in samples if not 0 <= i < len(dataset)]
     if bad:
-        raise DataError(f"sample index {bad[0]} out of range: the split has {len(dataset)} samples (0..{len(dataset) - 1})")
+        raise DataError(
+            f"sample index {bad[0]} out of range: the split has {len(dataset)} samples (0..{len(dataset) - 1})"
+        )
     written = []
     for i in samples:
         out = _run_to(model, dataset, i)
         item = dataset[i]
         det, aux = out["detections"][0], {k: (v.cpu() if torch.is_tensor(v) else v) for k, v in out["aux"][0].items()}
         threshold = float(np.quantile(det.scores, 0.9)) if len(det) else 0.0  # an untrained model's scores are low
-        written.append(figures.camera_views(item, det, out_dir / f"cameras_{i:04d}.png", threshold,
-                                            source.format))
+        written.append(figures.camera_views(item, det, out_dir / f"cameras_{i:04d}.png", threshold, source.format))
         written.append(figures.bird_eye_view(item, det, out_dir / f"bev_{i:04d}.png", threshold))
         written.append(figures.query_locations(item, query_points(model, cfg, aux), out_dir / f"queries_{i:04d}.png"))
     log = checkpoint.parent / "metrics.jsonl"
@@ -68,9 +76,17 @@ def render(checkpoint: str | Path, out_dir: str | Path | None = None, samples: l
         written.append(figures.training_curves(log, out_dir / "training_curves.png"))
     for summary in sorted(checkpoint.parent.glob("eval_*/metrics_summary.json")):
         name = summary.parent.name
-        written.append(figures.per_class_ap(figures.per_class_from_summary(summary), out_dir / f"ap_{name}.png",
-                                            f"per-class AP, {cfg.name}, {name}"))
+        written.append(
+            figures.per_class_ap(
+                figures.per_class_from_summary(summary), out_dir / f"ap_{name}.png", f"per-class AP, {cfg.name}, {name}"
+            )
+        )
         if (summary.parent / "diagnostics.csv").is_file():
-            written.append(figures.stereo_diagnostics(summary.parent / "diagnostics.csv", out_dir / f"stereo_{name}.png",
-                                                      f"temporal-stereo diagnostics, {cfg.name}, {name}"))
+            written.append(
+                figures.stereo_diagnostics(
+                    summary.parent / "diagnostics.csv",
+                    out_dir / f"stereo_{name}.png",
+                    f"temporal-stereo diagnostics, {cfg.name}, {name}",
+                )
+            )
     return written

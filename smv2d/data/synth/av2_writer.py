@@ -30,9 +30,13 @@ JPEG_QUALITY = 92
 LIDARS = ("up_lidar", "down_lidar")  # av2's Sweep reads both poses; the synthetic rig has one lidar
 
 POSE_COLUMNS = ["qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m"]
-ANNOTATION_DTYPES = {"timestamp_ns": np.int64, "track_uuid": str, "category": str,
-                     **{c: np.float32 for c in ("length_m", "width_m", "height_m", *POSE_COLUMNS)},
-                     "num_interior_pts": np.int64}
+ANNOTATION_DTYPES = {
+    "timestamp_ns": np.int64,
+    "track_uuid": str,
+    "category": str,
+    **{c: np.float32 for c in ("length_m", "width_m", "height_m", *POSE_COLUMNS)},
+    "num_interior_pts": np.int64,
+}
 
 
 def av2_uuid(seed: int, *parts) -> str:
@@ -74,7 +78,9 @@ class AV2Writer:
         lidar_to_ego = np.eye(4)
         lidar_to_ego[:3, 3] = self.lidar_position
         sensors = [(cam.name, cam.cam_to_ego()) for cam in self.rig] + [(name, lidar_to_ego) for name in LIDARS]
-        extrinsics = pd.DataFrame([[name, *_pose_row(T)] for name, T in sensors], columns=["sensor_name", *POSE_COLUMNS])
+        extrinsics = pd.DataFrame(
+            [[name, *_pose_row(T)] for name, T in sensors], columns=["sensor_name", *POSE_COLUMNS]
+        )
         write_feather(extrinsics, folder / "egovehicle_SE3_sensor.feather")
         W, H = self.cfg.image_size
         rows = []
@@ -82,8 +88,9 @@ class AV2Writer:
             K, (w, h) = cam.intrinsics(W, H), cam.image_size(W, H)
             # the rendered images are undistorted, as AV2's are: k1 = k2 = k3 = 0
             rows.append([cam.name, K[0, 0], K[1, 1], K[0, 2], K[1, 2], 0.0, 0.0, 0.0, h, w])
-        intrinsics = pd.DataFrame(rows, columns=["sensor_name", "fx_px", "fy_px", "cx_px", "cy_px", "k1", "k2", "k3",
-                                                 "height_px", "width_px"])
+        intrinsics = pd.DataFrame(
+            rows, columns=["sensor_name", "fx_px", "fy_px", "cx_px", "cy_px", "k1", "k2", "k3", "height_px", "width_px"]
+        )
         write_feather(intrinsics, folder / "intrinsics.feather")
 
     def write_frame(self, scene: SceneSim, f: int, cameras: dict[str, CameraRender], lidar: LidarSweep) -> None:
@@ -101,11 +108,17 @@ class AV2Writer:
 
     def _write_sweep(self, ts: int, lidar: LidarSweep) -> None:
         xyz = lidar.points + np.asarray(self.lidar_position)  # the lidar is mounted unrotated: ego = lidar + t
-        sweep = pd.DataFrame({
-            "x": xyz[:, 0].astype(np.float16), "y": xyz[:, 1].astype(np.float16), "z": xyz[:, 2].astype(np.float16),
-            "intensity": lidar.intensity.astype(np.uint8), "laser_number": lidar.ring.astype(np.uint8),
-            # the ray caster casts a whole sweep at its timestamp: no per-point time offsets
-            "offset_ns": np.zeros(len(xyz), dtype=np.uint32)})
+        sweep = pd.DataFrame(
+            {
+                "x": xyz[:, 0].astype(np.float16),
+                "y": xyz[:, 1].astype(np.float16),
+                "z": xyz[:, 2].astype(np.float16),
+                "intensity": lidar.intensity.astype(np.uint8),
+                "laser_number": lidar.ring.astype(np.uint8),
+                # the ray caster casts a whole sweep at its timestamp: no per-point time offsets
+                "offset_ns": np.zeros(len(xyz), dtype=np.uint32),
+            }
+        )
         write_feather(sweep, self.log_dir / "sensors" / "lidar" / f"{ts}.feather")
 
     def _annotate(self, scene: SceneSim, f: int, ts: int, lidar: LidarSweep) -> None:
@@ -118,11 +131,24 @@ class AV2Writer:
             qw, qx, qy, qz = matrix_to_quat_wxyz(R)
             tx, ty, tz = transform_points(world_to_ego, obj.centers[f])
             w, l, h = obj.size_wlh
-            self.annotations.append({
-                "timestamp_ns": ts, "track_uuid": av2_uuid(self.seed, "av2_track", scene.index, obj.index),
-                "category": CLASSES[obj.class_index].av2_category, "length_m": l, "width_m": w, "height_m": h,
-                "qw": qw, "qx": qx, "qy": qy, "qz": qz, "tx_m": tx, "ty_m": ty, "tz_m": tz,
-                "num_interior_pts": int(lidar.object_points.get(obj.index, 0))})
+            self.annotations.append(
+                {
+                    "timestamp_ns": ts,
+                    "track_uuid": av2_uuid(self.seed, "av2_track", scene.index, obj.index),
+                    "category": CLASSES[obj.class_index].av2_category,
+                    "length_m": l,
+                    "width_m": w,
+                    "height_m": h,
+                    "qw": qw,
+                    "qx": qx,
+                    "qy": qy,
+                    "qz": qz,
+                    "tx_m": tx,
+                    "ty_m": ty,
+                    "tz_m": tz,
+                    "num_interior_pts": int(lidar.object_points.get(obj.index, 0)),
+                }
+            )
             self.map_points.append(box_corners(obj.centers[f], obj.size_wlh, obj.yaws[f])[:, :2])
 
     def _end_scene(self, scene: SceneSim) -> None:
@@ -141,8 +167,11 @@ class AV2Writer:
         grown = (points[:, None, :] + circle[None]).reshape(-1, 2)
         hull = np.round(grown[ConvexHull(grown).vertices], 2)  # AV2 quantises map vertices to 1 cm
         boundary = [{"x": float(x), "y": float(y), "z": float(round(scene.ground_z(x, y), 2))} for x, y in hull]
-        vector_map = {"pedestrian_crossings": {}, "lane_segments": {},
-                      "drivable_areas": {"1": {"id": 1, "area_boundary": boundary}}}
+        vector_map = {
+            "pedestrian_crossings": {},
+            "lane_segments": {},
+            "drivable_areas": {"1": {"id": 1, "area_boundary": boundary}},
+        }
         folder = self.log_dir / "map"
         map_number = int(token(self.seed, "av2_map", scene.index)[:5], 16)
         (folder / f"log_map_archive_{self.log_id}____{CITY}_city_{map_number}.json").write_text(json.dumps(vector_map))
@@ -158,8 +187,9 @@ class AV2Writer:
         height = scene.ground_z(x[None, :], y[:, None]).astype(np.float16)  # row = y, column = x, as av2 indexes
         np.save(folder / f"{self.log_id}_ground_height_surface____{CITY}.npy", height)
         # array coordinates = s * (city + t): the raster's origin at (lo), one cell per GROUND_RESOLUTION_M
-        Sim2(R=np.eye(2), t=-lo, s=1.0 / GROUND_RESOLUTION_M).save_as_json(folder / f"{self.log_id}___img_Sim2_city.json")
+        Sim2(R=np.eye(2), t=-lo, s=1.0 / GROUND_RESOLUTION_M).save_as_json(
+            folder / f"{self.log_id}___img_Sim2_city.json"
+        )
 
     def finish(self) -> None:
         """Nothing is shared between logs: each log is complete once its last frame is written."""
-

@@ -68,8 +68,12 @@ def render_frame(writer: FormatWriter, scene: SceneSim, frame: int, cfg: WorldCo
     solids = solids_at(scene, frame)
     ego = scene.ego_to_world[frame]
     W, H = cfg.image_size
-    cams = {cam.name: render_camera(scene, frame, solids, cam.intrinsics(W, H), ego @ cam.cam_to_ego(), cam.image_size(W, H))
-            for cam in writer.rig}
+    cams = {
+        cam.name: render_camera(
+            scene, frame, solids, cam.intrinsics(W, H), ego @ cam.cam_to_ego(), cam.image_size(W, H)
+        )
+        for cam in writer.rig
+    }
     lidar = cast_lidar(scene, solids, ego @ se3(np.eye(3), writer.lidar_position))
     return cams, lidar
 
@@ -90,8 +94,14 @@ def generate(fmt: str, out: str | Path, cfg: WorldConfig, overwrite: bool = Fals
     try:
         writer = make_writer(fmt, tmp, cfg)
         splits = scene_splits(cfg)
-        columns = [TextColumn("[bold]synth {task.fields[fmt]}"), BarColumn(), MofNCompleteColumn(),
-                   TextColumn("frames"), TimeElapsedColumn(), TimeRemainingColumn()]
+        columns = [
+            TextColumn("[bold]synth {task.fields[fmt]}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("frames"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+        ]
         with Progress(*columns, disable=not progress, transient=False) as bar:
             task = bar.add_task("frames", total=cfg.scenes * cfg.frames, fmt=fmt)
             for s in range(cfg.scenes):

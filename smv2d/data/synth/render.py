@@ -53,11 +53,35 @@ def solids_at(scene: SceneSim, frame: int) -> list[_Solid]:
         R = rot_z(obj.yaws[frame])
         half_obj = np.array([obj.size_wlh[1], obj.size_wlh[0], obj.size_wlh[2]]) / 2
         for part in obj.parts:
-            out.append(_Solid(obj.centers[frame] + R @ part.offset, R, part.extent / 2, obj.index, part.offset,
-                              obj.color, obj.texture_seed, obj.pattern, half_obj, obj.cues, obj.two_tone))
+            out.append(
+                _Solid(
+                    obj.centers[frame] + R @ part.offset,
+                    R,
+                    part.extent / 2,
+                    obj.index,
+                    part.offset,
+                    obj.color,
+                    obj.texture_seed,
+                    obj.pattern,
+                    half_obj,
+                    obj.cues,
+                    obj.two_tone,
+                )
+            )
     for occ in scene.occluders:
-        out.append(_Solid(occ.center, rot_z(occ.yaw), occ.extent / 2, -2, np.zeros(3), occ.color,
-                          occ.texture_seed, "panels", occ.extent / 2))
+        out.append(
+            _Solid(
+                occ.center,
+                rot_z(occ.yaw),
+                occ.extent / 2,
+                -2,
+                np.zeros(3),
+                occ.color,
+                occ.texture_seed,
+                "panels",
+                occ.extent / 2,
+            )
+        )
     return out
 
 
@@ -114,8 +138,14 @@ def _shade(solid: _Solid, axis: np.ndarray, p_local: np.ndarray, dirs: np.ndarra
     return np.clip(color * (light * tex)[:, None], 0.0, 1.0)
 
 
-HEAD_LAMP, TAIL_LAMP, GRILLE, GLASS, FACE, HAIR = [1.0, 0.95, 0.6], [0.85, 0.03, 0.03], [0.92, 0.92, 0.88], \
-    [0.1, 0.14, 0.2], [0.9, 0.68, 0.52], [0.1, 0.07, 0.04]
+HEAD_LAMP, TAIL_LAMP, GRILLE, GLASS, FACE, HAIR = (
+    [1.0, 0.95, 0.6],
+    [0.85, 0.03, 0.03],
+    [0.92, 0.92, 0.88],
+    [0.1, 0.14, 0.2],
+    [0.9, 0.68, 0.52],
+    [0.1, 0.07, 0.04],
+)
 
 
 def _front_and_back(cues: str, color: np.ndarray, rel: np.ndarray, facing_x: np.ndarray, rel_z: np.ndarray) -> None:
@@ -165,8 +195,9 @@ class CameraRender:
     covered_pixels: dict[int, int]  # object index -> pixels it covers ignoring other objects
 
 
-def render_camera(scene: SceneSim, frame: int, solids: list[_Solid], K: np.ndarray, cam_to_world: np.ndarray,
-                  size: tuple[int, int]) -> CameraRender:
+def render_camera(
+    scene: SceneSim, frame: int, solids: list[_Solid], K: np.ndarray, cam_to_world: np.ndarray, size: tuple[int, int]
+) -> CameraRender:
     W, H = size
     R, origin = cam_to_world[:3, :3], cam_to_world[:3, 3]
     dirs = _camera_rays(K.tobytes(), W, H) @ R.T  # z = 1 in the camera: t along a ray is the camera depth
@@ -212,8 +243,9 @@ def render_camera(scene: SceneSim, frame: int, solids: list[_Solid], K: np.ndarr
 
     image = (color.reshape(H, W, 3) * 255.0 + 0.5).astype(np.uint8)
     visible_ids, counts = np.unique(ids[ids >= 0], return_counts=True)
-    return CameraRender(image, dict(zip(visible_ids.tolist(), counts.tolist())),
-                        {k: int(m.sum()) for k, m in covered.items()})
+    return CameraRender(
+        image, dict(zip(visible_ids.tolist(), counts.tolist())), {k: int(m.sum()) for k, m in covered.items()}
+    )
 
 
 # A 32-beam spinning lidar (nuScenes' HDL-32E: -30.67 to +10.67 degrees).

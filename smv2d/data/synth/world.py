@@ -83,7 +83,11 @@ class WorldConfig:
             (0.0 <= self.ego_speed_spread <= 1.0, "ego_speed_spread", "must be in [0, 1]"),
             (self.objects_per_scene >= len(CLASSES), "objects_per_scene", f"must be >= {len(CLASSES)} (every class)"),
             (0.0 <= self.moving_fraction <= 1.0, "moving_fraction", "must be in [0, 1]"),
-            (self.orientation_cues in ORIENTATION_CUES, "orientation_cues", f"must be one of {', '.join(ORIENTATION_CUES)}"),
+            (
+                self.orientation_cues in ORIENTATION_CUES,
+                "orientation_cues",
+                f"must be one of {', '.join(ORIENTATION_CUES)}",
+            ),
             (0.0 <= self.size_spread <= 0.3, "size_spread", "must be in [0, 0.3]"),
             (0.0 <= self.ground_grade <= 0.2, "ground_grade", "must be in [0, 0.2]"),
             (0.0 <= self.new_object_rate <= 1.0, "new_object_rate", "must be in [0, 1]"),
@@ -164,18 +168,39 @@ _PARTS = {
     "truck": [(0.37, 0, -0.1, 0.26, 1, 0.8), (-0.13, 0, 0, 0.74, 1, 1)],
     "trailer": [(0, 0, 0.1, 1, 1, 0.8), (-0.3, 0, -0.4, 0.25, 0.9, 0.2), (0.3, 0, -0.4, 0.1, 0.3, 0.2)],
     "bus": [(0, 0, 0, 1, 1, 1)],
-    "construction_vehicle": [(0.1, 0, -0.2, 0.8, 1, 0.6), (-0.25, 0, 0.3, 0.35, 0.7, 0.4), (0.45, 0, 0.2, 0.1, 0.3, 0.2)],
+    "construction_vehicle": [
+        (0.1, 0, -0.2, 0.8, 1, 0.6),
+        (-0.25, 0, 0.3, 0.35, 0.7, 0.4),
+        (0.45, 0, 0.2, 0.1, 0.3, 0.2),
+    ],
     "bicycle": [(0, 0, -0.15, 1, 0.25, 0.7), (0.35, 0, 0.3, 0.1, 1, 0.2)],
     "motorcycle": [(0, 0, -0.15, 1, 0.5, 0.7), (0.1, 0, 0.3, 0.5, 0.6, 0.4)],
     "pedestrian": [(0, 0, -0.29, 0.4, 0.6, 0.42), (0, 0, 0.15, 0.6, 0.9, 0.45), (0, 0, 0.44, 0.4, 0.4, 0.12)],
     "traffic_cone": [(0, 0, -0.45, 1, 1, 0.1), (0, 0, -0.15, 0.6, 0.6, 0.5), (0, 0, 0.3, 0.3, 0.3, 0.4)],
     "barrier": [(0, 0, 0, 1, 1, 1)],
 }
-_PATTERN = {"car": "noise", "truck": "panels", "trailer": "panels", "bus": "windows",
-            "construction_vehicle": "noise", "bicycle": "noise", "motorcycle": "noise",
-            "pedestrian": "noise", "traffic_cone": "bands", "barrier": "stripes"}
-_CUES = {"car": "vehicle", "truck": "vehicle", "bus": "vehicle", "construction_vehicle": "vehicle", "trailer": "trailer",
-         "bicycle": "cycle", "motorcycle": "cycle", "pedestrian": "pedestrian"}
+_PATTERN = {
+    "car": "noise",
+    "truck": "panels",
+    "trailer": "panels",
+    "bus": "windows",
+    "construction_vehicle": "noise",
+    "bicycle": "noise",
+    "motorcycle": "noise",
+    "pedestrian": "noise",
+    "traffic_cone": "bands",
+    "barrier": "stripes",
+}
+_CUES = {
+    "car": "vehicle",
+    "truck": "vehicle",
+    "bus": "vehicle",
+    "construction_vehicle": "vehicle",
+    "trailer": "trailer",
+    "bicycle": "cycle",
+    "motorcycle": "cycle",
+    "pedestrian": "pedestrian",
+}
 """What tells an object's front from its back (render.py): a light front with head lamps and a windscreen, a red band
 across the back (vehicles; a trailer only the red back), a light front and a red back (cycles), a face in front
 and hair and a backpack behind (pedestrians). Cones and barriers stay symmetric (nuScenes scores no cone
@@ -240,7 +265,11 @@ def _placement(rng: np.random.Generator, name: str, moving: bool):
             return side * rng.uniform(4.8, 5.6), (0.0 if side < 0 else np.pi) + rng.normal(0, 0.05)
         return side * rng.uniform(8.5, 10.0), rng.uniform(-np.pi, np.pi)
     if name == "pedestrian":
-        heading = rng.choice([0.0, np.pi, np.pi / 2, -np.pi / 2]) + rng.normal(0, 0.2) if moving else rng.uniform(-np.pi, np.pi)
+        heading = (
+            rng.choice([0.0, np.pi, np.pi / 2, -np.pi / 2]) + rng.normal(0, 0.2)
+            if moving
+            else rng.uniform(-np.pi, np.pi)
+        )
         return side * rng.uniform(8.5, 12.0), heading
     if name == "traffic_cone":
         return side * rng.uniform(2.8, 5.0), rng.uniform(-np.pi, np.pi)
@@ -264,7 +293,9 @@ def simulate_scene(cfg: WorldConfig, scene_index: int) -> SceneSim:
 
     objects: list[SimObject] = []
     order = list(range(len(CLASSES)))
-    order += list(rng.choice(len(CLASSES), size=cfg.objects_per_scene - len(CLASSES), p=_CLASS_WEIGHTS / _CLASS_WEIGHTS.sum()))
+    order += list(
+        rng.choice(len(CLASSES), size=cfg.objects_per_scene - len(CLASSES), p=_CLASS_WEIGHTS / _CLASS_WEIGHTS.sum())
+    )
     for n, class_index in enumerate(order):
         info = CLASSES[int(class_index)]
         # the first object of each class is placed along the driven part of the route, so that every
@@ -289,8 +320,10 @@ def simulate_scene(cfg: WorldConfig, scene_index: int) -> SceneSim:
             footprint = (xy, np.full(F, yaw), size[1], size[0])
             if np.any(_overlap(footprint, (ego_xy, ego_heading, EGO_LENGTH + 2.0, EGO_WIDTH + 1.0))):
                 continue
-            if any(np.any(_overlap(footprint, (o.centers[:, :2], o.yaws, o.size_wlh[1] + 0.4, o.size_wlh[0] + 0.4)))
-                   for o in objects):
+            if any(
+                np.any(_overlap(footprint, (o.centers[:, :2], o.yaws, o.size_wlh[1] + 0.4, o.size_wlh[0] + 0.4)))
+                for o in objects
+            ):
                 continue
             break
         else:
@@ -300,14 +333,28 @@ def simulate_scene(cfg: WorldConfig, scene_index: int) -> SceneSim:
             alive[: rng.integers(1, F)] = False
         z = ground[0] * xy[:, 0] + ground[1] * xy[:, 1] + size[2] / 2
         l, w, h = size[1], size[0], size[2]
-        parts = [Part(np.array([cx * l, cy * w, cz * h]), np.array([sl * l, sw * w, sh * h]))
-                 for cx, cy, cz, sl, sw, sh in _PARTS[info.name]]
-        objects.append(SimObject(
-            index=len(objects), class_index=int(class_index), size_wlh=size,
-            centers=np.column_stack([xy, z]), yaws=np.full(F, yaw), velocities=np.tile(v, (F, 1)),
-            alive=alive, moving=moving, parts=parts, color=_base_color(rng, int(class_index)),
-            texture_seed=int(rng.integers(1, 2**31 - 1)), pattern=_PATTERN[info.name], cues=_CUES.get(info.name, ""),
-            two_tone=cfg.orientation_cues == "two-tone" and info.name in _CUES))
+        parts = [
+            Part(np.array([cx * l, cy * w, cz * h]), np.array([sl * l, sw * w, sh * h]))
+            for cx, cy, cz, sl, sw, sh in _PARTS[info.name]
+        ]
+        objects.append(
+            SimObject(
+                index=len(objects),
+                class_index=int(class_index),
+                size_wlh=size,
+                centers=np.column_stack([xy, z]),
+                yaws=np.full(F, yaw),
+                velocities=np.tile(v, (F, 1)),
+                alive=alive,
+                moving=moving,
+                parts=parts,
+                color=_base_color(rng, int(class_index)),
+                texture_seed=int(rng.integers(1, 2**31 - 1)),
+                pattern=_PATTERN[info.name],
+                cues=_CUES.get(info.name, ""),
+                two_tone=cfg.orientation_cues == "two-tone" and info.name in _CUES,
+            )
+        )
 
     occluders = []
     for _ in range(cfg.occluders_per_scene):
@@ -319,15 +366,23 @@ def simulate_scene(cfg: WorldConfig, scene_index: int) -> SceneSim:
         extent = np.array([rng.uniform(1.0, 6.0), rng.uniform(0.4, 2.0), rng.uniform(1.5, 3.5)])
         yaw = float(tangent + rng.normal(0, 0.1))
         footprint = (np.tile(xy, (F, 1)), np.full(F, yaw), extent[0], extent[1])
-        if any(np.any(_overlap(footprint, (o.centers[:, :2], o.yaws, o.size_wlh[1] + 0.4, o.size_wlh[0] + 0.4)))
-               for o in objects):
+        if any(
+            np.any(_overlap(footprint, (o.centers[:, :2], o.yaws, o.size_wlh[1] + 0.4, o.size_wlh[0] + 0.4)))
+            for o in objects
+        ):
             continue
         if np.any(_overlap(footprint, (ego_xy, ego_heading, EGO_LENGTH + 2.0, EGO_WIDTH + 1.0))):
             continue
         z = ground[0] * xy[0] + ground[1] * xy[1] + extent[2] / 2
-        occluders.append(Occluder(np.array([xy[0], xy[1], z]), yaw, extent,
-                                  np.clip(rng.uniform(0.35, 0.75) + rng.normal(0, 0.04, 3), 0, 1),
-                                  int(rng.integers(1, 2**31 - 1))))
+        occluders.append(
+            Occluder(
+                np.array([xy[0], xy[1], z]),
+                yaw,
+                extent,
+                np.clip(rng.uniform(0.35, 0.75) + rng.normal(0, 0.04, 3), 0, 1),
+                int(rng.integers(1, 2**31 - 1)),
+            )
+        )
 
     start_us = 1_533_151_603_000_000 + scene_index * 3_600_000_000
     timestamps = start_us + np.round(t * 1e6).astype(np.int64)
