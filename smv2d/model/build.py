@@ -30,113 +30,83 @@ def build_model(cfg: ExperimentConfig) -> StereoMV2D:
 
     m, pcr = cfg.model, cfg.data.point_cloud_range
     names = class_names(dataset_format(cfg.data.dataset))
-    num_classes = len(names)
-    if m.frozen_bn and not m.pretrained:
-        warnings.warn(
-            "model.frozen_bn = true without model.pretrained: frozen BatchNorm with default statistics is "
-            "an identity, so the backbone trains without normalisation; set model.frozen_bn = false "
-            "to train from scratch",
-            stacklevel=2,
-        )
-    if m.freeze_image_stage and not m.pretrained:
-        warnings.warn(
-            "model.freeze_image_stage = true without model.pretrained: the 3D stage trains on the features of "
-            "a randomly initialised backbone",
-            stacklevel=2,
-        )
+    _warn_about_starting_weights(m)
     C, D = m.fpn_channels, m.embed_dims
     # built in this order: each module's initialisation draws from the RNG in turn
     backbone = build_backbone(m, strides=sorted(set(m.fpn_strides) | set(DETECTOR_STRIDES[m.detector])))
-    detector2d = build_detector2d(m, num_classes, cfg.data.image_size)
-    roi_features = RoIFeatures(
-        m.roi_size, m.feature_stride, RoIPositionEmbedding(C, m.pe_depth_bins, m.pe_depth_range, pcr, m.roi_size)
-    )
+    detector2d = build_detector2d(m, len(names), cfg.data.image_size)
+    position_embedding = RoIPositionEmbedding(C, m.pe_depth_bins, m.pe_depth_range, pcr, m.roi_size)
+    roi_features = RoIFeatures(m.roi_size, m.feature_stride, position_embedding)
     mono_generator = MonoQueryGenerator(C, m.roi_size, hidden_dims=4 * D, embed_dims=D)
-    masm = (OracleMatching if m.oracle_matching else MotionAwareSoftMatching)(
-        C,
-        D,
-        m.matching,
-        m.sinkhorn_iters,
-        m.sinkhorn_mode,
-        m.motion_compensation,
-        pcr,
-        m.matching_position,
-        m.matching_distance,
-    )
-    stereo = stereo_config(m)
-    rtsm = (
-        OraclePriorStereo(m.roi_size, stereo, m.oracle_prior_noise)
-        if m.oracle_prior_noise >= 0
-        else RoITemporalStereo(m.roi_size, stereo)
-    )
-    gate = ConfidenceGate(
-        C,
-        D,
-        m.fusion,
-        m.gate_hidden_dims,
-        m.attn_top_k,
-        m.eps,
-        m.gate_clamp,
-        m.detach_matching,
-        m.gate_stereo_confidence,
-        m.gate_motion,
-        moving=m.moving_head_loss_weight > 0,
-    )
+    masm, rtsm, gate = temporal_stereo_modules(m, pcr)
     decoder = SparseDecoder(D, m.decoder_layers, m.num_heads, m.ffn_dims, m.dropout, m.decoder_project_once)
-    head = DetectionHead(
-        D, num_classes, m.decoder_layers, pcr, heading_flip=m.heading_flip, allocentric_yaw=m.allocentric_yaw
-    )
-    loss = DetectionLoss(num_classes, m.code_weights, m.loss_cls3d_weight, m.loss_reg3d_weight, pcr)
-    store = feature_store(cfg) if m.feature_cache_dir else None
-    roi_heading = RoIHeading(C, m.roi_size) if m.roi_heading_loss_weight > 0 else None
-    moving_head = None
-    if m.moving_head_loss_weight > 0:
-        moving_head = (OracleMovingHead if m.oracle_moving else MovingHead)(
-            D, roi_channels=C if m.moving_head_roi_features else 0, roi_size=m.roi_size, sweep=m.moving_head_sweep
-        )
+    head = DetectionHead(D, len(names), m.decoder_layers, pcr, heading_flip=m.heading_flip,
+                         allocentric_yaw=m.allocentric_yaw)  # fmt: skip
+    loss = DetectionLoss(len(names), m.code_weights, m.loss_cls3d_weight, m.loss_reg3d_weight, pcr)
+    roi_heading, moving_head = heads_of_ours(m)
     queries = build_query_generator(m.query, D, m.num_fixed_queries, pcr, isolated=m.stereo_isolated)
-    options = ModelOptions(
-        proposal_cfg=m,
-        decoder_frames=m.decoder_frames,
-        decoder_prev_rois=m.decoder_prev_rois,
-        feature_stride=m.feature_stride,
-        max_boxes=m.max_boxes_per_sample,
-        point_cloud_range=tuple(pcr),
-        detach_matching=m.detach_matching,
-        losses=LossWeights(
-            matching=m.matching_loss_weight,
-            stereo_depth=m.stereo_depth_loss_weight,
-            gate=m.gate_loss_weight,
-            roi_heading=m.roi_heading_loss_weight,
-            moving=m.moving_head_loss_weight,
-        ),
-        stereo_isolated=m.stereo_isolated,
-        stereo_static_only=m.stereo_static_only,
-        moving_threshold=m.moving_threshold,
-        track_velocity=m.track_velocity,
-        motion_velocity=m.motion_velocity,
-        oracle_velocity_noise=m.oracle_velocity_noise,
-        freeze_image_stage=m.freeze_image_stage,
+    modules = (backbone, detector2d, roi_features, mono_generator, masm, rtsm, gate, queries, decoder, head, loss)
+    store = feature_store(cfg) if m.feature_cache_dir else None
+    options = model_options(m, names, pcr)
+    return StereoMV2D(*modules, options, roi_heading=roi_heading, moving_head=moving_head, feature_store=store)
+
+
+def _warn_about_starting_weights(m) -> None:
+    if m.frozen_bn and not m.pretrained:
+        warnings.warn(
+            "model.frozen_bn = true without model.pretrained: frozen BatchNorm with default statistics is an identity, "
+            "so the backbone trains without normalisation; set model.frozen_bn = false to train from scratch",
+            stacklevel=3,
+        )
+    if m.freeze_image_stage and not m.pretrained:
+        warnings.warn(
+            "model.freeze_image_stage = true without model.pretrained: the 3D stage trains on the features of a "
+            "randomly initialised backbone",
+            stacklevel=3,
+        )
+
+
+def temporal_stereo_modules(m, pcr) -> tuple[MotionAwareSoftMatching, RoITemporalStereo, ConfidenceGate]:
+    """MASM, RTSM and the gate of a ``ModelConfig`` (or the oracles it asks for, in their place)."""
+    C, D = m.fpn_channels, m.embed_dims
+    matching = OracleMatching if m.oracle_matching else MotionAwareSoftMatching
+    masm = matching(C, D, m.matching, m.sinkhorn_iters, m.sinkhorn_mode, m.motion_compensation, pcr,
+                    m.matching_position, m.matching_distance)  # fmt: skip
+    stereo = stereo_config(m)
+    if m.oracle_prior_noise >= 0:
+        rtsm = OraclePriorStereo(m.roi_size, stereo, m.oracle_prior_noise)
+    else:
+        rtsm = RoITemporalStereo(m.roi_size, stereo)
+    gate = ConfidenceGate(C, D, m.fusion, m.gate_hidden_dims, m.attn_top_k, m.eps, m.gate_clamp, m.detach_matching,
+                          m.gate_stereo_confidence, m.gate_motion, moving=m.moving_head_loss_weight > 0)  # fmt: skip
+    return masm, rtsm, gate
+
+
+def heads_of_ours(m) -> tuple[RoIHeading | None, MovingHead | None]:
+    """Ours: the RoI heading head and the moving head (or its oracle), where their losses are on."""
+    roi_heading = RoIHeading(m.fpn_channels, m.roi_size) if m.roi_heading_loss_weight > 0 else None
+    if m.moving_head_loss_weight <= 0:
+        return roi_heading, None
+    head = OracleMovingHead if m.oracle_moving else MovingHead
+    roi_channels = m.fpn_channels if m.moving_head_roi_features else 0
+    return roi_heading, head(m.embed_dims, roi_channels=roi_channels, roi_size=m.roi_size, sweep=m.moving_head_sweep)
+
+
+def model_options(m, names, pcr) -> ModelOptions:
+    """The model's settings that are not modules."""
+    weights = LossWeights(matching=m.matching_loss_weight, stereo_depth=m.stereo_depth_loss_weight,
+                          gate=m.gate_loss_weight, roi_heading=m.roi_heading_loss_weight,
+                          moving=m.moving_head_loss_weight)  # fmt: skip
+    return ModelOptions(
+        proposal_cfg=m, decoder_frames=m.decoder_frames, decoder_prev_rois=m.decoder_prev_rois,
+        feature_stride=m.feature_stride, max_boxes=m.max_boxes_per_sample, point_cloud_range=tuple(pcr),
+        detach_matching=m.detach_matching, losses=weights, stereo_isolated=m.stereo_isolated,
+        stereo_static_only=m.stereo_static_only, moving_threshold=m.moving_threshold,
+        track_velocity=m.track_velocity, motion_velocity=m.motion_velocity,
+        oracle_velocity_noise=m.oracle_velocity_noise, freeze_image_stage=m.freeze_image_stage,
         feature_cache_mb=m.feature_cache_mb,
         symmetric_labels=tuple(i for i, n in enumerate(names) if n.lower() in SYMMETRIC_CLASSES),
-    )
-    return StereoMV2D(
-        backbone,
-        detector2d,
-        roi_features,
-        mono_generator,
-        masm,
-        rtsm,
-        gate,
-        queries,
-        decoder,
-        head,
-        loss,
-        options,
-        roi_heading=roi_heading,
-        moving_head=moving_head,
-        feature_store=store,
-    )
+    )  # fmt: skip
 
 
 def stereo_config(m) -> StereoConfig:

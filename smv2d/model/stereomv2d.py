@@ -482,50 +482,30 @@ class StereoMV2D(nn.Module):
         if memory.track_velocities is not None:
             previous_track = memory.track_velocities[stereo["matched"]]
             previous_known = memory.track_known[stereo["matched"]] & history
-        gate = self.gate(
-            A,
-            stereo_rois["features"],
-            memory.features,
-            embeddings,
-            memory.embeddings,
-            history,
-            stereo["sweep_statistics"],
-            memory.velocities,
-            moving_logits.sigmoid() if moving_logits is not None else None,
-        )  # eq. 17-20
-        branch = TemporalBranch(
-            torch.where(history[:, None], stereo["p_stereo"], p_mono),
-            gate["confidence"],
-            history,
-            matched_centre,
-            previous_track,
-            previous_known,
-            dt,
-            A,
-            E,
-            moving_logits,
-        )
+        moving_prob = moving_logits.sigmoid() if moving_logits is not None else None
+        gate = self.gate(A, stereo_rois["features"], memory.features, embeddings, memory.embeddings, history,
+                         stereo["sweep_statistics"], memory.velocities, moving_prob)  # eq. 17-20  # fmt: skip
+        p_stereo = torch.where(history[:, None], stereo["p_stereo"], p_mono)
+        branch = TemporalBranch(p_stereo, gate["confidence"], history, matched_centre, previous_track, previous_known,
+                                dt, A, E, moving_logits)  # fmt: skip
         if s.gt is not None:
             self._branch_losses(stereo, branch, memory, mono, rois, truth, losses)
-        previous_ids = self._previous_identities(memory, p_mono.device)
-        aux.update(
-            p_stereo=branch.p_stereo.detach(),
-            confidence=branch.confidence.detach(),
-            stereo_depth=stereo["depth"].detach(),
-            matched=stereo["matched"],
-            A=A.detach(),
-            history=history,
-            prior_depth=stereo["prior_depth"].detach(),
-            p_prior=stereo["p_prior"].detach(),
-            window=stereo["window"].detach(),
-            parallax=stereo["parallax"],
-            matched_identity=previous_ids[stereo["matched"]],
-            matched_speed=memory.velocities[stereo["matched"]].detach().norm(dim=1),
-            matched_centre=matched_centre,
-            dt=torch.full((len(p_mono),), dt, device=p_mono.device),
-            identity_in_memory=(truth.identity >= 0) & (truth.identity[:, None] == previous_ids[None, :]).any(dim=1),
-        )
+        self._branch_diagnostics(stereo, branch, memory, truth, aux)
         return branch
+
+    def _branch_diagnostics(self, stereo, branch: TemporalBranch, memory, truth: RoITruth, aux) -> None:
+        """What the branch did per RoI, for ``smv2d eval``'s temporal-stereo diagnostics (all detached)."""
+        previous_ids = self._previous_identities(memory, branch.history.device)
+        matched, M = stereo["matched"], len(branch.history)
+        aux.update(
+            p_stereo=branch.p_stereo.detach(), confidence=branch.confidence.detach(),
+            stereo_depth=stereo["depth"].detach(), matched=matched, A=branch.A.detach(), history=branch.history,
+            prior_depth=stereo["prior_depth"].detach(), p_prior=stereo["p_prior"].detach(),
+            window=stereo["window"].detach(), parallax=stereo["parallax"], matched_identity=previous_ids[matched],
+            matched_speed=memory.velocities[matched].detach().norm(dim=1), matched_centre=branch.matched_centre,
+            dt=torch.full((M,), branch.dt, device=branch.history.device),
+            identity_in_memory=(truth.identity >= 0) & (truth.identity[:, None] == previous_ids[None, :]).any(dim=1),
+        )  # fmt: skip
 
     @staticmethod
     def _previous_identities(memory: FrameMemory, device) -> torch.Tensor:
