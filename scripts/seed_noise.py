@@ -2,7 +2,7 @@
 
 Each --runs group is one configuration trained with several seeds (work dirs holding latest.pth and the
 eval_<split>/ that `smv2d eval` wrote). Per run: the full-split mAP / NDS, the spread of random half-split
-scores (the split's noise, a lower bound; smv2d/report/val_noise.py says how), the matching top-1 and the
+scores (the split's noise, a lower bound; smv2d/engine/val_noise.py says how), the matching top-1 and the
 stereo / mono median depth error on correct-history RoIs (the diagnostics); per group: the seeds' mean and
 standard deviation (--from-csv takes a group's runs from an earlier report's per-run csv, as measured and
 labelled there: runs whose work dirs are gone, e.g. on a fresh machine); each --compare A,B gives the gap A - B with issue 12's criterion (above by at least twice the
@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     from smv2d.data.factory import build_dataset
     from smv2d.engine.checkpoint import git_commit, load_checkpoint
     from smv2d.report.metrics import _markdown
-    from smv2d.report.val_noise import split_half_noise
+    from smv2d.engine.val_noise import split_half_noise
     from smv2d.utils.io import atomic_write_text
 
     rows, sources = [], {}

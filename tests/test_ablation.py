@@ -443,7 +443,7 @@ def test_unwritable_report_and_out_folders_fail_before_any_work(tmp_path, capsys
 @pytest.mark.parametrize("name", SPECS)
 def test_every_claimed_ordering_holds_on_the_papers_own_numbers(name):
     """Each spec's claims are the paper's: decided on its printed values (no noise) they are all reproduced."""
-    from smv2d.report.ablation import verdict
+    from smv2d.ablation.verdicts import verdict
 
     spec = load_spec(name)
     assert len(spec.claims) >= 2
@@ -457,7 +457,7 @@ def test_every_claimed_ordering_holds_on_the_papers_own_numbers(name):
 
 def test_verdicts_compare_the_difference_with_twice_the_seed_noise():
     from smv2d.ablation.spec import parse_claim
-    from smv2d.report.ablation import verdict
+    from smv2d.ablation.verdicts import verdict
 
     more, less = parse_claim("mAP: a > b", ["a", "b"], ("mAP",)), parse_claim("mAP: a < b", ["a", "b"], ("mAP",))
     assert verdict(more, {"a": 14.1, "b": 12.5}, 0.7)["verdict"] == "reproduced"  # 1.6 >= 1.4
@@ -470,7 +470,8 @@ def test_verdicts_compare_the_difference_with_twice_the_seed_noise():
 
 def test_reports_end_with_a_verdict_per_claim_and_the_index_summarises_them(tmp_path):
     from smv2d.ablation.runner import plan as make_plan
-    from smv2d.report.ablation import VERDICTS_BEGIN, seed_noise, update_index, verdict_lines, verdicts, write_report
+    from smv2d.ablation.verdicts import seed_noise, verdicts
+    from smv2d.report.ablation import VERDICTS_BEGIN, update_index, verdict_lines, write_report
 
     spec = load_spec("fusion")
     profile = PROFILES["synthetic"]
@@ -492,7 +493,8 @@ def test_reports_end_with_a_verdict_per_claim_and_the_index_summarises_them(tmp_
     for r in rows:
         results[r.key]["trained_at_commit"] = "abc123" if r.row.is_base else "def456"
     described = dataclasses.replace(spec, description="Why the avg row is no baseline here.")
-    md = write_report(described, rows, results, {"commit": "x", "profile": "synthetic: t"}, tmp_path)[0].read_text()
+    provenance = {"commit": "x", "profile": "synthetic: t"}
+    md = write_report(described, rows, results, provenance, tmp_path, noise, found)[0].read_text()
     assert "Why the avg row is no baseline here." in md
     assert "| rows trained at commit | abc123, def456 |" in md  # the rows' own commits, not the report's
     assert "## Verdicts on the paper's orderings" in md
@@ -521,7 +523,8 @@ def test_reports_end_with_a_verdict_per_claim_and_the_index_summarises_them(tmp_
 
 
 def test_a_row_flagged_noise_measures_the_tables_noise_instead_of_the_default_row(tmp_path):
-    from smv2d.report.ablation import seed_noise, verdict_lines, verdicts, write_report
+    from smv2d.ablation.verdicts import seed_noise, verdicts
+    from smv2d.report.ablation import verdict_lines, write_report
 
     spec = load_spec("detector")
     assert [r.label for r in spec.rows if r.measures_noise] == ["YOLOX 704x256"]
@@ -539,7 +542,8 @@ def test_a_row_flagged_noise_measures_the_tables_noise_instead_of_the_default_ro
     assert found["mAP: Faster-RCNN 1600x640 >= YOLOX 1600x640"]["verdict"] == "undecided"  # 1 < 2 x 1
     text = "\n".join(verdict_lines(list(found.values()), "YOLOX 704x256 row"))
     assert "the YOLOX 704x256 row: mean of 3 seeds" in text and "default row" not in text
-    md = write_report(spec, rows, results, {"commit": "x", "profile": "synthetic: t"}, tmp_path)[0].read_text()
+    provenance = {"commit": "x", "profile": "synthetic: t"}
+    md = write_report(spec, rows, results, provenance, tmp_path, noise, list(found.values()))[0].read_text()
     assert "Seed noise (the YOLOX 704x256 row trained with seeds 0, 1, 2" in md
 
 
@@ -556,7 +560,7 @@ def test_probes_cross_their_knob_with_their_arms():
 
 
 def test_probe_gain_verdicts_decide_at_twice_the_noise_of_a_difference():
-    from smv2d.report.probe import gain_verdicts
+    from smv2d.ablation.verdicts import gain_verdicts
 
     spec = load_spec("probe_moving")
     frame = pd.DataFrame({"world_moving_fraction": spec.values})

@@ -104,8 +104,8 @@ def test_ground_truth_scores_perfectly_and_a_shift_shows_in_mate(val, tmp_path):
 
 
 def test_split_half_noise_is_zero_for_perfect_results_and_not_for_half_right_ones(val, tmp_path):
-    """Ours (smv2d/report/val_noise.py): the spread of the devkit's scores over random halves of the split."""
-    from smv2d.report.val_noise import split_half_noise
+    """Ours (smv2d/engine/val_noise.py): the spread of the devkit's scores over random halves of the split."""
+    from smv2d.engine.val_noise import split_half_noise
 
     items = [(val[i].current, Detections.from_ground_truth(val[i].gt)) for i in range(len(val))]
     perfect = write_nuscenes_results(tmp_path / "perfect.json", detections_to_nuscenes(items))

@@ -4,8 +4,9 @@ the modules they set."""
 
 import pytest
 import torch
+from test_model import tiny_config as tiny
 
-from smv2d.config import PRESETS, apply_overrides, from_dict, set_fields, to_dict
+from smv2d.config import PRESETS, apply_overrides, from_dict, to_dict
 from smv2d.config.schema import RETIRED_FIELDS
 from smv2d.engine.checkpoint import upgrade_checkpoint
 from smv2d.errors import ConfigError
@@ -18,24 +19,6 @@ from smv2d.model.oracles import OracleMatching, OracleMovingHead, OraclePriorSte
 from smv2d.model.queries import QUERY_STRATEGIES, FixedQueries, RoIQueries, query_strategy
 from smv2d.model.rtsm import RoITemporalStereo
 from smv2d.model.supervision import RoITruth
-
-TINY = [
-    "model.detector=oracle",
-    "model.fpn_channels=32",
-    "model.embed_dims=32",
-    "model.num_heads=2",
-    "model.ffn_dims=64",
-    "model.decoder_layers=1",
-    "model.pe_depth_bins=8",
-    "data.image_size=128x64",
-    "model.max_proposals_per_view=10",
-    "model.num_fixed_queries=30",
-]
-
-
-def tiny(**overrides):
-    cfg = apply_overrides(PRESETS["synth-cpu"], TINY)
-    return set_fields(cfg, overrides) if overrides else cfg
 
 
 @pytest.mark.parametrize("query", list(QUERY_STRATEGIES))

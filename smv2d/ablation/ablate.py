@@ -26,8 +26,9 @@ from smv2d.ablation.runner import (
     write_row_configs,
 )
 from smv2d.ablation.spec import ProbeSpec, ablations_dir, load_specs
+from smv2d.ablation.verdicts import gain_verdicts, seed_noise, verdicts
 from smv2d.engine.checkpoint import git_commit
-from smv2d.report.ablation import seed_noise, table_frame, update_index, verdicts, write_report
+from smv2d.report.ablation import table_frame, update_index, write_report
 from smv2d.report.metrics import _fmt
 from smv2d.report.probe import probe_frame, write_probe_report
 from smv2d.utils.io import check_writable
@@ -120,12 +121,16 @@ def ablate(
         rows = plans[spec.name]
         provenance = {**provenance, "image stage": image_stage(rows[0].needs)}
         if isinstance(spec, ProbeSpec):
-            paths = write_probe_report(spec, rows, results, provenance, report_dir)
+            noise = seed_noise(rows, results, spec.metrics)
+            gains = gain_verdicts(spec, probe_frame(spec, rows, results), noise)
+            paths = write_probe_report(spec, rows, results, provenance, report_dir, noise, gains)
             written.append((spec, profile.name))
             _print_table(console, f"Probe (ours): {spec.title}", probe_frame(spec, rows, results), ())
         else:
-            paths = write_report(spec, rows, results, provenance, report_dir)
-            written.append((spec, profile.name, verdicts(spec, rows, results, seed_noise(rows, results, spec.metrics))))
+            noise = seed_noise(rows, results, spec.metrics)
+            found = verdicts(spec, rows, results, noise)
+            paths = write_report(spec, rows, results, provenance, report_dir, noise, found)
+            written.append((spec, profile.name, found))
             _print_table(
                 console, f"{spec.paper_table.title}: {spec.title}", table_frame(spec, rows, results), spec.label_columns
             )

@@ -4,8 +4,6 @@ side), ``reports/<name>.csv`` (one row per run, every metric, the seed), a bar p
 
 from __future__ import annotations
 
-import math
-import statistics
 import textwrap
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
@@ -17,7 +15,7 @@ from smv2d.utils.io import atomic_path, atomic_write_text
 
 if TYPE_CHECKING:  # annotations only: report/ formats what smv2d.ablation computed and never imports it
     from smv2d.ablation.runner import PlannedRow
-    from smv2d.ablation.spec import AblationSpec, Claim
+    from smv2d.ablation.spec import AblationSpec
 
 PERCENT = ("mAP", "NDS")
 """Metrics the evaluator gives as fractions and the paper's ablation tables print as percentages."""
@@ -48,65 +46,8 @@ def measured_value(result: Mapping[str, Any] | None, metric: str) -> float:
     return 100 * value if metric in PERCENT else value
 
 
-def seed_noise(rows: list[PlannedRow], results: Mapping[str, Mapping | None], metrics) -> dict[str, float]:
-    """The sample standard deviation of each metric over the seeds of the row that measures the noise (the base
-    row unless the spec names another; at least two seeds): the +- the report prints and the noise its verdicts
-    compare differences with."""
-    base = [r for r in rows if r.row.measures_noise]
-    values = {m: [measured_value(results.get(r.key), m) for r in base] for m in metrics}
-    return {m: statistics.stdev(v) for m, v in values.items() if len(v) > 1 and not any(math.isnan(x) for x in v)}
-
-
 VERDICT_NOISE_FACTOR = 2.0
 """A claimed ordering is decided when the two rows differ by at least this many seed standard deviations."""
-
-
-def verdict(claim: Claim, values: Mapping[str, float], noise: float | None) -> dict[str, Any]:
-    """reproduced / reversed / undecided for one claimed ordering, from the two rows' measured values and the seed
-    noise (standard deviation) of its metric: decided only where |difference| >= 2 x noise."""
-    a, b = values.get(claim.better, float("nan")), values.get(claim.worse, float("nan"))
-    margin = (a - b) if claim.op in (">", ">=") else (b - a)  # > 0: the claimed direction
-    if math.isnan(margin):
-        outcome = "not measured"
-    elif noise is None or math.isnan(noise):
-        outcome = "undecided (no seed noise measured)"
-    elif abs(margin) < VERDICT_NOISE_FACTOR * noise or margin == 0:
-        outcome = "undecided"
-    else:
-        outcome = "reproduced" if margin > 0 else "reversed"
-    return {
-        "claim": str(claim),
-        "metric": claim.metric,
-        "a": a,
-        "b": b,
-        "difference": a - b,
-        "noise": noise,
-        "verdict": outcome,
-    }
-
-
-def verdicts(
-    spec: AblationSpec, rows: list[PlannedRow], results: Mapping[str, Mapping | None], noise: Mapping[str, float]
-) -> list[dict[str, Any]]:
-    """One verdict per claim of the spec, from the rows' measured values and the seed noise. A row's value is its
-    run's (seed 0, as in the table); the noise row's is the mean of its seeds where several were trained (one
-    seed's luck would otherwise decide every claim that involves it)."""
-    out = []
-    for claim in spec.claims:
-        values = {r.row.label: measured_value(results.get(r.key), claim.metric) for r in rows if not r.is_noise}
-        seeds = [measured_value(results.get(r.key), claim.metric) for r in rows if r.row.measures_noise]
-        seeds = [v for v in seeds if not math.isnan(v)]
-        base = next((r.row.label for r in rows if r.row.measures_noise and not r.is_noise), None)
-        if base is not None and len(seeds) > 1:
-            values[base] = statistics.fmean(seeds)
-        spread = noise.get(claim.metric)
-        found = verdict(claim, values, None if spread == 0 else spread)
-        if spread == 0 and found["verdict"] != "not measured":  # e.g. every seed at mAP 0: a floor, not a noise
-            found["verdict"] = f"undecided (the {noise_row_name(rows)}'s seeds are identical: no noise measured)"
-        found["base_seeds"] = len(seeds) if base in (claim.better, claim.worse) and len(seeds) > 1 else 1
-        found["noise_row"] = base
-        out.append(found)
-    return out
 
 
 def table_frame(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[str, Mapping | None]) -> pd.DataFrame:
@@ -259,12 +200,14 @@ def write_report(
     results: Mapping[str, Mapping | None],
     provenance: Mapping[str, Any],
     out_dir: Path,
+    noise: Mapping[str, float],
+    found: list[dict[str, Any]],
 ) -> tuple[Path, Path, Path]:
-    """``<out_dir>/<name>.md``, ``.csv`` and ``figures/ablation_<name>.png``; returns their paths."""
+    """``<out_dir>/<name>.md``, ``.csv`` and ``figures/ablation_<name>.png``; returns their paths. ``noise`` and
+    ``found``: the seed noise and the verdicts that ``smv2d.ablation.verdicts`` computed for these rows."""
     out_dir = Path(out_dir)
     table = spec.paper_table
     frame = table_frame(spec, rows, results)
-    noise = seed_noise(rows, results, spec.metrics)
     lines = [
         f"# {table.title} ({spec.name}): {spec.title}",
         "",
@@ -303,7 +246,7 @@ def write_report(
         noise,
     )
     lines += [f"![{table.title}](figures/{figure.name})", ""]
-    lines += verdict_lines(verdicts(spec, rows, results, noise), noise_row_name(rows))
+    lines += verdict_lines(found, noise_row_name(rows))
     md = atomic_write_text(out_dir / f"{spec.name}.md", "\n".join(lines))
     csv = atomic_write_text(
         out_dir / f"{spec.name}.csv", csv_frame(spec, rows, results, str(provenance.get("profile"))).to_csv(index=False)

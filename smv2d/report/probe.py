@@ -12,12 +12,10 @@ import pandas as pd
 
 from smv2d.report.ablation import (
     PERCENT,
-    VERDICT_NOISE_FACTOR,
     description_lines,
     measured_value,
     provenance_lines,
     save_figure,
-    seed_noise,
     timing_lines,
 )
 from smv2d.report.metrics import _markdown
@@ -65,39 +63,6 @@ def probe_frame(spec: ProbeSpec, rows: list[PlannedRow], results: Mapping[str, M
                 rec[f"depth err. stereo / mono (m), {label}"] = f"{stereo:.2f} / {mono:.2f}"
         records.append(rec)
     return pd.DataFrame(records)
-
-
-def gain_verdicts(spec: ProbeSpec, frame: pd.DataFrame, noise: Mapping[str, float]) -> list[str]:
-    """One line per knob value and gain: above / below zero, or within the noise (a gain is a difference of two
-    runs: its noise is sqrt(2) x the seed std, decided at VERDICT_NOISE_FACTOR times that); and per gain the trend
-    from the knob's first value to its last (a difference of two gains: 2 x the seed std)."""
-
-    def decided(x: float, bar: float, up: str, down: str) -> str:
-        return "within the noise" if math.isnan(x) or abs(x) < bar else (up if x > 0 else down)
-
-    knob = spec.knob.split(".")[-1]
-    lines = []
-    for m in spec.metrics:
-        std = noise.get(m)
-        for a, b in spec.gains:
-            column = f"{m} gain {a} - {b}"
-            if std is None:
-                lines.append(f"- {m}, {a} - {b}: no seed noise measured, no verdict")
-                continue
-            bar = VERDICT_NOISE_FACTOR * math.sqrt(2) * std
-            for value, gain in zip(frame[knob], frame[column]):
-                lines.append(
-                    f"- {m}, {a} - {b} at {knob} = {value}: **{decided(gain, bar, 'positive', 'negative')}** "
-                    f"({gain:+.2f}, twice its noise {bar:.2f})"
-                )
-            first, last = frame[column].iloc[0], frame[column].iloc[-1]
-            bar = VERDICT_NOISE_FACTOR * 2 * std
-            lines.append(
-                f"- {m}, {a} - {b} from {knob} = {frame[knob].iloc[0]} to {frame[knob].iloc[-1]}: "
-                f"**{decided(last - first, bar, 'rises', 'falls')}** ({first:+.2f} -> {last:+.2f}, change "
-                f"{last - first:+.2f}, twice its noise {bar:.2f})"
-            )
-    return lines
 
 
 def plot_probe(
@@ -157,10 +122,12 @@ def write_probe_report(
     results: Mapping[str, Mapping | None],
     provenance: Mapping[str, Any],
     out_dir: Path,
+    noise: Mapping[str, float],
+    gain_lines: list[str],
 ) -> tuple[Path, Path, Path]:
+    """``noise`` and ``gain_lines``: the seed noise and the gain verdicts ``smv2d.ablation.verdicts`` computed."""
     out_dir = Path(out_dir)
     frame = probe_frame(spec, rows, results)
-    noise = seed_noise(rows, results, spec.metrics)
     lines = [f"# Probe (ours, beyond the paper) {spec.name}: {spec.title}", ""]
     comment = [line.lstrip("# ").rstrip() for line in spec.path.read_text().splitlines() if line.startswith("#")]
     lines += [" ".join(comment), ""] if comment else []
@@ -200,7 +167,7 @@ def write_probe_report(
         "Ours (no claim of the paper): each gain against zero, and its change across the knob, decided where it "
         "exceeds twice its noise.",
         "",
-        *gain_verdicts(spec, frame, noise),
+        *gain_lines,
         "",
     ]
     lines += timing_lines(rows, results)
