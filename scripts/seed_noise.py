@@ -137,8 +137,8 @@ def main(argv: list[str] | None = None) -> int:
     from smv2d.config import from_dict
     from smv2d.data.factory import build_dataset
     from smv2d.engine.checkpoint import git_commit, load_checkpoint
-    from smv2d.report.metrics import _markdown
     from smv2d.engine.val_noise import split_half_noise
+    from smv2d.report.metrics import _markdown
     from smv2d.utils.io import atomic_write_text
 
     rows, sources = [], {}
