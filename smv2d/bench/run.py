@@ -42,6 +42,7 @@ from smv2d.data.loader import TorchDataset, collate
 from smv2d.engine.checkpoint import git_commit
 from smv2d.errors import ConfigError
 from smv2d.model.build import build_model
+from smv2d.model.queries import query_strategy
 from smv2d.model.roi_features import equivalent_intrinsics
 from smv2d.model.rtsm import StereoInputs
 from smv2d.utils.memory import peak_memory_mb
@@ -213,9 +214,9 @@ def bench(
     b0, b1 = (to_device(b, dev) for b in _frames(cfg, progress))
     views = b1["current"]["images"].shape[1]
     select = fixed_proposals(cfg.data.image_size, views, rois)
-    base_stereo = cfg.model.query in ("stereo", "mixed")
+    base_stereo = query_strategy(cfg.model.query).reads_history
     variants = [Variant(cfg.name, cfg)]
-    if cfg.model.query != "mono":
+    if cfg.model.query != "mono":  # MV2D, the baseline the stereo branch is measured against
         variants.append(Variant("MV2D (query=mono)", apply_overrides(cfg, ["model.query=mono"])))
     if base_stereo and cfg.model.stereo_region != "center":
         variants.append(Variant("RoI-centre stereo", apply_overrides(cfg, ["model.stereo_region=center"])))
