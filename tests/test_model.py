@@ -364,7 +364,7 @@ def test_a_tiny_model_overfits_synthetic_samples(source):
     """Frame 0 gives the memory, frame 1 is trained with it (the stereo branch active): the total loss
     (2 decoder layers, oracle proposals, frozen random trunk) falls at least 10x."""
     torch.manual_seed(0)
-    steps = 500
+    steps = 350  # the loss falls ~40x by then (10x asserted)
     cfg = tiny_config(
         **{
             "model.decoder_layers": 2,
