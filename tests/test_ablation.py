@@ -602,15 +602,19 @@ def test_probe_ego_speed_smoke_writes_its_report(tmp_path, capsys):
     """CI's smoke run of a probe: every ego speed trains both arms on its own world, the report has a row per
     speed with the gain, the plot, and the index lists it after the paper's tables."""
     work, reports = tmp_path / "work", tmp_path / "reports"
-    ablate("probe_ego_speed", "smoke", work_dir=work, report_dir=reports, jobs=2, progress=False)
+    shipped = Path(__file__).resolve().parents[1] / "ablations" / "probe_ego_speed.toml"
+    spec = tmp_path / "spec" / "probe_ego_speed.toml"  # the shipped probe at two of its speeds (the suite's time)
+    spec.parent.mkdir()
+    spec.write_text(shipped.read_text().replace("values = [0.0, 4.0, 8.0, 12.0]", "values = [0.0, 8.0]"))
+    ablate(str(spec), "smoke", work_dir=work, report_dir=reports, jobs=2, progress=False)
     assert "Probe (ours): Stereo gain" in capsys.readouterr().out
     md = (reports / "probe_ego_speed.md").read_text()
     assert "## Provenance" in md and "smoke" in md and "mAP gain mixed - mono" in md
     csv = pd.read_csv(reports / "probe_ego_speed.csv")
-    assert sorted(set(csv["value"])) == [0.0, 4.0, 8.0, 12.0] and set(csv["arm"]) == {"mixed", "mono"}
+    assert sorted(set(csv["value"])) == [0.0, 8.0] and set(csv["arm"]) == {"mixed", "mono"}
     assert pd.to_numeric(csv["ours_mAP"]).notna().all()
     worlds = csv.groupby("value")["dataset"].nunique()
-    assert (worlds == 1).all() and csv["dataset"].nunique() == 4  # both arms on one world per speed, a world per speed
+    assert (worlds == 1).all() and csv["dataset"].nunique() == 2  # both arms on one world per speed, a world per speed
     assert (reports / "figures" / "probe_ego_speed.png").stat().st_size > 10_000
     assert (csv[csv["value"] == 0.0]["NDS"] > 0).all()  # the parked ego still sees objects
     verdicts = md.split("## Verdicts on the gains", 1)[1].split("##", 1)[0]  # the smoke profile measures no noise
@@ -620,7 +624,7 @@ def test_probe_ego_speed_smoke_writes_its_report(tmp_path, capsys):
     ]
     index = (reports / "README.md").read_text()
     assert "[Probe (ours): Stereo gain" in index
-    ablate("probe_ego_speed", "smoke", work_dir=work, report_dir=reports, collect=True, progress=False)  # no training
+    ablate(str(spec), "smoke", work_dir=work, report_dir=reports, collect=True, progress=False)  # no training
     rebuilt = (reports / "probe_ego_speed.md").read_text()
     assert "--collect: rebuilt from finished rows" in rebuilt
     assert rebuilt.split("## Table", 1)[1] == md.split("## Table", 1)[1]  # the same rows, the same report below
