@@ -47,7 +47,7 @@ def build_model(cfg: ExperimentConfig) -> StereoMV2D:
     queries = build_query_generator(m.query, D, m.num_fixed_queries, pcr, isolated=m.stereo_isolated)
     modules = (backbone, detector2d, roi_features, mono_generator, masm, rtsm, gate, queries, decoder, head, loss)
     store = feature_store(cfg) if m.feature_cache_dir else None
-    options = model_options(m, names, pcr)
+    options = model_options(m, names)
     return StereoMV2D(*modules, options, roi_heading=roi_heading, moving_head=moving_head, feature_store=store)
 
 
@@ -92,14 +92,14 @@ def heads_of_ours(m) -> tuple[RoIHeading | None, MovingHead | None]:
     return roi_heading, head(m.embed_dims, roi_channels=roi_channels, roi_size=m.roi_size, sweep=m.moving_head_sweep)
 
 
-def model_options(m, names, pcr) -> ModelOptions:
+def model_options(m, names) -> ModelOptions:
     """The model's settings that are not modules."""
     weights = LossWeights(matching=m.matching_loss_weight, stereo_depth=m.stereo_depth_loss_weight,
                           gate=m.gate_loss_weight, roi_heading=m.roi_heading_loss_weight,
                           moving=m.moving_head_loss_weight)  # fmt: skip
     return ModelOptions(
         proposal_cfg=m, decoder_frames=m.decoder_frames, decoder_prev_rois=m.decoder_prev_rois,
-        feature_stride=m.feature_stride, max_boxes=m.max_boxes_per_sample, point_cloud_range=tuple(pcr),
+        feature_stride=m.feature_stride, max_boxes=m.max_boxes_per_sample,
         detach_matching=m.detach_matching, losses=weights, stereo_isolated=m.stereo_isolated,
         stereo_static_only=m.stereo_static_only, moving_threshold=m.moving_threshold,
         track_velocity=m.track_velocity, motion_velocity=m.motion_velocity,

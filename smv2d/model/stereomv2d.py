@@ -79,7 +79,6 @@ class ModelOptions:
     decoder_prev_rois: int = 4
     feature_stride: int = 16
     max_boxes: int = 300
-    point_cloud_range: tuple[float, ...] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
     detach_matching: bool = False
     losses: LossWeights = field(default_factory=LossWeights)
     stereo_isolated: bool = False  # ours
@@ -155,7 +154,6 @@ class StereoMV2D(nn.Module):
         self.roi_heading = roi_heading  # ours (model.roi_heading_loss_weight): the heading the RoI's appearance shows
         self.moving_head = moving_head  # ours (model.moving_head_loss_weight): which RoIs move
         self.level = feature_name(o.feature_stride)
-        self.coder = BoxCoder(o.point_cloud_range)
         self.stereo_static_only = o.stereo_static_only and moving_head is not None
         self.moving_logit_threshold = math.log(o.moving_threshold / (1 - o.moving_threshold))  # sigmoid(l) <= t
         self.register_buffer("symmetric_labels", torch.tensor(o.symmetric_labels, dtype=torch.long), persistent=False)
