@@ -92,11 +92,11 @@ _SYNTH_CPU = {
     "model.pe_depth_bins": 32,
     "model.max_proposals_per_view": 30,
     "model.min_proposal_size": 2.0,  # the released 8 px at 1408 px wide, scaled to 352
-    "model.rpn_post_nms_top_n": 300,
-    "model.box_batch_size_per_image": 64,
+    "model.rpn_post_nms_top_n": 150,  # ~4 objects per view: 150 RPN proposals, 32 sampled RoIs (speed)
+    "model.box_batch_size_per_image": 32,
     "model.box_head_dims": 256,
-    "model.rpn_anchor_scales": (2, 4, 8),
-    "model.detector": "oracle",
+    "model.rpn_anchor_scales": (1, 2, 4),  # 8-128 px anchors: the world's boxes are 7-128 px tall (median 29)
+    "model.detector": "faster_rcnn",
     "train.epochs": 7,
     "train.mode": "stream",
     "train.stream_scenes": 9,  # ours (speed): the default world's nine training scenes streamed at once
@@ -128,11 +128,16 @@ STEREO_CPU = {
     "model.stereo_prior_weight": 50.0,  # the sweep's posterior: a Gaussian prior in log depth around eq. 12's
     "model.stereo_isolated": True,  # the branch trains on its own losses (the image stage as with mono)
 }
+_IMAGE_STAGE = {
+    "model.query": "mono",
+    "train.detector_pretrain_iters": 540,  # ours: 3 of the 7 epochs train the 2D detector alone, then jointly
+}
 IMAGE_STAGE_CHECKPOINT = "work_dirs/synth-cpu-image/latest.pth"
 """Where `synth-cpu-stereo` reads its frozen image stage: the latest checkpoint of `smv2d train synth-cpu-image`."""
 _FROZEN_IMAGE_STAGE = {
     "model.pretrained": IMAGE_STAGE_CHECKPOINT,
     "model.freeze_image_stage": True,
+    "model.freeze_detector2d": True,  # the image stage's Faster R-CNN proposes, frozen
     "model.feature_cache_mb": 1024,  # (speed, the same numbers) the 180 training samples' features stay in memory
 }
 
@@ -160,7 +165,7 @@ PRESETS: dict[str, ExperimentConfig] = {
         ),
         _derive(PAPER_S_R50, "synth-cpu", {**_SYNTH_CPU, **OUR_STEREO}),
         _derive(PAPER_S_R50, "synth-cpu-paper", {**_SYNTH_CPU, **PAPER_STEREO}),
-        _derive(PAPER_S_R50, "synth-cpu-image", {**_SYNTH_CPU, **OUR_STEREO, **STEREO_CPU, "model.query": "mono"}),
+        _derive(PAPER_S_R50, "synth-cpu-image", {**_SYNTH_CPU, **OUR_STEREO, **STEREO_CPU, **_IMAGE_STAGE}),
         _derive(PAPER_S_R50, "synth-cpu-stereo", {**_SYNTH_CPU, **OUR_STEREO, **STEREO_CPU, **_FROZEN_IMAGE_STAGE}),
         _derive(PAPER_S_R50, "synth-av2-cpu", {**_SYNTH_CPU, **OUR_STEREO, **_AV2, "data.dataset": "synth-av2"}),
     ]

@@ -125,6 +125,11 @@ class ModelConfig:
     """Ours (an ablation protocol): backbone + FPN frozen whole (no gradient, BatchNorm statistics fixed), typically
     from `model.pretrained`, so that only the 2D detector and the 3D stage train, on the same features for every row.
     False = the paper's (the image stage trains, apart from `frozen_stages`)."""
+    freeze_detector2d: bool = False
+    """Ours (the demo's stage 2, the tables' warm start): with `model.freeze_image_stage`, the learned 2D detector is
+    frozen too, loaded with the image stage from `model.pretrained` (one of our checkpoints with the same
+    `model.detector`); it then proposes the same boxes every epoch, so its detections are kept with the cached features.
+    In training the GT boxes it missed are still added. False = the detector trains (with its 2D losses)."""
     feature_cache_mb: int = 0
     """Ours (speed, the same numbers): with `model.freeze_image_stage`, keep the FPN features of the most recently seen
     training samples (by sample token and image size) up to this many MB, so the frozen image stage runs once per
@@ -426,6 +431,12 @@ class ModelConfig:
             "features every step); set it to 0",
         )
         _require(
+            not self.freeze_detector2d or (self.freeze_image_stage and self.detector != "oracle"),
+            "model.freeze_detector2d",
+            f"true needs model.freeze_image_stage = true and a learned model.detector (faster_rcnn, yolox; "
+            f"got {self.detector!r}): the detector is frozen inside a frozen image stage",
+        )
+        _require(
             not self.feature_cache_dir or self.freeze_image_stage,
             "model.feature_cache_dir",
             f"{self.feature_cache_dir!r} needs model.freeze_image_stage = true (a training image stage changes its "
@@ -577,6 +588,10 @@ class TrainConfig:
     """Pair mode (ours): the previous frame is itself run with the memory of its own previous frame (t-2, run
     without history), so the memory the trained frame reads comes from the same kind of pass as when streaming
     at eval; costs a third no-grad frame per sample. False: the previous frame is run without history."""
+    detector_pretrain_iters: int = 0
+    """Ours (the analogue of the paper's nuImages-pretrained detector, for a detector trained from scratch): the
+    first this many iterations train backbone + FPN + the 2D detector on the 2D losses alone (the 3D stage is not
+    run), after which eq. 21's joint loss trains everything on the detector's proposals. 0 = joint from the start."""
     lr: float = 2e-4
     """AdamW learning rate."""
     weight_decay: float = 0.01
@@ -611,6 +626,7 @@ class TrainConfig:
             "epochs",
             "max_iters",
             "warmup_iters",
+            "detector_pretrain_iters",
             "lr",
             "weight_decay",
             "backbone_lr_mult",

@@ -311,8 +311,9 @@ class Trainer:
         batch = to_device(batch, self.info.device)
         memory = self._memory_for(batch)
         mark("previous frame")
+        detector_only = self.iteration < t.detector_pretrain_iters  # ours: the 2D detector's pretraining
         with torch.autocast("cuda", enabled=self.amp):
-            out = self.net(batch, memory)
+            out = self.net(batch, memory, detector_only=detector_only)
         loss = out["losses"]["loss"]
         if not torch.isfinite(loss):
             latest = self.work_dir / "latest.pth"

@@ -89,11 +89,34 @@ def load_starting_weights(model: nn.Module, path: str | Path) -> list[LoadRecord
     state = read_state_dict(path)
     if is_mmdet_detector(state):
         return load_mmdet_detector(model, state, path)
-    loaded = model.backbone.load_state(state, path)
+    loaded = {k: f"backbone.{v}" for k, v in model.backbone.load_state(state, path).items()}
+    if getattr(model, "freeze_detector2d", False):  # ours: the frozen image stage brings its 2D detector
+        loaded.update(_load_our_detector(model, state, path))
     return [
-        LoadRecord(k, f"backbone.{loaded[k]}", "loaded") if k in loaded else LoadRecord(k, "", "skipped", _skip_note(k))
+        LoadRecord(k, loaded[k], "loaded") if k in loaded else LoadRecord(k, "", "skipped", _skip_note(k))
         for k in state
     ]
+
+
+def _load_our_detector(model: nn.Module, state: dict[str, torch.Tensor], path: str | Path) -> dict[str, str]:
+    """The ``detector2d.*`` weights of one of our checkpoints into ``model.detector2d`` (strict: every key, every
+    shape), for ``model.freeze_detector2d``."""
+    file = {k[len("detector2d.") :]: v for k, v in state.items() if k.startswith("detector2d.")}
+    own = model.detector2d.state_dict()
+    missing, unexpected = sorted(set(own) - set(file)), sorted(set(file) - set(own))
+    wrong = [
+        f"{k}: file {tuple(v.shape)} vs model {tuple(own[k].shape)}"
+        for k, v in file.items()
+        if k in own and v.shape != own[k].shape
+    ]
+    if missing or unexpected or wrong:
+        raise CheckpointError(
+            f"{path}: model.freeze_detector2d = true loads the 2D detector of model.pretrained, but it does not fit "
+            f"(missing {missing[:3]}, unexpected {unexpected[:3]}, shapes {wrong[:2]}); the file must be a checkpoint "
+            "of ours trained with the same model.detector and detector settings (rpn_anchor_scales, box_head_dims, ...)"
+        )
+    model.detector2d.load_state_dict(file)
+    return {f"detector2d.{k}": f"detector2d.{k}" for k in file}
 
 
 def _skip_note(key: str) -> str:

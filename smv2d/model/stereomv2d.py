@@ -69,6 +69,10 @@ class LossWeights:
         }[name]
 
 
+def _detections_bytes(views: list[dict[str, torch.Tensor]]) -> int:
+    return sum(t.nbytes for d in views for t in d.values())
+
+
 @dataclass(frozen=True)
 class ModelOptions:
     """The model's settings that are not modules (from ``ModelConfig``; see its field docs)."""
@@ -88,6 +92,7 @@ class ModelOptions:
     motion_velocity: str = "predicted"  # ours (motion)
     oracle_velocity_noise: float = 0.0  # ours (motion)
     freeze_image_stage: bool = False  # ours
+    freeze_detector2d: bool = False  # ours
     feature_cache_mb: int = 0  # ours (speed)
     symmetric_labels: tuple[int, ...] = ()
 
@@ -164,6 +169,12 @@ class StereoMV2D(nn.Module):
         if o.freeze_image_stage:
             self.backbone.requires_grad_(False)
             self.backbone.eval()
+        self.freeze_detector2d = o.freeze_detector2d  # ours: see ModelConfig.freeze_detector2d
+        if o.freeze_detector2d:
+            self.detector2d.requires_grad_(False)
+            self.detector2d.eval()
+        # a frozen detector's detections of the training samples, by sample token (a few KB each)
+        self.detection_cache = ByteBudgetLRU(64, _detections_bytes) if o.freeze_detector2d else None
         self.feature_cache = (
             ByteBudgetLRU(o.feature_cache_mb, lambda f: sum(t.nbytes for t in f.values()))
             if o.feature_cache_mb > 0
@@ -176,6 +187,8 @@ class StereoMV2D(nn.Module):
         super().train(mode)
         if self.freeze_image_stage:
             self.backbone.eval()  # fixed BatchNorm statistics: the features are a function of the image alone
+        if self.freeze_detector2d:
+            self.detector2d.eval()  # its inference path, as at test time
         return self
 
     def image_features(self, current: dict[str, Any]) -> dict[str, torch.Tensor]:
@@ -226,19 +239,30 @@ class StereoMV2D(nn.Module):
 
     # -- the whole batch ------------------------------------------------------------------
     def forward(
-        self, batch: dict[str, Any], memory: list[FrameMemory | None] | None = None, compute_loss: bool | None = None
+        self,
+        batch: dict[str, Any],
+        memory: list[FrameMemory | None] | None = None,
+        compute_loss: bool | None = None,
+        detector_only: bool = False,
     ) -> dict[str, Any]:
         """batch: ``smv2d.data.loader.collate`` output; memory: per sample the previous frame's memory
         (None at a scene start). Returns losses (when training), detections, the new memory and per-RoI
-        diagnostics (p_mono, p_stereo, confidence)."""
+        diagnostics (p_mono, p_stereo, confidence); ``detections2d``: the 2D detector's raw detections per view.
+        ``detector_only`` (ours, ``train.detector_pretrain_iters``): the image stage and the 2D detector alone, their
+        2D losses as the loss; no 3D stage, no memory."""
         compute_loss = self.training if compute_loss is None else compute_loss
         cur = batch["current"]
         B, N = cur["images"].shape[:2]
         H, W = cur["images"].shape[-2:]
         features = self.image_features(cur)
-        proposals, losses = self._proposals(features, batch, (W, H), compute_loss)
+        detections2d, losses = self._detect(features, batch, (W, H), compute_loss)
+        targets = self._targets(batch) if compute_loss else None
+        proposals = select_proposals(detections2d, targets, self.options.proposal_cfg)
         memory = memory or [None] * B
-        outputs = {"detections": [], "memory": [], "aux": []}
+        outputs = {"detections": [], "memory": [], "aux": [], "detections2d": detections2d}
+        if detector_only:
+            losses["loss"] = sum(v for k, v in losses.items() if k.endswith("2d"))
+            return {**outputs, "memory": [None] * B, "losses": losses}
         loss_3d = []
         for b in range(B):
             sample = self._sample(
@@ -269,24 +293,45 @@ class StereoMV2D(nn.Module):
         outputs["losses"] = losses
         return outputs
 
-    def _proposals(
-        self, features: dict[str, torch.Tensor], batch: dict[str, Any], image_size: tuple[int, int], compute_loss: bool
-    ) -> tuple[list[dict[str, torch.Tensor]], dict[str, torch.Tensor]]:
-        """The 2D detector on every view and the proposal rules -> per view the proposals, and its 2D losses. An
-        oracle detector (``reads_ground_truth``) reads the GT 2D boxes at inference too."""
+    @staticmethod
+    def _targets(batch: dict[str, Any]) -> list[dict[str, torch.Tensor]]:
+        """The GT 2D boxes and labels of every view of the batch, in view order."""
         B, N = batch["current"]["images"].shape[:2]
-        oracle = getattr(self.detector2d, "reads_ground_truth", False)
-        targets = [
+        return [
             {"boxes": batch["boxes2d"][b][v], "labels": batch["labels2d"][b][v]} for b in range(B) for v in range(N)
         ]
+
+    def _detect(
+        self, features: dict[str, torch.Tensor], batch: dict[str, Any], image_size: tuple[int, int], compute_loss: bool
+    ) -> tuple[list[dict[str, torch.Tensor]], dict[str, torch.Tensor]]:
+        """The 2D detector on every view -> per view its detections, and its 2D losses. An oracle detector
+        (``reads_ground_truth``) reads the GT 2D boxes at inference too; a frozen one (``freeze_detector2d``, ours)
+        runs its inference path without gradient, once per training sample (kept by sample token)."""
+        oracle = getattr(self.detector2d, "reads_ground_truth", False)
+        targets = self._targets(batch)
+        if self.freeze_detector2d:
+            return self._frozen_detections(features, batch["current"], image_size), {}
         if compute_loss or not self.detector2d.training:
-            detections, losses = self.detector2d(features, image_size, targets if (compute_loss or oracle) else None)
-        else:  # e.g. the previous frame of pair mode: the detector's inference path, no loss
-            self.detector2d.eval()
-            detections, _ = self.detector2d(features, image_size, targets if oracle else None)
-            self.detector2d.train()
-            losses = {}
-        return select_proposals(detections, targets if compute_loss else None, self.options.proposal_cfg), losses
+            return self.detector2d(features, image_size, targets if (compute_loss or oracle) else None)
+        self.detector2d.eval()  # e.g. the previous frame of pair mode: the detector's inference path, no loss
+        detections, _ = self.detector2d(features, image_size, targets if oracle else None)
+        self.detector2d.train()
+        return detections, {}
+
+    @torch.no_grad()
+    def _frozen_detections(self, features, current: dict[str, Any], image_size) -> list[dict[str, torch.Tensor]]:
+        images = current["images"]
+        N = images.shape[1]
+        if not self.training:
+            return self.detector2d(features, image_size, None)[0]
+        keys = [(token, tuple(images.shape[-2:])) for token in current["token"]]
+        found = [self.detection_cache.lookup(key) for key in keys]
+        if any(f is None for f in found):
+            detections = self.detector2d(features, image_size, None)[0]
+            for b, key in enumerate(keys):
+                self.detection_cache.put(key, detections[b * N : (b + 1) * N])
+            return detections
+        return [d for f in found for d in f]
 
     @torch.no_grad()
     def memory_from_previous(self, batch: dict[str, Any]) -> list[FrameMemory | None]:
@@ -353,6 +398,8 @@ class StereoMV2D(nn.Module):
         aux: dict[str, torch.Tensor] = {
             "boxes": rois["boxes"],
             "views": rois["views"],
+            "scores2d": torch.cat([p["scores"] for p in s.proposals]),
+            "labels2d": torch.cat([p["labels"] for p in s.proposals]),
             "p_mono": mono["p_mono"].detach(),
             "gt_index": truth.gt_index,
             "identity": truth.identity,
