@@ -88,6 +88,11 @@ def evaluate(
         "--stored-features",
         help="Ours (speed): a checkpoint with a frozen image stage and model.feature_cache_dir reads / writes its features there, as in training (the same detections; FPS not measured). What smv2d ablate does for the rows of tables without an FPS column.",
     ),
+    only_2d: bool = typer.Option(
+        False,
+        "--2d",
+        help="Only the 2D stage: the detector's COCO AP / AP50 / recall (pycocotools) per class and box height, of its raw detections and of the proposals the 3D stage receives; writes metrics_2d.csv/.md/.json. Without it they are printed beside the 3D metrics.",
+    ),
 ) -> None:
     """Evaluate a checkpoint (or score a results file) with the official nuScenes / AV2 evaluators."""
     from smv2d.config import apply_overrides, from_dict
@@ -113,6 +118,14 @@ def evaluate(
     own = [] if config else list(overrides or [])
     data = apply_overrides(cfg, [*own, *_data_overrides(dataset, dataroot, version)]).data
     requested = resolve_config(config, overrides) if config else None
+    if only_2d:
+        from smv2d.engine.eval2d import print_summary as print_2d
+        from smv2d.engine.evaluate import evaluate_2d
+
+        result = evaluate_2d(checkpoint, data, split, out, device=device, overrides=own)
+        print_2d(result["summary"], console)
+        console.print(f"metrics_2d.csv, metrics_2d.md and metrics_2d.json in {result['out_dir']}")
+        return
     result = run(
         checkpoint,
         data,
@@ -125,6 +138,9 @@ def evaluate(
         stored_features=stored_features,
     )
     print_metrics(result["row"], result["per_class"], console)
+    from smv2d.engine.eval2d import print_summary as print_2d
+
+    print_2d(result["detection_2d"], console)
     print_summary(result["diagnostics"], console)
     console.print(f"results, metrics_summary.json, metrics.md and metrics.csv in {result['out_dir']}")
 

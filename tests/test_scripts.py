@@ -433,3 +433,54 @@ def test_velocity_oracle_swaps_only_the_velocity_and_writes_its_report(tmp_path,
     assert f"python scripts/velocity_oracle.py --checkpoint {tmp_path / 'ckpt.pth'}" in md
     assert "| GT velocity (oracle) " in md and "figures/velocity_oracle.png" in md
     assert (tmp_path / "r" / "figures" / "velocity_oracle.png").stat().st_size > 10_000
+
+
+def test_joint_training_links_measures_the_gradient_shares_and_the_proposals(nuscenes_world, tmp_path):
+    """scripts/joint_training_links.py on a tiny learned-detector run: a row per measured iteration (the first after
+    the detector's pretraining), finite gradient norms, the 2D losses reach no 3D-stage parameter, and the proposals
+    counted per view."""
+    from test_engine import tiny
+
+    from smv2d.config import dump
+
+    links = load_script("joint_training_links")
+    cfg = tiny(nuscenes_world, "nuscenes", "model.detector=faster_rcnn", "train.detector_pretrain_iters=1")
+    dump(cfg, tmp_path / "cfg.toml")
+    links.main([str(tmp_path / "cfg.toml"), "--iters", "3", "--every", "1", "--report-dir", str(tmp_path)])
+    table = pd.read_csv(tmp_path / "joint_training_links.csv")
+    assert table["iteration"].tolist() == [1, 2]  # iteration 0 trains the detector alone
+    assert (table["grad_2d_3d"] == 0).all() and (table["grad_3d_detector2d"] == 0).all()
+    assert (table["grad_2d_backbone"] > 0).all() and (table["grad_3d_backbone"] > 0).all()
+    assert (table["proposals_per_view"] >= table["gt_added_per_view"]).all()
+    assert "joint_training_links.py" in (tmp_path / "joint_training_links.md").read_text()
+
+
+def test_proposals_report_puts_learned_beside_oracle_with_their_ratio(tmp_path, capsys):
+    """scripts/proposals_report.py: the three mAP rows named as issue 41 asks, the ratio computed, the 2D recall read;
+    two folders of different checkpoints are refused."""
+    report = load_script("proposals_report")
+
+    def folder(name, mAP, detector, checkpoint="w/latest.pth"):
+        d = tmp_path / name
+        d.mkdir()
+        two_d = {"proposals": {"class-agnostic": {">=16": {"recall50": 0.9}}, "class-aware": {">=16": {"AP50": 0.7}}}}
+        depth = [{"subset": "correct history", "median mono": 2.0, "median stereo": 1.5}]
+        summary = {
+            "mean_ap": mAP,
+            "nd_score": mAP + 0.05,
+            "detection_2d": two_d,
+            "diagnostics": {"depth_errors_m": depth},
+        }
+        (d / "metrics_summary.json").write_text(json.dumps(summary))
+        pd.DataFrame([{"dataset": "synth", "detector": detector, "checkpoint": checkpoint}]).to_csv(d / "metrics.csv")
+        return d
+
+    learned, oracle = folder("learned", 0.15, "faster_rcnn"), folder("oracle", 0.2, "oracle")
+    report.main(["--learned", str(learned), "--oracle", str(oracle), "--report-dir", str(tmp_path)])
+    table = pd.read_csv(tmp_path / "learned_vs_oracle.csv").set_index("metric")["value"]
+    assert table["mAP (learned proposals)"] == 0.15 and table["mAP (oracle proposals)"] == 0.2
+    assert table["learned / oracle mAP"] == pytest.approx(0.75)
+    assert table["stereo / mono median depth error (correct history) (learned proposals)"] == pytest.approx(0.75)
+    other = folder("other", 0.2, "oracle", checkpoint="x/latest.pth")
+    with pytest.raises(SystemExit, match="different checkpoints"):
+        report.main(["--learned", str(learned), "--oracle", str(other), "--report-dir", str(tmp_path)])

@@ -91,7 +91,12 @@ PROFILES: dict[str, Profile] = {
             ),
             image_scale=0.25,
             noise_seeds=(0, 1, 2),
-            warm_start=("train.max_iters=1260", "train.warmup_iters=100", "train.checkpoint_interval=500"),
+            warm_start=(
+                "train.max_iters=1260",
+                "train.warmup_iters=100",
+                "train.checkpoint_interval=500",
+                "train.detector_pretrain_iters=540",  # as the demo's image stage: the 2D detector alone first
+            ),
         ),
         Profile(
             "smoke",
@@ -110,7 +115,7 @@ PROFILES: dict[str, Profile] = {
                 "data.num_workers=0",
             ),
             image_scale=0.25,
-            warm_start=("train.max_iters=4",),
+            warm_start=("train.max_iters=4", "train.detector_pretrain_iters=2"),
             fps_frames=2,
         ),
     )

@@ -203,6 +203,9 @@ def plan(
         rows = []
         for row in spec.rows:
             cfg = apply_overrides(start, _scaled(row.overrides, profile.image_scale))
+            if warm is not None and cfg.model.detector == warm.cfg.model.detector != "oracle":
+                # the warm start's learned detector proposes, frozen inside its image stage (its boxes cached)
+                cfg = apply_overrides(cfg, ["model.freeze_detector2d=true"])
             seeds = [cfg.train.seed] + (
                 [s for s in profile.noise_seeds if s != cfg.train.seed] if row.measures_noise else []
             )

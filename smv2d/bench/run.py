@@ -52,6 +52,9 @@ MODULES = (
     "backbone",
     "FPN",
     "2D detector",
+    "2D: RPN",
+    "2D: box head",
+    "2D: proposal rules",
     "RoIAlign",
     "RoI features + PE",
     "mono generator",
@@ -164,6 +167,9 @@ def _instrument(model, device: torch.device) -> ModuleTimer:
     t.wrap(model.backbone.body, "forward", "backbone")
     t.wrap(model.backbone.fpn, "forward", "FPN")
     t.wrap(model.detector2d, "forward", "2D detector")
+    if hasattr(model.detector2d, "rpn"):  # Faster R-CNN's two parts (YOLOX's head is one)
+        t.wrap(model.detector2d.rpn, "forward", "2D: RPN")
+        t.wrap(model.detector2d.roi_heads, "forward", "2D: box head")
     t.wrap(model.roi_features, "forward", "RoI features + PE")
     t.wrap(model.mono_generator, "forward", "mono generator")
     t.wrap(model.masm, "embed", "MASM")
@@ -268,6 +274,9 @@ def bench(
         for v in variants:
             summary = v.timer.summary()
             results["variants"][v.name] = {"modules": summary, "config": to_dict(v.cfg)["model"]}
+        results["variants"][cfg.name]["modules"]["2D: proposal rules"] = _proposal_rules(
+            variants[0].model, b1, dev, iters
+        )
 
         # -- memory: inference and one training step ------------------------------------------
         log(f"memory: inference of the main model, a training step per variant ({clock()})")
@@ -352,6 +361,18 @@ def bench(
 
         results["files"] = write_bench_report(results, Path(out_dir))
     return results
+
+
+def _proposal_rules(model, batch, dev: torch.device, iters: int) -> dict[str, float]:
+    """The real proposal rules (``select_proposals``, inference: no GT added) on the detector's own detections of
+    ``batch`` (the benchmark's 3D stage reads fixed boxes instead)."""
+    from smv2d.model.detector2d import select_proposals
+
+    cur = batch["current"]
+    with torch.no_grad():
+        features = model.image_features(cur)
+        detections, _ = model._detect(features, batch, tuple(cur["images"].shape[-1:-3:-1]), False)
+    return time_call(lambda: select_proposals(detections, None, model.options.proposal_cfg), dev, iters, 1)
 
 
 def _route(timer: ModuleTimer, roi_align, post) -> None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import collections
 import hashlib
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Any, Iterator, Sequence
 
 import numpy as np
@@ -15,6 +16,7 @@ import torch
 from PIL import Image, UnidentifiedImageError
 
 from smv2d.data.base import SceneDataset
+from smv2d.data.projection import projected_boxes
 from smv2d.data.sample import CameraView, Frame, Sample
 from smv2d.errors import DataError
 from smv2d.utils.lru import ByteBudgetLRU
@@ -205,8 +207,10 @@ class TorchDataset(torch.utils.data.Dataset):
         previous_images: bool = False,
         previous_history: bool = False,
         image_cache_mb: int = 0,
+        ignored_boxes: bool = False,
     ):
         self.source = source
+        self.ignored_boxes = ignored_boxes  # the 2D evaluation's: boxes of objects the 3D evaluators do not count
         self.cache = ImageCache(image_cache_mb) if image_cache_mb > 0 else None
         self.image_size = tuple(image_size)
         self.crop_bottom = crop_bottom
@@ -219,7 +223,14 @@ class TorchDataset(torch.utils.data.Dataset):
     def __getitem__(self, i: int) -> dict[str, Any]:
         sample: Sample = self.source[i]
         cur = frame_tensors(sample.current, self.image_size, self.crop_bottom, cache=self.cache)
-        boxes2d, labels2d, index2d = _boxes2d(cur.pop("_transforms"), sample.gt)
+        transforms = cur.pop("_transforms")
+        boxes2d, labels2d, index2d = _boxes2d(transforms, sample.gt)
+        extra = {}
+        if self.ignored_boxes:  # per view, the boxes (and labels) of the objects that are not evaluable
+            g = sample.gt
+            ignored = SimpleNamespace(labels=g.labels)
+            ignored.boxes2d, ignored.boxes2d_index = projected_boxes(g, sample.current.cameras, ~np.asarray(g.valid))
+            extra["ignored2d"], extra["ignored2d_labels"], _ = _boxes2d(transforms, ignored)
         prev = self._run_frame(i - 1, sample.previous, self.previous_images)
         if prev is not None and self.previous_history:  # ours: the frame before the previous one, too
             prev["previous"] = self._run_frame(i - 2, self.source[i - 1].previous, True)
@@ -242,6 +253,7 @@ class TorchDataset(torch.utils.data.Dataset):
             "boxes2d": boxes2d,
             "labels2d": labels2d,
             "boxes2d_index": index2d,
+            **extra,
         }
 
     def _run_frame(self, i: int, frame: Frame | None, with_images: bool) -> dict[str, Any] | None:

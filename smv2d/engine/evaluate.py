@@ -23,7 +23,7 @@ from smv2d.config.schema import DataConfig
 from smv2d.data.classes import CLASS_NAMES
 from smv2d.data.factory import build_dataset, check_same_classes, resolve_dataroot
 from smv2d.data.loader import SceneOrderedSampler, TorchDataset, collate
-from smv2d.engine import diagnostics
+from smv2d.engine import diagnostics, eval2d
 from smv2d.engine.checkpoint import git_commit, load_checkpoint
 from smv2d.errors import CheckpointError, ConfigError, DataError
 from smv2d.model.build import build_model
@@ -46,7 +46,11 @@ def load_model(
         cfg = from_dict(ckpt["config"])
     except Exception as e:
         raise CheckpointError(f"{checkpoint}: its config does not load with this version of smv2d: {e}") from None
+    trained_with = cfg.model.detector
     if overrides:
+        swapped = any(o.partition("=")[0].strip() == "model.detector" for o in overrides)
+        if swapped and cfg.model.freeze_detector2d:  # the frozen detector is replaced, not kept
+            overrides = ["model.freeze_detector2d=false", *overrides]
         cfg = apply_overrides(cfg, overrides)
     if requested is not None:
         a, b = to_dict(cfg)["model"], to_dict(requested)["model"]
@@ -55,8 +59,19 @@ def load_model(
             raise CheckpointError(
                 f"{checkpoint}: the checkpoint's model differs from the requested one in " + "; ".join(diff[:5])
             )
-    model = build_model(cfg)
-    missing, unexpected = model.load_state_dict(ckpt["model"], strict=False)
+    state = ckpt["model"]
+    if cfg.model.detector != trained_with:  # e.g. the oracle's proposals on a learned detector's checkpoint
+        if cfg.model.detector != "oracle":
+            raise CheckpointError(
+                f"{checkpoint}: trained with model.detector = {trained_with}; at evaluation it can only be swapped "
+                f"for the oracle (model.detector=oracle, the diagnostic upper bound), not for {cfg.model.detector}"
+            )
+        model = build_model(cfg, levels_of=trained_with)  # the same image stage, the oracle's proposals
+        state = {k: v for k, v in state.items() if not k.startswith("detector2d.")}
+        state.update({f"detector2d.{k}": v for k, v in model.detector2d.state_dict().items()})
+    else:
+        model = build_model(cfg)
+    missing, unexpected = model.load_state_dict(state, strict=False)
     if missing or unexpected:
         changed = (
             f" with the overrides {list(overrides)} (they change the model's parameters; only settings that "
@@ -219,9 +234,10 @@ def evaluate(
     check_evaluable(fmt, source)
     out_dir = Path(out_dir or Path(checkpoint).parent / f"eval_{split}")
     out_dir.mkdir(parents=True, exist_ok=True)
-    dataset = TorchDataset(source, cfg.data.image_size, data.crop_bottom)
+    dataset = TorchDataset(source, cfg.data.image_size, data.crop_bottom, ignored_boxes=True)
     order = list(SceneOrderedSampler(source.scene_indices(), shuffle=False))
     items, seconds = [], 0.0
+    found2d = eval2d.DetectionSet(source.classes)
     torch.manual_seed(0)  # the oracles' noise (model.oracle_prior_noise, oracle_velocity_noise) is the same every run
     records, proposals = [], []
     for i, item, out, dt in stream(model, dataset, order, device, f"eval {split}", progress):
@@ -233,6 +249,7 @@ def evaluate(
         aux = {k: (v.cpu() if torch.is_tensor(v) else v) for k, v in out["aux"][0].items()}
         records.append(diagnostics.roi_records(aux, item, i))
         proposals.append(diagnostics.proposal_counts(aux, item, cfg.model.min_proposal_size))
+        eval2d.add_frame(found2d, item, aux, out["detections2d"])
     fps = len(order) / seconds if seconds > 0 and not stored_features else float("nan")
 
     summary, row = official_scores(fmt, source, items, out_dir, cfg.eval)
@@ -242,6 +259,8 @@ def evaluate(
         if any(not r.empty for r in records)
         else pd.DataFrame()
     )
+    table2d = found2d.evaluate()
+    table2d.to_csv(out_dir / "metrics_2d.csv", index=False)
     diag = {**diagnostics.summarise(table), "proposals": diagnostics.proposal_summary(proposals)}
     if summary.get("mAOE_mod_pi") is not None:  # ours, nuScenes: beside the devkit's mAOE
         diag["mAOE_mod_pi"] = round(float(summary["mAOE_mod_pi"]), 4)
@@ -249,7 +268,9 @@ def evaluate(
     table.to_csv(out_dir / "diagnostics.csv", index=False)
     summary_path = out_dir / "metrics_summary.json"
     written = json.loads(summary_path.read_text()) if summary_path.exists() else {}
-    atomic_write_text(summary_path, json.dumps({**written, "diagnostics": diag}, indent=2))
+    summary2d = eval2d.summary(table2d)
+    row.update(eval2d.headline(table2d))
+    atomic_write_text(summary_path, json.dumps({**written, "detection_2d": summary2d, "diagnostics": diag}, indent=2))
     provenance = {
         "dataset": f"{data.dataset} ({root})",
         "split": split,
@@ -277,8 +298,10 @@ def evaluate(
         "frames": "2" if query_strategy(cfg.model.query).reads_history or cfg.model.decoder_frames == "T" else "1",
         **evaluated_classes(fmt, summary),
     }
-    per_class = write_reports(out_dir, fmt, row, provenance, report, extra=diagnostics.markdown(diag))
+    extra = eval2d.markdown(table2d) + "\n" + diagnostics.markdown(diag)
+    per_class = write_reports(out_dir, fmt, row, provenance, report, extra=extra)
     return {
+        "detection_2d": summary2d,
         "row": row,
         "per_class": per_class,
         "provenance": provenance,
@@ -286,6 +309,62 @@ def evaluate(
         "summary": summary,
         "diagnostics": diag,
     }
+
+
+def evaluate_2d(
+    checkpoint: str | Path,
+    data: DataConfig | None = None,
+    split: str | None = None,
+    out_dir: str | Path | None = None,
+    device: str = "cpu",
+    progress: bool = True,
+    overrides: Sequence[str] = (),
+) -> dict[str, Any]:
+    """``smv2d eval --2d``: the image stage and the 2D detector alone on a split (no 3D stage), scored by
+    ``smv2d.engine.eval2d``; writes metrics_2d.csv / .md / .json to ``out_dir``."""
+    model, cfg, ckpt = load_model(checkpoint, None, device, overrides)
+    data = data or cfg.data
+    if data.image_size != cfg.data.image_size:
+        data = dataclasses.replace(data, image_size=cfg.data.image_size)
+    split = split or data.val_split
+    _, root, _ = resolve_dataroot(data, progress)
+    source = build_dataset(data, split, progress)
+    out_dir = Path(out_dir or Path(checkpoint).parent / f"eval_{split}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    dataset = TorchDataset(source, cfg.data.image_size, data.crop_bottom, ignored_boxes=True)
+    found = eval2d.DetectionSet(source.classes)
+    for i in track(range(len(dataset)), description=f"eval 2D {split}", disable=not progress, transient=True):
+        item = dataset[i]
+        with torch.no_grad():
+            out = model(to_device(collate([item]), torch.device(device)), None, compute_loss=False, detector_only=True)
+        props = out["proposals"]
+        aux = {
+            "boxes": torch.cat([p["boxes"] for p in props]).cpu(),
+            "views": torch.cat([torch.full((len(p["boxes"]),), v) for v, p in enumerate(props)]),
+            "scores2d": torch.cat([p["scores"] for p in props]).cpu(),
+            "labels2d": torch.cat([p["labels"] for p in props]).cpu(),
+        }
+        eval2d.add_frame(found, item, aux, [{k: v.cpu() for k, v in d.items()} for d in out["detections2d"]])
+    table = found.evaluate()
+    provenance = {
+        "dataset": f"{data.dataset} ({root})",
+        "split": split,
+        "preset": cfg.name,
+        "detector": cfg.model.detector,
+        "checkpoint": str(checkpoint),
+        "iteration": int(ckpt.get("iteration", 0)),
+        **({"overrides": ", ".join(overrides)} if overrides else {}),
+        "commit": git_commit(),
+        "trained_at_commit": ckpt.get("commit", "unknown"),
+        "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "samples": len(dataset),
+    }
+    summary = eval2d.summary(table)
+    table.to_csv(out_dir / "metrics_2d.csv", index=False)
+    atomic_write_text(out_dir / "metrics_2d.json", json.dumps({"provenance": provenance, **summary}, indent=2))
+    head = "\n".join(f"- {k}: {v}" for k, v in provenance.items())
+    atomic_write_text(out_dir / "metrics_2d.md", f"# 2D metrics\n\n{head}\n\n" + eval2d.markdown(table))
+    return {"summary": summary, "table": table, "provenance": provenance, "out_dir": out_dir}
 
 
 def time_frames(checkpoint: str | Path, frames: int = 30, warmup: int = 3, device: str = "cpu") -> dict[str, Any]:

@@ -24,8 +24,16 @@ from smv2d.model.stereomv2d import LossWeights, ModelOptions, StereoMV2D
 from smv2d.utils.feature_store import FeatureStore
 
 
-def build_model(cfg: ExperimentConfig) -> StereoMV2D:
-    """The network for ``cfg``; its classes are the class set of the dataset's format (nuScenes 10, AV2 26)."""
+def image_strides(m, detector: str | None = None) -> list[int]:
+    """The FPN levels the image stage builds: those the 3D stage reads and those ``detector`` (default
+    ``m.detector``) reads."""
+    return sorted(set(m.fpn_strides) | set(DETECTOR_STRIDES[detector or m.detector]))
+
+
+def build_model(cfg: ExperimentConfig, levels_of: str | None = None) -> StereoMV2D:
+    """The network for ``cfg``; its classes are the class set of the dataset's format (nuScenes 10, AV2 26).
+    ``levels_of``: build the image stage with the FPN levels of this detector instead of ``cfg.model.detector``'s
+    (an evaluation that swaps a checkpoint's detector for the oracle keeps the features it was trained on)."""
     from smv2d.data.factory import dataset_format
 
     m, pcr = cfg.model, cfg.data.point_cloud_range
@@ -33,7 +41,7 @@ def build_model(cfg: ExperimentConfig) -> StereoMV2D:
     _warn_about_starting_weights(m)
     C, D = m.fpn_channels, m.embed_dims
     # built in this order: each module's initialisation draws from the RNG in turn
-    backbone = build_backbone(m, strides=sorted(set(m.fpn_strides) | set(DETECTOR_STRIDES[m.detector])))
+    backbone = build_backbone(m, strides=image_strides(m, levels_of))
     detector2d = build_detector2d(m, len(names), cfg.data.image_size)
     position_embedding = RoIPositionEmbedding(C, m.pe_depth_bins, m.pe_depth_range, pcr, m.roi_size)
     roi_features = RoIFeatures(m.roi_size, m.feature_stride, position_embedding)
@@ -151,7 +159,7 @@ def feature_store(cfg: ExperimentConfig) -> FeatureStore:
         "backbone": m.backbone,
         "backbone_dcn": m.backbone_dcn,
         "fpn_channels": m.fpn_channels,
-        "strides": sorted(set(m.fpn_strides) | set(DETECTOR_STRIDES[m.detector])),
+        "strides": image_strides(m),
         "image_bf16": m.image_bf16,
     }
     return FeatureStore(m.feature_cache_dir, {"images": images, "network": network})

@@ -262,7 +262,7 @@ class StereoMV2D(nn.Module):
         outputs = {"detections": [], "memory": [], "aux": [], "detections2d": detections2d}
         if detector_only:
             losses["loss"] = sum(v for k, v in losses.items() if k.endswith("2d"))
-            return {**outputs, "memory": [None] * B, "losses": losses}
+            return {**outputs, "memory": [None] * B, "losses": losses, "proposals": proposals}
         loss_3d = []
         for b in range(B):
             sample = self._sample(

@@ -44,7 +44,9 @@ def _module_frame(results: Mapping[str, Any]) -> pd.DataFrame:
         rec = {"module": module}
         for n in names:
             m = results["variants"][n]["modules"].get(module)
-            cached = n != names[0] and module in ("backbone", "FPN", "2D detector", "full pipeline")
+            cached = n != names[0] and (
+                module in ("backbone", "FPN", "2D detector", "full pipeline") or module.startswith("2D:")
+            )
             rec[f"{n} median ms"] = "(memoised)" if cached else (round(m["median_ms"], 2) if m else None)
             if n == names[0]:
                 rec["p10-p90 ms"] = f"{m['p10_ms']:.2f}-{m['p90_ms']:.2f}" if m else None
@@ -66,6 +68,9 @@ def write_bench_report(results: Mapping[str, Any], out_dir: Path) -> dict[str, P
         "",
         _markdown(pd.DataFrame({"Field": list(prov), "Value": [_fmt(v) for v in prov.values()]})),
         "",
+        "The 2D detector's rows: the whole detector, its parts (Faster R-CNN's RPN and box head, inside the "
+        "detector's time) and the proposal rules (score, size, NMS, top-k: select_proposals on the detector's own "
+        "boxes, outside the pipeline's timed frame). "
         "The 2D detector runs on every frame, but the 3D stage is given "
         f"{prov['rois_per_frame']} fixed random RoIs per frame (so its load does not depend on untrained "
         "weights). Memory is the peak allocated above the resident weights (CUDA max allocated; on a CPU the "
