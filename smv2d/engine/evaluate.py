@@ -298,7 +298,7 @@ def evaluate(
         "frames": "2" if query_strategy(cfg.model.query).reads_history or cfg.model.decoder_frames == "T" else "1",
         **evaluated_classes(fmt, summary),
     }
-    extra = eval2d.markdown(table2d) + "\n" + diagnostics.markdown(diag)
+    extra = [eval2d.markdown(table2d), *diagnostics.markdown(diag)]
     per_class = write_reports(out_dir, fmt, row, provenance, report, extra=extra)
     return {
         "detection_2d": summary2d,
