@@ -98,7 +98,7 @@ def evaluate(
     from smv2d.config import apply_overrides, from_dict
     from smv2d.engine.diagnostics import print_summary
     from smv2d.engine.evaluate import evaluate as run
-    from smv2d.engine.evaluate import evaluate_results, load_checkpoint
+    from smv2d.engine.evaluate import evaluate_results, evaluation_overrides, load_checkpoint
     from smv2d.report.metrics import print_metrics
 
     if (checkpoint is None) == (results is None):
@@ -116,7 +116,7 @@ def evaluate(
     # without --config, --set changes the checkpoint's own config (data, eval, and model settings that keep the
     # weights, e.g. an oracle); with --config it describes the config the checkpoint must match
     own = [] if config else list(overrides or [])
-    data = apply_overrides(cfg, [*own, *_data_overrides(dataset, dataroot, version)]).data
+    data = apply_overrides(cfg, [*evaluation_overrides(cfg, own), *_data_overrides(dataset, dataroot, version)]).data
     requested = resolve_config(config, overrides) if config else None
     if only_2d:
         from smv2d.engine.eval2d import print_summary as print_2d

@@ -230,6 +230,11 @@ class ModelConfig:
     """Depth range (m) of the 3D position embedding bins."""
     max_boxes_per_sample: int = 300
     """Post-processing keeps at most this many boxes per sample."""
+    box_score: Literal["3d", "3d_x_2d"] = "3d"
+    """The score of a 3D box: `3d` = the 3D head's class probability (the paper's, NMS-free decoding); `3d_x_2d`
+    (ours) = times the 2D detector's score of the proposal its query came from (per-RoI queries; inference only),
+    so that a box lifted from a doubtful proposal ranks below one from a sure proposal, as a two-stage detector's
+    cascade does."""
     loss_cls3d_weight: float = 0.2
     """lambda_1 of eq. 21 (3D focal classification loss)."""
     loss_reg3d_weight: float = 0.025

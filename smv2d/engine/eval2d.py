@@ -237,10 +237,16 @@ def print_summary(summary2d: dict[str, Any], console=None) -> None:
     console = console or Console()
     table = Table(title="2D detection (pycocotools; box heights in px of the network input)")
     for c in ("stage", "classes", "metric", *HEIGHTS):
-        table.add_column(c, justify="left" if c in ("stage", "classes", "metric") else "right")
+        table.add_column(c, justify="left" if c in ("stage", "classes", "metric") else "right", no_wrap=True)
     for stage, modes in summary2d.items():
         for classes, entry in modes.items():
             for metric in ("AP", "AP50", "recall50"):
                 values = [entry.get(h, {}).get(metric) for h in HEIGHTS]
                 table.add_row(stage, classes, metric, *("-" if v is None else f"{v:.3f}" for v in values))
-    console.print(table)
+    width = console.width
+    if not console.is_terminal:  # a log or a pipe gets rich's 80 columns: print the table at its full width
+        console.width = max(width, 110)
+    try:
+        console.print(table)
+    finally:
+        console.width = width

@@ -32,6 +32,15 @@ from smv2d.utils.io import atomic_write_text
 from smv2d.utils.tensors import to_device
 
 
+def evaluation_overrides(cfg: ExperimentConfig, overrides: Sequence[str]) -> list[str]:
+    """``--set`` overrides on a checkpoint's config: swapping a frozen learned detector (``model.freeze_detector2d``)
+    for another (the oracle) also unfreezes it, as the frozen one is replaced, not kept."""
+    swapped = any(o.partition("=")[0].strip() == "model.detector" for o in overrides)
+    if swapped and cfg.model.freeze_detector2d:
+        return ["model.freeze_detector2d=false", *overrides]
+    return list(overrides)
+
+
 def load_model(
     checkpoint: str | Path,
     requested: ExperimentConfig | None = None,
@@ -48,9 +57,7 @@ def load_model(
         raise CheckpointError(f"{checkpoint}: its config does not load with this version of smv2d: {e}") from None
     trained_with = cfg.model.detector
     if overrides:
-        swapped = any(o.partition("=")[0].strip() == "model.detector" for o in overrides)
-        if swapped and cfg.model.freeze_detector2d:  # the frozen detector is replaced, not kept
-            overrides = ["model.freeze_detector2d=false", *overrides]
+        overrides = evaluation_overrides(cfg, overrides)
         cfg = apply_overrides(cfg, overrides)
     if requested is not None:
         a, b = to_dict(cfg)["model"], to_dict(requested)["model"]

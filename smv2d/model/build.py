@@ -112,7 +112,7 @@ def model_options(m, names) -> ModelOptions:
         stereo_static_only=m.stereo_static_only, moving_threshold=m.moving_threshold,
         track_velocity=m.track_velocity, motion_velocity=m.motion_velocity,
         oracle_velocity_noise=m.oracle_velocity_noise, freeze_image_stage=m.freeze_image_stage,
-        freeze_detector2d=m.freeze_detector2d,
+        freeze_detector2d=m.freeze_detector2d, box_score=m.box_score,
         feature_cache_mb=m.feature_cache_mb,
         symmetric_labels=tuple(i for i, n in enumerate(names) if n.lower() in SYMMETRIC_CLASSES),
     )  # fmt: skip

@@ -353,15 +353,20 @@ def postprocess(
     max_boxes: int = 300,
     score_threshold: float = 0.0,
     post_center_range: Sequence[float] | None = None,
+    query_scores: torch.Tensor | None = None,
 ) -> Detections:
     """NMS-free decoding (released NMSFreeCoder) of one sample's last decoder layer.
 
     cls_logits (Q, K), boxes (Q, 10) decoded code -> Detections sorted by descending score: sigmoid
     scores over queries x classes, top-``max_boxes``, then ``score >= score_threshold`` and, if given,
-    centres inside ``post_center_range`` (x_min, y_min, z_min, x_max, y_max, z_max).
+    centres inside ``post_center_range`` (x_min, y_min, z_min, x_max, y_max, z_max). ``query_scores`` (Q,), ours
+    (``model.box_score = 3d_x_2d``): a per-query factor on the class probabilities (its proposal's 2D score).
     """
     num_classes = cls_logits.shape[-1]
-    scores = cls_logits.float().sigmoid().reshape(-1)
+    probabilities = cls_logits.float().sigmoid()
+    if query_scores is not None:
+        probabilities = probabilities * query_scores.float()[:, None]
+    scores = probabilities.reshape(-1)
     scores, index = scores.topk(min(max_boxes, scores.numel()))  # sorted, descending
     labels, query = index % num_classes, index // num_classes
     b = BoxCoder.to_boxes(boxes[query].float())

@@ -93,6 +93,7 @@ class ModelOptions:
     oracle_velocity_noise: float = 0.0  # ours (motion)
     freeze_image_stage: bool = False  # ours
     freeze_detector2d: bool = False  # ours
+    box_score: str = "3d"  # ours
     feature_cache_mb: int = 0  # ours (speed)
     symmetric_labels: tuple[int, ...] = ()
 
@@ -749,7 +750,8 @@ class StereoMV2D(nn.Module):
         )
         if roi_heading is not None and per_roi:  # one query per RoI
             final = resolve_direction(final, roi_heading.detach(), rois["cam_to_ego"])
-        detections = postprocess(out.cls_logits[-1].detach(), final, self.options.max_boxes)
+        query_scores = aux["scores2d"] if per_roi and self.options.box_score == "3d_x_2d" else None  # ours
+        detections = postprocess(out.cls_logits[-1].detach(), final, self.options.max_boxes, query_scores=query_scores)
         decoded = BoxCoder.to_boxes(final)
         p_mono = mono["p_mono"]
         centres = decoded["centers"] if per_roi else p_mono.detach()
