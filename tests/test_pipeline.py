@@ -73,6 +73,14 @@ def test_detector_pretraining_iterations_train_the_2d_stage_alone(nuscenes_world
     assert all("loss_cls2d" in r for r in records)
 
 
+def _cli(argv) -> int:
+    from smv2d.cli.app import main
+
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    return e.value.code or 0
+
+
 def _image_stage(world, tmp_path):
     cfg = tiny(world, "nuscenes", *LEARNED, "train.max_iters=2")
     Trainer(cfg, work_dir=tmp_path / "image", progress=False, device="cpu").run()
@@ -98,6 +106,10 @@ def test_stage_two_reads_the_image_stage_detector_frozen_and_caches_its_boxes(nu
     assert not trainer.model.detector2d.training
     cache = trainer.model.detection_cache
     assert cache.misses >= 1 and len(cache.items) >= 1
+    # the oracle's proposals on this frozen-detector checkpoint, through the CLI (the frozen detector is replaced)
+    stage2 = tmp_path / "stereo" / "latest.pth"
+    code = _cli(["eval", "--checkpoint", str(stage2), "--set", "model.detector=oracle", "--out", str(tmp_path / "o")])
+    assert code == 0 and (tmp_path / "o" / "metrics_2d.csv").is_file()
     # a detector with other settings does not fit: a clear error naming the file
     other = apply_overrides(cfg, ["model.box_head_dims=32"])
     with pytest.raises(Exception, match="freeze_detector2d"):

@@ -97,6 +97,7 @@ _SYNTH_CPU = {
     "model.box_head_dims": 256,
     "model.rpn_anchor_scales": (1, 2, 4),  # 8-128 px anchors: the world's boxes are 7-128 px tall (median 29)
     "model.detector": "faster_rcnn",
+    "model.box_score": "3d_x_2d",  # ours: a box's score times its proposal's 2D score (docs/experiments/learned-detector.md)
     "train.epochs": 7,
     "train.mode": "stream",
     "train.stream_scenes": 9,  # ours (speed): the default world's nine training scenes streamed at once
