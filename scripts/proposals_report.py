@@ -56,7 +56,9 @@ def figures(summary: dict) -> dict[str, float | None]:
     }
 
 
-def table(learned: dict, oracle: dict) -> pd.DataFrame:
+def table(learned: dict, oracle: dict, also: dict[str, dict] | None = None) -> pd.DataFrame:
+    """The rows; ``also``: further evaluations of the same checkpoint on learned proposals (label -> summary), whose
+    mAP / NDS and ratio to the oracle's are added."""
     a, b = figures(learned), figures(oracle)
     rows = []
     for key in a:
@@ -64,6 +66,12 @@ def table(learned: dict, oracle: dict) -> pd.DataFrame:
         rows.append({"metric": f"{key} (oracle proposals)", "value": b[key]})
         if key in ("mAP", "NDS"):
             rows.append({"metric": f"learned / oracle {key}", "value": a[key] / b[key] if b[key] else None})
+            for label, summary in (also or {}).items():
+                value = figures(summary)[key]
+                rows.append({"metric": f"{key} (learned proposals, {label})", "value": value})
+                rows.append(
+                    {"metric": f"learned / oracle {key} ({label})", "value": value / b[key] if b[key] else None}
+                )
     return pd.DataFrame(rows).round(4)
 
 
@@ -71,10 +79,23 @@ def main(argv: list[str]) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--learned", type=Path, required=True, help="eval folder of the checkpoint as trained")
     ap.add_argument("--oracle", type=Path, required=True, help="eval folder with --set model.detector=oracle")
+    ap.add_argument(
+        "--also",
+        action="append",
+        default=[],
+        metavar="LABEL=DIR",
+        help="another eval folder of the same checkpoint on learned proposals (e.g. another box score), repeatable",
+    )
     ap.add_argument("--out", default="learned_vs_oracle")
     ap.add_argument("--report-dir", type=Path, default=Path("reports"))
     args = ap.parse_args(argv)
     learned, oracle = read(args.learned), read(args.oracle)
+    also = {}
+    for item in args.also:
+        label, sep, folder = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--also {item!r}: expected LABEL=DIR")
+        also[label] = read(Path(folder))
     prov = [provenance_of(d) for d in (args.learned, args.oracle)]
     if prov[0].get("checkpoint") != prov[1].get("checkpoint"):
         raise SystemExit(f"{args.learned} and {args.oracle} evaluate different checkpoints: {prov[0]} / {prov[1]}")
@@ -90,7 +111,7 @@ def main(argv: list[str]) -> None:
         "mAP / NDS as fractions (the devkit's); the oracle proposals are the projected GT boxes of the evaluable "
         "objects (5 % jitter, 5 % dropped, score 1): the diagnostic upper bound of the 3D stage on these weights.",
         provenance,
-        table(learned, oracle),
+        table(learned, oracle, also),
         "proposals_report.py",
         argv,
         commit=git_commit(),

@@ -476,8 +476,12 @@ def test_proposals_report_puts_learned_beside_oracle_with_their_ratio(tmp_path, 
         return d
 
     learned, oracle = folder("learned", 0.15, "faster_rcnn"), folder("oracle", 0.2, "oracle")
-    report.main(["--learned", str(learned), "--oracle", str(oracle), "--report-dir", str(tmp_path)])
+    paper = folder("paper", 0.1, "faster_rcnn")
+    report.main(
+        ["--learned", str(learned), "--oracle", str(oracle), "--also", f"3d={paper}", "--report-dir", str(tmp_path)]
+    )
     table = pd.read_csv(tmp_path / "learned_vs_oracle.csv").set_index("metric")["value"]
+    assert table["learned / oracle mAP (3d)"] == pytest.approx(0.5)
     assert table["mAP (learned proposals)"] == 0.15 and table["mAP (oracle proposals)"] == 0.2
     assert table["learned / oracle mAP"] == pytest.approx(0.75)
     assert table["stereo / mono median depth error (correct history) (learned proposals)"] == pytest.approx(0.75)
