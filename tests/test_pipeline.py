@@ -146,3 +146,40 @@ def test_eval_2d_alone_scores_raw_detections_and_proposals(nuscenes_world, tmp_p
     assert {"provenance", "proposals", "detections"} <= set(
         json.loads((tmp_path / "e2d" / "metrics_2d.json").read_text())
     )
+
+
+def test_box_score_times_the_proposal_score_ranks_boxes_from_doubtful_proposals_last():
+    """model.box_score = 3d_x_2d (ours): the 3D class probability times the proposal's 2D score. A query sure in 3D
+    but lifted from a doubtful proposal (2D score 0.1) ranks below a less sure one from a sure proposal."""
+    from smv2d.model.head import postprocess
+
+    logits = torch.tensor([[2.0, -9.0], [1.0, -9.0]])  # query 0: p = 0.88, query 1: p = 0.73 (class 0)
+    boxes = torch.zeros(2, 10)
+    boxes[:, 0] = torch.tensor([1.0, 2.0])  # tell the queries apart by x
+    paper = postprocess(logits, boxes, max_boxes=2)
+    ours = postprocess(logits, boxes, max_boxes=2, query_scores=torch.tensor([0.1, 0.9]))
+    assert paper.centers[0, 0] == 1.0 and ours.centers[0, 0] == 2.0
+    assert ours.scores[0] == pytest.approx(torch.sigmoid(torch.tensor(1.0)).item() * 0.9, rel=1e-6)
+
+
+def test_box_score_reaches_the_detections_of_the_model(nuscenes_world):
+    """The model multiplies by the scores of the proposals its per-RoI queries came from (aux scores2d): with an
+    untrained Faster R-CNN (2D scores about 0.15) every box score shrinks by about that factor."""
+    from smv2d.data.loader import TorchDataset, collate
+    from smv2d.data.nuscenes_dataset import NuScenesDataset
+    from smv2d.data.synth.nuscenes_writer import VERSION
+    from smv2d.model.build import build_model
+
+    batch = collate([TorchDataset(NuScenesDataset(nuscenes_world, VERSION, "synth_train"), (128, 64))[0]])
+    out = {}
+    for box_score in ("3d", "3d_x_2d"):
+        torch.manual_seed(0)
+        cfg = tiny(nuscenes_world, "nuscenes", *LEARNED, f"model.box_score={box_score}", "model.query=mono")
+        model = build_model(cfg).eval()
+        with torch.no_grad():
+            out[box_score] = model(batch, None, compute_loss=False)
+    s2d = out["3d"]["aux"][0]["scores2d"]
+    assert len(s2d) > 0 and float(s2d.max()) < 0.5
+    paper, ours = out["3d"]["detections"][0].scores, out["3d_x_2d"]["detections"][0].scores
+    assert ours.max() <= paper.max() * float(s2d.max()) + 1e-6
+    assert ours.max() >= paper.min() * float(s2d.min()) - 1e-6
