@@ -21,6 +21,7 @@ from smv2d.engine.train import Trainer, TrainingError
 from smv2d.errors import CheckpointError, ConfigError, DataError
 
 TINY = [
+    "model.detector=oracle",  # the engine's mechanics; the learned detector's path: tests/test_pipeline.py
     "model.fpn_channels=32",
     "model.embed_dims=32",
     "model.num_heads=2",

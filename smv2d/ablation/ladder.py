@@ -39,7 +39,7 @@ from smv2d.config.presets import OUR_STEREO, RELEASED_CODE
 from smv2d.config.schema import ModelConfig
 from smv2d.engine.checkpoint import git_commit
 from smv2d.errors import ConfigError
-from smv2d.report.metrics import ORACLE_WORDING, _fmt, _markdown
+from smv2d.report.metrics import ORACLE_WORDING, _fmt, _markdown, oracle_title_suffix
 from smv2d.utils.io import atomic_path, atomic_write_text, check_writable
 
 
@@ -423,7 +423,8 @@ def write_report(
         "device": _fmt(first.get("device")),
     }
     lines = [
-        "# Temporal-stereo oracle ladder (ours; not a table of the paper)",
+        "# Temporal-stereo oracle ladder (ours; not a table of the paper)"
+        + oracle_title_suffix(read_result(r).get("detector") for r in finished),
         "",
         "Every rung is the same network and schedule (the preset below), trained and evaluated here; only the "
         "overrides in the CSV differ. Oracles are upper bounds that read the GT at train and val time. The "

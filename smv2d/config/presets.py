@@ -59,17 +59,17 @@ OUR_STEREO = {
 }
 
 # A small CPU configuration for the synthetic world: ResNet-18 trained from scratch, 352x128, a narrow 3D stage
-# reading the stride-8 level (objects are a few pixels tall here; ResNet stage 4 is not built, as nothing reads it
-# with the oracle), and the oracle 2D detector (projected GT boxes, 5 % jitter, 5 % drops), where a Faster R-CNN
-# trained from scratch would not yet give usable proposals. The minimum proposal side is the released 8 pixels
-# at 1408 wide scaled to this quarter-size input (docs/experiments/seed-noise.md#the-lever-was-the-proposal-rule).
-# Two choices differ from the paper's protocol (docs/experiments/synth-cpu-history.md): nine scenes streamed at
-# once, one frame each in turn (`train.stream_scenes`, ours), the one-process stand-in for the released code's
-# one scene per GPU on 8 GPUs; and the released code's detached matching (difference 2 of
-# docs/reference.md#released-code-vs-paper), as on a short schedule the matching gradient disturbs the appearance
-# embeddings that also seed the queries (OUR_STEREO then trains the matching by our matching loss alone). The
-# Faster R-CNN settings are the light CPU ones of docs/design.md#cost-facts, for `--set model.detector=faster_rcnn`
-# (which adds the levels it reads, 8-32).
+# reading the stride-8 level (objects are a few pixels tall here), and the paper's learned 2D detector, a Faster
+# R-CNN (torchvision parts) on FPN levels 8-32 with the light CPU settings of docs/design.md#cost-facts and anchors
+# fitted to the world's box heights (docs/experiments/learned-detector.md). The minimum proposal side is the
+# released 8 pixels at 1408 wide scaled to this quarter-size input
+# (docs/experiments/seed-noise.md#the-lever-was-the-proposal-rule). Two choices differ from the paper's protocol
+# (docs/experiments/synth-cpu-history.md): nine scenes streamed at once, one frame each in turn
+# (`train.stream_scenes`, ours), the one-process stand-in for the released code's one scene per GPU on 8 GPUs; and
+# the released code's detached matching (difference 2 of docs/reference.md#released-code-vs-paper), as on a short
+# schedule the matching gradient disturbs the appearance embeddings that also seed the queries (OUR_STEREO then
+# trains the matching by our matching loss alone). `--set model.detector=oracle` (projected GT boxes, 5 % jitter,
+# 5 % drops, also at test time) gives the 3D stage alone, the diagnostic upper bound.
 _SYNTH_CPU = {
     "data.dataset": "synth",
     "data.version": "v1.0-synth",

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any, Mapping
 
 import pandas as pd
 
-from smv2d.report.metrics import ORACLE_WORDING, _fmt, _markdown
+from smv2d.report.metrics import ORACLE_WORDING, _fmt, _markdown, oracle_title_suffix
 from smv2d.utils.io import atomic_path, atomic_write_text
 
 if TYPE_CHECKING:  # annotations only: report/ formats what smv2d.ablation computed and never imports it
@@ -134,6 +134,11 @@ def save_figure(fig, path: Path, title: str) -> Path:
     return path
 
 
+def title_suffix(rows: list[PlannedRow], results: Mapping[str, Mapping | None]) -> str:
+    """" (oracle proposals)" etc. for a report title, from the detectors the rows measured on."""
+    return oracle_title_suffix((results.get(r.key) or {}).get("detector") for r in rows)
+
+
 def provenance_lines(
     rows: list[PlannedRow], results: Mapping[str, Mapping | None], provenance: Mapping[str, Any]
 ) -> list[str]:
@@ -209,7 +214,7 @@ def write_report(
     table = spec.paper_table
     frame = table_frame(spec, rows, results)
     lines = [
-        f"# {table.title} ({spec.name}): {spec.title}",
+        f"# {table.title} ({spec.name}): {spec.title}{title_suffix(rows, results)}",
         "",
         f"Paper caption: {table.caption}",
         "",

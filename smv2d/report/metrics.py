@@ -16,6 +16,16 @@ from smv2d.report.paper import TABLE_I, TABLE_III, PaperTable
 from smv2d.utils.io import atomic_write_text
 
 ORACLE_WORDING = "oracle 2D proposals (projected GT)"
+
+
+def oracle_title_suffix(detectors) -> str:
+    """What a report's title adds when its runs used the oracle detector: " (oracle proposals)" when all did,
+    " (some rows on oracle proposals)" when some did, nothing when none did (or none is known)."""
+    known = {str(d) for d in detectors if d is not None}
+    if "oracle" not in known:
+        return ""
+    return " (oracle proposals)" if known == {"oracle"} else " (some rows on oracle proposals)"
+
 PROVENANCE_FIELDS = ("dataset", "split", "preset", "detector", "checkpoint", "commit", "device", "date", "fps")
 _NUS_TP = {"mATE": "trans_err", "mASE": "scale_err", "mAOE": "orient_err", "mAVE": "vel_err", "mAAE": "attr_err"}
 

@@ -12,6 +12,7 @@ import pandas as pd
 
 from smv2d.report.ablation import (
     PERCENT,
+    title_suffix,
     description_lines,
     measured_value,
     provenance_lines,
@@ -128,7 +129,7 @@ def write_probe_report(
     """``noise`` and ``gain_lines``: the seed noise and the gain verdicts ``smv2d.ablation.verdicts`` computed."""
     out_dir = Path(out_dir)
     frame = probe_frame(spec, rows, results)
-    lines = [f"# Probe (ours, beyond the paper) {spec.name}: {spec.title}", ""]
+    lines = [f"# Probe (ours, beyond the paper) {spec.name}: {spec.title}{title_suffix(rows, results)}", ""]
     comment = [line.lstrip("# ").rstrip() for line in spec.path.read_text().splitlines() if line.startswith("#")]
     lines += [" ".join(comment), ""] if comment else []
     lines += [
