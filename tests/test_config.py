@@ -243,12 +243,14 @@ def test_the_stereo_preset_is_its_image_stage_plus_the_3d_stage_on_those_weights
             "model.query=mixed",
             "model.pretrained=work_dirs/synth-cpu-image/latest.pth",
             "model.freeze_image_stage=true",
+            "model.freeze_detector2d=true",  # its Faster R-CNN proposes, frozen with it
             "model.feature_cache_mb=1024",
+            "train.detector_pretrain_iters=0",  # the detector was trained in stage 1
         ]
     )
     assert image.model.stereo_isolated and image.model.stereo_static_only and image.model.moving_head_loss_weight > 0
     # apart from the branch's switches, stage 1 is synth-cpu with mono queries
     assert all(
-        o.startswith(("name=", "model.query=", "model.moving_head", "model.stereo_"))
+        o.startswith(("name=", "model.query=", "model.moving_head", "model.stereo_", "train.detector_pretrain_iters="))
         for o in config_diff(PRESETS["synth-cpu"], image)
     )
