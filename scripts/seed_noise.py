@@ -187,6 +187,8 @@ def main(argv: list[str] | None = None) -> int:
                     **noise,
                     "matching top-1": diag.get("matching_top1_accuracy"),
                     **ratios,
+                    # every right match (top-1 on its own object), the mono prior where the branch declined the sweep
+                    "branch / mono right match": (diag.get("branch") or {}).get("branch_to_mono_correct_match"),
                     **{k: v for k, v in scored.items() if k.startswith("AP/")},
                 }
             )
@@ -222,6 +224,11 @@ def main(argv: list[str] | None = None) -> int:
                 "mean NDS": round(g["NDS"].mean(), 4),
                 "seed std NDS": round(statistics.stdev(g["NDS"]), 4) if len(g) > 1 else None,
                 "split std NDS (mean over runs)": round(g["split std NDS"].mean(), 4),
+                **{
+                    f"{c} (mean)": round(pd.to_numeric(g[c], errors="coerce").mean(), 3)
+                    for c in ("matching top-1", "stereo / mono all", "branch / mono right match")
+                    if c in g and pd.to_numeric(g[c], errors="coerce").notna().any()
+                },
             }
         )
     summary_frame = pd.DataFrame(summary)
@@ -267,7 +274,8 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "Not a table of the paper: each group is one configuration trained with several seeds on the same "
         "schedule; `stereo / mono` is the ratio of the median camera-depth errors of the stereo depth and the "
-        "mono prior on correct-history RoIs (`smv2d eval`'s diagnostics).",
+        "mono prior on correct-history RoIs (`smv2d eval`'s diagnostics); `branch / mono right match` the same ratio "
+        "on every RoI whose top-1 match is its own object, counting the mono prior where the branch declined the sweep.",
         "",
         *(
             [
