@@ -22,6 +22,7 @@ app = typer.Typer(
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
+    rich_markup_mode=None,  # help text as written: rich markup would eat "[data]" and "[eval]"
 )
 app.add_typer(data_cmd.app, name="data")
 app.command("train")(engine.train)
@@ -70,26 +71,64 @@ def _die_with_parent() -> None:
         sys.exit(1)
 
 
+def _click_exceptions():
+    """The click exceptions typer raises (typer >= 0.2x carries its own copy of click as typer._click)."""
+    try:
+        from typer._click import exceptions
+    except ImportError:  # pragma: no cover - older typer uses click itself
+        from click import exceptions
+    return exceptions
+
+
+def usage_message(e: Exception) -> str:
+    """A command-line usage error as one line, with the help command to run (the same style as every other error)."""
+    message = " ".join(e.format_message().split())
+    ctx = getattr(e, "ctx", None)
+    return f"{message} (see `{ctx.command_path} --help`)" if ctx is not None else message
+
+
+def error_message(e: Exception) -> str:
+    """Any other error as one line: ours as written, a file system's naming the path, the rest marked unexpected."""
+    if isinstance(e, SMV2DError):
+        return str(e)
+    if isinstance(e, OSError) and e.errno in (errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT):
+        return f"cannot write {e.filename or 'a file'}: {e.strerror}"
+    if isinstance(e, OSError) and e.filename and e.strerror:  # e.g. a folder asked for where a file is
+        return f"{e.filename}: {e.strerror}"
+    return f"{type(e).__name__}: {e} (unexpected; rerun with --debug for the traceback)"
+
+
+def _print_error(message: str) -> None:
+    err_console.print(f"error: {message}", style="bold red", markup=False, highlight=False)
+
+
 def main(argv: Optional[Sequence[str]] = None) -> None:
-    """Console-script entry point. Exit status: 0 ok, 1 error, 2 usage error."""
+    """Console-script entry point. Exit status: 0 ok, 1 error, 2 usage error; every error is one line on stderr."""
     _State.debug = False
     _die_with_parent()
     command = typer.main.get_command(app)
+    click_errors = _click_exceptions()
     try:
-        command.main(args=list(argv) if argv is not None else None, prog_name="smv2d")
+        code = command.main(
+            args=list(argv) if argv is not None else None, prog_name="smv2d", standalone_mode=False
+        )
     except SystemExit:
         raise
+    except click_errors.ClickException as e:
+        if type(e).__name__ == "NoArgsIsHelpError":  # `smv2d data` alone: its help
+            e.show()
+        else:
+            _print_error(usage_message(e))
+        sys.exit(e.exit_code)
+    except typer.Abort:
+        _print_error("aborted")
+        sys.exit(1)
     except Exception as e:  # noqa: BLE001 - every error becomes one line unless --debug
         if _State.debug:
             raise
-        if isinstance(e, SMV2DError):
-            message = str(e)
-        elif isinstance(e, OSError) and e.errno in (errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT):
-            message = f"cannot write {e.filename or 'a file'}: {e.strerror}"
-        else:
-            message = f"{type(e).__name__}: {e} (unexpected; rerun with --debug for the traceback)"
-        err_console.print(f"error: {message}", style="bold red", markup=False, highlight=False)
+        _print_error(error_message(e))
         sys.exit(getattr(e, "exit_code", 1))
+    sys.exit(code if isinstance(code, int) and not isinstance(code, bool) else 0)
 
 
 if __name__ == "__main__":

@@ -12,7 +12,11 @@ from rich.table import Table
 from smv2d.cli.common import SetOption, console, resolve_config
 from smv2d.config import PRESET_SUMMARIES, PRESETS, dump, to_dict, to_toml
 
-app = typer.Typer(help="List, show and compare experiment presets and config files.", no_args_is_help=True)
+app = typer.Typer(
+    help="List, show and compare experiment presets and config files.",
+    no_args_is_help=True,
+    rich_markup_mode=None,  # help text as written (rich markup would eat square brackets)
+)
 
 
 @app.command("list")

@@ -21,7 +21,9 @@ from smv2d.cli.common import (
 from smv2d.errors import ConfigError
 
 app = typer.Typer(
-    help="Generate the synthetic world (nuScenes / AV2 format) and locate the embedded default.", no_args_is_help=True
+    help="Generate the synthetic world (nuScenes / AV2 format), locate the embedded default and check a copy.",
+    no_args_is_help=True,
+    rich_markup_mode=None,  # help text as written (rich markup would eat "[data]")
 )
 
 

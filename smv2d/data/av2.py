@@ -71,6 +71,86 @@ def check_log(log_dir: Path) -> None:
             raise DataError(f"{log_dir / name}: required AV2 file missing (log {log_dir.name})")
 
 
+NOT_EVALUATED = ("ANIMAL", "OFFICIAL_SIGNALER", "RAILED_VEHICLE", "TRAFFIC_LIGHT_TRAILER")
+"""AV2's annotation categories outside its 26 evaluation categories (``AV2_CLASS_NAMES``): read from the annotations,
+neither trained on nor scored (av2's own evaluation leaves them out too); counted and named in the eval output."""
+ANNOTATION_CATEGORIES = tuple(sorted((*AV2_CLASS_NAMES, *NOT_EVALUATED)))
+"""The 30 categories of AV2's sensor-dataset annotations (av2.datasets.sensor.constants.AnnotationCategories)."""
+SIZE_COLUMNS = ("length_m", "width_m", "height_m")
+
+
+def check_cuboids(df: pd.DataFrame, path: Path, categories: Sequence[str], extra: Sequence[str] = ()) -> None:
+    """One line naming the file, the row, the column and its value where a cuboid table (annotations.feather or a
+    detections feather) has a missing column, a value that is not a finite number, a size <= 0, a zero quaternion or
+    a category outside ``categories``; before anything reads it."""
+    needed = (*CUBOID_COLUMNS, *extra, "category")
+    missing = [c for c in needed if c not in df.columns]
+    if missing:
+        raise DataError(f"{path}: lacks the av2 column(s) {', '.join(missing)} (an av2 cuboid table has {', '.join(needed)})")
+    for column in (*CUBOID_COLUMNS, *(c for c in extra if c in ("score", "num_interior_pts"))):
+        values = df[column]
+        if not pd.api.types.is_numeric_dtype(values) or pd.api.types.is_bool_dtype(values):
+            first = next((v for v in values if not isinstance(v, (int, float)) or isinstance(v, bool)), values.iloc[0])
+            raise DataError(f"{path}: column {column} holds {values.dtype} values (e.g. {first!r}), not numbers")
+        bad = ~np.isfinite(values.to_numpy(np.float64))
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise DataError(
+                f"{path}: row {i} has {column} = {values.iloc[i]}; every coordinate, size, rotation and score must "
+                f"be a finite number ({int(bad.sum())} row(s) are not)"
+            )
+    sizes = df[list(SIZE_COLUMNS)].to_numpy(np.float64)
+    if (sizes <= 0).any():
+        i, j = (int(k[0]) for k in np.nonzero(sizes <= 0))
+        raise DataError(f"{path}: row {i} has {SIZE_COLUMNS[j]} = {sizes[i, j]}; sizes are in metres and must be > 0")
+    quats = df[["qw", "qx", "qy", "qz"]].to_numpy(np.float64)
+    zero = np.linalg.norm(quats, axis=1) == 0
+    if zero.any():
+        i = int(np.flatnonzero(zero)[0])
+        raise DataError(f"{path}: row {i} has the quaternion qw, qx, qy, qz = 0, 0, 0, 0; expected a unit quaternion")
+    unknown = ~df["category"].isin(categories)
+    if unknown.any():
+        i = int(np.flatnonzero(unknown.to_numpy())[0])
+        raise DataError(
+            f"{path}: row {i} has category {df['category'].iloc[i]!r}, not one of the {len(categories)} "
+            f"{'AV2 evaluation' if len(categories) == len(AV2_CLASS_NAMES) else 'AV2 annotation'} categories; "
+            f"valid: {', '.join(categories)}"
+        )
+
+
+def check_av2_detections(path: str | Path, source: "AV2Dataset") -> None:
+    """A detections feather to score on ``source`` (its split), checked before the evaluator reads it: av2's columns,
+    finite values, positive sizes, one of the 26 evaluation categories, and every (log_id, timestamp_ns) an annotated
+    sweep of the split; one line naming the file, row and value otherwise."""
+    from pyarrow import feather
+
+    path = Path(path)
+    try:
+        df = feather.read_table(str(path)).to_pandas()
+    except Exception as e:  # pyarrow: ArrowInvalid, OSError ... for a file that is no feather
+        raise DataError(f"{path}: not a readable feather file ({type(e).__name__}: {e})") from None
+    check_cuboids(df, path, AV2_CLASS_NAMES, extra=("score", "log_id", "timestamp_ns"))
+    logs = source._logs
+    unknown = ~df["log_id"].astype(str).isin(list(logs))
+    if unknown.any():
+        i = int(np.flatnonzero(unknown.to_numpy())[0])
+        raise DataError(
+            f"{path}: row {i} names log_id {df['log_id'].iloc[i]!r}, which split {source.split!r} of "
+            f"{source.dataroot} does not have ({int(unknown.sum())} row(s); its logs: {', '.join(sorted(logs)[:5])}"
+            f"{', ...' if len(logs) > 5 else ''})"
+        )
+    if not pd.api.types.is_integer_dtype(df["timestamp_ns"]):
+        raise DataError(f"{path}: column timestamp_ns holds {df['timestamp_ns'].dtype} values, not integers (ns)")
+    swept = [int(t) in logs[str(log)].rows for log, t in zip(df["log_id"], df["timestamp_ns"])]
+    if not all(swept):
+        i = swept.index(False)
+        raise DataError(
+            f"{path}: row {i} has timestamp_ns {int(df['timestamp_ns'].iloc[i])}, not an annotated sweep of log "
+            f"{df['log_id'].iloc[i]!r} ({swept.count(False)} row(s); detections are at the lidar timestamps of "
+            "annotations.feather)"
+        )
+
+
 def track_velocities(annotations: pd.DataFrame, poses: dict[int, np.ndarray]) -> np.ndarray:
     """(N, 2) velocity of every annotation in its own ego frame: central differences of the track's
     neighbouring annotations in the city frame (one-sided at a track's ends, 0 for a single annotation)."""
@@ -110,6 +190,9 @@ def load_log(log_dir: Path) -> _Log:
     from av2.utils.io import read_city_SE3_ego, read_feather
 
     annotations = read_feather(log_dir / "annotations.feather")
+    check_cuboids(
+        annotations, log_dir / "annotations.feather", ANNOTATION_CATEGORIES, extra=("timestamp_ns", "track_uuid", "num_interior_pts")
+    )
     poses = {int(t): pose.transform_matrix for t, pose in read_city_SE3_ego(log_dir).items()}
     missing = sorted(set(annotations["timestamp_ns"].astype(int)) - poses.keys())
     if missing:

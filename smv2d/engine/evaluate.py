@@ -21,6 +21,7 @@ from rich.progress import track
 from smv2d.config import ExperimentConfig, apply_overrides, from_dict, to_dict
 from smv2d.config.schema import DataConfig
 from smv2d.data.classes import CLASS_NAMES
+from smv2d.data.nuscenes_dataset import MAX_BOXES_PER_SAMPLE
 from smv2d.data.factory import build_dataset, check_same_classes, resolve_dataroot
 from smv2d.data.loader import SceneOrderedSampler, TorchDataset, collate
 from smv2d.engine import diagnostics, eval2d
@@ -28,7 +29,7 @@ from smv2d.engine.checkpoint import git_commit, load_checkpoint
 from smv2d.errors import CheckpointError, ConfigError, DataError
 from smv2d.model.build import build_model
 from smv2d.model.queries import query_strategy
-from smv2d.utils.io import atomic_write_text
+from smv2d.utils.io import atomic_write_text, check_writable, output_folder
 from smv2d.utils.tensors import to_device
 
 
@@ -240,82 +241,83 @@ def evaluate(
     source = build_dataset(data, split, progress)
     check_evaluable(fmt, source)
     out_dir = Path(out_dir or Path(checkpoint).parent / f"eval_{split}")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    dataset = TorchDataset(source, cfg.data.image_size, data.crop_bottom, ignored_boxes=True)
-    order = list(SceneOrderedSampler(source.scene_indices(), shuffle=False))
-    items, seconds = [], 0.0
-    found2d = eval2d.DetectionSet(source.classes)
-    torch.manual_seed(0)  # the oracles' noise (model.oracle_prior_noise, oracle_velocity_noise) is the same every run
-    records, proposals = [], []
-    for i, item, out, dt in stream(model, dataset, order, device, f"eval {split}", progress):
-        seconds += dt
-        det = out["detections"][0]
-        keep = det.scores >= cfg.eval.score_threshold
-        det = dataclasses.replace(det, **{f.name: getattr(det, f.name)[keep] for f in dataclasses.fields(det)})
-        items.append((source.frame(source.entries[i][1]), det))
-        aux = {k: (v.cpu() if torch.is_tensor(v) else v) for k, v in out["aux"][0].items()}
-        records.append(diagnostics.roi_records(aux, item, i))
-        proposals.append(diagnostics.proposal_counts(aux, item, cfg.model.min_proposal_size))
-        eval2d.add_frame(found2d, item, aux, out["detections2d"])
-    fps = len(order) / seconds if seconds > 0 and not stored_features else float("nan")
+    check_writable(out_dir, "the output folder")
+    with output_folder(out_dir):  # a failure leaves no empty or partial folder behind
+        dataset = TorchDataset(source, cfg.data.image_size, data.crop_bottom, ignored_boxes=True)
+        order = list(SceneOrderedSampler(source.scene_indices(), shuffle=False))
+        items, seconds = [], 0.0
+        found2d = eval2d.DetectionSet(source.classes)
+        torch.manual_seed(0)  # the oracles' noise (model.oracle_prior_noise, oracle_velocity_noise) is the same every run
+        records, proposals = [], []
+        for i, item, out, dt in stream(model, dataset, order, device, f"eval {split}", progress):
+            seconds += dt
+            det = out["detections"][0]
+            keep = det.scores >= cfg.eval.score_threshold
+            det = dataclasses.replace(det, **{f.name: getattr(det, f.name)[keep] for f in dataclasses.fields(det)})
+            items.append((source.frame(source.entries[i][1]), det))
+            aux = {k: (v.cpu() if torch.is_tensor(v) else v) for k, v in out["aux"][0].items()}
+            records.append(diagnostics.roi_records(aux, item, i))
+            proposals.append(diagnostics.proposal_counts(aux, item, cfg.model.min_proposal_size))
+            eval2d.add_frame(found2d, item, aux, out["detections2d"])
+        fps = len(order) / seconds if seconds > 0 and not stored_features else float("nan")
 
-    summary, row = official_scores(fmt, source, items, out_dir, cfg.eval)
-    row["FPS"] = fps
-    table = (
-        pd.concat([r for r in records if not r.empty], ignore_index=True)
-        if any(not r.empty for r in records)
-        else pd.DataFrame()
-    )
-    table2d = found2d.evaluate()
-    table2d.to_csv(out_dir / "metrics_2d.csv", index=False)
-    diag = {**diagnostics.summarise(table), "proposals": diagnostics.proposal_summary(proposals)}
-    if summary.get("mAOE_mod_pi") is not None:  # ours, nuScenes: beside the devkit's mAOE
-        diag["mAOE_mod_pi"] = round(float(summary["mAOE_mod_pi"]), 4)
-    row.update(diagnostics.headline(diag))
-    table.to_csv(out_dir / "diagnostics.csv", index=False)
-    summary_path = out_dir / "metrics_summary.json"
-    written = json.loads(summary_path.read_text()) if summary_path.exists() else {}
-    summary2d = eval2d.summary(table2d)
-    row.update(eval2d.headline(table2d))
-    atomic_write_text(summary_path, json.dumps({**written, "detection_2d": summary2d, "diagnostics": diag}, indent=2))
-    provenance = {
-        "dataset": f"{data.dataset} ({root})",
-        "split": split,
-        "preset": cfg.name,
-        "detector": cfg.model.detector,
-        "checkpoint": str(checkpoint),
-        "iteration": int(ckpt.get("iteration", 0)),
-        **({"overrides": ", ".join(overrides)} if overrides else {}),
-        "commit": git_commit(),
-        "trained_at_commit": ckpt.get("commit", "unknown"),
-        "device": device
-        if device != "cpu"
-        else f"cpu ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)",
-        "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-        "samples": len(order),
-        "fps": round(fps, 2),
-        **(
-            {"image_stage": "features read from model.feature_cache_dir (--stored-features): FPS not measured"}
-            if stored_features
-            else {}
-        ),
-        "method": f"StereoMV2D-{cfg.model.decoder_frames} ({cfg.model.query} queries)",
-        "img_size": "x".join(map(str, cfg.data.image_size)),
-        "backbone": cfg.model.backbone,
-        "frames": "2" if query_strategy(cfg.model.query).reads_history or cfg.model.decoder_frames == "T" else "1",
-        **evaluated_classes(fmt, summary),
-    }
-    extra = [eval2d.markdown(table2d), *diagnostics.markdown(diag)]
-    per_class = write_reports(out_dir, fmt, row, provenance, report, extra=extra)
-    return {
-        "detection_2d": summary2d,
-        "row": row,
-        "per_class": per_class,
-        "provenance": provenance,
-        "out_dir": out_dir,
-        "summary": summary,
-        "diagnostics": diag,
-    }
+        summary, row = official_scores(fmt, source, items, out_dir, cfg.eval)
+        row["FPS"] = fps
+        table = (
+            pd.concat([r for r in records if not r.empty], ignore_index=True)
+            if any(not r.empty for r in records)
+            else pd.DataFrame()
+        )
+        table2d = found2d.evaluate()
+        table2d.to_csv(out_dir / "metrics_2d.csv", index=False)
+        diag = {**diagnostics.summarise(table), "proposals": diagnostics.proposal_summary(proposals)}
+        if summary.get("mAOE_mod_pi") is not None:  # ours, nuScenes: beside the devkit's mAOE
+            diag["mAOE_mod_pi"] = round(float(summary["mAOE_mod_pi"]), 4)
+        row.update(diagnostics.headline(diag))
+        table.to_csv(out_dir / "diagnostics.csv", index=False)
+        summary_path = out_dir / "metrics_summary.json"
+        written = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+        summary2d = eval2d.summary(table2d)
+        row.update(eval2d.headline(table2d))
+        atomic_write_text(summary_path, json.dumps({**written, "detection_2d": summary2d, "diagnostics": diag}, indent=2))
+        provenance = {
+            "dataset": f"{data.dataset} ({root})",
+            "split": split,
+            "preset": cfg.name,
+            "detector": cfg.model.detector,
+            "checkpoint": str(checkpoint),
+            "iteration": int(ckpt.get("iteration", 0)),
+            **({"overrides": ", ".join(overrides)} if overrides else {}),
+            "commit": git_commit(),
+            "trained_at_commit": ckpt.get("commit", "unknown"),
+            "device": device
+            if device != "cpu"
+            else f"cpu ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)",
+            "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+            "samples": len(order),
+            "fps": round(fps, 2),
+            **(
+                {"image_stage": "features read from model.feature_cache_dir (--stored-features): FPS not measured"}
+                if stored_features
+                else {}
+            ),
+            "method": f"StereoMV2D-{cfg.model.decoder_frames} ({cfg.model.query} queries)",
+            "img_size": "x".join(map(str, cfg.data.image_size)),
+            "backbone": cfg.model.backbone,
+            "frames": "2" if query_strategy(cfg.model.query).reads_history or cfg.model.decoder_frames == "T" else "1",
+            **evaluated_classes(fmt, summary),
+        }
+        extra = [eval2d.markdown(table2d), *diagnostics.markdown(diag)]
+        per_class = write_reports(out_dir, fmt, row, provenance, report, extra=extra)
+        return {
+            "detection_2d": summary2d,
+            "row": row,
+            "per_class": per_class,
+            "provenance": provenance,
+            "out_dir": out_dir,
+            "summary": summary,
+            "diagnostics": diag,
+        }
 
 
 def evaluate_2d(
@@ -337,41 +339,42 @@ def evaluate_2d(
     _, root, _ = resolve_dataroot(data, progress)
     source = build_dataset(data, split, progress)
     out_dir = Path(out_dir or Path(checkpoint).parent / f"eval_{split}")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    dataset = TorchDataset(source, cfg.data.image_size, data.crop_bottom, ignored_boxes=True)
-    found = eval2d.DetectionSet(source.classes)
-    for i in track(range(len(dataset)), description=f"eval 2D {split}", disable=not progress, transient=True):
-        item = dataset[i]
-        with torch.no_grad():
-            out = model(to_device(collate([item]), torch.device(device)), None, compute_loss=False, detector_only=True)
-        props = out["proposals"]
-        aux = {
-            "boxes": torch.cat([p["boxes"] for p in props]).cpu(),
-            "views": torch.cat([torch.full((len(p["boxes"]),), v) for v, p in enumerate(props)]),
-            "scores2d": torch.cat([p["scores"] for p in props]).cpu(),
-            "labels2d": torch.cat([p["labels"] for p in props]).cpu(),
+    check_writable(out_dir, "the output folder")
+    with output_folder(out_dir):  # a failure leaves no empty or partial folder behind
+        dataset = TorchDataset(source, cfg.data.image_size, data.crop_bottom, ignored_boxes=True)
+        found = eval2d.DetectionSet(source.classes)
+        for i in track(range(len(dataset)), description=f"eval 2D {split}", disable=not progress, transient=True):
+            item = dataset[i]
+            with torch.no_grad():
+                out = model(to_device(collate([item]), torch.device(device)), None, compute_loss=False, detector_only=True)
+            props = out["proposals"]
+            aux = {
+                "boxes": torch.cat([p["boxes"] for p in props]).cpu(),
+                "views": torch.cat([torch.full((len(p["boxes"]),), v) for v, p in enumerate(props)]),
+                "scores2d": torch.cat([p["scores"] for p in props]).cpu(),
+                "labels2d": torch.cat([p["labels"] for p in props]).cpu(),
+            }
+            eval2d.add_frame(found, item, aux, [{k: v.cpu() for k, v in d.items()} for d in out["detections2d"]])
+        table = found.evaluate()
+        provenance = {
+            "dataset": f"{data.dataset} ({root})",
+            "split": split,
+            "preset": cfg.name,
+            "detector": cfg.model.detector,
+            "checkpoint": str(checkpoint),
+            "iteration": int(ckpt.get("iteration", 0)),
+            **({"overrides": ", ".join(overrides)} if overrides else {}),
+            "commit": git_commit(),
+            "trained_at_commit": ckpt.get("commit", "unknown"),
+            "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+            "samples": len(dataset),
         }
-        eval2d.add_frame(found, item, aux, [{k: v.cpu() for k, v in d.items()} for d in out["detections2d"]])
-    table = found.evaluate()
-    provenance = {
-        "dataset": f"{data.dataset} ({root})",
-        "split": split,
-        "preset": cfg.name,
-        "detector": cfg.model.detector,
-        "checkpoint": str(checkpoint),
-        "iteration": int(ckpt.get("iteration", 0)),
-        **({"overrides": ", ".join(overrides)} if overrides else {}),
-        "commit": git_commit(),
-        "trained_at_commit": ckpt.get("commit", "unknown"),
-        "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-        "samples": len(dataset),
-    }
-    summary = eval2d.summary(table)
-    table.to_csv(out_dir / "metrics_2d.csv", index=False)
-    atomic_write_text(out_dir / "metrics_2d.json", json.dumps({"provenance": provenance, **summary}, indent=2))
-    head = "\n".join(f"- {k}: {v}" for k, v in provenance.items())
-    atomic_write_text(out_dir / "metrics_2d.md", f"# 2D metrics\n\n{head}\n\n" + eval2d.markdown(table))
-    return {"summary": summary, "table": table, "provenance": provenance, "out_dir": out_dir}
+        summary = eval2d.summary(table)
+        table.to_csv(out_dir / "metrics_2d.csv", index=False)
+        atomic_write_text(out_dir / "metrics_2d.json", json.dumps({"provenance": provenance, **summary}, indent=2))
+        head = "\n".join(f"- {k}: {v}" for k, v in provenance.items())
+        atomic_write_text(out_dir / "metrics_2d.md", f"# 2D metrics\n\n{head}\n\n" + eval2d.markdown(table))
+        return {"summary": summary, "table": table, "provenance": provenance, "out_dir": out_dir}
 
 
 def time_frames(checkpoint: str | Path, frames: int = 30, warmup: int = 3, device: str = "cpu") -> dict[str, Any]:
@@ -421,28 +424,34 @@ def evaluate_results(
         raise DataError(f"{results}: results file not found")
     if results.suffix != expected:
         raise DataError(
-            f"{results}: a {fmt} results file is {'a results JSON' if fmt == 'nuscenes' else 'a detections feather'} "
-            f"(*{expected}); data.dataset = {data.dataset}"
+            f"{results}: the results file of a {'nuScenes' if fmt == 'nuscenes' else 'AV2'} dataset is "
+            f"{'a results JSON' if fmt == 'nuscenes' else 'a detections feather'} (*{expected}); "
+            f"data.dataset = {data.dataset}"
         )
     source = build_dataset(data, split, progress)
     check_evaluable(fmt, source)
     out_dir = Path(out_dir or results.parent / f"eval_{split}")
-    out_dir.mkdir(parents=True, exist_ok=True)
     if fmt == "nuscenes":
         check_nuscenes_results(results, source)
-    summary, row = score_results(fmt, source, results, out_dir, cfg.eval)
-    provenance = {
-        "dataset": f"{data.dataset} ({root})",
-        "split": split,
-        "results": str(results),
-        "commit": git_commit(),
-        "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-        "samples": len(source),
-        "method": "external results file",
-        **evaluated_classes(fmt, summary),
-    }
-    per_class = write_reports(out_dir, fmt, row, provenance, report)
-    return {"row": row, "per_class": per_class, "provenance": provenance, "out_dir": out_dir, "summary": summary}
+    else:
+        from smv2d.data.av2 import check_av2_detections
+
+        check_av2_detections(results, source)
+    check_writable(out_dir, "the output folder")
+    with output_folder(out_dir):  # a failure leaves no empty or partial folder behind
+        summary, row = score_results(fmt, source, results, out_dir, cfg.eval)
+        provenance = {
+            "dataset": f"{data.dataset} ({root})",
+            "split": split,
+            "results": str(results),
+            "commit": git_commit(),
+            "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+            "samples": len(source),
+            "method": "external results file",
+            **evaluated_classes(fmt, summary),
+        }
+        per_class = write_reports(out_dir, fmt, row, provenance, report)
+        return {"row": row, "per_class": per_class, "provenance": provenance, "out_dir": out_dir, "summary": summary}
 
 
 def check_nuscenes_results(path: Path, source) -> None:
@@ -486,3 +495,43 @@ def check_nuscenes_results(path: Path, source) -> None:
                     f"{path}: box {i} of sample {token!r} has detection_name {box['detection_name']!r}; "
                     f"valid: {', '.join(CLASS_NAMES)}"
                 )
+            problem = box_problem(box)
+            if problem:
+                raise DataError(f"{path}: box {i} of sample {token!r} has {problem}")
+        if len(boxes) > MAX_BOXES_PER_SAMPLE:
+            raise DataError(
+                f"{path}: sample {token!r} has {len(boxes)} boxes; the devkit scores at most "
+                f"{MAX_BOXES_PER_SAMPLE} per sample (keep the highest-scoring ones)"
+            )
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def box_problem(box: dict) -> str | None:
+    """What the devkit would stop on with a bare AssertionError (or score as nonsense) in one results box, as
+    '<field> <value>: <what is valid>'; None if the box is fine."""
+    import math
+
+    from nuscenes.eval.detection.constants import ATTRIBUTE_NAMES
+
+    for name, n, positive in (("translation", 3, False), ("size", 3, True), ("rotation", 4, False)):
+        v = box[name]
+        if not isinstance(v, list) or len(v) != n or not all(_number(x) and math.isfinite(x) for x in v):
+            return f"{name} {v!r}: expected a list of {n} finite numbers"
+        if positive and not all(x > 0 for x in v):
+            return f"{name} {v!r}: expected [width, length, height] in metres, each > 0"
+    if not any(box["rotation"]):
+        return f"rotation {box['rotation']!r}: expected a unit quaternion [w, x, y, z], not all zeros"
+    v = box["velocity"]
+    if not isinstance(v, list) or len(v) != 2 or not all(_number(x) and not math.isinf(x) for x in v):
+        return f"velocity {v!r}: expected a list of 2 numbers [vx, vy] in m/s (nan for unknown)"
+    score = box["detection_score"]
+    if not _number(score) or not math.isfinite(score):
+        return f"detection_score {score!r}: expected a finite number"
+    if not isinstance(score, float):
+        return f"detection_score {score!r}: the devkit needs a float (write {float(score)!r})"
+    if box["attribute_name"] not in ("", *ATTRIBUTE_NAMES):
+        return f"attribute_name {box['attribute_name']!r}: valid: '', {', '.join(ATTRIBUTE_NAMES)}"
+    return None

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Iterator
@@ -15,9 +17,21 @@ def _umask() -> int:
     return mask
 
 
+WRITE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG)
+"""Errors of writing a file (a full disk, a quota, a read-only or forbidden place)."""
+
+
+def naming(e: OSError, path: str | Path) -> OSError:
+    """``e`` with ``path`` as its file name where it names none (a write() or fsync() on a full disk names no file)."""
+    if e.filename is None and e.errno is not None:
+        return OSError(e.errno, e.strerror or os.strerror(e.errno), str(path))
+    return e
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; it is renamed onto ``path`` only if the block succeeds."""
+    """Yield a temporary path beside ``path``; it is renamed onto ``path`` only if the block succeeds. A write error
+    that names no file (a full disk's) is raised naming ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -28,6 +42,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         if tmp_path.is_file():
             os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual permissions
         os.replace(tmp_path, path)
+    except OSError as e:
+        raise naming(e, path) from None
     finally:
         tmp_path.unlink(missing_ok=True)
 
@@ -65,3 +81,22 @@ def check_writable(folder: str | Path, option: str) -> Path:
         where = f": {e.filename}" if e.filename and str(e.filename) != str(folder) else ""
         raise ConfigError(f"{option} {folder}: cannot write there ({e.strerror or type(e).__name__}{where})") from None
     return folder
+
+
+@contextlib.contextmanager
+def output_folder(folder: str | Path) -> Iterator[Path]:
+    """Create ``folder`` (and its missing parents) for a command's outputs. If the block fails, what this created
+    is removed again, so a failed evaluation leaves no empty or partial folder behind (a folder that existed is left
+    as it was); a write error that names no file (a full disk's, from a library's writer) is raised naming
+    ``folder``."""
+    folder = Path(folder)
+    created = [p for p in (folder, *folder.parents) if not p.exists()]
+    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        yield folder
+    except BaseException as e:
+        if created:
+            shutil.rmtree(created[-1], ignore_errors=True)
+        if isinstance(e, OSError) and e.errno in WRITE_ERRNOS:
+            raise naming(e, folder) from None
+        raise
