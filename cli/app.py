@@ -93,6 +93,8 @@ def error_message(e: Exception) -> str:
         return str(e)
     if isinstance(e, OSError) and e.errno in (errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT):
         return f"cannot write {e.filename or 'a file'}: {e.strerror}"
+    if isinstance(e, OSError) and e.errno in (errno.ENOTDIR, errno.EEXIST) and e.filename:
+        return f"{e.filename}: {e.strerror} (a file is where a folder is needed: give another path or move the file)"
     if isinstance(e, OSError) and e.filename and e.strerror:  # e.g. a folder asked for where a file is
         return f"{e.filename}: {e.strerror}"
     return f"{type(e).__name__}: {e} (unexpected; rerun with --debug for the traceback)"

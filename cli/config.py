@@ -43,6 +43,10 @@ def show(
 ) -> None:
     """Print the resolved config as TOML."""
     cfg = resolve_config(preset, overrides)
+    if out is not None:
+        from smv2d.utils.io import check_writable
+
+        check_writable(out.parent, "--out")  # before anything is printed
     text = to_toml(cfg, comments=comments)
     typer.echo(text, nl=False)
     if out is not None:

@@ -1,4 +1,4 @@
-"""`smv2d data`: generate the synthetic world and locate the embedded default."""
+"""`smv2d data`: generate the synthetic world, locate the embedded default and check a copy."""
 
 from __future__ import annotations
 
@@ -64,6 +64,7 @@ def synth(
     """Write a procedurally generated dataset in the nuScenes or AV2 on-disk format."""
     from smv2d.data.synth.generate import generate
     from smv2d.data.synth.world import WorldConfig
+    from smv2d.utils.io import check_writable
 
     cfg = WorldConfig(
         scenes=scenes,
@@ -81,6 +82,7 @@ def synth(
         val_fraction=val_fraction,
         orientation_cues=orientation_cues,
     )
+    check_writable(out, "--out")
     start = time.perf_counter()
     generate(fmt, out, cfg, overwrite=overwrite)
     seconds = time.perf_counter() - start
@@ -114,8 +116,9 @@ def check(
 
     from smv2d.data.check import check_images, read_split
     from smv2d.data.factory import build_dataset, resolve_dataroot
-    from smv2d.engine.evaluate import official_scores
+    from smv2d.engine.evaluate import check_evaluable, official_scores
     from smv2d.errors import DataError
+    from smv2d.utils.io import check_writable, output_folder
 
     cfg = resolve_config(preset, [*_data_overrides(dataset, dataroot, version), *(overrides or [])])
     fmt, root, version = resolve_dataroot(cfg.data)
@@ -125,6 +128,8 @@ def check(
     ds = build_dataset(
         dataclasses.replace(cfg.data, point_cloud_range=(-reach, -reach, -10.0, reach, reach, 10.0)), split
     )
+    check_evaluable(fmt, ds)  # what the official evaluator needs beyond training (e.g. LIDAR_TOP), before reading
+    check_writable(out, "--out")
     console.print(f"[bold]{fmt}[/] {root} {version} split {split}: {len(ds.scenes)} scenes, {len(ds)} samples")
     counts, items = read_split(ds)
     table = Table(title="ground truth per class")
@@ -133,6 +138,16 @@ def check(
     for row in counts.itertuples(index=False):
         table.add_row(*map(str, row))
     console.print(table)
+    skipped = getattr(ds, "not_evaluated", None)
+    if skipped is not None:
+        from smv2d.data.av2 import NOT_EVALUATED
+
+        console.print(
+            "annotations outside AV2's 26 evaluation categories, neither read nor scored: "
+            + (", ".join(f"{n} {c}" for c, n in skipped.items()) or "none")
+            + f" (of {', '.join(NOT_EVALUATED)})",
+            highlight=False,
+        )
     bad, rescaled = check_images([frame for frame, _ in items])
     if bad:
         for path, what in bad:
@@ -148,8 +163,8 @@ def check(
         )
     else:
         console.print(f"all {n} camera images decode at their recorded sizes")
-    (out / split).mkdir(parents=True, exist_ok=True)
-    metrics = official_scores(fmt, ds, items, out / split)[1]
+    with output_folder(out / split):  # a failure leaves no empty or partial folder behind
+        metrics = official_scores(fmt, ds, items, out / split)[1]
     console.print(
         "official evaluator on the ground truth itself: "
         + ", ".join(f"{k} {v:.4f}" for k, v in metrics.items() if isinstance(v, float) and "/" not in k)

@@ -64,7 +64,7 @@ def evaluate(
     results: Optional[Path] = typer.Option(
         None,
         "--results",
-        help="Instead of a checkpoint: score this results file (nuScenes results JSON or AV2 detections feather, e.g. another model's) on the dataset of --config (default synth-cpu) and the --dataset/--dataroot/--version shortcuts.",
+        help="Instead of a checkpoint: score this results file (nuScenes results JSON or AV2 detections feather, e.g. another model's) on the dataset that --config and the --dataset/--dataroot/--version shortcuts name (one of them is needed).",
     ),
     dataset: Optional[str] = DatasetOption,
     dataroot: Optional[Path] = DatarootOption,
@@ -106,9 +106,18 @@ def evaluate(
     if out is not None:
         check_writable(out, "--out")
     if results is not None:
+        names_data = config or dataset or dataroot or any(o.strip().startswith("data.") for o in overrides or [])
+        if not names_data:
+            raise typer.BadParameter(
+                f"{results}: say which dataset the results are scored against: --dataset nuscenes --dataroot DIR "
+                "[--version V], --dataset av2 --dataroot DIR, --dataset synth / synth-av2 (the embedded worlds), "
+                "or --config PRESET_OR_TOML (its [data] section)",
+                param_hint="--results",
+            )
         cfg = resolve_config(config or "synth-cpu", [*(overrides or []), *_data_overrides(dataset, dataroot, version)])
         result = evaluate_results(results, cfg, split, out, report=report)
         print_metrics(result["row"], result["per_class"], console)
+        _print_categories(result["provenance"])
         console.print(f"metrics_summary.json, metrics.md and metrics.csv in {result['out_dir']}")
         return
     check_device(device, allow_auto=False)
@@ -138,11 +147,20 @@ def evaluate(
         stored_features=stored_features,
     )
     print_metrics(result["row"], result["per_class"], console)
+    _print_categories(result["provenance"])
     from smv2d.engine.eval2d import print_summary as print_2d
 
     print_2d(result["detection_2d"], console)
     print_summary(result["diagnostics"], console)
     console.print(f"results, metrics_summary.json, metrics.md and metrics.csv in {result['out_dir']}")
+
+
+def _print_categories(provenance: dict) -> None:
+    """AV2: which categories the mAP averages, and the annotated ones it leaves out (e.g. OFFICIAL_SIGNALER)."""
+    if "not_scored" in provenance:
+        console.print(
+            f"AV2 categories: {provenance['categories']}; not scored: {provenance['not_scored']}", highlight=False
+        )
 
 
 def ablate(
@@ -290,6 +308,14 @@ def bench(
     """Measure speed and memory, per module, and RoI-level against dense stereo (writes reports/bench.md/.csv)."""
     from smv2d.bench.run import bench as run
 
+    if train_step and full_size:
+        raise typer.BadParameter(
+            "--train-step (profile one training iteration) and --full-size (the full-size dry run) are two "
+            "measurements: give one of them per `smv2d bench`",
+            param_hint="--full-size",
+        )
+    if train_baseline is not None and not train_step:
+        raise typer.BadParameter("is compared with --train-step's profile: add --train-step", param_hint="--train-baseline")
     check_device(device, allow_auto=False)
     check_writable(out, "--out")
     extra = [f"data.image_size={image_size}"] if image_size else []

@@ -158,9 +158,16 @@ def load_spec(name_or_path: str | Path) -> "AblationSpec | ProbeSpec":
             f"unknown ablation {text!r} (no file {path}); valid ablations: {valid}, all, probes, or a .toml spec path"
         )
     try:
-        raw = tomllib.loads(path.read_text())
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(
+            f"{path}: not a text file (byte {e.start} is not UTF-8); an ablation spec is a TOML file like "
+            "ablations/query.toml"
+        ) from None
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read the ablation spec: {e.strerror}") from None
     if "probe" in raw:
         return _load_probe(path, raw)
     unknown = set(raw) - SPEC_KEYS

@@ -31,6 +31,12 @@ StereoRegion = Literal["roi", "center"]
 DecoderFrames = Literal["S", "T"]
 
 
+MAX_EGO_SPEED = 40.0
+"""The fastest mean ego speed (m/s) of the synthetic world: 144 km/h, above any street's (and the probes' 12 m/s)."""
+MAX_OCCLUDERS = 64
+"""The most static occluders per synthetic scene (the default is 8; the occluder probe goes to 16)."""
+
+
 def _require(ok: bool, where: str, message: str) -> None:
     if not ok:
         raise ConfigError(f"{where}: {message}")
@@ -91,10 +97,20 @@ class DataConfig:
         )
         _require(self.num_workers >= 0, "data.num_workers", f"{self.num_workers} must be >= 0")
         _require(self.image_cache_mb >= 0, "data.image_cache_mb", f"{self.image_cache_mb} must be >= 0 (0 = off)")
-        _require(self.world_ego_speed >= 0, "data.world_ego_speed", f"{self.world_ego_speed} must be >= 0 (m/s)")
+        _require(
+            0 <= self.world_ego_speed <= MAX_EGO_SPEED,
+            "data.world_ego_speed",
+            f"{self.world_ego_speed} must be in [0, {MAX_EGO_SPEED:g}] m/s (0 = parked; {MAX_EGO_SPEED:g} m/s = "
+            f"{MAX_EGO_SPEED * 3.6:g} km/h)",
+        )
         for name in ("world_moving_fraction", "world_new_object_rate"):
             _require(0.0 <= getattr(self, name) <= 1.0, f"data.{name}", f"{getattr(self, name)} must be in [0, 1]")
-        _require(self.world_occluders >= 0, "data.world_occluders", f"{self.world_occluders} must be >= 0")
+        _require(
+            0 <= self.world_occluders <= MAX_OCCLUDERS,
+            "data.world_occluders",
+            f"{self.world_occluders} must be in 0..{MAX_OCCLUDERS} (static occluders per scene)",
+        )
+        _require(self.world_seed >= 0, "data.world_seed", f"{self.world_seed} must be >= 0 (a random seed)")
         lo, hi = self.point_cloud_range[:3], self.point_cloud_range[3:]
         _require(
             all(a < b for a, b in zip(lo, hi)),

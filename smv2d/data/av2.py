@@ -233,6 +233,10 @@ class AV2Dataset(SceneDataset):
             entries += [(log_id, (log_id, t)) for t in self._logs[log_id].timestamps[::frame_stride]]
         if not entries:
             raise DataError(f"{self.split_dir}: no annotated AV2 logs in this split")
+        categories = pd.concat([log.annotations["category"] for log in self._logs.values()])
+        counts = categories[categories.isin(NOT_EVALUATED)].value_counts()
+        self.not_evaluated: dict[str, int] = {str(c): int(n) for c, n in sorted(counts.items())}
+        """Boxes per annotation category outside the 26 evaluation ones (``NOT_EVALUATED``) in the split: not read."""
         super().__init__(dataroot, entries, point_cloud_range)
 
     def _pinhole(self, log_id: str, name: str):

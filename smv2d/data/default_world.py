@@ -51,6 +51,9 @@ def default_world(fmt: str = "nuscenes", cfg: WorldConfig | None = None, progres
     root = default_world_path(fmt, cfg)
     if is_current(root):
         return root
+    from smv2d.utils.io import check_writable
+
+    check_writable(root.parent, f"the cache of default worlds (${CACHE_ENV}, default ~/.cache/smv2d):")
     root.parent.mkdir(parents=True, exist_ok=True)
     with open(root.parent / f".{root.name}.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)

@@ -94,6 +94,20 @@ def load_model(
     return model.to(device).eval(), cfg, ckpt
 
 
+def check_recorded_dataroot(checkpoint: str | Path, trained: DataConfig, data: DataConfig) -> None:
+    """Where the evaluation reads the dataset the checkpoint recorded (no --dataroot given), that folder must still
+    exist: one line naming it and the way to point elsewhere, rather than a dataroot error about a path the user
+    never typed."""
+    root = data.dataroot
+    if not root or root != trained.dataroot or data.dataset in ("synth", "synth-av2") or Path(root).expanduser().exists():
+        return
+    relative = "" if Path(root).is_absolute() else f" (recorded relative to the folder training ran in; here: {Path.cwd()})"
+    raise DataError(
+        f"{checkpoint}: the dataset it was trained on, data.dataroot = {root} (recorded in the checkpoint), no "
+        f"longer exists{relative}; give --dataroot DIR where the copy is now (or --set data.dataroot=DIR)"
+    )
+
+
 def write_official_results(fmt: str, items, out_dir: Path) -> Path:
     """The official results file of ``items`` [(Frame, Detections)]: results_nusc.json or detections.feather."""
     if fmt == "nuscenes":
@@ -133,15 +147,23 @@ def score_results(fmt: str, source, path: Path, out_dir: Path, eval_cfg=None) ->
     return summary, av2_summary_row(summary)
 
 
-def evaluated_classes(fmt: str, summary: dict) -> dict[str, str]:
-    """The provenance line of the classes the mAP averages (AV2: those with a scorable GT box, of its 26)."""
+def evaluated_classes(fmt: str, summary: dict, source=None) -> dict[str, str]:
+    """The provenance lines of the classes the mAP averages (AV2: those with a scorable GT box, of its 26) and, for
+    AV2, the annotated boxes of categories outside the 26 (e.g. OFFICIAL_SIGNALER), which are not scored."""
     if fmt != "av2":
         return {}
+    from smv2d.data.av2 import NOT_EVALUATED
     from smv2d.data.classes import AV2_CLASS_NAMES
 
+    skipped = getattr(source, "not_evaluated", None) or {}
     return {
         "categories": f"{len(summary['categories'])} of the {len(AV2_CLASS_NAMES)} AV2 evaluation categories "
-        f"({summary['categories_source']})"
+        f"({summary['categories_source']})",
+        "not_scored": (
+            ", ".join(f"{n} {c}" for c, n in skipped.items()) if skipped else "none"
+        )
+        + f" (annotation categories outside the {len(AV2_CLASS_NAMES)}: {', '.join(NOT_EVALUATED)}; av2 does not "
+        "score them)",
     }
 
 
@@ -234,6 +256,7 @@ def evaluate(
         model.stored_features_at_eval = True
     data = data or cfg.data
     check_same_classes(cfg.data.dataset, data.dataset, checkpoint)
+    check_recorded_dataroot(checkpoint, cfg.data, data)
     if data.image_size != cfg.data.image_size:
         data = dataclasses.replace(data, image_size=cfg.data.image_size)
     split = split or data.val_split
@@ -305,7 +328,7 @@ def evaluate(
             "img_size": "x".join(map(str, cfg.data.image_size)),
             "backbone": cfg.model.backbone,
             "frames": "2" if query_strategy(cfg.model.query).reads_history or cfg.model.decoder_frames == "T" else "1",
-            **evaluated_classes(fmt, summary),
+            **evaluated_classes(fmt, summary, source),
         }
         extra = [eval2d.markdown(table2d), *diagnostics.markdown(diag)]
         per_class = write_reports(out_dir, fmt, row, provenance, report, extra=extra)
@@ -333,6 +356,7 @@ def evaluate_2d(
     ``smv2d.engine.eval2d``; writes metrics_2d.csv / .md / .json to ``out_dir``."""
     model, cfg, ckpt = load_model(checkpoint, None, device, overrides)
     data = data or cfg.data
+    check_recorded_dataroot(checkpoint, cfg.data, data)
     if data.image_size != cfg.data.image_size:
         data = dataclasses.replace(data, image_size=cfg.data.image_size)
     split = split or data.val_split
@@ -382,6 +406,7 @@ def time_frames(checkpoint: str | Path, frames: int = 30, warmup: int = 3, devic
     streamed), over the validation split's first ``warmup + frames`` frames in scene order, the first ``warmup``
     not timed: meant to run with nothing else on the machine (ours: the ablations' FPS pass)."""
     model, cfg, _ = load_model(checkpoint, None, device, ())
+    check_recorded_dataroot(checkpoint, cfg.data, cfg.data)
     source = build_dataset(cfg.data, cfg.data.val_split, False)
     order = list(SceneOrderedSampler(source.scene_indices(), shuffle=False))[: warmup + frames]
     if len(order) <= warmup:
@@ -448,7 +473,7 @@ def evaluate_results(
             "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
             "samples": len(source),
             "method": "external results file",
-            **evaluated_classes(fmt, summary),
+            **evaluated_classes(fmt, summary, source),
         }
         per_class = write_reports(out_dir, fmt, row, provenance, report)
         return {"row": row, "per_class": per_class, "provenance": provenance, "out_dir": out_dir, "summary": summary}

@@ -10,6 +10,7 @@ The loop, whole:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import random
@@ -108,15 +109,31 @@ class _Skip(torch.utils.data.Sampler[int]):
         return max(0, len(self.sampler) - self.n)
 
 
+def with_resolved_dataroot(cfg: ExperimentConfig) -> ExperimentConfig:
+    """``cfg`` with ``data.dataroot`` (when set) an absolute path, as a checkpoint records it: a relative one would
+    be read against whatever folder a later `smv2d eval` runs in."""
+    if not cfg.data.dataroot:
+        return cfg
+    root = str(Path(cfg.data.dataroot).expanduser().resolve())
+    return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, dataroot=root))
+
+
+def _same_root(a, b) -> bool:
+    return a == b or (bool(a) and bool(b) and Path(a).expanduser().resolve() == Path(b).expanduser().resolve())
+
+
 def _same_experiment(a: dict, b: dict) -> list[str]:
-    """Fields that differ between two config dicts, except bookkeeping that may change on resume."""
+    """Fields that differ between two config dicts, except bookkeeping that may change on resume (a dataroot
+    differs only if it names another folder: relative in an older checkpoint, absolute now)."""
     from smv2d.config.schema import BOOKKEEPING
 
     return [
         f"{s}.{k}"
         for s in ("data", "model", "train")
         for k in a[s]
-        if (s, k) not in BOOKKEEPING and a[s][k] != b[s].get(k)
+        if (s, k) not in BOOKKEEPING
+        and a[s][k] != b[s].get(k)
+        and not ((s, k) == ("data", "dataroot") and _same_root(a[s][k], b[s].get(k)))
     ]
 
 
@@ -146,6 +163,7 @@ class Trainer:
         device: str = "auto",
         progress: bool = True,
     ):
+        cfg = with_resolved_dataroot(cfg)  # the checkpoint records where the data is, from any folder
         self.cfg, self.resume, self.show_progress = cfg, resume, progress
         self.work_dir = Path(work_dir or Path("work_dirs") / cfg.name)
         self.info: DistInfo = init_distributed(device)

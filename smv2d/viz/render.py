@@ -54,6 +54,9 @@ def render(
     out_dir = Path(out_dir or checkpoint.parent / "figures")
     data = data or cfg.data
     check_same_classes(cfg.data.dataset, data.dataset, checkpoint)
+    from smv2d.engine.evaluate import check_recorded_dataroot
+
+    check_recorded_dataroot(checkpoint, cfg.data, data)
     source = build_dataset(data, split or data.val_split, progress=False)
     dataset = TorchDataset(source, cfg.data.image_size, data.crop_bottom)
     samples = samples if samples is not None else [0]

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from smv2d.config.schema import MAX_EGO_SPEED, MAX_OCCLUDERS
 from smv2d.data.classes import CLASSES
 from smv2d.geometry import rot_z, se3
 
@@ -29,6 +30,10 @@ def world_identity(cfg: "WorldConfig") -> dict:
     import dataclasses
 
     return {k: v for k, v in dataclasses.asdict(cfg).items() if not (k in ADDED_KNOBS and v == ADDED_KNOBS[k])}
+
+
+MAX_OBJECTS = 400
+"""The most annotated objects per synthetic scene (nuScenes keyframes hold up to a few hundred boxes)."""
 
 
 @dataclass(frozen=True)
@@ -79,9 +84,16 @@ class WorldConfig:
             (self.frames >= 2, "frames", "must be >= 2 (temporal stereo needs a previous frame)"),
             (w >= 32 and h >= 32, "image_size", "width and height must be >= 32"),
             (0.0 < self.val_fraction < 1.0, "val_fraction", "must be in (0, 1)"),
-            (self.ego_speed >= 0.0, "ego_speed", "must be >= 0"),
+            (self.seed >= 0, "seed", "must be >= 0"),
+            (0.0 <= self.ego_speed <= MAX_EGO_SPEED, "ego_speed", f"must be in [0, {MAX_EGO_SPEED:g}] m/s"),
             (0.0 <= self.ego_speed_spread <= 1.0, "ego_speed_spread", "must be in [0, 1]"),
-            (self.objects_per_scene >= len(CLASSES), "objects_per_scene", f"must be >= {len(CLASSES)} (every class)"),
+            (0.0 <= self.ego_max_yaw_rate <= 1.0, "ego_max_yaw_rate", "must be in [0, 1] rad/s"),
+            (
+                len(CLASSES) <= self.objects_per_scene <= MAX_OBJECTS,
+                "objects_per_scene",
+                f"must be in {len(CLASSES)}..{MAX_OBJECTS} (every class once, at most {MAX_OBJECTS})",
+            ),
+            (w <= 4096 and h <= 4096, "image_size", "width and height must be <= 4096 (nuScenes' own: 1600x900)"),
             (0.0 <= self.moving_fraction <= 1.0, "moving_fraction", "must be in [0, 1]"),
             (
                 self.orientation_cues in ORIENTATION_CUES,
@@ -91,8 +103,12 @@ class WorldConfig:
             (0.0 <= self.size_spread <= 0.3, "size_spread", "must be in [0, 0.3]"),
             (0.0 <= self.ground_grade <= 0.2, "ground_grade", "must be in [0, 0.2]"),
             (0.0 <= self.new_object_rate <= 1.0, "new_object_rate", "must be in [0, 1]"),
-            (self.occluders_per_scene >= 0, "occluders_per_scene", "must be >= 0"),
-            (self.frame_interval > 0.0, "frame_interval", "must be > 0"),
+            (
+                0 <= self.occluders_per_scene <= MAX_OCCLUDERS,
+                "occluders_per_scene",
+                f"must be in 0..{MAX_OCCLUDERS}",
+            ),
+            (0.0 < self.frame_interval <= 1.0, "frame_interval", "must be in (0, 1] s"),
         ]
         for ok, name, message in checks:
             if not ok:
