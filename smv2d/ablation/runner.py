@@ -343,16 +343,19 @@ def time_fps_alone(
 
 
 @contextlib.contextmanager
-def row_lock(row: PlannedRow) -> Iterator[bool]:
+def row_lock(row: PlannedRow, wait: bool = True) -> Iterator[bool | None]:
     """Hold ``<row work dir>/.row.lock`` (an flock, released by the kernel if the holder dies) while the row
-    runs, so that two `smv2d ablate` invocations on one work dir train each row once: the second waits for
-    a row the first holds. Yields whether it had to wait."""
+    runs, so that two `smv2d ablate` invocations on one work dir train each row once. Yields whether it had to
+    wait for another process; with ``wait=False`` a row another process holds is not waited for: None."""
     row.work_dir.mkdir(parents=True, exist_ok=True)
     with open(row.work_dir / ".row.lock", "w") as lock:
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
             waited = False
         except BlockingIOError:
+            if not wait:
+                yield None
+                return
             fcntl.flock(lock, fcntl.LOCK_EX)
             waited = True
         try:
@@ -464,13 +467,17 @@ def run(
     for slot in range(max(1, jobs)):
         slots.put(slot)
 
-    def work(r: PlannedRow) -> None:
+    def work(r: PlannedRow, wait: bool = True) -> PlannedRow | None:
+        """Run ``r``; a row another smv2d process holds is waited for, or with ``wait=False`` returned at once
+        (to come back to once the free rows are done)."""
         slot = slots.get()  # with several GPUs, concurrent rows go to different ones
         try:
-            with row_lock(r) as waited:
+            with row_lock(r, wait) as waited:
+                if waited is None:
+                    return r
                 if is_finished(r):  # another invocation trained it while this one waited
                     notify("cached", r, "finished by another smv2d process")
-                    return
+                    return None
                 if waited:
                     notify("resumed", r, "after another smv2d process released it")
                 notify("start", r, "")
@@ -483,6 +490,14 @@ def run(
             notify("failed", r, str(e))
         finally:
             slots.put(slot)
+        return None
+
+    def run_all(rows: list[PlannedRow]) -> None:
+        """Two passes: the rows no other process holds, then (waiting) those another held, so that two `smv2d
+        ablate` on one work dir split the rows between them instead of the second queueing behind the first."""
+        held = [f.result() for f in [pool.submit(work, r, False) for r in rows]]
+        for future in [pool.submit(work, r) for r in held if r is not None]:
+            future.result()
 
     def blocked(r: PlannedRow) -> bool:  # its warm start failed: it cannot start
         if r.needs is None or is_finished(r.needs):
@@ -496,10 +511,8 @@ def run(
     pool = ThreadPoolExecutor(max_workers=max(1, jobs))
     try:
         with sigterm_as_interrupt():  # SIGTERM (a cluster's preemption, `kill`) as Ctrl-C: the same clean stop
-            for future in [pool.submit(work, r) for r in warm]:  # the shared image stages before the rows
-                future.result()
-            for future in [pool.submit(work, r) for r in todo if not blocked(r)]:
-                future.result()
+            run_all(warm)  # the shared image stages before the rows
+            run_all([r for r in todo if not blocked(r)])
     except KeyboardInterrupt:
         _STOPPING.set()  # before the snapshot of the children: a child added after it sees the flag
         for proc in list(_CHILDREN):  # the rows' train / eval children stop with us (training writes its checkpoint)

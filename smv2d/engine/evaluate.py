@@ -449,7 +449,7 @@ def evaluate_results(
         raise DataError(f"{results}: results file not found")
     if results.suffix != expected:
         raise DataError(
-            f"{results}: the results file of a {'nuScenes' if fmt == 'nuscenes' else 'AV2'} dataset is "
+            f"{results}: {'a nuScenes' if fmt == 'nuscenes' else 'an AV2'} dataset's results file is "
             f"{'a results JSON' if fmt == 'nuscenes' else 'a detections feather'} (*{expected}); "
             f"data.dataset = {data.dataset}"
         )
