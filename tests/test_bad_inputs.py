@@ -410,3 +410,132 @@ def test_bad_input_is_one_line_naming_it_and_leaves_nothing(case, nuscenes_world
     for name in case.leaves:
         assert not (tmp_path / name).exists(), f"{name} was left behind"
     assert not (tmp_path / "work_dirs").exists() and not (tmp_path / "reports").exists()
+
+
+# The items of issue 44 that are behaviours rather than refusals, one test each.
+
+
+def test_i44_6_a_checkpoint_records_its_dataroot_resolved_and_eval_says_when_it_is_gone(
+    nuscenes_world, tmp_path, capsys, monkeypatch
+):
+    from test_engine import tiny
+
+    from smv2d.engine.checkpoint import load_checkpoint
+    from smv2d.engine.train import Trainer
+
+    world = tmp_path / "data" / "world"
+    shutil.copytree(nuscenes_world, world)
+    monkeypatch.chdir(tmp_path / "data")
+    trainer = Trainer(tiny(Path("world"), "nuscenes"), tmp_path / "w", progress=False)  # relative, as typed
+    assert trainer.cfg.data.dataroot == str(world.resolve())
+    checkpoint = trainer.save(periodic=False)  # the state before the first iteration: nothing trained
+    assert load_checkpoint(checkpoint)["config"]["data"]["dataroot"] == str(world.resolve())
+    monkeypatch.chdir(tmp_path)  # another folder: the recorded root still reads
+    code, _, err = run_cli(["eval", "--checkpoint", checkpoint, "--out", tmp_path / "e"], capsys)
+    assert code == 0, err
+    shutil.move(world, tmp_path / "moved")
+    code, _, err = run_cli(["eval", "--checkpoint", checkpoint, "--out", tmp_path / "gone"], capsys)
+    assert code == 1 and len(err.strip().splitlines()) == 1, err
+    assert f"data.dataroot = {world.resolve()} (recorded in the checkpoint), no longer exists" in err
+    assert "--dataroot DIR" in err and not (tmp_path / "gone").exists()
+
+
+def test_i44_9_a_full_disk_names_the_path_and_leaves_no_eval_folder(nuscenes_world, good, tmp_path, capsys, monkeypatch):
+    import errno
+    import os
+
+    from smv2d.engine import evaluate as ev
+    from smv2d.utils import io
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")  # as a library's writer raises it: no file name
+
+    monkeypatch.setattr(ev, "score_results", full)
+    out = tmp_path / "deep" / "eval"
+    argv = ["eval", "--results", good["nuscenes"], "--dataset", "nuscenes", "--dataroot", nuscenes_world]
+    code, _, err = run_cli([*argv, "--version", "v1.0-synth", "--out", out], capsys)
+    assert code == 1 and err.strip() == f"error: cannot write {out}: No space left on device", err
+    assert not (tmp_path / "deep").exists(), "the folders the failed evaluation created are removed"
+    monkeypatch.setattr(io.os, "fsync", lambda fd: full())  # a write of our own names its file
+    with pytest.raises(OSError) as e:
+        io.atomic_write_text(tmp_path / "x.json", "{}")
+    assert e.value.filename == str(tmp_path / "x.json") and e.value.errno == errno.ENOSPC
+    assert os.listdir(tmp_path) == [], "no temporary file is left"
+
+
+def test_i44_10_help_keeps_square_brackets_and_has_no_boxes(capsys):
+    for argv, words in (
+        (["eval", "--help"], ("[data]", "[eval]")),
+        (["data", "check", "--help"], ("[data]",)),
+        (["--help"], ("data", "eval")),
+    ):
+        code, out, err = run_cli(argv, capsys)
+        assert code == 0 and all(w in out for w in words), out
+        assert not (BOX_CHARS & set(out + err)), out
+
+
+def test_i44_10_av2_categories_outside_the_26_are_named_in_the_eval_output(av2_world, good, tmp_path, capsys):
+    root = tmp_path / "av2"
+    shutil.copytree(av2_world, root)
+    path = sorted((root / "val").glob("*/annotations.feather"))[0]
+    df = pd.read_feather(path)
+    track = df["track_uuid"] == sorted(df["track_uuid"].unique())[0]
+    df.loc[track, "category"] = "OFFICIAL_SIGNALER"
+    write_feather(df, path)
+    out = tmp_path / "e"
+    code, stdout, err = run_cli(["eval", "--results", good["av2"], "--dataset", "av2", "--dataroot", root, "--out", out], capsys)
+    assert code == 0, err
+    assert f"not scored: {int(track.sum())} OFFICIAL_SIGNALER" in " ".join(stdout.split())
+    assert f"| not_scored | {int(track.sum())} OFFICIAL_SIGNALER" in " ".join((out / "metrics.md").read_text().split())
+
+
+def test_i44_11_two_ablate_processes_split_the_rows_between_them(tmp_path, monkeypatch):
+    """While another `smv2d ablate` holds a row, this one runs the next free row instead of waiting behind it, then
+    comes back to the held row (finished by the other: not trained again). The other process here finishes its row
+    only once this one has started the second row, so a runner that waited would time out."""
+    import dataclasses
+    import subprocess
+    import sys
+
+    from smv2d.ablation import runner
+    from smv2d.ablation.profiles import PROFILES
+    from smv2d.ablation.spec import load_spec
+
+    rows = [
+        dataclasses.replace(r, needs=None)
+        for r in runner.plan([load_spec("query")], PROFILES["smoke"], [], tmp_path / "work")["query"][:2]
+    ]
+    held, free = rows
+    held.work_dir.mkdir(parents=True)
+    go = tmp_path / "go"
+    other = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            (
+                "import fcntl, sys, time, pathlib\n"
+                "d, go = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2])\n"
+                "f = open(d / '.row.lock', 'w'); fcntl.flock(f, fcntl.LOCK_EX); print('locked', flush=True)\n"
+                "deadline = time.time() + 20\n"
+                "while not go.exists() and time.time() < deadline: time.sleep(0.05)\n"
+                "(d / 'eval').mkdir(); (d / 'eval' / 'metrics.csv').write_text('mAP\\n0.5\\n')\n"
+            ),
+            str(held.work_dir),
+            str(go),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert other.stdout.readline().strip() == "locked"
+    trained, events = [], []
+
+    def run_row(r, *args, **kwargs):
+        trained.append((r.key, not runner.is_finished(held)))  # (row, the other process has not finished its row)
+        go.touch()
+        return 0.0
+
+    monkeypatch.setattr(runner, "_run_row", run_row)
+    runner.run({"query": rows}, 1, "cpu", lambda event, r, detail: events.append((event, r.key, detail)))
+    other.wait(timeout=60)
+    assert trained == [(free.key, True)], trained
+    assert ("cached", held.key, "finished by another smv2d process") in events
