@@ -111,9 +111,7 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     command = typer.main.get_command(app)
     click_errors = _click_exceptions()
     try:
-        code = command.main(
-            args=list(argv) if argv is not None else None, prog_name="smv2d", standalone_mode=False
-        )
+        code = command.main(args=list(argv) if argv is not None else None, prog_name="smv2d", standalone_mode=False)
     except SystemExit:
         raise
     except click_errors.ClickException as e:

@@ -315,7 +315,9 @@ def bench(
             param_hint="--full-size",
         )
     if train_baseline is not None and not train_step:
-        raise typer.BadParameter("is compared with --train-step's profile: add --train-step", param_hint="--train-baseline")
+        raise typer.BadParameter(
+            "is compared with --train-step's profile: add --train-step", param_hint="--train-baseline"
+        )
     check_device(device, allow_auto=False)
     check_writable(out, "--out")
     extra = [f"data.image_size={image_size}"] if image_size else []

@@ -116,9 +116,13 @@ class Ctx:
 def _drop_lidar_records(folder: Path) -> None:
     sensors = json.loads((folder / "sensor.json").read_text())
     lidar = {s["token"] for s in sensors if s["channel"] == "LIDAR_TOP"}
-    calibs = {c["token"] for c in json.loads((folder / "calibrated_sensor.json").read_text()) if c["sensor_token"] in lidar}
+    calibs = {
+        c["token"] for c in json.loads((folder / "calibrated_sensor.json").read_text()) if c["sensor_token"] in lidar
+    }
     data = json.loads((folder / "sample_data.json").read_text())
-    (folder / "sample_data.json").write_text(json.dumps([d for d in data if d["calibrated_sensor_token"] not in calibs]))
+    (folder / "sample_data.json").write_text(
+        json.dumps([d for d in data if d["calibrated_sensor_token"] not in calibs])
+    )
 
 
 def _drop_scene_field(folder: Path) -> None:
@@ -219,10 +223,16 @@ CASES = [
         lambda c: c.eval_nus(lambda b: b.update(detection_score=1)),
         "the devkit needs a float (write 1.0)",
     ),
-    Case("i44.2-nus-nan-score", lambda c: c.eval_nus(lambda b: b.update(detection_score=float("nan"))), "detection_score nan"),
+    Case(
+        "i44.2-nus-nan-score",
+        lambda c: c.eval_nus(lambda b: b.update(detection_score=float("nan"))),
+        "detection_score nan",
+    ),
     Case("i44.2-nus-velocity", lambda c: c.eval_nus(lambda b: b.update(velocity=[1.0])), "velocity [1.0]"),
     Case(
-        "i44.2-nus-attribute", lambda c: c.eval_nus(lambda b: b.update(attribute_name="flying")), "attribute_name 'flying'"
+        "i44.2-nus-attribute",
+        lambda c: c.eval_nus(lambda b: b.update(attribute_name="flying")),
+        "attribute_name 'flying'",
     ),
     # item 3
     Case(
@@ -251,7 +261,11 @@ CASES = [
         lambda c: ["data", "check", *c.nus_args(), "--out", c.file / "x"],
         "cannot write there (not a directory",
     ),
-    Case("i44.4-config-show-out-under-a-file", lambda c: ["config", "show", "synth-cpu", "--out", c.file / "x.toml"], "--out"),
+    Case(
+        "i44.4-config-show-out-under-a-file",
+        lambda c: ["config", "show", "synth-cpu", "--out", c.file / "x.toml"],
+        "--out",
+    ),
     Case(
         "i44.4-ablate-work-dir-under-a-file",
         lambda c: ["ablate", "query", "--profile", "smoke", "--work-dir", c.file / "x", "--device", "cpu"],
@@ -281,8 +295,16 @@ CASES = [
         code=2,
     ),
     # item 7: the world knobs' physical ranges
-    Case("i44.7-world-ego-speed", lambda c: ["train", "synth-cpu", "-s", "data.world_ego_speed=1e9"], "must be in [0, 40] m/s"),
-    Case("i44.7-world-ego-speed-nan", lambda c: ["train", "synth-cpu", "-s", "data.world_ego_speed=nan"], "world_ego_speed"),
+    Case(
+        "i44.7-world-ego-speed",
+        lambda c: ["train", "synth-cpu", "-s", "data.world_ego_speed=1e9"],
+        "must be in [0, 40] m/s",
+    ),
+    Case(
+        "i44.7-world-ego-speed-nan",
+        lambda c: ["train", "synth-cpu", "-s", "data.world_ego_speed=nan"],
+        "world_ego_speed",
+    ),
     Case("i44.7-world-occluders", lambda c: ["train", "synth-cpu", "-s", "data.world_occluders=100000"], "0..64"),
     Case("i44.7-world-seed", lambda c: ["train", "synth-cpu", "-s", "data.world_seed=-1"], "data.world_seed: -1"),
     Case(
@@ -290,7 +312,9 @@ CASES = [
         lambda c: ["data", "synth", "--out", c.out, "--ego-speed", "1e9"],
         "world.ego_speed = 1000000000.0",
     ),
-    Case("i44.7-data-synth-objects", lambda c: ["data", "synth", "--out", c.out, "--objects", 10**6], "objects_per_scene"),
+    Case(
+        "i44.7-data-synth-objects", lambda c: ["data", "synth", "--out", c.out, "--objects", 10**6], "objects_per_scene"
+    ),
     # item 8
     Case(
         "i44.8-bench-full-size-and-train-step",
@@ -319,13 +343,19 @@ CASES = [
     # the earlier reliability work (issue 16, the real-data checks)
     Case("i16-unknown-key", lambda c: ["config", "show", "synth-cpu", "-s", "model.nope=1"], "unknown key model.nope"),
     Case("i16-unknown-preset", lambda c: ["config", "show", "nope"], "synth-cpu"),
-    Case("i16-unknown-dataset", lambda c: ["train", "synth-cpu", "--dataset", "kitti"], "data.dataset: expected one of"),
+    Case(
+        "i16-unknown-dataset", lambda c: ["train", "synth-cpu", "--dataset", "kitti"], "data.dataset: expected one of"
+    ),
     Case(
         "i16-missing-dataroot-folder",
         lambda c: ["train", "synth-cpu", "--dataset", "nuscenes", "--dataroot", c.tmp / "none"],
         "nuScenes dataroot does not exist",
     ),
-    Case("i16-real-format-without-dataroot", lambda c: ["train", "synth-cpu", "--dataset", "av2"], "data.dataroot is empty"),
+    Case(
+        "i16-real-format-without-dataroot",
+        lambda c: ["train", "synth-cpu", "--dataset", "av2"],
+        "data.dataroot is empty",
+    ),
     Case("i16-bad-image-size", lambda c: ["train", "synth-cpu", "-s", "data.image_size=100x100"], "multiples of 32"),
     Case("i16-missing-checkpoint", lambda c: ["eval", "--checkpoint", c.tmp / "missing.pth"], "checkpoint not found"),
     Case("i16-garbage-checkpoint", lambda c: ["eval", "--checkpoint", c.file], "not a readable smv2d checkpoint"),
@@ -372,7 +402,11 @@ CASES = [
     ),
     Case("i16-viz-first-0", lambda c: ["viz", "-c", c.tmp / "x.pth", "--first", "0"], "--first", code=2),
     Case("i16-unknown-ablation", lambda c: ["ablate", "speed", "--dry-run"], "unknown ablation 'speed'"),
-    Case("i16-unknown-profile", lambda c: ["ablate", "fusion", "--profile", "huge", "--dry-run"], "unknown profile 'huge'"),
+    Case(
+        "i16-unknown-profile",
+        lambda c: ["ablate", "fusion", "--profile", "huge", "--dry-run"],
+        "unknown profile 'huge'",
+    ),
     Case(
         "i16-spec-set-string",
         lambda c: ["ablate", _spec(c, '[[rows]]\nlabel = "a"\nset = "model.fusion=avg"\n'), "--dry-run"],
@@ -389,12 +423,16 @@ CASES = [
         lambda c: ["bench", "synth-cpu", "--train-step", "--train-baseline", c.file, "--out", c.out],
         "not a train_profile.json",
     ),
-    Case("i16-data-synth-image-size", lambda c: ["data", "synth", "--out", c.out, "--image-size", "12"], "--image-size"),
+    Case(
+        "i16-data-synth-image-size", lambda c: ["data", "synth", "--out", c.out, "--image-size", "12"], "--image-size"
+    ),
 ]
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
-def test_bad_input_is_one_line_naming_it_and_leaves_nothing(case, nuscenes_world, av2_world, good, tmp_path, capsys, monkeypatch):
+def test_bad_input_is_one_line_naming_it_and_leaves_nothing(
+    case, nuscenes_world, av2_world, good, tmp_path, capsys, monkeypatch
+):
     ctx = Ctx(Path(nuscenes_world), Path(av2_world), good, tmp_path)
     monkeypatch.chdir(tmp_path)  # a default output folder (work_dirs/, reports/) would land here
     monkeypatch.setenv("SMV2D_CACHE", str(ctx.file / "cache"))  # the embedded world cannot be generated here
@@ -440,7 +478,9 @@ def test_i44_6_a_checkpoint_records_its_dataroot_resolved_and_eval_says_when_it_
     assert "--dataroot DIR" in err and not (tmp_path / "gone").exists()
 
 
-def test_i44_9_a_full_disk_names_the_path_and_leaves_no_eval_folder(nuscenes_world, good, tmp_path, capsys, monkeypatch):
+def test_i44_9_a_full_disk_names_the_path_and_leaves_no_eval_folder(
+    nuscenes_world, good, tmp_path, capsys, monkeypatch
+):
     import errno
     import os
 
@@ -483,7 +523,9 @@ def test_i44_10_av2_categories_outside_the_26_are_named_in_the_eval_output(av2_w
     df.loc[track, "category"] = "OFFICIAL_SIGNALER"
     write_feather(df, path)
     out = tmp_path / "e"
-    code, stdout, err = run_cli(["eval", "--results", good["av2"], "--dataset", "av2", "--dataroot", root, "--out", out], capsys)
+    code, stdout, err = run_cli(
+        ["eval", "--results", good["av2"], "--dataset", "av2", "--dataroot", root, "--out", out], capsys
+    )
     assert code == 0, err
     assert f"not scored: {int(track.sum())} OFFICIAL_SIGNALER" in " ".join(stdout.split())
     assert f"| not_scored | {int(track.sum())} OFFICIAL_SIGNALER" in " ".join((out / "metrics.md").read_text().split())

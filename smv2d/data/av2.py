@@ -86,7 +86,9 @@ def check_cuboids(df: pd.DataFrame, path: Path, categories: Sequence[str], extra
     needed = (*CUBOID_COLUMNS, *extra, "category")
     missing = [c for c in needed if c not in df.columns]
     if missing:
-        raise DataError(f"{path}: lacks the av2 column(s) {', '.join(missing)} (an av2 cuboid table has {', '.join(needed)})")
+        raise DataError(
+            f"{path}: lacks the av2 column(s) {', '.join(missing)} (an av2 cuboid table has {', '.join(needed)})"
+        )
     for column in (*CUBOID_COLUMNS, *(c for c in extra if c in ("score", "num_interior_pts"))):
         values = df[column]
         if not pd.api.types.is_numeric_dtype(values) or pd.api.types.is_bool_dtype(values):
@@ -191,7 +193,10 @@ def load_log(log_dir: Path) -> _Log:
 
     annotations = read_feather(log_dir / "annotations.feather")
     check_cuboids(
-        annotations, log_dir / "annotations.feather", ANNOTATION_CATEGORIES, extra=("timestamp_ns", "track_uuid", "num_interior_pts")
+        annotations,
+        log_dir / "annotations.feather",
+        ANNOTATION_CATEGORIES,
+        extra=("timestamp_ns", "track_uuid", "num_interior_pts"),
     )
     poses = {int(t): pose.transform_matrix for t, pose in read_city_SE3_ego(log_dir).items()}
     missing = sorted(set(annotations["timestamp_ns"].astype(int)) - poses.keys())

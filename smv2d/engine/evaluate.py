@@ -21,9 +21,9 @@ from rich.progress import track
 from smv2d.config import ExperimentConfig, apply_overrides, from_dict, to_dict
 from smv2d.config.schema import DataConfig
 from smv2d.data.classes import CLASS_NAMES
-from smv2d.data.nuscenes_dataset import MAX_BOXES_PER_SAMPLE
 from smv2d.data.factory import build_dataset, check_same_classes, resolve_dataroot
 from smv2d.data.loader import SceneOrderedSampler, TorchDataset, collate
+from smv2d.data.nuscenes_dataset import MAX_BOXES_PER_SAMPLE
 from smv2d.engine import diagnostics, eval2d
 from smv2d.engine.checkpoint import git_commit, load_checkpoint
 from smv2d.errors import CheckpointError, ConfigError, DataError
@@ -99,9 +99,16 @@ def check_recorded_dataroot(checkpoint: str | Path, trained: DataConfig, data: D
     exist: one line naming it and the way to point elsewhere, rather than a dataroot error about a path the user
     never typed."""
     root = data.dataroot
-    if not root or root != trained.dataroot or data.dataset in ("synth", "synth-av2") or Path(root).expanduser().exists():
+    if (
+        not root
+        or root != trained.dataroot
+        or data.dataset in ("synth", "synth-av2")
+        or Path(root).expanduser().exists()
+    ):
         return
-    relative = "" if Path(root).is_absolute() else f" (recorded relative to the folder training ran in; here: {Path.cwd()})"
+    relative = (
+        "" if Path(root).is_absolute() else f" (recorded relative to the folder training ran in; here: {Path.cwd()})"
+    )
     raise DataError(
         f"{checkpoint}: the dataset it was trained on, data.dataroot = {root} (recorded in the checkpoint), no "
         f"longer exists{relative}; give --dataroot DIR where the copy is now (or --set data.dataroot=DIR)"
@@ -159,9 +166,7 @@ def evaluated_classes(fmt: str, summary: dict, source=None) -> dict[str, str]:
     return {
         "categories": f"{len(summary['categories'])} of the {len(AV2_CLASS_NAMES)} AV2 evaluation categories "
         f"({summary['categories_source']})",
-        "not_scored": (
-            ", ".join(f"{n} {c}" for c, n in skipped.items()) if skipped else "none"
-        )
+        "not_scored": (", ".join(f"{n} {c}" for c, n in skipped.items()) if skipped else "none")
         + f" (annotation categories outside the {len(AV2_CLASS_NAMES)}: {', '.join(NOT_EVALUATED)}; av2 does not "
         "score them)",
     }
@@ -270,7 +275,9 @@ def evaluate(
         order = list(SceneOrderedSampler(source.scene_indices(), shuffle=False))
         items, seconds = [], 0.0
         found2d = eval2d.DetectionSet(source.classes)
-        torch.manual_seed(0)  # the oracles' noise (model.oracle_prior_noise, oracle_velocity_noise) is the same every run
+        torch.manual_seed(
+            0
+        )  # the oracles' noise (model.oracle_prior_noise, oracle_velocity_noise) is the same every run
         records, proposals = [], []
         for i, item, out, dt in stream(model, dataset, order, device, f"eval {split}", progress):
             seconds += dt
@@ -302,7 +309,9 @@ def evaluate(
         written = json.loads(summary_path.read_text()) if summary_path.exists() else {}
         summary2d = eval2d.summary(table2d)
         row.update(eval2d.headline(table2d))
-        atomic_write_text(summary_path, json.dumps({**written, "detection_2d": summary2d, "diagnostics": diag}, indent=2))
+        atomic_write_text(
+            summary_path, json.dumps({**written, "detection_2d": summary2d, "diagnostics": diag}, indent=2)
+        )
         provenance = {
             "dataset": f"{data.dataset} ({root})",
             "split": split,
@@ -370,7 +379,9 @@ def evaluate_2d(
         for i in track(range(len(dataset)), description=f"eval 2D {split}", disable=not progress, transient=True):
             item = dataset[i]
             with torch.no_grad():
-                out = model(to_device(collate([item]), torch.device(device)), None, compute_loss=False, detector_only=True)
+                out = model(
+                    to_device(collate([item]), torch.device(device)), None, compute_loss=False, detector_only=True
+                )
             props = out["proposals"]
             aux = {
                 "boxes": torch.cat([p["boxes"] for p in props]).cpu(),

@@ -135,7 +135,7 @@ def save_figure(fig, path: Path, title: str) -> Path:
 
 
 def title_suffix(rows: list[PlannedRow], results: Mapping[str, Mapping | None]) -> str:
-    """" (oracle proposals)" etc. for a report title, from the detectors the rows measured on."""
+    """ " (oracle proposals)" etc. for a report title, from the detectors the rows measured on."""
     return oracle_title_suffix((results.get(r.key) or {}).get("detector") for r in rows)
 
 

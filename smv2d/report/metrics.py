@@ -26,6 +26,7 @@ def oracle_title_suffix(detectors) -> str:
         return ""
     return " (oracle proposals)" if known == {"oracle"} else " (some rows on oracle proposals)"
 
+
 PROVENANCE_FIELDS = ("dataset", "split", "preset", "detector", "checkpoint", "commit", "device", "date", "fps")
 _NUS_TP = {"mATE": "trans_err", "mASE": "scale_err", "mAOE": "orient_err", "mAVE": "vel_err", "mAAE": "attr_err"}
 

@@ -12,12 +12,12 @@ import pandas as pd
 
 from smv2d.report.ablation import (
     PERCENT,
-    title_suffix,
     description_lines,
     measured_value,
     provenance_lines,
     save_figure,
     timing_lines,
+    title_suffix,
 )
 from smv2d.report.metrics import _markdown
 from smv2d.utils.io import atomic_write_text
