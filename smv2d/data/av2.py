@@ -89,6 +89,8 @@ def check_cuboids(df: pd.DataFrame, path: Path, categories: Sequence[str], extra
         raise DataError(
             f"{path}: lacks the av2 column(s) {', '.join(missing)} (an av2 cuboid table has {', '.join(needed)})"
         )
+    if df.empty:  # no boxes (e.g. a detector that found nothing): nothing to check
+        return
     for column in (*CUBOID_COLUMNS, *(c for c in extra if c in ("score", "num_interior_pts"))):
         values = df[column]
         if not pd.api.types.is_numeric_dtype(values) or pd.api.types.is_bool_dtype(values):
@@ -141,14 +143,17 @@ def check_av2_detections(path: str | Path, source: "AV2Dataset") -> None:
             f"{source.dataroot} does not have ({int(unknown.sum())} row(s); its logs: {', '.join(sorted(logs)[:5])}"
             f"{', ...' if len(logs) > 5 else ''})"
         )
-    if not pd.api.types.is_integer_dtype(df["timestamp_ns"]):
+    if len(df) and not pd.api.types.is_integer_dtype(df["timestamp_ns"]):
         raise DataError(f"{path}: column timestamp_ns holds {df['timestamp_ns'].dtype} values, not integers (ns)")
-    swept = [int(t) in logs[str(log)].rows for log, t in zip(df["log_id"], df["timestamp_ns"])]
-    if not all(swept):
-        i = swept.index(False)
+    annotated = pd.MultiIndex.from_tuples(
+        [(log_id, t) for log_id, log in logs.items() for t in log.rows], names=["log_id", "timestamp_ns"]
+    )
+    swept = pd.MultiIndex.from_arrays([df["log_id"].astype(str), df["timestamp_ns"].astype(np.int64)]).isin(annotated)
+    if not swept.all():
+        i = int(np.flatnonzero(~swept)[0])
         raise DataError(
             f"{path}: row {i} has timestamp_ns {int(df['timestamp_ns'].iloc[i])}, not an annotated sweep of log "
-            f"{df['log_id'].iloc[i]!r} ({swept.count(False)} row(s); detections are at the lidar timestamps of "
+            f"{df['log_id'].iloc[i]!r} ({int((~swept).sum())} row(s); detections are at the lidar timestamps of "
             "annotations.feather)"
         )
 

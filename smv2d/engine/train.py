@@ -43,7 +43,7 @@ from smv2d.engine.dist import DistInfo, all_reduce_mean, barrier, init_distribut
 from smv2d.errors import CheckpointError, ConfigError, SMV2DError
 from smv2d.model.build import build_model
 from smv2d.model.memory import FrameMemory
-from smv2d.utils.io import atomic_write_text
+from smv2d.utils.io import atomic_write_text, naming
 from smv2d.utils.memory import peak_memory_mb
 from smv2d.utils.signals import stop_requests
 from smv2d.utils.tensors import to_device
@@ -424,8 +424,11 @@ class Trainer:
                     }
                     record.update({k: float(all_reduce_mean(v.detach(), self.info)) for k, v in losses.items()})
                     if self.info.is_main:
-                        with open(log_path, "a") as f:
-                            f.write(json.dumps(record) + "\n")
+                        try:
+                            with open(log_path, "a") as f:
+                                f.write(json.dumps(record) + "\n")
+                        except OSError as e:  # a full disk's write() names no file
+                            raise naming(e, log_path) from None
                     bar.update(task, loss=record["loss"], lr=record["lr"], speed=speed)
                     if show and not bar_visible:
                         eta = (self.total - self.iteration) / max(speed, 1e-9)
