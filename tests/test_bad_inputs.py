@@ -581,3 +581,68 @@ def test_i44_11_two_ablate_processes_split_the_rows_between_them(tmp_path, monke
     other.wait(timeout=60)
     assert trained == [(free.key, True)], trained
     assert ("cached", held.key, "finished by another smv2d process") in events
+
+
+ABLATE_WITH_A_FAKE_ROW = """
+import json, os, sys, time
+from pathlib import Path
+from smv2d.ablation import runner
+from smv2d.cli.app import main
+
+ready, log = Path(sys.argv[1]), Path(sys.argv[2])
+(ready / str(os.getpid())).touch()
+deadline = time.time() + 60
+while len(list(ready.iterdir())) < 2 and time.time() < deadline:  # both processes are up before any row runs
+    time.sleep(0.05)
+
+def fake_row(r, *args, **kwargs):  # a row that takes a while and finishes (no training)
+    start = time.time()
+    time.sleep(0.5)
+    (r.work_dir / "eval").mkdir(parents=True, exist_ok=True)
+    (r.work_dir / "eval" / "metrics.csv").write_text("mAP,NDS\\n0.5,0.5\\n")
+    with open(log, "a") as f:
+        f.write(f"{r.key} {start} {time.time()}\\n")
+    return 0.5
+
+runner._run_row = fake_row
+main(sys.argv[3:])
+"""
+
+
+def test_i44_11_two_smv2d_ablate_processes_on_one_work_dir_each_run_a_share_of_the_rows(tmp_path):
+    """`smv2d ablate` twice at once on one work dir, --jobs 1 each (a fake row runner: each row sleeps 0.5 s, then
+    finishes): every row runs once, and the two processes run rows at the same time, so their jobs add up (a process
+    that waits for the row the other holds runs its rows only one after the other's)."""
+    import subprocess
+    import sys
+
+    script, ready = tmp_path / "ablate.py", tmp_path / "ready"
+    script.write_text(ABLATE_WITH_A_FAKE_ROW)
+    ready.mkdir()
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                str(script),
+                str(ready),
+                str(tmp_path / f"ran{i}.txt"),
+                *("ablate", "query", "--profile", "smoke", "--device", "cpu", "--work-dir", str(tmp_path / "work")),
+                *("--report-dir", str(tmp_path / f"reports{i}")),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env={**__import__("os").environ, "SMV2D_CACHE": str(tmp_path / "cache")},
+        )
+        for i in (0, 1)
+    ]
+    outputs = [p.communicate(timeout=240) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outputs
+    ran = [[line.split() for line in (tmp_path / f"ran{i}.txt").read_text().splitlines()] for i in (0, 1)]
+    keys = [key for rows in ran for key, *_ in rows]
+    planned = {p.parent.parent.name for p in (tmp_path / "work").glob("*/eval/metrics.csv")}
+    assert sorted(keys) == sorted(planned) and len(planned) >= 6, ran  # each row once
+    overlap = sum(
+        max(0.0, min(float(a[2]), float(b[2])) - max(float(a[1]), float(b[1]))) for a in ran[0] for b in ran[1]
+    )
+    assert overlap >= 1.0, f"the processes ran their rows one after the other (overlap {overlap:.2f} s): {ran}"
