@@ -197,6 +197,12 @@ def ablate(
         help="Print one self-contained train && eval command line per row (for a cluster); run nothing.",
     ),
     collect: bool = typer.Option(False, "--collect", help="Only build the report from the finished work dirs."),
+    allow_dirty: bool = typer.Option(
+        False,
+        "--allow-dirty",
+        help="Run and report from a working tree with uncommitted changes (refused by default); its rows are "
+        "marked '(dirty tree)'.",
+    ),
 ) -> None:
     """Run an ablation (paper Tables IV-VIII): train + evaluate each row (cached), write reports/<name>.md/.csv."""
     from smv2d.ablation.ablate import ablate as run
@@ -214,6 +220,7 @@ def ablate(
         print_commands,
         collect,
         console,
+        allow_dirty=allow_dirty,
     )
 
 

@@ -211,7 +211,7 @@ def test_unknown_ablation_and_profile(capsys):
 def test_smoke_profile_all_tables_then_cached(tmp_path, capsys):
     """What CI regenerates: every table of the smoke profile, each row with numeric metrics."""
     work, reports = tmp_path / "work", tmp_path / "reports"
-    ablate("all", "smoke", work_dir=work, report_dir=reports, jobs=2, progress=False)
+    ablate("all", "smoke", work_dir=work, report_dir=reports, jobs=2, progress=False, allow_dirty=True)
     out = capsys.readouterr().out
     for name, number in SPECS.items():
         spec = load_spec(name)
@@ -396,6 +396,7 @@ def test_sigint_ends_an_ablation_with_how_to_resume(tmp_path, signum):
             str(work),
             "--report-dir",
             str(tmp_path / "r"),
+            "--allow-dirty",  # a development tree
         ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -606,7 +607,7 @@ def test_probe_ego_speed_smoke_writes_its_report(tmp_path, capsys):
     spec = tmp_path / "spec" / "probe_ego_speed.toml"  # the shipped probe at two of its speeds (the suite's time)
     spec.parent.mkdir()
     spec.write_text(shipped.read_text().replace("values = [0.0, 4.0, 8.0, 12.0]", "values = [0.0, 8.0]"))
-    ablate(str(spec), "smoke", work_dir=work, report_dir=reports, jobs=2, progress=False)
+    ablate(str(spec), "smoke", work_dir=work, report_dir=reports, jobs=2, progress=False, allow_dirty=True)
     assert "Probe (ours): Stereo gain" in capsys.readouterr().out
     md = (reports / "probe_ego_speed.md").read_text()
     assert "## Provenance" in md and "smoke" in md and "mAP gain mixed - mono" in md
@@ -624,7 +625,36 @@ def test_probe_ego_speed_smoke_writes_its_report(tmp_path, capsys):
     ]
     index = (reports / "README.md").read_text()
     assert "[Probe (ours): Stereo gain" in index
-    ablate(str(spec), "smoke", work_dir=work, report_dir=reports, collect=True, progress=False)  # no training
+    ablate(str(spec), "smoke", work_dir=work, report_dir=reports, collect=True, progress=False, allow_dirty=True)
     rebuilt = (reports / "probe_ego_speed.md").read_text()
     assert "--collect: rebuilt from finished rows" in rebuilt
     assert rebuilt.split("## Table", 1)[1] == md.split("## Table", 1)[1]  # the same rows, the same report below
+
+
+def test_a_dirty_tree_writes_no_report_row_unless_allowed_and_then_marks_it(tmp_path, monkeypatch):
+    """A report row must name the code it ran: a dirty tree is refused before any row trains, and rows trained
+    from a dirty tree are refused at --collect; --allow-dirty writes them marked '(dirty tree)'."""
+    import smv2d.ablation.ablate as ablate_module
+    from smv2d.ablation.runner import AblationError
+    from smv2d.ablation.spec import load_specs
+    from smv2d.report.ablation import table_frame
+
+    work, reports = tmp_path / "work", tmp_path / "reports"
+    monkeypatch.setattr(ablate_module, "git_commit", lambda: "0123abcd+dirty")
+    with pytest.raises(AblationError, match=r"uncommitted changes .*0123abcd\+dirty.*--allow-dirty"):
+        ablate("query", "smoke", work_dir=work, report_dir=reports, progress=False)
+    assert not list(work.glob("*/")) and not list(reports.glob("*.md")), "nothing planned or written"
+
+    monkeypatch.setattr(ablate_module, "git_commit", lambda: "0123abcd")
+    dirty = {"mAP": 1.0, "NDS": 2.0, "trained_at_commit": "fedc9876+dirty"}
+    monkeypatch.setattr(ablate_module, "read_result", lambda row: dirty)
+    with pytest.raises(AblationError, match=r"trained from a dirty tree \(query: fixed 300.*--allow-dirty"):
+        ablate("query", "smoke", work_dir=work, report_dir=reports, collect=True, progress=False)
+    assert not (reports / "query.md").exists()
+
+    spec = load_specs("query")[0]
+    rows = plan([spec], PROFILES["smoke"], [], work)[spec.name]
+    labels = table_frame(spec, rows, {r.key: dirty for r in rows})[spec.label_columns[0]]
+    assert all(label.endswith(" (dirty tree)") for label in labels)
+    clean = {**dirty, "trained_at_commit": "fedc9876"}
+    assert not table_frame(spec, rows, {r.key: clean for r in rows})[spec.label_columns[0]].str.contains("dirty").any()

@@ -529,3 +529,21 @@ def test_a_feature_store_on_disk_is_shared_by_runs_of_the_same_frozen_weights_an
 def test_a_feature_cache_needs_a_frozen_image_stage():
     with pytest.raises(ConfigError, match="model.feature_cache_mb.*needs model.freeze_image_stage"):
         tiny_config(**{"model.feature_cache_mb": 64})
+
+
+def test_fixed_query_anchors_start_uniform_over_the_whole_range():
+    """Table IV's fixed rows (PETR): the initial reference points cover the normalised range on every axis, not
+    the [0.5, 0.73] corner a sigmoid of rand() gives; the head decodes them across the point-cloud range."""
+    from smv2d.model.queries import FixedQueries
+
+    torch.manual_seed(0)
+    queries = FixedQueries(900, 16)
+    rois = {"features": torch.zeros(2, 16, 2, 2), "pos": torch.zeros(2, 16, 2, 2)}
+    reference = queries(rois).reference
+    assert reference.shape == (900, 3)
+    for axis in range(3):
+        values = reference[:, axis]
+        assert values.min() < 0.05 and values.max() > 0.95, f"axis {axis}: {values.min():.3f}-{values.max():.3f}"
+        # a uniform spread: each quarter of the range holds about a quarter of the anchors
+        quarters = torch.histc(values, bins=4, min=0.0, max=1.0) / len(values)
+        assert quarters.min() > 0.18, f"axis {axis}: quarters {quarters.tolist()}"

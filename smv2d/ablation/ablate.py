@@ -47,6 +47,7 @@ def ablate(
     collect: bool = False,
     console: Console | None = None,
     progress: bool = True,
+    allow_dirty: bool = False,
 ) -> dict[str, Any]:
     console = console or Console()
     profile = get_profile(profile_name)
@@ -65,6 +66,12 @@ def ablate(
     check_writable(report_dir, "--report-dir")  # before any row trains
     if not collect:
         check_writable(work_root, "--work-dir")
+    commit = git_commit()
+    if commit.endswith("+dirty") and not allow_dirty:  # before any row trains: a row must name the code it ran
+        raise AblationError(
+            f"the working tree has uncommitted changes outside reports/ (commit {commit}): commit them, or pass "
+            "--allow-dirty to write the report anyway with its rows marked '(dirty tree)'"
+        )
     start = time.perf_counter()
     failures: list[AblationError] = []
     if not collect:
@@ -99,13 +106,25 @@ def ablate(
             )
 
     results = {r.key: read_result(r) for rows in plans.values() for r in rows}
+    dirty_rows = [
+        f"{r.spec}: {r.row.label}"
+        for rows in plans.values()
+        for r in rows
+        if str((results[r.key] or {}).get("trained_at_commit", "")).endswith("+dirty")
+    ]
+    if dirty_rows and not allow_dirty:
+        raise AblationError(
+            f"{len(dirty_rows)} finished row(s) were trained from a dirty tree ({', '.join(dirty_rows[:3])}"
+            f"{', ...' if len(dirty_rows) > 3 else ''}): retrain them from a commit (delete their work dirs), or "
+            "pass --allow-dirty to mark them '(dirty tree)' in the report"
+        )
     command = (
         "smv2d " + shlex.join(sys.argv[1:])
         if Path(sys.argv[0]).name == "smv2d"
         else f"smv2d ablate {name} --profile {profile.name}"
     )
     provenance = {
-        "commit": git_commit(),
+        "commit": commit,
         "command": command,
         "profile": f"{profile.name}: {profile.description}",
         "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),

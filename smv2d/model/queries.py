@@ -70,6 +70,8 @@ class FixedQueries(nn.Module):
     def __init__(self, num: int, dims: int):
         super().__init__()
         self.strategy = QUERY_STRATEGIES["fixed"]
+        # PETR: the anchors uniform over the whole normalised range, used as they are (the head takes their logit);
+        # a sigmoid on top of rand() would put them all in [0.5, 0.73], one corner of the scene.
         self.reference = nn.Parameter(torch.rand(num, 3))
         self.content = nn.Parameter(torch.zeros(num, dims))
         nn.init.normal_(self.content, std=0.02)
@@ -77,7 +79,7 @@ class FixedQueries(nn.Module):
     def forward(self, rois: dict[str, torch.Tensor]) -> Queries:
         """rois: the sample's RoI dict (features (M, C, r, r), pos (M, C, r, r)) -> the queries and their keys."""
         M = rois["features"].shape[0]
-        reference = self.reference.sigmoid()
+        reference = self.reference.clamp(0.0, 1.0)
         pooled = rois["features"].mean(dim=(2, 3))
         keys = pooled[None] if M else pooled.new_zeros(1, 1, pooled.shape[1])
         key_pos = rois["pos"].mean(dim=(2, 3))[None] if M else keys.clone()

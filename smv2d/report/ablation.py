@@ -57,6 +57,8 @@ def table_frame(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[str
         if r.is_noise:
             continue
         rec = {c: r.row.paper.get(c, r.row.label if c == spec.label_columns[0] else "") for c in spec.label_columns}
+        if str((results.get(r.key) or {}).get("trained_at_commit", "")).endswith("+dirty"):  # --allow-dirty
+            rec[spec.label_columns[0]] = f"{rec[spec.label_columns[0]]} (dirty tree)"
         for m in spec.metrics:
             rec[f"{m} (paper)"] = r.row.paper.get(m)
             rec[ours_column(m)] = round(measured_value(results.get(r.key), m), 2)
