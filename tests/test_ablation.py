@@ -46,8 +46,10 @@ def test_spec_rows_carry_the_papers_values(name):
     spec = load_spec(name)
     assert spec.table == SPECS[name]
     paper = TABLES[spec.table].records()
-    assert len(spec.rows) == len(paper)
-    for row, rec in zip(spec.rows, paper):
+    ours = [row for row in spec.rows if not row.paper]  # rows beyond the paper's: labelled so, no paper cells
+    assert all(row.label.endswith("(ours)") and not row.is_base for row in ours)
+    assert len(spec.rows) - len(ours) == len(paper)
+    for row, rec in zip([row for row in spec.rows if row.paper], paper):
         assert row.paper == {k: v for k, v in rec.items() if k != "ours"}, row.label
         assert row.is_base == rec["ours"], row.label
     assert set(spec.metrics) <= set(TABLES[spec.table].columns)
@@ -658,3 +660,36 @@ def test_a_dirty_tree_writes_no_report_row_unless_allowed_and_then_marks_it(tmp_
     assert all(label.endswith(" (dirty tree)") for label in labels)
     clean = {**dirty, "trained_at_commit": "fedc9876"}
     assert not table_frame(spec, rows, {r.key: clean for r in rows})[spec.label_columns[0]].str.contains("dirty").any()
+
+
+def test_every_table_row_has_the_cues_its_label_names_and_lacks_the_others():
+    """Tables VI and VII, resolved as the synthetic profile runs them: each row's matching cues and stereo cost are
+    what its label says (no centre-distance cost in the paper's matching rows; one cost family in both regions)."""
+    from smv2d.ablation.spec import load_specs
+    from smv2d.model.build import stereo_config, temporal_stereo_modules
+
+    def resolved(name):
+        spec = load_specs(name)[0]
+        rows = plan([spec], PROFILES["synthetic"], [], Path("w"))[spec.name]
+        return {r.row.label: r.cfg.model for r in rows if not r.is_noise}
+
+    masm_cues = {}
+    for label, m in resolved("matching").items():
+        masm, _, _ = temporal_stereo_modules(m, (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0))
+        masm_cues[label] = (
+            masm.matching,
+            hasattr(masm, "mln"),  # a motion code in the motion-aware LN (2D box or 3D motion)
+            masm.distance_cost,
+            masm.current_position,
+        )
+    assert masm_cues == {
+        "appearance-only": ("appearance", False, False, False),
+        "2D motion modeling": ("motion2d", True, False, False),
+        "3D motion modeling": ("motion3d", True, False, False),
+        "3D + distance (ours)": ("motion3d", True, True, True),
+    }
+    costs = {}
+    for label, m in resolved("region").items():
+        stereo = stereo_config(m)
+        costs[label] = (stereo.region, stereo.pixels, stereo.zncc_logits, stereo.zncc_only)
+    assert costs == {"RoI center": ("center", False, False, False), "entire RoI": ("roi", False, False, False)}
