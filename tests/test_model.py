@@ -54,6 +54,7 @@ AXES = [
     ("model.stereo_depth_loss_weight", 1.0),
     ("model.motion_compensation", True),
     ("model.stereo_min_window", 4.0),
+    ("model.stereo_sweep", False),
     ("model.stereo_lift", "mono"),
     ("model.oracle_matching", True),
     ("model.oracle_prior_noise", 0.1),

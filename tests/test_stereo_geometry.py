@@ -250,3 +250,18 @@ def test_the_depth_readouts_on_a_two_mode_distribution():
     argmax.backward()
     assert logits.grad.abs().sum() > 0  # straight-through: the expectation's gradient
     assert read_depth(logits, depths, "expectation")[0].item() == pytest.approx(soft.item())
+
+
+def test_without_the_sweep_the_stereo_depth_is_the_temporal_prior():
+    """model.stereo_sweep = false (ours, the ladder's "temporal prior only"): eq. 12's prior depth is the stereo depth,
+    lifted at the same pixel, and the gate's sweep statistics are zero; with the sweep the depth is the sweep's."""
+    torch.manual_seed(0)
+    swept = RoITemporalStereo(7, StereoConfig(depths=8, readout="expectation"))(_random_rtsm_inputs())
+    torch.manual_seed(0)
+    prior_only = RoITemporalStereo(7, StereoConfig(depths=8, readout="expectation", sweep=False))(_random_rtsm_inputs())
+    torch.testing.assert_close(prior_only["depth"], prior_only["prior_depth"])
+    assert not torch.allclose(swept["depth"], swept["prior_depth"])  # the sweep moves it
+    torch.testing.assert_close(prior_only["prior_depth"], swept["prior_depth"])
+    assert (prior_only["sweep_statistics"] == 0).all() and swept["sweep_statistics"].abs().sum() > 0
+    # eq. 15 lifts the prior depth: the stereo point's camera depth is the prior's
+    assert torch.isfinite(prior_only["p_stereo"]).all()

@@ -96,6 +96,13 @@ RUNGS: list[tuple[str, str, tuple[str, ...], bool]] = [
         True,
     ),
     (
+        "temporal prior only",
+        "ours without the plane sweep: the stereo depth is eq. 12's prior from the matched previous object "
+        "(model.stereo_sweep = false), so the rung beside ours shows what the cost volume adds over the association",
+        _sets(OURS, NO_ORACLE, {"model.stereo_sweep": "false"}),
+        False,
+    ),
+    (
         "ours - supervised matching",
         "without the matching loss",
         _sets(OURS, NO_ORACLE, {"model.matching_loss_weight": "0.0"}),

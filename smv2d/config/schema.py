@@ -266,6 +266,11 @@ class ModelConfig:
     """`entropic` log-domain Sinkhorn with a dummy column (paper) or the released softmax-with-temperature variant."""
     stereo_regularizer: Literal["cnn3d", "mlp"] = "cnn3d"
     """Cost-volume regulariser: a 3D CNN (paper) or the released RoI-averaged MLP (D -> 64 -> D)."""
+    stereo_sweep: bool = True
+    """True = the paper: the eq. 13-14 plane sweep gives the stereo depth. Ours (a diagnostic rung): False = no sweep,
+    the stereo depth is eq. 12's temporal prior depth itself (the association alone) and the gate's sweep statistics
+    are zero, so that a report shows what the cost volume adds over the tracking (the ladder's "temporal prior
+    only")."""
     stereo_prior_weight: float = 0.0
     """Ours: w > 0 adds -w (log d - log d_prior)^2 to the depth logit of every hypothesis d, a Gaussian prior in log
     depth around the eq. 12 prior (the sweep's posterior), since a weak ZNCC profile's expectation falls to the window's

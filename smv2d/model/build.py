@@ -140,6 +140,7 @@ def stereo_config(m) -> StereoConfig:
         zncc_image=m.stereo_zncc_image,
         correlate_first=m.stereo_correlate_first,
         prior_weight=m.stereo_prior_weight,
+        sweep=m.stereo_sweep,
     )
 
 

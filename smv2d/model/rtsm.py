@@ -200,6 +200,7 @@ class StereoConfig:
     zncc_image: int = 0  # ours
     correlate_first: bool = True  # ours (speed, the same values)
     prior_weight: float = 0.0  # ours
+    sweep: bool = True  # ours: False = the eq. 12 prior depth as the stereo depth (no sweep)
 
 
 @dataclass
@@ -367,6 +368,10 @@ class RoITemporalStereo(nn.Module):
         logits, zncc = self._depth_logits(x, grid, centre_of, depths, d_prior, n_star, shift)
         prob = logits.softmax(dim=1)
         depth, soft = read_depth(logits, depths, self.readout)
+        statistics = self._sweep_statistics(prob, depth, d_mono, self.depths, near, far)
+        if not self.sweep:  # ours, "temporal prior only": the association's depth, nothing from the cost volume
+            depth = soft = d_prior
+            statistics = torch.zeros_like(statistics)
         if self.lift == "mono" and x.mono_uv is not None:
             centre = x.mono_uv[:, None]
         else:
@@ -383,7 +388,7 @@ class RoITemporalStereo(nn.Module):
             "depth_prob": prob,
             "history": history,
             "window": torch.stack([depths[:, 0], depths[:, -1]], dim=1),
-            "sweep_statistics": self._sweep_statistics(prob, depth, d_mono, self.depths, near, far),
+            "sweep_statistics": statistics,
             "parallax": parallax,
             "hypotheses": depths,
             "zncc": zncc,
