@@ -326,6 +326,9 @@ def test_the_moving_head_and_the_branch_on_a_hand_made_frame():
     assert branch["branch_to_mono_correct_match"] == pytest.approx(0.64)
     # the depth table's "correct history" leaves the declined RoI out
     assert {r["subset"]: r for r in s["depth_errors_m"]}["correct history"]["RoIs"] == 1
+    row = headline(s)  # the flat metrics row carries both: every right match and the correct-history subset
+    assert row["median_depth_err_branch_right_match"] == pytest.approx(1.6)
+    assert row["median_depth_err_mono_right_match"] == pytest.approx(2.5)
 
 
 def test_moving_targets_and_loss():
