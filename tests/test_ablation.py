@@ -445,54 +445,70 @@ def test_unwritable_report_and_out_folders_fail_before_any_work(tmp_path, capsys
 
 @pytest.mark.parametrize("name", SPECS)
 def test_every_claimed_ordering_holds_on_the_papers_own_numbers(name):
-    """Each spec's claims are the paper's: decided on its printed values (no noise) they are all reproduced."""
-    from smv2d.ablation.verdicts import verdict
+    """Each spec's claims are the paper's: its printed values are in the claimed order."""
+    from smv2d.ablation.verdicts import holds
 
     spec = load_spec(name)
     assert len(spec.claims) >= 2
     for claim in spec.claims:
         values = {}
         for row in spec.rows:
-            cell = row.paper[claim.metric]
-            values[row.label] = float(str(cell).strip("~M")) if isinstance(cell, str) else float(cell)
-        assert verdict(claim, values, 0.0)["verdict"] == "reproduced", str(claim)
+            if row.paper:
+                cell = row.paper[claim.metric]
+                values[row.label] = float(str(cell).strip("~M")) if isinstance(cell, str) else float(cell)
+        assert holds(claim, values[claim.better], values[claim.worse]), str(claim)
 
 
-def test_verdicts_compare_the_difference_with_twice_the_seed_noise():
-    from smv2d.ablation.spec import parse_claim
-    from smv2d.ablation.verdicts import verdict
+def test_paired_verdicts_decide_differences_equivalences_and_say_how_many_seeds_would_decide_the_rest():
+    """The tables' rule: a paired t-test over shared seeds (Holm over the family), TOST within the margin."""
+    from scipy import stats
 
-    more, less = parse_claim("mAP: a > b", ["a", "b"], ("mAP",)), parse_claim("mAP: a < b", ["a", "b"], ("mAP",))
-    assert verdict(more, {"a": 14.1, "b": 12.5}, 0.7)["verdict"] == "reproduced"  # 1.6 >= 1.4
-    assert verdict(more, {"a": 14.1, "b": 12.5}, 0.9)["verdict"] == "undecided"  # 1.6 < 1.8
-    assert verdict(more, {"a": 12.5, "b": 14.1}, 0.7)["verdict"] == "reversed"
-    assert verdict(less, {"a": 12.5, "b": 14.1}, 0.7)["verdict"] == "reproduced"
-    assert verdict(more, {"a": 14.1, "b": float("nan")}, 0.7)["verdict"] == "not measured"
-    assert verdict(more, {"a": 14.1, "b": 12.5}, None)["verdict"].startswith("undecided (no seed noise")
+    from smv2d.ablation.verdicts import decide, holm, paired_test
+
+    def verdict(a, b, margin=0.5, inclusive=False, direction=True):
+        return decide([{**paired_test(a, b, margin), "margin": margin, "inclusive": inclusive, "direction": direction}])[0]
+
+    up = verdict([14.1, 14.5, 13.9], [12.5, 12.7, 12.6])
+    assert up["verdict"] == "reproduced" and up["seeds"] == 3
+    assert up["p_difference"] == pytest.approx(stats.ttest_rel([14.1, 14.5, 13.9], [12.5, 12.7, 12.6]).pvalue)
+    assert up["ci"][0] > 0 and up["ci"][0] < up["difference"] < up["ci"][1]
+    assert verdict([12.5, 12.7, 12.6], [14.1, 14.5, 13.9])["verdict"] == "reversed"
+    assert verdict([14.1, 14.5, 13.9], [12.5, 12.7, 12.6], direction=False)["verdict"] == "reversed"  # a claimed <
+    same = verdict([12.0, 12.2, 11.9], [12.1, 12.0, 12.0])  # differences -0.1, 0.2, -0.1: within +-0.5
+    assert same["verdict"] == "equivalent" and same["p_equivalence"] < 0.05
+    assert verdict([12.0, 12.2, 11.9], [12.1, 12.0, 12.0], inclusive=True)["verdict"] == "reproduced (equivalent)"
+    assert verdict([12.0, 12.2, 11.9], [12.1, 12.0, 12.0], margin=None)["verdict"] == "undecided"  # no margin
+    noisy = verdict([14.0, 12.0, 13.0], [12.0, 13.0, 11.5])  # differences 2, -1, 1.5
+    assert noisy["verdict"] == "undecided" and 3 < noisy["seeds_needed"] <= 50
+    assert verdict([14.0], [12.0])["verdict"].startswith("undecided (1 paired seed(s)")
+    assert verdict([], [])["verdict"] == "not measured"
+    assert holm([0.01, 0.04, None, 0.03]) == pytest.approx([0.03, 0.06, None, 0.06])
+    # Holm over a family: the same difference decided alone is not decided among 16 claims
+    weak = paired_test([13.0, 13.6, 13.0], [12.5, 12.6, 12.4], 0.5)  # p 0.044
+    alone = decide([{**weak, "margin": 0.5, "inclusive": False, "direction": True}])[0]
+    family = decide([{**weak, "margin": 0.5, "inclusive": False, "direction": True}] + [dict(same) for _ in range(15)])
+    assert alone["verdict"] == "reproduced" and family[0]["verdict"] == "undecided" and family[0]["family"] == 16
 
 
 def test_reports_end_with_a_verdict_per_claim_and_the_index_summarises_them(tmp_path):
     from smv2d.ablation.runner import plan as make_plan
     from smv2d.ablation.verdicts import seed_noise, verdicts
-    from smv2d.report.ablation import VERDICTS_BEGIN, update_index, verdict_lines, write_report
+    from smv2d.report.ablation import VERDICTS_BEGIN, update_index, write_report
 
     spec = load_spec("fusion")
-    profile = PROFILES["synthetic"]
-    rows = make_plan([spec], profile, [], tmp_path)["fusion"]
-    assert sorted(r.seed for r in rows if r.row.is_base) == [0, 1, 2]  # three seeds measure the noise
-    values = {"avg-fusion": 10.0, "attn-fusion": 11.0, "statistic-gating": 13.0}
-    seeds = {0: 13.0, 1: 12.0, 2: 14.0}  # std 1.0
-    results = {
-        r.key: {"mAP": (seeds[r.seed] if r.row.is_base else values[r.row.label]) / 100, "NDS": 0.2} for r in rows
+    rows = make_plan([spec], PROFILES["synthetic"], [], tmp_path)["fusion"]
+    # every row a claim compares runs the profile's three seeds, paired by seed with the other rows'
+    assert {label: sorted(r.seed for r in rows if r.row.label == label) for label in spec.claimed_rows} == {
+        label: [0, 1, 2] for label in ("avg-fusion", "attn-fusion", "statistic-gating")
     }
+    maps = {"avg-fusion": [8.0, 8.5, 8.2], "attn-fusion": [11.0, 11.6, 11.1], "statistic-gating": [13.0, 12.0, 14.0]}
+    results = {r.key: {"mAP": maps[r.row.label][r.seed] / 100, "NDS": 0.2} for r in rows}
     noise = seed_noise(rows, results, spec.metrics)
     assert noise["mAP"] == pytest.approx(1.0) and noise["NDS"] == pytest.approx(0.0)
     found = verdicts(spec, rows, results, noise)
-    identical = "undecided (the default row's seeds are identical: no noise measured)"  # NDS 0.2 on every seed
-    assert [v["verdict"] for v in found] == ["undecided", "undecided", identical]  # 13 vs 11: 2 < 2 x 1.0
-    results[next(r.key for r in rows if r.row.label == "avg-fusion")]["mAP"] = 0.08
-    found = verdicts(spec, rows, results, noise)
-    assert [v["verdict"] for v in found] == ["undecided", "reproduced", identical]
+    # statistic >= attn: +1.77 with a spread of 0.7 over 3 seeds; attn > avg: +3.0 on every seed; NDS identical
+    assert [v["verdict"] for v in found] == ["undecided", "reproduced", "equivalent"]
+    assert found[0]["seeds_needed"] and found[1]["a"] == pytest.approx(11.233, abs=1e-3)
     for r in rows:
         results[r.key]["trained_at_commit"] = "abc123" if r.row.is_base else "def456"
     described = dataclasses.replace(spec, description="Why the avg row is no baseline here.")
@@ -501,10 +517,14 @@ def test_reports_end_with_a_verdict_per_claim_and_the_index_summarises_them(tmp_
     assert "Why the avg row is no baseline here." in md
     assert "| rows trained at commit | abc123, def456 |" in md  # the rows' own commits, not the report's
     assert "## Verdicts on the paper's orderings" in md
-    assert "- mAP: attn-fusion > avg-fusion: **reproduced** (11.00 vs 8.00, difference 3.00, noise 1.00)" in md
+    line = next(x for x in md.splitlines() if x.startswith("- mAP: attn-fusion > avg-fusion"))
+    assert "**reproduced** (11.23 vs 8.23, seeds 0, 1, 2; difference +3.00 [+2.75, +3.25]" in line, line
+    assert "rule: paired t-test over shared seeds, Holm over 3 claims, alpha 0.05; equivalent if TOST within +-0.5" in line
+    assert "would be decided with" in next(x for x in md.splitlines() if x.startswith("- mAP: statistic-gating"))
     assert "sample standard deviation" in md
     text = update_index(tmp_path, [(spec, "synthetic", found)]).read_text()
     assert VERDICTS_BEGIN in text and text.count("[Table V](fusion.md)") == 3
+    assert "| +3.00 [+2.75, +3.25] | 3 | **reproduced** | synthetic |" in text
     query = load_spec("query")
     other = [{**found[0], "claim": str(c)} for c in query.claims]
     text = update_index(tmp_path, [(query, "synthetic", other)]).read_text()  # another table's rows are kept
@@ -512,39 +532,29 @@ def test_reports_end_with_a_verdict_per_claim_and_the_index_summarises_them(tmp_
     assert text.index("[Table IV](query.md)") < text.index("[Table V](fusion.md)")
     text = update_index(tmp_path, [(spec, "synthetic", found[:1])]).read_text()  # a table's rows are replaced
     assert text.count("[Table V](fusion.md)") == 1 and text.count("[Table IV](query.md)") == 4
-    # the default row enters a verdict with the mean of its seeds: seed 0's luck (16 against 12, 14) decides nothing
-    results[next(r.key for r in rows if r.row.is_base and not r.is_noise)]["mAP"] = 0.16
-    found = verdicts(spec, rows, results, seed_noise(rows, results, spec.metrics))  # std 2.0
-    assert found[0]["a"] == pytest.approx(14.0) and found[0]["verdict"] == "undecided"  # 14 - 11 < 2 x 2
-    assert found[1]["base_seeds"] == 1 and found[0]["base_seeds"] == 3
-    assert "noise 2.00; the default row: mean of 3 seeds)" in "\n".join(verdict_lines(found))
-    for r in rows:  # identical seeds (every one at 0, say) are a floor, not a measured noise: nothing is decided
-        if r.row.is_base:
-            results[r.key]["mAP"] = 0.0
-    found = verdicts(spec, rows, results, seed_noise(rows, results, spec.metrics))
-    assert found[1]["verdict"] == "undecided (the default row's seeds are identical: no noise measured)"
 
 
 def test_a_row_flagged_noise_measures_the_tables_noise_instead_of_the_default_row(tmp_path):
     from smv2d.ablation.verdicts import seed_noise, verdicts
-    from smv2d.report.ablation import verdict_lines, write_report
+    from smv2d.report.ablation import write_report
 
     spec = load_spec("detector")
     assert [r.label for r in spec.rows if r.measures_noise] == ["YOLOX 704x256"]
     assert [r.label for r in load_spec("fusion").rows if r.measures_noise] == ["statistic-gating"]  # the default
     rows = plan([spec], PROFILES["synthetic"], [], tmp_path)["detector"]
     assert sorted(r.seed for r in rows if r.row.label == "YOLOX 704x256") == [0, 1, 2]
-    assert [r.seed for r in rows if r.row.is_base] == [0]  # the default row trains once
-    maps = {"YOLOX 704x256": {0: 1.0, 1: 2.0, 2: 3.0}, "YOLOX 1600x640": {0: 6.0}, "Faster-RCNN 1600x640": {0: 5.0}}
-    results = {r.key: {"mAP": maps[r.row.label][r.seed] / 100, "NDS": 0.1, "FPS": 1.0 + r.seed} for r in rows}
+    unclaimed = [r.label for r in spec.rows if r.label not in spec.claimed_rows]
+    assert all(r.seed == 0 for r in rows if r.row.label in unclaimed)  # rows no claim compares train once
+    maps = {"YOLOX 704x256": [1.0, 2.0, 3.0], "YOLOX 1600x640": [6.0, 7.0, 8.5], "Faster-RCNN 1600x640": [5.0] * 3}
+    results = {
+        r.key: {"mAP": maps.get(r.row.label, [0.0] * 3)[r.seed] / 100, "NDS": 0.1, "FPS": 1.0 + r.seed}
+        for r in rows
+    }
     noise = seed_noise(rows, results, spec.metrics)
     assert noise["mAP"] == pytest.approx(1.0)  # YOLOX 704x256's seeds 1, 2, 3
     found = {v["claim"]: v for v in verdicts(spec, rows, results, noise)}
     low = found["mAP: YOLOX 1600x640 > YOLOX 704x256"]
-    assert low["b"] == pytest.approx(2.0) and low["verdict"] == "reproduced" and low["base_seeds"] == 3  # 6 - 2 >= 2
-    assert found["mAP: Faster-RCNN 1600x640 >= YOLOX 1600x640"]["verdict"] == "undecided"  # 1 < 2 x 1
-    text = "\n".join(verdict_lines(list(found.values()), "YOLOX 704x256 row"))
-    assert "the YOLOX 704x256 row: mean of 3 seeds" in text and "default row" not in text
+    assert low["b"] == pytest.approx(2.0) and low["seeds"] == 3 and low["verdict"] == "reproduced"  # +5, +5, +5.5
     provenance = {"commit": "x", "profile": "synthetic: t"}
     md = write_report(spec, rows, results, provenance, tmp_path, noise, list(found.values()))[0].read_text()
     assert "Seed noise (the YOLOX 704x256 row trained with seeds 0, 1, 2" in md

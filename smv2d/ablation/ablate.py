@@ -26,7 +26,7 @@ from smv2d.ablation.runner import (
     write_row_configs,
 )
 from smv2d.ablation.spec import ProbeSpec, ablations_dir, load_specs
-from smv2d.ablation.verdicts import gain_verdicts, seed_noise, verdicts
+from smv2d.ablation.verdicts import decide, gain_verdicts, seed_noise, verdicts
 from smv2d.engine.checkpoint import git_commit
 from smv2d.report.ablation import table_frame, update_index, write_report
 from smv2d.report.metrics import _fmt
@@ -135,6 +135,13 @@ def ablate(
         ),
         "work dir": str(work_root),
     }
+    # the verdicts of every table of this invocation are one family: Holm's correction runs over all their claims
+    found_by_spec = {
+        s.name: verdicts(s, plans[s.name], results, seed_noise(plans[s.name], results, s.metrics))
+        for s in specs
+        if not isinstance(s, ProbeSpec)
+    }
+    decide([v for found in found_by_spec.values() for v in found])
     written = []
     for spec in specs:
         rows = plans[spec.name]
@@ -147,7 +154,7 @@ def ablate(
             _print_table(console, f"Probe (ours): {spec.title}", probe_frame(spec, rows, results), ())
         else:
             noise = seed_noise(rows, results, spec.metrics)
-            found = verdicts(spec, rows, results, noise)
+            found = found_by_spec[spec.name]
             paths = write_report(spec, rows, results, provenance, report_dir, noise, found)
             written.append((spec, profile.name, found))
             _print_table(

@@ -34,7 +34,7 @@ METRICS = ("mAP", "NDS", "Memory", "FPS")
 """Metric columns a spec may ask for: mAP / NDS from the official evaluator, Memory = peak training memory
 (MiB: CUDA max allocated, or the training process's peak RSS on a CPU), FPS = evaluation frames per second."""
 
-SPEC_KEYS = {"table", "title", "base", "metrics", "rows", "description", "claims", "warm_start"}
+SPEC_KEYS = {"table", "title", "base", "metrics", "rows", "description", "claims", "warm_start", "margins"}
 CLAIM_OPERATORS = (">=", "<=", ">", "<")
 ROW_KEYS = {"label", "set", "paper", "base", "noise"}
 
@@ -112,6 +112,20 @@ class AblationSpec:
     """Whether the rows start from the profile's shared, frozen image stage (where the profile has one, see
     ``Profile.warm_start``); ``warm_start = false`` for a table whose rows change the image stage itself (its
     detector or input size): they train it."""
+    margins: tuple[tuple[str, float], ...] = ()
+    """``margins = { mAP = 0.5 }``: the equivalence margin of a metric's claims in the table's units (a paired
+    difference within +-margin by TOST is the verdict "equivalent"); unnamed metrics take
+    ``smv2d.ablation.verdicts.MARGINS`` (mAP, NDS: 0.5 points), others have no equivalence verdict."""
+
+    def margin(self, metric: str) -> float | None:
+        from smv2d.ablation.verdicts import MARGINS
+
+        return dict(self.margins).get(metric, MARGINS.get(metric))
+
+    @property
+    def claimed_rows(self) -> set[str]:
+        """The labels of the rows a claim compares: each is trained with the profile's noise seeds (paired)."""
+        return {label for c in self.claims for label in (c.better, c.worse)}
 
     @property
     def paper_table(self):
@@ -233,6 +247,12 @@ def load_spec(name_or_path: str | Path) -> "AblationSpec | ProbeSpec":
         parsed = tuple(parse_claim(c, [r.label for r in rows], tuple(raw["metrics"])) for c in claims)
     except ConfigError as e:
         _fail(path, "claims", str(e))
+    margins = raw.get("margins", {})
+    if not isinstance(margins, dict) or not all(
+        k in raw["metrics"] and isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0
+        for k, v in margins.items()
+    ):
+        _fail(path, "margins", f"{margins!r}: expected {{ METRIC = positive number }} for metrics of {raw['metrics']}")
     return AblationSpec(
         path.stem,
         path,
@@ -244,6 +264,7 @@ def load_spec(name_or_path: str | Path) -> "AblationSpec | ProbeSpec":
         raw.get("description", ""),
         parsed,
         raw.get("warm_start", True),
+        tuple((k, float(v)) for k, v in margins.items()),
     )
 
 

@@ -4,6 +4,8 @@ side), ``reports/<name>.csv`` (one row per run, every metric, the seed), a bar p
 
 from __future__ import annotations
 
+import math
+
 import textwrap
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
@@ -56,12 +58,16 @@ def table_frame(spec: AblationSpec, rows: list[PlannedRow], results: Mapping[str
     for r in rows:
         if r.is_noise:
             continue
+        runs = [x for x in rows if x.row.label == r.row.label]  # the row's seeds: the table shows their mean
         rec = {c: r.row.paper.get(c, r.row.label if c == spec.label_columns[0] else "") for c in spec.label_columns}
         if str((results.get(r.key) or {}).get("trained_at_commit", "")).endswith("+dirty"):  # --allow-dirty
             rec[spec.label_columns[0]] = f"{rec[spec.label_columns[0]]} (dirty tree)"
         for m in spec.metrics:
             rec[f"{m} (paper)"] = r.row.paper.get(m)
-            rec[ours_column(m)] = round(measured_value(results.get(r.key), m), 2)
+            values = [measured_value(results.get(x.key), m) for x in runs]
+            values = [v for v in values if not math.isnan(v)]
+            rec[ours_column(m)] = round(sum(values) / len(values), 2) if values else float("nan")
+        rec["seeds"] = len(runs)
         rec["default"] = "yes" if r.row.is_base else ""
         records.append(rec)
     return pd.DataFrame(records)
@@ -267,24 +273,45 @@ def noise_row_name(rows: list[PlannedRow]) -> str:
     return "default row" if row is None or row.is_base else f"{row.label} row"
 
 
+def _p(value: float | None) -> str:
+    return "-" if value is None else ("< 0.001" if value < 0.001 else f"{value:.3f}")
+
+
+def _interval(v: Mapping[str, Any]) -> str:
+    lo, hi = v["ci"]
+    return "-" if math.isnan(lo) else f"{v['difference']:+.2f} [{lo:+.2f}, {hi:+.2f}]"
+
+
 def verdict_lines(found: list[dict[str, Any]], noise_row: str = "default row") -> list[str]:
-    """The report's closing section: one line per claimed ordering, with the numbers it was decided on."""
+    """The report's closing section: one line per claimed ordering, with its seeds, rule, interval and verdict."""
     if not found:
         return []
     lines = [
         "## Verdicts on the paper's orderings",
         "",
-        f"reproduced / reversed: the two rows differ by at least {VERDICT_NOISE_FACTOR:g}x the seed noise (standard "
-        f"deviation of the {noise_row}) in the claimed / the opposite direction; undecided: by less. The "
-        f"{noise_row}'s value is the mean of its seeds (marked), the other rows' their one run.",
+        "Per claim: the two rows' means over the seeds both were trained with (paired by seed: the rows share the "
+        "warm start), the mean paired difference with its 95 % confidence interval (t, n - 1 degrees of freedom), "
+        "and the verdict by the rule on its line. reproduced / reversed: the paired t-test's Holm-adjusted p < 0.05, "
+        "the difference in the claimed / the opposite direction; equivalent: the two one-sided tests (TOST) put it "
+        "within the margin (Holm-adjusted p < 0.05); undecided: neither, with the paired seeds that would decide it "
+        "at the measured mean and spread.",
         "",
     ]
     for v in found:
-        noise = "not measured" if v["noise"] is None else f"{v['noise']:.2f}"
-        mean = f"; the {noise_row}: mean of {v['base_seeds']} seeds" if v.get("base_seeds", 1) > 1 else ""
+        seeds = ", ".join(map(str, v.get("paired_seeds", []))) or "none"
+        equivalence = (
+            f", TOST p {_p(v['p_equivalence_holm'])} (Holm)" if v.get("p_equivalence_holm") is not None else ""
+        )
+        needed = ""
+        if v["verdict"] == "undecided" or v["verdict"].startswith("undecided ("):
+            needed = (
+                f"; would be decided with {v['seeds_needed']} paired seeds"
+                if v.get("seeds_needed")
+                else "; not decided within 50 paired seeds at this spread"
+            )
         lines.append(
-            f"- {v['claim']}: **{v['verdict']}** ({v['a']:.2f} vs {v['b']:.2f}, difference {v['difference']:.2f}, "
-            f"noise {noise}{mean})"
+            f"- {v['claim']}: **{v['verdict']}** ({v['a']:.2f} vs {v['b']:.2f}, seeds {seeds}; difference "
+            f"{_interval(v)}; t-test p {_p(v.get('p_difference_holm'))} (Holm){equivalence}; rule: {v['rule']}{needed})"
         )
     return lines + [""]
 
@@ -349,14 +376,15 @@ def update_index(out_dir: Path, entries: list[tuple]) -> Path:
         for key in [k for k in rows if k[0] == table]:
             del rows[key]
         for v in claims:
-            noise = "-" if v["noise"] is None else f"{v['noise']:.2f}"
             rows[(table, v["claim"])] = (
-                f"| {table} | {v['claim']} | {v['a']:.2f} | {v['b']:.2f} | {noise} | **{v['verdict']}** | {profile} |"
+                f"| {table} | {v['claim']} | {v['a']:.2f} | {v['b']:.2f} | {_interval(v)} | {v['seeds']} "
+                f"| **{v['verdict']}** | {profile} |"
             )
     order = sorted(rows, key=lambda k: (_roman(k[0].split("[Table ", 1)[-1].split("]", 1)[0]), k[0]))
     lines = [
-        "| table | claimed ordering (paper) | ours: first row | ours: second row | seed noise (std) | verdict | profile |",
-        "|---|---|---|---|---|---|---|",
+        "| table | claimed ordering (paper) | ours: first row | ours: second row | difference [95 % CI] | paired seeds "
+        "| verdict | profile |",
+        "|---|---|---|---|---|---|---|---|",
         *(rows[k] for k in order),
     ]
     return atomic_write_text(path, f"{head}{VERDICTS_BEGIN}\n" + "\n".join(lines) + f"\n{VERDICTS_END}{tail}")
