@@ -200,6 +200,7 @@ def ablate(
     allow_dirty: bool = typer.Option(
         False,
         "--allow-dirty",
+        envvar="SMV2D_ALLOW_DIRTY",
         help="Run and report from a working tree with uncommitted changes (refused by default); its rows are "
         "marked '(dirty tree)'.",
     ),

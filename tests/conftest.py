@@ -15,8 +15,10 @@ def nuscenes_world(tmp_path_factory):
 
 @pytest.fixture(autouse=True)
 def _isolated_cache(tmp_path, monkeypatch):
-    """No test reads or writes the user's cache of default worlds."""
+    """No test reads or writes the user's cache of default worlds; `smv2d ablate` accepts the suite's development
+    tree (uncommitted changes: its dirty-tree refusal is tested on `ablate()` itself)."""
     monkeypatch.setenv("SMV2D_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("SMV2D_ALLOW_DIRTY", "1")
 
 
 @pytest.fixture(scope="session")
