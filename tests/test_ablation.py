@@ -466,7 +466,9 @@ def test_paired_verdicts_decide_differences_equivalences_and_say_how_many_seeds_
     from smv2d.ablation.verdicts import decide, holm, paired_test
 
     def verdict(a, b, margin=0.5, inclusive=False, direction=True):
-        return decide([{**paired_test(a, b, margin), "margin": margin, "inclusive": inclusive, "direction": direction}])[0]
+        return decide(
+            [{**paired_test(a, b, margin), "margin": margin, "inclusive": inclusive, "direction": direction}]
+        )[0]
 
     up = verdict([14.1, 14.5, 13.9], [12.5, 12.7, 12.6])
     assert up["verdict"] == "reproduced" and up["seeds"] == 3
@@ -519,7 +521,9 @@ def test_reports_end_with_a_verdict_per_claim_and_the_index_summarises_them(tmp_
     assert "## Verdicts on the paper's orderings" in md
     line = next(x for x in md.splitlines() if x.startswith("- mAP: attn-fusion > avg-fusion"))
     assert "**reproduced** (11.23 vs 8.23, seeds 0, 1, 2; difference +3.00 [+2.75, +3.25]" in line, line
-    assert "rule: paired t-test over shared seeds, Holm over 3 claims, alpha 0.05; equivalent if TOST within +-0.5" in line
+    assert (
+        "rule: paired t-test over shared seeds, Holm over 3 claims, alpha 0.05; equivalent if TOST within +-0.5" in line
+    )
     assert "would be decided with" in next(x for x in md.splitlines() if x.startswith("- mAP: statistic-gating"))
     assert "sample standard deviation" in md
     text = update_index(tmp_path, [(spec, "synthetic", found)]).read_text()
@@ -547,8 +551,7 @@ def test_a_row_flagged_noise_measures_the_tables_noise_instead_of_the_default_ro
     assert all(r.seed == 0 for r in rows if r.row.label in unclaimed)  # rows no claim compares train once
     maps = {"YOLOX 704x256": [1.0, 2.0, 3.0], "YOLOX 1600x640": [6.0, 7.0, 8.5], "Faster-RCNN 1600x640": [5.0] * 3}
     results = {
-        r.key: {"mAP": maps.get(r.row.label, [0.0] * 3)[r.seed] / 100, "NDS": 0.1, "FPS": 1.0 + r.seed}
-        for r in rows
+        r.key: {"mAP": maps.get(r.row.label, [0.0] * 3)[r.seed] / 100, "NDS": 0.1, "FPS": 1.0 + r.seed} for r in rows
     }
     noise = seed_noise(rows, results, spec.metrics)
     assert noise["mAP"] == pytest.approx(1.0)  # YOLOX 704x256's seeds 1, 2, 3

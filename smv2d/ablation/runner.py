@@ -208,9 +208,7 @@ def plan(
                 cfg = apply_overrides(cfg, ["model.freeze_detector2d=true"])
             # the noise row and every row a claim compares run the profile's seeds (paired by seed across rows)
             seeded_row = row.measures_noise or row.label in getattr(spec, "claimed_rows", ())
-            seeds = [cfg.train.seed] + (
-                [s for s in profile.noise_seeds if s != cfg.train.seed] if seeded_row else []
-            )
+            seeds = [cfg.train.seed] + ([s for s in profile.noise_seeds if s != cfg.train.seed] if seeded_row else [])
             for n, seed in enumerate(seeds):
                 seeded = apply_overrides(cfg, [f"train.seed={seed}"])
                 key = config_key(seeded)

@@ -145,9 +145,8 @@ def decide(found: list[dict[str, Any]], alpha: float = ALPHA) -> list[dict[str, 
     p_eq = holm([v["p_equivalence"] for v in found])
     for v, pd_, pe in zip(found, p_diff, p_eq):
         v["p_difference_holm"], v["p_equivalence_holm"], v["family"] = pd_, pe, family
-        v["rule"] = (
-            f"paired t-test over shared seeds, Holm over {family} claims, alpha {alpha:g}"
-            + (f"; equivalent if TOST within +-{v['margin']:g}" if v["margin"] is not None else "")
+        v["rule"] = f"paired t-test over shared seeds, Holm over {family} claims, alpha {alpha:g}" + (
+            f"; equivalent if TOST within +-{v['margin']:g}" if v["margin"] is not None else ""
         )
         v["seeds_needed"] = None
         if math.isnan(v["difference"]):

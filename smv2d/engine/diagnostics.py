@@ -374,7 +374,9 @@ def headline(summary: dict[str, Any]) -> dict[str, Any]:
         "median_depth_err_mono_correct_history": good.get("median mono"),
         "median_depth_err_stereo_correct_history": good.get("median stereo"),
         # every right match (top-1 on its own object), the mono prior counted where the branch declined the sweep
-        "median_depth_err_branch_right_match": (summary.get("branch") or {}).get("median_depth_err_branch_correct_match"),
+        "median_depth_err_branch_right_match": (summary.get("branch") or {}).get(
+            "median_depth_err_branch_correct_match"
+        ),
         "median_depth_err_mono_right_match": (summary.get("branch") or {}).get("median_depth_err_mono_correct_match"),
         "mean_depth_err_mono": allr.get("mean mono"),
         "mean_depth_err_stereo_correct_history": good.get("mean stereo"),

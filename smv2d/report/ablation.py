@@ -5,7 +5,6 @@ side), ``reports/<name>.csv`` (one row per run, every metric, the seed), a bar p
 from __future__ import annotations
 
 import math
-
 import textwrap
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
