@@ -78,20 +78,34 @@ def test_profiles_scale_rows_and_keep_them_distinct():
 
 def test_rows_load_the_profiles_warm_start_frozen_unless_their_spec_opts_out(tmp_path, capsys):
     plans = plan([load_spec(n) for n in SPECS], PROFILES["synthetic"], [], Path("w"))
-    warm = {r.needs.key if r.needs else None: r.needs for rows in plans.values() for r in rows}
-    assert len(warm) == 1 and None not in warm  # one shared image stage for all five tables
-    (warm,) = warm.values()
-    assert warm.cfg.train.max_iters == 1260 and not warm.cfg.model.freeze_image_stage and warm.cfg.train.seed == 0
-    assert warm.cfg.model.fpn_strides == (8, 16, 32)  # the trained detectors' levels: Table VIII loads it too
+    warms = {r.needs.key if r.needs else None: r.needs for rows in plans.values() for r in rows}
+    assert None not in warms  # every row of the five tables loads a warm start ...
+    by_detector = {w.cfg.model.detector: w for w in warms.values()}
+    assert sorted(by_detector) == ["faster_rcnn", "yolox"] and len(warms) == 2  # ... one per 2D detector
+    for warm in warms.values():  # the demo's image stage: the detector alone first, then with mono queries
+        assert warm.preset == "synth-cpu-image" and warm.cfg.model.query == "mono"
+        assert warm.cfg.train.max_iters == 1260 and warm.cfg.train.detector_pretrain_iters == 540
+        assert not warm.cfg.model.freeze_image_stage and warm.cfg.train.seed == 0
+        assert warm.cfg.model.fpn_strides == (8, 16, 32)  # the trained detectors' levels
     for rows in plans.values():
         for r in rows:
-            m = r.cfg.model
+            m, warm = r.cfg.model, r.needs
+            assert warm.cfg.model.detector == m.detector and m.freeze_detector2d  # its own detector, frozen
             assert m.pretrained == str(Path("w") / warm.key / "latest.pth") and m.freeze_image_stage
             assert m.feature_cache_mb > 0 and not any("pretrained" in o for o in r.row_diff)
             assert m.feature_cache_dir == str(Path("w") / warm.key / "features")  # shared by the rows, on disk
+    base = next(r for r in plans["fusion"] if r.row.is_base and not r.is_noise)
+    assert (
+        base.preset == "synth-cpu-stereo" and base.cfg.model.query == "mixed"
+    )  # the tables' base: the demo's 3D stage
+    warm = by_detector["faster_rcnn"]
     assert list(all_runs(plans))[0] == warm.key
     code, out, _ = run_cli(["ablate", "fusion", "--profile", "synthetic", "--dry-run"], capsys)
-    assert code == 0 and f"- warm start (ours: the rows' frozen image stage)  [{warm.key}]  iterations: 1260" in out
+    assert code == 0
+    assert (
+        f"- warm start (ours: the rows' frozen image stage, detector faster_rcnn)  [{warm.key}]  iterations: 1260"
+        in out
+    )
     assert "model.freeze_image_stage=true" in out
     own = _spec(tmp_path, 'warm_start = false\n[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n')
     for rows, _profile in (

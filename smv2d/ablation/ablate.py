@@ -145,7 +145,7 @@ def ablate(
     written = []
     for spec in specs:
         rows = plans[spec.name]
-        provenance = {**provenance, "image stage": image_stage(rows[0].needs)}
+        provenance = {**provenance, "image stage": image_stage(rows)}
         if isinstance(spec, ProbeSpec):
             noise = seed_noise(rows, results, spec.metrics)
             gains = gain_verdicts(spec, probe_frame(spec, rows, results), noise)
@@ -172,20 +172,27 @@ def ablate(
     return {"plans": plans, "results": results}
 
 
-def image_stage(warm) -> str:
-    """The provenance line saying where the rows' backbone + FPN come from."""
-    if warm is None:
+def image_stage(rows) -> str:
+    """The provenance line saying where the rows' backbone + FPN (and 2D detector) come from."""
+    warms = {r.needs.key: r.needs for r in rows if r.needs is not None}
+    if not warms:
         return "trained by every row (from scratch or the row's model.pretrained)"
-    measured = read_result(warm)
-    score = (
-        f"; that run itself: mAP {measured['mAP']:.4f}, NDS {measured['NDS']:.4f}"
-        if measured and "mAP" in measured and "NDS" in measured
-        else ""
-    )
+    parts = []
+    for warm in warms.values():
+        measured = read_result(warm)
+        score = (
+            f"; that run itself: mAP {measured['mAP']:.4f}, NDS {measured['NDS']:.4f}"
+            if measured and "mAP" in measured and "NDS" in measured
+            else ""
+        )
+        parts.append(
+            f"warm start {warm.key} (detector {warm.cfg.model.detector}: {warm.preset} + "
+            f"{' '.join(warm.row_diff) or 'no change'}, seed {warm.seed}){score}"
+        )
     return (
-        f"ours: frozen, loaded from one shared run (warm start {warm.key}: the profile's config with "
-        f"{' '.join(warm.row_diff) or 'no change'}, seed {warm.seed}){score}; the rows train the 2D detector "
-        "and the 3D stage"
+        "ours: frozen with its 2D detector, loaded from one shared run per detector: "
+        + "; ".join(parts)
+        + "; the rows train the 3D stage"
     )
 
 

@@ -29,6 +29,11 @@ class Profile:
     ones): the rows then train only the 3D stage, on the same features, as the paper's rows start from one
     pretrained backbone. None: every row trains its own image
     stage from scratch."""
+    warm_start_preset: str | None = None
+    """Ours (protocol): the preset the warm start is trained from (with the profile's and the user's overrides and
+    ``warm_start``), e.g. ``synth-cpu-image``, the demo's image stage; None: the rows' starting config. A spec whose
+    rows use several 2D detectors gets one warm start per detector (Table VIII), each row loading its own
+    detector's, frozen with it."""
     fps_frames: int = 30
     """Ours (measurement): validation frames over which each row of a table with an FPS column is timed again once
     every row has run, with nothing else running (``runner.time_fps_alone``); 0: the evaluation's FPS only."""
@@ -75,10 +80,12 @@ PROFILES: dict[str, Profile] = {
         ),
         Profile(
             "synthetic",
-            "CPU: the default synthetic world, the synth-cpu network at 1/4 of the paper's sizes; one "
-            "shared warm start (1260 iterations) whose image stage every row loads frozen, then 720 "
-            "iterations per row, no attention dropout (speed); three seeds of the base row (or of a spec's noise = true row) measure the noise",
-            "synth-cpu",
+            "CPU: the default synthetic world, make demo's network at 1/4 of the paper's sizes; one shared "
+            "warm start per 2D detector (the demo's image stage synth-cpu-image: the detector alone, then with "
+            "mono queries, 1260 iterations) whose image stage and detector every row loads frozen, then the "
+            "demo's 3D stage (synth-cpu-stereo) for 720 iterations per row, no attention dropout (speed); every "
+            "row a claim compares trained with three seeds",
+            "synth-cpu-stereo",
             (
                 "data.dataset=synth",
                 "train.max_iters=720",
@@ -97,11 +104,12 @@ PROFILES: dict[str, Profile] = {
                 "train.checkpoint_interval=500",
                 "train.detector_pretrain_iters=540",  # as the demo's image stage: the 2D detector alone first
             ),
+            warm_start_preset="synth-cpu-image",
         ),
         Profile(
             "smoke",
             "CI: the small synthetic world, a tiny network, a few iterations per row (numbers mean nothing)",
-            "synth-cpu",
+            "synth-cpu-stereo",
             (
                 "data.dataset=synth",
                 "data.synth_world=small",
@@ -116,6 +124,7 @@ PROFILES: dict[str, Profile] = {
             ),
             image_scale=0.25,
             warm_start=("train.max_iters=4", "train.detector_pretrain_iters=2"),
+            warm_start_preset="synth-cpu-image",
             fps_frames=2,
         ),
     )

@@ -161,7 +161,8 @@ WARM_START = "warm start"
 
 
 def warm_start_row(profile: Profile, preset: str, start: ExperimentConfig, work_root: Path) -> PlannedRow:
-    """The profile's shared run whose backbone + FPN the rows load frozen: ``start`` with ``profile.warm_start``."""
+    """The profile's shared run whose backbone + FPN (and 2D detector) the rows load frozen: ``start`` (the
+    config it is trained from) with ``profile.warm_start``."""
     cfg = apply_overrides(start, list(profile.warm_start or ()))
     key = config_key(cfg)
     cfg = dataclasses.replace(cfg, name=f"ablate-{profile.name}-{key}")
@@ -175,37 +176,67 @@ def warm_start_row(profile: Profile, preset: str, start: ExperimentConfig, work_
         tuple(config_diff(get_preset(preset), cfg)),
         key,
         work_root / key,
-        tuple(o for o in config_diff(start, cfg) if not o.startswith("name=")),
+        tuple(o for o in config_diff(get_preset(preset), cfg) if not o.startswith("name=")),
+    )
+
+
+def loads_warm_start(start: ExperimentConfig, warm: PlannedRow) -> ExperimentConfig:
+    """``start`` loading ``warm``'s image stage frozen (its features stored in the warm start's ``features/``), and
+    its learned 2D detector frozen with it (its boxes cached)."""
+    return apply_overrides(
+        start,
+        [
+            f"model.pretrained={warm.work_dir / 'latest.pth'}",
+            "model.freeze_image_stage=true",
+            f"model.feature_cache_mb={WARM_START_CACHE_MB}",
+            f"model.feature_cache_dir={warm.work_dir / 'features'}",
+            f"model.freeze_detector2d={'true' if warm.cfg.model.detector != 'oracle' else 'false'}",
+        ],
     )
 
 
 def plan(
     specs: list[AblationSpec], profile: Profile, overrides: list[str], work_root: Path
 ) -> dict[str, list[PlannedRow]]:
-    """Every spec's rows resolved (plus the base row's noise seeds), by spec name. Where the profile has a warm
-    start and the spec uses it, every row loads that run's image stage frozen (``PlannedRow.needs``)."""
+    """Every spec's rows resolved (plus their seeds), by spec name. Where the profile has a warm start and the
+    spec uses it, every row loads the warm start of its 2D detector, frozen (``PlannedRow.needs``)."""
     out: dict[str, list[PlannedRow]] = {}
+    warm_starts: dict[tuple[str, str], PlannedRow] = {}
+
+    def warm_for(preset: str, start: ExperimentConfig, detector: str) -> PlannedRow:
+        warm_preset = profile.warm_start_preset or preset
+        if (warm_preset, detector) not in warm_starts:
+            base = (
+                apply_overrides(get_preset(warm_preset), [*profile.overrides, *overrides])
+                if profile.warm_start_preset
+                else start
+            )
+            base = apply_overrides(base, [f"model.detector={detector}"])
+            warm_starts[warm_preset, detector] = warm_start_row(profile, warm_preset, base, work_root)
+        return warm_starts[warm_preset, detector]
+
     for spec in specs:
         preset = profile.preset or spec.base
         start = apply_overrides(get_preset(preset), [*profile.overrides, *overrides])
-        warm = None
-        if profile.warm_start is not None and spec.warm_start:
-            warm = warm_start_row(profile, preset, start, work_root)
+        uses_warm = profile.warm_start is not None and spec.warm_start
+        if not uses_warm and start.model.freeze_image_stage:  # a spec without the warm start trains its own
             start = apply_overrides(
                 start,
                 [
-                    f"model.pretrained={warm.work_dir / 'latest.pth'}",
-                    "model.freeze_image_stage=true",
-                    f"model.feature_cache_mb={WARM_START_CACHE_MB}",
-                    f"model.feature_cache_dir={warm.work_dir / 'features'}",
+                    "model.pretrained=",
+                    "model.freeze_image_stage=false",
+                    "model.freeze_detector2d=false",
+                    "model.feature_cache_mb=0",
                 ],
             )
         rows = []
         for row in spec.rows:
-            cfg = apply_overrides(start, _scaled(row.overrides, profile.image_scale))
-            if warm is not None and cfg.model.detector == warm.cfg.model.detector != "oracle":
-                # the warm start's learned detector proposes, frozen inside its image stage (its boxes cached)
-                cfg = apply_overrides(cfg, ["model.freeze_detector2d=true"])
+            row_overrides = _scaled(row.overrides, profile.image_scale)
+            warm, row_start = None, start
+            if uses_warm:
+                warm = warm_for(preset, start, apply_overrides(start, row_overrides).model.detector)
+                row_start = loads_warm_start(start, warm)
+            cfg = apply_overrides(row_start, row_overrides)
             # the noise row and every row a claim compares run the profile's seeds (paired by seed across rows)
             seeded_row = row.measures_noise or row.label in getattr(spec, "claimed_rows", ())
             seeds = [cfg.train.seed] + ([s for s in profile.noise_seeds if s != cfg.train.seed] if seeded_row else [])
@@ -213,7 +244,7 @@ def plan(
                 seeded = apply_overrides(cfg, [f"train.seed={seed}"])
                 key = config_key(seeded)
                 seeded = dataclasses.replace(seeded, name=f"ablate-{profile.name}-{key}")
-                row_diff = tuple(o for o in config_diff(start, seeded) if not o.startswith("name="))
+                row_diff = tuple(o for o in config_diff(row_start, seeded) if not o.startswith("name="))
                 rows.append(
                     PlannedRow(
                         spec.name,
@@ -268,15 +299,14 @@ def dry_run_lines(plans: dict[str, list[PlannedRow]], profile: Profile) -> list[
             f"# {spec}: {len(rows)} runs, profile {profile.name} = {rows[0].preset} + "
             + (" ".join(shared) or "(no change)")
         )
-        warm = rows[0].needs
-        if warm is not None:
+        for warm in {r.needs.key: r.needs for r in rows if r.needs is not None}.values():
             first = warm.key not in warm_listed
             warm_listed.add(warm.key)
             lines.append(
-                f"- {WARM_START} (ours: the rows' frozen image stage){'' if first else ', listed above'}  "
-                f"[{warm.key}]  iterations: {iterations(warm.cfg)}"
+                f"- {WARM_START} (ours: the rows' frozen image stage, detector {warm.cfg.model.detector})"
+                f"{'' if first else ', listed above'}  [{warm.key}]  iterations: {iterations(warm.cfg)}"
             )
-            lines.append("    from the profile's config: " + (" ".join(warm.row_diff) or "(itself)"))
+            lines.append(f"    {warm.preset} + " + (" ".join(warm.row_diff) or "(itself)"))
         for r in rows:
             noise = f", seed {r.seed} (noise)" if r.is_noise else ""
             lines.append(f"- {r.row.label}{noise}  [{r.key}]  iterations: {iterations(r.cfg)}")
