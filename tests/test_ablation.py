@@ -68,10 +68,11 @@ def test_profiles_scale_rows_and_keep_them_distinct():
     assert scale_image_size("704x256", 0.25) == "192x64" and scale_image_size("1600x640", 0.25) == "416x160"
     assert scale_image_size("1600x640", 1.0) == "1600x640"
     plans = plan([load_spec("detector")], PROFILES["synthetic"], [], Path("w"))["detector"]
-    assert [r.cfg.data.image_size for r in plans] == [(192, 64), (192, 64), (192, 64), (416, 160), (416, 160)]
+    assert [r.cfg.data.image_size for r in plans] == [(192, 64)] * 3 + [(416, 160)] * 6
     assert {r.cfg.train.max_iters for r in plans} == {720}
-    assert [r.seed for r in plans] == [0, 1, 2, 0, 0] and plans[1].is_noise and plans[2].is_noise  # YOLOX 704x256's
-    assert len({r.key for r in plans}) == 5
+    assert [r.seed for r in plans] == [0, 1, 2] * 3  # every row a claim compares runs three seeds
+    assert [r.is_noise for r in plans] == [False, True, True] * 3
+    assert len({r.key for r in plans}) == 9
     paper = plan([load_spec("detector")], PROFILES["paper"], [], Path("w"))["detector"]
     assert [r.cfg.data.image_size for r in paper] == [(704, 256), (1600, 640), (1600, 640)]
 
@@ -106,7 +107,7 @@ def test_rows_load_the_profiles_warm_start_frozen_unless_their_spec_opts_out(tmp
         f"- warm start (ours: the rows' frozen image stage, detector faster_rcnn)  [{warm.key}]  iterations: 1260"
         in out
     )
-    assert "model.freeze_image_stage=true" in out
+    assert f"model.pretrained={Path('work_dirs/ablate/synthetic') / warm.key / 'latest.pth'}" in out
     own = _spec(tmp_path, 'warm_start = false\n[[rows]]\nlabel = "a"\nset = ["model.fusion=avg"]\n')
     for rows, _profile in (
         (plan([load_spec(own)], PROFILES["synthetic"], [], Path("w"))["mine"], "synthetic"),
@@ -116,9 +117,24 @@ def test_rows_load_the_profiles_warm_start_frozen_unless_their_spec_opts_out(tmp
 
 
 def test_the_default_row_is_shared_between_tables():
+    """Tables IV and V share their default row (the tables' base); VI's and VII's default rows differ from it only by
+    the cues their labels exclude (our distance / position matching terms, our photometric cost)."""
+    from smv2d.ablation.runner import config_diff
+
     plans = plan([load_spec(n) for n in ("query", "fusion", "matching", "region")], PROFILES["smoke"], [], Path("w"))
-    keys = {name: {r.key for r in rows if r.row.is_base} for name, rows in plans.items()}
-    assert len(set.union(*keys.values())) == 1
+    base = {name: next(r for r in rows if r.row.is_base) for name, rows in plans.items()}
+    assert base["query"].key == base["fusion"].key
+    assert sorted(config_diff(base["query"].cfg, base["matching"].cfg)) == [
+        "model.matching_distance=false",
+        "model.matching_position=false",
+        f"name={base['matching'].cfg.name}",
+    ]
+    assert sorted(config_diff(base["query"].cfg, base["region"].cfg)) == [
+        "model.stereo_pixels=false",
+        "model.stereo_zncc_logits=false",
+        "model.stereo_zncc_only=false",
+        f"name={base['region'].cfg.name}",
+    ]
 
 
 @pytest.mark.parametrize("profile", list(PROFILES))
@@ -612,7 +628,7 @@ def test_probe_gain_verdicts_decide_at_twice_the_noise_of_a_difference():
     [
         ("[0.0, 4.0]", "mixed - mono", "", r"values: .*must include the base preset's data.world_ego_speed = 8.0"),
         ("[8.0]", "mixed - mono", "", r"values: .*at least two values"),
-        ("[8.0, -1.0]", "mixed - mono", "", r"knob: .*world_ego_speed.*must be >= 0"),
+        ("[8.0, -1.0]", "mixed - mono", "", r"knob: .*world_ego_speed.*must be in \[0, 40\] m/s"),
         ("[8.0, 4.0]", "mixed - fixed", "", r"gains: 'mixed - fixed'.*arms \['mixed', 'mono'\]"),
         ("[8.0, 4.0]", "mixed - mono", "colour = 1\n", r"unknown key.*colour"),
     ],

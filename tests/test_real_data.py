@@ -92,6 +92,7 @@ def test_eval_results_reproduces_the_checkpoint_eval(fmt, nuscenes_world, av2_wo
     a = json.loads((by_checkpoint["out_dir"] / "metrics_summary.json").read_text())
     b = json.loads((tmp_path / "scored" / "metrics_summary.json").read_text())
     a.pop("diagnostics")
+    a.pop("detection_2d", None)  # the 2D metrics read the checkpoint's proposals; a results file has no 2D boxes
     if fmt == "nuscenes":
         for s in (a, b):
             s.pop("eval_time"), s.pop("meta")
