@@ -33,6 +33,22 @@ from smv2d.utils.io import atomic_write_text, check_writable, output_folder
 from smv2d.utils.tensors import to_device
 
 
+def run_provenance(data, root, split: str, cfg, checkpoint, ckpt: dict, overrides) -> dict[str, Any]:
+    """What an evaluation of a checkpoint names in its files: dataset, split, preset, detector, checkpoint and
+    iteration, the overrides, this commit and the one the checkpoint was trained at."""
+    return {
+        "dataset": f"{data.dataset} ({root})",
+        "split": split,
+        "preset": cfg.name,
+        "detector": cfg.model.detector,
+        "checkpoint": str(checkpoint),
+        "iteration": int(ckpt.get("iteration", 0)),
+        **({"overrides": ", ".join(overrides)} if overrides else {}),
+        "commit": git_commit(),
+        "trained_at_commit": ckpt.get("commit", "unknown"),
+    }
+
+
 def evaluation_overrides(cfg: ExperimentConfig, overrides: Sequence[str]) -> list[str]:
     """``--set`` overrides on a checkpoint's config: swapping a frozen learned detector (``model.freeze_detector2d``)
     for another (the oracle) also unfreezes it, as the frozen one is replaced, not kept."""
@@ -313,15 +329,7 @@ def evaluate(
             summary_path, json.dumps({**written, "detection_2d": summary2d, "diagnostics": diag}, indent=2)
         )
         provenance = {
-            "dataset": f"{data.dataset} ({root})",
-            "split": split,
-            "preset": cfg.name,
-            "detector": cfg.model.detector,
-            "checkpoint": str(checkpoint),
-            "iteration": int(ckpt.get("iteration", 0)),
-            **({"overrides": ", ".join(overrides)} if overrides else {}),
-            "commit": git_commit(),
-            "trained_at_commit": ckpt.get("commit", "unknown"),
+            **run_provenance(data, root, split, cfg, checkpoint, ckpt, overrides),
             "device": device
             if device != "cpu"
             else f"cpu ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)",
@@ -392,15 +400,7 @@ def evaluate_2d(
             eval2d.add_frame(found, item, aux, [{k: v.cpu() for k, v in d.items()} for d in out["detections2d"]])
         table = found.evaluate()
         provenance = {
-            "dataset": f"{data.dataset} ({root})",
-            "split": split,
-            "preset": cfg.name,
-            "detector": cfg.model.detector,
-            "checkpoint": str(checkpoint),
-            "iteration": int(ckpt.get("iteration", 0)),
-            **({"overrides": ", ".join(overrides)} if overrides else {}),
-            "commit": git_commit(),
-            "trained_at_commit": ckpt.get("commit", "unknown"),
+            **run_provenance(data, root, split, cfg, checkpoint, ckpt, overrides),
             "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
             "samples": len(dataset),
         }
