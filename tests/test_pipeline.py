@@ -73,6 +73,29 @@ def test_detector_pretraining_iterations_train_the_2d_stage_alone(nuscenes_world
     assert all("loss_cls2d" in r for r in records)
 
 
+def test_a_run_resumes_from_a_checkpoint_of_its_detector_only_iterations(nuscenes_world, tmp_path):
+    """A checkpoint written while the 2D detector trains alone (no frame memory yet) resumes, and the resumed run
+    ends with the weights of an uninterrupted one."""
+    cfg = tiny(
+        nuscenes_world,
+        "nuscenes",
+        *LEARNED,
+        "train.max_iters=4",
+        "train.detector_pretrain_iters=3",
+        "train.checkpoint_interval=2",
+        "train.keep_checkpoints=0",
+    )
+    Trainer(cfg, work_dir=tmp_path / "straight", progress=False, device="cpu").run()
+    resumed = Trainer(cfg, work_dir=tmp_path / "resumed", progress=False, device="cpu")
+    resumed.load(tmp_path / "straight" / "iter_0000002.pth")  # iteration 2 of the 3 detector-only ones
+    assert resumed.iteration == 2
+    resumed.run()
+    a = torch.load(tmp_path / "straight" / "latest.pth", weights_only=False)["model"]
+    b = torch.load(tmp_path / "resumed" / "latest.pth", weights_only=False)["model"]
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=1e-6, rtol=1e-5, msg=k)
+
+
 def _cli(argv) -> int:
     from smv2d.cli.app import main
 

@@ -273,10 +273,14 @@ class Trainer:
         set_rng_state(ckpt["rng"])
         self.iteration = int(ckpt["iteration"])
         stored = ckpt["memory"] if isinstance(ckpt["memory"], dict) else {}  # (a list: an older format, dropped)
-        self.memory = {
-            scene: (int(v["epoch"]), int(v["index"]), memory_from_state([v["state"]])[0].to(self.info.device))
-            for scene, v in stored.items()
-        }
+        self.memory = {}
+        for scene, v in stored.items():
+            memory = memory_from_state([v["state"]])[0]  # None: a frame of the detector-only iterations (no 3D stage)
+            self.memory[scene] = (
+                int(v["epoch"]),
+                int(v["index"]),
+                None if memory is None else memory.to(self.info.device),
+            )
 
     # -- the loop -------------------------------------------------------------------------
     def batches(self) -> Iterator[dict[str, Any]]:
