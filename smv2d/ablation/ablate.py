@@ -23,6 +23,7 @@ from smv2d.ablation.runner import (
     recorded_wall_times,
     run,
     time_fps_alone,
+    warm_starts_of,
     write_row_configs,
 )
 from smv2d.ablation.spec import ProbeSpec, ablations_dir, load_specs
@@ -174,11 +175,11 @@ def ablate(
 
 def image_stage(rows) -> str:
     """The provenance line saying where the rows' backbone + FPN (and 2D detector) come from."""
-    warms = {r.needs.key: r.needs for r in rows if r.needs is not None}
+    warms = warm_starts_of(rows)
     if not warms:
         return "trained by every row (from scratch or the row's model.pretrained)"
     parts = []
-    for warm in warms.values():
+    for warm in warms:
         measured = read_result(warm)
         score = (
             f"; that run itself: mAP {measured['mAP']:.4f}, NDS {measured['NDS']:.4f}"

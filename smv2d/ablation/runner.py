@@ -167,17 +167,23 @@ def warm_start_row(profile: Profile, preset: str, start: ExperimentConfig, work_
     key = config_key(cfg)
     cfg = dataclasses.replace(cfg, name=f"ablate-{profile.name}-{key}")
     row = SpecRow("shared image stage", tuple(profile.warm_start or ()))
+    overrides = tuple(config_diff(get_preset(preset), cfg))
     return PlannedRow(
         WARM_START,
         row,
         cfg.train.seed,
         cfg,
         preset,
-        tuple(config_diff(get_preset(preset), cfg)),
+        overrides,
         key,
         work_root / key,
-        tuple(o for o in config_diff(get_preset(preset), cfg) if not o.startswith("name=")),
+        tuple(o for o in overrides if not o.startswith("name=")),
     )
+
+
+def warm_starts_of(rows: Iterable[PlannedRow]) -> list[PlannedRow]:
+    """The distinct warm starts the rows load, in the rows' order (one per 2D detector)."""
+    return list({r.needs.key: r.needs for r in rows if r.needs is not None}.values())
 
 
 def loads_warm_start(start: ExperimentConfig, warm: PlannedRow) -> ExperimentConfig:
@@ -299,7 +305,7 @@ def dry_run_lines(plans: dict[str, list[PlannedRow]], profile: Profile) -> list[
             f"# {spec}: {len(rows)} runs, profile {profile.name} = {rows[0].preset} + "
             + (" ".join(shared) or "(no change)")
         )
-        for warm in {r.needs.key: r.needs for r in rows if r.needs is not None}.values():
+        for warm in warm_starts_of(rows):
             first = warm.key not in warm_listed
             warm_listed.add(warm.key)
             lines.append(

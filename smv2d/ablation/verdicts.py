@@ -29,7 +29,7 @@ ALPHA = 0.05
 """The family-wise error rate of an invocation's verdicts: Holm's correction over all the claims it decides."""
 
 MARGINS = {"mAP": 0.5, "NDS": 0.5}
-"""Equivalence margins in the tables' units (points of percent) where a spec's ``rule`` names none: a difference
+"""Equivalence margins in the tables' units (points of percent) where a spec's ``margins`` name none: a difference
 whose confidence interval lies within +-margin is a decision too ("equivalent", TOST)."""
 
 MAX_SEEDS = 50
@@ -55,8 +55,9 @@ def paired_values(claim: Claim, rows: list[PlannedRow], results: Mapping[str, Ma
 
 
 def paired_test(a: list[float], b: list[float], margin: float | None, alpha: float = ALPHA) -> dict[str, Any]:
-    """Paired t-test of mean(a - b) = 0 (two-sided) and, with a margin, TOST of |mean(a - b)| >= margin; the
-    (1 - alpha) confidence interval of the mean difference. Raw p-values (the family's correction comes later)."""
+    """Paired t-test of mean(a - b) = 0 (two-sided, scipy's one-sample t-test on the differences) and, with a
+    margin, TOST of |mean(a - b)| >= margin; the (1 - alpha) confidence interval of the mean difference. Raw
+    p-values (the family's correction comes later)."""
     d = [x - y for x, y in zip(a, b)]
     n = len(d)
     out: dict[str, Any] = {"seeds": n, "a": statistics.fmean(a) if n else float("nan")}
@@ -67,19 +68,19 @@ def paired_test(a: list[float], b: list[float], margin: float | None, alpha: flo
         return out
     mean, sd = out["difference"], statistics.stdev(d)
     out["sd"] = sd
-    if sd == 0:  # every seed pair differs by the same amount: no spread to test against
+    if sd == 0:  # every seed pair differs by the same amount: no spread to test against (scipy gives nan)
         out["ci"] = (mean, mean)
         out["p_difference"] = 0.0 if mean != 0 else 1.0
         if margin is not None:
             out["p_equivalence"] = 0.0 if abs(mean) < margin else 1.0
         return out
-    se = sd / math.sqrt(n)
-    t_crit = stats.t.ppf(1 - alpha / 2, n - 1)
-    out["ci"] = (mean - t_crit * se, mean + t_crit * se)
-    out["p_difference"] = float(2 * stats.t.sf(abs(mean) / se, n - 1))
-    if margin is not None:
-        lower = stats.t.sf((mean + margin) / se, n - 1)  # H0: mean <= -margin
-        upper = stats.t.cdf((mean - margin) / se, n - 1)  # H0: mean >= +margin
+    test = stats.ttest_1samp(d, 0.0)
+    ci = test.confidence_interval(1 - alpha)
+    out["ci"] = (float(ci.low), float(ci.high))
+    out["p_difference"] = float(test.pvalue)
+    if margin is not None:  # TOST: both one-sided nulls (mean <= -margin, mean >= +margin) rejected
+        lower = stats.ttest_1samp(d, -margin, alternative="greater").pvalue
+        upper = stats.ttest_1samp(d, margin, alternative="less").pvalue
         out["p_equivalence"] = float(max(lower, upper))
     return out
 

@@ -258,7 +258,7 @@ def write_report(
         noise,
     )
     lines += [f"![{table.title}](figures/{figure.name})", ""]
-    lines += verdict_lines(found, noise_row_name(rows))
+    lines += verdict_lines(found)
     md = atomic_write_text(out_dir / f"{spec.name}.md", "\n".join(lines))
     csv = atomic_write_text(
         out_dir / f"{spec.name}.csv", csv_frame(spec, rows, results, str(provenance.get("profile"))).to_csv(index=False)
@@ -281,7 +281,7 @@ def _interval(v: Mapping[str, Any]) -> str:
     return "-" if math.isnan(lo) else f"{v['difference']:+.2f} [{lo:+.2f}, {hi:+.2f}]"
 
 
-def verdict_lines(found: list[dict[str, Any]], noise_row: str = "default row") -> list[str]:
+def verdict_lines(found: list[dict[str, Any]]) -> list[str]:
     """The report's closing section: one line per claimed ordering, with its seeds, rule, interval and verdict."""
     if not found:
         return []
