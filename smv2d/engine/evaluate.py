@@ -291,9 +291,8 @@ def evaluate(
         order = list(SceneOrderedSampler(source.scene_indices(), shuffle=False))
         items, seconds = [], 0.0
         found2d = eval2d.DetectionSet(source.classes)
-        torch.manual_seed(
-            0
-        )  # the oracles' noise (model.oracle_prior_noise, oracle_velocity_noise) is the same every run
+        # the oracles' noise (model.oracle_prior_noise, oracle_velocity_noise) is the same every run
+        torch.manual_seed(0)
         records, proposals = [], []
         for i, item, out, dt in stream(model, dataset, order, device, f"eval {split}", progress):
             seconds += dt
