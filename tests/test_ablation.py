@@ -256,7 +256,13 @@ def test_smoke_profile_all_tables_then_cached(tmp_path, capsys):
             assert pd.to_numeric(csv[f"ours_{metric}"]).notna().all(), (name, metric)
         assert (reports / "figures" / f"ablation_{name}.png").stat().st_size > 10_000
         assert f"({name}.md)" in (reports / "README.md").read_text()
-    assert (pd.read_csv(reports / "region.csv")["ours_Memory"] > 100).all()
+    # Ours: the Memory column is the allocator's peak of one training step (bench's), the process's peak beside it
+    region = pd.read_csv(reports / "region.csv")
+    assert (region["ours_Memory"] > 0).all() and (region["Memory_process"] > region["ours_Memory"]).all()
+    steps = [json.loads(p.read_text()) for p in work.glob("*/train_step_memory.json")]
+    assert len(steps) == len(load_spec("region").rows) and sorted(region["ours_Memory"]) == sorted(
+        s["train_step_mb"] for s in steps
+    )
     detector = pd.read_csv(reports / "detector.csv")
     assert (detector["ours_FPS"] > 0).all()
     # Ours: the FPS column is each row timed again alone once every row had run; the eval's FPS is kept beside it

@@ -186,9 +186,7 @@ def test_every_ablation_axis_is_a_field(key):
 
 def test_paper_defaults():
     cfg = PRESETS["stereomv2d-s-r50"]
-    # the schema's defaults, except mmdetection's one anchor size per level (ours, (2, 4, 8), is the schema's)
-    assert cfg == set_fields(ExperimentConfig(), {"name": "stereomv2d-s-r50", "model.rpn_anchor_scales": (8,)})
-    assert ExperimentConfig().model.rpn_anchor_scales == (2, 4, 8)
+    assert cfg == ExperimentConfig(name="stereomv2d-s-r50")  # the schema's defaults (tests/test_paper_presets.py)
     m = cfg.model
     assert (m.backbone, m.roi_size, m.decoder_layers, m.eps) == ("resnet50", 7, 6, 1e-6)
     assert (m.loss_cls3d_weight, m.loss_reg3d_weight) == (0.2, 0.025)

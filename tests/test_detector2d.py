@@ -10,7 +10,7 @@ import torchvision
 from torchvision.ops.misc import FrozenBatchNorm2d
 
 from smv2d.config.schema import ModelConfig
-from smv2d.errors import CheckpointError, DataError
+from smv2d.errors import CheckpointError, ConfigError, DataError
 from smv2d.model.backbone import ImageBackbone, build_backbone, feature_name, normalize_images
 from smv2d.model.detector2d import OracleDetector, build_detector2d, select_proposals
 
@@ -25,6 +25,9 @@ CFG = ModelConfig(
     box_batch_size_per_image=32,
     box_head_dims=64,
     proposal_score_thr=0.0,
+    detector_strides=(8, 16, 32),  # the CPU presets' levels and anchors (the paper's five levels: below)
+    rpn_anchor_scales=(2, 4, 8),
+    backbone_dcn=False,
 )
 
 
@@ -70,6 +73,11 @@ def test_backbone_levels_and_normalisation():
     for name, f in feats.items():
         assert f.shape == (N, 32, H // bb.strides[name], W // bb.strides[name])
     assert list(ImageBackbone("resnet18", 16, strides=(8, 16))(images(1))) == ["p3", "p4"]
+    five = ImageBackbone("resnet18", 16, strides=(4, 8, 16, 32, 64))(images(1))  # mmdetection's FPN, num_outs=5
+    assert list(five) == ["p2", "p3", "p4", "p5", "p6"] and five["p6"].shape[-2:] == (H // 64, W // 64)
+    torch.testing.assert_close(five["p6"], five["p5"][..., ::2, ::2])  # max-pool of kernel 1, stride 2
+    with pytest.raises(ConfigError, match="64 needs 32"):
+        ImageBackbone("resnet18", 16, strides=(8, 16, 64))
 
     x = torch.tensor([0.485, 0.456, 0.406]).mul(255).round().to(torch.uint8).view(3, 1, 1).expand(3, 2, 2)
     assert normalize_images(x).abs().max() < 0.01
@@ -133,10 +141,13 @@ def test_pretrained_loading(tmp_path):
 # ---------------------------------------------------------------- detectors
 
 
-@pytest.mark.parametrize("kind", ["faster_rcnn", "yolox", "oracle"])
+@pytest.mark.parametrize("kind", ["faster_rcnn", "faster_rcnn-paper-levels", "yolox", "oracle"])
 def test_detector_train_and_eval(kind):
-    cfg = replace(CFG, detector=kind)
-    bb, det = build_backbone(cfg), build_detector2d(cfg, 10, (W, H))
+    cfg = replace(CFG, detector=kind.split("-")[0])
+    strides = (4, 8, 16, 32)
+    if kind == "faster_rcnn-paper-levels":  # the paper's: the RPN on p2-p6, RoIAlign on p2-p5
+        cfg, strides = replace(cfg, detector_strides=(4, 8, 16, 32, 64), rpn_anchor_scales=(8,)), (4, 8, 16, 32, 64)
+    bb, det = build_backbone(cfg, strides), build_detector2d(cfg, 10, (W, H))
     targets = make_targets()
     bb.train(), det.train()
     feats = bb(images())

@@ -68,9 +68,11 @@ def checkpoint(tmp_path_factory):
 
 
 def paper_model(*overrides):
+    """The paper preset, plain ResNet-50 (the checkpoint of these tests has no DCN offsets; the DCN tests set true)."""
     with warnings.catch_warnings():  # frozen BN without pretrained weights: the weights are loaded next
         warnings.simplefilter("ignore")
-        return build_model(apply_overrides(PRESETS["stereomv2d-s-r50"], ["model.decoder_layers=1", *overrides])).eval()
+        sets = ["model.decoder_layers=1", "model.backbone_dcn=false", *overrides]
+        return build_model(apply_overrides(PRESETS["stereomv2d-s-r50"], sets)).eval()
 
 
 def test_an_mmdet_mask_rcnn_loads_with_every_key_accounted_for(checkpoint, tmp_path):
@@ -80,21 +82,19 @@ def test_an_mmdet_mask_rcnn_loads_with_every_key_accounted_for(checkpoint, tmp_p
     assert sorted(r.source for r in records) == sorted(sd), "one record per key of the file"
     status = {r.source: r for r in records}
     assert all(status[k].status == "skipped" and "mask branch" in status[k].note for k in sd if ".mask_head." in k)
-    assert status["neck.lateral_convs.0.conv.weight"].status == "skipped"  # stride 4: no FPN level built
     assert status["roi_head.bbox_head.fc_cls.weight"].status == "converted"
     assert status["roi_head.bbox_head.fc_reg.weight"].status == "converted"
     assert status["backbone.layer3.5.conv3.weight"].target == "backbone.body.layer3.5.conv3.weight"
-    assert status["neck.fpn_convs.2.conv.weight"].target == "backbone.fpn.layer_blocks.1.0.weight"  # stage 3 = our 2nd
-    assert {
+    assert status["neck.fpn_convs.2.conv.weight"].target == "backbone.fpn.layer_blocks.2.0.weight"
+    assert {  # the paper's five levels: every FPN conv of the file (stride 64 is a max-pool, no weights)
         r.status
         for r in records
         if r.source.startswith(("backbone.", "rpn_head.", "neck.fpn", "neck.lat"))
         and not r.source.endswith("num_batches_tracked")
-        and r.source != "neck.lateral_convs.0.conv.weight"
-        and r.source != "neck.lateral_convs.0.conv.bias"
-        and r.source != "neck.fpn_convs.0.conv.weight"
-        and r.source != "neck.fpn_convs.0.conv.bias"
     } == {"loaded"}
+    three = {r.source: r for r in load_starting_weights(paper_model("model.detector_strides=[8, 16, 32]"), path)}
+    assert three["neck.lateral_convs.0.conv.weight"].status == "skipped"  # stride 4: no FPN level built
+    assert three["neck.fpn_convs.2.conv.weight"].target == "backbone.fpn.layer_blocks.1.0.weight"  # stage 3 = our 2nd
     assert torch.equal(model.backbone.body.layer4[2].conv2.weight, sd["backbone.layer4.2.conv2.weight"])
     assert torch.equal(model.backbone.body.layer2[0].bn1.running_var, sd["backbone.layer2.0.bn1.running_var"])
     assert torch.equal(model.detector2d.rpn.head.cls_logits.weight, sd["rpn_head.rpn_cls.weight"])
@@ -146,23 +146,25 @@ def test_the_converted_fpn_computes_mmdetections_fpn(checkpoint):
     load_starting_weights(model, path)
     g = torch.Generator().manual_seed(2)
     inputs = {
-        f"layer{i}": torch.randn(1, c, 64 // 2**i, 128 // 2**i, generator=g)
-        for i, c in ((2, 512), (3, 1024), (4, 2048))
+        f"layer{i}": torch.randn(1, c, 128 // 2**i, 256 // 2**i, generator=g)
+        for i, c in ((1, 256), (2, 512), (3, 1024), (4, 2048))
     }
     lat = [
         F.conv2d(
             inputs[f"layer{i + 1}"], sd[f"neck.lateral_convs.{i}.conv.weight"], sd[f"neck.lateral_convs.{i}.conv.bias"]
         )
-        for i in (1, 2, 3)
+        for i in range(4)
     ]
-    for i in (2, 1):  # mmdetection's top-down path: nearest upsampling to the finer size, added
+    for i in (3, 2, 1):  # mmdetection's top-down path: nearest upsampling to the finer size, added
         lat[i - 1] = lat[i - 1] + F.interpolate(lat[i], size=lat[i - 1].shape[2:], mode="nearest")
     ref = [
-        F.conv2d(lat[j], sd[f"neck.fpn_convs.{j + 1}.conv.weight"], sd[f"neck.fpn_convs.{j + 1}.conv.bias"], padding=1)
-        for j in range(3)
+        F.conv2d(lat[j], sd[f"neck.fpn_convs.{j}.conv.weight"], sd[f"neck.fpn_convs.{j}.conv.bias"], padding=1)
+        for j in range(4)
     ]
+    ref.append(F.max_pool2d(ref[-1], 1, stride=2))  # mmdetection's FPN, num_outs=5 without extra convs
     with torch.no_grad():
-        ours = model.backbone.fpn({f"p{i + 1}": inputs[f"layer{i}"] for i in (2, 3, 4)})
+        ours = model.backbone.fpn({f"p{i + 1}": inputs[f"layer{i}"] for i in (1, 2, 3, 4)})
+    assert len(ours) == 5
     for a, b in zip(ours.values(), ref):
         torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
 

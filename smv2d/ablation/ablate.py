@@ -18,6 +18,7 @@ from smv2d.ablation.runner import (
     AblationError,
     all_runs,
     dry_run_lines,
+    measure_train_step_memory,
     plan,
     read_result,
     recorded_wall_times,
@@ -104,6 +105,9 @@ def ablate(
                 profile.fps_frames,
                 device,
                 on_update,
+            )
+            measure_train_step_memory(
+                [r for s in specs if "Memory" in getattr(s, "metrics", ()) for r in plans[s.name]], device, on_update
             )
 
     results = {r.key: read_result(r) for rows in plans.values() for r in rows}

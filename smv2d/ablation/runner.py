@@ -326,6 +326,8 @@ def is_finished(row: PlannedRow) -> bool:
 
 FPS_ALONE = "fps_alone.json"
 """A row's FPS measured alone (``time_fps_alone``), beside its work dir's eval."""
+TRAIN_STEP_MEMORY = "train_step_memory.json"
+"""A row's training-step allocator peak (``measure_train_step_memory``), beside its work dir's eval."""
 
 
 def read_result(row: PlannedRow) -> dict[str, Any] | None:
@@ -338,6 +340,10 @@ def read_result(row: PlannedRow) -> dict[str, Any] | None:
         records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
         peaks = [r["memory_mb"] for r in records if r.get("memory_mb") is not None]
         measured["Memory"] = max(peaks) if peaks else float("nan")
+    step = row.work_dir / TRAIN_STEP_MEMORY
+    if step.is_file():  # the Memory column is the allocator's peak; the process's (RSS on a CPU) is kept beside it
+        measured["Memory_process"] = measured.get("Memory", float("nan"))
+        measured["Memory"] = float(json.loads(step.read_text())["train_step_mb"])
     timing = row.work_dir / "ablate_row.json"
     if timing.is_file():
         measured.update(json.loads(timing.read_text()))
@@ -376,6 +382,28 @@ def time_fps_alone(
         result = time_frames(r.work_dir / "latest.pth", frames, device=eval_device(device))
         atomic_write_text(path, json.dumps(result))
         notify("timed", r, f"{result['fps']:.2f} FPS alone ({result['frames']} frames, {result['threads']} threads)")
+
+
+def measure_train_step_memory(
+    rows: Iterable[PlannedRow],
+    device: str = "auto",
+    notify: Callable[[str, PlannedRow, str], None] | None = None,
+) -> None:
+    """Ours (measurement): once every row has run, the allocator peak of one training step of each finished row
+    given here (those of tables with a Memory column), as `smv2d bench` measures it
+    (``checkpoint_train_step_memory``: fixed frames and proposals), into ``<row>/train_step_memory.json``; a row
+    already measured is not measured again."""
+    from smv2d.bench.run import checkpoint_train_step_memory
+
+    notify = notify or (lambda *a: None)
+    for r in {r.key: r for r in rows}.values():
+        path = r.work_dir / TRAIN_STEP_MEMORY
+        if not is_finished(r) or path.is_file() or _STOPPING.is_set():
+            continue
+        notify("start", r, "training-step memory")
+        result = checkpoint_train_step_memory(r.work_dir / "latest.pth", device=eval_device(device))
+        atomic_write_text(path, json.dumps(result))
+        notify("timed", r, f"{result['train_step_mb']:.0f} MiB allocator peak of a training step")
 
 
 @contextlib.contextmanager

@@ -31,8 +31,9 @@ from smv2d.errors import ConfigError
 from smv2d.report.paper import TABLES
 
 METRICS = ("mAP", "NDS", "Memory", "FPS")
-"""Metric columns a spec may ask for: mAP / NDS from the official evaluator, Memory = peak training memory
-(MiB: CUDA max allocated, or the training process's peak RSS on a CPU), FPS = evaluation frames per second."""
+"""Metric columns a spec may ask for: mAP / NDS from the official evaluator, Memory = the allocator peak of one
+training step (MiB, `smv2d bench`'s measurement, ``runner.measure_train_step_memory``), FPS = evaluation frames per
+second."""
 
 SPEC_KEYS = {"table", "title", "base", "metrics", "rows", "description", "claims", "warm_start", "margins"}
 CLAIM_OPERATORS = (">=", "<=", ">", "<")

@@ -127,6 +127,47 @@ def fixed_proposals(image_size: tuple[int, int], views: int, total: int, seed: i
     return select
 
 
+def train_step_peak_mb(model, batch: dict, memory, dev: torch.device) -> float:
+    """The allocator peak (MiB, ``peak_allocated_mb``) of one training step of ``model`` on ``batch`` with the
+    previous frame's ``memory``: forward + backward from a zero-grad state (the gradient buffers are part of the
+    peak). The model is left in eval mode, its gradients cleared."""
+    model.zero_grad(set_to_none=True)
+    model.train()
+
+    def step():
+        model(batch, memory)["losses"]["loss"].backward()
+
+    try:
+        return peak_allocated_mb(step, dev)
+    finally:
+        model.zero_grad(set_to_none=True)
+        model.eval()
+
+
+def checkpoint_train_step_memory(checkpoint: str | Path, rois: int = 300, device: str = "cpu") -> dict[str, Any]:
+    """Ours (measurement; the ablations' Memory column): the allocator peak of one training step of a checkpoint's
+    model, as `smv2d bench`'s memory table measures it: two frames of the small synthetic world at the model's
+    image size, ``rois`` fixed proposals, forward + backward. Two rows so compare what their modules allocate,
+    not the process around them (the process's peak RSS also holds the data pipeline, caches and weights)."""
+    from smv2d.engine.evaluate import load_model
+
+    dev = torch.device(device)
+    no_store = ["model.feature_cache_dir=", "model.feature_cache_mb=0"]  # the row's feature caches stay untouched
+    model, cfg, _ = load_model(checkpoint, None, device, no_store)
+    torch.manual_seed(0)
+    b0, b1 = (to_device(b, dev) for b in _frames(cfg, progress=False))
+    select = fixed_proposals(cfg.data.image_size, b1["current"]["images"].shape[1], rois)
+    previous = stereomv2d_module.select_proposals
+    stereomv2d_module.select_proposals = select
+    try:
+        with torch.no_grad():
+            memory = model(b0, None)["memory"]
+        peak = train_step_peak_mb(model, b1, memory, dev)
+    finally:
+        stereomv2d_module.select_proposals = previous
+    return {"train_step_mb": round(peak, 1), "rois": rois, "frames": "2, small synthetic world", "device": str(dev)}
+
+
 def _fingerprint(x: Any) -> tuple:
     """A content key for an input batch (the model normalises its images into a new tensor on every call, so
     identity cannot serve): shape and two sums over a strided subset."""
@@ -286,15 +327,7 @@ def bench(
             if i == 0:  # the variants' inference differs by the 3D stage's few MiB; the training step is what counts
                 with torch.no_grad():
                     infer = peak_allocated_mb(lambda: m(b1, memories[v.name]), dev)  # noqa: B023 (called here)
-            m.train()
-
-            def step(m=m, v=v):  # from a zero-grad state: the gradient buffers are part of the peak
-                out = m(b1, memories[v.name])
-                out["losses"]["loss"].backward()
-
-            train = peak_allocated_mb(step, dev)
-            m.zero_grad(set_to_none=True)
-            m.eval()
+            train = train_step_peak_mb(m, b1, memories[v.name], dev)
             results["memory"][v.name] = {"inference_mb": infer, "train_step_mb": train}
 
         # -- scaling of the 3D stage (backbone and detector outputs cached) -----------------------

@@ -13,9 +13,8 @@ from smv2d.config.io import set_fields
 from smv2d.config.schema import ExperimentConfig
 from smv2d.errors import ConfigError
 
-PAPER_S_R50 = set_fields(
-    ExperimentConfig(name="stereomv2d-s-r50"), {"model.rpn_anchor_scales": (8,)}
-)  # mmdet's anchors
+# The schema's defaults are the paper's (every stated value checked by tests/test_paper_presets.py).
+PAPER_S_R50 = ExperimentConfig(name="stereomv2d-s-r50")
 
 
 def _derive(base: ExperimentConfig, name: str, diff: dict[str, Any]) -> ExperimentConfig:
@@ -79,11 +78,14 @@ _SYNTH_CPU = {
     "data.num_workers": 0,
     "data.image_cache_mb": 512,  # ours (speed): the world's network-input images stay decoded
     "model.backbone": "resnet18",
+    "model.backbone_dcn": False,  # ResNet-18's basic blocks have no 3x3 conv2 of the bottleneck's role
     "model.frozen_stages": 0,
     "model.frozen_bn": False,
     "model.fpn_channels": 128,
     "model.feature_stride": 8,
     "model.fpn_strides": (8, 16),
+    "model.detector_strides": (8, 16, 32),  # the paper's five are 4-64 (docs/experiments/learned-detector.md)
+    "model.prior_validity": True,  # ours: eq. 20 made effective (the literal rule never fires with Sinkhorn)
     "model.detach_matching": True,
     "model.embed_dims": 128,
     "model.num_heads": 4,
@@ -158,7 +160,7 @@ PRESETS: dict[str, ExperimentConfig] = {
         _derive(PAPER_S_R50, "stereomv2d-t-r50", _T_CONFIG),
         _derive(PAPER_S_R50, "stereomv2d-s-r101", {"model.backbone": "resnet101", "data.image_size": (1600, 640)}),
         _derive(PAPER_S_R50, "stereomv2d-t-r101", {"model.backbone": "resnet101", **_T_CONFIG}),
-        _derive(PAPER_S_R50, "stereomv2d-s-r50-released", {**RELEASED_CODE, "model.backbone_dcn": True}),  # + DCNv2
+        _derive(PAPER_S_R50, "stereomv2d-s-r50-released", RELEASED_CODE),
         _derive(
             PAPER_S_R50,
             "stereomv2d-t-r50-av2",

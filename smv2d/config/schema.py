@@ -129,10 +129,12 @@ class ModelConfig:
     """Path to starting weights (never downloaded; empty = from scratch): a torchvision / mmdetection ResNet state dict,
     an mmdetection Faster / Mask R-CNN checkpoint (trunk, FPN, Faster R-CNN; `smv2d.model.mmdet_weights`) or our
     backbone's ('body.*', 'fpn.*'). What loaded is listed in `<work dir>/pretrained_load.csv`."""
-    backbone_dcn: bool = False
-    """The released backbone: modulated deformable convolutions (DCNv2, torchvision's `deform_conv2d` with a
-    mask) as the 3x3 conv of every block of ResNet stages 3-4 (`layer3`, `layer4`), their offsets / masks from a
-    `conv2.conv_offset` conv initialised to zero, as mmcv's ModulatedDeformConv2dPack. False: the paper's plain ResNet."""
+    backbone_dcn: bool = True
+    """The paper's backbone (Implementation Details: "deformable convolutions are used in stages 3 and 4"; the released
+    config's too): modulated deformable convolutions (DCNv2, torchvision's `deform_conv2d` with a mask) as the 3x3
+    conv of every block of ResNet stages 3-4 (`layer3`, `layer4`), their offsets / masks from a `conv2.conv_offset`
+    conv initialised to zero, as mmcv's ModulatedDeformConv2dPack. As in the paper, for ResNet-50 / 101 only: the basic
+    blocks of ResNet-18 / 34 build without (the CPU presets say false). False: a plain ResNet."""
     frozen_stages: int = 1
     """Backbone stages whose weights are frozen (0 = none; 1 = stem + stage 1, as the released config)."""
     frozen_bn: bool = True
@@ -163,8 +165,13 @@ class ModelConfig:
     feature_stride: int = 16
     """FPN level (image stride) read by the 3D stage: RoIAlign, RTSM and the decoder."""
     fpn_strides: tuple[int, ...] = (8, 16, 32)
-    """FPN levels (image strides) the backbone builds for the 3D stage; those the 2D detector reads (8, 16, 32
-    for Faster R-CNN and YOLOX, none for the oracle) are always added. With the oracle, (8, 16) drops ResNet stage 4."""
+    """FPN levels (image strides) the backbone builds for the 3D stage; those the 2D detector reads
+    (`model.detector_strides` for Faster R-CNN, 8-32 for YOLOX, none for the oracle) are always added. With the
+    oracle, (8, 16) drops ResNet stage 4."""
+    detector_strides: tuple[int, ...] = (4, 8, 16, 32, 64)
+    """Faster R-CNN: the FPN levels its RPN reads (its box head's RoIAlign those up to 32). The paper's five levels
+    (Implementation Details; mmdetection's FPN `num_outs=5`, the stride-64 level max-pooled from stride 32, as the
+    released config's nuImages detector). The CPU presets read 8-32 (docs/experiments/learned-detector.md)."""
     embed_dims: int = 256
     """Query / token width of the 3D stage (C in the paper)."""
 
@@ -184,10 +191,10 @@ class ModelConfig:
     """Proposals with a side shorter than this (input pixels) are dropped."""
     gt_complement_iou: float = 0.4
     """Training: a GT 2D box whose best IoU with any detection is below this is added as a proposal."""
-    rpn_anchor_scales: tuple[int, ...] = (2, 4, 8)
+    rpn_anchor_scales: tuple[int, ...] = (8,)
     """Faster R-CNN: anchor sizes per FPN level as multiples of its stride (each with ratios 0.5, 1, 2). (8,) is
-    mmdetection's one size per level, which the paper presets use (and which loading an mmdetection RPN needs);
-    (2, 4, 8) = ours, three sizes for the small images of the CPU presets."""
+    mmdetection's one size per level, the released config's (and what loading an mmdetection RPN needs); the CPU
+    presets' (1, 2, 4) are fitted to the synthetic world's box heights (ours)."""
     rpn_post_nms_top_n: int = 1000
     """Faster R-CNN: RPN proposals kept per image after NMS (training and test)."""
     box_batch_size_per_image: int = 512
@@ -283,11 +290,11 @@ class ModelConfig:
     gate_clamp: bool = False
     """Released code: clamp the gate to [1e-3, 1 - 1e-3]."""
 
-    # Eq. 20 made effective (a fix, on by default): the literal rule rho_real <= eps never fires with Sinkhorn.
-    prior_validity: bool = True
-    """A RoI has history only if its row's argmax is a real column (not the dummy) and its eq. 9 prior lies in
-    front of the camera and projects near its RoI; otherwise the mono prior is used (eq. 20's intent). False:
-    the literal rule (history wherever rho_real > eps; priors behind the camera clamped to 0.5 m)."""
+    prior_validity: bool = False
+    """Ours (eq. 20 made effective; the CPU presets set it, as the literal rule rho_real <= eps never fires with
+    Sinkhorn): a RoI has history only if its row's argmax is a real column (not the dummy) and its eq. 9 prior lies in
+    front of the camera and projects near its RoI; otherwise the mono prior is used (eq. 20's intent). False = the
+    paper's literal rule (history wherever rho_real > eps; priors behind the camera clamped to 0.5 m)."""
 
     # Ours, beyond the paper (defaults keep the paper); the findings are in docs/experiments/ (stereo-ladder.md first).
     matching_loss_weight: float = 0.0
@@ -446,6 +453,15 @@ class ModelConfig:
             "model.fpn_strides",
             f"{list(self.fpn_strides)} must contain model.feature_stride ({self.feature_stride})",
         )
+        _require(
+            set(self.detector_strides) <= {4, 8, 16, 32, 64}
+            and len(set(self.detector_strides)) == len(self.detector_strides)
+            and (64 not in self.detector_strides or 32 in self.detector_strides)
+            and any(s < 64 for s in self.detector_strides),
+            "model.detector_strides",
+            f"{list(self.detector_strides)} must be distinct FPN strides out of 4, 8, 16, 32, 64, at least one "
+            "below 64 (the box head's) and 64 only with 32 (it is max-pooled from it), e.g. [4, 8, 16, 32, 64]",
+        )
         _require(0 <= self.frozen_stages <= 4, "model.frozen_stages", f"{self.frozen_stages} must be in 0..4")
         _require(
             self.feature_cache_mb >= 0, "model.feature_cache_mb", f"{self.feature_cache_mb} must be >= 0 (0 = off)"
@@ -472,11 +488,6 @@ class ModelConfig:
             len(self.rpn_anchor_scales) > 0 and all(k > 0 for k in self.rpn_anchor_scales),
             "model.rpn_anchor_scales",
             f"{list(self.rpn_anchor_scales)} must be one or more positive multiples of the stride, e.g. [8]",
-        )
-        _require(
-            not self.backbone_dcn or self.backbone in ("resnet50", "resnet101"),
-            "model.backbone_dcn",
-            f"needs a Bottleneck ResNet (resnet50 / resnet101), not {self.backbone}",
         )
         _require(
             self.stereo_depths >= 2, "model.stereo_depths", f"{self.stereo_depths} must be >= 2 (eq. 13 divides by D-1)"

@@ -144,10 +144,16 @@ LEGACY_KEYS = {
 """State-dict keys of the layout before the query generator became a module (up to 44de846) -> today's."""
 
 
+INTRODUCED_FIELDS = {"detector_strides": [8, 16, 32]}
+"""``model`` fields added after checkpoints were written -> the value every checkpoint without it was built with
+(the field's default is the paper's, which those models did not have)."""
+
+
 def upgrade_checkpoint(ckpt: dict[str, Any]) -> dict[str, Any]:
     """A checkpoint of an earlier layout in today's: its weights renamed by ``LEGACY_KEYS`` (fixed-query models also
     carried an unused ``query_content`` layer, dropped), its config without the retired fields that it leaves at
-    today's behaviour (``RETIRED_FIELDS``; any other value stays, and loading the config then names it)."""
+    today's behaviour (``RETIRED_FIELDS``; any other value stays, and loading the config then names it) and with
+    the fields introduced since at the value it was built with (``INTRODUCED_FIELDS``)."""
     from smv2d.config.schema import RETIRED_FIELDS
 
     state = ckpt["model"]
@@ -163,4 +169,7 @@ def upgrade_checkpoint(ckpt: dict[str, Any]) -> dict[str, Any]:
         name = key.split(".", 1)[1]
         if name in model_cfg and model_cfg[name] == keep:
             del model_cfg[name]
+    if model_cfg:
+        for name, value in INTRODUCED_FIELDS.items():
+            model_cfg.setdefault(name, value)
     return {**ckpt, "model": renamed}

@@ -2,9 +2,9 @@
 3D stage (paper Fig. 2, first box).
 
 Feature levels are named after the FPN paper's convention, ``p<l>`` has stride ``2**l``:
-``p2`` (4), ``p3`` (8), ``p4`` (16), ``p5`` (32); ``feature_name(stride)`` maps one to the other.
-There is no extra stride-64 ``pool`` level: the Faster R-CNN and YOLOX heads here use strides 8-32
-and the images are small, so it would only cost time.
+``p2`` (4), ``p3`` (8), ``p4`` (16), ``p5`` (32), ``p6`` (64); ``feature_name(stride)`` maps one to the other.
+``p6`` is no ResNet stage's: it is ``p5`` max-pooled by 2 (torchvision's ``LastLevelMaxPool``, mmdetection's FPN with
+``num_outs=5`` and no extra convs), the fifth level of the paper's Faster R-CNN RPN.
 
 Weights never come from a hub: ``pretrained`` is a local file (torchvision / mmdet ResNet state
 dict, or a state dict of this whole module), see ``ImageBackbone.load_pretrained``.
@@ -22,6 +22,7 @@ import torchvision
 from torch import nn
 from torchvision.models._utils import IntermediateLayerGetter
 from torchvision.ops import FeaturePyramidNetwork, deform_conv2d
+from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 from torchvision.ops.misc import FrozenBatchNorm2d
 
 from smv2d.errors import CheckpointError, ConfigError
@@ -30,12 +31,14 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 _RESNETS = ("resnet18", "resnet34", "resnet50", "resnet101")
 _STAGE_STRIDES = {"layer1": 4, "layer2": 8, "layer3": 16, "layer4": 32}
+POOLED_STRIDE = 64
+"""The extra level max-pooled from stride 32 (no ResNet stage of its own)."""
 
 
 def feature_name(stride: int) -> str:
-    """Name of the FPN level at an image stride (4 -> 'p2', 16 -> 'p4')."""
-    if stride not in _STAGE_STRIDES.values():
-        raise ConfigError(f"stride {stride} is not an FPN level; valid: 4, 8, 16, 32")
+    """Name of the FPN level at an image stride (4 -> 'p2', 16 -> 'p4', 64 -> 'p6')."""
+    if stride not in (*_STAGE_STRIDES.values(), POOLED_STRIDE):
+        raise ConfigError(f"stride {stride} is not an FPN level; valid: 4, 8, 16, 32, 64")
     return f"p{stride.bit_length() - 1}"
 
 
@@ -108,22 +111,25 @@ class ImageBackbone(nn.Module):
         if not 0 <= frozen_stages <= 4:
             raise ConfigError(f"frozen_stages {frozen_stages} must be in 0..4")
         strides = sorted(set(strides))
+        pooled = POOLED_STRIDE in strides
         stages = [k for k, s in _STAGE_STRIDES.items() if s in strides]
-        if len(stages) != len(strides):
-            raise ConfigError(f"strides {list(strides)} must be a subset of 4, 8, 16, 32")
+        if len(stages) + pooled != len(strides) or (pooled and "layer4" not in stages):
+            raise ConfigError(f"strides {list(strides)} must be a subset of 4, 8, 16, 32, 64 (64 needs 32)")
         norm = FrozenBatchNorm2d if frozen_bn else nn.BatchNorm2d
         resnet = getattr(torchvision.models, depth)(weights=None, norm_layer=norm)
-        if dcn:
+        if dcn and depth in ("resnet50", "resnet101"):  # the paper's DCN is for ResNet-50 / 101 (Sec. IV-B)
             _deformable(resnet)
         self.strides: OrderedDict[str, int] = OrderedDict(
-            (feature_name(_STAGE_STRIDES[k]), _STAGE_STRIDES[k]) for k in stages
+            (feature_name(s), s) for s in [_STAGE_STRIDES[k] for k in stages] + [POOLED_STRIDE] * pooled
         )
         self.out_channels = out_channels
         # IntermediateLayerGetter keeps the trunk up to the last returned stage (drops avgpool / fc), so its
         # parameter names are the ResNet's own ('conv1.weight', 'layer1.0.bn1.weight', ...).
         self.body = IntermediateLayerGetter(resnet, {k: feature_name(_STAGE_STRIDES[k]) for k in stages})
         widths = {k: getattr(resnet, k)[-1].conv1.in_channels for k in stages}  # stage outputs (64..2048)
-        self.fpn = FeaturePyramidNetwork([widths[k] for k in stages], out_channels)
+        self.fpn = FeaturePyramidNetwork(
+            [widths[k] for k in stages], out_channels, extra_blocks=LastLevelMaxPool() if pooled else None
+        )
         self.frozen_stages = frozen_stages
         frozen_names = ["conv1", "bn1"] + [f"layer{i}" for i in range(1, frozen_stages + 1)] if frozen_stages else []
         self._frozen = [m for name, m in self.body.named_children() if name in frozen_names]
@@ -149,7 +155,8 @@ class ImageBackbone(nn.Module):
         # (no context at all without bf16: an autocast(enabled=False) would switch a caller's CUDA AMP off)
         with torch.autocast(images.device.type, dtype=torch.bfloat16) if self.bf16 else nullcontext():
             features = self.fpn(self.body(images.contiguous(memory_format=torch.channels_last)))
-        return OrderedDict((name, f.float().contiguous()) for name, f in features.items())
+        # (LastLevelMaxPool names its level 'pool': the levels are named by stride, in order)
+        return OrderedDict((name, f.float().contiguous()) for name, f in zip(self.strides, features.values()))
 
     def load_pretrained(self, path: str | Path) -> None:
         """Load a ResNet state dict (torchvision, or mmdet with a 'state_dict' / 'backbone.' wrapper) into

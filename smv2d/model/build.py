@@ -9,7 +9,7 @@ from smv2d.config.schema import ExperimentConfig
 from smv2d.data.classes import class_names
 from smv2d.model.backbone import build_backbone
 from smv2d.model.decoder import SparseDecoder
-from smv2d.model.detector2d import DETECTOR_STRIDES, build_detector2d
+from smv2d.model.detector2d import build_detector2d, detector_strides
 from smv2d.model.gating import ConfidenceGate
 from smv2d.model.head import DetectionHead, DetectionLoss
 from smv2d.model.masm import MotionAwareSoftMatching
@@ -27,7 +27,7 @@ from smv2d.utils.feature_store import FeatureStore
 def image_strides(m, detector: str | None = None) -> list[int]:
     """The FPN levels the image stage builds: those the 3D stage reads and those ``detector`` (default
     ``m.detector``) reads."""
-    return sorted(set(m.fpn_strides) | set(DETECTOR_STRIDES[detector or m.detector]))
+    return sorted(set(m.fpn_strides) | set(detector_strides(m, detector)))
 
 
 def build_model(cfg: ExperimentConfig, levels_of: str | None = None) -> StereoMV2D:

@@ -29,7 +29,7 @@ from torchvision.models.detection.rpn import RegionProposalNetwork, RPNHead
 from torchvision.ops import MultiScaleRoIAlign, batched_nms, box_iou, clip_boxes_to_image, nms
 
 from smv2d.errors import ConfigError, DataError
-from smv2d.model.backbone import feature_name
+from smv2d.model.backbone import POOLED_STRIDE, feature_name
 
 Detections = list[dict[str, Tensor]]
 
@@ -45,15 +45,17 @@ def _clean_targets(targets: list[dict[str, Tensor]]) -> list[dict[str, Tensor]]:
 
 
 DETECTOR_LEVELS = (8, 16, 32)
-"""The FPN levels (image strides) Faster R-CNN and YOLOX read."""
+"""The FPN levels (image strides) YOLOX reads (its design); Faster R-CNN reads ``model.detector_strides``."""
 
 
 class FasterRCNNDetector(nn.Module):
     """torchvision's RPN + RoI heads wired on our FPN levels (no second backbone).
 
-    Anchors: sizes ``anchor_scales`` x s (default (2s, 4s, 8s): 16-256 px objects with strides 8-32; (8s,) is
-    mmdetection's) x ratios (0.5, 1, 2) at each level of stride s. ``rpn_pre_nms_top_n`` is per level (torchvision's semantics) and
-    defaults to ``rpn_post_nms_top_n``, as mmdet's RPN (nms_pre = max_per_img = 1000)."""
+    The RPN reads every level of ``strides`` (the paper's: 4-64, five levels), the box head's RoIAlign those up to
+    stride 32 (mmdetection's RoI extractor, ``featmap_strides=[4, 8, 16, 32]``; torchvision's leaves out its
+    ``pool`` level likewise). Anchors: sizes ``anchor_scales`` x s ((8s,) is mmdetection's; the CPU presets' (s, 2s,
+    4s) fit their small images) x ratios (0.5, 1, 2) at each level of stride s. ``rpn_pre_nms_top_n`` is per level
+    (torchvision's semantics) and defaults to ``rpn_post_nms_top_n``, as mmdet's RPN (nms_pre = max_per_img = 1000)."""
 
     reads_ground_truth = False
 
@@ -61,7 +63,7 @@ class FasterRCNNDetector(nn.Module):
         self,
         in_channels: int,
         num_classes: int,
-        strides: tuple[int, ...] = DETECTOR_LEVELS,
+        strides: tuple[int, ...] = (4, 8, 16, 32, POOLED_STRIDE),
         rpn_pre_nms_top_n: int | None = None,
         rpn_post_nms_top_n: int = 1000,
         box_batch_size_per_image: int = 512,
@@ -70,10 +72,11 @@ class FasterRCNNDetector(nn.Module):
         box_nms_thresh: float = 0.5,
         box_detections_per_img: int = 100,
         roi_output_size: int = 7,
-        anchor_scales: tuple[int, ...] = (2, 4, 8),
+        anchor_scales: tuple[int, ...] = (8,),
     ):
         super().__init__()
         self.num_classes = num_classes
+        strides = tuple(sorted(strides))
         self.featmap_names = [feature_name(s) for s in strides]
         anchors = AnchorGenerator(
             tuple(tuple(k * s for k in anchor_scales) for s in strides), ((0.5, 1.0, 2.0),) * len(strides)
@@ -91,7 +94,9 @@ class FasterRCNNDetector(nn.Module):
             nms_thresh=0.7,
         )
         self.roi_heads = RoIHeads(
-            MultiScaleRoIAlign(self.featmap_names, roi_output_size, sampling_ratio=2),
+            MultiScaleRoIAlign(
+                [feature_name(s) for s in strides if s < POOLED_STRIDE], roi_output_size, sampling_ratio=2
+            ),
             TwoMLPHead(in_channels * roi_output_size**2, box_head_dims),
             FastRCNNPredictor(box_head_dims, num_classes + 1),  # + background (index 0)
             fg_iou_thresh=0.5,
@@ -267,8 +272,11 @@ class OracleDetector(nn.Module):
         return detections, {}
 
 
-DETECTOR_STRIDES = {"faster_rcnn": DETECTOR_LEVELS, "yolox": YOLOXDetector.strides, "oracle": ()}
-"""The FPN levels (image strides) each 2D detector reads."""
+def detector_strides(cfg, detector: str | None = None) -> tuple[int, ...]:
+    """The FPN levels (image strides) the 2D detector ``detector`` (default ``cfg.detector``) of a ``ModelConfig``
+    reads: ``cfg.detector_strides`` for Faster R-CNN, 8-32 for YOLOX, none for the oracle."""
+    detector = detector or cfg.detector
+    return {"faster_rcnn": tuple(cfg.detector_strides), "yolox": YOLOXDetector.strides}.get(detector, ())
 
 
 def build_detector2d(cfg, num_classes: int, image_size: tuple[int, int]) -> nn.Module:
@@ -280,6 +288,7 @@ def build_detector2d(cfg, num_classes: int, image_size: tuple[int, int]) -> nn.M
         det = FasterRCNNDetector(
             cfg.fpn_channels,
             num_classes,
+            strides=tuple(cfg.detector_strides),
             rpn_post_nms_top_n=cfg.rpn_post_nms_top_n,
             box_batch_size_per_image=cfg.box_batch_size_per_image,
             box_head_dims=cfg.box_head_dims,

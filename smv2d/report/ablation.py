@@ -22,8 +22,11 @@ PERCENT = ("mAP", "NDS")
 """Metrics the evaluator gives as fractions and the paper's ablation tables print as percentages."""
 UNITS = {"Memory": " MiB", "FPS": ""}
 MEASURED_HOW = {
-    "Memory": "Memory (ours) is the peak memory of the row's training process in MiB: CUDA max allocated on a GPU, "
-    "the process's peak RSS on a CPU (so it includes the data pipeline and the weights).",
+    "Memory": "Memory (ours) is the allocator's peak of one training step of the row's model in MiB, as `smv2d "
+    "bench` measures it (CUDA max allocated on a GPU, the profiler's allocation events on a CPU; two frames of the "
+    "small synthetic world, 300 fixed proposals, forward + backward); where the csv has `Memory_process`, that is "
+    "the training process's peak (CUDA max allocated, or the peak RSS on a CPU, which includes the data pipeline, "
+    "the caches and the weights).",
     "FPS": "FPS (ours) is the evaluation's frames per second of the full pipeline (batch 1, the eval device); where "
     "the csv has `FPS_concurrent`, FPS was measured again once every row had run, alone on the machine, over "
     "the profile's `fps_frames` validation frames, and `FPS_concurrent` is the evaluation's own (other rows "
