@@ -82,6 +82,18 @@ def test_smoke_train_and_eval_through_the_official_evaluator(fmt, nuscenes_world
     if fmt == "nuscenes":
         assert 0.0 <= summary["mean_ap"] <= 1.0 and 0.0 <= summary["nd_score"] <= 1.0
         assert (ev / "table1_main.md").is_file() and "paper (Table I)" in (ev / "table1_main.md").read_text()
+        # the velocity diagnostic: mAVE / mAAE beside those of the same boxes with zero velocity
+        velocity = summary["diagnostics"]["velocity"]
+        assert velocity["mAVE"] == summary["tp_errors"]["vel_err"] and velocity["mAVE_zero_velocity"] >= 0
+        assert "velocity.mAVE_zero_velocity" in md
+        # ours: the tracker's velocities (eval.box_velocity = tracker) score through the same evaluator
+        code, out, err = run_cli(
+            ["eval", "--checkpoint", str(work / "latest.pth"), "--set", "eval.box_velocity=tracker",
+             "--out", str(tmp_path / "tracked")], capsys,
+        )  # fmt: skip
+        assert code == 0, err
+        tracked = json.loads((tmp_path / "tracked" / "metrics_summary.json").read_text())
+        assert tracked["mean_ap"] == summary["mean_ap"]  # the boxes are the same; only their velocities differ
     else:
         assert 0.0 <= summary["mAP"] <= 1.0 and 0.0 <= summary["CDS"] <= 1.0
         assert (ev / "table3_av2.md").is_file()

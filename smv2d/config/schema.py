@@ -692,6 +692,10 @@ class EvalConfig:
 
     score_threshold: float = 0.0
     """Detections below this score are not written to the results file."""
+    box_velocity: Literal["head", "tracker"] = "head"
+    """The boxes' velocity: `head` = the 3D head's regression (the paper's); `tracker` (ours) = a constant-velocity
+    Kalman tracker over the boxes of each scene (smv2d/engine/box_tracker.py, AB3DMOT's step), its velocity where
+    significant, the head's elsewhere (docs/experiments/motion.md)."""
     nuscenes_eval_config: str = "detection_cvpr_2019"
     """nuScenes detection config name passed to the devkit's config_factory."""
     av2_max_range: float = 150.0

@@ -9,11 +9,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import platform
+import tempfile
 import time
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
+import numpy as np
 import pandas as pd
 import torch
 from rich.progress import track
@@ -25,6 +27,7 @@ from smv2d.data.factory import build_dataset, check_same_classes, resolve_dataro
 from smv2d.data.loader import SceneOrderedSampler, TorchDataset, collate
 from smv2d.data.nuscenes_dataset import MAX_BOXES_PER_SAMPLE
 from smv2d.engine import diagnostics, eval2d
+from smv2d.engine.box_tracker import TrackerSettings, track_box_velocities
 from smv2d.engine.checkpoint import git_commit, load_checkpoint
 from smv2d.errors import CheckpointError, ConfigError, DataError
 from smv2d.model.build import build_model
@@ -225,6 +228,23 @@ def official_scores(fmt: str, source, items, out_dir: Path, eval_cfg=None) -> tu
     return score_results(fmt, source, write_official_results(fmt, items, out_dir), out_dir, eval_cfg)
 
 
+def velocity_reference(source, items, summary: dict, eval_cfg) -> dict[str, float]:
+    """The model's mAVE / mAAE beside those of the same boxes with zero velocity (the devkit's TP matching does not
+    read the velocity, so the matched boxes are the same; the attribute follows the speed, so mAAE changes too):
+    mAVE at about the zero-velocity level means the velocities carry no motion."""
+    zero = [(f, dataclasses.replace(d, velocities=np.zeros_like(d.velocities))) for f, d in items]
+    with tempfile.TemporaryDirectory() as tmp:
+        reference, _ = official_scores("nuscenes", source, zero, Path(tmp), eval_cfg)
+    ours, still = summary["tp_errors"], reference["tp_errors"]
+    return {
+        "mAVE": ours["vel_err"],
+        "mAVE_zero_velocity": still["vel_err"],
+        "mAVE / zero velocity": ours["vel_err"] / still["vel_err"] if still["vel_err"] else float("nan"),
+        "mAAE": ours["attr_err"],
+        "mAAE_zero_velocity": still["attr_err"],
+    }
+
+
 def stream(
     model,
     dataset: TorchDataset,
@@ -305,6 +325,8 @@ def evaluate(
             proposals.append(diagnostics.proposal_counts(aux, item, cfg.model.min_proposal_size))
             eval2d.add_frame(found2d, item, aux, out["detections2d"])
         fps = len(order) / seconds if seconds > 0 and not stored_features else float("nan")
+        if cfg.eval.box_velocity == "tracker":  # ours: the velocity of a tracker over the boxes
+            items = track_box_velocities(items, TrackerSettings())
 
         summary, row = official_scores(fmt, source, items, out_dir, cfg.eval)
         row["FPS"] = fps
@@ -316,6 +338,8 @@ def evaluate(
         table2d = found2d.evaluate()
         table2d.to_csv(out_dir / "metrics_2d.csv", index=False)
         diag = {**diagnostics.summarise(table), "proposals": diagnostics.proposal_summary(proposals)}
+        if fmt == "nuscenes":  # the velocity against no motion at all, on the same matched boxes
+            diag["velocity"] = {**velocity_reference(source, items, summary, cfg.eval), **(diag.get("velocity") or {})}
         if summary.get("mAOE_mod_pi") is not None:  # ours, nuScenes: beside the devkit's mAOE
             diag["mAOE_mod_pi"] = round(float(summary["mAOE_mod_pi"]), 4)
         row.update(diagnostics.headline(diag))
