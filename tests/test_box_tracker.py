@@ -47,7 +47,9 @@ def test_moving_objects_get_their_tracks_velocity_and_static_ones_keep_the_heads
     assert np.array_equal(first, np.zeros((3, 2)))  # one box per track so far: the head's
     errors = np.array([np.linalg.norm(global_velocity(f, d.velocities) - truth, axis=1) for f, d in out[6:]])
     assert errors[:, 0].mean() < 1.0 and errors[:, 1].mean() < 0.8  # 8 m/s and 1.4 m/s, from 0.3 m centre noise
-    assert (np.linalg.norm(np.stack([d.velocities[2] for _, d in out]), axis=1) == 0).mean() >= 0.8  # static: mostly the head's
+    assert (
+        np.linalg.norm(np.stack([d.velocities[2] for _, d in out]), axis=1) == 0
+    ).mean() >= 0.8  # static: mostly the head's
     head = track_box_velocities(items, TrackerSettings(min_score=0.95))  # every box under the score: untouched
     assert all(np.array_equal(d.velocities, np.zeros((3, 2))) for _, d in head)
 
