@@ -170,7 +170,8 @@ def errors(df: pd.DataFrame, accels: list[float]) -> pd.DataFrame:
             )
     frame = pd.DataFrame(rows)
     zero = frame[frame["estimator"] == "zero velocity"].set_index("GT objects")["mean error (m/s)"]
-    frame["mean error / zero velocity's"] = frame["mean error (m/s)"] / frame["GT objects"].map(zero)
+    reference = frame["GT objects"].map(zero)
+    frame["mean error / zero velocity's"] = (frame["mean error (m/s)"] / reference).where(reference > 0)
     return frame.round(3)
 
 

@@ -36,15 +36,19 @@ class TrackerSettings:
     noise: float = 1.0
     accel: float = 0.5
     max_age: int = 2
+    init_speed_sd: float = 10.0
+    """The standard deviation (m/s) of a new track's unknown velocity, per axis: it sets the gate of its second box."""
+    min_hits: int = 2
+    """A track's velocity is used from its ``min_hits``-th box on."""
 
 
 class _Track:
-    def __init__(self, xy: np.ndarray, t: float, noise: float):
+    def __init__(self, xy: np.ndarray, t: float, noise: float, speed_sd: float):
         self.kf = KalmanFilter(dim_x=4, dim_z=2)  # state (x, vx, y, vy), global frame
         self.kf.x = np.array([xy[0], 0.0, xy[1], 0.0])
         self.kf.H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
         self.kf.R = np.eye(2) * noise**2
-        self.kf.P = np.diag([noise**2, 100.0, noise**2, 100.0])  # the velocity unknown until a second box
+        self.kf.P = np.diag([noise**2, speed_sd**2, noise**2, speed_sd**2])  # the velocity unknown until a second box
         self.t, self.hits, self.missed = t, 1, 0
 
     def predict(self, t: float, accel: float) -> np.ndarray:
@@ -62,11 +66,11 @@ class _Track:
         cov = kf.H @ kf.P @ kf.H.T + kf.R
         return np.einsum("ki,ij,kj->k", innovation, np.linalg.inv(cov), innovation)
 
-    def velocity(self) -> np.ndarray | None:
-        """The filter's velocity where it is significant (and seen twice), else None."""
+    def velocity(self, min_hits: int) -> np.ndarray | None:
+        """The filter's velocity where it is significant (and the track has ``min_hits`` boxes), else None."""
         v = self.kf.x[[1, 3]]
         cov = self.kf.P[np.ix_([1, 3], [1, 3])]
-        return v.copy() if self.hits >= 2 and v @ np.linalg.solve(cov, v) > SIGNIFICANT else None
+        return v.copy() if self.hits >= min_hits and v @ np.linalg.solve(cov, v) > SIGNIFICANT else None
 
 
 def track_box_velocities(items: list[tuple[Frame, Detections]], settings: TrackerSettings) -> list[tuple]:
@@ -95,13 +99,13 @@ def track_box_velocities(items: list[tuple[Frame, Detections]], settings: Tracke
                 track = live[c]
                 track.kf.update(centres[boxes[r]])
                 track.hits, track.missed = track.hits + 1, 0
-                v = track.velocity()
+                v = track.velocity(settings.min_hits)
                 if v is not None:  # global -> ego axes (the box's velocity is written in its ego frame)
                     velocities[boxes[r]] = (rotation.T @ np.array([v[0], v[1], 0.0]))[:2]
             for c, track in enumerate(live):
                 if c not in matched_tracks:
                     track.missed += 1
-            started = [_Track(centres[b], frame.timestamp, settings.noise) for k, b in enumerate(boxes)
+            started = [_Track(centres[b], frame.timestamp, settings.noise, settings.init_speed_sd) for k, b in enumerate(boxes)
                        if k not in {r for r, _ in pairs}]  # fmt: skip
             tracks[int(label)] = [tr for tr in live if tr.missed <= settings.max_age] + started
         out.append((frame, dataclasses.replace(det, velocities=velocities)))
