@@ -79,3 +79,16 @@ def test_collect_reports_the_finished_rungs_with_their_seed_spread(tmp_path):
     with pytest.raises(AblationError, match="not finished: mono queries seed 1"):
         ladder(seeds=[0, 1], work_dir=work, report_dir=reports, collect=True, only=["ours", "mono queries"])
     assert "missing" in pd.read_csv(reports / "stereo_ladder.csv")["status"].tolist()
+
+
+def test_the_ladder_on_the_demos_stage_two_plans_the_rungs_it_can_build(tmp_path):
+    """On synth-cpu-stereo (an isolated branch, which needs the gate loss) the rungs that switch the gate loss off
+    cannot be built: `--only` runs the others, and the report's list leaves those out instead of failing."""
+    only = ["ours", "temporal prior only", "mono queries"]
+    rows = plan_ladder("synth-cpu-stereo", [], [0], tmp_path, only=only)
+    assert [r.row.label for r in rows] == only
+    assert not rows[2].cfg.model.stereo_isolated and rows[1].cfg.model.stereo_sweep is False
+    listed = plan_ladder("synth-cpu-stereo", [], [0], tmp_path, skip_invalid=True)
+    assert "ours - gate loss" not in {r.row.label for r in listed} and len({r.row.label for r in listed}) < len(RUNGS)
+    with pytest.raises(ConfigError, match="gate_loss_weight"):
+        plan_ladder("synth-cpu-stereo", [], [0], tmp_path)

@@ -50,8 +50,9 @@ def _text(v: Any) -> str:
 OURS = {"model.detach_matching": "true", "model.prior_validity": "true", **{k: _text(v) for k, v in OUR_STEREO.items()}}
 """Our switches as the CPU preset sets them (docs/user-guide.md#fields-beyond-the-paper-ours); each rung below states
 all of them."""
-OFF = {k: _text(getattr(ModelConfig(), k.split(".", 1)[1])) for k in OUR_STEREO}
-"""The same switches at their defaults: the paper's behaviour."""
+OFF = {k: _text(getattr(ModelConfig(), k.split(".", 1)[1])) for k in (*OUR_STEREO, "model.stereo_isolated")}
+"""The same switches at their defaults: the paper's behaviour (and synth-cpu-stereo's isolation of the branch off,
+which needs the gate loss that OFF turns off)."""
 NO_ORACLE = {"model.oracle_matching": "false", "model.oracle_prior_noise": "-1.0"}
 
 
@@ -241,8 +242,15 @@ COLUMNS = [
 
 
 def plan_ladder(
-    preset: str, overrides: list[str], seeds: list[int], work_root: Path, only: list[str] | None = None
+    preset: str,
+    overrides: list[str],
+    seeds: list[int],
+    work_root: Path,
+    only: list[str] | None = None,
+    skip_invalid: bool = False,
 ) -> list[PlannedRow]:
+    """The rungs' runs (those of ``only``, else every rung); ``skip_invalid``: leave out the rungs whose overrides
+    make an invalid config of this preset instead of raising (the report's list beside an ``only`` run)."""
     start = apply_overrides(get_preset(preset), overrides)
     labels = [label for label, _, _, _ in RUNGS]
     unknown = [o for o in only or [] if o not in labels]
@@ -252,7 +260,13 @@ def plan_ladder(
     for label, what, sets, noisy in RUNGS:
         if only and label not in only:
             continue
-        cfg = apply_overrides(start, list(sets))
+        try:
+            cfg = apply_overrides(start, list(sets))
+        except ConfigError:
+            if only or not skip_invalid:
+                raise
+            continue  # (the report's list of every rung: a rung this preset cannot build, e.g. isolation without
+            # the gate loss on synth-cpu-stereo, is left out)
         for n, seed in enumerate(seeds if noisy else seeds[:1]):
             seeded = apply_overrides(cfg, [f"train.seed={seed}"])
             key = config_key(seeded)
@@ -499,7 +513,7 @@ def ladder(
     seeds = list(seeds or [0, 1, 2])
     work_root = Path(work_dir or Path("work_dirs") / "ladder")
     rows = plan_ladder(preset, list(overrides or []), seeds, work_root, only)
-    every_rung = plan_ladder(preset, list(overrides or []), seeds, work_root) if only else rows
+    every_rung = plan_ladder(preset, list(overrides or []), seeds, work_root, skip_invalid=True) if only else rows
     committed = committed_runs(report_dir)
     if dry_run:
         for r in rows:
