@@ -41,16 +41,15 @@ def global_velocity(frame: Frame, v_ego: np.ndarray) -> np.ndarray:
 def test_moving_objects_get_their_tracks_velocity_and_static_ones_keep_the_heads():
     rng = np.random.default_rng(0)
     items, truth = scene("a", 12, rng)
-    out = track_box_velocities(items, TrackerSettings())
+    out = track_box_velocities(items, TrackerSettings(noise=0.3))  # the filter told the centres' noise
     assert len(out) == len(items) and [f.token for f, _ in out] == [f.token for f, _ in items]
-    first = out[0][1].velocities
-    assert np.array_equal(first, np.zeros((3, 2)))  # one box per track so far: the head's
+    assert all(np.array_equal(d.velocities, np.zeros((3, 2))) for _, d in out[:2])  # under min_hits: the head's
     errors = np.array([np.linalg.norm(global_velocity(f, d.velocities) - truth, axis=1) for f, d in out[6:]])
     assert errors[:, 0].mean() < 1.0 and errors[:, 1].mean() < 0.8  # 8 m/s and 1.4 m/s, from 0.3 m centre noise
     assert (
         np.linalg.norm(np.stack([d.velocities[2] for _, d in out]), axis=1) == 0
     ).mean() >= 0.8  # static: mostly the head's
-    head = track_box_velocities(items, TrackerSettings(min_score=0.95))  # every box under the score: untouched
+    head = track_box_velocities(items, TrackerSettings(min_score=0.95))  # every box under the score: the head's
     assert all(np.array_equal(d.velocities, np.zeros((3, 2))) for _, d in head)
 
 
@@ -58,5 +57,6 @@ def test_a_new_scene_starts_new_tracks():
     rng = np.random.default_rng(1)
     a, _ = scene("a", 6, rng)
     b, _ = scene("b", 3, rng)
-    out = track_box_velocities(a + b, TrackerSettings())
+    out = track_box_velocities(a + b, TrackerSettings(noise=0.3))
+    assert not np.array_equal(out[len(a) - 1][1].velocities, np.zeros((3, 2)))  # scene a's last frame: tracked
     assert np.array_equal(out[len(a)][1].velocities, np.zeros((3, 2)))  # scene b's first frame: no track yet

@@ -31,14 +31,17 @@ SIGNIFICANT = float(chi2.ppf(0.95, 2))
 
 @dataclass(frozen=True)
 class TrackerSettings:
-    min_score: float = 0.1
+    """The defaults were chosen by the devkit's mAVE on the demo checkpoint's `synth_train` evaluation
+    (reports/tracker_settings_train.md), not on the split they are reported on."""
+
+    min_score: float = 0.3
     gate: float = 0.99
     noise: float = 1.0
-    accel: float = 0.5
+    accel: float = 1.0
     max_age: int = 2
-    init_speed_sd: float = 10.0
+    init_speed_sd: float = 3.0
     """The standard deviation (m/s) of a new track's unknown velocity, per axis: it sets the gate of its second box."""
-    min_hits: int = 2
+    min_hits: int = 3
     """A track's velocity is used from its ``min_hits``-th box on."""
 
 
