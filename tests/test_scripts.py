@@ -10,6 +10,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from smv2d.data.classes import CLASS_INDEX
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = ROOT / "scripts"
 
@@ -488,3 +490,69 @@ def test_proposals_report_puts_learned_beside_oracle_with_their_ratio(tmp_path, 
     other = folder("other", 0.2, "oracle", checkpoint="x/latest.pth")
     with pytest.raises(SystemExit, match="different checkpoints"):
         report.main(["--learned", str(learned), "--oracle", str(other), "--report-dir", str(tmp_path)])
+
+
+def test_velocity_bound_filters_a_track_better_than_two_frames_and_tabulates_every_estimator():
+    """scripts/velocity_bound.py on a hand-made scene: a car at 4 m/s and a static barrier, their boxes' centres
+    noisy; the per-sample matching keeps the boxes within 2 m, the filter beats the two-frame displacement on the
+    car, and every estimator is scored on the same boxes."""
+    vb = load_script("velocity_bound")
+    rng = np.random.default_rng(0)
+    gt, results = [], {}
+    for k in range(10):
+        token, t = f"s{k}", 0.5 * k
+        objects = [("car-1", "car", 4.0 * t, 0.0, 4.0), ("barrier-1", "barrier", 10.0, 5.0, 0.0)]
+        results[token] = []
+        for instance, name, x, y, vx in objects:
+            gt.append(dict(sample=token, scene="a", t=t, instance=instance, name=name, x=x, y=y, gt_vx=vx, gt_vy=0.0))
+            px, py = x + rng.normal(0, 0.3), y + rng.normal(0, 0.3)
+            results[token].append(
+                {"translation": [px, py, 0.0], "velocity": [0.0, 0.0], "detection_name": name, "detection_score": 0.9}
+            )
+        results[token].append(  # a box of another class on the car is not its match
+            {
+                "translation": [4.0 * t, 0.0, 0.0],
+                "velocity": [9.0, 9.0],
+                "detection_name": "bus",
+                "detection_score": 1.0,
+            }
+        )
+    matched = vb.match(results, pd.DataFrame(gt))
+    assert len(matched) == 20 and set(matched["name"]) == {"car", "barrier"}
+    tracked = vb.track_velocities(matched, 0.5, 0.3, 0.5)
+    car = tracked[tracked["instance"] == "car-1"].sort_values("t")
+    assert np.isnan(car["two_vx"].iloc[0]) and np.isnan(car["kf_vx"].iloc[0])  # one box: no velocity yet
+    late = car.iloc[5:]
+    assert abs(late["kf_vx"] - 4.0).mean() < abs(late["two_vx"] - 4.0).mean()
+    assert late["kf_significant"].all()
+    tracked = tracked.rename(columns={"kf_vx": "kf0.5_vx", "kf_vy": "kf0.5_vy", "kf_significant": "kf0.5_significant"})
+    table = vb.errors(tracked, [0.5])
+    assert len(table) == 5 * 3 and set(table["boxes"]) == {9, 9 * 2}  # every estimator on the same 18 boxes
+    zero = table[(table["estimator"] == "zero velocity") & (table["GT objects"] == "moving")]
+    assert float(zero["mean error (m/s)"].iloc[0]) == 4.0 and float(zero["mean error / zero velocity's"].iloc[0]) == 1
+
+
+def test_tracker_settings_reads_an_evaluations_boxes_as_global_frames_in_scene_order():
+    """scripts/tracker_settings.py: the results' boxes become the tracker's frames (identity ego poses, as the boxes
+    are global), scene by scene in time order, with their scores, classes and head velocities."""
+    ts = load_script("tracker_settings")
+
+    class FakeNusc:
+        samples = {"b1": ("B", 2.0e6), "a2": ("A", 1.5e6), "a1": ("A", 1.0e6)}
+
+        def get(self, table, token):
+            scene, stamp = self.samples[token]
+            return {"scene_token": scene, "timestamp": stamp}
+
+    box = {
+        "translation": [1.0, 2.0, 0.5],
+        "velocity": [0.5, 0.0],
+        "detection_name": "pedestrian",
+        "detection_score": 0.4,
+    }
+    frames = ts.frames_of({token: [box] for token in FakeNusc.samples}, FakeNusc())
+    assert [f.token for f, _, _ in frames] == ["a1", "a2", "b1"]
+    frame, det, boxes = frames[0]
+    assert np.array_equal(frame.ego_to_global, np.eye(4)) and frame.timestamp == 1.0 and boxes == [box]
+    assert det.centers.tolist() == [[1.0, 2.0, 0.5]] and det.velocities.tolist() == [[0.5, 0.0]]
+    assert det.labels.tolist() == [CLASS_INDEX["pedestrian"]] and det.scores.tolist() == [0.4]
