@@ -1,7 +1,7 @@
 """How exact a velocity the boxes' own track gives (ours; issue 43, item 1): the velocity of each box an `smv2d eval`
 wrote, against the GT's, estimated four ways on the same boxes: zero (the level mAVE sits at today), the velocity
 head's regression (the box's own), the two-frame displacement of the box's centre (centre_t minus centre_t-1 over
-dt, as the association hands it to the model), and a constant-velocity Kalman filter (filterpy, AB3DMOT's step) over
+dt, as the association hands it to the model), and a constant-velocity Kalman filter (filterpy, AB3DMOT's step; smv2d.engine.box_tracker.Track) over
 the whole track of the box's centres up to t. Boxes are matched to GT boxes per sample as the devkit's TP matching at
 2 m does (per class, greedily by score); the track of a box is its GT instance's (association by GT identity: an
 upper bound on the model's own matching). Centres are global (the ego motion is out of them); the filter's
@@ -22,18 +22,14 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from filterpy.common import Q_discrete_white_noise
-from filterpy.kalman import KalmanFilter
-from scipy.stats import chi2
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from smv2d.engine.box_tracker import Track  # noqa: E402
 from smv2d.engine.checkpoint import git_commit  # noqa: E402
 from smv2d.model.moving_head import MOVING_SPEED  # noqa: E402
 from smv2d.report.script_report import write_script_report  # noqa: E402
 
-SIGNIFICANT = chi2.ppf(0.95, 2)
-"""The filter's velocity counts as motion where v' P_v^-1 v exceeds this (its 95 % ellipse excludes zero)."""
 MATCH_DISTANCE = 2.0
 """Centre distance (m) of a TP, the devkit's middle threshold and the one its TP errors (mAVE) are computed at."""
 
@@ -111,25 +107,18 @@ def track_velocities(tracks: pd.DataFrame, frame_dt: float, noise: float, accel:
     for _, idx in tracks.groupby("instance").indices.items():
         idx = idx[np.argsort(tracks["t"].to_numpy()[idx])]
         t, xy = tracks["t"].to_numpy()[idx], tracks[["px", "py"]].to_numpy()[idx]
-        kf = None
+        track = None
         for j, i in enumerate(idx):
             if j > 0 and t[j] - t[j - 1] < 1.5 * frame_dt:
                 two[i] = (xy[j] - xy[j - 1]) / (t[j] - t[j - 1])
-            if kf is None:
-                kf = KalmanFilter(dim_x=4, dim_z=2)  # state (x, vx, y, vy)
-                kf.x = np.array([xy[j, 0], 0.0, xy[j, 1], 0.0])
-                kf.H = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
-                kf.R = np.eye(2) * noise**2
-                kf.P = np.diag([noise**2, 100.0, noise**2, 100.0])
+            if track is None:
+                track = Track(xy[j], t[j], noise, speed_sd=10.0)
                 continue
-            dt = t[j] - t[j - 1]
-            kf.F = np.array([[1, dt, 0, 0], [0, 1, 0, 0], [0, 0, 1, dt], [0, 0, 0, 1]], dtype=float)
-            kf.Q = Q_discrete_white_noise(dim=2, dt=dt, var=accel**2, block_size=2)
-            kf.predict()
-            kf.update(xy[j])
-            kalman[i] = kf.x[[1, 3]]
-            v_cov = kf.P[np.ix_([1, 3], [1, 3])]
-            significant[i] = kalman[i] @ np.linalg.solve(v_cov, kalman[i]) > SIGNIFICANT
+            track.predict(t[j], accel)
+            track.kf.update(xy[j])
+            track.hits += 1
+            kalman[i] = track.kf.x[[1, 3]]
+            significant[i] = track.velocity(min_hits=2) is not None
     out = tracks.copy()
     out[["two_vx", "two_vy"]] = two
     out[["kf_vx", "kf_vy"]] = kalman

@@ -373,15 +373,27 @@ def time_fps_alone(
 
     if frames <= 0:
         return
+    _measure_finished_rows(
+        rows,
+        FPS_ALONE,
+        "FPS alone",
+        lambda ckpt: time_frames(ckpt, frames, device=eval_device(device)),
+        lambda res: f"{res['fps']:.2f} FPS alone ({res['frames']} frames, {res['threads']} threads)",
+        notify,
+    )
+
+
+def _measure_finished_rows(rows, filename: str, what: str, measure, describe, notify) -> None:
+    """``measure(<row>/latest.pth)`` for each finished row not yet measured, written to ``<row>/<filename>``."""
     notify = notify or (lambda *a: None)
     for r in {r.key: r for r in rows}.values():
-        path = r.work_dir / FPS_ALONE
+        path = r.work_dir / filename
         if not is_finished(r) or path.is_file() or _STOPPING.is_set():
             continue
-        notify("start", r, "FPS alone")
-        result = time_frames(r.work_dir / "latest.pth", frames, device=eval_device(device))
+        notify("start", r, what)
+        result = measure(r.work_dir / "latest.pth")
         atomic_write_text(path, json.dumps(result))
-        notify("timed", r, f"{result['fps']:.2f} FPS alone ({result['frames']} frames, {result['threads']} threads)")
+        notify("timed", r, describe(result))
 
 
 def measure_train_step_memory(
@@ -395,15 +407,14 @@ def measure_train_step_memory(
     already measured is not measured again."""
     from smv2d.bench.run import checkpoint_train_step_memory
 
-    notify = notify or (lambda *a: None)
-    for r in {r.key: r for r in rows}.values():
-        path = r.work_dir / TRAIN_STEP_MEMORY
-        if not is_finished(r) or path.is_file() or _STOPPING.is_set():
-            continue
-        notify("start", r, "training-step memory")
-        result = checkpoint_train_step_memory(r.work_dir / "latest.pth", device=eval_device(device))
-        atomic_write_text(path, json.dumps(result))
-        notify("timed", r, f"{result['train_step_mb']:.0f} MiB allocator peak of a training step")
+    _measure_finished_rows(
+        rows,
+        TRAIN_STEP_MEMORY,
+        "training-step memory",
+        lambda ckpt: checkpoint_train_step_memory(ckpt, device=eval_device(device)),
+        lambda res: f"{res['train_step_mb']:.0f} MiB allocator peak of a training step",
+        notify,
+    )
 
 
 @contextlib.contextmanager

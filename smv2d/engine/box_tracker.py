@@ -45,7 +45,9 @@ class TrackerSettings:
     """A track's velocity is used from its ``min_hits``-th box on."""
 
 
-class _Track:
+class Track:
+    """One object's constant-velocity Kalman filter in the global frame (also scripts/velocity_bound.py's)."""
+
     def __init__(self, xy: np.ndarray, t: float, noise: float, speed_sd: float):
         self.kf = KalmanFilter(dim_x=4, dim_z=2)  # state (x, vx, y, vy), global frame
         self.kf.x = np.array([xy[0], 0.0, xy[1], 0.0])
@@ -81,7 +83,7 @@ def track_box_velocities(items: list[tuple[Frame, Detections]], settings: Tracke
     its track where the track's is significant, else the box's own (the head's)."""
     out = []
     gate = float(chi2.ppf(settings.gate, 2))
-    tracks: dict[int, list[_Track]] = {}
+    tracks: dict[int, list[Track]] = {}
     scene = None
     for frame, det in items:
         if frame.scene != scene:
@@ -108,7 +110,7 @@ def track_box_velocities(items: list[tuple[Frame, Detections]], settings: Tracke
             for c, track in enumerate(live):
                 if c not in matched_tracks:
                     track.missed += 1
-            started = [_Track(centres[b], frame.timestamp, settings.noise, settings.init_speed_sd) for k, b in enumerate(boxes)
+            started = [Track(centres[b], frame.timestamp, settings.noise, settings.init_speed_sd) for k, b in enumerate(boxes)
                        if k not in {r for r, _ in pairs}]  # fmt: skip
             tracks[int(label)] = [tr for tr in live if tr.missed <= settings.max_age] + started
         out.append((frame, dataclasses.replace(det, velocities=velocities)))
